@@ -51,11 +51,13 @@ if [ ! -x "$VENV/bin/python" ]; then
     "$PY_BIN" -m venv "$VENV"
 fi
 touch "$VENV/COLCON_IGNORE"  # the wheels ship package.xml files colcon must not crawl
-req_hash="$(sha256sum requirements.txt | cut -d' ' -f1)"
+req_hash="$(cat requirements.txt requirements-nodeps.txt | sha256sum | cut -d' ' -f1)"
 if [ "$(cat "$VENV/.requirements.sha256" 2>/dev/null)" != "$req_hash" ]; then
     say "installing pinned Python packages (requirements.txt)"
     "$VENV/bin/python" -m pip install -q --disable-pip-version-check 'pip>=23' 'setuptools<80'
     "$VENV/bin/python" -m pip install -q --disable-pip-version-check -r requirements.txt
+    "$VENV/bin/python" -m pip install -q --disable-pip-version-check --no-deps \
+        -r requirements-nodeps.txt
     echo "$req_hash" > "$VENV/.requirements.sha256"
 fi
 
