@@ -12,10 +12,12 @@ say() { printf '[setup] %s\n' "$*"; }
 # --- 1. Debian packages ---------------------------------------------------------------
 # libportaudio2: sounddevice (PortAudio); alsa-utils + libasound2-plugins: the ALSA `file`
 # PCM used as a real capture device in tests; espeak-ng, flite, festival (+ a voice), sox:
-# offline speech synthesis; cmake, g++, make: the hand_msgs interface build.
+# offline speech synthesis; wamerican: the everyday words the relaxed class is trained
+# and tested on (traj_cnn/word_lists.py); cmake, g++, make: the hand_msgs interface build.
 APT_PACKAGES=(
     libportaudio2 libasound2-data alsa-utils libasound2-plugins gcc
     espeak-ng flite festival festvox-kallpc16k festvox-kdlpc16k festvox-us-slt-hts sox
+    wamerican
     cmake g++ make git
 )
 PY_BIN="${PYTHON:-python3}"

@@ -2,7 +2,9 @@
 
 A checkpoint holds the network's constructor arguments and weights, the feature
 configuration, the normalisation statistics, the vocabulary it was trained for and
-the training metrics (history, data composition, split settings, options). It is a
+the training metrics (history, data composition, split settings, options); a model on
+the ``speech_embedding`` feature also carries its front end's weights (version 2), so the
+node needs neither the ONNX files nor onnx to run it. It is a
 ``torch.save`` of plain data and tensors only, read back with ``weights_only=True`` so a
 checkpoint from elsewhere cannot run code when loaded.
 """
@@ -18,16 +20,18 @@ import tempfile
 from collections.abc import Mapping
 from typing import Any
 
+import numpy as np
 import torch
 
 from traj_cnn.errors import TrajCnnError
 from traj_cnn.features import FeatureConfig
-from traj_cnn.model import TrajCNN
+from traj_cnn.heads import build_model
 from traj_cnn.normalisation import FeatureNormaliser
 from traj_cnn.vocabulary import Vocabulary
 
 CHECKPOINT_FORMAT = "speech-hand/traj_cnn checkpoint"
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2
+READABLE_VERSIONS = (1, 2)  # 1: no front end (the log-spectrogram / log-mel models)
 TRAIN_HINT = (
     "train one with `speech-hand train --data DIR --out RUN_DIR` (it writes RUN_DIR/model.pt)"
 )
@@ -37,12 +41,13 @@ TRAIN_HINT = (
 class Checkpoint:
     """A loaded checkpoint; ``model`` is in eval mode."""
 
-    model: TrajCNN
+    model: torch.nn.Module
     feature_config: FeatureConfig
     normaliser: FeatureNormaliser
     vocabulary: Vocabulary
     metrics: dict[str, Any]
     path: pathlib.Path | None = None
+    front_end: Any = None  # SpeechEmbedding for the speech_embedding feature, else None
 
 
 def default_model_path() -> pathlib.Path:
@@ -61,17 +66,20 @@ def _plain(data: Any) -> Any:
 
 def save_checkpoint(
     path: str | os.PathLike[str],
-    model: TrajCNN,
+    model: torch.nn.Module,
     feature_config: FeatureConfig,
     normaliser: FeatureNormaliser,
     vocabulary: Vocabulary,
     metrics: Mapping[str, Any] | None = None,
+    front_end: Any = None,
 ) -> pathlib.Path:
     """Write a checkpoint atomically (a reader never sees half a file); return its path."""
     if tuple(model.in_shape) != feature_config.shape:
         raise TrajCnnError(
             f"model input {model.in_shape} does not match feature shape {feature_config.shape}"
         )
+    if (feature_config.name == "speech_embedding") != (front_end is not None):
+        raise TrajCnnError("a speech_embedding model is saved with its front end, and only it")
     target = pathlib.Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
     payload = {
@@ -84,6 +92,12 @@ def save_checkpoint(
         "vocabulary": vocabulary.to_dict(),
         "metrics": _plain(dict(metrics or {})),
     }
+    if front_end is not None:
+        payload["front_end"] = {
+            "mel_config": front_end.mel.config.to_dict(),
+            "state_dict": {k: v.detach().clone().cpu()
+                           for k, v in front_end.state_dict().items()},
+        }
     return atomic_torch_save(payload, target)
 
 
@@ -120,17 +134,28 @@ def load_checkpoint(path: str | os.PathLike[str]) -> Checkpoint:
         ) from None
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         raise TrajCnnError(f"{source} is a torch file but not a traj_cnn checkpoint; {TRAIN_HINT}")
-    if payload.get("version") != CHECKPOINT_VERSION:
+    if payload.get("version") not in READABLE_VERSIONS:
         raise TrajCnnError(
-            f"{source} is checkpoint version {payload.get('version')}, this code reads version "
-            f"{CHECKPOINT_VERSION}; retrain it with this version's `speech-hand train`"
+            f"{source} is checkpoint version {payload.get('version')}, this code reads versions "
+            f"{', '.join(map(str, READABLE_VERSIONS))}; retrain it with this version's "
+            "`speech-hand train`"
         )
+    front_end = None
     try:
-        model = TrajCNN.from_config(payload["model_config"])
+        model = build_model(payload["model_config"])
         model.load_state_dict(payload["state_dict"], strict=True)
         feature_config = FeatureConfig.from_dict(payload["feature_config"])
         normaliser = FeatureNormaliser.from_dict(payload["normalisation"])
         vocabulary = Vocabulary.from_dict(payload["vocabulary"])
+        if feature_config.name == "speech_embedding":
+            from traj_cnn.speech_embedding import MelConfig, SpeechEmbedding
+
+            if "front_end" not in payload:
+                raise TrajCnnError("a speech_embedding model without its front end weights; "
+                                   "retrain it")
+            front_end = SpeechEmbedding(MelConfig.from_dict(payload["front_end"]["mel_config"]))
+            front_end.load_state_dict(payload["front_end"]["state_dict"], strict=True)
+            front_end.eval()
     except TrajCnnError as error:
         raise TrajCnnError(f"{source}: {error}") from None
     except (KeyError, TypeError, ValueError, RuntimeError) as error:
@@ -140,6 +165,14 @@ def load_checkpoint(path: str | os.PathLike[str]) -> Checkpoint:
         ) from None
     if feature_config.shape != model.in_shape or normaliser.mean.size != model.in_shape[0]:
         raise TrajCnnError(f"{source}: feature, normalisation and model shapes disagree; retrain")
+    tensors = [*model.state_dict().values(),
+               *(front_end.state_dict().values() if front_end is not None else ())]
+    finite_statistics = bool(np.all(np.isfinite(normaliser.mean))
+                             and np.all(np.isfinite(normaliser.std)))
+    if not finite_statistics or not all(bool(torch.isfinite(t).all())
+                                        for t in tensors if t.is_floating_point()):
+        raise TrajCnnError(f"{source} holds NaN or infinite weights (corrupt or a diverged "
+                           f"training); {TRAIN_HINT}")
     model.eval()
     return Checkpoint(model, feature_config, normaliser, vocabulary,
-                      dict(payload.get("metrics") or {}), source)
+                      dict(payload.get("metrics") or {}), source, front_end)

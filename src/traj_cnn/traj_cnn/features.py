@@ -30,7 +30,8 @@ SAMPLE_RATE_HZ = 16000
 CLIP_SAMPLES = 16000
 SPECTROGRAM_SHAPE = (129, 71)
 LOG_OFFSET = 1e-10
-FEATURE_NAMES = ("log_spectrogram", "log_mel", "mfcc")
+FEATURE_NAMES = ("log_spectrogram", "log_mel", "mfcc", "speech_embedding")
+EMBEDDING_VALUES = 96  # speech_embedding: values per embedding (the map's rows)
 _FLOAT_PEAK_LIMIT = 2.0  # full-scale float audio, with room for resampling overshoot
 
 
@@ -39,7 +40,11 @@ class FeatureConfig:
     """Which 2D feature to compute and its parameters; stored in every checkpoint.
 
     ``n_mels``, ``fmin_hz`` and ``fmax_hz`` apply to log_mel and mfcc; ``n_mfcc`` (the
-    number of cepstral coefficients kept, c0 included) to mfcc only.
+    number of cepstral coefficients kept, c0 included) to mfcc only. ``speech_embedding``
+    is the pretrained front end's map (:mod:`traj_cnn.speech_embedding`): 96 values x
+    ``embedding_frames`` embeddings (80 ms apart) ending where the detector ends the
+    utterance (:mod:`traj_cnn.embedding_feature`); it is computed by the checkpoint's
+    front-end weights, not by the functions of this module.
     """
 
     name: str = "log_spectrogram"
@@ -47,6 +52,7 @@ class FeatureConfig:
     fmin_hz: float = 20.0
     fmax_hz: float = 8000.0
     n_mfcc: int = 13
+    embedding_frames: int = 16
 
     def __post_init__(self) -> None:
         if self.name not in FEATURE_NAMES:
@@ -62,10 +68,15 @@ class FeatureConfig:
             )
         if not 1 <= self.n_mfcc <= self.n_mels:
             raise TrajCnnError(f"n_mfcc must be in 1..n_mels ({self.n_mels}), got {self.n_mfcc}")
+        if not 3 <= self.embedding_frames <= 64:
+            raise TrajCnnError(
+                f"embedding_frames must be in 3..64, got {self.embedding_frames}")
 
     @property
     def shape(self) -> tuple[int, int]:
         """(rows, frames) of the feature for a one-second clip."""
+        if self.name == "speech_embedding":
+            return EMBEDDING_VALUES, self.embedding_frames
         rows = {"log_spectrogram": SPECTROGRAM_SHAPE[0], "log_mel": self.n_mels,
                 "mfcc": self.n_mfcc}[self.name]
         return rows, SPECTROGRAM_SHAPE[1]
@@ -224,6 +235,9 @@ def _cached_filterbank(config: FeatureConfig) -> np.ndarray:
 
 def features_from_power(power: np.ndarray, config: FeatureConfig) -> np.ndarray:
     """Map power spectrograms (..., 129, frames) to the configured feature, float32."""
+    if config.name == "speech_embedding":
+        raise TrajCnnError("the speech_embedding feature comes from the checkpoint's front "
+                           "end (TrajectoryPredictor), not from a power spectrogram")
     if config.name == "log_spectrogram":
         return np.log(power + LOG_OFFSET).astype(np.float32)
     mel_power = np.einsum("mf,...ft->...mt", _cached_filterbank(config), power)

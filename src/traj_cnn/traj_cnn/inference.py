@@ -5,6 +5,11 @@ the checkpoint's feature, its normalisation, the network in eval mode, then a cl
 [0, 1] (the last ReLU already keeps outputs >= 0; the clamp also bounds them above,
 since a finger cannot close more than fully).
 
+For a ``speech_embedding`` checkpoint a clip is first placed in a quiet stream the way
+the node sees it (:func:`traj_cnn.embedding_feature.place_clip`, deterministic), the
+checkpoint's front end computes the embedding map of that span, and the head reads it;
+the node computes the map itself, incrementally, and calls ``predict_features``.
+
 Non-finite audio, or a non-finite network output (only possible with corrupt weights),
 raises ``TrajCnnError`` rather than returning a guess: the caller decides what the hand
 does then, and the node's choice is the relaxed hand.
@@ -57,14 +62,33 @@ class TrajectoryPredictor:
         """The feature the model reads."""
         return self.checkpoint.feature_config
 
+    @property
+    def front_end(self):
+        """The pretrained front end (speech_embedding checkpoints), else None."""
+        return self.checkpoint.front_end
+
     def predict(self, samples: np.ndarray, sample_rate: int, channels: int = 1) -> np.ndarray:
         """One clip (any rate, mono or multi-channel) -> trajectory, shape (5,), float32."""
         waveform = prepare_waveform(samples, sample_rate, channels)
+        if self.front_end is not None:
+            return self.predict_waveforms(waveform[None])[0]
         features = features_from_power(power_spectrogram(waveform), self.feature_config)
         return self.predict_features(features[None])[0]
 
+    def embedding_maps(self, waveforms: np.ndarray) -> np.ndarray:
+        """Embedding maps (clips x 96 x frames) of 1 s clips, placed as for evaluation."""
+        from traj_cnn.embedding_feature import place_clip
+        from traj_cnn.utterance_detector import DetectorConfig
+
+        detector = DetectorConfig()
+        spans = np.stack([place_clip(w, self.feature_config.embedding_frames, detector)[0]
+                          for w in np.asarray(waveforms, dtype=np.float64)])
+        return self.front_end.embed_numpy(spans)
+
     def predict_waveforms(self, waveforms: np.ndarray) -> np.ndarray:
         """Prepared waveforms (clips x 16000, int16 scale) -> trajectories (clips x 5)."""
+        if self.front_end is not None:
+            return self.predict_features(self.embedding_maps(waveforms))
         return self.predict_features(compute_features_batch(waveforms, self.feature_config))
 
     def predict_features(self, features: np.ndarray) -> np.ndarray:

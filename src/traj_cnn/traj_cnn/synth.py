@@ -439,7 +439,11 @@ def plan_clips(config: SynthConfig, speakers: Sequence[Speaker]) -> list[ClipSpe
         cycles = {e: [by_engine[e][i] for i in rng.permutation(len(by_engine[e]))]
                   for e in sorted(by_engine)}
         dealt = Counter[str]()
-        for engine in _weighted_round_robin(weights, count):
+        # Start each word's round-robin at a drawn phase, so that words with few clips
+        # (one each, for a broad vocabulary) are still spread over the engines.
+        period = min(16, int(round(sum(weights.values()) / min(weights.values()))))
+        skip = int(rng.integers(0, max(1, period)))
+        for engine in _weighted_round_robin(weights, count + skip)[skip:]:
             k = dealt[engine]
             dealt[engine] += 1
             cycle = cycles[engine]

@@ -17,6 +17,30 @@ from traj_cnn import synth
 
 
 def _word_list(text: str) -> tuple[str, ...]:
+    """Comma list of words; ``@FILE`` reads one word per line; ``broad:SPLIT:N[:SEED]``
+    draws N words of the Debian dictionary's training or heldout split (word_lists)."""
+    if text.startswith("@"):
+        try:
+            lines = Path(text[1:]).read_text(encoding="utf-8").splitlines()
+        except OSError as error:
+            raise argparse.ArgumentTypeError(
+                f"cannot read word file {text[1:]}: {error}") from None
+        return tuple(line.strip() for line in lines if line.strip() and not
+                     line.startswith("#"))
+    if text.startswith("broad:"):
+        from traj_cnn import word_lists
+
+        parts = text.split(":")
+        if len(parts) not in (3, 4) or parts[1] not in ("training", "heldout"):
+            raise argparse.ArgumentTypeError(
+                "use broad:training:N or broad:heldout:N (optionally :SEED)")
+        try:
+            training, heldout = word_lists.split_dictionary()
+            pool = training if parts[1] == "training" else heldout
+            return tuple(word_lists.sample_words(pool, int(parts[2]),
+                                                 int(parts[3]) if len(parts) == 4 else 0))
+        except (ValueError, word_lists.TrajCnnError) as error:
+            raise argparse.ArgumentTypeError(str(error)) from None
     if text.strip().lower() in ("", "none"):
         return ()
     return tuple(word.strip() for word in text.split(",") if word.strip())

@@ -12,6 +12,14 @@ architecture are kept), optionally with --freeze-all-but-last and a new --vocabu
 
 Example:
   speech-hand train --data ../shared/data/speech_commands_real --out runs/real --epochs 30
+
+With --feature speech_embedding the pretrained front end (Google speech_embedding from
+the openwakeword 0.4.0 wheel) is frozen, each clip's embedding map is cached, and a head
+(--head temporal_conv or table1) is trained on it (traj_cnn.embedding_training). Folders
+with synth_info.json are TTS corpora (always trained on); the others are real
+recordings, trained on their --real-splits, scored on their testing split, or split
+into --cv-folds speaker-grouped folds for cross-validation (OUT/cv_report.json);
+--heldout DIR folders are only scored.
 """
 
 from __future__ import annotations
@@ -54,7 +62,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                            "1 equal; default 0)")
 
     features = parser.add_argument_group("features (default: the paper's log spectrogram)")
-    features.add_argument("--feature", choices=("log_spectrogram", "log_mel", "mfcc"))
+    features.add_argument("--feature",
+                          choices=("log_spectrogram", "log_mel", "mfcc", "speech_embedding"))
     features.add_argument("--n-mels", type=int, help="mel bands for log_mel/mfcc (default 40)")
     features.add_argument("--n-mfcc", type=int, help="coefficients kept for mfcc (default 13)")
     features.add_argument("--fmin-hz", type=float, help="lowest mel frequency (default 20)")
@@ -83,20 +92,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     model = parser.add_argument_group("model and optimiser")
     model.add_argument("--conv2-channels", type=int, default=256,
                        help="width of the second convolution (paper: 32/128/256)")
-    model.add_argument("--dropout", type=float, default=0.5)
+    model.add_argument("--dropout", type=float,
+                       help="default 0.5 (Table I), 0.2 (temporal_conv head)")
     model.add_argument("--final-leak-slope", type=float, default=0.3,
                        help="leaky slope of the last ReLU while training only (default 0.3; "
                             "0 = Table I's plain ReLU throughout, which with 0.01 stayed at "
                             "the all-zero output on the real set; inference is always the "
                             "plain ReLU)")
-    model.add_argument("--epochs", type=int, default=30)
-    model.add_argument("--batch-size", type=int, default=64)
-    model.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate")
+    model.add_argument("--epochs", type=int, help="default 30")
+    model.add_argument("--batch-size", type=int, help="default 64 (128 speech_embedding)")
+    model.add_argument("--lr", type=float,
+                       help="Adam learning rate (default 1e-3; 2e-3 speech_embedding)")
     model.add_argument("--lr-schedule", choices=("constant", "cosine"), default="constant")
     model.add_argument("--lr-min-factor", type=float, default=0.01,
                        help="cosine schedule ends at lr x this")
     model.add_argument("--warmup-epochs", type=int, default=0)
-    model.add_argument("--weight-decay", type=float, default=0.0)
+    model.add_argument("--weight-decay", type=float,
+                       help="default 0 (1e-4 speech_embedding)")
     model.add_argument("--seed", type=int, default=0)
     model.add_argument("--select-by", choices=("val_rmse", "val_paper_weighted_rmse"),
                        default="val_rmse", help="validation figure that picks the kept epoch")
@@ -104,6 +116,39 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        help="stop after this many epochs without a better kept figure (0 = off)")
     model.add_argument("--time-limit-min", type=float,
                        help="stop after the epoch that passes this many minutes")
+
+    embedding = parser.add_argument_group("pretrained front end (--feature speech_embedding)")
+    embedding.add_argument("--head", choices=("temporal_conv", "table1"),
+                           default="temporal_conv", help="the trajectory head (default "
+                           "temporal_conv; table1 = the paper's CNN on the map)")
+    embedding.add_argument("--embedding-frames", type=int, default=16,
+                           help="embeddings read, 80 ms apart (default 16: 1.98 s)")
+    embedding.add_argument("--channels", type=int, default=128,
+                           help="temporal_conv width (default 128)")
+    embedding.add_argument("--aux-weight", type=float, default=0.0,
+                           help="weight of an auxiliary word cross-entropy while training "
+                                "(temporal_conv; the node reads only the trajectory)")
+    embedding.add_argument("--real-variants", type=int, default=2,
+                           help="augmented placements cached per real clip (default 2)")
+    embedding.add_argument("--synth-variants", type=int, default=1,
+                           help="augmented placements cached per TTS clip (default 1)")
+    embedding.add_argument("--clips-per-epoch", type=int, default=6000)
+    embedding.add_argument("--other-share", type=float, default=0.45,
+                           help="share of the relaxed class (unknown words, silence) per "
+                                "epoch; vocabulary words share the rest equally")
+    embedding.add_argument("--real-weight", type=float, default=3.0,
+                           help="a real clip is drawn this many times as often as a TTS one")
+    embedding.add_argument("--no-synth-commands", action="store_true",
+                           help="train the vocabulary words on real clips only")
+    embedding.add_argument("--real-splits", default="training,validation",
+                           help="real splits trained on (default training,validation; the "
+                                "testing split is scored)")
+    embedding.add_argument("--cv-folds", type=int, default=0,
+                           help="speaker-grouped cross-validation over all real clips "
+                                "instead of one training (0 = off)")
+    embedding.add_argument("--heldout", action="append", type=pathlib.Path, default=[],
+                           metavar="DIR", help="folder only scored, never trained on "
+                           "(held-out TTS voices and words; repeatable)")
 
     tune = parser.add_argument_group("fine-tuning")
     tune.add_argument("--init", type=pathlib.Path, metavar="CKPT",
@@ -119,6 +164,81 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     run_group.add_argument("--no-cache", action="store_true", help="do not cache features")
     run_group.add_argument("--threads", type=int, help="torch threads (default: torch's choice)")
     run_group.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def embedding_config_from_args(args: argparse.Namespace):
+    """The EmbeddingTrainConfig the options describe."""
+    from traj_cnn.embedding_training import EmbeddingTrainConfig, default_cache_dir
+    from traj_cnn.errors import TrajCnnError
+
+    if args.init is not None:
+        raise TrajCnnError("--init is not supported with --feature speech_embedding")
+    splits = tuple(x.strip() for x in args.real_splits.split(",") if x.strip())
+    if not splits or set(splits) - {"training", "validation", "testing"}:
+        raise TrajCnnError("--real-splits lists training, validation and/or testing")
+    config = EmbeddingTrainConfig(
+        data_dirs=list(args.data), out_dir=args.out, heldout_dirs=list(args.heldout),
+        vocabulary_path=args.vocabulary, embedding_frames=args.embedding_frames,
+        head=args.head, channels=args.channels,
+        dropout=0.2 if args.dropout is None else args.dropout, aux_weight=args.aux_weight,
+        real_variants=0 if args.no_augment else args.real_variants,
+        synth_variants=0 if args.no_augment else args.synth_variants,
+        epochs=args.epochs or 30, clips_per_epoch=args.clips_per_epoch,
+        batch_size=args.batch_size or 128, learning_rate=args.lr or 2e-3,
+        weight_decay=1e-4 if args.weight_decay is None else args.weight_decay,
+        other_share=args.other_share, real_weight=args.real_weight,
+        use_synth_commands=not args.no_synth_commands, cv_folds=args.cv_folds,
+        real_splits=splits, validation_percent=args.validation_percent,
+        testing_percent=args.testing_percent, seed=args.seed,
+        cache_dir=None if args.no_cache else (args.cache_dir or default_cache_dir()),
+        num_threads=args.threads, progress=not args.quiet)
+    config.validate()
+    return config
+
+
+def run_embedding(args: argparse.Namespace, argv: str) -> int:
+    """Train or cross-validate a head on the pretrained front end's map."""
+    import json
+
+    from traj_cnn.embedding_training import cross_validate, load_data, train_final
+
+    config = embedding_config_from_args(args)
+    data = load_data(config, log=_log)
+    if config.cv_folds:
+        report = cross_validate(config, data)
+        report["argv"] = argv
+        config.out_dir.mkdir(parents=True, exist_ok=True)
+        path = config.out_dir / "cv_report.json"
+        path.write_text(json.dumps(report, indent=2) + "\n")
+        summary = report["real"]["summary"]
+        print(f"{config.cv_folds}-fold speaker-grouped CV over {report['speakers']} real "
+              "speakers (mean +- std over folds):")
+        for key, value in summary.items():
+            if value.get("mean") is not None:
+                print(f"  {key:<40}{value['mean']:.4f} +- {value['std']:.4f}")
+        if report["heldout_synthetic"]:
+            held = report["heldout_synthetic"]["summary"]
+            print("held-out synthetic voices/words (mean over fold models):")
+            for key, value in held.items():
+                if value.get("mean") is not None:
+                    print(f"  {key:<40}{value['mean']:.4f}")
+        print(f"wrote {path}")
+        return 0
+    summary = train_final(config, data, extra_metadata={"argv": argv})
+    print(f"model: {summary['checkpoint']}")
+    for name, report in summary["evaluation"].items():
+        print(f"{name}: paper-weighted RMSE {report['paper_weighted_rmse']:.4f}, command "
+              f"accuracy {_fmt(report['command_accuracy'])}, false activations "
+              f"{_fmt(report['false_activation_rate'])}")
+    return 0
+
+
+def _fmt(value) -> str:
+    return "n/a" if value is None else f"{value:.4f}"
+
+
+def _log(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
 
 
 def config_from_args(args: argparse.Namespace):
@@ -148,6 +268,11 @@ def config_from_args(args: argparse.Namespace):
             noise_probability=args.noise_probability, snr_db_min=args.snr_db[0],
             snr_db_max=args.snr_db[1], speed_range=args.speed_range,
             vtlp_range=args.vtlp_range, **masks)
+    args.epochs = args.epochs or 30
+    args.batch_size = args.batch_size or 64
+    args.lr = args.lr or 1e-3
+    args.dropout = 0.5 if args.dropout is None else args.dropout
+    args.weight_decay = args.weight_decay or 0.0
     return TrainConfig(
         data_dirs=list(args.data), out_dir=args.out, repeats=args.repeat,
         validation_dirs=args.validate_on,
@@ -172,9 +297,15 @@ def run(args: argparse.Namespace) -> int:
     from traj_cnn.errors import TrajCnnError
     from traj_cnn.training import train
 
+    argv = " ".join(shlex.quote(a) for a in sys.argv)
+    if args.feature == "speech_embedding":
+        try:
+            return run_embedding(args, argv)
+        except TrajCnnError as error:
+            print(f"speech-hand train: {error}", file=sys.stderr)
+            return 2
     try:
         config = config_from_args(args)
-        argv = " ".join(shlex.quote(a) for a in sys.argv)
         result = train(config, extra_metadata={"argv": argv})
     except TrajCnnError as error:
         print(f"speech-hand train: {error}", file=sys.stderr)

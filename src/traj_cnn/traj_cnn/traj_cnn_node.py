@@ -7,12 +7,18 @@ names so `echo` shows which is which).
 
 Modes (parameter ``mode``):
 - ``utterance`` (default): the energy detector (:mod:`traj_cnn.utterance_detector`)
-  finds an utterance and waits for its end (or 1 s); the second of audio centred on it,
-  like a training clip, goes through features + CNN once, and one trajectory is
-  published, which the hand holds until the next command (the paper's stair
-  trajectory). Silence and steady noise publish nothing.
-- ``continuous``: every ``hop_ms`` the newest second goes through the model and a
+  finds an utterance and waits for its end (or 1 s); the model reads it once and one
+  trajectory is published, which the hand holds until the next command (the paper's
+  stair trajectory). Silence and steady noise publish nothing.
+- ``continuous``: every ``hop_ms`` the newest audio goes through the model and a
   smoothed trajectory (median or exponential) is published.
+
+With a pretrained-front-end model (feature ``speech_embedding``, the default model) the
+node computes the embedding map as audio arrives, one embedding per 80 ms
+(:class:`traj_cnn.speech_embedding.StreamingEmbedder`), so at a decision only the head
+runs; it reads the newest embeddings that end where the detector ended the utterance,
+exactly as training placed them (:mod:`traj_cnn.embedding_feature`). Older models
+(log-spectrogram / log-mel) read the second of audio centred on the utterance.
 
 Every output passes the safety rule of :mod:`traj_cnn.trajectory_decision` (nearest
 vocabulary gesture within ``max_distance``, else relaxed or nothing per
@@ -138,6 +144,11 @@ class TrajCnnNode(Node):
         self.gate = self._load_gate()
         self.detector = UtteranceDetector(det)
         self.ring = AudioRingBuffer(3 * MODEL_RATE_HZ)
+        self.embedder = None
+        if self.predictor.front_end is not None:
+            from traj_cnn.speech_embedding import StreamingEmbedder
+
+            self.embedder = StreamingEmbedder(self.predictor.front_end)
         self.expected_seq: int | None = None
         self.last_end_index = 0
         self.last_end_ns = 0
@@ -145,6 +156,7 @@ class TrajCnnNode(Node):
         self.latency = LatencyStats()
         self.inference = LatencyStats()
         self.gate_time = LatencyStats()
+        self.frontend_time = LatencyStats()  # streaming embeddings, per chunk that made one
         self.counters = {k: 0 for k in (
             "chunks", "rejected_empty", "rejected_malformed", "rejected_oversized",
             "rejected_rate", "resampled", "seq_gaps", "decisions", "commands",
@@ -195,6 +207,8 @@ class TrajCnnNode(Node):
 
     def _reset_stream(self) -> None:
         self.ring.clear()
+        if self.embedder is not None:
+            self.embedder.reset(self.ring.end)
         self.detector.reset()
         self.smoother.reset()
         self.samples_since_hop = 0
@@ -243,6 +257,10 @@ class TrajCnnNode(Node):
         if stamp_ns == 0:
             stamp_ns = time.time_ns() - int(frames * 1e9 / msg.sample_rate)
         self.ring.append(x)
+        if self.embedder is not None:
+            t0 = time.perf_counter()
+            if self.embedder.push(x):
+                self.frontend_time.add((time.perf_counter() - t0) * 1000.0)
         self.last_end_index = self.ring.end
         self.last_end_ns = stamp_ns + int(frames * 1e9 / msg.sample_rate)
 
@@ -261,27 +279,63 @@ class TrajCnnNode(Node):
 
     # --- decisions -----------------------------------------------------------------
     def on_utterance(self, utt) -> None:
-        """Centre the utterance in one second, run the model once, publish."""
+        """Run the model once for the utterance that just ended, publish."""
+        if self.embedder is not None:
+            from traj_cnn.embedding_feature import decision_instant
+
+            instant = min(self.ring.end, decision_instant(utt, self.detector.config))
+            self._decide_and_publish(lambda: self._embedding_output(instant),
+                                     self._gate_window(utt), instant, utt.start, utt.end,
+                                     utt.mean_dbfs, utt.peak_dbfs, utt.floor_dbfs,
+                                     smooth=False)
+            return
+        window, last = self._gate_window(utt, with_last=True)
+        self._decide_and_publish(lambda: self.predictor.predict(window, MODEL_RATE_HZ),
+                                 window, last, utt.start, utt.end,
+                                 utt.mean_dbfs, utt.peak_dbfs, utt.floor_dbfs, smooth=False)
+
+    def _gate_window(self, utt, with_last: bool = False):
+        """The second of audio centred on the utterance (the old models' input and the
+        speaker gate's), background-filled where the stream is shorter."""
         bg_stop = max(self.ring.start, utt.start - self.pre_roll)
         bg_start = max(self.ring.start, bg_stop - 4 * self.pre_roll)
         background = self.ring.get(bg_start, bg_stop) if bg_stop > bg_start else None
         window, last = centred_window(
             self.ring.get, utt, self.ring.end, self.ring.start, WINDOW, background)
-        self._decide_and_publish(window, last, utt.start, utt.end,
-                                 utt.mean_dbfs, utt.peak_dbfs, utt.floor_dbfs, smooth=False)
+        return (window, last) if with_last else window
+
+    def _embedding_output(self, instant: int) -> np.ndarray:
+        """Head output for the embeddings ending at ``instant``; when the stream is
+        younger than their context, the missing start is quiet noise (as in training)."""
+        frames = self.predictor.feature_config.embedding_frames
+        embedding_map = self.embedder.window_ending(instant, frames)
+        if embedding_map is None:
+            from traj_cnn.embedding_feature import eval_bed
+            from traj_cnn.speech_embedding import samples_for_embeddings
+
+            span = samples_for_embeddings(frames)
+            held = self.ring.get(max(self.ring.start, instant - span), instant)
+            audio = np.concatenate([eval_bed(span - held.size), held.astype(np.float64)])
+            embedding_map = self.predictor.front_end.embed_numpy(audio[None])[0]
+        return self.predictor.predict_features(embedding_map[None])[0]
 
     def on_window(self) -> None:
-        """Continuous mode: the newest second."""
+        """Continuous mode: the newest audio."""
         window = self.ring.latest(WINDOW)
         level = 20 * math.log10(max(1e-7, float(np.sqrt(np.mean(
             (window.astype(np.float64) / 32768) ** 2)))))
-        self._decide_and_publish(window, self.ring.end, self.ring.end - WINDOW, self.ring.end,
+        end = self.ring.end
+        if self.embedder is not None:
+            predict = lambda: self._embedding_output(end)  # noqa: E731
+        else:
+            predict = lambda: self.predictor.predict(window, MODEL_RATE_HZ)  # noqa: E731
+        self._decide_and_publish(predict, window, end, end - WINDOW, end,
                                  level, level, float("nan"), smooth=True)
 
-    def _decide_and_publish(self, window, last, start, end, mean_db, peak_db, floor_db,
-                            smooth: bool) -> None:
+    def _decide_and_publish(self, predict, window, last, start, end, mean_db, peak_db,
+                            floor_db, smooth: bool) -> None:
         t0 = time.perf_counter()
-        output = self.predictor.predict(window, MODEL_RATE_HZ)
+        output = predict()
         inference_ms = (time.perf_counter() - t0) * 1000.0
         if smooth:
             output = np.clip(np.nan_to_num(np.asarray(output, np.float32), nan=0.0), 0.0, 1.0)
@@ -347,7 +401,8 @@ class TrajCnnNode(Node):
         values = {k: str(v) for k, v in self.counters.items()}
         values["speaker_gate"] = "on" if self.gate is not None else "off"
         for name, stats in (("latency_ms", self.latency), ("inference_ms", self.inference),
-                            ("speaker_gate_ms", self.gate_time)):
+                            ("speaker_gate_ms", self.gate_time),
+                            ("frontend_ms", self.frontend_time)):
             values[f"{name}.p50"] = f"{stats.percentile(50):.2f}"
             values[f"{name}.p95"] = f"{stats.percentile(95):.2f}"
             values[f"{name}.n"] = str(len(stats))

@@ -1,0 +1,217 @@
+"""The PyTorch port of Google's speech_embedding against onnxruntime, and its streaming.
+
+The reference is the wheel's own ONNX files run by onnxruntime, on speech-like audio
+(a real clip when ../shared is there, else a synthetic vowel-like signal) with a noise
+floor, so neither floor nor top-dB clip binds.
+"""
+
+import pathlib
+
+import numpy as np
+import pytest
+import torch
+from traj_cnn.checkpoint import load_checkpoint, save_checkpoint
+from traj_cnn.embedding_feature import (
+    WINDOW_SPAN,
+    decision_instant,
+    detection_instant,
+    place_clip,
+)
+from traj_cnn.errors import TrajCnnError
+from traj_cnn.features import FeatureConfig
+from traj_cnn.heads import TemporalConvHead
+from traj_cnn.inference import TrajectoryPredictor
+from traj_cnn.normalisation import FeatureNormaliser
+from traj_cnn.speech_embedding import (
+    ONNX_MEL,
+    STEP_SAMPLES,
+    MelConfig,
+    SpeechEmbedding,
+    StreamingEmbedder,
+    load_onnx_weights,
+    load_wheel_front_end,
+    n_embeddings,
+    one_lsb_mel_power,
+    samples_for_embeddings,
+    wheel_onnx_paths,
+)
+from traj_cnn.utterance_detector import DetectorConfig, UtteranceDetector
+from traj_cnn.vocabulary import load_vocabulary
+
+torch.set_num_threads(1)
+REAL_ZERO = (pathlib.Path(__file__).resolve().parents[3].parent / "shared" / "data"
+             / "speech_commands_real" / "zero")
+
+
+def _speechlike(seconds=2.0, seed=0):
+    rng = np.random.default_rng(seed)
+    n = int(16000 * seconds)
+    t = np.arange(n) / 16000
+    pitch = 120 + 30 * np.sin(2 * np.pi * 3 * t)
+    voiced = sum(np.sin(2 * np.pi * k * np.cumsum(pitch) / 16000) / k for k in range(1, 20))
+    envelope = np.clip(np.sin(np.pi * (t - 0.5) / 0.8), 0, None) * (t > 0.5) * (t < 1.3)
+    audio = 6000 * envelope * voiced + 30 * rng.standard_normal(n)
+    return np.clip(audio, -32768, 32767).astype(np.int16)
+
+
+def _audio():
+    files = sorted(REAL_ZERO.glob("*.wav")) if REAL_ZERO.is_dir() else []
+    if not files:
+        return _speechlike()
+    from traj_cnn.speech_commands import read_wav
+
+    clip, _ = read_wav(files[0])
+    noise = np.random.default_rng(1).integers(-20, 21, 32000)
+    audio = noise.astype(np.int64)
+    audio[8000:8000 + clip.size] += clip
+    return np.clip(audio, -32768, 32767).astype(np.int16)
+
+
+@pytest.fixture(scope="module")
+def onnx_front_end():
+    front_end = SpeechEmbedding(ONNX_MEL)
+    load_onnx_weights(front_end, *wheel_onnx_paths())
+    return front_end.eval()
+
+
+@pytest.fixture(scope="module")
+def runtime_front_end():
+    return load_wheel_front_end()
+
+
+def test_port_matches_onnxruntime_on_the_same_audio(onnx_front_end):
+    ort = pytest.importorskip("onnxruntime")
+    mel_path, embedding_path = wheel_onnx_paths()
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    mel_session = ort.InferenceSession(str(mel_path), options)
+    embedding_session = ort.InferenceSession(str(embedding_path), options)
+    audio = _audio()
+    reference_mel = mel_session.run(None, {"input": audio[None].astype(np.float32)})[0]
+    reference_mel = reference_mel.squeeze() / 10 + 2  # openwakeword's transform
+    with torch.inference_mode():
+        mel = onnx_front_end.mel(torch.from_numpy(audio[None].astype(np.float32)))[0].numpy()
+        embedding = onnx_front_end(torch.from_numpy(audio[None].astype(np.float32)))[0].numpy()
+    assert mel.shape == reference_mel.shape == (197, 32)
+    np.testing.assert_allclose(mel, reference_mel, atol=1e-4, rtol=0)
+    windows = np.stack([reference_mel[i:i + 76] for i in range(0, 197 - 75, 8)])
+    reference = embedding_session.run(None, {"input_1": windows[..., None].astype(
+        np.float32)})[0].squeeze()
+    assert embedding.shape == (96, 16) and reference.shape == (16, 96)
+    np.testing.assert_allclose(embedding.T, reference, atol=1e-4, rtol=0)
+    assert np.abs(reference).max() > 1.0  # a real comparison, not of near-zeros
+
+
+def test_parameter_count_is_the_published_one(onnx_front_end):
+    # 328,200 weights and batch-norm statistics; the ONNX file's 328,217 initializer
+    # values add 17 graph constants (pad widths, reshape shapes, the -0.4 floor).
+    assert sum(p.numel() for p in onnx_front_end.embedding.parameters()) + sum(
+        b.numel() for name, b in onnx_front_end.embedding.named_buffers()
+        if "running" in name) == 328_200
+
+
+def test_fully_convolutional_pass_equals_the_windowed_network(runtime_front_end):
+    audio = torch.from_numpy(_speechlike(2.5).astype(np.float32)[None])
+    with torch.inference_mode():
+        mel = runtime_front_end.mel(audio)
+        whole = runtime_front_end.embedding.sequence(mel)[0]
+        windows = torch.stack([mel[0, i:i + 76] for i in range(0, mel.shape[1] - 75, 8)])
+        each = runtime_front_end.embedding(windows)
+    assert whole.shape == (96, n_embeddings(audio.shape[1]))
+    torch.testing.assert_close(whole.T, each, atol=1e-4, rtol=0)
+
+
+def test_streaming_gives_the_offline_embeddings_for_any_chunk_size(runtime_front_end):
+    audio = _speechlike(3.0)
+    offline = runtime_front_end.embed_numpy(audio[None].astype(np.float32))[0]
+    for chunk in (1600, 1000, 333):
+        streaming = StreamingEmbedder(runtime_front_end)
+        for start in range(0, audio.size, chunk):
+            streaming.push(audio[start:start + chunk])
+        assert streaming.starts[:3] == [0, STEP_SAMPLES, 2 * STEP_SAMPLES]
+        got = streaming.window(0, offline.shape[1])
+        np.testing.assert_allclose(got, offline, atol=1e-4, rtol=0)
+
+
+def test_window_ending_picks_the_newest_embeddings_that_end_by_the_instant(
+        runtime_front_end):
+    streaming = StreamingEmbedder(runtime_front_end, keep=100)
+    streaming.reset(origin=1000)
+    streaming.push(_speechlike(3.0))
+    instant = 1000 + 30000
+    got = streaming.window_ending(instant, 5)
+    last = max(s for s in streaming.starts if s + WINDOW_SPAN <= instant)
+    first_index = streaming.starts.index(last) - 4
+    np.testing.assert_array_equal(got, np.stack(streaming.values[first_index:first_index + 5],
+                                                axis=1))
+    assert streaming.window_ending(1000 + 100, 5) is None  # before any window ended
+
+
+def test_runtime_floor_makes_digital_silence_a_quiet_noise_floor(runtime_front_end):
+    assert runtime_front_end.mel.config.top_db is None
+    assert runtime_front_end.mel.config.power_floor == pytest.approx(
+        one_lsb_mel_power(runtime_front_end))
+    silence = np.zeros((1, 32000), np.float32)
+    lsb_noise = np.random.default_rng(0).standard_normal((1, 32000)).astype(np.float32)
+    with torch.inference_mode():
+        silent_mel = runtime_front_end.mel(torch.from_numpy(silence))
+        noise_mel = runtime_front_end.mel(torch.from_numpy(lsb_noise))
+    # digital silence reads as the median level of 1-LSB noise, within a few dB
+    assert abs(float(silent_mel.mean() - noise_mel.median())) < 0.3
+
+
+def test_placement_is_deterministic_and_ends_where_the_detector_fires():
+    clip = _speechlike(1.0)
+    detector = DetectorConfig()
+    first, fired = place_clip(clip.astype(np.float64), 16, detector)
+    second, _ = place_clip(clip.astype(np.float64), 16, detector)
+    assert fired and first.shape == (samples_for_embeddings(16),)
+    np.testing.assert_array_equal(first, second)
+    stream = np.concatenate([np.zeros(16000), clip, np.zeros(16000)])
+    utterances = UtteranceDetector(detector).push(stream.astype(np.int16))
+    assert detection_instant(stream, detector) == decision_instant(utterances[-1], detector)
+    augmented = [place_clip(clip.astype(np.float64), 16, detector,
+                            np.random.default_rng(s), None) for s in range(3)]
+    assert all(a[0].shape == first.shape for a in augmented)
+
+
+def test_checkpoint_with_the_front_end_round_trips_and_predicts_the_same(
+        tmp_path, runtime_front_end):
+    torch.manual_seed(0)
+    head = TemporalConvHead((96, 16), channels=16, aux_classes=9).eval()
+    maps = runtime_front_end.embed_numpy(np.stack([
+        _speechlike(samples_for_embeddings(16) / 16000, s).astype(np.float32)
+        for s in range(3)]))
+    normaliser = FeatureNormaliser.fit(maps)
+    feature = FeatureConfig(name="speech_embedding", embedding_frames=16)
+    path = save_checkpoint(tmp_path / "model.pt", head, feature, normaliser,
+                           load_vocabulary(), {"note": "test"}, front_end=runtime_front_end)
+    loaded = load_checkpoint(path)
+    assert loaded.feature_config == feature and loaded.front_end is not None
+    assert loaded.front_end.mel.config == runtime_front_end.mel.config
+    clips = np.stack([_speechlike(1.0, s).astype(np.float64) for s in range(2)])
+    before = TrajectoryPredictor(load_checkpoint(path)).predict_waveforms(clips)
+    after = TrajectoryPredictor(loaded).predict_waveforms(clips)
+    np.testing.assert_array_equal(before, after)
+    assert before.shape == (2, 5) and np.all((before >= 0) & (before <= 1))
+    single = TrajectoryPredictor(loaded).predict(clips[0].astype(np.int16), 16000)
+    np.testing.assert_allclose(single, before[0], atol=1e-5)
+    with pytest.raises(TrajCnnError, match="front end"):
+        save_checkpoint(tmp_path / "bad.pt", head, feature, normaliser, load_vocabulary())
+
+
+def test_checkpoint_with_nan_weights_is_refused_at_load(tmp_path, runtime_front_end):
+    head = TemporalConvHead((96, 16), channels=8)
+    with torch.no_grad():
+        head.output.weight[0, 0] = float("nan")
+    normaliser = FeatureNormaliser(np.zeros(96), np.ones(96))
+    path = save_checkpoint(tmp_path / "nan.pt", head, FeatureConfig(
+        name="speech_embedding"), normaliser, load_vocabulary(),
+        front_end=runtime_front_end)
+    with pytest.raises(TrajCnnError, match="NaN or infinite weights"):
+        load_checkpoint(path)
+
+
+def test_mel_config_round_trips():
+    config = MelConfig(power_floor=4.5, top_db=None)
+    assert MelConfig.from_dict(config.to_dict()) == config

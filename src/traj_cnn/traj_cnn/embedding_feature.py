@@ -1,0 +1,185 @@
+"""Where a word sits in the embedding map, the same in training and in the node (no ROS).
+
+The node decides when its utterance detector ends an utterance: ``hangover_ms`` after
+the speech, with the audio up to that instant in hand. Waiting for context after the word
+would cost latency (the old 1 s window centred on the word had to), so the model reads
+the ``embedding_frames`` newest embeddings whose 775 ms windows end at or before that
+instant: for 16, the 1.98 s that end there. Everything before the word is context.
+
+A training clip is 1 s. To show the model what the node will show it, the clip is put
+into a stream: ``PRE_S`` of background before it, ``POST_S`` after, the same detector
+(default thresholds) is run over that stream, and the map is taken ending at the
+instant it fires. The 80 ms embedding grid falls anywhere relative to that instant in a
+live stream; ``grid_offset`` (0..1279 samples, drawn per clip) places it. A clip in
+which the detector finds nothing (silence, a whisper) is cut at a drawn instant in the
+second after the clip starts.
+
+The background: for evaluation a fixed, seeded noise bed at -72 dBFS (a quiet room
+through a decent microphone) and a grid offset of half a step, so ``speech-hand eval``
+is deterministic; for training (``augment``) a drawn bed (digital silence, generated or
+real background noise at a level near the clip's own floor), plus gain, noise mixed
+into the whole stream and speed perturbation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import scipy.signal
+
+from traj_cnn.errors import TrajCnnError
+from traj_cnn.speech_embedding import (
+    MEL_HOP,
+    STEP_SAMPLES,
+    STFT_WINDOW,
+    WINDOW_FRAMES,
+    samples_for_embeddings,
+)
+from traj_cnn.utterance_detector import FRAME_MS, DetectorConfig, Utterance, UtteranceDetector
+
+SAMPLE_RATE_HZ = 16000
+CLIP_SAMPLES = 16000
+PRE_S = 2.25
+POST_S = 0.75
+EVAL_BED_DBFS = -72.0
+WINDOW_SPAN = STFT_WINDOW + (WINDOW_FRAMES - 1) * MEL_HOP  # samples one embedding reads
+
+
+@dataclasses.dataclass(frozen=True)
+class WaveAugment:
+    """Waveform augmentation of training placements (all off = the evaluation placement)."""
+
+    gain_db: float = 0.0  # +- range, uniform
+    noise_prob: float = 0.0  # chance of background noise over the whole stream
+    snr_db: tuple[float, float] = (5.0, 30.0)
+    speed_prob: float = 0.0
+    speed_range: tuple[float, float] = (0.9, 1.1)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain data for checkpoints."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> WaveAugment:
+        """Inverse of ``to_dict``."""
+        values = dict(data)
+        for key in ("snr_db", "speed_range"):
+            if key in values:
+                values[key] = tuple(values[key])
+        return cls(**values)
+
+
+DEFAULT_AUGMENT = WaveAugment(gain_db=10.0, noise_prob=0.5, speed_prob=0.5)
+
+
+def window_end_of_embedding(start: int) -> int:
+    """Absolute index one past the last sample that an embedding starting at ``start``
+    reads."""
+    return start + WINDOW_SPAN
+
+
+def span_ending_at(instant: int, embedding_frames: int, grid_offset: int) -> tuple[int, int]:
+    """(begin, end) of the audio whose embeddings are the ``embedding_frames`` newest ones
+    ending at or before ``instant``, the grid being ``grid_offset`` (0..1279) samples
+    early: the last window ends at ``instant - grid_offset``."""
+    end = instant - grid_offset
+    return end - samples_for_embeddings(embedding_frames), end
+
+
+def detection_instant(stream: np.ndarray, detector: DetectorConfig) -> int | None:
+    """Sample index at which the node's detector ends the last utterance of ``stream``."""
+    found = UtteranceDetector(detector).push(np.clip(np.rint(stream), -32768, 32767)
+                                             .astype(np.int16))
+    return decision_instant(found[-1], detector) if found else None
+
+
+def decision_instant(utterance: Utterance, detector: DetectorConfig) -> int:
+    """The sample index at which the detector ended ``utterance``: ``hangover_ms`` after
+    its speech, or at its end when it was cut at ``max_utterance_ms``."""
+    if utterance.truncated:
+        return utterance.end
+    hang = max(1, int(round(detector.hangover_ms / FRAME_MS))) * detector.frame_len
+    return utterance.end + hang
+
+
+def _level(samples: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(samples)))) if samples.size else 0.0
+
+
+def clip_floor_rms(clip: np.ndarray) -> float:
+    """RMS of the clip's quietest 50 ms (its own noise floor), int16 scale."""
+    frames = clip[: clip.size // 800 * 800].reshape(-1, 800)
+    return float(np.sqrt(np.square(frames).mean(axis=1)).min()) if frames.size else 0.0
+
+
+def eval_bed(length: int) -> np.ndarray:
+    """The fixed evaluation background: seeded white noise at ``EVAL_BED_DBFS``."""
+    noise = np.random.default_rng(20201).standard_normal(length)
+    return noise * 32768.0 * 10.0 ** (EVAL_BED_DBFS / 20.0)
+
+
+def _segment(bank: Sequence[np.ndarray], length: int, rng: np.random.Generator) -> np.ndarray:
+    noise = bank[int(rng.integers(len(bank)))]
+    if noise.size <= length:
+        return np.resize(noise, length)
+    start = int(rng.integers(0, noise.size - length))
+    return noise[start:start + length]
+
+
+def training_bed(length: int, floor_rms: float, bank: Sequence[np.ndarray],
+                 rng: np.random.Generator) -> np.ndarray:
+    """A drawn background: 15 % digital silence, else noise near the clip's own floor."""
+    if rng.random() < 0.15 or not bank:
+        return np.zeros(length)
+    noise = _segment(bank, length, rng)
+    if rng.random() < 0.5:
+        noise = rng.standard_normal(length)
+    target = max(1.0, floor_rms) * 10.0 ** rng.uniform(-0.5, 0.25)
+    return noise * (target / max(_level(noise), 1e-9))
+
+
+def place_clip(clip: np.ndarray, embedding_frames: int, detector: DetectorConfig,
+               rng: np.random.Generator | None = None,
+               augment: WaveAugment | None = None,
+               bank: Sequence[np.ndarray] = ()) -> tuple[np.ndarray, bool]:
+    """The audio span (int16 scale, float32) the model reads for a 1 s ``clip``, and
+    whether the detector fired on it. ``rng`` None = the deterministic evaluation
+    placement."""
+    clip = np.asarray(clip, dtype=np.float64)
+    if clip.ndim != 1:
+        raise TrajCnnError(f"a clip is 1D, got shape {clip.shape}")
+    pre = int(PRE_S * SAMPLE_RATE_HZ)
+    post = int(POST_S * SAMPLE_RATE_HZ)
+    training = rng is not None and augment is not None
+    if training and augment.speed_prob and rng.random() < augment.speed_prob:
+        factor = rng.uniform(*augment.speed_range)
+        clip = scipy.signal.resample_poly(clip, 100, max(1, int(round(100 * factor))))
+    length = pre + clip.size + post
+    if training:
+        stream = training_bed(length, clip_floor_rms(clip), bank, rng)
+    else:
+        stream = eval_bed(length)
+    stream[pre:pre + clip.size] += clip
+    if training:
+        if augment.noise_prob and bank and rng.random() < augment.noise_prob:
+            noise = _segment(bank, length, rng)
+            speech = max(_level(clip), 1.0)
+            snr = rng.uniform(*augment.snr_db)
+            stream += noise * (speech / max(_level(noise), 1e-9)) * 10.0 ** (-snr / 20.0)
+        if augment.gain_db:
+            stream *= 10.0 ** (rng.uniform(-augment.gain_db, augment.gain_db) / 20.0)
+    instant = detection_instant(stream, detector)
+    fired = instant is not None
+    if instant is None:
+        base = pre + int(0.5 * SAMPLE_RATE_HZ)
+        instant = base + (int(rng.integers(0, SAMPLE_RATE_HZ)) if rng is not None
+                          else SAMPLE_RATE_HZ // 2)
+    offset = int(rng.integers(0, STEP_SAMPLES)) if rng is not None else STEP_SAMPLES // 2
+    begin, end = span_ending_at(min(instant, length), embedding_frames, offset)
+    if begin < 0:
+        stream = np.concatenate([np.zeros(-begin), stream])
+        begin, end = 0, end - begin
+    return np.clip(stream[begin:end], -32768, 32767).astype(np.float32), fired
