@@ -14,11 +14,13 @@ live stream; ``grid_offset`` (0..1279 samples, drawn per clip) places it. A clip
 which the detector finds nothing (silence, a whisper) is cut at a drawn instant in the
 second after the clip starts.
 
-The background: for evaluation a fixed, seeded noise bed at -72 dBFS (a quiet room
-through a decent microphone) and a grid offset of half a step, so ``speech-hand eval``
-is deterministic; for training (``augment``) a drawn bed (digital silence, generated or
-real background noise at a level near the clip's own floor), plus gain, noise mixed
-into the whole stream and speed perturbation.
+The background matters because the detector's floor follows it: a bed far quieter than
+the clip's own noise makes the whole clip look like speech (the detector then runs to
+its 1 s limit). For evaluation it is seeded white noise at the clip's own noise floor
+(the 20th percentile of its 50 ms levels) and the grid offset is half a step, so
+``speech-hand eval`` is deterministic; for training (``augment``) a drawn bed (rarely
+digital silence, else generated or real background noise near the clip's own floor),
+plus gain, noise mixed into the whole stream and speed perturbation.
 """
 
 from __future__ import annotations
@@ -110,15 +112,22 @@ def _level(samples: np.ndarray) -> float:
 
 
 def clip_floor_rms(clip: np.ndarray) -> float:
-    """RMS of the clip's quietest 50 ms (its own noise floor), int16 scale."""
+    """The clip's own noise floor, int16 scale: the 20th percentile of its 50 ms RMS
+    levels (a quiet moment, but not a lucky dip in a fluctuating room noise)."""
     frames = clip[: clip.size // 800 * 800].reshape(-1, 800)
-    return float(np.sqrt(np.square(frames).mean(axis=1)).min()) if frames.size else 0.0
+    if not frames.size:
+        return 0.0
+    return float(np.percentile(np.sqrt(np.square(frames).mean(axis=1)), 20))
 
 
-def eval_bed(length: int) -> np.ndarray:
-    """The fixed evaluation background: seeded white noise at ``EVAL_BED_DBFS``."""
+def eval_bed(length: int, floor_rms: float | None = None) -> np.ndarray:
+    """The fixed evaluation background: seeded white noise at the clip's own noise floor
+    (``floor_rms``; a room's noise goes on before and after a word, so the detector's
+    floor adapts to it), at least 1 LSB; at ``EVAL_BED_DBFS`` when no floor is given."""
     noise = np.random.default_rng(20201).standard_normal(length)
-    return noise * 32768.0 * 10.0 ** (EVAL_BED_DBFS / 20.0)
+    if floor_rms is None:
+        return noise * 32768.0 * 10.0 ** (EVAL_BED_DBFS / 20.0)
+    return noise * max(1.0, floor_rms)
 
 
 def _segment(bank: Sequence[np.ndarray], length: int, rng: np.random.Generator) -> np.ndarray:
@@ -131,8 +140,8 @@ def _segment(bank: Sequence[np.ndarray], length: int, rng: np.random.Generator) 
 
 def training_bed(length: int, floor_rms: float, bank: Sequence[np.ndarray],
                  rng: np.random.Generator) -> np.ndarray:
-    """A drawn background: 15 % digital silence, else noise near the clip's own floor."""
-    if rng.random() < 0.15 or not bank:
+    """A drawn background: 5 % digital silence, else noise near the clip's own floor."""
+    if rng.random() < 0.05 or not bank:
         return np.zeros(length)
     noise = _segment(bank, length, rng)
     if rng.random() < 0.5:
@@ -161,7 +170,7 @@ def place_clip(clip: np.ndarray, embedding_frames: int, detector: DetectorConfig
     if training:
         stream = training_bed(length, clip_floor_rms(clip), bank, rng)
     else:
-        stream = eval_bed(length)
+        stream = eval_bed(length, clip_floor_rms(clip))
     stream[pre:pre + clip.size] += clip
     if training:
         if augment.noise_prob and bank and rng.random() < augment.noise_prob:

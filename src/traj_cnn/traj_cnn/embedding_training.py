@@ -59,7 +59,7 @@ from traj_cnn.vocabulary import Vocabulary, load_vocabulary
 from traj_cnn.word_lists import resembles_command
 
 CACHE_FRAMES = 16  # embeddings cached per placement; a model reads the newest K <= 16
-PLACEMENT_VERSION = 1  # bump when embedding_feature's placement changes
+PLACEMENT_VERSION = 2  # bump when embedding_feature's placement changes
 HEADS = ("temporal_conv", "table1")
 
 
@@ -81,11 +81,12 @@ class EmbeddingTrainConfig:
     channels: int = 128
     dropout: float = 0.2
     aux_weight: float = 0.0
-    real_variants: int = 3
-    synth_variants: int = 1
+    objective: str = "trajectory"  # or "classifier": softmax + table (bench peer only)
+    real_variants: int = 2
+    synth_variants: int = 0
     augment: WaveAugment = DEFAULT_AUGMENT
-    epochs: int = 30
-    clips_per_epoch: int = 6000
+    epochs: int = 20
+    clips_per_epoch: int = 4000
     batch_size: int = 128
     learning_rate: float = 2e-3
     weight_decay: float = 1e-4
@@ -119,6 +120,10 @@ class EmbeddingTrainConfig:
             raise TrajCnnError("--cv-folds is 0 (no cross-validation) or at least 2")
         if self.aux_weight and self.head != "temporal_conv":
             raise TrajCnnError("--aux-weight needs --head temporal_conv")
+        if self.objective not in ("trajectory", "classifier"):
+            raise TrajCnnError("objective is 'trajectory' or 'classifier'")
+        if self.objective == "classifier" and self.head != "temporal_conv":
+            raise TrajCnnError("the classifier peer uses the temporal_conv trunk")
 
 
 # --------------------------------------------------------------------------------------
@@ -281,9 +286,29 @@ def speaker_folds(clips: Sequence[Clip], folds: int, seed: int) -> np.ndarray:
 # Training
 
 
+class ClassifierTable(torch.nn.Module):
+    """The bench's classifier peer: the head's word logits, argmax, then the vocabulary
+    trajectory of the word (the relaxed hand for "other"). Not a regressor: it never
+    outputs a trajectory between gestures."""
+
+    def __init__(self, head: TemporalConvHead, vocabulary: Vocabulary) -> None:
+        super().__init__()
+        self.head = head
+        table = [vocabulary.trajectory(w) for w in vocabulary.words]
+        table.append(np.zeros(5, np.float32))
+        self.register_buffer("table", torch.from_numpy(np.stack(table).astype(np.float32)))
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        """Trajectories of the most likely words."""
+        _, logits = self.head.forward_with_aux(features)
+        return self.table[logits.argmax(dim=1)]
+
+
 def build_head(config: EmbeddingTrainConfig, classes: int) -> torch.nn.Module:
     """The head the configuration names, for a (96, K) map."""
     shape = (96, config.embedding_frames)
+    if config.objective == "classifier":
+        return TemporalConvHead(shape, config.channels, config.dropout, classes)
     if config.head == "temporal_conv":
         return TemporalConvHead(shape, config.channels, config.dropout,
                                 classes if config.aux_weight else 0)
@@ -376,7 +401,9 @@ def train_head(train: ClipSet, vocabulary: Vocabulary, config: EmbeddingTrainCon
                 output, logits = model(torch.from_numpy(inputs)), None
             loss = functional.mse_loss(output, target)
             total = loss
-            if logits is not None:
+            if config.objective == "classifier":
+                total = functional.cross_entropy(logits, torch.from_numpy(classes[index]))
+            elif logits is not None:
                 total = loss + config.aux_weight * functional.cross_entropy(
                     logits, torch.from_numpy(classes[index]))
             optimiser.zero_grad(set_to_none=True)
@@ -387,8 +414,10 @@ def train_head(train: ClipSet, vocabulary: Vocabulary, config: EmbeddingTrainCon
             step += 1
         history.append({"epoch": epoch + 1, "train_rmse": math.sqrt(squared / seen),
                         "epoch_seconds": time.monotonic() - started})
-    log(f"trained {config.head} for {config.epochs} epochs: train RMSE "
-        f"{history[-1]['train_rmse']:.4f}")
+    log(f"trained {config.head} ({config.objective}) for {config.epochs} epochs: train "
+        f"RMSE {history[-1]['train_rmse']:.4f}")
+    if config.objective == "classifier":
+        model = ClassifierTable(model, vocabulary)
     return model.eval(), normaliser, history
 
 
@@ -601,3 +630,76 @@ def train_final(config: EmbeddingTrainConfig, data: LoadedData,
                                                 + "\n")
     log(f"trained in {seconds:.0f} s; wrote {path}")
     return summary
+
+
+# --------------------------------------------------------------------------------------
+# End to end: the front end fine-tuned with the head
+
+
+class EndToEnd(torch.nn.Module):
+    """Audio span -> mel -> embedding -> normalisation -> head: one differentiable model."""
+
+    def __init__(self, front_end: SpeechEmbedding, normaliser: FeatureNormaliser,
+                 head: torch.nn.Module) -> None:
+        super().__init__()
+        self.front_end = front_end
+        self.head = head
+        self.register_buffer("mean", torch.from_numpy(normaliser.mean[:, None].copy()))
+        self.register_buffer("inverse_std", torch.from_numpy(
+            (1.0 / normaliser.std)[:, None].copy()))
+
+    def forward(self, spans: torch.Tensor) -> torch.Tensor:
+        """(batch, samples) int16-scale spans -> (batch, 5)."""
+        maps = self.front_end(spans)
+        return self.head((maps - self.mean) * self.inverse_std)
+
+
+def finetune_end_to_end(front_end: SpeechEmbedding, head: torch.nn.Module,
+                        normaliser: FeatureNormaliser, clips: Sequence[Clip],
+                        synthetic: np.ndarray, vocabulary: Vocabulary,
+                        config: EmbeddingTrainConfig, bank: Sequence[np.ndarray],
+                        epochs: int, clips_per_epoch: int, learning_rate: float,
+                        log: Callable[[str], None] = _log) -> dict[str, Any]:
+    """Fine-tune every layer (front end included; its batch norm keeps its statistics)
+    on freshly augmented placements; a small learning rate, cosine decay. Modifies
+    ``front_end`` and ``head`` in place; returns timing and the training RMSE."""
+    torch.manual_seed(config.seed)
+    rng = np.random.default_rng([config.seed, 99])
+    clip_set = ClipSet(list(clips), np.zeros((1, len(clips), 1, 1), np.float16),
+                       np.asarray(synthetic))
+    probability = sampling_weights(clip_set, vocabulary, config)
+    targets = np.stack([vocabulary.trajectory(c.word) for c in clips]).astype(np.float32)
+    model = EndToEnd(front_end, normaliser, head)
+    optimiser = torch.optim.Adam(
+        [p for p in model.parameters() if p.requires_grad], lr=learning_rate)
+    detector = DetectorConfig()
+    steps = max(1, clips_per_epoch // config.batch_size)
+    total = epochs * steps
+    started = time.monotonic()
+    history = []
+    step = 0
+    for _ in range(epochs):
+        model.train()
+        front_end.embedding.stem_norm.eval()
+        squared, seen = 0.0, 0
+        for _ in range(steps):
+            index = rng.choice(len(clips), size=config.batch_size, p=probability)
+            waves = load_waveforms([clips[i] for i in index]).astype(np.float64)
+            spans = np.stack([place_clip(w, config.embedding_frames, detector, rng,
+                                         DEFAULT_AUGMENT, bank)[0] for w in waves])
+            for group in optimiser.param_groups:
+                group["lr"] = learning_rate * 0.5 * (1 + math.cos(math.pi * step / total))
+            loss = functional.mse_loss(model(torch.from_numpy(spans)),
+                                       torch.from_numpy(targets[index]))
+            optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            optimiser.step()
+            squared += loss.item() * len(index)
+            seen += len(index)
+            step += 1
+        history.append(math.sqrt(squared / seen))
+        log(f"end-to-end epoch {len(history)}/{epochs}: train RMSE {history[-1]:.4f}, "
+            f"{time.monotonic() - started:.0f} s")
+    front_end.eval()
+    head.eval()
+    return {"train_rmse": history, "seconds": time.monotonic() - started}

@@ -99,7 +99,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                             "0 = Table I's plain ReLU throughout, which with 0.01 stayed at "
                             "the all-zero output on the real set; inference is always the "
                             "plain ReLU)")
-    model.add_argument("--epochs", type=int, help="default 30")
+    model.add_argument("--epochs", type=int, help="default 30 (20 speech_embedding)")
     model.add_argument("--batch-size", type=int, help="default 64 (128 speech_embedding)")
     model.add_argument("--lr", type=float,
                        help="Adam learning rate (default 1e-3; 2e-3 speech_embedding)")
@@ -130,9 +130,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                 "(temporal_conv; the node reads only the trajectory)")
     embedding.add_argument("--real-variants", type=int, default=2,
                            help="augmented placements cached per real clip (default 2)")
-    embedding.add_argument("--synth-variants", type=int, default=1,
-                           help="augmented placements cached per TTS clip (default 1)")
-    embedding.add_argument("--clips-per-epoch", type=int, default=6000)
+    embedding.add_argument("--synth-variants", type=int, default=0,
+                           help="augmented placements cached per TTS clip (default 0)")
+    embedding.add_argument("--clips-per-epoch", type=int, default=4000)
     embedding.add_argument("--other-share", type=float, default=0.45,
                            help="share of the relaxed class (unknown words, silence) per "
                                 "epoch; vocabulary words share the rest equally")
@@ -183,7 +183,7 @@ def embedding_config_from_args(args: argparse.Namespace):
         dropout=0.2 if args.dropout is None else args.dropout, aux_weight=args.aux_weight,
         real_variants=0 if args.no_augment else args.real_variants,
         synth_variants=0 if args.no_augment else args.synth_variants,
-        epochs=args.epochs or 30, clips_per_epoch=args.clips_per_epoch,
+        epochs=args.epochs or 20, clips_per_epoch=args.clips_per_epoch,
         batch_size=args.batch_size or 128, learning_rate=args.lr or 2e-3,
         weight_decay=1e-4 if args.weight_decay is None else args.weight_decay,
         other_share=args.other_share, real_weight=args.real_weight,

@@ -306,16 +306,18 @@ class TrajCnnNode(Node):
 
     def _embedding_output(self, instant: int) -> np.ndarray:
         """Head output for the embeddings ending at ``instant``; when the stream is
-        younger than their context, the missing start is quiet noise (as in training)."""
+        younger than their context, the missing start is noise at the stream's own
+        floor, as in evaluation."""
         frames = self.predictor.feature_config.embedding_frames
         embedding_map = self.embedder.window_ending(instant, frames)
         if embedding_map is None:
-            from traj_cnn.embedding_feature import eval_bed
+            from traj_cnn.embedding_feature import clip_floor_rms, eval_bed
             from traj_cnn.speech_embedding import samples_for_embeddings
 
             span = samples_for_embeddings(frames)
             held = self.ring.get(max(self.ring.start, instant - span), instant)
-            audio = np.concatenate([eval_bed(span - held.size), held.astype(np.float64)])
+            held = held.astype(np.float64)
+            audio = np.concatenate([eval_bed(span - held.size, clip_floor_rms(held)), held])
             embedding_map = self.predictor.front_end.embed_numpy(audio[None])[0]
         return self.predictor.predict_features(embedding_map[None])[0]
 

@@ -1,0 +1,109 @@
+"""Training heads on the pretrained front end's map: a tiny tone corpus end to end.
+
+Tones are not speech, but the frozen front end still separates them, so a few epochs
+must make a head that a predictor loads and that gets the training words right; the
+cross-validation path must keep speakers out of the folds they are scored on.
+"""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from tone_corpus import write_tone_corpus
+from traj_cnn.embedding_training import (
+    ClipSet,
+    EmbeddingTrainConfig,
+    cross_validate,
+    load_data,
+    relaxed_breakdown,
+    sampling_weights,
+    speaker_folds,
+    train_final,
+)
+from traj_cnn.errors import TrajCnnError
+from traj_cnn.evaluation import evaluate
+from traj_cnn.inference import TrajectoryPredictor
+from traj_cnn.speech_commands import Clip
+from traj_cnn.vocabulary import load_vocabulary
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def tones(tmp_path_factory):
+    return write_tone_corpus(tmp_path_factory.mktemp("tones"), speakers=6,
+                             clips_per_speaker=2)
+
+
+def _config(tones, out, **overrides):
+    values = dict(data_dirs=[tones], out_dir=out, real_variants=1, synth_variants=0,
+                  epochs=12, clips_per_epoch=512, batch_size=64, learning_rate=3e-3,
+                  channels=32, real_splits=("training", "validation"), cache_dir=None,
+                  progress=False, num_threads=1)
+    values.update(overrides)
+    return EmbeddingTrainConfig(**values)
+
+
+def test_a_head_learns_the_tones_and_its_checkpoint_runs_in_the_predictor(tones, tmp_path):
+    config = _config(tones, tmp_path / "run")
+    data = load_data(config, log=lambda _: None)
+    summary = train_final(config, data, log=lambda _: None)
+    path = tmp_path / "run" / "model.pt"
+    assert summary["checkpoint"] == str(path)
+    stored = json.loads((tmp_path / "run" / "train_summary.json").read_text())
+    assert stored["data"]["real_training_clips"] > 0
+    predictor = TrajectoryPredictor.from_checkpoint(path)
+    assert predictor.feature_config.name == "speech_embedding"
+    report = evaluate(predictor, [tones], "training").report
+    assert report["gesture_accuracy"] >= 0.75, report
+    assert report["rmse"] < 0.5 * report["baseline_rmse"], report
+
+
+def test_cross_validation_scores_every_speaker_once_in_a_fold_it_was_not_trained_on(
+        tones, tmp_path):
+    config = _config(tones, tmp_path / "cv", cv_folds=3, epochs=2)
+    data = load_data(config, log=lambda _: None)
+    folds = speaker_folds(data.real.clips, 3, 0)
+    for fold in range(3):
+        test_speakers = {c.speaker for c, f in zip(data.real.clips, folds, strict=True)
+                         if f == fold}
+        train_speakers = {c.speaker for c, f in zip(data.real.clips, folds, strict=True)
+                          if f != fold}
+        assert test_speakers and not test_speakers & train_speakers
+    report = cross_validate(config, data, log=lambda _: None)
+    assert report["folds"] == 3
+    assert sum(r["n_clips"] for r in report["real"]["per_fold"]) == len(data.real.clips)
+    assert len(report["real"]["summary"]["rmse"]["folds"]) == 3
+
+
+def test_sampling_balances_words_and_gives_the_relaxed_class_its_share(tmp_path):
+    vocabulary = load_vocabulary()
+    words = ["zero"] * 30 + ["one"] * 3 + ["cat"] * 50
+    clips = [Clip(tmp_path / f"{i}.wav", w, f"s{i}", "training") for i, w in enumerate(words)]
+    clip_set = ClipSet(clips, np.zeros((1, len(clips), 96, 16), np.float16),
+                       np.zeros(len(clips), bool))
+    config = EmbeddingTrainConfig(data_dirs=[tmp_path], out_dir=tmp_path, other_share=0.4)
+    weights = sampling_weights(clip_set, vocabulary, config)
+    share = {w: weights[[x == w for x in words]].sum() for w in set(words)}
+    assert share["zero"] == pytest.approx(0.3) and share["one"] == pytest.approx(0.3)
+    assert share["cat"] == pytest.approx(0.4)
+
+
+def test_relaxed_breakdown_reports_word_kinds_apart():
+    vocabulary = load_vocabulary()
+    words = ["cat", "banana", "someone", "_silence_", "zero"]
+    predictions = np.array([[0, 0, 0, 0, 0], [1, 1, 1, 1, 1], [0, 0, 0, 0, 0.9],
+                            [0, 0, 0, 0, 0], [1, 1, 1, 1, 1]], dtype=np.float32)
+    out = relaxed_breakdown(predictions, words, np.ones(5, bool), vocabulary)
+    assert out["speech_commands_unknown"] == {"clips": 1, "false_activation_rate": 0.0}
+    assert out["everyday_words"] == {"clips": 1, "false_activation_rate": 1.0}
+    assert out["resembling_a_command"] == {"clips": 1, "false_activation_rate": 1.0}
+    assert out["fired_words"] == ["banana", "someone"]
+
+
+def test_bad_options_are_refused_with_a_reason(tmp_path):
+    with pytest.raises(TrajCnnError, match="head"):
+        EmbeddingTrainConfig(data_dirs=[tmp_path], out_dir=tmp_path, head="x").validate()
+    with pytest.raises(TrajCnnError, match="cv-folds"):
+        EmbeddingTrainConfig(data_dirs=[tmp_path], out_dir=tmp_path, cv_folds=1).validate()
