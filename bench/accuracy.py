@@ -25,6 +25,7 @@ from benchmark_inputs import (
     CLASSIFIER_ARCHITECTURES,
     REGRESSOR_WIDTHS,
     RESULTS_DIR,
+    TABLE1_MODEL,
     HeldOutSet,
     default_recipe,
     fmt,
@@ -34,7 +35,6 @@ from benchmark_inputs import (
     real_validation_set,
     write_json,
 )
-from traj_cnn.checkpoint import default_model_path
 from traj_cnn.inference import TrajectoryPredictor
 from traj_cnn.keyword_classifier import (
     KeywordClassifier,
@@ -124,9 +124,9 @@ def main() -> int:
             for set_name, r in results.items()))
 
     add("all-zero output", "baseline", lambda data: np.zeros((len(data.clips), 5)))
-    if default_model_path().is_file():
-        shipped = TrajectoryPredictor.from_checkpoint(None, num_threads=1)
-        add("shipped default regressor", "regressor (data/default_model.pt)",
+    if TABLE1_MODEL.is_file():
+        shipped = TrajectoryPredictor.from_checkpoint(TABLE1_MODEL, num_threads=1)
+        add("shipped default regressor", "regressor (results/table1_logmel_model.pt)",
             lambda data: shipped.predict_waveforms(data.waveforms),
             conv2_channels=shipped.model.conv2_channels,
             parameters=shipped.model.trainable_parameter_count())

@@ -1,7 +1,8 @@
 """What every benchmark here measures on: data folders, held-out sets, recipe, models.
 
-Everything follows the shipped default model (``traj_cnn/data/default_model.pt``, card
-``data/MODEL_CARD.md``): its checkpoint stores its run's training options and, through
+Everything follows the Table I log-mel model (``results/table1_logmel_model.pt``,
+card ``results/TABLE1_LOGMEL_MODEL_CARD.md``): its checkpoint stores its run's training
+options and, through
 ``--init``, those of the run it fine-tuned, so every peer is trained on the same data,
 features and splits, in the same stages, the same way, and scored on the same held-out
 sets as the card. Where that chain of checkpoints is not on this machine, ``CARD_STAGES``
@@ -28,11 +29,15 @@ from typing import Any
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "src" / "traj_cnn"))
+# The Table I log-mel regressor, the project's default until the pretrained front end
+# (its card: src/traj_cnn/results/TABLE1_LOGMEL_MODEL_CARD.md); these benchmarks compare
+# its recipe with the keyword-classifier peers.
+TABLE1_MODEL = REPO / "src" / "traj_cnn" / "results" / "table1_logmel_model.pt"
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from traj_cnn.augmentation import NO_AUGMENTATION, AugmentConfig  # noqa: E402
-from traj_cnn.checkpoint import default_model_path, load_checkpoint  # noqa: E402
+from traj_cnn.checkpoint import load_checkpoint  # noqa: E402
 from traj_cnn.features import FeatureConfig  # noqa: E402
 from traj_cnn.speech_commands import Clip, SpeechCommandsFolder, load_waveforms  # noqa: E402
 from traj_cnn.training import TrainConfig  # noqa: E402
@@ -159,7 +164,7 @@ def _stages_of(path: pathlib.Path) -> list[dict[str, Any]] | None:
 
 def default_recipe() -> Recipe:
     """The shipped default model's training stages (from its checkpoints) or the card's."""
-    path = default_model_path()
+    path = TABLE1_MODEL
     stages = _stages_of(path) if path.is_file() else None
     if stages:
         return Recipe(stages, f"the options stored in {path.relative_to(REPO)} and its "

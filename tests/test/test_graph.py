@@ -1,7 +1,8 @@
 """The whole graph as four processes over real DDS, with a replayed spoken file.
 
-Speech comes from a synthetic voice held out of the default model's training, saying
-words the model card reports it gets right for that voice. Timing bounds follow the
+Speech comes from a synthetic voice held out of the default model's training (no clip of
+its voice family was trained on): the first test says every vocabulary word and an
+everyday word that must not move the hand; the fault tests use a short sequence. Timing bounds follow the
 plant and the gains: a full close takes 0.8 s at full command and the PIDs settle any
 step within 1 s (hand_driver's closed-loop test), the detector waits 0.25 s of silence
 after a word, so 2.5 s after a word's onset the fingers must be at its gesture.
@@ -26,9 +27,8 @@ from traj_cnn.vocabulary import load_vocabulary  # noqa: E402
 pytestmark = pytest.mark.graph
 
 VOICE = "flite:rms:t0"  # held out of training (traj_cnn/data/MODEL_CARD.md)
-# Words the default model gets right for VOICE (the card's "Held-out demo voice" table:
-# zero, five, off and unknown words; it fails one..four and on for this voice).
-WORDS = ["zero", "banana", "zero", "off"]
+EVERY_WORD = ["one", "two", "three", "four", "five", "zero", "on", "off", "banana"]
+WORDS = ["zero", "banana", "zero", "off"]  # the fault tests: a closed hand first
 GAP_S = 3.0
 REACH_S = 2.5
 TOLERANCE = 0.05  # fingers vs the published trajectory (the control loop's job)
@@ -42,6 +42,15 @@ def spoken_file(tmp_path_factory):
         pytest.skip("flite is not installed; run 'make setup'")
     samples, spoken = command_sequence(WORDS, voice=VOICE, gap_s=GAP_S)
     path = write_sequence(tmp_path_factory.mktemp("graph") / "commands.wav", samples)
+    return path, spoken, samples.size / 16000
+
+
+@pytest.fixture(scope="module")
+def every_word_file(tmp_path_factory):
+    if missing_engine_binaries(["flite"]):
+        pytest.skip("flite is not installed; run 'make setup'")
+    samples, spoken = command_sequence(EVERY_WORD, voice=VOICE, gap_s=GAP_S)
+    path = write_sequence(tmp_path_factory.mktemp("graph") / "every_word.wav", samples)
     return path, spoken, samples.size / 16000
 
 
@@ -73,8 +82,9 @@ def all_values_in_range(rec):
             and all(-1.0 <= v <= 1.0 for v in commands))
 
 
-def test_spoken_words_move_the_simulated_hand_to_their_gestures(spoken_file, tmp_path):
-    wav, spoken, duration_s = spoken_file
+def test_every_vocabulary_word_moves_the_simulated_hand_to_its_gesture(every_word_file,
+                                                                      tmp_path):
+    wav, spoken, duration_s = every_word_file
     vocab = load_vocabulary()
     with GraphSession(overrides(wav), out=open(tmp_path / "graph.log", "w")) as session:
         assert session.start(), (tmp_path / "graph.log").read_text()

@@ -1,8 +1,8 @@
 """traj_cnn_node as a process over real DDS, fed synthesized speech chunk by chunk.
 
 The words are said by a synthetic voice held out of the default model's training (see
-data/MODEL_CARD.md) and are ones the card reports that model gets right for it; the
-test feeds them as 100 ms AudioChunks in real time with a quiet noise floor between.
+data/MODEL_CARD.md): every vocabulary word, fed as 100 ms AudioChunks in real time with
+a quiet noise floor between.
 """
 
 from __future__ import annotations
@@ -36,11 +36,11 @@ from traj_cnn.vocabulary import load_vocabulary  # noqa: E402
 os.environ.setdefault("ROS_DOMAIN_ID", str(random.randint(1, 100)))
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
-# A voice no training clip came from, and words the default model gets right for it
-# (data/MODEL_CARD.md, "Held-out demo voice": zero, five, off and unknown words; it gets
-# one..four and on wrong, so they cannot be asserted here).
+# A voice no training clip came from (its whole voice family is held out), saying every
+# vocabulary word; the last one moves fingers, so its nearest word is itself (the
+# relaxed words "five" and "off" share one gesture).
 TEST_VOICE = Speaker("flite", "rms", "t0", "rms")
-KNOWN_WORDS = ("zero", "off", "zero")
+KNOWN_WORDS = ("off", "five", "one", "two", "three", "four", "on", "zero")
 UNKNOWN_WORD = "banana"
 RATE = 16000
 AUDIO_QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)

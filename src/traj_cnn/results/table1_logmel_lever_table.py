@@ -5,8 +5,8 @@ reports: ``real_validation.json`` and ``real_testing.json`` (the real Speech Com
 subset's speaker-hash splits) and ``synth_heldout.json`` (held-out synthetic voice
 families, split all). Usage:
 
-    python src/traj_cnn/results/default_model_lever_table.py RUN_DIR... \
-        --json src/traj_cnn/results/default_model_levers.json
+    python src/traj_cnn/results/table1_logmel_lever_table.py RUN_DIR... \
+        --json src/traj_cnn/results/table1_logmel_levers.json
 """
 
 from __future__ import annotations

@@ -11,8 +11,8 @@ max distance 0.4) would publish.
 
 Run from the repo root (after `source env.sh`), e.g.
 
-    python src/traj_cnn/results/default_model_voice_check.py --voice flite:rms:t0 \
-        --json src/traj_cnn/results/default_model_voice_check.json
+    python src/traj_cnn/results/table1_logmel_voice_check.py --voice flite:rms:t0 \
+        --json src/traj_cnn/results/table1_logmel_voice_check.json
 """
 
 from __future__ import annotations
