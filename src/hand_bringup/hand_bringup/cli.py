@@ -26,6 +26,9 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("hand_bringup.bench_command", "run a benchmark of bench/ (accuracy, latency, ...)"),
     "plot": ("hand_sim.plot_command", "plot a recorded run: setpoints vs positions, the hand"),
     "launch": ("hand_bringup.launch_command", "start the whole graph as separate processes"),
+    "topic": ("hand_bringup.topic_command", "topic list|info|hz|echo|pub, like `ros2 topic`"),
+    "node": ("hand_bringup.node_command", "node list|info, like `ros2 node`"),
+    "param": ("hand_bringup.param_command", "param list|get|set|describe|dump, like `ros2 param`"),
 }
 
 

@@ -46,3 +46,48 @@ def to_plain(value: Any) -> Any:
 def to_yaml(message: Any) -> str:
     """YAML text of ``message`` in field order, like `ros2 topic echo` prints it."""
     return yaml.safe_dump(to_plain(message), sort_keys=False, default_flow_style=None, width=100)
+
+
+_FLOAT_TYPES = ("float", "double", "float32", "float64", "long double")
+
+
+def _coerce(slot: Any, value: Any, where: str) -> Any:
+    """``value`` (from YAML) as the Python type the generated setter for ``slot`` wants."""
+    from rosidl_parser.definition import AbstractNestedType, BasicType, NamespacedType
+
+    if isinstance(slot, NamespacedType):
+        cls = message_class("/".join(slot.namespaced_name()))
+        if not isinstance(value, dict):
+            raise ValueError(f"{where}: expected a mapping for {cls.__name__}, got {value!r}")
+        return from_plain(cls, value, where)
+    if isinstance(slot, AbstractNestedType):
+        if not isinstance(value, list):
+            raise ValueError(f"{where}: expected a list, got {value!r}")
+        return [_coerce(slot.value_type, v, f"{where}[{i}]") for i, v in enumerate(value)]
+    if isinstance(slot, BasicType) and slot.typename in _FLOAT_TYPES:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if isinstance(slot, BasicType) and slot.typename == "boolean":
+        return bool(value)
+    return value
+
+
+def from_plain(cls: type, data: dict[str, Any] | None, where: str = "") -> Any:
+    """A ``cls`` message with the fields ``data`` names (the rest left at their defaults).
+
+    The inverse of :func:`to_plain`, what `ros2 topic pub` does with its YAML argument;
+    a wrong field name or type is a ValueError naming the field and the valid ones.
+    """
+    msg = cls()
+    fields = list(cls.get_fields_and_field_types())
+    for key, value in (data or {}).items():
+        path = f"{where}.{key}" if where else str(key)
+        if key not in fields:
+            raise ValueError(f"{cls.__name__} has no field {path!r}; fields: {', '.join(fields)}")
+        slot = cls.SLOT_TYPES[fields.index(key)]
+        try:
+            setattr(msg, key, _coerce(slot, value, path))
+        except (AssertionError, TypeError, OverflowError) as err:
+            raise ValueError(f"field {path!r} cannot be {value!r}: {err}") from None
+    return msg
