@@ -1,0 +1,205 @@
+"""`speech-hand bag record|info|play` against live nodes, read back by a second library.
+
+The bag is written with ``rosbags`` (rosbag2 + MCAP); the independent check reads the
+.mcap file with ``mcap_ros2`` (Foxglove's reader, its own CDR decoder and schema parser)
+and compares what it decodes with what rclpy deserializes.
+"""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+pytest.importorskip("rclpy")
+import rclpy  # noqa: E402
+from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
+from rclpy.serialization import deserialize_message  # noqa: E402
+from speech_hand_tests.processes import ManagedProcess, node_process, wait_for  # noqa: E402
+
+RELIABLE = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+
+
+def cli(*argv: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
+    """Run ``speech-hand ARGV`` to completion."""
+    return subprocess.run([sys.executable, "-m", "hand_bringup.cli", *argv],
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def cli_process(tmp_path: Path, name: str, *argv: str) -> ManagedProcess:
+    """Start ``speech-hand ARGV`` in the background."""
+    return ManagedProcess([sys.executable, "-m", "hand_bringup.cli", *argv], tmp_path, name)
+
+
+class Listener:
+    """A test-side node keeping the raw CDR of every message on some topics."""
+
+    def __init__(self, topics: dict[str, type]) -> None:
+        rclpy.init()
+        self.node = rclpy.create_node("test_bag_listener", start_parameter_services=False)
+        self.got: dict[str, list[bytes]] = {t: [] for t in topics}
+        for topic, cls in topics.items():
+            self.node.create_subscription(
+                cls, topic, lambda data, t=topic: self.got[t].append(data), RELIABLE,
+                raw=True)
+
+    def spin_until(self, predicate, timeout_s: float) -> bool:
+        def step() -> bool:
+            rclpy.spin_once(self.node, timeout_sec=0.05)
+            return predicate()
+        return wait_for(step, timeout_s, interval_s=0.0)
+
+    def close(self) -> None:
+        self.node.destroy_node()
+        rclpy.try_shutdown()
+
+
+def bag_messages(bag: Path, topic: str) -> list[bytes]:
+    from hand_bringup.bag_io import read_messages
+
+    return [m.data for m in read_messages(bag, [topic])]
+
+
+def test_record_info_play_gives_back_the_same_messages(tmp_path):
+    from sensor_msgs.msg import JointState
+
+    bag = tmp_path / "joints"
+    sim = node_process("hand_sim", "hand_sim_node", tmp_path, "hand_sim",
+                       ros_args=["-p", "rate_hz:=50.0"])
+    listener = Listener({"/hand/joint_states": JointState})
+    try:
+        assert listener.spin_until(lambda: len(listener.got["/hand/joint_states"]) > 5, 60), (
+            sim.output())
+        result = cli("bag", "record", "/hand/joint_states", "-o", str(bag),
+                     "--max-messages", "100")
+        assert result.returncode == 0, result.stderr
+        assert "recording /hand/joint_states [sensor_msgs/msg/JointState]" in result.stderr
+        listener.spin_until(lambda: False, 0.5)
+    finally:
+        sim.stop()
+    try:
+        info = cli("bag", "info", str(bag))
+        assert info.returncode == 0, info.stderr
+        assert "Storage id:        mcap" in info.stdout
+        assert ("Topic: /hand/joint_states | Type: sensor_msgs/msg/JointState | Count: 100"
+                in info.stdout), info.stdout
+        recorded = bag_messages(bag, "/hand/joint_states")
+        live = listener.got["/hand/joint_states"]
+        assert len(recorded) == 100
+        start = live.index(recorded[0])  # what the bag holds is what the node published
+        assert live[start:start + 100] == recorded
+        listener.got["/hand/joint_states"].clear()  # hand_sim is gone: only the replay now
+        result = cli("bag", "play", str(bag))
+        assert result.returncode == 0, result.stderr
+        assert listener.spin_until(lambda: len(listener.got["/hand/joint_states"]) >= 100, 30)
+        assert listener.got["/hand/joint_states"] == recorded
+    finally:
+        listener.close()
+
+
+def test_a_recorded_bag_reads_back_with_mcap_ros2_and_its_metadata_is_rosbag2(tmp_path):
+    """The second, independent reader: mcap_ros2 decodes what rosbags wrote."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    from sensor_msgs.msg import JointState
+
+    bag = tmp_path / "joints"
+    sim = node_process("hand_sim", "hand_sim_node", tmp_path, "hand_sim")
+    try:
+        result = cli("bag", "record", "-a", "-o", str(bag), "--max-messages", "50")
+        assert result.returncode == 0, result.stderr + sim.output()
+    finally:
+        sim.stop()
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert meta["storage_identifier"] == "mcap" and meta["version"] >= 8
+    (mcap_file,) = bag.glob("*.mcap")
+    assert meta["relative_file_paths"] == [mcap_file.name]
+    topics = {t["topic_metadata"]["name"]: t["topic_metadata"]
+              for t in meta["topics_with_message_count"]}
+    joint = topics["/hand/joint_states"]
+    assert joint["type"] == "sensor_msgs/msg/JointState"
+    assert joint["type_description_hash"].startswith("RIHS01_")
+    assert joint["offered_qos_profiles"], "the publisher's QoS is kept for replay"
+
+    ours = [deserialize_message(d, JointState) for d in bag_messages(bag, "/hand/joint_states")]
+    with mcap_file.open("rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        theirs = list(reader.iter_decoded_messages(topics=["/hand/joint_states"]))
+    assert len(theirs) == len(ours) > 0
+    for a, (schema, channel, _, decoded) in zip(ours, theirs, strict=True):
+        assert schema.name == "sensor_msgs/msg/JointState"
+        assert schema.encoding == "ros2msg" and channel.message_encoding == "cdr"
+        assert list(decoded.name) == list(a.name) == ["thumb", "index", "middle", "ring",
+                                                      "pinky"]
+        assert list(decoded.position) == list(a.position)
+        assert (decoded.header.stamp.sec, decoded.header.stamp.nanosec) == (
+            a.header.stamp.sec, a.header.stamp.nanosec)
+
+
+def _decisions(raw: list[bytes]) -> list[tuple]:
+    from hand_msgs.msg import UtteranceEvent
+
+    out = []
+    for data in raw:
+        e = deserialize_message(data, UtteranceEvent)
+        out.append((e.decision, e.nearest_word, [round(float(v), 4) for v in e.published],
+                    (e.speech_start.sec, e.speech_start.nanosec),
+                    (e.speech_end.sec, e.speech_end.nanosec)))
+    return out
+
+
+def test_replaying_recorded_audio_through_traj_cnn_reproduces_its_decisions(tmp_path):
+    from hand_bringup.demo_audio import command_sequence, write_sequence
+    from hand_msgs.msg import AudioChunk, UtteranceEvent
+    from traj_cnn.synth import missing_engine_binaries
+
+    if missing_engine_binaries(["flite"]):
+        pytest.skip("flite is not installed; run 'make setup'")
+    samples, _ = command_sequence(["zero", "banana", "off"], voice="flite:rms:t0", gap_s=2.0)
+    wav = write_sequence(tmp_path / "words.wav", samples)
+    chunks = math.ceil(samples.size / 1600)
+    bag = tmp_path / "words"
+    listener = Listener({"/audio/chunks": AudioChunk, "/traj_cnn/utterance": UtteranceEvent})
+    procs = []
+    try:
+        cnn = node_process("traj_cnn", "traj_cnn_node", tmp_path, "traj_cnn")
+        procs.append(cnn)
+        recorder = cli_process(tmp_path, "record", "bag", "record", "/audio/chunks",
+                               "/traj_cnn/utterance", "-o", str(bag))
+        procs.append(recorder)
+        assert listener.spin_until(
+            lambda: listener.node.count_subscribers("/audio/chunks") >= 2, 120), cnn.output()
+        # traj_cnn, the recorder and this test: the file starts when all three listen.
+        procs.append(node_process("audio_capture", "audio_capture_node", tmp_path, "audio",
+                                  ros_args=["-p", "source:=file", "-p", f"file:={wav}",
+                                            "-p", "realtime:=true",
+                                            "-p", "wait_for_subscribers:=3"]))
+        assert listener.spin_until(lambda: len(listener.got["/audio/chunks"]) >= chunks,
+                                   samples.size / 16000 + 60), procs[-1].output()
+        listener.spin_until(lambda: False, 3.0)  # the last word's decision
+        assert recorder.stop() == 0, recorder.output()
+        live = _decisions(listener.got["/traj_cnn/utterance"])
+        assert len(live) >= 2, cnn.output()
+        assert bag_messages(bag, "/audio/chunks") == listener.got["/audio/chunks"]
+        assert _decisions(bag_messages(bag, "/traj_cnn/utterance")) == live
+        cnn.stop()
+
+        # A fresh traj_cnn hears the bag instead of the microphone: same decisions.
+        listener.got["/traj_cnn/utterance"].clear()
+        procs.append(node_process("traj_cnn", "traj_cnn_node", tmp_path, "traj_cnn_replay"))
+        assert listener.spin_until(
+            lambda: listener.node.count_subscribers("/audio/chunks") >= 2, 120)
+        result = cli("bag", "play", str(bag), "--topics", "/audio/chunks", timeout=300)
+        assert result.returncode == 0, result.stderr
+        assert listener.spin_until(
+            lambda: len(listener.got["/traj_cnn/utterance"]) >= len(live), 30)
+        listener.spin_until(lambda: False, 2.0)
+        assert _decisions(listener.got["/traj_cnn/utterance"]) == live
+    finally:
+        for proc in reversed(procs):
+            proc.stop()
+        listener.close()
