@@ -40,7 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="stop after this long (0 = until Ctrl-C)")
     p.add_argument("--max-messages", type=int, default=0,
                    help="stop after this many messages in all (0 = no limit)")
-    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument("--quiet", action="store_true", help="print errors only")
     p = verbs.add_parser("play", help="publish a bag's messages at the recorded pace")
     p.add_argument("bag", type=Path)
     p.add_argument("--topics", nargs="+", default=[], help="only these topics")
@@ -71,8 +71,8 @@ class Recorder:
     """Subscribes (raw) to topics as they are discovered and writes every message."""
 
     def __init__(self, node: Any, writer: BagWriter, topics: list[str], record_all: bool,
-                 exclude: str) -> None:
-        self.node, self.writer = node, writer
+                 exclude: str, quiet: bool = False) -> None:
+        self.node, self.writer, self.quiet = node, writer, quiet
         self.wanted = [absolute_topic(t) for t in topics]
         self.record_all = record_all
         self.exclude = re.compile(exclude) if exclude else None
@@ -109,7 +109,8 @@ class Recorder:
             self.subscriptions[topic] = self.node.create_subscription(
                 cls, topic, lambda data, t=topic: self._on_message(t, data),
                 _subscription_qos(infos), raw=True)
-            print(f"[bag] recording {topic} [{type_name}]", file=sys.stderr, flush=True)
+            if not self.quiet:
+                print(f"[bag] recording {topic} [{type_name}]", file=sys.stderr, flush=True)
 
     def _on_message(self, topic: str, data: bytes) -> None:
         self.writer.write(topic, time.time_ns(), data)
@@ -130,7 +131,7 @@ def run_record(args: argparse.Namespace) -> int:
     writer = BagWriter(args.output)
     try:
         with cli_node("bag") as node:
-            rec = Recorder(node, writer, args.topics, args.all, args.exclude_regex)
+            rec = Recorder(node, writer, args.topics, args.all, args.exclude_regex, args.quiet)
             start = time.monotonic()
             next_discovery = next_progress = start
             try:
@@ -156,8 +157,9 @@ def run_record(args: argparse.Namespace) -> int:
     finally:
         writer.close()
     counts = ", ".join(f"{t} {n}" for t, n in sorted(writer.counts.items()))
-    print(f"[bag] wrote {sum(writer.counts.values())} messages to {args.output} ({counts})",
-          file=sys.stderr)
+    if not args.quiet:
+        print(f"[bag] wrote {sum(writer.counts.values())} messages to {args.output} "
+              f"({counts})", file=sys.stderr)
     return 0
 
 

@@ -143,6 +143,68 @@ def write_run_csv(rec, path: Path, t0: float) -> Path:
     return path
 
 
+def draw_pictures(run_record, out_dir: Path, spoken, reports, rec, t0: float):
+    """The setpoints plot with each word marked, and one contact sheet of the hands."""
+    from hand_sim.plot import HandPose, WordMark, contact_sheet, plot_run
+
+    from hand_bringup.graph_monitor import stamp_s
+
+    for old in out_dir.glob("hand_*.png"):  # an older demo's per-word drawings
+        old.unlink()
+    if spoken:
+        marks = [WordMark(w.onset_s, w.word, r.decision, r.expected, r.nearest_word)
+                 for w, r in zip(spoken, reports, strict=True)]
+    else:  # the microphone: mark what the graph heard, when speech started
+        marks = [WordMark(stamp_s(e.speech_start) - t0, e.nearest_word, e.decision,
+                          list(e.published) or None) for _, e in rec.events]
+    png = plot_run(run_record, out_dir / "setpoints_vs_positions.png", marks=marks,
+                   title="speech-hand demo: setpoints (orange) vs finger positions (blue), "
+                         "each word's gesture (green); 0 = open, 1 = closed\n"
+                         "dotted line: a word said, labelled word \u2192 heard as, decision")
+    first, last = float(run_record.time_s[0]), float(run_record.time_s[-1])
+    poses = []
+    for i, mark in enumerate(marks):
+        # the hand just before the next word (or at the end): the gesture the word left
+        t_show = marks[i + 1].time_s - 0.1 if i + 1 < len(marks) else last
+        _, positions = run_record.pose_at(min(max(t_show, first), last))
+        heard = f"heard '{mark.heard_as}'" if mark.heard_as else "not heard"
+        poses.append(HandPose(list(positions), mark.target,
+                              f"{i + 1}. '{mark.word}' ({heard})\n{mark.decision}"))
+    sheet = contact_sheet(poses, out_dir / "hands.png", title=(
+        "speech-hand demo: the hand after each word (solid: reached, dashed orange: the "
+        "word's gesture)")) if poses else None
+    return png, sheet
+
+
+def start_bag_recorder(bag_dir: Path):
+    """`speech-hand bag record -a` into ``bag_dir`` (replacing an older demo's bag)."""
+    import shutil
+    import subprocess
+
+    if bag_dir.exists():
+        shutil.rmtree(bag_dir)
+    return subprocess.Popen([sys.executable, "-m", "hand_bringup.cli", "bag", "record", "-a",
+                             "-x", "^/rosout$|^/parameter_events$", "-o", str(bag_dir),
+                             "--quiet"])
+
+
+def stop_bag_recorder(recorder, bag_dir: Path) -> Path | None:
+    """Stop the recorder as Ctrl-C would (it closes the bag); the bag, if it was written."""
+    import signal
+    import subprocess
+
+    if recorder is None:
+        return None
+    if recorder.poll() is None:
+        recorder.send_signal(signal.SIGINT)
+        try:
+            recorder.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            recorder.kill()
+            recorder.wait()
+    return bag_dir if (bag_dir / "metadata.yaml").is_file() else None
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the demo; 0 when the graph ran (whatever it heard), 1 when a node failed."""
     from traj_cnn.vocabulary import load_vocabulary
@@ -174,11 +236,15 @@ def run(args: argparse.Namespace) -> int:
         overrides["traj_cnn"] = {"model_path": str(Path(args.model).resolve())}
     from hand_bringup.graph_session import GraphSession
 
+    recorder = start_bag_recorder(out_dir / "bag")
+    if args.source == "file" and recorder is not None:  # the file waits for the recorder too
+        overrides["audio_capture"]["wait_for_subscribers"] = 3
     try:
         sink = open("/dev/null", "w") if args.quiet else None  # noqa: SIM115
         session = GraphSession(overrides, params=args.params, backend="sim", out=sink)
     except (LaunchError, ParamsError) as err:
         print(f"speech-hand demo: {err}", file=sys.stderr)
+        stop_bag_recorder(recorder, out_dir / "bag")
         return 2
     print("[demo] starting traj_cnn, hand_driver and hand_sim ...")
     try:
@@ -198,9 +264,11 @@ def run(args: argparse.Namespace) -> int:
             pass
     finally:
         status = session.stop()
+        bag = stop_bag_recorder(recorder, out_dir / "bag")
 
     rec = monitor.rec
     t0 = rec.first_audio_stamp_s or (rec.joint_states[0][0] if rec.joint_states else time.time())
+    reports: list[UtteranceReport] = []
     if spoken:
         reports = analyse(rec, spoken, t0, vocabulary)
         print_reports(reports)
@@ -211,30 +279,24 @@ def run(args: argparse.Namespace) -> int:
     if not rec.joint_states:
         print("[demo] no joint states were recorded; nothing to plot", file=sys.stderr)
         return 1
-    from hand_sim.plot import draw_hand, plot_run
     from hand_sim.run_csv import read_run_csv
 
     csv_path = write_run_csv(rec, out_dir / "run.csv", t0)
-    run_record = read_run_csv(csv_path)
-    png = plot_run(run_record, out_dir / "setpoints_vs_positions.png",
-                   title="speech-hand demo: setpoints (orange) vs finger positions (blue)")
-    hands = []
-    for i, r in enumerate(spoken):
-        # the hand just before the next word (or the end): the gesture the word left
-        t_show = (spoken[i + 1].onset_s - 0.1) if i + 1 < len(spoken) else float(
-            run_record.time_s[-1])
-        setpoints, positions = run_record.pose_at(
-            min(max(t_show, float(run_record.time_s[0])), float(run_record.time_s[-1])))
-        hands.append(draw_hand(positions, out_dir / f"hand_{i:02d}_{r.word}.png", setpoints,
-                               title=f"after '{r.word}' (t = {t_show:.1f} s)"))
+    png, sheet = draw_pictures(read_run_csv(csv_path), out_dir, spoken, reports, rec, t0)
     values = [v for _, d in rec.trajectories for v in d] + [
         v for _, p in rec.joint_states for v in p]
     if values and (min(values) < 0.0 or max(values) > 1.0):
         print("[demo] ERROR: a value outside [0, 1] was published", file=sys.stderr)
         return 1
     print(f"\n[demo] run recorded in {csv_path}\n[demo] plot of setpoints vs positions: {png}")
-    if hands:
-        print(f"[demo] the hand after each word: {out_dir}/hand_*.png")
+    if bag is not None:
+        from hand_bringup.bag_io import summarize
+
+        summary = summarize(bag)
+        print(f"[demo] every topic recorded as a rosbag2 (MCAP) bag: {bag} ({summary.messages} "
+              f"messages, {len(summary.topics)} topics; `speech-hand bag info {bag}`)")
+    if sheet is not None:
+        print(f"[demo] the hand after each word, side by side: {sheet}")
     return status
 
 

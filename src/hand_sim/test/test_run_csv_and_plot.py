@@ -4,7 +4,15 @@ import math
 import numpy as np
 import pytest
 from hand_sim.errors import HandSimError
-from hand_sim.plot import draw_hand, draw_hand_at, finger_chain, plot_run
+from hand_sim.plot import (
+    HandPose,
+    WordMark,
+    contact_sheet,
+    draw_hand,
+    draw_hand_at,
+    finger_chain,
+    plot_run,
+)
 from hand_sim.run_csv import RunRecorder, read_run_csv
 
 from hand_sim import plot_command
@@ -136,3 +144,21 @@ def test_recorder_rejects_nan_rows(tmp_path):
 def test_draw_hand_needs_five_fingers(tmp_path):
     with pytest.raises(HandSimError, match="5 positions"):
         draw_hand([0.0] * 4, tmp_path / "hand.png")
+
+
+def test_plot_run_marks_words_with_their_gesture(tmp_path):
+    run = read_run_csv(write_small_run(tmp_path / "run.csv"))
+    marks = [WordMark(0.2, "zero", "command", [1.0] * 5, "zero"),
+             WordMark(0.6, "five", "uncertain_relaxed", [0.0] * 5, "two")]
+    out = plot_run(run, tmp_path / "marked.png", marks=marks)
+    assert out.read_bytes().startswith(PNG_MAGIC)
+
+
+def test_contact_sheet_has_one_panel_per_pose_and_checks_its_input(tmp_path):
+    poses = [HandPose([0.0] * 5, [1.0] * 5, "1. 'zero'"), HandPose([1.0] * 5, None, "2.")]
+    out = contact_sheet(poses, tmp_path / "sheet.png", "two words")
+    assert out.read_bytes().startswith(PNG_MAGIC)
+    with pytest.raises(HandSimError, match="at least one pose"):
+        contact_sheet([], tmp_path / "empty.png", "none")
+    with pytest.raises(HandSimError, match="5 positions"):
+        contact_sheet([HandPose([0.0] * 4, None, "bad")], tmp_path / "bad.png", "bad")
