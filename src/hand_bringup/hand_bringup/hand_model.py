@@ -39,9 +39,10 @@ _DIGITS: dict[str, tuple[tuple[float, float, float], tuple[float, ...], float,
 _PALM_SIZE = (0.078, 0.026, 0.095)  # width (x), thickness (y), length (z)
 # Flexion turns about -x: fingers curl towards +y, the palm side.
 _FLEX_AXIS = (-1.0, 0.0, 0.0)
-# The thumb swings across the palm about an axis tilted along its own metacarpal.
-_THUMB_SWING_AXIS = (0.0, -0.5, 0.866)
-_THUMB_SPLAY_RPY = (0.0, -0.75, 0.0)  # the thumb leaves the palm at ~43 deg to the side
+# The thumb leaves the palm at ~43 deg to the side and swings across its front (+y)
+# about the palm's long axis (z), written in the thumb's tilted frame.
+_THUMB_SPLAY_RPY = (0.0, 0.75, 0.0)
+_THUMB_SWING_AXIS = (-0.681639, 0.0, 0.731689)  # R_y(0.75)^T (0, 0, 1)
 
 
 @dataclass(frozen=True)

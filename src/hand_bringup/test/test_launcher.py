@@ -129,7 +129,27 @@ def test_launch_file_names_the_same_nodes_as_the_launcher():
         if isinstance(call, ast.Call) and getattr(call.func, "id", "") == "Node":
             kw = {k.arg: k.value.value for k in call.keywords if isinstance(k.value, ast.Constant)}
             nodes.append((kw["name"], kw["package"], kw["executable"]))
+    state_publisher = ("robot_state_publisher",) * 3
+    assert state_publisher in nodes  # draws the URDF from /hand/joint_states on full installs
+    nodes.remove(state_publisher)
     assert nodes == [(n.name, n.package, n.executable) for n in graph_nodes("sim")]
+
+
+def test_launch_file_takes_the_same_choices_as_speech_hand_launch():
+    import argparse
+    import ast
+
+    from hand_bringup.launch_command import add_arguments
+
+    tree = ast.parse(LAUNCH_FILE.read_text())
+    choices = next(node.value for node in ast.walk(tree) if isinstance(node, ast.Assign)
+                   and getattr(node.targets[0], "id", "") == "CHOICES")
+    names = {key.value for key in choices.keys} | {"params"}
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    wanted = {"params", "source", "file", "device", "backend", "model"}
+    options = {a.dest for a in parser._actions}
+    assert wanted <= options and names == wanted
 
 
 def test_continue_policy_leaves_the_other_nodes_running(fake_nodes):

@@ -54,8 +54,8 @@
   <joint name="thumb" type="revolute">
     <parent link="palm"/>
     <child link="thumb_1"/>
-    <origin xyz="0.032 0 0.025" rpy="0 -0.75 0"/>
-    <axis xyz="0 -0.5 0.866"/>
+    <origin xyz="0.032 0 0.025" rpy="0 0.75 0"/>
+    <axis xyz="-0.681639 0 0.731689"/>
     <limit lower="0" upper="1" effort="1" velocity="2"/>
   </joint>
   <joint name="thumb_joint2" type="revolute">
