@@ -30,6 +30,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "node": ("hand_bringup.node_command", "node list|info, like `ros2 node`"),
     "param": ("hand_bringup.param_command", "param list|get|set|describe|dump, like `ros2 param`"),
     "bag": ("hand_bringup.bag_command", "bag record|play|info (rosbag2, MCAP), like `ros2 bag`"),
+    "view": ("hand_bringup.view_command", "live view in Foxglove: topics, URDF, TF (WebSocket)"),
 }
 
 
