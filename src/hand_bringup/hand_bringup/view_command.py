@@ -116,14 +116,21 @@ class LiveView:
                 self.skipped.add(topic)
                 continue
             self.channels[topic] = channel
+            joints = types[0] == "sensor_msgs/msg/JointState"
             # best effort matches every publisher; a live view wants the newest data
             self.node.create_subscription(
-                cls, topic, lambda data, c=channel: c.log(data, log_time=time.time_ns()),
+                cls, topic, lambda data, c=channel, j=joints: self.on_message(c, data, j),
                 qos_profile_sensor_data, raw=True)
-            if types[0] == "sensor_msgs/msg/JointState":
-                self.node.create_subscription(cls, topic, self.on_joint_state,
-                                              qos_profile_sensor_data)
             print(f"[view] streaming {topic} [{types[0]}]", file=sys.stderr, flush=True)
+
+    def on_message(self, channel: Any, data: bytes, joints: bool) -> None:
+        """Forward the CDR bytes; a joint state also gives its transforms on /tf."""
+        channel.log(data, log_time=time.time_ns())
+        if joints:
+            from rclpy.serialization import deserialize_message
+            from sensor_msgs.msg import JointState
+
+            self.on_joint_state(deserialize_message(data, JointState))
 
     def on_joint_state(self, msg: Any) -> None:
         """The transforms of this pose on /tf."""
