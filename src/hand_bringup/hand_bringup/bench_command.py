@@ -29,6 +29,17 @@ def available(folder: Path) -> list[str]:
                   if "__main__" in p.read_text(errors="replace"))
 
 
+def describe(script: Path) -> str:
+    """The first line of a benchmark's module docstring (what ``--list`` prints)."""
+    import ast
+
+    try:
+        doc = ast.get_docstring(ast.parse(script.read_text(errors="replace"))) or ""
+    except SyntaxError:
+        doc = ""
+    return doc.strip().splitlines()[0] if doc.strip() else "(no description)"
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Declare `bench`'s arguments."""
     parser.add_argument("name", nargs="?", help="benchmark, e.g. latency or soak")
@@ -45,7 +56,9 @@ def run(args: argparse.Namespace) -> int:
         return 2
     names = available(folder)
     if args.list or not args.name:
-        print("\n".join(names))
+        width = max((len(n) for n in names), default=0)
+        for name in names:
+            print(f"{name:<{width}}  {describe(folder / f'{name}.py')}")
         return 0 if args.list else 2
     if args.name not in names:
         print(f"speech-hand bench: no benchmark {args.name!r}; available: {', '.join(names)}",

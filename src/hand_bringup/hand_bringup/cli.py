@@ -42,6 +42,7 @@ def _top_level_parser() -> argparse.ArgumentParser:
         epilog="subcommands:\n" + "\n".join(lines) + "\n\n'speech-hand NAME --help' for each.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
+    parser.add_argument("--version", action="store_true", help="print the version and exit")
     parser.add_argument("subcommand", choices=sorted(SUBCOMMANDS), metavar="SUBCOMMAND")
     return parser
 
@@ -59,10 +60,32 @@ def build_subcommand_parser(name: str) -> tuple[argparse.ArgumentParser, object]
     return parser, module
 
 
+def version() -> str:
+    """hand_bringup's version (package.xml, as installed) and the ROS distribution."""
+    import os
+
+    try:
+        from importlib.metadata import version as dist_version
+
+        number = dist_version("hand_bringup")
+    except Exception:  # not installed as a distribution: read package.xml
+        import re
+        from pathlib import Path
+
+        xml = (Path(__file__).resolve().parents[1] / "package.xml")
+        found = re.search(r"<version>([^<]+)</version>", xml.read_text()) if xml.is_file() \
+            else None
+        number = found.group(1) if found else "unknown"
+    return f"speech-hand {number} (ROS 2 {os.environ.get('ROS_DISTRO', 'jazzy')})"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Dispatch ``argv`` to a subcommand and return its exit status."""
     argv = list(sys.argv[1:] if argv is None else argv)
     top = _top_level_parser()
+    if argv[:1] == ["--version"]:
+        print(version())
+        return 0
     if not argv or argv[0] in ("-h", "--help"):
         top.print_help()
         return 0 if argv else 2

@@ -52,12 +52,19 @@ def test_bench_lists_the_repository_benchmarks(monkeypatch, capsys, tmp_path):
     from hand_bringup import bench_command
 
     (tmp_path / "bench").mkdir()
-    (tmp_path / "bench" / "latency.py").write_text("if __name__ == '__main__':\n    pass\n")
+    (tmp_path / "bench" / "latency.py").write_text(
+        '"""Latency on this CPU.\n\nMore text."""\nif __name__ == \'__main__\':\n    pass\n')
     (tmp_path / "bench" / "helpers.py").write_text("X = 1\n")
     monkeypatch.setenv("SPEECH_HAND_ROOT", str(tmp_path))
     parser, module = build_subcommand_parser("bench")
     assert module.run(parser.parse_args(["--list"])) == 0
-    assert capsys.readouterr().out.split() == ["latency"]
+    assert capsys.readouterr().out.splitlines() == ["latency  Latency on this CPU."]
     assert module.run(parser.parse_args(["nope"])) == 2
     assert "available: latency" in capsys.readouterr().err
     assert bench_command.run(parser.parse_args(["latency"])) == 0
+
+
+def test_version_prints_the_package_version(capsys):
+    assert main(["--version"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("speech-hand 0.1.0")
