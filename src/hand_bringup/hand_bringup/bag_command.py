@@ -21,7 +21,14 @@ import time
 from pathlib import Path
 from typing import Any
 
-from hand_bringup.bag_io import BagError, BagWriter, format_summary, read_messages, summarize
+from hand_bringup.bag_io import (
+    INFINITE_TIME,
+    BagError,
+    BagWriter,
+    format_summary,
+    read_messages,
+    summarize,
+)
 from hand_bringup.graph_cli import GraphCliError, absolute_topic, cli_node, fail
 
 PROGRESS_EVERY_S = 2.0
@@ -180,9 +187,9 @@ def _publisher_qos(offered: list[Any]) -> Any:
         profile.durability = DurabilityPolicy(q.durability.value)
         profile.liveliness = LivelinessPolicy(q.liveliness.value)
         lease = q.liveliness_lease_duration
-        if 0 < lease.sec < 2**31 - 1:
-            profile.liveliness_lease_duration = Duration(seconds=lease.sec,
-                                                         nanoseconds=lease.nsec)
+        lease_ns = lease.sec * 1_000_000_000 + lease.nsec
+        if 0 < lease_ns and lease.sec < INFINITE_TIME[0]:  # a finite lease, e.g. traj_cnn's 1 s
+            profile.liveliness_lease_duration = Duration(nanoseconds=lease_ns)
     return profile
 
 

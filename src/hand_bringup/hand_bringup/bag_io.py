@@ -20,6 +20,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+INFINITE_NS = 0x7FFFFFFFFFFFFFFF
+INFINITE_TIME = (2147483647, 4294967295)  # how rosbag2 stores an infinite QoS duration
+
 
 class BagError(Exception):
     """A bag that cannot be written or read; the message says why and what to do."""
@@ -117,6 +120,8 @@ def qos_to_bag(profile: Any) -> Any:
 
     def t(duration: Any) -> Any:
         ns = int(duration.nanoseconds)
+        if ns >= INFINITE_NS:  # rosbag2 writes "infinite" as RMW_DURATION_INFINITE's parts
+            return QosTime(*INFINITE_TIME)
         return QosTime(ns // 1_000_000_000, ns % 1_000_000_000)
 
     return Qos(QosHistory(int(profile.history)), int(profile.depth),
