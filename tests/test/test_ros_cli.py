@@ -156,6 +156,10 @@ def test_param_get_set_describe_round_trip(hand):
     name = "command_timeout_s" if "command_timeout_s" in writable else writable[0]
     before = float(cli("param", "get", "/hand_sim", name, "--hide-type").stdout)
     new = round(before * 1.5, 4) or 0.5
+    block = blocks[doubles.index(name)]
+    bounds = re.search(r"Min value: ([-0-9.e]+)\s+Max value: ([-0-9.e]+)", block)
+    if bounds:  # stay inside a declared range: halfway to its top
+        new = round(before + (float(bounds.group(2)) - before) / 2, 4)
     result = cli("param", "set", "/hand_sim", name, str(new))
     assert result.returncode == 0 and "Set parameter successful" in result.stdout, result
     assert cli("param", "get", "/hand_sim", name).stdout.strip() == f"Double value is: {new}"
