@@ -19,12 +19,14 @@ class ManagedProcess:
     """A child process whose combined output is kept in a file for failure messages."""
 
     def __init__(self, argv: Sequence[str], log_dir: Path, name: str,
-                 env: dict[str, str] | None = None) -> None:
+                 env: dict[str, str] | None = None, stdin: bool = False) -> None:
+        """``stdin=True``: the child reads lines that ``send`` writes."""
         self.name = name
         self.log_path = log_dir / f"{name}.log"
         self._log = open(self.log_path, "wb")  # noqa: SIM115 - closed in stop()
         self.proc = subprocess.Popen(
             list(argv),
+            stdin=subprocess.PIPE if stdin else None,
             stdout=self._log,
             stderr=subprocess.STDOUT,
             env={**os.environ, **(env or {})},
@@ -36,12 +38,23 @@ class ManagedProcess:
         self._log.flush()
         return self.log_path.read_text(errors="replace")
 
+    def send(self, line: str) -> None:
+        """Write one line to the child's stdin (made with ``stdin=True``)."""
+        assert self.proc.stdin is not None, f"{self.name} was started without stdin"
+        self.proc.stdin.write((line.rstrip("\n") + "\n").encode())
+        self.proc.stdin.flush()
+
     def alive(self) -> bool:
         """Whether the process is still running."""
         return self.proc.poll() is None
 
     def stop(self, sig: int = signal.SIGINT, timeout_s: float = 10.0) -> int:
         """Signal the process group, wait, escalate to SIGKILL; return the exit status."""
+        if self.proc.stdin is not None:
+            try:
+                self.proc.stdin.close()
+            except OSError:
+                pass
         if self.proc.poll() is None:
             try:
                 os.killpg(self.proc.pid, sig)
