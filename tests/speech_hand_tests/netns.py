@@ -135,5 +135,9 @@ class TwoHosts:
         """Restore the link; the wall-clock time both ends were up again."""
         for host in (self.a, self.b):
             _ip("-n", host.ns, "link", "set", host.dev, "up")
+            # No default route in a namespace: multicast (DDS discovery) goes over the
+            # pair whatever interface a socket would pick. A route through a device goes
+            # when the device goes down, so it is put back each time.
+            _ip("-n", host.ns, "route", "replace", "224.0.0.0/4", "dev", host.dev)
         self.link_is_up = True
         return time.time()

@@ -8,7 +8,8 @@ lets a test say when to publish what, independent of the speech model:
 - ``repeat PERIOD_S V,V,V,V,V``: publish it every PERIOD_S until the next line;
 - ``quiet``: stop repeating.
 
-Each publish is printed as ``published <wall-clock time> <values>``.
+Each publish is printed as ``published <wall-clock time> <values>``, each change in the
+number of matched subscriptions as ``subscribers <time> <n>``.
 """
 
 from __future__ import annotations
@@ -69,7 +70,16 @@ def main() -> None:
                     print(f"unknown command {line.strip()!r}", flush=True)
         rclpy.try_shutdown()
 
+    seen = {"subscribers": -1}
+
+    def watch() -> None:  # for the failure message when the hosts never meet
+        n = pub.get_subscription_count()
+        if n != seen["subscribers"]:
+            seen["subscribers"] = n
+            print(f"subscribers {time.time():.6f} {n}", flush=True)
+
     node.create_timer(0.01, tick)
+    node.create_timer(0.25, watch)
     threading.Thread(target=read_commands, daemon=True).start()
     print("ready", flush=True)
     try:

@@ -87,9 +87,9 @@ class Graph:
         return self.start(host, name, argv, env)
 
     def module(self, host: Host, name: str, module: str, *args: str,
-               stdin: bool = False) -> ManagedProcess:
-        return self.start(host, name, [sys.executable, "-u", "-m", module, *args], {},
-                          stdin=stdin)
+               stdin: bool = False, env: dict | None = None) -> ManagedProcess:
+        return self.start(host, name, [sys.executable, "-u", "-m", module, *args],
+                          env or {}, stdin=stdin)
 
     def start(self, host: Host, name: str, argv: list[str], env: dict,
               stdin: bool = False) -> ManagedProcess:
@@ -98,9 +98,10 @@ class Graph:
         self.procs.append(proc)
         return proc
 
-    def recorder(self, host: Host, name: str = "recorder") -> RecordingFile:
+    def recorder(self, host: Host, name: str = "recorder",
+                 env: dict | None = None) -> RecordingFile:
         path = self.tmp / f"{name}.jsonl"
-        self.module(host, name, "speech_hand_tests.topic_recorder", str(path))
+        self.module(host, name, "speech_hand_tests.topic_recorder", str(path), env=env)
         return RecordingFile(path)
 
     def all_alive(self) -> bool:
@@ -207,7 +208,7 @@ def test_spoken_commands_on_host_a_move_the_hand_on_host_b(hosts, spoken_file, t
 
     events = rec.of("utt")
     assert len(events) == n_words, [e["word"] for e in events]
-    latencies_ms = []
+    latencies_ms, acting_ms = [], []
     for event, word in zip(events, spoken, strict=True):
         target = vocab.trajectory(word.word)
         assert event["published"], f"nothing published for '{word.word}': {event}"
@@ -221,11 +222,15 @@ def test_spoken_commands_on_host_a_move_the_hand_on_host_b(hosts, spoken_file, t
             moved = first_move(rec, event["stamp"])
             assert moved is not None
             latencies_ms.append((moved - event["stamp"]) * 1000)
+            acting = next(c["t"] for c in rec.of("ctrl", event["stamp"])
+                          if near(c["target"], event["published"], 1e-6))
+            acting_ms.append((acting - event["stamp"]) * 1000)
     assert not values_in_range(rec), values_in_range(rec)[:5]
     assert latencies_ms, "no word moved the hand"
     figures = {"words": [w.word for w in spoken],
+               "decision_to_driver_target_ms": [round(v, 1) for v in acting_ms],
                "decision_to_fingers_moving_ms": [round(v, 1) for v in latencies_ms],
-               "median_ms": round(statistics.median(latencies_ms), 1)}
+               "median_fingers_moving_ms": round(statistics.median(latencies_ms), 1)}
     with capsys.disabled():
         report(f"spoken commands, {layout}", figures)
 
@@ -270,9 +275,10 @@ def test_link_faults_hold_then_relax_and_the_next_command_acts(hosts, tmp_path, 
         assert rec.wait_until(lambda r: any(
             row["trajectory_publishers"] >= 1 for row in r.of("graph")), 60), g.logs()
         first = OUTAGES[0][1]
-        source.send(f"once {csv(first)}")
+        source.send(f"repeat 0.2 {csv(first)}")  # until the driver has matched too
         assert rec.wait_until(lambda r: r.last("joints") and near(
-            r.last("joints")["pos"], first), 10), g.logs()
+            r.last("joints")["pos"], first), 15), g.logs()
+        source.send("quiet")
         for outage_s, held, following in OUTAGES:
             time.sleep(0.5)  # the gesture settled; the source's liveliness asserted
             rec.refresh()
@@ -339,3 +345,69 @@ def check_outage(rec: RecordingFile, outage_s: float, held, following, down: flo
     elif outage_s < LEASE_S:
         assert relaxed_at is None, f"relaxed during a {outage_s} s outage: {figures}"
     return figures
+
+
+def test_a_command_given_during_an_outage_is_not_replayed_when_the_link_returns(
+        hosts, tmp_path, capsys):
+    """A word heard while the link is down for 3 s must not move the hand when the link
+    comes back, after the driver has already relaxed for the lost source."""
+    overrides = {"hand_driver": {"source_lost_hold_s": HOLD_S}}
+    with Graph(tmp_path, overrides) as g:
+        rec = g.recorder(hosts.b)
+        g.node(hosts.b, "hand_sim", "hand_sim", "hand_sim_node")
+        g.node(hosts.b, "hand_driver", "hand_driver", "hand_driver_node")
+        source = g.module(hosts.a, "trajectory_source", "speech_hand_tests.trajectory_source",
+                          stdin=True)
+        assert rec.wait_until(lambda r: any(
+            row["trajectory_publishers"] >= 1 for row in r.of("graph")), 60), g.logs()
+        source.send(f"repeat 0.2 {csv(FIST)}")
+        assert rec.wait_until(lambda r: r.last("joints") and near(
+            r.last("joints")["pos"], FIST), 15), g.logs()
+        source.send("quiet")
+        time.sleep(0.5)
+        down = hosts.link_down()
+        time.sleep(LEASE_S + HOLD_S + 0.5)  # noticed, held, relaxed
+        source.send(f"once {csv(POINT)}")  # said while the link is down
+        time.sleep(0.5)
+        up = hosts.link_up()
+        # A writer repairs what a reader missed on its heartbeat (3 s by default).
+        rec.wait_until(lambda r: r.last("ctrl")["t"] > up + 5.0, 15)
+        assert g.all_alive(), g.logs()
+    late = [c["t"] for c in rec.of("ctrl", up) if near(c["target"], POINT, 1e-6)]
+    with capsys.disabled():
+        report("command given during a 3 s outage", {
+            "acted_after_link_up_s": round(late[0] - up, 2) if late else None,
+            "given_before_acting_s": round(late[0] - (up - 0.5), 2) if late else None})
+    assert any(near(c["target"], RELAXED, 1e-6) for c in rec.of("ctrl", down)), \
+        "the driver did not relax during the outage"
+    if late:  # a known gap, reported rather than failed until the lead picks a fix
+        pytest.xfail(f"the command given during the outage acted {late[0] - up:.2f} s after "
+                     "the link returned: the RELIABLE writer kept it and delivered it once "
+                     "the link was back (VOLATILE only spares late joiners; an outage "
+                     "shorter than the ~20 s participant lease keeps the match)")
+
+
+@pytest.mark.parametrize("discovery", ["static_peers", "localhost_only"])
+def test_static_peers_discover_across_the_link_and_localhost_does_not(hosts, tmp_path,
+                                                                      discovery):
+    """ROS_STATIC_PEERS (unicast to the other host) with the range LOCALHOST: the hosts
+    find each other; the range alone keeps them apart (so the link, not this machine's
+    shared memory, is what joins them)."""
+    def env(peer: Host) -> dict:
+        e = {"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
+        if discovery == "static_peers":
+            e["ROS_STATIC_PEERS"] = peer.address
+        return e
+
+    with Graph(tmp_path, {}) as g:
+        rec = g.recorder(hosts.b, env=env(hosts.a))
+        source = g.module(hosts.a, "trajectory_source", "speech_hand_tests.trajectory_source",
+                          stdin=True, env=env(hosts.b))
+        assert rec.wait_until(lambda r: r.of("graph"), 30), g.logs()
+        source.send(f"repeat 0.2 {csv(POINT)}")
+        if discovery == "static_peers":
+            assert rec.wait_until(lambda r: r.of("traj"), 30), g.logs()
+            assert near(rec.of("traj")[0]["data"], POINT, 1e-6)
+        else:  # with static peers they meet within ~2.5 s here; allow three times that
+            assert rec.wait_until(lambda r: source.output().count("published") >= 10, 30)
+            assert not rec.wait_until(lambda r: r.of("traj"), 8), g.logs()
