@@ -65,10 +65,11 @@ def hosts():
 
 
 def host_env(**extra: str) -> dict[str, str]:
-    """What a process on one of the hosts gets: multicast discovery across the link."""
-    env = {k: v for k, v in os.environ.items() if k not in ("ROS_STATIC_PEERS",
-                                                             "ROS_LOCALHOST_ONLY")}
-    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SUBNET"
+    """What a process on one of the hosts gets on top of this environment: multicast
+    discovery across the link, whatever discovery settings the test run has."""
+    env = {"ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET", "ROS_STATIC_PEERS": ""}
+    if "ROS_LOCALHOST_ONLY" in os.environ:
+        env["ROS_LOCALHOST_ONLY"] = "0"
     env.update(extra)
     return env
 
