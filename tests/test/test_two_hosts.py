@@ -412,3 +412,18 @@ def test_static_peers_discover_across_the_link_and_localhost_does_not(hosts, tmp
         else:  # with static peers they meet within ~2.5 s here; allow three times that
             assert rec.wait_until(lambda r: source.output().count("published") >= 10, 30)
             assert not rec.wait_until(lambda r: r.of("traj"), 8), g.logs()
+
+
+def test_recording_file_reads_each_line_once_and_only_when_complete(tmp_path):
+    path = tmp_path / "rec.jsonl"
+    rec = RecordingFile(path).refresh()  # no file yet: nothing
+    assert rec.rows == {}
+    with open(path, "w") as f:
+        f.write('{"t": 1.0, "k": "joints", "pos": [0, 0, 0, 0, 0]}\n{"t": 2.0, "k": "jo')
+        f.flush()
+        assert len(rec.refresh().of("joints")) == 1
+        f.write('ints", "pos": [1, 1, 1, 1, 1]}\n')
+        f.flush()
+        assert [r["t"] for r in rec.refresh().of("joints")] == [1.0, 2.0]
+        assert rec.of("joints", since=1.5)[0]["pos"] == [1] * 5
+        assert rec.last("joints")["t"] == 2.0 and rec.last("ctrl") is None
