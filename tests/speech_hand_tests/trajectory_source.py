@@ -27,7 +27,7 @@ def trajectory_qos():
     return QoSProfile(
         depth=10, reliability=ReliabilityPolicy.RELIABLE,
         durability=DurabilityPolicy.VOLATILE, liveliness=LivelinessPolicy.AUTOMATIC,
-        liveliness_lease_duration=Duration(seconds=1.0))
+        liveliness_lease_duration=Duration(seconds=1.0), lifespan=Duration(seconds=1.0))
 
 
 def main() -> None:

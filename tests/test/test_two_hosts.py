@@ -381,11 +381,10 @@ def test_a_command_given_during_an_outage_is_not_replayed_when_the_link_returns(
             "given_before_acting_s": round(late[0] - (up - 0.5), 2) if late else None})
     assert any(near(c["target"], RELAXED, 1e-6) for c in rec.of("ctrl", down)), \
         "the driver did not relax during the outage"
-    if late:  # a known gap, reported rather than failed until the lead picks a fix
-        pytest.xfail(f"the command given during the outage acted {late[0] - up:.2f} s after "
-                     "the link returned: the RELIABLE writer kept it and delivered it once "
-                     "the link was back (VOLATILE only spares late joiners; an outage "
-                     "shorter than the ~20 s participant lease keeps the match)")
+    # The RELIABLE writer would keep it and deliver it once the link is back (VOLATILE
+    # only spares late joiners); the trajectory's 1 s lifespan drops it instead.
+    assert not late, (f"the command given during the outage acted {late[0] - up:.2f} s "
+                      "after the link returned")
 
 
 @pytest.mark.parametrize("discovery", ["static_peers", "localhost_only"])

@@ -39,7 +39,8 @@ audio_capture, so a short stall loses nothing and a real loss shows as a seq gap
 trajectory is RELIABLE, KEEP_LAST 10, VOLATILE: a command must not be dropped, and a
 driver that restarts starts relaxed until the next command instead of replaying an old
 one. It offers AUTOMATIC liveliness with a 1 s lease, so hand_driver learns within a
-second that this node died (even by SIGKILL) and can apply its hold-then-relax rule.
+second that this node died (even by SIGKILL) and can apply its hold-then-relax rule, and
+a 1 s lifespan, so a command held back by a network outage is dropped, not replayed.
 """
 
 from __future__ import annotations
@@ -68,10 +69,16 @@ from traj_cnn.vocabulary import FINGER_NAMES
 
 MODEL_RATE_HZ = 16000
 WINDOW = MODEL_RATE_HZ  # the model sees one second
+# A command older than this is stale: a RELIABLE writer would otherwise keep one said
+# while a network link was down and deliver it when the link returns, after the driver
+# has relaxed for the lost source (tests/test/test_two_hosts.py). Lifespan is measured
+# against the writer's clock: hosts need synchronised clocks (NTP), see the README.
+TRAJECTORY_LIFESPAN_S = 1.0
 AUDIO_QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
 TRAJECTORY_QOS = QoSProfile(
     depth=10, reliability=ReliabilityPolicy.RELIABLE,
-    liveliness=LivelinessPolicy.AUTOMATIC, liveliness_lease_duration=Duration(seconds=1.0))
+    liveliness=LivelinessPolicy.AUTOMATIC, liveliness_lease_duration=Duration(seconds=1.0),
+    lifespan=Duration(seconds=TRAJECTORY_LIFESPAN_S))
 FINGER_LABEL = "finger:" + ",".join(FINGER_NAMES)
 
 
