@@ -1,8 +1,8 @@
 """The shipped default model: it loads, fits the size budget, and its card's numbers hold.
 
-The reproduction check runs the model card's eval (the default model on the testing split
-of the real subset in ../shared) and compares it with the committed report; it skips
-where ../shared is absent.
+The real-speaker checks read the testing split of ../shared's real subset (speakers the
+model was never trained on) and skip where ../shared is absent: named command clips
+come out as their gestures, and the card's whole-split report reproduces exactly.
 """
 
 import json
@@ -14,27 +14,50 @@ import torch
 from traj_cnn.checkpoint import default_model_path, load_checkpoint
 from traj_cnn.evaluation import evaluate
 from traj_cnn.inference import TrajectoryPredictor
+from traj_cnn.speech_commands import SpeechCommandsFolder, load_clip
 
 torch.set_num_threads(1)
 
 REPO = pathlib.Path(__file__).resolve().parents[3]
 REAL_DATA = REPO.parent / "shared" / "data" / "speech_commands_real"
 CARD_REPORT = REPO / "src" / "traj_cnn" / "results" / "default_model_real_testing_eval.json"
+needs_real = pytest.mark.skipif(not REAL_DATA.is_dir(),
+                                reason=f"real Speech Commands subset not found at {REAL_DATA}")
+# Testing-split clips of speakers the model never heard, one or more per command word it
+# gets right there (the card's per-clip figures: it gets 14 of the 21 command clips).
+NAMED_COMMANDS = ("zero/ce49cb60_nohash_0.wav", "one/1f3bece8_nohash_1.wav",
+                  "three/0a196374_nohash_0.wav", "three/e4a2cf79_nohash_0.wav",
+                  "on/67961766_nohash_0.wav", "on/e49428d9_nohash_2.wav")
 
 
-def test_default_model_loads_within_the_size_budget_with_a_card():
+def test_default_model_is_the_pretrained_front_end_regressor_with_a_card():
     path = default_model_path()
-    assert path.stat().st_size < 2_000_000
+    assert path.stat().st_size < 3_000_000  # front end 1.3 MB + its STFT basis 1 MB + head
     checkpoint = load_checkpoint(path)
+    assert checkpoint.feature_config.name == "speech_embedding"
+    assert checkpoint.front_end is not None
     assert checkpoint.vocabulary.words == ("zero", "one", "two", "three", "four", "five",
                                            "on", "off")
     assert (path.parent / "MODEL_CARD.md").is_file()
     output = TrajectoryPredictor(checkpoint).predict(np.zeros(16000, dtype=np.int16), 16000)
     assert output.shape == (5,) and np.all((output >= 0) & (output <= 1))
+    assert np.all(output < 0.5), "digital silence moved a finger"
 
 
-@pytest.mark.skipif(not REAL_DATA.is_dir(),
-                    reason=f"real Speech Commands subset not found at {REAL_DATA}")
+@needs_real
+def test_named_real_commands_of_unseen_speakers_come_out_as_their_gestures():
+    predictor = TrajectoryPredictor.from_checkpoint()
+    folder = SpeechCommandsFolder(REAL_DATA)
+    testing = {clip.relative_name for clip in folder.split("testing")}
+    for name in NAMED_COMMANDS:
+        assert name in testing, f"{name} is not a testing-split clip"
+        word = name.split("/")[0]
+        output = predictor.predict_waveforms(load_clip(REAL_DATA / name)[None])[0]
+        target = predictor.vocabulary.trajectory(word)
+        assert np.max(np.abs(output - target)) <= 0.25, (name, output.round(2))
+
+
+@needs_real
 def test_the_cards_real_speaker_numbers_reproduce():
     report = evaluate(TrajectoryPredictor.from_checkpoint(), [REAL_DATA], "testing").report
     card = json.loads(CARD_REPORT.read_text())
