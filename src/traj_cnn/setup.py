@@ -8,8 +8,9 @@ setup(
     name=package_name,
     version="0.1.0",
     packages=find_packages(exclude=["test"]),
-    # The default vocabulary and model ship inside the package, read with importlib.resources.
-    package_data={package_name: ["data/*.yaml", "data/*.pt", "data/*.md"]},
+    # The default vocabulary, model and speaker cohort ship inside the package, read with
+    # importlib.resources.
+    package_data={package_name: ["data/*.yaml", "data/*.pt", "data/*.md", "data/*.npz"]},
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
