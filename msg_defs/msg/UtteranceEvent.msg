@@ -22,5 +22,8 @@ float32 nearest_distance
 # "command" | "uncertain_relaxed" | "uncertain_ignored" | "speaker_rejected_relaxed" |
 # "speaker_rejected_ignored"
 string decision
-# Speaker-gate similarity to the enrolled profile; NaN when the gate is off.
+# Speaker gate: cosine similarity to the enrolled profile (raw), and the AS-norm score
+# against the shipped cohort (cohort standard deviations) that the threshold is compared
+# with; both NaN when the gate is off; raw 0 and normalised -inf for audio with no voice.
 float32 speaker_score
+float32 speaker_score_normalised

@@ -15,6 +15,7 @@ def test_audio_chunk_fields_and_int16_samples():
 
 def test_debug_and_controller_state_messages_exist_with_their_fields():
     assert {"speech_start", "speech_end", "latency_ms", "nearest_word", "decision",
-            "speaker_score"} <= set(UtteranceEvent.get_fields_and_field_types())
+            "speaker_score", "speaker_score_normalised"} <= set(
+                UtteranceEvent.get_fields_and_field_types())
     assert {"setpoint", "measurement", "error", "output", "safe_state"} <= set(
         FingerControllerState.get_fields_and_field_types())

@@ -17,23 +17,36 @@ import pytest
 import torch
 from traj_cnn.errors import TrajCnnError
 from traj_cnn.features import to_mono_16k
+from traj_cnn.speaker_cohort import (
+    Cohort,
+    ScoreNormaliser,
+    as_norm,
+    cohort_speakers,
+    default_cohort_path,
+)
 from traj_cnn.speaker_gate import (
-    DEFAULT_THRESHOLD,
+    DEFAULT_THRESHOLDS,
     EMBEDDING_SIZE,
+    EXPECTED_RATES,
     NoVoiceError,
     SpeakerEncoder,
     SpeakerGate,
     VoiceProfile,
+    default_threshold,
+    enrollment_quality,
     leave_one_out_scores,
+    mean_embedding,
+    mutual_scores,
 )
 from traj_cnn.speech_commands import read_wav
 
-from traj_cnn import enroll_command
+from traj_cnn import enroll_command, speaker_gate
 
 torch.set_num_threads(1)
 
-REAL_DATA = pathlib.Path(__file__).resolve().parents[3] / ".." / "shared" / "data" / (
-    "speech_commands_real")
+REPO = pathlib.Path(__file__).resolve().parents[3]
+REAL_DATA = REPO / ".." / "shared" / "data" / "speech_commands_real"
+BENCH_RESULT = REPO / "bench" / "results" / "speaker_gate.json"
 WORDS = ("zero", "one", "two", "three", "four", "five", "on", "off")
 VOICES = {  # two clearly different voices: a male formant synthesizer, a female diphone one
     "espeak": lambda word, path: ["espeak-ng", "-v", "en-us", "-w", str(path), word],
@@ -70,14 +83,29 @@ def _voice(root: pathlib.Path, voice: str) -> list[np.ndarray]:
     return [_int16(root / word / f"{voice}_nohash_0.wav") for word in WORDS]
 
 
+def _unit(vector: np.ndarray) -> np.ndarray:
+    return (vector / np.linalg.norm(vector)).astype(np.float32)
+
+
 def _profile(**changes) -> VoiceProfile:
-    embedding = np.random.default_rng(3).random(EMBEDDING_SIZE)
-    fields = dict(embedding=(embedding / np.linalg.norm(embedding)).astype(np.float32),
+    rng = np.random.default_rng(3)
+    voice = rng.random(EMBEDDING_SIZE)
+    enrollment = np.array([_unit(voice + 0.2 * rng.random(EMBEDDING_SIZE)) for _ in range(5)])
+    fields = dict(embedding=mean_embedding(enrollment),
                   encoder_name="resemblyzer-ge2e/partials/float32",
-                  encoder_version="0.1.4+0123456789abcdef", threshold=0.8, n_utterances=5,
-                  created="2026-01-02T03:04:05+00:00", source="test")
+                  encoder_version="0.1.4+0123456789abcdef", threshold=2.5, n_utterances=5,
+                  created="2026-01-02T03:04:05+00:00", source="test", enrollment=enrollment)
     fields.update(changes)
     return VoiceProfile(**fields)
+
+
+def _format_1(profile: VoiceProfile, threshold: float = 0.791) -> dict:
+    """The profile as the format-1 writer (before cohort normalisation) wrote it."""
+    return {"format": "speech_hand_voice_profile", "format_version": 1,
+            "encoder_name": profile.encoder_name, "encoder_version": profile.encoder_version,
+            "threshold": threshold, "n_utterances": profile.n_utterances,
+            "created": profile.created, "source": profile.source,
+            "embedding": [float(x) for x in profile.embedding]}
 
 
 def test_profile_round_trips_through_its_json_file(tmp_path):
@@ -87,7 +115,9 @@ def test_profile_round_trips_through_its_json_file(tmp_path):
     np.testing.assert_array_equal(again.embedding, profile.embedding)
     assert (again.encoder_name, again.encoder_version, again.threshold, again.n_utterances,
             again.created, again.source) == (profile.encoder_name, profile.encoder_version,
-                                             0.8, 5, profile.created, "test")
+                                             2.5, 5, profile.created, "test")
+    np.testing.assert_allclose(again.enrollment, profile.enrollment, atol=1e-6)
+    assert again.format_version == 2 and again.notes == []
     assert not list(path.parent.glob(".voice_profile.*"))  # no temporary left behind
 
 
@@ -102,7 +132,11 @@ def test_missing_profile_is_an_error_naming_enroll(tmp_path):
     lambda data: json.dumps({key: v for key, v in data.items() if key != "threshold"}),
     lambda data: json.dumps({**data, "embedding": data["embedding"][:10]}),
     lambda data: json.dumps({**data, "embedding": [2 * x for x in data["embedding"]]}),
-    lambda data: json.dumps({**data, "threshold": 1.5}),
+    lambda data: json.dumps({**data, "threshold": 25.0}),
+    lambda data: json.dumps({**data, "threshold": -1.0}),
+    lambda data: json.dumps({**data, "score": "cosine"}),
+    lambda data: json.dumps({**data, "enrollment": data["enrollment"][:4]}),
+    lambda data: json.dumps({**data, "embedding": data["enrollment"][0]}),
     lambda data: json.dumps({**data, "n_utterances": 0}),
     lambda data: json.dumps({**data, "format_version": 99}),
     lambda data: json.dumps([1, 2, 3]),
@@ -121,10 +155,129 @@ def test_profile_of_another_encoder_version_is_refused(encoder):
         SpeakerGate(_profile(encoder_name="another-model/partials/float32"))
 
 
-def test_threshold_outside_cosine_range_is_refused(encoder):
+def test_threshold_outside_the_normalised_range_is_refused(encoder):
     profile = _profile(encoder_name=encoder.name, encoder_version=encoder.version)
-    with pytest.raises(TrajCnnError, match=r"\(0, 1\]"):
+    with pytest.raises(TrajCnnError, match=r"\(0, 20\]"):
         SpeakerGate(profile, threshold=0.0, encoder=encoder)
+    gate = SpeakerGate(profile, encoder=encoder)
+    with pytest.raises(TrajCnnError, match="normalised score"):
+        gate.set_threshold(25.0)
+    assert gate.threshold == 2.5  # a refused value changes nothing
+    gate.set_threshold(3.0)
+    assert gate.threshold == 3.0
+
+
+def test_format_1_profile_still_loads_at_the_default_threshold_and_says_so(tmp_path,
+                                                                           encoder):
+    old = _profile(encoder_name=encoder.name, encoder_version=encoder.version)
+    path = tmp_path / "voice_profile.json"
+    path.write_text(json.dumps(_format_1(old)))
+    profile = VoiceProfile.load(path)
+    assert profile.format_version == 1 and profile.enrollment is None
+    np.testing.assert_allclose(profile.embedding, old.embedding)
+    assert profile.threshold == default_threshold(encoder.name.partition("/")[2], 5)
+    assert len(profile.notes) == 1
+    assert "format 1" in profile.notes[0] and "0.791 does not apply" in profile.notes[0]
+    assert "speech-hand enroll --overwrite" in profile.notes[0]
+    assert profile.quality() is None
+    gate = SpeakerGate(profile, encoder=encoder)  # the centroid is all AS-norm needs
+    assert gate.decide(np.zeros(16000, np.int16)).accepted is False
+    with pytest.raises(TrajCnnError, match="re-enroll"):
+        profile.save(tmp_path / "again.json")
+
+
+@pytest.mark.parametrize("change, message", [
+    (dict(threshold=1.5), "threshold must be in"),
+    (dict(format_version=3), "format version 3, this build reads 1 and 2"),
+])
+def test_format_1_profile_that_is_broken_or_newer_is_refused_clearly(tmp_path, change,
+                                                                     message):
+    path = tmp_path / "voice_profile.json"
+    path.write_text(json.dumps({**_format_1(_profile()), **change}))
+    with pytest.raises(TrajCnnError, match=f"corrupt.*{message}.*speech-hand enroll"):
+        VoiceProfile.load(path)
+
+
+def test_gate_scores_are_the_cosine_and_its_as_norm_against_the_cohort(encoder, voices):
+    rng = np.random.default_rng(5)
+    cohort = Cohort(np.array([_unit(rng.random(EMBEDDING_SIZE)) for _ in range(50)]),
+                    encoder.window_scheme, encoder.version, "float32", 50)
+    own = _voice(voices, "espeak")
+    profile = VoiceProfile.enroll(encoder, own[:5])
+    gate = SpeakerGate(profile, encoder=encoder, cohort=cohort, top_k=10)
+    decision = gate.decide(own[6])
+    embedding = encoder.embed(own[6]).astype(np.float64)
+    raw = float(embedding @ profile.embedding)
+    assert decision.raw_score == pytest.approx(raw, abs=1e-6)
+    normaliser = ScoreNormaliser(cohort, 10)
+    side, test = normaliser.stats(profile.embedding), normaliser.stats(embedding)
+    assert decision.score == pytest.approx(
+        float(as_norm(raw, side.mean, side.std, test.mean, test.std)), rel=1e-5)
+    assert decision.accepted == (decision.score >= gate.threshold)
+
+
+def test_cohort_of_another_encoder_is_refused(encoder):
+    profile = _profile(encoder_name=encoder.name, encoder_version=encoder.version)
+    cohort = Cohort(np.eye(4, EMBEDDING_SIZE), encoder.window_scheme, "0.0.1+other",
+                    "float32", 4)
+    with pytest.raises(TrajCnnError, match="rebuild it with bench/speaker_cohort.py"):
+        SpeakerGate(profile, encoder=encoder, cohort=cohort)
+
+
+def test_shipped_thresholds_and_rates_are_the_benchmarks():
+    if not BENCH_RESULT.is_file():
+        pytest.skip(f"{BENCH_RESULT} not found (installed package without the repository)")
+    shipped = json.loads(BENCH_RESULT.read_text())["shipped"]
+    assert {s: {int(k): v["threshold"] for k, v in t.items()} for s, t in shipped.items()
+            } == DEFAULT_THRESHOLDS
+    assert {s: {int(k): (v["test_false_accept"], v["test_false_reject"])
+                for k, v in t.items()} for s, t in shipped.items()} == EXPECTED_RATES
+
+
+def test_default_threshold_rises_with_the_clip_count_between_the_evaluated_ones():
+    table = DEFAULT_THRESHOLDS["partials/float32"]
+    assert default_threshold("partials/float32", 5) == table[5]
+    assert table[5] < default_threshold("partials/float32", 7) < table[10]
+    assert default_threshold("partials/float32", 40) == table[10]
+    with pytest.raises(TrajCnnError, match="no evaluated threshold"):
+        default_threshold("other/float32", 5)
+
+
+def _spread_set(cosine: float, n: int = 6, seed: int = 0) -> np.ndarray:
+    """n unit embeddings whose mutual cosines are all ``cosine`` (a shared part plus
+    orthogonal private parts)."""
+    rng = np.random.default_rng(seed)
+    basis, _ = np.linalg.qr(rng.normal(size=(EMBEDDING_SIZE, n + 1)))
+    shared, private = basis[:, 0], basis[:, 1:].T
+    return np.sqrt(cosine) * shared + np.sqrt(1 - cosine) * private
+
+
+def test_mutual_scores_are_every_pair():
+    matrix = _spread_set(0.8, n=4)
+    scores = mutual_scores(matrix)
+    assert scores.shape == (6,)
+    np.testing.assert_allclose(scores, 0.8, atol=1e-9)
+
+
+@pytest.mark.parametrize("cosine, verdict", [(0.9, "good"), (0.76, "good"),
+                                             (0.72, "spread"), (0.6, "too_spread")])
+def test_enrollment_quality_judges_the_spread_of_the_clips(cosine, verdict):
+    quality = enrollment_quality(_spread_set(cosine))
+    assert quality.mutual_mean == pytest.approx(cosine, abs=1e-9)
+    assert quality.mutual_min == pytest.approx(cosine, abs=1e-9)
+    assert quality.verdict == verdict
+    assert quality.n_utterances == 6 and len(quality.leave_one_out) == 6
+    assert verdict.replace("_", " ") in quality.summary()
+
+
+def test_enrollment_quality_levels_are_the_documented_ones():
+    assert (speaker_gate.SPREAD_REFUSE_MUTUAL, speaker_gate.SPREAD_WARN_MUTUAL) == (0.65, 0.75)
+
+
+def test_profile_quality_comes_from_its_enrollment_clips():
+    profile = _profile(enrollment=_spread_set(0.7, n=5), embedding=mean_embedding(
+        _spread_set(0.7, n=5)))
+    assert profile.quality().verdict == "spread"
 
 
 def test_embedding_is_unit_norm_and_deterministic(encoder, voices):
@@ -153,14 +306,16 @@ def test_silence_scores_zero_and_is_rejected(encoder):
     gate = SpeakerGate(profile, encoder=encoder)
     with pytest.raises(NoVoiceError):
         encoder.embed(np.zeros(16000, dtype=np.int16))
-    assert gate.accept(np.zeros(16000, dtype=np.int16)) == (False, 0.0)
-    assert gate.accept(np.full(100, 1000, dtype=np.int16)) == (False, 0.0)  # 6 ms: too short
+    for silent in (np.zeros(16000, dtype=np.int16), np.full(100, 1000, dtype=np.int16)):
+        decision = gate.decide(silent)  # digital silence; 6 ms, too short
+        assert (decision.accepted, decision.raw_score, decision.score) == (
+            False, 0.0, float("-inf"))
 
 
 def test_gate_accepts_the_enrolled_voice_and_rejects_another(encoder, voices):
     own, other = _voice(voices, "espeak"), _voice(voices, "flite")
     gate = SpeakerGate(VoiceProfile.enroll(encoder, own[:5]), encoder=encoder)
-    assert gate.threshold == DEFAULT_THRESHOLD
+    assert gate.threshold == default_threshold(encoder.name.partition("/")[2], 5)
     genuine = [gate.accept(samples) for samples in own[5:]]
     impostor = [gate.accept(samples) for samples in other[5:]]
     assert all(accepted for accepted, _ in genuine), genuine
@@ -168,20 +323,23 @@ def test_gate_accepts_the_enrolled_voice_and_rejects_another(encoder, voices):
     assert max(score for _, score in impostor) < min(score for _, score in genuine)
 
 
-def test_gate_on_real_speakers_accepts_own_held_out_clips_only():
+@pytest.mark.parametrize("own_speaker, other_speaker", [("189cbabe", "4fd1443e"),
+                                                         ("4fd1443e", "189cbabe")])
+def test_gate_on_real_speakers_accepts_mostly_own_held_out_clips(own_speaker, other_speaker):
     if not REAL_DATA.is_dir():
         pytest.skip(f"real Speech Commands clips not found at {REAL_DATA} (../shared absent)")
     encoder = SpeakerEncoder()
+    cohort = default_cohort_path(encoder.window_scheme)
+    assert not {own_speaker, other_speaker} & set(cohort_speakers(cohort))  # never met
 
     def clips(speaker: str) -> list[np.ndarray]:
         return [_int16(path) for path in sorted(REAL_DATA.glob(f"*/{speaker}_nohash_*.wav"))]
 
-    own, other = clips("893705bb")[:10], clips("97f4c236")[:5]
+    own, other = clips(own_speaker)[:15], clips(other_speaker)[:10]
     gate = SpeakerGate(VoiceProfile.enroll(encoder, own[:5]), encoder=encoder)
-    genuine = [gate.accept(samples) for samples in own[5:]]
-    impostor = [gate.accept(samples) for samples in other]
-    assert all(accepted for accepted, _ in genuine), genuine
-    assert not any(accepted for accepted, _ in impostor), impostor
+    # The evaluated rates are FA ~2.4 %, FR ~6 %: one miss in ten either way is allowed.
+    assert sum(gate.accept(samples)[0] for samples in own[5:]) >= 9
+    assert sum(gate.accept(samples)[0] for samples in other) <= 1
 
 
 def test_leave_one_out_flags_the_odd_utterance_out():
@@ -217,7 +375,9 @@ def test_enroll_from_folder_writes_a_profile_that_gates_that_speaker(
     assert enroll_command.run(args) == 0
     assert "wrote voice profile" in capsys.readouterr().out
     profile = VoiceProfile.load(out)
-    assert profile.n_utterances == len(WORDS) and profile.threshold == DEFAULT_THRESHOLD
+    assert profile.n_utterances == len(WORDS)
+    assert profile.threshold == default_threshold(profile.encoder_name.partition("/")[2],
+                                                  len(WORDS))
     gate = SpeakerGate(profile)
     assert gate.score(_voice(voices, "espeak")[2]) > gate.score(_voice(voices, "flite")[2])
     assert enroll_command.run(args) == 2  # exists: needs --overwrite
@@ -305,3 +465,67 @@ def test_enroll_record_writes_a_profile(voices, tmp_path, monkeypatch, capsys):
     assert sorted(p.relative_to(saved).as_posix() for p in saved.rglob("*.wav")) == [
         "one/user_nohash_0.wav", "three/user_nohash_0.wav", "two/user_nohash_0.wav",
         "zero/user_nohash_0.wav"]
+
+
+def test_enroll_reports_the_spread_and_the_rates_per_clip_count(voices, tmp_path, capsys):
+    out = tmp_path / "voice_profile.json"
+    assert enroll_command.run(_enroll_args(from_folder=voices, speaker="espeak",
+                                           out=out)) == 0
+    printed = capsys.readouterr().out
+    quality = VoiceProfile.load(out).quality()
+    assert f"mutual scores mean {quality.mutual_mean:.3f}" in printed
+    for k in (3, 5, 10):
+        assert f"{k} clips: " in printed
+    assert "enroll --add --record 2" in printed  # 8 clips: two more reach 10
+
+
+def test_enroll_refuses_a_profile_too_spread_to_be_reliable(voices, tmp_path, capsys,
+                                                           monkeypatch):
+    # Levels above any real set's spread make the TTS voice's clips "too spread".
+    monkeypatch.setattr(speaker_gate, "SPREAD_REFUSE_MUTUAL", 0.999)
+    monkeypatch.setattr(speaker_gate, "SPREAD_WARN_MUTUAL", 0.9995)
+    out = tmp_path / "voice_profile.json"
+    args = dict(from_folder=voices, speaker="espeak", out=out)
+    assert enroll_command.run(_enroll_args(**args)) == 2
+    error = capsys.readouterr().err
+    assert "too spread" in error and "re-record" in error and "--accept-spread" in error
+    assert not out.exists()
+    assert enroll_command.run(_enroll_args(**args, accept_spread=True)) == 0
+    assert "kept because of --accept-spread" in capsys.readouterr().out and out.exists()
+
+
+def test_enroll_warns_on_a_spread_profile_and_writes_it(voices, tmp_path, capsys,
+                                                        monkeypatch):
+    monkeypatch.setattr(speaker_gate, "SPREAD_WARN_MUTUAL", 0.999)
+    out = tmp_path / "voice_profile.json"
+    assert enroll_command.run(_enroll_args(from_folder=voices, speaker="espeak",
+                                           out=out)) == 0
+    assert "warning: the clips are spread" in capsys.readouterr().out and out.exists()
+
+
+def test_enroll_add_appends_clips_to_the_existing_profile(voices, tmp_path, capsys):
+    folder = tmp_path / "takes"
+    for word in WORDS[:3]:
+        (folder / word).mkdir(parents=True)
+        shutil.copy(voices / word / "espeak_nohash_0.wav", folder / word / "user_nohash_0.wav")
+    out = tmp_path / "voice_profile.json"
+    assert enroll_command.run(_enroll_args(from_folder=folder, out=out)) == 0
+    first = VoiceProfile.load(out)
+    assert first.n_utterances == 3
+    assert enroll_command.run(_enroll_args(from_folder=voices, speaker="espeak", out=out,
+                                           add=True)) == 0, capsys.readouterr().err
+    grown = VoiceProfile.load(out)
+    assert grown.n_utterances == 3 + len(WORDS)
+    np.testing.assert_allclose(grown.enrollment[:3], first.enrollment, atol=1e-6)
+    assert grown.threshold == default_threshold(grown.encoder_name.partition("/")[2], 11)
+    assert "added folder" in grown.source
+
+
+def test_enroll_add_to_a_format_1_profile_says_to_start_anew(voices, tmp_path, capsys,
+                                                             encoder):
+    out = tmp_path / "voice_profile.json"
+    out.write_text(json.dumps(_format_1(_profile(encoder_name=encoder.name,
+                                                 encoder_version=encoder.version))))
+    assert enroll_command.run(_enroll_args(from_folder=voices, speaker="espeak", out=out,
+                                           add=True)) == 2
+    assert "--overwrite instead of --add" in capsys.readouterr().err

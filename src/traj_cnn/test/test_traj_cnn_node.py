@@ -303,10 +303,13 @@ def test_speaker_gate_lets_only_the_enrolled_voice_move_the_hand(words, voice_pr
         feeder.stream(np.concatenate([quiet(0.5, rng), with_noise(other, rng), quiet(1.5, rng)]))
         assert feeder.trajs == [], "another voice moved the hand"
         assert feeder.events[-1].decision == "speaker_rejected_ignored"
-        rejected_score = feeder.events[-1].speaker_score
+        rejected = feeder.events[-1]
         feeder.stream(np.concatenate([with_noise(words["zero"], rng), quiet(1.5, rng)]))
         assert len(feeder.trajs) == 1, [e.decision for e in feeder.events]
-        assert feeder.events[-1].speaker_score > rejected_score
+        accepted = feeder.events[-1]
+        assert accepted.speaker_score > rejected.speaker_score  # raw cosines
+        assert accepted.speaker_score_normalised > rejected.speaker_score_normalised
+        assert 0 < rejected.speaker_score < 1 and np.isfinite(rejected.speaker_score_normalised)
         feeder.spin(0.8)
         assert feeder.diag["speaker_gate"] == "on"
         assert feeder.diag["speaker_rejected"] == "1" and feeder.diag["speaker_accepted"] == "1"

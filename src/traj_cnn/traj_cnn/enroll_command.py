@@ -7,8 +7,13 @@ one speaker's files) or from the microphone (--record N, prompting for each word
 writes the voice profile (speaker embedding, encoder version, threshold) to --out,
 by default ~/.config/speech_hand/voice_profile.json next to your configuration.
 
-Each utterance is also scored against the others: one far below the threshold is
-probably not your voice or not speech, and is named so you can re-record it.
+Quality check: the mean of the clips' mutual scores (cosines) says how alike they are.
+Profiles whose clips are spread reject their own user far more often
+(bench/results/speaker_gate.json, "enrollment_quality"): below SPREAD_WARN_MUTUAL the
+command warns, below SPREAD_REFUSE_MUTUAL it writes nothing unless --accept-spread.
+A clip far below the others is named so you can re-record it. More clips help: the
+command prints the evaluated error rates for 3, 5 and 10 clips, and --add appends new
+clips (--record N or --from-folder) to the profile already at --out.
 """
 
 from __future__ import annotations
@@ -21,19 +26,20 @@ from typing import Any
 
 import numpy as np
 
+from traj_cnn import speaker_gate
 from traj_cnn.errors import TrajCnnError
 from traj_cnn.features import SAMPLE_RATE_HZ, to_mono_16k
 from traj_cnn.speaker_gate import (
     DEFAULT_PROFILE_PATH,
-    DEFAULT_THRESHOLDS,
     DEFAULT_WINDOW_SCHEME,
+    EXPECTED_RATES,
     MIN_ENROLL_UTTERANCES,
     PRECISIONS,
     WINDOW_SCHEMES,
+    NoVoiceError,
     SpeakerEncoder,
     VoiceProfile,
-    embed_enrollment,
-    leave_one_out_scores,
+    enrollment_quality,
 )
 from traj_cnn.speech_commands import BACKGROUND_NOISE_FOLDER, read_wav, speaker_of
 
@@ -50,7 +56,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="folder of your WAV files (searched recursively)")
     source.add_argument("--record", type=int, metavar="N",
                         help=f"record N utterances from the microphone (N >= "
-                             f"{MIN_ENROLL_UTTERANCES}; 8 suggested)")
+                             f"{MIN_ENROLL_UTTERANCES}; 5-10 suggested, more is better)")
     parser.add_argument("--speaker", metavar="HASH",
                         help="with --from-folder: use only <word>/HASH_nohash_<n>.wav files")
     parser.add_argument("--device", default="",
@@ -65,10 +71,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"voice profile to write (default {DEFAULT_PROFILE_PATH})")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an existing profile at --out")
+    parser.add_argument("--add", action="store_true",
+                        help="append these clips to the profile at --out (same encoder) "
+                             "instead of starting a new one")
+    parser.add_argument("--accept-spread", action="store_true",
+                        help="write the profile even when its clips are too spread to be "
+                             "reliable (not recommended: re-record instead)")
     parser.add_argument("--threshold", type=float, default=None,
-                        help="score (cosine similarity) an utterance needs to pass the gate "
-                             f"(default: {DEFAULT_THRESHOLDS['partials']} for partials, "
-                             f"{DEFAULT_THRESHOLDS['utterance']} for utterance, from "
+                        help="normalised score (AS-norm, cohort standard deviations) an "
+                             "utterance needs to pass the gate (default: the evaluated one "
+                             "for the encoder and the number of clips, from "
                              "bench/speaker_gate_eval.py)")
     parser.add_argument("--window-scheme", choices=WINDOW_SCHEMES,
                         default=DEFAULT_WINDOW_SCHEME,
@@ -218,19 +230,33 @@ def run(args: argparse.Namespace) -> int:
 
 def _enroll(args: argparse.Namespace) -> int:
     out = args.out.expanduser()
-    if out.exists() and not args.overwrite:
-        raise TrajCnnError(f"{out} exists; pass --overwrite to replace it, or --out elsewhere")
+    previous = None
+    if args.add:
+        previous = VoiceProfile.load(out)  # TrajCnnError naming the fix when missing
+        if previous.enrollment is None:
+            raise TrajCnnError(f"{out} is a format-1 profile without its clips' embeddings; "
+                               "enroll anew with --overwrite instead of --add")
+    elif out.exists() and not args.overwrite:
+        raise TrajCnnError(f"{out} exists; pass --overwrite to replace it, --add to add "
+                           "clips to it, or --out elsewhere")
     if args.speaker is not None and args.from_folder is None:
         raise TrajCnnError("--speaker goes with --from-folder")
     encoder = SpeakerEncoder(args.window_scheme, args.precision)
+    if previous is not None and (previous.encoder_name, previous.encoder_version) != (
+            encoder.name, encoder.version):
+        raise TrajCnnError(f"{out} was made with {previous.encoder_name} "
+                           f"{previous.encoder_version}, these options give {encoder.name} "
+                           f"{encoder.version}; use the same --window-scheme/--precision or "
+                           "--overwrite")
+    minimum = 1 if previous is not None else MIN_ENROLL_UTTERANCES
     if args.from_folder is not None:
         utterances, paths = folder_utterances(args.from_folder, args.speaker)
         labels = [str(path.relative_to(args.from_folder)) for path in paths]
         source = f"folder {args.from_folder.resolve()}" + (
             f", speaker {args.speaker}" if args.speaker else "")
     else:
-        if args.record < MIN_ENROLL_UTTERANCES:
-            raise TrajCnnError(f"--record needs at least {MIN_ENROLL_UTTERANCES} utterances")
+        if args.record < minimum:
+            raise TrajCnnError(f"--record needs at least {minimum} utterances")
         if args.seconds < 1.0:
             raise TrajCnnError("--seconds must be at least 1.0 (the gate sees 1 s windows)")
         utterances, words = record_utterances(args.record, args.device, args.seconds)
@@ -239,17 +265,55 @@ def _enroll(args: argparse.Namespace) -> int:
         if args.save_recordings is not None:
             save_recordings(args.save_recordings, utterances, words)
             print(f"saved the recordings under {args.save_recordings}")
-    embeddings = embed_enrollment(encoder, utterances)
+    embeddings = []
+    for label, samples in zip(labels, utterances, strict=True):
+        try:
+            embeddings.append(encoder.embed(samples))
+        except NoVoiceError as error:
+            raise TrajCnnError(f"enrollment clip {label} holds no voice ({error}); re-record "
+                               "or remove it") from None
+    if previous is not None:
+        labels = [f"earlier clip {n + 1}" for n in range(previous.n_utterances)] + labels
+        embeddings = [*previous.enrollment, *embeddings]
+        source = f"{previous.source}; added {source}"
+    if len(embeddings) < MIN_ENROLL_UTTERANCES:
+        raise TrajCnnError(f"enrollment needs at least {MIN_ENROLL_UTTERANCES} utterances, got "
+                           f"{len(embeddings)}; record or pass more")
+    quality = enrollment_quality(embeddings, speaker_gate.SPREAD_WARN_MUTUAL,
+                                 speaker_gate.SPREAD_REFUSE_MUTUAL)
+    print(f"enrollment: {quality.summary()}")
+    median = float(np.median(quality.leave_one_out))
+    for label, score in zip(labels, quality.leave_one_out, strict=True):
+        if score < median - 0.1:
+            print(f"  clip {label} scores {score:.3f} against the others (median {median:.3f});"
+                  " if it is not your voice or is noisy, remove or re-record it")
+    if quality.verdict == "too_spread":
+        message = (f"the clips are too spread to describe one voice (mutual mean "
+                   f"{quality.mutual_mean:.3f} < {speaker_gate.SPREAD_REFUSE_MUTUAL}; such "
+                   "profiles rejected about half of their own user's words in the "
+                   "evaluation); re-record in a quiet room, one speaker, close to the "
+                   "microphone")
+        if not args.accept_spread:
+            raise TrajCnnError(message + ", or pass --accept-spread to keep them anyway")
+        print(f"  warning: {message}; kept because of --accept-spread")
+    elif quality.verdict == "spread":
+        print(f"  warning: the clips are spread (mutual mean {quality.mutual_mean:.3f} < "
+              f"{speaker_gate.SPREAD_WARN_MUTUAL}): such profiles rejected 12-17 % of their "
+              "own user's words in the evaluation, against <= 8 % above it; consider "
+              "re-recording in a quieter place or adding clips (--add)")
     profile = VoiceProfile.from_embeddings(encoder, embeddings, args.threshold, source)
-    consistency = leave_one_out_scores(embeddings)
     written = profile.save(out)
     print(f"wrote voice profile {written}: {profile.n_utterances} utterances, encoder "
-          f"{profile.encoder_name} {profile.encoder_version}, threshold {profile.threshold}")
-    print(f"each utterance against the others: median {np.median(consistency):.3f}, lowest "
-          f"{consistency.min():.3f}")
-    odd = [(label, score) for label, score in zip(labels, consistency, strict=True)
-           if score < profile.threshold]
-    for label, score in odd:
-        print(f"  warning: {label} scores {score:.3f} against the others, below the threshold;"
-              " if it is not your voice or is noisy, remove or re-record it and enroll again")
+          f"{profile.encoder_name} {profile.encoder_version}, threshold {profile.threshold} "
+          "(normalised)")
+    rates = EXPECTED_RATES.get(profile.encoder_name.partition("/")[2], {})
+    if rates:
+        print("evaluated on speakers the gate never met (bench/results/speaker_gate.json): "
+              + "; ".join(f"{k} clips: {fa:.1%} of impostor words pass, {fr:.1%} of yours "
+                          "are rejected" for k, (fa, fr) in sorted(rates.items())))
+        if profile.n_utterances < max(rates):
+            where = "" if out == DEFAULT_PROFILE_PATH.expanduser() else f" --out {out}"
+            print(f"  more clips help: `speech-hand enroll --add --record "
+                  f"{max(rates) - profile.n_utterances}{where}` brings this profile to "
+                  f"{max(rates)}")
     return 0

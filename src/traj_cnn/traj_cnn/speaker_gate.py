@@ -23,10 +23,19 @@ utterance on this machine's Xeon (one torch thread), over the 10 ms budget; in b
 on a CPU with native bfloat16 it takes ~6.5 ms with the same error rates, hence
 ``precision="auto"``. Without native bfloat16 choose ``utterance`` to stay in budget.
 
-Score: cosine similarity of the utterance's embedding and the profile's (the normalised
-mean of the enrollment embeddings). GE2E embeddings pass a ReLU, so scores lie in [0, 1].
-Audio with nothing to embed (under 0.1 s, digital silence) scores 0.0, which every valid
-threshold rejects.
+Score: the cosine similarity of the utterance's embedding and the profile's (the
+normalised mean of the enrollment embeddings; GE2E embeddings pass a ReLU, so cosines
+lie in [0, 1]) is the *raw* score. The gate decides on the *normalised* score: AS-norm
+of the raw score against the cohort of other voices shipped in the package
+(traj_cnn.speaker_cohort), in units of cohort standard deviations, so one threshold means
+the same for every profile. Audio with nothing to embed (under 0.1 s, digital silence)
+scores raw 0.0, normalised -inf, which every threshold rejects.
+
+Enrollment quality: the mean of the enrollment clips' mutual cosines says how alike the
+clips are; profiles whose clips are spread (a noisy room, several voices, a cough)
+reject their own user far more often (bench/results/speaker_gate.json,
+"enrollment_quality"), so `speech-hand enroll` warns below SPREAD_WARN_MUTUAL and refuses
+below SPREAD_REFUSE_MUTUAL.
 
 A profile records the encoder (name with window scheme and precision, package version,
 weights hash): scores from another encoder mean nothing against it, so a mismatch is an
@@ -52,19 +61,48 @@ import numpy as np
 
 from traj_cnn.errors import TrajCnnError
 from traj_cnn.features import SAMPLE_RATE_HZ, to_int16_scale
+from traj_cnn.speaker_cohort import (
+    DEFAULT_TOP_K,
+    Cohort,
+    ScoreNormaliser,
+    default_cohort_path,
+)
 
 EMBEDDING_SIZE = 256
 WINDOW_SCHEMES = ("utterance", "partials")
 DEFAULT_WINDOW_SCHEME = "partials"
 PRECISIONS = ("auto", "float32", "bfloat16")
-# Per window scheme, chosen by bench/speaker_gate_eval.py on its tuning half of the Speech
-# Commands speakers, k = 5 enrollment clips (bench/results/speaker_gate.json, fold A->B:
-# partials/bfloat16 0.7911, utterance/float32 0.7726). Scores of the two schemes differ.
-DEFAULT_THRESHOLDS = {"partials": 0.791, "utterance": 0.773}
-DEFAULT_THRESHOLD = DEFAULT_THRESHOLDS[DEFAULT_WINDOW_SCHEME]
+# Normalised-score thresholds per encoder setting and number of enrollment clips, chosen
+# by bench/speaker_gate_eval.py on its set A of Speech Commands speakers (AS-norm against
+# the shipped cohort), and the false accept / false reject they gave on set B, speakers
+# never used for the cohort or the threshold (bench/results/speaker_gate.json, "shipped";
+# test_speaker_gate keeps the two equal). Other clip counts interpolate in log(k).
+DEFAULT_THRESHOLDS: dict[str, dict[int, float]] = {
+    "partials/bfloat16": {3: 1.9985, 5: 2.2766, 10: 2.5368},
+    "partials/float32": {3: 2.1088, 5: 2.3505, 10: 2.6107},
+    "utterance/bfloat16": {3: 2.2331, 5: 2.5311, 10: 2.8874},
+    "utterance/float32": {3: 2.2432, 5: 2.5413, 10: 2.892},
+}
+EXPECTED_RATES: dict[str, dict[int, tuple[float, float]]] = {
+    "partials/bfloat16": {3: (0.0283, 0.0901), 5: (0.0235, 0.0612), 10: (0.0248, 0.0446)},
+    "partials/float32": {3: (0.0278, 0.0925), 5: (0.0237, 0.0607), 10: (0.0249, 0.0453)},
+    "utterance/bfloat16": {3: (0.0304, 0.092), 5: (0.0243, 0.0683), 10: (0.0237, 0.0597)},
+    "utterance/float32": {3: (0.0306, 0.0944), 5: (0.0243, 0.0688), 10: (0.0239, 0.0597)},
+}
+DEFAULT_THRESHOLD = DEFAULT_THRESHOLDS["partials/float32"][5]
+# Normalised thresholds are cohort standard deviations above the closest impostors: a
+# usable one is positive and well below this.
+MAX_THRESHOLD = 20.0
+NO_VOICE_SCORE = float("-inf")
+# Enrollment quality levels on the mean mutual cosine of the enrollment clips, from the
+# FR of profiles in each bin on set A (bench/results/speaker_gate.json).
+# k = 5, set A: mean mutual cosine < 0.65 -> 57 % FR, 0.65-0.75 -> 17 %, >= 0.75 -> <= 8 %.
+SPREAD_WARN_MUTUAL = 0.75
+SPREAD_REFUSE_MUTUAL = 0.65
 DEFAULT_PROFILE_PATH = pathlib.Path("~/.config/speech_hand/voice_profile.json")
 PROFILE_FORMAT = "speech_hand_voice_profile"
-PROFILE_FORMAT_VERSION = 1
+PROFILE_FORMAT_VERSION = 2
+READABLE_FORMAT_VERSIONS = (1, 2)
 MIN_ENROLL_UTTERANCES = 3
 # Below this the VAD-trimmed audio is too little to describe a voice (a whisper, a click):
 # the untrimmed utterance is embedded instead.
@@ -318,23 +356,98 @@ def leave_one_out_scores(embeddings: list[np.ndarray] | np.ndarray) -> np.ndarra
                      for row in range(len(matrix))])
 
 
+def mutual_scores(embeddings: list[np.ndarray] | np.ndarray) -> np.ndarray:
+    """The cosine of every pair of enrollment embeddings (n * (n - 1) / 2 values)."""
+    matrix = np.asarray(embeddings, dtype=np.float64)
+    if matrix.ndim != 2 or len(matrix) < 2:
+        raise ValueError("mutual scores need at least two embeddings")
+    rows, columns = np.triu_indices(len(matrix), k=1)
+    return np.einsum("ij,ij->i", matrix[rows], matrix[columns])
+
+
+@dataclasses.dataclass(frozen=True)
+class EnrollmentQuality:
+    """How alike the enrollment clips are, and what that means for the profile."""
+
+    n_utterances: int
+    mutual_mean: float
+    mutual_min: float
+    mutual_max: float
+    leave_one_out: tuple[float, ...]  # each clip against the centroid of the others
+    verdict: str  # "good", "spread" (usable, warn) or "too_spread" (refuse)
+
+    def summary(self) -> str:
+        """One line for the user."""
+        return (f"{self.n_utterances} clips, mutual scores mean {self.mutual_mean:.3f} "
+                f"(lowest {self.mutual_min:.3f}, highest {self.mutual_max:.3f}): "
+                f"{self.verdict.replace('_', ' ')}")
+
+
+def enrollment_quality(embeddings: list[np.ndarray] | np.ndarray,
+                       warn_below: float = SPREAD_WARN_MUTUAL,
+                       refuse_below: float = SPREAD_REFUSE_MUTUAL) -> EnrollmentQuality:
+    """The spread of the enrollment clips' mutual scores, judged against the two levels.
+
+    A profile whose clips do not agree with each other (mean mutual cosine low) describes
+    no single voice well: on set A such profiles rejected their own user several times as
+    often (bench/results/speaker_gate.json, "enrollment_quality").
+    """
+    pairs = mutual_scores(embeddings)
+    mean = float(np.mean(pairs))
+    verdict = ("too_spread" if mean < refuse_below else
+               "spread" if mean < warn_below else "good")
+    return EnrollmentQuality(len(np.asarray(embeddings)), mean, float(np.min(pairs)),
+                             float(np.max(pairs)),
+                             tuple(float(x) for x in leave_one_out_scores(embeddings)),
+                             verdict)
+
+
+def default_threshold(setting: str, n_utterances: int) -> float:
+    """The evaluated threshold for an encoder setting ("partials/bfloat16") and clip count.
+
+    More enrollment clips make a cleaner centroid, so every score, the impostors' too,
+    rises: the threshold rises with k (interpolated in log k, held outside 3-10).
+    """
+    table = DEFAULT_THRESHOLDS.get(setting)
+    if table is None:
+        raise TrajCnnError(f"no evaluated threshold for encoder setting {setting!r}; choose "
+                           f"one of {', '.join(DEFAULT_THRESHOLDS)}")
+    ks = sorted(table)
+    value = float(np.interp(np.log(max(n_utterances, 1)), np.log(ks), [table[k] for k in ks]))
+    return round(value, 4)
+
+
+def _setting(encoder_name: str) -> str:
+    """"resemblyzer-ge2e/partials/float32" -> "partials/float32"."""
+    return encoder_name.partition("/")[2]
+
+
 def _utc_now() -> str:
     return datetime.datetime.now(datetime.UTC).replace(microsecond=0).isoformat()
 
 
-def _check_threshold(threshold: float, origin: str) -> float:
+def check_threshold(threshold: float, origin: str = "speaker gate") -> float:
+    """A normalised-score threshold, validated; TrajCnnError naming the range otherwise."""
     value = float(threshold)
-    if not (0.0 < value <= 1.0):
+    if not (0.0 < value <= MAX_THRESHOLD):
         raise TrajCnnError(
-            f"{origin}: speaker threshold must be in (0, 1] (a cosine similarity), got "
-            f"{threshold}; {DEFAULT_THRESHOLD} is the evaluated default"
+            f"{origin}: speaker threshold must be in (0, {MAX_THRESHOLD:g}] (a normalised "
+            f"score, cohort standard deviations), got {threshold}; "
+            f"{DEFAULT_THRESHOLD} is the evaluated default"
         )
     return value
 
 
 @dataclasses.dataclass
 class VoiceProfile:
-    """The enrolled voice: centroid embedding, the encoder that made it and the threshold."""
+    """The enrolled voice: centroid and clip embeddings, the encoder, the threshold.
+
+    Format 2 keeps the enrollment clips' embeddings (for the quality check and for adding
+    clips later) and a normalised-score threshold. A format-1 file (centroid and a raw
+    cosine threshold only) still loads: its centroid is all the normalisation needs, its
+    cosine threshold means nothing on the normalised scale, so it is replaced by the
+    default and ``notes`` says so (the node logs it).
+    """
 
     embedding: np.ndarray
     encoder_name: str
@@ -343,6 +456,9 @@ class VoiceProfile:
     n_utterances: int
     created: str = dataclasses.field(default_factory=_utc_now)
     source: str = ""  # where the enrollment audio came from, for the user's records
+    enrollment: np.ndarray | None = None  # n_utterances x EMBEDDING_SIZE; None: format 1
+    format_version: int = PROFILE_FORMAT_VERSION
+    notes: list[str] = dataclasses.field(default_factory=list)
 
     @classmethod
     def enroll(cls, encoder: SpeakerEncoder, utterances: list[np.ndarray],
@@ -357,30 +473,41 @@ class VoiceProfile:
                         ) -> VoiceProfile:
         """Profile from the encoder's embeddings of the enrollment utterances.
 
-        ``threshold`` None: the evaluated default of the encoder's window scheme.
+        ``threshold`` None: the evaluated default for the encoder and the clip count.
         """
         if threshold is None:
-            threshold = DEFAULT_THRESHOLDS[encoder.window_scheme]
+            threshold = default_threshold(_setting(encoder.name), len(embeddings))
         if len(embeddings) < MIN_ENROLL_UTTERANCES:
             raise TrajCnnError(
                 f"enrollment needs at least {MIN_ENROLL_UTTERANCES} utterances, got "
                 f"{len(embeddings)}; record or pass more"
             )
-        return cls(mean_embedding(embeddings), encoder.name, encoder.version,
-                   _check_threshold(threshold, "enroll"), len(embeddings), source=source)
+        matrix = np.asarray(embeddings, dtype=np.float32)
+        return cls(mean_embedding(matrix), encoder.name, encoder.version,
+                   check_threshold(threshold, "enroll"), len(matrix), source=source,
+                   enrollment=matrix)
+
+    def quality(self) -> EnrollmentQuality | None:
+        """The enrollment check, or None for a format-1 profile (no clip embeddings)."""
+        return None if self.enrollment is None else enrollment_quality(self.enrollment)
 
     def to_json(self) -> dict[str, Any]:
-        """The profile as a JSON-ready dict."""
+        """The profile as a JSON-ready dict (always the current format)."""
+        if self.enrollment is None:
+            raise TrajCnnError("a format-1 profile has no enrollment embeddings to save; "
+                               "re-enroll with `speech-hand enroll --overwrite`")
         return {
             "format": PROFILE_FORMAT,
             "format_version": PROFILE_FORMAT_VERSION,
             "encoder_name": self.encoder_name,
             "encoder_version": self.encoder_version,
+            "score": "as_norm",
             "threshold": self.threshold,
             "n_utterances": self.n_utterances,
             "created": self.created,
             "source": self.source,
             "embedding": [float(x) for x in self.embedding],
+            "enrollment": [[round(float(x), 7) for x in row] for row in self.enrollment],
         }
 
     def save(self, path: str | pathlib.Path) -> pathlib.Path:
@@ -419,31 +546,78 @@ class VoiceProfile:
     def _from_json(cls, data: Any, source: pathlib.Path) -> VoiceProfile:
         if not isinstance(data, dict) or data.get("format") != PROFILE_FORMAT:
             raise ValueError(f"not a {PROFILE_FORMAT} file")
-        if data["format_version"] != PROFILE_FORMAT_VERSION:
+        version = data["format_version"]
+        if version not in READABLE_FORMAT_VERSIONS:
             raise ValueError(
-                f"format version {data['format_version']}, this build reads "
-                f"{PROFILE_FORMAT_VERSION}")
-        embedding = np.asarray(data["embedding"], dtype=np.float64)
-        if embedding.shape != (EMBEDDING_SIZE,) or not np.all(np.isfinite(embedding)):
-            raise ValueError(f"embedding must be {EMBEDDING_SIZE} finite numbers")
-        if abs(float(np.linalg.norm(embedding)) - 1.0) > 1e-3:
-            raise ValueError("embedding is not unit length")
+                f"format version {version}, this build reads "
+                f"{' and '.join(str(v) for v in READABLE_FORMAT_VERSIONS)}")
+        embedding = _unit_vector(data["embedding"], "embedding")
         n_utterances = data["n_utterances"]
         if not isinstance(n_utterances, int) or n_utterances < 1:
             raise ValueError(f"n_utterances must be a positive integer, got {n_utterances!r}")
         threshold = data["threshold"]
-        if not isinstance(threshold, (int, float)) or not 0.0 < threshold <= 1.0:
-            raise ValueError(f"threshold must be in (0, 1], got {threshold!r}")
-        return cls(embedding.astype(np.float32), str(data["encoder_name"]),
-                   str(data["encoder_version"]), float(threshold), n_utterances,
-                   str(data["created"]), str(data.get("source", "")))
+        if not isinstance(threshold, (int, float)) or isinstance(threshold, bool):
+            raise ValueError(f"threshold must be a number, got {threshold!r}")
+        notes, enrollment = [], None
+        if version == 1:
+            if not 0.0 < threshold <= 1.0:
+                raise ValueError(f"threshold must be in (0, 1], got {threshold!r}")
+            default = DEFAULT_THRESHOLDS.get(_setting(str(data["encoder_name"])), {}) and (
+                default_threshold(_setting(str(data["encoder_name"])), n_utterances))
+            default = default or DEFAULT_THRESHOLD  # an unknown encoder is refused later
+            notes.append(
+                f"voice profile {source} is format 1: its cosine threshold {threshold:g} "
+                f"does not apply to normalised scores, so the default {default:g} is used, "
+                "and it has no enrollment clips to check; re-enroll with `speech-hand "
+                "enroll --overwrite` for the quality check")
+            threshold = default
+        else:
+            if data.get("score") != "as_norm":
+                raise ValueError(f"score {data.get('score')!r}, this build scores 'as_norm'")
+            if not 0.0 < threshold <= MAX_THRESHOLD:
+                raise ValueError(f"threshold must be in (0, {MAX_THRESHOLD:g}], got "
+                                 f"{threshold!r}")
+            rows = data["enrollment"]
+            if not isinstance(rows, list) or len(rows) != n_utterances:
+                raise ValueError("enrollment must hold one embedding per utterance")
+            enrollment = np.array([_unit_vector(row, "enrollment embedding") for row in rows],
+                                  dtype=np.float32)
+            if float(mean_embedding(enrollment) @ embedding) < 0.999:
+                raise ValueError("embedding is not the centroid of the enrollment embeddings")
+        return cls(embedding, str(data["encoder_name"]), str(data["encoder_version"]),
+                   float(threshold), n_utterances, str(data["created"]),
+                   str(data.get("source", "")), enrollment, int(version), notes)
+
+
+def _unit_vector(values: Any, what: str) -> np.ndarray:
+    vector = np.asarray(values, dtype=np.float64)
+    if vector.shape != (EMBEDDING_SIZE,) or not np.all(np.isfinite(vector)):
+        raise ValueError(f"{what} must be {EMBEDDING_SIZE} finite numbers")
+    if abs(float(np.linalg.norm(vector)) - 1.0) > 1e-3:
+        raise ValueError(f"{what} is not unit length")
+    return vector.astype(np.float32)
+
+
+@dataclasses.dataclass(frozen=True)
+class GateDecision:
+    """One utterance's verdict: accepted, its raw cosine and its normalised score."""
+
+    accepted: bool
+    raw_score: float
+    score: float  # normalised; what the threshold is compared with
 
 
 class SpeakerGate:
-    """Accept an utterance when its cosine similarity to the profile reaches the threshold."""
+    """Accept an utterance when its normalised score against the profile reaches the threshold.
+
+    ``cohort`` defaults to the one shipped for the profile's window scheme; it must come
+    from the same encoder (window scheme and weights; its precision may differ, which
+    moves embeddings by a cosine of 0.996-0.999).
+    """
 
     def __init__(self, profile: VoiceProfile, threshold: float | None = None,
-                 encoder: SpeakerEncoder | None = None) -> None:
+                 encoder: SpeakerEncoder | None = None, cohort: Cohort | None = None,
+                 top_k: int = DEFAULT_TOP_K) -> None:
         if encoder is None:
             _, scheme, precision = (profile.encoder_name.split("/") + ["", ""])[:3]
             if (not profile.encoder_name.startswith("resemblyzer-ge2e/")
@@ -459,24 +633,45 @@ class SpeakerGate:
                 f"{profile.encoder_version}, this build uses {encoder.name} "
                 f"{encoder.version}; re-enroll with `speech-hand enroll --overwrite`"
             )
+        if cohort is None:
+            cohort = Cohort.load(default_cohort_path(encoder.window_scheme))
+        if (cohort.window_scheme, cohort.encoder_version) != (encoder.window_scheme,
+                                                              encoder.version):
+            raise TrajCnnError(
+                f"speaker cohort was made with {cohort.window_scheme} {cohort.encoder_version}"
+                f", the encoder is {encoder.window_scheme} {encoder.version}; rebuild it with "
+                "bench/speaker_cohort.py"
+            )
         self.profile = profile
         self.encoder = encoder
-        self.threshold = _check_threshold(
+        self.normaliser = ScoreNormaliser(cohort, top_k)
+        self.profile_stats = self.normaliser.stats(profile.embedding)
+        self.threshold = check_threshold(
             profile.threshold if threshold is None else threshold, "speaker gate")
 
-    def score(self, samples: np.ndarray) -> float:
-        """Cosine similarity of the utterance to the enrolled voice, in [0, 1].
+    def set_threshold(self, threshold: float) -> None:
+        """Change the threshold (validated first: a refused value changes nothing)."""
+        self.threshold = check_threshold(threshold, "speaker gate")
 
-        0.0 for audio with no voice to embed (too short, digital silence).
+    def decide(self, samples: np.ndarray) -> GateDecision:
+        """Raw cosine to the enrolled voice, its normalised score and the verdict.
+
+        No voice to embed (too short, digital silence): raw 0.0, normalised -inf.
         """
         try:
             embedding = self.encoder.embed(samples)
         except NoVoiceError:
-            return 0.0
-        return float(np.dot(embedding.astype(np.float64),
-                            self.profile.embedding.astype(np.float64)))
+            return GateDecision(False, 0.0, NO_VOICE_SCORE)
+        raw = float(np.dot(embedding.astype(np.float64),
+                           self.profile.embedding.astype(np.float64)))
+        score = self.normaliser.normalise(raw, self.profile_stats, embedding)
+        return GateDecision(score >= self.threshold, raw, score)
+
+    def score(self, samples: np.ndarray) -> float:
+        """The normalised score of one utterance (-inf when it holds no voice)."""
+        return self.decide(samples).score
 
     def accept(self, samples: np.ndarray) -> tuple[bool, float]:
-        """(whether the enrolled user said it, the score behind that decision)."""
-        score = self.score(samples)
-        return score >= self.threshold, score
+        """(whether the enrolled user said it, the normalised score behind that decision)."""
+        decision = self.decide(samples)
+        return decision.accepted, decision.score

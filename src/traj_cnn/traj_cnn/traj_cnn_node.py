@@ -126,7 +126,7 @@ class TrajCnnNode(Node):
             "when speaker_profile exists), 'enabled', 'disabled' (not on/off: YAML booleans)"))
         self.profile_path = str(p("speaker_profile", "~/.config/speech_hand/voice_profile.json",
                                   "voice profile written by `speech-hand enroll`"))
-        self.speaker_threshold = float(p("speaker_threshold", 0.0, "cosine similarity needed; "
+        self.speaker_threshold = float(p("speaker_threshold", 0.0, "normalised score needed; "
                                          "0 = the profile's own threshold"))
         self.on_speaker_reject = str(p("on_speaker_reject", "ignore", "another voice: 'ignore' "
                                        "(publish nothing) or 'relax' (publish all-zero)"))
@@ -183,6 +183,8 @@ class TrajCnnNode(Node):
 
         profile = VoiceProfile.load(path)  # TrajCnnError with the fix when missing/corrupt
         gate = SpeakerGate(profile, self.speaker_threshold or None)
+        for note in profile.notes:  # e.g. a format-1 profile scored at the default threshold
+            self.get_logger().warn(note)
         gate.encoder.load()
         self.get_logger().info(f"speaker gate on: profile {path}, threshold "
                                f"{gate.threshold:.3f}")
@@ -288,13 +290,14 @@ class TrajCnnNode(Node):
             output = self.smoother(output)
         decision = decide(output, self.vocabulary, self.max_distance, self.on_uncertain,
                           self.snap)
-        speaker_score = float("nan")
+        speaker_score = speaker_normalised = float("nan")
         if self.gate is not None and not smooth:
             t1 = time.perf_counter()
-            accepted, speaker_score = self.gate.accept(window)
+            verdict = self.gate.decide(window)
             self.gate_time.add((time.perf_counter() - t1) * 1000.0)
-            self.counters["speaker_accepted" if accepted else "speaker_rejected"] += 1
-            if not accepted:
+            speaker_score, speaker_normalised = verdict.raw_score, verdict.score
+            self.counters["speaker_accepted" if verdict.accepted else "speaker_rejected"] += 1
+            if not verdict.accepted:
                 relax = self.on_speaker_reject == "relax"
                 decision.decision = "speaker_rejected_" + ("relaxed" if relax else "ignored")
                 decision.published = np.zeros(5, np.float32) if relax else None
@@ -327,6 +330,7 @@ class TrajCnnNode(Node):
         event.nearest_distance = float(decision.distance)
         event.decision = decision.decision
         event.speaker_score = float(speaker_score)
+        event.speaker_score_normalised = float(speaker_normalised)
         self.event_pub.publish(event)
         if not smooth:
             self.get_logger().info(
