@@ -1,26 +1,34 @@
-"""Evaluate the speaker gate on real Speech Commands speakers (speaker hash = identity).
+"""Evaluate the speaker gate on Speech Commands speakers it has never met.
 
     .venv/bin/python bench/speaker_gate_eval.py \
         --data ../shared/data/speech_commands_real --out bench/results/speaker_gate.json
 
-Protocol. Speakers with at least --min-clips clips are split at random (--seed) into two
-halves. In each half every speaker is enrolled from k of their clips (drawn at random);
-their other clips are the genuine trials and every clip of the half's other speakers is
-an impostor trial against that profile. The threshold is chosen on one half and false
-accept / false reject are reported at it on the other half, whose speakers the choice
-never saw. Both folds (A tunes, B tests; B tunes, A tests) are reported; the first is the
-headline. EERs are per half, threshold-free. Headline threshold rule: the one that uses
-the same share of both goal budgets on the tuning half, min max(FA / 5 %, FR / 10 %).
-(The first run, of utterance/float32, used the strictest threshold with FR <= 10 % on
-the tuning half; sitting on the limit, it gave 11.5 % FR on the test half. Both rules
-are in the JSON.)
+Protocol (speaker-grouped; speaker hash = identity). bench/speaker_gate_data.py splits
+the folder's speakers into three disjoint sets: the cohort (the normalisation's impostor
+voices, shipped in the package by bench/speaker_cohort.py), set A and set B. In a set,
+every speaker with more than k clips is enrolled from k of their clips drawn at random
+(--repeats times, independent draws); their other clips are the genuine trials, and every
+clip of every other speaker of the set is an impostor trial. A threshold is chosen on
+one set and false accept (FA) / false reject (FR) are reported at it on the other, so
+neither the cohort nor the threshold has met the reported speakers; both folds (A->B,
+B->A) are given, A->B is the headline and its threshold ships as the default. Rule for
+choosing a threshold: min max(FA / 3 %, FR / 10 %) on the tuning set (the same share of
+both goal budgets). Scores: raw cosine, and AS-norm against the shipped cohort
+(traj_cnn.speaker_cohort); z-, t- and plain s-norm are the levers compared.
 
-Each clip is embedded as the node would hand it to the gate: the 16000-sample int16
-window of speech_commands.load_waveforms. The time of each embed call (which is all the
-gate adds: the score is one 256-d dot product) is recorded with torch on one thread.
+Same room: the headline is also scored with every clip (enrollment, genuine, impostor)
+passed through one simulated room, microphone and noise (speaker_gate_data.simulate_room)
+at the threshold chosen on clean set A.
 
-Writes the JSON to --out and a DET plot (false reject vs false accept, normal-deviate
-axes, the test halves of the headline fold) beside it with the extension .png.
+Enrollment quality: per profile, the mean of the enrollment clips' mutual cosines; its
+effect on each profile's FR is tabulated on set A, which sets the enroll command's warn
+and refuse levels, and reported on B.
+
+Latency: the whole gate (encoder, cosine, normalisation) on 300 clips, torch on one
+thread, on this machine as it was (load average in the JSON): wall time, and the
+thread's CPU time (what one core spends, without a busy machine's waits).
+
+Writes the JSON to --out and the DET plot beside it (.png).
 """
 
 from __future__ import annotations
@@ -36,29 +44,37 @@ import time
 
 import numpy as np
 
-REPO = pathlib.Path(__file__).resolve().parents[1]
-try:
-    import traj_cnn  # noqa: F401
-except ImportError:  # run from a checkout without the colcon install sourced
-    sys.path.insert(0, str(REPO / "src" / "traj_cnn"))
-
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import torch  # noqa: E402
-from traj_cnn.speaker_gate import SpeakerEncoder, mean_embedding  # noqa: E402
+from speaker_gate_data import (  # noqa: E402
+    DEFAULT_CACHE,
+    cached_embeddings,
+    speaker_split,
+)
+from traj_cnn.speaker_cohort import (  # noqa: E402
+    DEFAULT_TOP_K,
+    Cohort,
+    as_norm,
+    cohort_speakers,
+    default_cohort_path,
+    top_k_stats,
+)
+from traj_cnn.speaker_gate import (  # noqa: E402
+    SpeakerEncoder,
+    SpeakerGate,
+    VoiceProfile,
+    mean_embedding,
+    mutual_scores,
+)
 from traj_cnn.speech_commands import SpeechCommandsFolder, load_waveforms  # noqa: E402
 
-# The headline first: the gate's default (bfloat16 where the CPU has it natively).
-DEFAULT_ENCODERS = "partials/bfloat16,partials/float32,utterance/float32,utterance/bfloat16"
-GOAL_FA = 0.05
+DEFAULT_ENCODERS = "partials/bfloat16,partials/float32,utterance/bfloat16,utterance/float32"
+GOAL_FA = 0.03
 GOAL_FR = 0.10
-
-
-def equal_error_rate(genuine: np.ndarray, impostor: np.ndarray) -> tuple[float, float]:
-    """(EER, threshold at it): where false accepts and false rejects cross."""
-    thresholds = np.unique(np.concatenate([genuine, impostor]))
-    fr = np.searchsorted(np.sort(genuine), thresholds, side="left") / genuine.size
-    fa = 1.0 - np.searchsorted(np.sort(impostor), thresholds, side="left") / impostor.size
-    best = int(np.argmin(np.abs(fa - fr)))
-    return float((fa[best] + fr[best]) / 2.0), float(thresholds[best])
+TOP_KS = (25, 50, 100, 200, 400)
+K_COLORS = {3: "tab:red", 5: "tab:blue", 10: "tab:green"}
+LEVERS = ("raw", "z_norm", "t_norm", "s_norm", "as_norm")
+QUALITY_BINS = (0.0, 0.65, 0.70, 0.75, 0.80, 0.85, 1.01)
 
 
 def rates_at(threshold: float, genuine: np.ndarray, impostor: np.ndarray) -> tuple[float, float]:
@@ -66,117 +82,194 @@ def rates_at(threshold: float, genuine: np.ndarray, impostor: np.ndarray) -> tup
     return float(np.mean(impostor >= threshold)), float(np.mean(genuine < threshold))
 
 
-def threshold_for_false_reject(genuine: np.ndarray, max_fr: float) -> float:
-    """The highest threshold whose false-reject rate on ``genuine`` is at most ``max_fr``."""
-    ordered = np.sort(genuine)
-    return float(ordered[int(np.floor(max_fr * ordered.size))])
-
-
-def threshold_within_goal(genuine: np.ndarray, impostor: np.ndarray) -> float:
-    """The threshold that leaves the most room to both goal limits.
-
-    Minimises max(FA / GOAL_FA, FR / GOAL_FR): each error uses the same share of its
-    budget, so a new set of speakers can drift either way before leaving the goal.
-    """
-    thresholds = np.unique(genuine)
-    fr = np.searchsorted(np.sort(genuine), thresholds, side="left") / genuine.size
-    fa = 1.0 - np.searchsorted(np.sort(impostor), thresholds, side="left") / impostor.size
-    return float(thresholds[int(np.argmin(np.maximum(fa / GOAL_FA, fr / GOAL_FR)))])
-
-
-HEADLINE_RULE = "balanced_goal_budget"
-THRESHOLD_RULES = {
-    # The headline rule.
-    "balanced_goal_budget": threshold_within_goal,
-    # The rule of the first run: sits on the FR limit, so a new half exceeds it about
-    # half the time; kept for the record.
-    "fr_at_goal_limit": lambda genuine, impostor: threshold_for_false_reject(genuine, GOAL_FR),
-}
-
-
-def trials(embeddings: np.ndarray, speakers: list[str], members: list[str], k: int,
-           rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Genuine and impostor scores of one half: each member enrolled from k random clips."""
-    rows = collections.defaultdict(list)
-    for row, speaker in enumerate(speakers):
-        rows[speaker].append(row)
-    in_half = np.array([row for member in members for row in rows[member]])
-    genuine, impostor = [], []
-    for member in members:
-        own = np.array(rows[member])
-        chosen = rng.permutation(own)
-        enrolled, held_out = chosen[:k], chosen[k:]
-        centroid = mean_embedding(embeddings[enrolled]).astype(np.float64)
-        genuine.append(embeddings[held_out] @ centroid)
-        others = in_half[~np.isin(in_half, own)]
-        impostor.append(embeddings[others] @ centroid)
-    return np.concatenate(genuine), np.concatenate(impostor)
-
-
-def embed_all(encoder: SpeakerEncoder, waveforms: np.ndarray
-              ) -> tuple[np.ndarray, np.ndarray, dict]:
-    """Embeddings of every clip and the seconds each embed call took."""
-    encoder.load()
-    encoder.embed(waveforms[0])  # first call pays one-off allocations: not timed
-    embeddings = np.zeros((len(waveforms), 256), dtype=np.float64)
-    seconds = np.zeros(len(waveforms))
-    for row, samples in enumerate(waveforms):
-        start = time.perf_counter()
-        embeddings[row] = encoder.embed(samples)
-        seconds[row] = time.perf_counter() - start
-    return embeddings, seconds, {"name": encoder.name, "version": encoder.version}
-
-
-def latency_summary(seconds: np.ndarray) -> dict:
-    """Per-utterance time in ms."""
-    ms = seconds * 1000.0
-    return {"n_utterances": int(ms.size), "p50_ms": round(float(np.percentile(ms, 50)), 2),
-            "p95_ms": round(float(np.percentile(ms, 95)), 2),
-            "max_ms": round(float(ms.max()), 2)}
-
-
-def det_points(genuine: np.ndarray, impostor: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(false accept, false reject) over every threshold."""
+def det_points(genuine: np.ndarray, impostor: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(thresholds, false accept, false reject) over every distinct score."""
     thresholds = np.unique(np.concatenate([genuine, impostor]))
     fr = np.searchsorted(np.sort(genuine), thresholds, side="left") / genuine.size
     fa = 1.0 - np.searchsorted(np.sort(impostor), thresholds, side="left") / impostor.size
-    return fa, fr
+    return thresholds, fa, fr
 
 
-def plot_det(curves: list[tuple[str, np.ndarray, np.ndarray, tuple[float, float]]],
-             path: pathlib.Path, title: str) -> None:
-    """DET plot on normal-deviate axes, with the goal region and each operating point."""
+def equal_error_rate(genuine: np.ndarray, impostor: np.ndarray) -> float:
+    """Where false accepts and false rejects cross."""
+    _, fa, fr = det_points(genuine, impostor)
+    best = int(np.argmin(np.abs(fa - fr)))
+    return float((fa[best] + fr[best]) / 2.0)
+
+
+def fa_at_fr(genuine: np.ndarray, impostor: np.ndarray, max_fr: float = GOAL_FR) -> float:
+    """FA at the strictest threshold with FR <= max_fr on these same trials (an oracle)."""
+    threshold = float(np.sort(genuine)[int(np.floor(max_fr * genuine.size))])
+    return rates_at(threshold, genuine, impostor)[0]
+
+
+def threshold_within_goal(genuine: np.ndarray, impostor: np.ndarray) -> float:
+    """The threshold minimising max(FA / GOAL_FA, FR / GOAL_FR) on these trials."""
+    thresholds, fa, fr = det_points(genuine, impostor)
+    return float(thresholds[int(np.argmin(np.maximum(fa / GOAL_FA, fr / GOAL_FR)))])
+
+
+class Trials:
+    """The profiles of one set for one k: enrollment rows, genuine rows, impostor rows."""
+
+    def __init__(self, speakers: np.ndarray, members: list[str], k: int, repeats: int,
+                 rng: np.random.Generator) -> None:
+        rows = {member: np.flatnonzero(speakers == member) for member in members}
+        everyone = np.concatenate(list(rows.values()))
+        self.profiles: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        for _ in range(repeats):
+            for member in members:
+                own = rows[member]
+                if own.size <= k:
+                    continue
+                chosen = rng.permutation(own)
+                self.profiles.append((chosen[:k], chosen[k:],
+                                      everyone[speakers[everyone] != member]))
+        self.n_speakers = len({speakers[p[0][0]] for p in self.profiles})
+
+
+class Scorer:
+    """Raw and normalised scores of Trials, for one encoder's embeddings and cohort."""
+
+    def __init__(self, embeddings: np.ndarray, cohort: Cohort) -> None:
+        self.embeddings = embeddings.astype(np.float64)
+        self.cohort = cohort.embeddings.astype(np.float64)
+        self._clip_scores = self.embeddings @ self.cohort.T
+        self._clip_stats: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def clip_stats(self, top_k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Test-side cohort statistics of every clip (they do not depend on the profile)."""
+        if top_k not in self._clip_stats:
+            self._clip_stats[top_k] = top_k_stats(self._clip_scores, top_k)
+        return self._clip_stats[top_k]
+
+    def score(self, trials: Trials, method: str = "as_norm", top_k: int = DEFAULT_TOP_K
+              ) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+        """(genuine scores, impostor scores, per-profile genuine score arrays)."""
+        if method == "s_norm":
+            method, top_k = "as_norm", self.cohort.shape[0]
+        test_mean, test_std = self.clip_stats(top_k)
+        genuine, impostor = [], []
+        for enrolled, held_out, others in trials.profiles:
+            centroid = mean_embedding(self.embeddings[enrolled]).astype(np.float64)
+            enrol_mean, enrol_std = top_k_stats(self.cohort @ centroid, top_k)
+            for rows, into in ((held_out, genuine), (others, impostor)):
+                raw = self.embeddings[rows] @ centroid
+                if method == "raw":
+                    into.append(raw)
+                elif method == "z_norm":
+                    into.append((raw - enrol_mean) / enrol_std)
+                elif method == "t_norm":
+                    into.append((raw - test_mean[rows]) / test_std[rows])
+                else:
+                    into.append(as_norm(raw, enrol_mean, enrol_std, test_mean[rows],
+                                        test_std[rows]))
+        return np.concatenate(genuine), np.concatenate(impostor), genuine
+
+
+def fold_report(tune: tuple[np.ndarray, np.ndarray], test: tuple[np.ndarray, np.ndarray],
+                threshold: float | None = None) -> dict:
+    """Threshold chosen on ``tune`` (unless given), rates at it on both, test-set EER."""
+    if threshold is None:
+        threshold = threshold_within_goal(*tune)
+    tune_fa, tune_fr = rates_at(threshold, *tune)
+    fa, fr = rates_at(threshold, *test)
+    return {"threshold": round(threshold, 4),
+            "tune_false_accept": round(tune_fa, 4), "tune_false_reject": round(tune_fr, 4),
+            "test_false_accept": round(fa, 4), "test_false_reject": round(fr, 4),
+            "test_eer": round(equal_error_rate(*test), 4),
+            "test_false_accept_at_10pct_false_reject_if_tuned_on_test": round(
+                fa_at_fr(*test), 4),
+            "test_genuine_trials": int(test[0].size),
+            "test_impostor_trials": int(test[1].size),
+            "goal_met": bool(fa <= GOAL_FA and fr <= GOAL_FR)}
+
+
+def quality_table(embeddings: np.ndarray, trials: Trials, per_profile: list[np.ndarray],
+                  threshold: float) -> list[dict]:
+    """Profiles binned by the mean mutual score of their enrollment clips, FR per bin."""
+    spread = np.array([float(np.mean(mutual_scores(embeddings[enrolled])))
+                       for enrolled, _, _ in trials.profiles])
+    rows = []
+    for low, high in zip(QUALITY_BINS[:-1], QUALITY_BINS[1:], strict=True):
+        members = [i for i, value in enumerate(spread) if low <= value < high]
+        if not members:
+            continue
+        genuine = np.concatenate([per_profile[i] for i in members])
+        rows.append({"mutual_mean_from": low, "mutual_mean_below": high,
+                     "profiles": len(members), "share_of_profiles": round(
+                         len(members) / len(spread), 3),
+                     "false_reject": round(float(np.mean(genuine < threshold)), 4)})
+    return rows
+
+
+def gate_latency(encoder_setting: str, clips: list, threshold: float, n: int = 300) -> dict:
+    """ms per utterance of SpeakerGate.decide (encoder + cosine + normalisation)."""
+    scheme, _, precision = encoder_setting.partition("/")
+    encoder = SpeakerEncoder(scheme, precision)
+    waveforms = load_waveforms(clips[:n + 5])
+    profile = VoiceProfile.enroll(encoder, list(waveforms[:5]), threshold)
+    gate = SpeakerGate(profile, encoder=encoder)
+    encoder.load()
+    gate.decide(waveforms[5])  # first call pays one-off allocations: not timed
+    total, cpu, norm = [], [], []
+    for samples in waveforms[5:]:
+        start, start_cpu = time.perf_counter(), time.thread_time()
+        decision = gate.decide(samples)
+        cpu.append((time.thread_time() - start_cpu) * 1000.0)
+        total.append((time.perf_counter() - start) * 1000.0)
+        start = time.perf_counter()
+        gate.normaliser.normalise(decision.raw_score, gate.profile_stats,
+                                  gate.profile.embedding)
+        norm.append((time.perf_counter() - start) * 1000.0)
+    return {"encoder": encoder.name, "n_utterances": len(total),
+            "p50_ms": round(float(np.percentile(total, 50)), 2),
+            "p95_ms": round(float(np.percentile(total, 95)), 2),
+            "max_ms": round(float(np.max(total)), 2),
+            # CPU time of the calling thread (torch and BLAS run on it alone): what one
+            # core spends, without the waits a loaded machine adds to the wall time.
+            "cpu_p50_ms": round(float(np.percentile(cpu, 50)), 2),
+            "cpu_p95_ms": round(float(np.percentile(cpu, 95)), 2),
+            "normalisation_p95_ms": round(float(np.percentile(norm, 95)), 3)}
+
+
+def plot_det(panels: list[tuple[str, list]], path: pathlib.Path, title: str) -> None:
+    """DET panels on normal-deviate axes, with the goal region and operating points."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from scipy.stats import norm
 
-    ticks = np.array([0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.4, 0.6])
-    low, high = norm.ppf(0.002), norm.ppf(0.7)
-    figure, axes = plt.subplots(figsize=(6.4, 6.0))
-    axes.fill_between([low, norm.ppf(GOAL_FA)], low, norm.ppf(GOAL_FR), color="green",
-                      alpha=0.12, label=f"goal: FA <= {GOAL_FA:.0%}, FR <= {GOAL_FR:.0%}")
-    for label, genuine, impostor, (fa_point, fr_point) in curves:
-        fa, fr = det_points(genuine, impostor)
-        eps = 1e-4
-        line, = axes.plot(norm.ppf(np.clip(fa, eps, 1 - eps)), norm.ppf(np.clip(fr, eps, 1 - eps)),
-                          label=label)
-        axes.plot(norm.ppf(max(fa_point, eps)), norm.ppf(max(fr_point, eps)), "o",
-                  color=line.get_color())
-    axes.plot([low, high], [low, high], ":", color="grey", linewidth=0.8, label="EER line")
-    labels = [f"{t * 100:g}%" for t in ticks]
-    axes.set_xticks(norm.ppf(ticks), labels)
-    axes.set_yticks(norm.ppf(ticks), labels)
-    axes.set_xlim(low, high)
-    axes.set_ylim(low, high)
-    axes.set_xlabel("false accept (impostor passes)")
-    axes.set_ylabel("false reject (enrolled user blocked)")
-    axes.set_title(title, fontsize=9)
-    axes.grid(True, linewidth=0.4)
-    axes.legend(fontsize=7, loc="upper right")
+    ticks = np.array([0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.4])
+    low, high = norm.ppf(0.001), norm.ppf(0.5)
+    figure, all_axes = plt.subplots(1, len(panels), figsize=(6.0 * len(panels), 6.0))
+    for axes, (panel_title, curves) in zip(np.atleast_1d(all_axes), panels, strict=True):
+        axes.fill_between([low, norm.ppf(GOAL_FA)], low, norm.ppf(GOAL_FR), color="green",
+                          alpha=0.12, label=f"goal: FA <= {GOAL_FA:.0%}, FR <= {GOAL_FR:.0%}")
+        for label, style, color, (genuine, impostor), point in curves:
+            _, fa, fr = det_points(genuine, impostor)
+            eps = 1e-4
+            axes.plot(norm.ppf(np.clip(fa, eps, 1 - eps)), norm.ppf(np.clip(fr, eps, 1 - eps)),
+                      style, color=color, label=label)
+            if point is not None:
+                axes.plot(norm.ppf(max(point[0], eps)), norm.ppf(max(point[1], eps)), "o",
+                          color=color)
+        axes.plot([low, high], [low, high], ":", color="grey", linewidth=0.8)
+        labels = [f"{t * 100:g}%" for t in ticks]
+        axes.set_xticks(norm.ppf(ticks), labels)
+        axes.set_yticks(norm.ppf(ticks), labels)
+        axes.set_xlim(low, high)
+        axes.set_ylim(low, high)
+        axes.set_xlabel("false accept (impostor passes)")
+        axes.set_ylabel("false reject (enrolled user blocked)")
+        axes.set_title(panel_title, fontsize=9)
+        axes.grid(True, linewidth=0.4)
+        axes.legend(fontsize=7, loc="upper right")
+    figure.suptitle(title, fontsize=10)
     figure.tight_layout()
-    figure.savefig(path, dpi=120)
+    figure.savefig(path, dpi=110)
     plt.close(figure)
 
 
@@ -186,116 +279,188 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--data", type=pathlib.Path, required=True,
                         help="a Speech Commands-layout folder of real speakers")
     parser.add_argument("--out", type=pathlib.Path, required=True, help="results JSON")
-    parser.add_argument("--min-clips", type=int, default=6,
-                        help="speakers with fewer clips are left out (default 6)")
-    parser.add_argument("--enroll-clips", default="5,3",
-                        help="comma-separated k (clips per enrollment); the first is the "
-                             "headline (default 5,3)")
+    parser.add_argument("--enroll-clips", default="5,3,10",
+                        help="comma-separated k; the first is the headline (default 5,3,10)")
     parser.add_argument("--encoders", default=DEFAULT_ENCODERS,
-                        help="comma-separated SCHEME/PRECISION encoder settings to compare; the "
-                             f"first is the headline (default {DEFAULT_ENCODERS})")
+                        help="comma-separated SCHEME/PRECISION settings; the first is the "
+                             f"headline (default {DEFAULT_ENCODERS})")
+    parser.add_argument("--repeats", type=int, default=3,
+                        help="independent enrollment draws per speaker (default 3)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--cache", type=pathlib.Path, default=DEFAULT_CACHE,
+                        help=f"embedding cache folder (default {DEFAULT_CACHE})")
+    parser.add_argument("--no-latency", action="store_true", help="skip the latency run")
     args = parser.parse_args(argv)
     ks = [int(k) for k in args.enroll_clips.split(",")]
     settings = [item.strip() for item in args.encoders.split(",")]
-    if args.min_clips < max(ks) + 1:
-        parser.error("--min-clips must exceed every k, so each speaker has a held-out clip")
     torch.set_num_threads(1)
     started = time.perf_counter()
-    load_at_start = list(os.getloadavg())  # other jobs on the machine stretch the timings
+    load_at_start = list(os.getloadavg())
 
     folder = SpeechCommandsFolder(args.data)
+    split = speaker_split(folder)
     counts = collections.Counter(clip.speaker for clip in folder.clips)
-    kept = sorted(s for s, n in counts.items() if n >= args.min_clips)
-    clips = [clip for clip in folder.clips if clip.speaker in set(kept)]
-    speakers = [clip.speaker for clip in clips]
-    waveforms = load_waveforms(clips)
-    rng = np.random.default_rng(args.seed)
-    order = list(rng.permutation(kept))
-    halves = {"A": sorted(order[: len(order) // 2]), "B": sorted(order[len(order) // 2:])}
-
     report: dict = {
         "command": " ".join([pathlib.Path(sys.argv[0]).as_posix(), *sys.argv[1:]]),
         "data": str(args.data),
-        "protocol": __doc__.split("\n\n")[1].replace("\n", " "),
+        "protocol": " ".join(__doc__.split("\n\n")[1].split()),
         "goal": {"max_false_accept": GOAL_FA, "max_false_reject": GOAL_FR},
-        "speakers_in_data": len(counts), "min_clips": args.min_clips,
-        "speakers_used": len(kept), "clips_used": len(clips),
-        "halves": {name: {"speakers": len(members),
-                          "clips": sum(counts[m] for m in members)}
-                   for name, members in halves.items()},
-        "seed": args.seed, "torch_threads": torch.get_num_threads(),
+        "speakers_in_data": len(counts), "clips_in_data": sum(counts.values()),
+        "sets": {name: {"speakers": len(members), "clips": sum(counts[m] for m in members),
+                        "speakers_with_more_than_k_clips": {
+                            str(k): sum(1 for m in members if counts[m] > k) for k in ks}}
+                 for name, members in split.items()},
+        "repeats": args.repeats, "seed": args.seed, "torch_threads": torch.get_num_threads(),
         "machine": {"processor": platform.processor() or platform.machine(),
-                    "python": platform.python_version(), "torch": torch.__version__},
-        "encoders": {}, "latency_per_1s_utterance": {}, "results": {},
+                    "cpu_count": os.cpu_count(), "python": platform.python_version(),
+                    "torch": torch.__version__},
+        "normalisation": {"method": "as_norm", "top_k": DEFAULT_TOP_K},
+        "encoders": {}, "shipped": {}, "latency_per_1s_utterance": {},
+        "results": {}, "levers": {}, "as_norm_top_k_on_set_A": {},
     }
-    curves = []
-    for scheme in settings:
-        window_scheme, _, precision = scheme.partition("/")
-        embeddings, seconds, encoder = embed_all(
-            SpeakerEncoder(window_scheme, precision or "float32"), waveforms)
-        report["encoders"][scheme] = encoder
-        report["latency_per_1s_utterance"][scheme] = latency_summary(seconds)
-        report["results"][scheme] = {}
+    headline_setting, headline_k = settings[0], ks[0]
+    curves, room_curves = [], []
+    shipped_threshold = None
+    for setting in settings:
+        scheme = setting.partition("/")[0]
+        clips, embeddings, encoder = cached_embeddings(folder, setting, "clean", args.cache)
+        cohort_path = default_cohort_path(scheme)
+        cohort = Cohort.load(cohort_path)
+        overlap = set(cohort_speakers(cohort_path)) & (set(split["A"]) | set(split["B"]))
+        if overlap:
+            raise SystemExit(f"cohort {cohort_path} holds evaluation speakers {sorted(overlap)}"
+                             "; rebuild it with bench/speaker_cohort.py")
+        report["encoders"][setting] = {**encoder, "cohort": {
+            "file": cohort_path.name, "embeddings": len(cohort.embeddings),
+            "speakers": cohort.n_speakers, "precision": cohort.precision,
+            "digest": cohort.digest}}
+        speakers = np.array([clip.speaker for clip in clips])
+        scorer = Scorer(embeddings, cohort)
+        trials = {(name, k): Trials(speakers, split[name], k, args.repeats,
+                                    np.random.default_rng([args.seed, k, ord(name)]))
+                  for name in ("A", "B") for k in ks}
+        report["results"][setting] = {}
         for k in ks:
-            half_scores = {name: trials(embeddings, speakers, members, k,
-                                        np.random.default_rng([args.seed, k, ord(name)]))
-                           for name, members in halves.items()}
-            folds = []
-            for tune, test in (("A", "B"), ("B", "A")):
-                tune_genuine, tune_impostor = half_scores[tune]
-                genuine, impostor = half_scores[test]
-                test_eer, _ = equal_error_rate(genuine, impostor)
-                tune_eer, tune_eer_threshold = equal_error_rate(tune_genuine, tune_impostor)
-                oracle_fa, _ = rates_at(threshold_for_false_reject(genuine, GOAL_FR),
-                                        genuine, impostor)
-                fold = {
-                    "tune_half": tune, "test_half": test,
-                    "tune_genuine_trials": int(tune_genuine.size),
-                    "tune_impostor_trials": int(tune_impostor.size),
-                    "test_genuine_trials": int(genuine.size),
-                    "test_impostor_trials": int(impostor.size),
-                    "tune_eer": round(tune_eer, 4),
-                    "tune_eer_threshold": round(tune_eer_threshold, 4),
-                    "test_eer": round(test_eer, 4),
-                    "test_false_accept_at_10pct_false_reject_if_tuned_on_test": round(
-                        oracle_fa, 4),
-                    "rules": {},
-                }
-                for rule, choose in THRESHOLD_RULES.items():
-                    threshold = choose(tune_genuine, tune_impostor)
-                    tune_fa, tune_fr = rates_at(threshold, tune_genuine, tune_impostor)
-                    fa, fr = rates_at(threshold, genuine, impostor)
-                    fold["rules"][rule] = {
-                        "threshold": round(threshold, 4),
-                        "tune_false_accept": round(tune_fa, 4),
-                        "tune_false_reject": round(tune_fr, 4),
-                        "test_false_accept": round(fa, 4), "test_false_reject": round(fr, 4),
-                        "goal_met": bool(fa <= GOAL_FA and fr <= GOAL_FR),
-                    }
-                folds.append(fold)
-                if tune == "A" and k == ks[0]:
-                    point = fold["rules"][HEADLINE_RULE]
-                    curves.append((f"{scheme}, k={k}: EER {test_eer:.1%}", genuine, impostor,
-                                   (point["test_false_accept"], point["test_false_reject"])))
-            report["results"][scheme][str(k)] = folds
-    headline = report["results"][settings[0]][str(ks[0])][0]
-    report["headline"] = {
-        "encoder": settings[0], "k": ks[0], "threshold_rule": HEADLINE_RULE,
-        **{key: value for key, value in headline.items() if key != "rules"},
-        **headline["rules"][HEADLINE_RULE],
-    }
+            entry: dict = {"speakers_enrolled": {name: trials[(name, k)].n_speakers
+                                                 for name in ("A", "B")}}
+            for method in ("raw", "as_norm"):
+                scores = {name: scorer.score(trials[(name, k)], method) for name in ("A", "B")}
+                entry[method] = {
+                    f"{tune}->{test}": fold_report(scores[tune][:2], scores[test][:2])
+                    for tune, test in (("A", "B"), ("B", "A"))}
+                if setting == headline_setting and method == "as_norm" and k == headline_k:
+                    shipped_threshold = entry[method]["A->B"]["threshold"]
+            report["results"][setting][str(k)] = entry
+        # What traj_cnn.speaker_gate ships: per k, the as-norm threshold tuned on A and the
+        # rates it gave on B (DEFAULT_THRESHOLDS, EXPECTED_RATES; a test keeps them equal).
+        report["shipped"][setting] = {
+            str(k): {key: report["results"][setting][str(k)]["as_norm"]["A->B"][key]
+                     for key in ("threshold", "test_false_accept", "test_false_reject")}
+            for k in ks}
+        if not args.no_latency:
+            report["latency_per_1s_utterance"][setting] = gate_latency(
+                setting, [c for c in clips if c.speaker in set(split["B"])],
+                report["shipped"][setting][str(headline_k)]["threshold"])
+        if setting != headline_setting:
+            continue
+        # The shipped thresholds: per k, as-norm, tuned on A (the gate interpolates
+        # between them for other clip counts); and the k=5 one used for every k.
+        shipped = {str(k): report["results"][setting][str(k)]["as_norm"]["A->B"]["threshold"]
+                   for k in ks}
+        report["shipped_thresholds"] = shipped
+        report["one_threshold_for_every_k"] = {"threshold": shipped_threshold}
+        for k in ks:
+            for name in ("A", "B"):
+                genuine, impostor, _ = scorer.score(trials[(name, k)])
+                fa, fr = rates_at(shipped_threshold, genuine, impostor)
+                report["one_threshold_for_every_k"][f"k={k}, set {name}"] = {
+                    "false_accept": round(fa, 4), "false_reject": round(fr, 4)}
+            raw_threshold = report["results"][setting][str(headline_k)]["raw"]["A->B"][
+                "threshold"]
+            color = K_COLORS.get(k, "black")
+            test = scorer.score(trials[("B", k)], "raw")
+            curves.append((f"raw cosine, k={k}", "--", color, test[:2],
+                           rates_at(raw_threshold, *test[:2]) if k == headline_k else None))
+            test = scorer.score(trials[("B", k)])
+            curves.append((f"AS-norm, k={k}", "-", color, test[:2],
+                           rates_at(shipped[str(k)], *test[:2])))
+        # Levers and the choice of top_k, on set A only (set B only reports).
+        for top_k in TOP_KS:
+            genuine, impostor, _ = scorer.score(trials[("A", headline_k)], "as_norm", top_k)
+            report["as_norm_top_k_on_set_A"][str(top_k)] = {
+                "eer": round(equal_error_rate(genuine, impostor), 4),
+                "false_accept_at_10pct_false_reject": round(fa_at_fr(genuine, impostor), 4)}
+        for method in LEVERS:
+            scores = {name: scorer.score(trials[(name, headline_k)], method)
+                      for name in ("A", "B")}
+            report["levers"][method] = fold_report(scores["A"][:2], scores["B"][:2])
+        # Enrollment quality: FR per bin of the enrollment clips' mean mutual score.
+        report["enrollment_quality"] = {}
+        for k in ks:
+            for name in ("A", "B"):
+                genuine, _, per_profile = scorer.score(trials[(name, k)])
+                report["enrollment_quality"][f"k={k}, set {name}"] = quality_table(
+                    scorer.embeddings, trials[(name, k)], per_profile, shipped[str(k)])
+        # The same room for everyone: clips re-embedded after simulate_room.
+        room_clips, room_embeddings, _ = cached_embeddings(folder, setting, "room", args.cache)
+        if [c.relative_name for c in room_clips] != [c.relative_name for c in clips]:
+            raise SystemExit("room and clean embeddings list different clips")
+        room = Scorer(room_embeddings, cohort)
+        report["same_room"] = {}
+        for method, threshold in (("raw", raw_threshold), ("as_norm", shipped_threshold)):
+            scores = {name: room.score(trials[(name, headline_k)], method)
+                      for name in ("A", "B")}
+            report["same_room"][method] = {
+                "at_clean_threshold_A->B": fold_report(scores["A"][:2], scores["B"][:2],
+                                                       threshold),
+                "retuned_on_room_A->B": fold_report(scores["A"][:2], scores["B"][:2])}
+            clean = (scorer.score(trials[("B", headline_k)], method) if method == "raw"
+                     else scorer.score(trials[("B", headline_k)]))
+            label, style = ("raw cosine", "--") if method == "raw" else ("AS-norm", "-")
+            room_curves.append((f"{label}, own microphones", style, "tab:blue", clean[:2],
+                                rates_at(threshold, *clean[:2])))
+            room_curves.append((f"{label}, same room + mic + noise", style, "tab:red",
+                                scores["B"][:2], rates_at(threshold, *scores["B"][:2])))
+        # Not shippable (the room is the user's), but it shows what a matched cohort does:
+        # the cohort speakers' clips through the same room.
+        cohort_rows = [row for row, clip in enumerate(clips)
+                       if clip.speaker in set(cohort_speakers(cohort_path))]
+        matched = Scorer(room_embeddings, Cohort(room_embeddings[cohort_rows], scheme,
+                                                 cohort.encoder_version, "room", 0))
+        scores = {name: matched.score(trials[(name, headline_k)]) for name in ("A", "B")}
+        report["same_room"]["as_norm_with_cohort_through_the_room"] = {
+            "at_clean_threshold_A->B": fold_report(scores["A"][:2], scores["B"][:2],
+                                                   shipped_threshold),
+            "retuned_on_room_A->B": fold_report(scores["A"][:2], scores["B"][:2])}
+        # Lever: accept only when the raw cosine also clears its own (set A) threshold.
+        report["same_room"]["as_norm_and_raw_floor"] = {"raw_threshold": raw_threshold,
+                                                         "threshold": shipped_threshold}
+        for condition, source in (("clean", scorer), ("room", room)):
+            raw_b = source.score(trials[("B", headline_k)], "raw")
+            norm_b = source.score(trials[("B", headline_k)])
+            passed = [(raw_b[i] >= raw_threshold) & (norm_b[i] >= shipped_threshold)
+                      for i in (0, 1)]
+            report["same_room"]["as_norm_and_raw_floor"][f"{condition}_set_B"] = {
+                "false_accept": round(float(np.mean(passed[1])), 4),
+                "false_reject": round(float(1.0 - np.mean(passed[0])), 4)}
+        room_curves.append(("AS-norm, same room, cohort through the room too", ":",
+                            "tab:purple", scores["B"][:2], None))
+    headline = report["results"][headline_setting][str(headline_k)]["as_norm"]["A->B"]
+    report["headline"] = {"encoder": headline_setting, "k": headline_k,
+                          "score": "as_norm", "fold": "A->B", **headline}
     report["load_average_start_end"] = [load_at_start, list(os.getloadavg())]
     report["wall_s"] = round(time.perf_counter() - started, 1)
 
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=1) + "\n")
     plot_path = args.out.with_suffix(".png")
-    plot_det(curves, plot_path,
-             f"speaker gate, Speech Commands test half B ({len(halves['B'])} speakers)\n"
-             f"dots: at the threshold tuned on half A ({HEADLINE_RULE})")
+    plot_det([(f"{headline_setting}: raw vs AS-norm, k = enrollment clips", curves),
+              (f"k={headline_k}: own microphones vs one simulated room", room_curves)],
+             plot_path,
+             f"speaker gate on Speech Commands set B ({len(split['B'])} speakers, never in "
+             "the cohort or the threshold choice); dots: at the threshold chosen on set A")
     print(json.dumps({"headline": report["headline"],
-                      "latency_per_1s_utterance": report["latency_per_1s_utterance"],
+                      "latency": report.get("latency_per_1s_utterance"),
                       "wall_s": report["wall_s"]}, indent=1))
     print(f"wrote {args.out} and {plot_path}")
     return 0

@@ -36,7 +36,8 @@ from traj_cnn.errors import TrajCnnError
 
 COHORT_FORMAT = "speech_hand_speaker_cohort"
 COHORT_FORMAT_VERSION = 1
-# Chosen on evaluation set A only (bench/results/speaker_gate.json, "as_norm_top_k").
+# On evaluation set A (bench/results/speaker_gate.json, "as_norm_top_k_on_set_A") top_k
+# 25-200 tie (FA at 10 % FR 1.76-1.81 %); all 398 (plain s-norm) is worse (2.29 %).
 DEFAULT_TOP_K = 100
 MIN_STD = 1e-3  # a cohort of near-identical scores must not divide by ~0
 

@@ -15,13 +15,14 @@ result is identical to resemblyzer's).
 
 Window schemes (bench/speaker_gate_eval.py, bench/results/speaker_gate.json):
 ``partials`` (default) is resemblyzer's: 1.6 s windows, so a one-second word is
-zero-padded to 160 frames; EER 4.8-5.1 % on one-second Speech Commands words.
-``utterance`` runs the LSTM once over the utterance's own (VAD-trimmed, ~65) frames, a
-third of the work, but scored worse (EER 4.6 % and 6.4 % on the two halves); longer
-utterances still go through partials. In float32 ``partials`` takes ~11 ms p50 per
+zero-padded to 160 frames; with AS-norm and 5 clips, EER 3.5-4.9 % on Speech Commands
+speakers the gate never met. ``utterance`` runs the LSTM once over the utterance's own
+(VAD-trimmed, ~65) frames, a third of the work, and scores a little worse (EER 4.0-4.4 %);
+longer utterances still go through partials. In float32 ``partials`` takes ~11 ms p50 per
 utterance on this machine's Xeon (one torch thread), over the 10 ms budget; in bfloat16
-on a CPU with native bfloat16 it takes ~6.5 ms with the same error rates, hence
+on a CPU with native bfloat16 it takes ~6.5-7 ms with the same error rates, hence
 ``precision="auto"``. Without native bfloat16 choose ``utterance`` to stay in budget.
+The normalisation adds ~0.05-0.1 ms.
 
 Score: the cosine similarity of the utterance's embedding and the profile's (the
 normalised mean of the enrollment embeddings; GE2E embeddings pass a ReLU, so cosines
