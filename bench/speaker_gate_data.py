@@ -19,7 +19,7 @@ clip, fixed seed). Crowd-sourced speakers each recorded on their own phone or la
 the channel is part of what tells them apart; this takes that cue away.
 
 Embeddings are cached per file, encoder and condition under --cache (default
-/work/cache18, outside the repository) so a rerun costs seconds.
+~/.cache/speech_hand/speaker_gate, outside the repository) so a rerun costs seconds.
 """
 
 from __future__ import annotations
@@ -47,7 +47,7 @@ SPLIT_SEED = 18
 MIN_ENROLL_CLIPS = 6
 COHORT_ENROLLABLE_SPEAKERS = 30
 CONDITIONS = ("clean", "room")
-DEFAULT_CACHE = pathlib.Path("/work/cache18")
+DEFAULT_CACHE = pathlib.Path("~/.cache/speech_hand/speaker_gate").expanduser()
 ROOM_RT60_S = 0.4
 ROOM_SNR_DB = 20.0
 ROOM_NOISE = "doing_the_dishes.wav"

@@ -133,7 +133,7 @@ def test_missing_profile_is_an_error_naming_enroll(tmp_path):
     lambda data: json.dumps({**data, "embedding": data["embedding"][:10]}),
     lambda data: json.dumps({**data, "embedding": [2 * x for x in data["embedding"]]}),
     lambda data: json.dumps({**data, "threshold": 25.0}),
-    lambda data: json.dumps({**data, "threshold": -1.0}),
+    lambda data: json.dumps({**data, "threshold": 0.791}),
     lambda data: json.dumps({**data, "score": "cosine"}),
     lambda data: json.dumps({**data, "enrollment": data["enrollment"][:4]}),
     lambda data: json.dumps({**data, "embedding": data["enrollment"][0]}),
@@ -157,8 +157,9 @@ def test_profile_of_another_encoder_version_is_refused(encoder):
 
 def test_threshold_outside_the_normalised_range_is_refused(encoder):
     profile = _profile(encoder_name=encoder.name, encoder_version=encoder.version)
-    with pytest.raises(TrajCnnError, match=r"\(0, 20\]"):
-        SpeakerGate(profile, threshold=0.0, encoder=encoder)
+    for wrong in (0.0, 0.791):  # 0.791: a cosine threshold from before normalisation
+        with pytest.raises(TrajCnnError, match=r"\[1, 20\].*cosine thresholds"):
+            SpeakerGate(profile, threshold=wrong, encoder=encoder)
     gate = SpeakerGate(profile, encoder=encoder)
     with pytest.raises(TrajCnnError, match="normalised score"):
         gate.set_threshold(25.0)
@@ -383,8 +384,8 @@ def test_enroll_from_folder_writes_a_profile_that_gates_that_speaker(
     assert enroll_command.run(args) == 2  # exists: needs --overwrite
     assert "--overwrite" in capsys.readouterr().err
     assert enroll_command.run(_enroll_args(from_folder=voices, speaker="espeak", out=out,
-                                           overwrite=True, threshold=0.7)) == 0
-    assert VoiceProfile.load(out).threshold == 0.7
+                                           overwrite=True, threshold=3.0)) == 0
+    assert VoiceProfile.load(out).threshold == 3.0
 
 
 def test_enroll_from_folder_of_an_unknown_speaker_lists_the_speakers(voices, tmp_path,

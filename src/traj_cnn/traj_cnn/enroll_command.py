@@ -298,8 +298,8 @@ def _enroll(args: argparse.Namespace) -> int:
         print(f"  warning: {message}; kept because of --accept-spread")
     elif quality.verdict == "spread":
         print(f"  warning: the clips are spread (mutual mean {quality.mutual_mean:.3f} < "
-              f"{speaker_gate.SPREAD_WARN_MUTUAL}): such profiles rejected 12-17 % of their "
-              "own user's words in the evaluation, against <= 8 % above it; consider "
+              f"{speaker_gate.SPREAD_WARN_MUTUAL}): such profiles rejected 12-28 % of their "
+              "own user's words in the evaluation, against <= 9 % above it; consider "
               "re-recording in a quieter place or adding clips (--add)")
     profile = VoiceProfile.from_embeddings(encoder, embeddings, args.threshold, source)
     written = profile.save(out)

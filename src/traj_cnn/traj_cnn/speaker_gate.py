@@ -91,8 +91,10 @@ EXPECTED_RATES: dict[str, dict[int, tuple[float, float]]] = {
     "utterance/float32": {3: (0.0306, 0.0944), 5: (0.0243, 0.0688), 10: (0.0239, 0.0597)},
 }
 DEFAULT_THRESHOLD = DEFAULT_THRESHOLDS["partials/float32"][5]
-# Normalised thresholds are cohort standard deviations above the closest impostors: a
-# usable one is positive and well below this.
+# Normalised thresholds are cohort standard deviations above the closest impostors. Below
+# 1 the gate passes >= 7 % of impostors (set A, k = 5); the floor also refuses a cosine
+# threshold (0-1] carried over from before normalisation, which would open the gate.
+MIN_THRESHOLD = 1.0
 MAX_THRESHOLD = 20.0
 NO_VOICE_SCORE = float("-inf")
 # Enrollment quality levels on the mean mutual cosine of the enrollment clips, from the
@@ -430,11 +432,12 @@ def _utc_now() -> str:
 def check_threshold(threshold: float, origin: str = "speaker gate") -> float:
     """A normalised-score threshold, validated; TrajCnnError naming the range otherwise."""
     value = float(threshold)
-    if not (0.0 < value <= MAX_THRESHOLD):
+    if not (MIN_THRESHOLD <= value <= MAX_THRESHOLD):
         raise TrajCnnError(
-            f"{origin}: speaker threshold must be in (0, {MAX_THRESHOLD:g}] (a normalised "
-            f"score, cohort standard deviations), got {threshold}; "
-            f"{DEFAULT_THRESHOLD} is the evaluated default"
+            f"{origin}: speaker threshold must be in [{MIN_THRESHOLD:g}, {MAX_THRESHOLD:g}] "
+            f"(a normalised score, cohort standard deviations; cosine thresholds in (0, 1] "
+            f"from before normalisation no longer apply), got {threshold}; "
+            f"{DEFAULT_THRESHOLD} is the evaluated default for 5 clips"
         )
     return value
 
@@ -563,9 +566,9 @@ class VoiceProfile:
         if version == 1:
             if not 0.0 < threshold <= 1.0:
                 raise ValueError(f"threshold must be in (0, 1], got {threshold!r}")
-            default = DEFAULT_THRESHOLDS.get(_setting(str(data["encoder_name"])), {}) and (
-                default_threshold(_setting(str(data["encoder_name"])), n_utterances))
-            default = default or DEFAULT_THRESHOLD  # an unknown encoder is refused later
+            setting = _setting(str(data["encoder_name"]))
+            default = (default_threshold(setting, n_utterances) if setting in
+                       DEFAULT_THRESHOLDS else DEFAULT_THRESHOLD)  # unknown: refused later
             notes.append(
                 f"voice profile {source} is format 1: its cosine threshold {threshold:g} "
                 f"does not apply to normalised scores, so the default {default:g} is used, "
@@ -575,9 +578,9 @@ class VoiceProfile:
         else:
             if data.get("score") != "as_norm":
                 raise ValueError(f"score {data.get('score')!r}, this build scores 'as_norm'")
-            if not 0.0 < threshold <= MAX_THRESHOLD:
-                raise ValueError(f"threshold must be in (0, {MAX_THRESHOLD:g}], got "
-                                 f"{threshold!r}")
+            if not MIN_THRESHOLD <= threshold <= MAX_THRESHOLD:
+                raise ValueError(f"threshold must be in [{MIN_THRESHOLD:g}, "
+                                 f"{MAX_THRESHOLD:g}], got {threshold!r}")
             rows = data["enrollment"]
             if not isinstance(rows, list) or len(rows) != n_utterances:
                 raise ValueError("enrollment must hold one embedding per utterance")
