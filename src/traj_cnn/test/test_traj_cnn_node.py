@@ -326,3 +326,31 @@ def test_gate_on_without_a_profile_is_a_clear_error_not_a_silent_pass(tmp_path):
     out, _ = proc.communicate(timeout=60)
     assert proc.returncode == 2
     assert "speech-hand enroll" in out.decode()
+
+
+def test_format_1_voice_profile_still_gates_and_the_node_says_to_re_enroll(voice_profile,
+                                                                           tmp_path):
+    import json
+
+    data = json.loads(Path(voice_profile).read_text())
+    old = {key: data[key] for key in ("format", "encoder_name", "encoder_version",
+                                      "n_utterances", "created", "source", "embedding")}
+    old.update(format_version=1, threshold=0.791)  # as written before normalisation
+    path = tmp_path / "old_profile.json"
+    path.write_text(json.dumps(old))
+    proc = start_node("speaker_gate:=enabled", f"speaker_profile:={path}",
+                      "diagnostics_period_s:=0.3")
+    feeder = Feeder()
+    try:
+        deadline = time.monotonic() + 90
+        while feeder.diag.get("speaker_gate") != "on" and time.monotonic() < deadline:
+            feeder.spin(0.1)
+            assert proc.poll() is None, proc.stdout.read().decode()
+        assert feeder.diag.get("speaker_gate") == "on"
+    finally:
+        feeder.close()
+        os.killpg(proc.pid, signal.SIGINT)
+        out, _ = proc.communicate(timeout=20)
+    log = out.decode()
+    assert "is format 1" in log and "0.791 does not apply" in log, log
+    assert "speech-hand enroll --overwrite" in log
