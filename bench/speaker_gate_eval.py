@@ -25,10 +25,11 @@ effect on each profile's FR is tabulated on set A, which sets the enroll command
 and refuse levels, and reported on B.
 
 Latency: the whole gate (encoder, cosine, normalisation) on 300 clips, torch on one
-thread, on this machine as it was (load average in the JSON): wall time, and the
-thread's CPU time (what one core spends, without a busy machine's waits).
+thread, on this machine as it was (load average in the JSON): wall time of the first
+run, the thread's CPU time, and each utterance's fastest of 3 runs (what a core that
+other jobs leave alone spends).
 
-Writes the JSON to --out and the DET plot beside it (.png).
+Writes the JSON to --out, its tables (.md) and the DET plot (.png) beside it.
 """
 
 from __future__ import annotations
@@ -72,6 +73,7 @@ DEFAULT_ENCODERS = "partials/bfloat16,partials/float32,utterance/bfloat16,uttera
 GOAL_FA = 0.03
 GOAL_FR = 0.10
 TOP_KS = (25, 50, 100, 200, 400)
+LATENCY_REPEATS = 3
 K_COLORS = {3: "tab:red", 5: "tab:blue", 10: "tab:green"}
 LEVERS = ("raw", "z_norm", "t_norm", "s_norm", "as_norm")
 QUALITY_BINS = (0.0, 0.65, 0.70, 0.75, 0.80, 0.85, 1.01)
@@ -213,12 +215,17 @@ def gate_latency(encoder_setting: str, clips: list, threshold: float, n: int = 3
     gate = SpeakerGate(profile, encoder=encoder)
     encoder.load()
     gate.decide(waveforms[5])  # first call pays one-off allocations: not timed
-    total, cpu, norm = [], [], []
+    total, best, cpu, norm = [], [], [], []
     for samples in waveforms[5:]:
-        start, start_cpu = time.perf_counter(), time.thread_time()
-        decision = gate.decide(samples)
-        cpu.append((time.thread_time() - start_cpu) * 1000.0)
-        total.append((time.perf_counter() - start) * 1000.0)
+        walls = []
+        for attempt in range(LATENCY_REPEATS):
+            start, start_cpu = time.perf_counter(), time.thread_time()
+            decision = gate.decide(samples)
+            walls.append((time.perf_counter() - start) * 1000.0)
+            if attempt == 0:
+                cpu.append((time.thread_time() - start_cpu) * 1000.0)
+        total.append(walls[0])
+        best.append(min(walls))
         start = time.perf_counter()
         gate.normaliser.normalise(decision.raw_score, gate.profile_stats,
                                   gate.profile.embedding)
@@ -227,11 +234,53 @@ def gate_latency(encoder_setting: str, clips: list, threshold: float, n: int = 3
             "p50_ms": round(float(np.percentile(total, 50)), 2),
             "p95_ms": round(float(np.percentile(total, 95)), 2),
             "max_ms": round(float(np.max(total)), 2),
-            # CPU time of the calling thread (torch and BLAS run on it alone): what one
-            # core spends, without the waits a loaded machine adds to the wall time.
+            # CPU time of the calling thread (torch and BLAS run on it alone).
             "cpu_p50_ms": round(float(np.percentile(cpu, 50)), 2),
             "cpu_p95_ms": round(float(np.percentile(cpu, 95)), 2),
+            # Each utterance's fastest of LATENCY_REPEATS runs: what a core that other
+            # jobs leave alone spends (this 2-core machine is shared).
+            f"best_of_{LATENCY_REPEATS}_p50_ms": round(float(np.percentile(best, 50)), 2),
+            f"best_of_{LATENCY_REPEATS}_p95_ms": round(float(np.percentile(best, 95)), 2),
             "normalisation_p95_ms": round(float(np.percentile(norm, 95)), 3)}
+
+
+def markdown(report: dict) -> str:
+    """The results as the tables bench/results/speaker_gate.md holds."""
+    def pct(value: float) -> str:
+        return f"{value * 100:.1f} %"
+
+    lines = [f"# Speaker gate on unseen speakers (`{report['command']}`)", "",
+             "Threshold chosen on set A, rates on set B (B->A in brackets); cohort, A and B "
+             "are disjoint speakers. Goal: FA <= 3 % at FR <= 10 %.", "",
+             "| encoder | k | raw FA / FR | AS-norm FA / FR | (B->A) | AS-norm EER |",
+             "| --- | --- | --- | --- | --- | --- |"]
+    for setting, by_k in report["results"].items():
+        for k, entry in sorted(by_k.items(), key=lambda item: int(item[0])):
+            raw, norm, back = entry["raw"]["A->B"], entry["as_norm"]["A->B"], entry[
+                "as_norm"]["B->A"]
+            lines.append(
+                f"| {setting} | {k} | {pct(raw['test_false_accept'])} / "
+                f"{pct(raw['test_false_reject'])} | {pct(norm['test_false_accept'])} / "
+                f"{pct(norm['test_false_reject'])} | {pct(back['test_false_accept'])} / "
+                f"{pct(back['test_false_reject'])} | {pct(norm['test_eer'])} |")
+    lines += ["", "Same room, microphone and noise for every clip (k = "
+              f"{report['headline']['k']}, {report['headline']['encoder']}, set B):", "",
+              "| score | threshold | FA / FR | EER |", "| --- | --- | --- | --- |"]
+    for method, entry in report["same_room"].items():
+        for when, row in entry.items():
+            if isinstance(row, dict) and "test_false_accept" in row:
+                lines.append(f"| {method} | {when} | {pct(row['test_false_accept'])} / "
+                             f"{pct(row['test_false_reject'])} | {pct(row['test_eer'])} |")
+    lines += ["", "Whole gate per 1 s utterance, one torch thread:", "",
+              f"| encoder | p50 | p95 | best of {LATENCY_REPEATS}: p50 | p95 | "
+              "normalisation p95 |", "| --- | --- | --- | --- | --- | --- |"]
+    for setting, row in report["latency_per_1s_utterance"].items():
+        best = f"best_of_{LATENCY_REPEATS}"
+        lines.append(f"| {setting} | {row['p50_ms']} ms | {row['p95_ms']} ms | "
+                     f"{row[best + '_p50_ms']} ms | {row[best + '_p95_ms']} ms | "
+                     f"{row['normalisation_p95_ms']} ms |")
+    lines += ["", f"Load average at start and end: {report['load_average_start_end']}.", ""]
+    return "\n".join(lines)
 
 
 def plot_det(panels: list[tuple[str, list]], path: pathlib.Path, title: str) -> None:
@@ -453,6 +502,7 @@ def main(argv: list[str] | None = None) -> int:
 
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=1) + "\n")
+    args.out.with_suffix(".md").write_text(markdown(report))
     plot_path = args.out.with_suffix(".png")
     plot_det([(f"{headline_setting}: raw vs AS-norm, k = enrollment clips", curves),
               (f"k={headline_k}: own microphones vs one simulated room", room_curves)],
@@ -462,7 +512,7 @@ def main(argv: list[str] | None = None) -> int:
     print(json.dumps({"headline": report["headline"],
                       "latency": report.get("latency_per_1s_utterance"),
                       "wall_s": report["wall_s"]}, indent=1))
-    print(f"wrote {args.out} and {plot_path}")
+    print(f"wrote {args.out}, {args.out.with_suffix('.md')} and {plot_path}")
     return 0
 
 

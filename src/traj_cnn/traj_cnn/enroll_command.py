@@ -273,7 +273,7 @@ def _enroll(args: argparse.Namespace) -> int:
             raise TrajCnnError(f"enrollment clip {label} holds no voice ({error}); re-record "
                                "or remove it") from None
     if previous is not None:
-        labels = [f"earlier clip {n + 1}" for n in range(previous.n_utterances)] + labels
+        labels = [f"#{n + 1} of the profile" for n in range(previous.n_utterances)] + labels
         embeddings = [*previous.enrollment, *embeddings]
         source = f"{previous.source}; added {source}"
     if len(embeddings) < MIN_ENROLL_UTTERANCES:
