@@ -116,8 +116,10 @@ def cached_embeddings(folder: SpeechCommandsFolder, setting: str, condition: str
 
     clips = sorted(folder.clips, key=lambda clip: clip.relative_name)
     names = [clip.relative_name for clip in clips]
-    key = hashlib.sha256("\n".join([str(folder.root.resolve()), *names]).encode()
-                         ).hexdigest()[:12]
+    recipe = [str(folder.root.resolve()), *names]
+    if condition == "room":  # a changed room is another cache entry
+        recipe.append(repr((ROOM_RT60_S, ROOM_SNR_DB, ROOM_NOISE, ROOM_BAND_HZ)))
+    key = hashlib.sha256("\n".join(recipe).encode()).hexdigest()[:12]
     scheme, _, precision = setting.partition("/")
     encoder = SpeakerEncoder(scheme, precision or "float32")
     path = cache / f"embeddings_{key}_{scheme}_{encoder.precision}_{condition}.npz"
@@ -142,16 +144,3 @@ def cached_embeddings(folder: SpeechCommandsFolder, setting: str, condition: str
     temporary.replace(path)
     return clips, embeddings, {"name": encoder.name, "version": encoder.version}
 
-
-if __name__ == "__main__":  # fill the cache: speaker_gate_data.py DATA SETTING CONDITION...
-    import time
-
-    import torch
-
-    torch.set_num_threads(1)
-    data_folder = SpeechCommandsFolder(sys.argv[1])
-    for item in sys.argv[2:]:
-        wanted, _, wanted_condition = item.partition(":")
-        began = time.perf_counter()
-        got = cached_embeddings(data_folder, wanted, wanted_condition or "clean")
-        print(item, got[1].shape, f"{time.perf_counter() - began:.0f} s", flush=True)
