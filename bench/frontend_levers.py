@@ -66,6 +66,8 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--levers", default=",".join(LEVERS))
     parser.add_argument("--folds", type=int, default=5)
+    parser.add_argument("--only-folds", type=int, default=None,
+                        help="score only the first N folds of the split (costly levers)")
     parser.add_argument("--out", type=pathlib.Path,
                         default=REPO / "bench" / "results" / "frontend_levers.json")
     args = parser.parse_args()
@@ -85,7 +87,8 @@ def main() -> int:
         if key not in loaded:
             loaded[key] = load_data(config, log=print)
         started = time.monotonic()
-        report = cross_validate(config, loaded[key], log=print)
+        report = cross_validate(config, loaded[key], log=lambda m: print(m, flush=True),
+                                folds_to_run=args.only_folds)
         summary = report["real"]["summary"]
         held = report["heldout_synthetic"]["summary"]
         results["levers"][name] = {
@@ -94,6 +97,7 @@ def main() -> int:
                        for k, v in dataclasses.asdict(config).items()
                        if k not in ("data_dirs", "heldout_dirs", "out_dir", "cache_dir")},
             "trains_on": kind,
+            "folds_run": report["folds_run"],
             "real_cv": summary,
             "heldout_synthetic": held,
             "seconds": time.monotonic() - started,
@@ -120,14 +124,15 @@ def _cell(stat: dict) -> str:
 def write_markdown(results: dict, path: pathlib.Path) -> None:
     """The card's CV table."""
     lines = [
-        "| lever | what | real CV: paper-weighted RMSE | command acc. | false act. "
+        "| lever | what | folds | real CV: paper-weighted RMSE | command acc. | false act. "
         "| held-out TTS: command acc. | FA everyday words | FA resembling a command |",
-        "|---|---|---:|---:|---:|---:|---:|---:|",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for name, row in results["levers"].items():
         real, held = row["real_cv"], row["heldout_synthetic"]
         lines.append(
-            f"| {name} | {row['what']} | {_cell(real['paper_weighted_rmse'])} | "
+            f"| {name} | {row['what']} | {row.get('folds_run', 5)} of 5 | "
+            f"{_cell(real['paper_weighted_rmse'])} | "
             f"{_cell(real['command_accuracy'])} | {_cell(real['false_activation_rate'])} | "
             f"{_cell(held['command_accuracy'])} | "
             f"{_cell(held['false_activation_everyday_words'])} | "

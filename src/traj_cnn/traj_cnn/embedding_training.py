@@ -253,9 +253,13 @@ class ClipSet:
         if not sets:
             return ClipSet([], np.zeros((1, 0, 96, CACHE_FRAMES), np.float16),
                            np.zeros(0, bool))
-        variants = min(s.maps.shape[0] for s in sets)
-        return ClipSet([c for s in sets for c in s.clips],
-                       np.concatenate([s.maps[:variants] for s in sets], axis=1),
+        # Sets with fewer cached placements repeat their evaluation placement up to the
+        # largest count; train_head draws each clip only among its own set's variants.
+        variants = max(s.maps.shape[0] for s in sets)
+        padded = [s.maps if s.maps.shape[0] == variants else np.concatenate(
+            [s.maps, np.repeat(s.maps[:1], variants - s.maps.shape[0], axis=0)])
+            for s in sets]
+        return ClipSet([c for s in sets for c in s.clips], np.concatenate(padded, axis=1),
                        np.concatenate([s.synthetic for s in sets]))
 
 
@@ -538,12 +542,17 @@ def load_data(config: EmbeddingTrainConfig, log: Callable[[str], None]) -> Loade
 
 
 def cross_validate(config: EmbeddingTrainConfig, data: LoadedData,
-                   log: Callable[[str], None] = _log) -> dict[str, Any]:
-    """``cv_folds`` speaker-grouped folds over the real clips; reports per fold and summary."""
+                   log: Callable[[str], None] = _log,
+                   folds_to_run: int | None = None) -> dict[str, Any]:
+    """``cv_folds`` speaker-grouped folds over the real clips; reports per fold and summary.
+
+    ``folds_to_run`` scores only the first folds of the same split (for costly levers on
+    a small machine; the report says how many ran)."""
     folds = speaker_folds(data.real.clips, config.cv_folds, config.seed)
     real_reports, heldout_reports = [], []
     started = time.monotonic()
-    for fold in range(config.cv_folds):
+    run = config.cv_folds if folds_to_run is None else min(folds_to_run, config.cv_folds)
+    for fold in range(run):
         train_set = ClipSet.join([data.real.subset(np.flatnonzero(folds != fold)), data.synth])
         test_set = data.real.subset(np.flatnonzero(folds == fold))
         model, normaliser, _ = train_head(train_set, data.vocabulary, config,
@@ -562,6 +571,7 @@ def cross_validate(config: EmbeddingTrainConfig, data: LoadedData,
             f"{r['command_accuracy']:.3f}, false activations {r['false_activation_rate']:.3f}")
     return {
         "folds": config.cv_folds,
+        "folds_run": run,
         "speakers": len({c.speaker for c in data.real.clips}),
         "real": {"summary": summarise_folds(real_reports), "per_fold": real_reports},
         "heldout_synthetic": ({"summary": summarise_folds(heldout_reports),
