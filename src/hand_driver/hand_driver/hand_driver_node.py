@@ -28,20 +28,42 @@ Also publishes ``/hand/controller_state`` (hand_msgs/FingerControllerState: traj
 setpoint, measurement, error, output per finger) for tuning, and status on
 ``/diagnostics``.
 
-QoS: trajectory RELIABLE KEEP_LAST 10 with AUTOMATIC liveliness (1 s lease, matching
-traj_cnn); motor command and joint states RELIABLE with small depth (only the newest
-sample matters to a control loop; standard tools subscribe reliable).
+Parameters: every one is declared with its range or choices (``ros2 param describe``);
+a bad start value is one FATAL line and exit status 2. Gains, limits, the setpoint
+profile, the timeouts and the emulated faults are live: a run-time set is validated
+as a whole configuration (the same ``control_settings`` as at start) and then applied
+bumplessly, or refused with the reason; everything else is read-only.
+
+Threads: the control loop runs in its own thread on absolute deadlines; the executor
+serves the inputs, parameters and diagnostics, so neither delays the other.
+
+QoS: trajectory data comes from a RELIABLE KEEP_LAST 10 subscription that every
+publisher matches (``ros2 topic pub`` included); a second, best-effort subscription
+requests a 1 s liveliness lease only to watch the publishers that offer one (traj_cnn),
+so a SIGKILLed traj_cnn is still noticed within about a second. A lease-less publisher
+logs once that this watcher requests an incompatible QoS: its data still arrives.
+Motor command and joint states RELIABLE with small depth (only the newest sample
+matters to a control loop; standard tools subscribe reliable).
 """
 
 from __future__ import annotations
 
 import math
+import threading
 import time
+from typing import Any
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from hand_msgs.msg import FingerControllerState
-from rcl_interfaces.msg import ParameterDescriptor
+from node_common.guards import Throttle, guarded
+from node_common.parameters import (
+    FATAL_EXIT_CODE,
+    LiveParameters,
+    Param,
+    ParameterError,
+    declare_all,
+)
 from rclpy.duration import Duration
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException
@@ -52,16 +74,80 @@ from std_msgs.msg import Float32MultiArray
 
 from hand_driver.errors import HandDriverError
 from hand_driver.fingers import FINGER_NAMES
-from hand_driver.pid import DEFAULT_GAINS, HandPid, gains_from_mapping
+from hand_driver.pid import DEFAULT_GAINS, HandPid, PidGains, gains_from_mapping
 from hand_driver.setpoint_profile import HandSetpointProfile, ProfileLimits
 
-TRAJECTORY_QOS = QoSProfile(
-    depth=10, reliability=ReliabilityPolicy.RELIABLE,
+# Data comes from a subscription every publisher matches (the default QoS of
+# `ros2 topic pub` and of rclpy offers an infinite liveliness lease). A second,
+# best-effort subscription requests the 1 s lease only to watch liveliness: it matches
+# the publishers that offer one (traj_cnn) and reports when they die, even by SIGKILL.
+TRAJECTORY_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+LIVELINESS_WATCH_QOS = QoSProfile(
+    depth=1, reliability=ReliabilityPolicy.BEST_EFFORT,
     liveliness=LivelinessPolicy.AUTOMATIC, liveliness_lease_duration=Duration(seconds=1.0))
 COMMAND_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
 STATE_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 GAIN_KEYS = ("p", "i", "d", "d_filter_tau_s", "ff", "output_min", "output_max")
+GAIN_RANGES = {"p": (0.0, 1000.0), "i": (0.0, 1000.0), "d": (0.0, 100.0),
+               "d_filter_tau_s": (0.0, 10.0), "ff": (-10.0, 10.0),
+               "output_min": (-1.0, 1.0), "output_max": (-1.0, 1.0)}
+ANTIWINDUP = ("back_calculation", "clamping", "none")
 RELAX = [0.0] * 5
+NO_MEASUREMENT_WARN_S = 3.0
+
+
+def _parameters() -> dict[str, Param]:
+    """Every parameter of the node: default, description, allowed values, live or not."""
+    specs = {
+        "backend": Param("sim", "'sim' (hand_sim topics) or 'i2c' (boards)",
+                         choices=("sim", "i2c")),
+        "rate_hz": Param(100.0, "control loop rate", (1.0, 1000.0)),
+        "measurement_timeout_s": Param(0.2, "no position measurement for this long: relax",
+                                       (0.005, 10.0), live=True),
+        "source_lost_hold_s": Param(2.0, "trajectory source gone: hold this long, then relax",
+                                    (0.0, 600.0), live=True),
+        "trajectory_timeout_s": Param(0.0, "relax when no trajectory for this long (0 = never;"
+                                      " the stair trajectory holds until the next word)",
+                                      (0.0, 86400.0), live=True),
+        "limits.min": Param([0.0] * 5, "lowest setpoint per finger (thumb..pinky)",
+                            (0.0, 1.0), live=True),
+        "limits.max": Param([1.0] * 5, "highest setpoint per finger (thumb..pinky)",
+                            (0.0, 1.0), live=True),
+        "profile.max_velocity_per_s": Param(1.25, "setpoint rate limit", (0.01, 1000.0),
+                                            live=True),
+        "profile.max_acceleration_per_s2": Param(
+            8.0, "setpoint acceleration limit (0 = rate limiter only)", (0.0, 100000.0),
+            live=True),
+        "diagnostics_period_s": Param(1.0, "diagnostics period", (0.05, 3600.0)),
+        "board_file": Param("", "i2c: board description YAML; '' = the installed example "
+                                "config/board_example.yaml"),
+        "i2c_bus": Param("real", "i2c: 'real' (/dev/i2c-N via smbus2) or 'emulated' "
+                                 "(hand_sim's emulated boards, no hardware)",
+                         choices=("real", "emulated")),
+        "emulated_nack_address": Param(-1, "emulated bus: NACK this 7-bit address (-1 = none;"
+                                       " a set restarts the fault window)", (-1, 127),
+                                       live=True),
+        "emulated_nack_after_s": Param(0.0, "emulated bus: start NACKing this long after the "
+                                       "start or the last set of emulated_nack_address",
+                                       (0.0, 3600.0), live=True),
+        "emulated_nack_for_s": Param(0.0, "emulated bus: NACK for this long (0 = forever)",
+                                     (0.0, 3600.0), live=True),
+    }
+    for group in ("default", *FINGER_NAMES):
+        for key in GAIN_KEYS:
+            specs[f"gains.{group}.{key}"] = Param(
+                float(getattr(DEFAULT_GAINS, key)) if group == "default" else math.nan,
+                f"PID {key} for {group}", GAIN_RANGES[key], live=True,
+                nan_means="" if group == "default" else "use gains.default")
+        specs[f"gains.{group}.antiwindup"] = Param(
+            DEFAULT_GAINS.antiwindup.value if group == "default" else "",
+            "anti-windup: back_calculation, clamping or none"
+            + ("" if group == "default" else " ('' = use gains.default)"),
+            choices=ANTIWINDUP if group == "default" else ("", *ANTIWINDUP), live=True)
+    return specs
+
+
+PARAMETERS = _parameters()
 
 
 def valid_trajectory(values: list[float]) -> str | None:
@@ -75,35 +161,48 @@ def valid_trajectory(values: list[float]) -> str | None:
     return None
 
 
+def control_settings(cfg: dict[str, Any]) -> tuple[list[tuple[float, float]],
+                                                    dict[str, PidGains], ProfileLimits]:
+    """Limits, per-finger gains and profile limits of a configuration (or HandDriverError).
+
+    One function for the start and for every run-time set, so a value the node would
+    refuse at start is refused live too.
+    """
+    lows, highs = cfg["limits.min"], cfg["limits.max"]
+    if any(not lo < hi for lo, hi in zip(lows, highs, strict=True)):
+        raise HandDriverError("limits.min / limits.max need min < max per finger "
+                              f"(thumb..pinky), got min {lows}, max {highs}")
+    tree: dict[str, dict[str, Any]] = {}
+    for group in ("default", *FINGER_NAMES):
+        entry: dict[str, Any] = {k: cfg[f"gains.{group}.{k}"] for k in GAIN_KEYS
+                                 if not math.isnan(cfg[f"gains.{group}.{k}"])}
+        if cfg[f"gains.{group}.antiwindup"]:
+            entry["antiwindup"] = cfg[f"gains.{group}.antiwindup"]
+        if entry:
+            tree[group] = entry
+    gains = gains_from_mapping(tree)
+    per_finger = gains if isinstance(gains, dict) else dict.fromkeys(FINGER_NAMES, gains)
+    a_max = cfg["profile.max_acceleration_per_s2"]
+    profile = ProfileLimits(cfg["profile.max_velocity_per_s"], a_max if a_max > 0 else None)
+    return list(zip(lows, highs, strict=True)), per_finger, profile
+
+
 class HandDriverNode(Node):
     """Five PIDs between the trajectory and the hand's actuators."""
 
-    def __init__(self) -> None:
-        super().__init__("hand_driver")
-        p = self._declare
-        self.backend = str(p("backend", "sim", "'sim' (hand_sim topics) or 'i2c' (boards)"))
-        if self.backend not in ("sim", "i2c"):
-            raise HandDriverError(f"backend must be 'sim' or 'i2c', not {self.backend!r}")
-        self.rate_hz = float(p("rate_hz", 100.0, "control loop rate"))
-        self.measurement_timeout_s = float(p(
-            "measurement_timeout_s", 0.2, "no position measurement for this long: relax"))
-        self.source_lost_hold_s = float(p(
-            "source_lost_hold_s", 2.0, "trajectory source gone: hold this long, then relax"))
-        self.trajectory_timeout_s = float(p(
-            "trajectory_timeout_s", 0.0, "relax when no trajectory for this long (0 = never;"
-                                         " the stair trajectory holds until the next word)"))
-        limits_min = [float(v) for v in p("limits.min", [0.0] * 5, "lowest setpoint per finger")]
-        limits_max = [float(v) for v in p("limits.max", [1.0] * 5, "highest setpoint per finger")]
-        if len(limits_min) != 5 or len(limits_max) != 5 or any(
-                not 0.0 <= lo < hi <= 1.0 for lo, hi in zip(limits_min, limits_max, strict=True)):
-            raise HandDriverError("limits.min / limits.max need 5 values each with "
-                                  "0 <= min < max <= 1 (thumb..pinky)")
-        self.limits = list(zip(limits_min, limits_max, strict=True))
-        self.pid = HandPid(self._gains())
-        v_max = float(p("profile.max_velocity_per_s", 1.25, "setpoint rate limit"))
-        a_max = float(p("profile.max_acceleration_per_s2", 8.0, "setpoint acceleration "
-                                                               "limit (0 = rate limiter only)"))
-        self.profile = HandSetpointProfile(ProfileLimits(v_max, a_max if a_max > 0 else None))
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__("hand_driver", **kwargs)
+        cfg = declare_all(self, PARAMETERS)
+        self.cfg = cfg
+        self.backend = cfg["backend"]
+        self.rate_hz = cfg["rate_hz"]
+        self.measurement_timeout_s = cfg["measurement_timeout_s"]
+        self.source_lost_hold_s = cfg["source_lost_hold_s"]
+        self.trajectory_timeout_s = cfg["trajectory_timeout_s"]
+        self.limits, gains, profile_limits = control_settings(cfg)
+        self.pid = HandPid(gains)
+        self.profile = HandSetpointProfile(profile_limits)
+        self.lock = threading.Lock()  # the control thread against the executor's callbacks
 
         self.target = list(RELAX)
         self.target_time: float | None = None
@@ -116,16 +215,22 @@ class HandDriverNode(Node):
         self.last_output = list(RELAX)
         self.counters = {k: 0 for k in (
             "trajectories", "rejected_trajectories", "safe_state_entries", "cycles",
-            "i2c_failed_cycles", "source_lost_events")}
+            "i2c_failed_cycles", "source_lost_events", "late_cycles", "callback_errors")}
         self._entered_safe = True
+        self._deferred = False
+        self._log = Throttle(1.0)
+        self._slow_log = Throttle(10.0)
 
         self.boards = None
         self.rig = None
+        self.nack_address = cfg["emulated_nack_address"]
+        self.nack_active = False
+        self._nack_epoch = time.monotonic()
         if self.backend == "i2c":
             self._open_boards()
         else:
-            self.create_subscription(JointState, "/hand/joint_states", self.on_joint_states,
-                                     STATE_QOS)
+            self.create_subscription(JointState, "/hand/joint_states",
+                                     self._guard(self.on_joint_states), STATE_QOS)
             self.motor_pub = self.create_publisher(
                 Float32MultiArray, "/hand/motor_command", COMMAND_QOS)
         self.joint_pub = (self.create_publisher(JointState, "/hand/joint_states", STATE_QOS)
@@ -133,63 +238,54 @@ class HandDriverNode(Node):
         self.state_pub = self.create_publisher(
             FingerControllerState, "/hand/controller_state", 10)
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.create_subscription(Float32MultiArray, "/hand/trajectory",
+                                 self._guard(self.on_trajectory), TRAJECTORY_QOS)
         self.create_subscription(
-            Float32MultiArray, "/hand/trajectory", self.on_trajectory, TRAJECTORY_QOS,
-            event_callbacks=SubscriptionEventCallbacks(liveliness=self.on_liveliness))
+            Float32MultiArray, "/hand/trajectory", lambda _msg: None, LIVELINESS_WATCH_QOS,
+            event_callbacks=SubscriptionEventCallbacks(
+                liveliness=self._guard(self.on_liveliness),
+                incompatible_qos=lambda _info: None))  # a lease-less publisher: data only
+        self.live = LiveParameters(self, PARAMETERS, cfg, control_settings, self._apply_params,
+                                   (HandDriverError,))
         self._last_cycle = time.monotonic()
         self._start = self._last_cycle
-        self.create_timer(1.0 / self.rate_hz, self.on_cycle)
-        self.create_timer(float(p("diagnostics_period_s", 1.0, "diagnostics period")),
-                          self.publish_diagnostics)
-        self.get_logger().info(f"backend {self.backend}, {self.rate_hz:.0f} Hz control loop")
+        self.create_timer(cfg["diagnostics_period_s"], self._guard(self.publish_diagnostics))
+        self._stop = threading.Event()
+        self._loop = threading.Thread(target=self._control_loop, name="control", daemon=True)
+        self.get_logger().info(f"backend {self.backend}, {self.rate_hz:.0f} Hz control loop "
+                               "(own thread)")
 
     # --- parameters --------------------------------------------------------------------
-    def _declare(self, name: str, default, description: str):
-        return self.declare_parameter(
-            name, default, ParameterDescriptor(description=description)).value
+    def _guard(self, callback):
+        return guarded(self, callback, self.counters)
 
-    def _gains(self):
-        """Gains from ``gains.default.*`` and per-finger overrides ``gains.<finger>.*``."""
-        tree: dict[str, dict] = {}
-        defaults = {k: getattr(DEFAULT_GAINS, k) for k in GAIN_KEYS}
-        for group in ("default", *FINGER_NAMES):
-            entry = {}
-            for key in GAIN_KEYS:
-                default = float(defaults[key]) if group == "default" else math.nan
-                value = float(self._declare(
-                    f"gains.{group}.{key}", default,
-                    f"PID {key} for {group}" + ("" if group == "default" else
-                                               " (NaN = use gains.default)")))
-                if not math.isnan(value):
-                    entry[key] = value
-            aw = str(self._declare(
-                f"gains.{group}.antiwindup",
-                DEFAULT_GAINS.antiwindup.value if group == "default" else "",
-                "anti-windup: back_calculation, clamping or none" + (
-                    "" if group == "default" else " ('' = use gains.default)")))
-            if aw:
-                entry["antiwindup"] = aw
-            if entry:
-                tree[group] = entry
-        return gains_from_mapping(tree)
+    def _apply_params(self, cfg: dict[str, Any], changed: set[str]) -> None:
+        """Use an accepted run-time configuration (validated by ``control_settings``)."""
+        limits, gains, profile_limits = control_settings(cfg)
+        with self.lock:
+            self.limits = limits
+            self.measurement_timeout_s = cfg["measurement_timeout_s"]
+            self.source_lost_hold_s = cfg["source_lost_hold_s"]
+            self.trajectory_timeout_s = cfg["trajectory_timeout_s"]
+            for controller, name in zip(self.pid.controllers, FINGER_NAMES, strict=True):
+                if controller.gains != gains[name]:
+                    controller.set_gains(gains[name])  # bumpless
+            for profile in self.profile.profiles:
+                profile.limits = profile_limits
+            if "emulated_nack_address" in changed:
+                self.nack_address = cfg["emulated_nack_address"]
+                self._nack_epoch = time.monotonic()
+            self.cfg = cfg
 
     def _open_boards(self) -> None:
         from hand_driver.board import HandBoards, load_board
 
-        board_file = str(self._declare("board_file", "", "board description YAML; '' = the "
-                                       "installed example config/board_example.yaml"))
+        board_file = self.cfg["board_file"]
         if not board_file:
             from ament_index_python.packages import get_package_share_directory
 
             board_file = f"{get_package_share_directory('hand_driver')}/config/board_example.yaml"
-        bus_kind = str(self._declare("i2c_bus", "real", "'real' (/dev/i2c-N via smbus2) or "
-                                     "'emulated' (hand_sim's emulated boards, no hardware)"))
-        nack_address = int(self._declare("emulated_nack_address", -1, "emulated bus: NACK "
-                                         "this 7-bit address (-1 = none)"))
-        self.nack_after_s = float(self._declare("emulated_nack_after_s", 0.0,
-                                                "emulated bus: start NACKing after this long"))
-        self.nack_for_s = float(self._declare("emulated_nack_for_s", 0.0,
-                                              "emulated bus: NACK for this long (0 = forever)"))
+        bus_kind = self.cfg["i2c_bus"]
         board = load_board(board_file)
         if bus_kind == "emulated":
             from hand_sim.emulated_i2c import EmulatedHandRig
@@ -197,37 +293,35 @@ class HandDriverNode(Node):
             self.rig = EmulatedHandRig(bus_number=board.bus)
             self.boards = HandBoards(board, self.rig.bus)
             self.boards.initialise()
-        elif bus_kind == "real":
-            self.boards = HandBoards.open(board)
         else:
-            raise HandDriverError(f"i2c_bus must be 'real' or 'emulated', not {bus_kind!r}")
-        self.nack_address = nack_address
-        self.nack_active = False
+            self.boards = HandBoards.open(board)
         self.get_logger().info(f"I2C boards from {board_file} on bus {board.bus} ({bus_kind})")
 
-    # --- inputs ------------------------------------------------------------------------
+    # --- inputs (executor thread) -----------------------------------------------------
     def on_trajectory(self, msg: Float32MultiArray) -> None:
         """Accept a valid trajectory as the new target."""
         values = [float(v) for v in msg.data]
         problem = valid_trajectory(values)
         if problem:
             self.counters["rejected_trajectories"] += 1
-            self.get_logger().warn(f"rejected trajectory {values[:8]}: {problem}",
-                                   throttle_duration_sec=1.0)
+            if self._log.ready("rejected"):
+                self.get_logger().warn(f"rejected trajectory {values[:8]}: {problem}")
             return
-        self.counters["trajectories"] += 1
-        self.target = values
-        self.target_time = time.monotonic()
-        self.source_seen = True
-        self.source_lost_since = None
-        self.source_relaxed = False
+        with self.lock:
+            self.counters["trajectories"] += 1
+            self.target = values
+            self.target_time = time.monotonic()
+            self.source_seen = True
+            self.source_lost_since = None
+            self.source_relaxed = False
 
     def on_liveliness(self, info) -> None:
-        """traj_cnn's publisher lost (or regained) liveliness."""
-        if info.alive_count == 0 and self.source_seen and self.source_lost_since is None:
-            self._source_lost("lost liveliness")
-        elif info.alive_count > 0:
-            self.source_lost_since = None
+        """A trajectory publisher that offers a liveliness lease lost (or regained) it."""
+        with self.lock:
+            if info.alive_count == 0 and self.source_seen and self.source_lost_since is None:
+                self._source_lost("lost liveliness")
+            elif info.alive_count > 0:
+                self.source_lost_since = None
 
     def _source_lost(self, why: str) -> None:
         self.source_lost_since = time.monotonic()
@@ -241,12 +335,51 @@ class HandDriverNode(Node):
             return
         by_name = dict(zip(msg.name, msg.position, strict=False)) if msg.name else {}
         if by_name and set(FINGER_NAMES) <= set(by_name):
-            self.positions = [float(by_name[n]) for n in FINGER_NAMES]
+            positions = [float(by_name[n]) for n in FINGER_NAMES]
         else:
-            self.positions = [float(x) for x in msg.position]
-        self.positions_time = time.monotonic()
+            positions = [float(x) for x in msg.position]
+        with self.lock:
+            self.positions = positions
+            self.positions_time = time.monotonic()
 
-    # --- the loop ----------------------------------------------------------------------
+    # --- the loop (its own thread) -------------------------------------------------------
+    def start(self) -> None:
+        """Start the control thread (after the node is fully built)."""
+        self._loop.start()
+
+    def stop(self) -> None:
+        """Stop the control thread; the caller then relaxes the actuators."""
+        self._stop.set()
+        if self._loop.is_alive():
+            self._loop.join(timeout=2.0)
+
+    def _control_loop(self) -> None:
+        """``on_cycle`` every 1/rate_hz on absolute deadlines, apart from the executor.
+
+        The executor serves parameters, diagnostics and the inputs; a slow callback there
+        cannot delay a control cycle, and the cycle's I2C transfers do not delay them.
+        """
+        period = 1.0 / self.rate_hz
+        deadline = time.monotonic()
+        while not self._stop.is_set():
+            deadline += period
+            delay = deadline - time.monotonic()
+            if delay > 0:
+                if self._stop.wait(delay):
+                    break
+            else:
+                deadline = time.monotonic()  # overran: no burst of catch-up cycles
+            try:
+                with self.lock:
+                    self.on_cycle()
+            except Exception as err:  # noqa: BLE001 - the loop must outlive any bug
+                self.counters["callback_errors"] += 1
+                if self._log.ready("cycle"):
+                    self.get_logger().error(f"control cycle failed ({type(err).__name__}: "
+                                            f"{err}); actuators at the relax command")
+                self._enter_safe(f"control cycle failed: {type(err).__name__}")
+                self._apply(list(RELAX))
+
     def _measure_i2c(self, now: float, dt: float) -> None:
         assert self.boards is not None
         if self.rig is not None:
@@ -257,14 +390,16 @@ class HandDriverNode(Node):
             self.positions_time = now
         except HandDriverError as err:
             self.counters["i2c_failed_cycles"] += 1
-            self.get_logger().error(f"I2C read failed: {err}", throttle_duration_sec=1.0)
+            if self._log.ready("i2c_read"):
+                self.get_logger().error(f"I2C read failed: {err}")
 
     def _emulated_faults(self, now: float) -> None:
-        if self.nack_address < 0 or self.rig is None:
+        if self.rig is None:
             return
-        elapsed = now - self._start
-        should = elapsed >= self.nack_after_s and (
-            self.nack_for_s <= 0 or elapsed < self.nack_after_s + self.nack_for_s)
+        elapsed = now - self._nack_epoch
+        after, lasting = self.cfg["emulated_nack_after_s"], self.cfg["emulated_nack_for_s"]
+        should = self.nack_address >= 0 and elapsed >= after and (
+            lasting <= 0 or elapsed < after + lasting)
         if should and not self.nack_active:
             self.rig.bus.inject_nack(self.nack_address)
             self.get_logger().warn(f"emulated bus: NACKing address 0x{self.nack_address:02X}")
@@ -287,7 +422,8 @@ class HandDriverNode(Node):
             return True
         except HandDriverError as err:
             self.counters["i2c_failed_cycles"] += 1
-            self.get_logger().error(f"I2C write failed: {err}", throttle_duration_sec=1.0)
+            if self._log.ready("i2c_write"):
+                self.get_logger().error(f"I2C write failed: {err}")
             return False
 
     def _enter_safe(self, reason: str) -> None:
@@ -297,8 +433,27 @@ class HandDriverNode(Node):
         self._entered_safe = True
         self.safe_reason = reason
 
+    def _fresh(self, now: float, dt: float) -> bool:
+        """Whether the newest measurement is within ``measurement_timeout_s``.
+
+        When this cycle itself woke late (the process was not scheduled), a measurement
+        may be waiting in the executor's queue: the verdict is deferred by one cycle,
+        once, so a stall of this process does not count as a silent sensor. A second
+        stale cycle in a row always relaxes, so the deferral costs at most one period.
+        """
+        if self.positions_time is not None and \
+                now - self.positions_time <= self.measurement_timeout_s:
+            self._deferred = False
+            return True
+        if dt > 2.0 / self.rate_hz and not self._deferred and not self._entered_safe:
+            self._deferred = True
+            self.counters["late_cycles"] += 1
+            return True
+        self._deferred = False
+        return False
+
     def on_cycle(self) -> None:
-        """One control cycle."""
+        """One control cycle (called with ``self.lock`` held)."""
         now = time.monotonic()
         dt = now - self._last_cycle
         self._last_cycle = now
@@ -321,17 +476,21 @@ class HandDriverNode(Node):
             self.target = list(RELAX)
             self.get_logger().warn("no trajectory within trajectory_timeout_s: relaxing")
 
-        fresh = self.positions_time is not None and \
-            now - self.positions_time <= self.measurement_timeout_s
-        if not fresh:
+        if not self._fresh(now, dt) or self.positions is None:
             self._enter_safe("no fresh position measurement for "
                              f"{self.measurement_timeout_s} s" if self.positions_time
                              else "waiting for the first position measurement")
+            if self.positions_time is None and now - self._start > NO_MEASUREMENT_WARN_S \
+                    and self._slow_log.ready("no_measurement"):
+                source = ("hand_sim on /hand/joint_states" if self.backend == "sim"
+                          else "the ADCs of the board file")
+                self.get_logger().warn(
+                    f"no position measurement in {now - self._start:.0f} s since start: is "
+                    f"{source} running? Actuators stay at the relax command")
             self._apply(list(RELAX))
             self.last_output = list(RELAX)
             self._publish_state(dt, list(RELAX))
             return
-        assert self.positions is not None
         if self._entered_safe:  # leave the safe state bumplessly from where the hand is
             self._entered_safe = False
             self.safe_reason = ""
@@ -347,7 +506,8 @@ class HandDriverNode(Node):
         try:
             outputs = self.pid.update(setpoints, self.positions, dt)
         except HandDriverError as err:
-            self.get_logger().error(f"PID update failed: {err}", throttle_duration_sec=1.0)
+            if self._log.ready("pid"):
+                self.get_logger().error(f"PID update failed: {err}")
             outputs = list(RELAX)
         if not self._apply(outputs):
             self._enter_safe("I2C write failed")
@@ -394,7 +554,8 @@ class HandDriverNode(Node):
         values = {k: str(v) for k, v in self.counters.items()}
         values["safe_state"] = str(self._entered_safe)
         if self.boards is not None:
-            health = self.boards.health()
+            with self.lock:
+                health = self.boards.health()
             values.update({f"i2c.{k}": v for k, v in health.key_values().items()})
             if health.level == "error" and status.level == DiagnosticStatus.OK:
                 status.level = DiagnosticStatus.ERROR
@@ -419,14 +580,16 @@ def main(args: list[str] | None = None) -> None:
     node = None
     try:
         node = HandDriverNode()
+        node.start()
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except HandDriverError as err:
-        print(f"[hand_driver] FATAL: {err}", flush=True)
-        raise SystemExit(2) from None
+    except (HandDriverError, ParameterError) as err:
+        rclpy.logging.get_logger("hand_driver").fatal(str(err))
+        raise SystemExit(FATAL_EXIT_CODE) from None
     finally:
         if node is not None:
+            node.stop()
             node.relax_now()
             node.destroy_node()
         rclpy.try_shutdown()

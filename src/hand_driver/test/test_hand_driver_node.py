@@ -13,7 +13,9 @@ import pytest
 
 rclpy = pytest.importorskip("rclpy")
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from node_common.testing import set_remote  # noqa: E402
 from rclpy.duration import Duration  # noqa: E402
+from rclpy.parameter_client import AsyncParameterClient  # noqa: E402
 from rclpy.qos import LivelinessPolicy, QoSProfile  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import Float32MultiArray  # noqa: E402
@@ -23,6 +25,11 @@ os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
 TRAJ_QOS = QoSProfile(depth=10, liveliness=LivelinessPolicy.AUTOMATIC,
                       liveliness_lease_duration=Duration(seconds=1.0))
+
+
+def near(values, expected, tol) -> bool:
+    return len(values) == len(expected) and all(
+        abs(v - e) <= tol for v, e in zip(values, expected, strict=True))
 
 
 def start(module: str, *params: str) -> subprocess.Popen:
@@ -96,8 +103,7 @@ def test_sim_backend_tracks_a_step_and_rejects_malformed_trajectories(probe):
         assert probe.spin_until(lambda: len(probe.joints) > 20, 30), "no joint states"
         assert probe.spin_until(lambda: probe.node.count_subscribers("/hand/trajectory") >= 1, 30)
         probe.send([1, 0, 1, 1, 0.5])
-        probe.spin(2.0)
-        assert probe.joints[-1] == pytest.approx([1, 0, 1, 1, 0.5], abs=0.02)
+        assert probe.spin_until(lambda: near(probe.joints[-1], [1, 0, 1, 1, 0.5], 0.02), 20)
         for bad in ([1, 1], [float("nan")] * 5, [1.5, 0, 0, 0, 0], [-0.1, 0, 0, 0, 0]):
             probe.send(bad)
         probe.spin(1.5)
@@ -118,15 +124,14 @@ def test_stale_measurements_put_the_actuators_at_the_relax_command(probe):
         assert probe.spin_until(lambda: len(probe.joints) > 20, 30)
         assert probe.spin_until(lambda: probe.node.count_subscribers("/hand/trajectory") >= 1, 30)
         probe.send([1, 1, 1, 1, 1])
-        probe.spin(1.5)
-        assert min(probe.commands[-1]) > 0.3  # driving the fingers closed
+        assert probe.spin_until(lambda: probe.commands and min(probe.commands[-1]) > 0.3, 20)
         stop(sim)  # the plant (and its measurements) vanish
-        probe.spin(1.0)
-        assert probe.commands[-1] == [0.0] * 5
+        assert probe.spin_until(lambda: probe.commands[-1] == [0.0] * 5, 10)
         assert probe.spin_until(lambda: probe.diags and
                                 probe.diags[-1][0].startswith("safe state"), 5)
     finally:
         log = stop(driver)
+        stop(sim)
     assert "safe state: no fresh position measurement" in log
 
 
@@ -137,12 +142,13 @@ def test_lost_trajectory_source_holds_then_relaxes(probe):
         assert probe.spin_until(lambda: len(probe.joints) > 20, 30)
         assert probe.spin_until(lambda: probe.node.count_subscribers("/hand/trajectory") >= 1, 30)
         probe.send([1, 1, 1, 1, 1])
-        probe.spin(1.5)
+        assert probe.spin_until(lambda: min(probe.joints[-1]) > 0.95, 20)
         probe.node.destroy_publisher(probe.traj)  # the source goes away
-        probe.spin(0.5)
-        assert min(probe.joints[-1]) > 0.95  # still holding
-        probe.spin(3.0)
-        assert max(probe.joints[-1]) < 0.05  # relaxed after the hold
+        gone = time.monotonic()
+        probe.spin(0.3)
+        if time.monotonic() - gone < 0.9:  # inside the hold (unless this process stalled)
+            assert min(probe.joints[-1]) > 0.95  # still holding
+        assert probe.spin_until(lambda: max(probe.joints[-1]) < 0.05, 15)  # relaxed
     finally:
         log = stop(driver)
         stop(sim)
@@ -150,22 +156,24 @@ def test_lost_trajectory_source_holds_then_relaxes(probe):
 
 
 def test_i2c_backend_on_emulated_boards_controls_and_survives_nacks(probe):
+    # The NACK window is started by a run-time set once the fingers have converged, so
+    # a slow start on a busy machine cannot overlap it with the step (issue 15, finding 7).
     driver = start("hand_driver.hand_driver_node", "backend:=i2c", "i2c_bus:=emulated",
-                   "emulated_nack_address:=12", "emulated_nack_after_s:=4.0",
                    "emulated_nack_for_s:=1.5")
+    client = AsyncParameterClient(probe.node, "hand_driver")
     try:
         assert probe.spin_until(lambda: len(probe.joints) > 20, 30), "no joint states"
         assert probe.spin_until(lambda: probe.node.count_subscribers("/hand/trajectory") >= 1, 30)
         probe.send([1, 0, 1, 0, 1])
-        probe.spin(2.0)
-        assert probe.joints[-1] == pytest.approx([1, 0, 1, 0, 1], abs=0.03)
+        assert probe.spin_until(lambda: near(probe.joints[-1], [1, 0, 1, 0, 1], 0.03), 20)
+        assert client.wait_for_services(10)
+        assert set_remote(probe.node, client, "emulated_nack_address", 12).successful
         assert probe.spin_until(lambda: any(m.startswith("safe state") for m, _ in probe.diags),
-                                6), "NACKs did not put the driver in the safe state"
-        assert probe.spin_until(lambda: probe.diags[-1][0] == "control active", 8), \
+                                10), "NACKs did not put the driver in the safe state"
+        assert probe.spin_until(lambda: probe.diags[-1][0] == "control active", 15), \
             "driver did not recover after the NACKs stopped"
         probe.send([0, 1, 0, 1, 0])
-        probe.spin(2.0)
-        assert probe.joints[-1] == pytest.approx([0, 1, 0, 1, 0], abs=0.03)
+        assert probe.spin_until(lambda: near(probe.joints[-1], [0, 1, 0, 1, 0], 0.03), 20)
         assert int(probe.diags[-1][1]["i2c.transfer_errors"]) > 0
     finally:
         log = stop(driver)

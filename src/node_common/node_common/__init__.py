@@ -1,0 +1,1 @@
+"""Parameters and callback guards every speech-hand node uses the same way."""

@@ -1,0 +1,85 @@
+"""Parameter fuzzing shared by the nodes' tests (no test framework imports here).
+
+For every declared parameter :func:`bad_values` gives a wrong type, NaN, infinity, a
+negative and an out-of-range value (choices: an unknown string). Each is judged by the
+same :meth:`Param.problem` the node uses, plus the type rule rclpy applies, so a test
+knows whether the node must refuse it or may accept it: a negative gain feed-forward or
+a NaN per-finger override is legal, and then the node must start (at start) or apply it
+(at run time) instead of refusing.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator, Mapping
+from typing import Any
+
+from node_common.parameters import Param
+
+
+def _same_type(value: Any, default: Any) -> bool:
+    if isinstance(default, bool) or isinstance(value, bool):
+        return isinstance(value, bool) and isinstance(default, bool)
+    if isinstance(default, list):
+        return isinstance(value, list) and all(
+            type(v) is type(default[0]) for v in value) if value else True
+    return type(value) is type(default)
+
+
+def bad_values(spec: Param) -> list[tuple[str, Any]]:
+    """(label, value) pairs: wrong type, NaN, inf, negative, out of range."""
+    d = spec.default
+    hi = spec.range[1] if spec.range else 1e6
+    if isinstance(d, bool):
+        return [("wrong type", 2.5), ("nan", math.nan), ("inf", math.inf),
+                ("negative", -1), ("out of range", "maybe")]
+    if isinstance(d, str):
+        return [("wrong type", 1.5), ("nan", math.nan), ("inf", math.inf),
+                ("negative", "-1"), ("out of range", "bogus-choice")]
+    if isinstance(d, int):
+        return [("wrong type", "x"), ("nan", math.nan), ("inf", math.inf),
+                ("negative", -1000), ("out of range", int(hi) * 10 + 1)]
+    if isinstance(d, list):
+        n = len(d)
+        return [("wrong type", "x"), ("nan", [math.nan] * n), ("inf", [math.inf] * n),
+                ("negative", [-1.0] * n), ("out of range", [hi * 10 + 1.0] * n)]
+    return [("wrong type", "abc"), ("nan", math.nan), ("inf", math.inf),
+            ("negative", -1.0), ("out of range", hi * 10 + 1.0)]
+
+
+def must_refuse(spec: Param, value: Any) -> bool:
+    """Whether a node has to refuse ``value`` for ``spec`` on its own (type or range)."""
+    return not _same_type(value, spec.default) or spec.problem(value) is not None
+
+
+def cases(specs: Mapping[str, Param]) -> Iterator[tuple[str, str, Any, bool]]:
+    """(name, label, value, must_refuse) for every parameter and every bad value."""
+    for name, spec in specs.items():
+        for label, value in bad_values(spec):
+            yield name, label, value, must_refuse(spec, value)
+
+
+def set_remote(node: Any, client: Any, name: str, value: Any, timeout_s: float = 10.0):
+    """Set ``name`` on a running node through its SetParameters service; the result."""
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    future = client.set_parameters([Parameter(name, value=value)])
+    rclpy.spin_until_future_complete(node, future, timeout_sec=timeout_s)
+    if not future.done():
+        raise TimeoutError(f"no answer to set {name}={value!r} within {timeout_s} s")
+    return future.result().results[0]
+
+
+def get_remote(node: Any, client: Any, name: str, timeout_s: float = 10.0) -> Any:
+    """The current value of ``name`` on a running node (plain Python)."""
+    import rclpy
+    from rclpy.parameter import parameter_value_to_python
+
+    future = client.get_parameters([name])
+    rclpy.spin_until_future_complete(node, future, timeout_sec=timeout_s)
+    if not future.done():
+        raise TimeoutError(f"no answer to get {name} within {timeout_s} s")
+    value = parameter_value_to_python(future.result().values[0])
+    return list(value) if isinstance(value, (list, tuple)) or hasattr(value, "tolist") \
+        else value

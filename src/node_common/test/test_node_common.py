@@ -1,0 +1,88 @@
+"""Param rules, the start-time sentence and guarded callbacks (issue 15, findings 1-3)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+rclpy = pytest.importorskip("rclpy")
+from node_common.guards import Throttle, guarded  # noqa: E402
+from node_common.parameters import LiveParameters, Param, ParameterError, declare_all  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+
+SPECS = {
+    "rate_hz": Param(100.0, "loop rate", (1.0, 1000.0)),
+    "mode": Param("a", "mode", choices=("a", "b"), live=True),
+    "gain": Param(1.0, "gain", (0.0, 10.0), live=True),
+    "limits": Param([1.0] * 3, "per axis", (0.0, 1.0), live=True),
+    "override": Param(math.nan, "override", (0.0, 5.0), live=True, nan_means="use gain"),
+}
+
+
+@pytest.fixture
+def ros():
+    rclpy.init()
+    yield
+    rclpy.shutdown()
+
+
+def test_param_problems_cover_choices_ranges_arrays_and_nan():
+    assert SPECS["mode"].problem("c") and SPECS["mode"].problem("a") is None
+    assert SPECS["limits"].problem([0.5, 2.0, 0.5]) and SPECS["limits"].problem([0.5]) \
+        and SPECS["limits"].problem([0.1, 0.2, 0.3]) is None
+    assert SPECS["override"].problem(math.nan) is None and SPECS["override"].problem(9.0)
+    d = SPECS["rate_hz"].descriptor()
+    assert d.read_only and d.floating_point_range[0].from_value == 1.0
+    assert not SPECS["gain"].descriptor().read_only
+
+
+@pytest.mark.parametrize("name,value", [("rate_hz", 0.0), ("rate_hz", "x"), ("mode", "c"),
+                                        ("limits", [2.0] * 3), ("rate_hz", math.nan)])
+def test_a_bad_start_value_is_one_sentence_naming_the_parameter(ros, name, value):
+    node = rclpy.create_node("p", parameter_overrides=[Parameter(name, value=value)])
+    with pytest.raises(ParameterError, match=name) as err:
+        declare_all(node, SPECS)
+    assert "\n" not in str(err.value) and "e.g. -p" in str(err.value)
+    node.destroy_node()
+
+
+def test_live_sets_are_validated_as_a_whole_and_applied_or_refused(ros):
+    node = rclpy.create_node("p")
+    values = declare_all(node, SPECS)
+    applied = []
+
+    def validate(cfg):
+        if cfg["mode"] == "b" and cfg["gain"] > 5:
+            raise ValueError("mode b needs gain <= 5")
+
+    LiveParameters(node, SPECS, values, validate, lambda cfg, changed: applied.append(changed))
+    assert node.set_parameters([Parameter("gain", value=7.0)])[0].successful
+    refused = node.set_parameters([Parameter("mode", value="b")])[0]
+    assert not refused.successful and "gain <= 5" in refused.reason
+    assert node.get_parameter("mode").value == "a" and values["mode"] == "a"
+    ro = node.set_parameters([Parameter("rate_hz", value=50.0)])[0]
+    assert not ro.successful and "read-only" in ro.reason
+    nan = node.set_parameters([Parameter("gain", value=math.nan)])[0]
+    assert not nan.successful and values["gain"] == 7.0
+    assert applied == [{"gain"}]
+    node.destroy_node()
+
+
+def test_a_guarded_callback_logs_counts_and_runs_the_safe_action(ros):
+    node = rclpy.create_node("g")
+    counters: dict[str, int] = {}
+    safe = []
+
+    def explode(_msg):
+        raise MemoryError("hundreds of GiB")
+
+    wrapped = guarded(node, explode, counters, on_error=lambda: safe.append(True))
+    assert wrapped(None) is None and wrapped(None) is None
+    assert counters["callback_errors"] == 2 and safe == [True, True]
+    node.destroy_node()
+
+
+def test_throttles_are_separate_per_key():
+    t = Throttle(60.0)
+    assert t.ready("a") and t.ready("b") and not t.ready("a")
