@@ -91,6 +91,7 @@ class Feeder:
         for s in msg.status:
             if s.name == "traj_cnn":
                 self.diag = {kv.key: kv.value for kv in s.values}
+                self.level = s.level
 
     def chunk(self, samples, rate=RATE, channels=1, seq=None) -> AudioChunk:
         msg = AudioChunk()
@@ -121,6 +122,12 @@ class Feeder:
         while time.monotonic() < end:
             rclpy.spin_once(self.node, timeout_sec=0.01)
 
+    def spin_until(self, predicate, timeout_s) -> bool:
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end and not predicate():
+            rclpy.spin_once(self.node, timeout_sec=0.02)
+        return predicate()
+
     def close(self):
         self.node.destroy_node()
         rclpy.shutdown()
@@ -128,8 +135,9 @@ class Feeder:
 
 @pytest.fixture
 def node_and_feeder():
+    # speaker_gate disabled: the test must not depend on a profile in the home folder
     argv = [sys.executable, "-m", "traj_cnn.traj_cnn_node", "--ros-args",
-            "-p", "diagnostics_period_s:=0.3"]
+            "-p", "diagnostics_period_s:=0.3", "-p", "speaker_gate:=disabled"]
     if MODEL:
         argv += ["-p", f"model_path:={MODEL}"]
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
@@ -166,6 +174,8 @@ def test_one_trajectory_per_utterance_near_its_gesture_and_none_in_silence(
     for word in KNOWN_WORDS:
         before = len(feeder.trajs)
         feeder.stream(np.concatenate([with_noise(words[word], rng), quiet(1.5, rng)]))
+        feeder.spin_until(lambda: len(feeder.trajs) > before, 10)  # noqa: B023
+        feeder.spin(0.3)
         got = feeder.trajs[before:]
         assert len(got) == 1, f"'{word}' gave {len(got)} trajectories"
         data = np.array(got[0][1].data)
@@ -208,8 +218,10 @@ def test_bad_chunks_are_rejected_counted_and_the_node_keeps_working(node_and_fee
     feeder.spin(0.1)
     before = len(feeder.trajs)
     feeder.stream(np.concatenate([with_noise(words["zero"], rng), quiet(1.5, rng)]))
-    assert len(feeder.trajs) == before + 1, "the node stopped answering after bad input"
-    feeder.spin(0.8)
+    assert feeder.spin_until(lambda: len(feeder.trajs) == before + 1, 10), \
+        "the node stopped answering after bad input"
+    assert feeder.spin_until(lambda: int(feeder.diag.get("resampled", 0)) >= 3
+                             and feeder.diag.get("decisions") not in (None, "0"), 10)
     d = feeder.diag
     assert d["rejected_empty"] == "2" and d["rejected_malformed"] == "1"
     assert d["rejected_oversized"] == "1" and d["seq_gaps"] == "1"
@@ -221,6 +233,7 @@ def test_bad_chunks_are_rejected_counted_and_the_node_keeps_working(node_and_fee
 def test_wrong_rate_is_rejected_when_configured(words, tmp_path):
     params = tmp_path / "p.yaml"
     params.write_text("traj_cnn:\n  ros__parameters:\n    on_wrong_rate: reject\n"
+                      "    speaker_gate: disabled\n"
                       "    diagnostics_period_s: 0.3\n"
                       + (f"    model_path: {MODEL}\n" if MODEL else ""))
     proc = subprocess.Popen([sys.executable, "-m", "traj_cnn.traj_cnn_node", "--ros-args",
@@ -238,9 +251,8 @@ def test_wrong_rate_is_rejected_when_configured(words, tmp_path):
             feeder.pub.publish(feeder.chunk(loud[i:i + 4800], rate=48000))
             feeder.seq += 1
             feeder.spin(0.02)
-        feeder.spin(1.0)
+        assert feeder.spin_until(lambda: int(feeder.diag.get("rejected_rate", 0)) >= 5, 10)
         assert feeder.trajs == []
-        assert int(feeder.diag["rejected_rate"]) >= 5
     finally:
         feeder.close()
         os.killpg(proc.pid, signal.SIGINT)
@@ -255,7 +267,8 @@ def test_a_corrupt_model_file_is_a_clear_fatal_error(tmp_path):
                              "-p", f"model_path:={bad}"], capture_output=True, text=True,
                             timeout=60)
     assert result.returncode == 2
-    assert "FATAL" in result.stdout and str(bad) in result.stdout
+    out = result.stdout + result.stderr
+    assert "FATAL" in out and str(bad) in out and "Traceback" not in out
 
 
 OTHER_VOICE = Speaker("espeak", "en-gb", "m3", "espeak-m3")
@@ -323,3 +336,190 @@ def test_gate_on_without_a_profile_is_a_clear_error_not_a_silent_pass(tmp_path):
     out, _ = proc.communicate(timeout=60)
     assert proc.returncode == 2
     assert "speech-hand enroll" in out.decode()
+
+
+# --- issue 15: hardening ----------------------------------------------------------------
+
+def started(*params):
+    """traj_cnn with the speaker gate off (no home-folder dependence) and a feeder."""
+    proc = start_node("diagnostics_period_s:=0.3", "speaker_gate:=disabled", *params)
+    feeder = Feeder()
+    ok = feeder.spin_until(lambda: feeder.node.count_subscribers("/audio/chunks") >= 1
+                           or proc.poll() is not None, 90)
+    assert ok and proc.poll() is None, "traj_cnn never subscribed"
+    return proc, feeder
+
+
+def finish(proc, feeder) -> str:
+    feeder.close()
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGINT)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    return proc.stdout.read().decode(errors="replace")
+
+
+def test_absurd_sample_rates_are_rejected_once_each_and_the_node_lives(words):
+    """Finding 1 (2^31 Hz was a MemoryError exit) and 8 (a rejection was also a seq gap)."""
+    proc, feeder = started()
+    try:
+        rng = np.random.default_rng(5)
+        feeder.stream(quiet(0.5, rng))
+        for rate in (2147483647, 2 ** 31, 96001, 4000, 4294967295):
+            msg = feeder.chunk(np.zeros(1600))
+            msg.sample_rate = rate
+            feeder.pub.publish(msg)
+            feeder.seq += 1
+        t0 = time.monotonic()
+        assert feeder.spin_until(lambda: feeder.diag.get("rejected_rate") == "5", 20), \
+            feeder.diag
+        assert time.monotonic() - t0 < 10
+        before = len(feeder.trajs)
+        feeder.stream(np.concatenate([with_noise(words["zero"], rng), quiet(1.5, rng)]))
+        assert feeder.spin_until(lambda: len(feeder.trajs) == before + 1, 15), \
+            "the node stopped answering after the absurd rates"
+        assert feeder.diag["seq_gaps"] == "0", "a rejected chunk was counted twice"
+        assert proc.poll() is None
+    finally:
+        log = finish(proc, feeder)
+    assert "is not supported" in log and "Traceback" not in log, log
+
+
+def test_each_kind_of_rejection_is_logged_and_the_warning_clears(words):
+    """Finding 8: one shared throttle hid different rejections; WARN never cleared."""
+    proc, feeder = started("diagnostics_warn_hold_s:=1.5")
+    try:
+        rng = np.random.default_rng(6)
+        feeder.stream(quiet(0.3, rng))
+        feeder.pub.publish(feeder.chunk([], seq=feeder.seq))
+        feeder.pub.publish(feeder.chunk([1, 2, 3], channels=2, seq=feeder.seq))
+        assert feeder.spin_until(lambda: getattr(feeder, "level", None) == b"\x01"
+                                 or getattr(feeder, "level", None) == 1, 10)
+        feeder.stream(quiet(0.3, rng))
+        assert feeder.spin_until(lambda: feeder.level in (b"\x00", 0), 15), \
+            "the diagnostics WARN did not clear after a quiet period"
+        assert feeder.diag["rejected_empty"] == "1"
+    finally:
+        log = finish(proc, feeder)
+    assert "has no samples" in log and "not a multiple of 2 channels" in log, log
+
+
+@pytest.mark.parametrize("setting", ["on_uncertain:=explode", "on_wrong_rate:=rejct",
+                                     "max_distance:=-1.0", "diagnostics_period_s:=0.0",
+                                     "mode:=bogus", "vad_end_db:=30.0"])
+def test_a_bad_start_value_is_one_fatal_line_and_exit_2(setting):
+    proc = start_node(setting)
+    try:
+        rc = proc.wait(timeout=90)
+    finally:
+        out = proc.stdout.read().decode(errors="replace")
+    assert rc == 2, out
+    assert "Traceback" not in out, out
+    fatal = [line for line in out.splitlines() if "FATAL" in line]
+    assert len(fatal) == 1 and setting.split(":=")[0] in fatal[0], out
+
+
+def test_a_checkpoint_with_nan_weights_is_refused_at_load(tmp_path):
+    import torch
+    from traj_cnn.checkpoint import load_checkpoint, save_checkpoint
+
+    ck = load_checkpoint(MODEL or default_model_path())
+    with torch.no_grad():
+        next(ck.model.parameters()).view(-1)[0] = float("nan")
+    bad = save_checkpoint(tmp_path / "nan.pt", ck.model, ck.feature_config, ck.normaliser,
+                          ck.vocabulary, ck.metrics)
+    result = subprocess.run([sys.executable, "-m", "traj_cnn.traj_cnn_node", "--ros-args",
+                             "-p", f"model_path:={bad}", "-p", "speaker_gate:=disabled"],
+                            capture_output=True, text=True, timeout=90)
+    out = result.stdout + result.stderr
+    assert result.returncode == 2 and "non-finite weights" in out and "Traceback" not in out
+
+
+def test_run_time_sets_are_validated_and_max_distance_acts_live(words):
+    """Finding 2: max_distance -1/NaN and mode 'bogus' were accepted and ignored."""
+    from node_common.testing import set_remote
+    from rclpy.parameter_client import AsyncParameterClient
+
+    proc, feeder = started()
+    try:
+        client = AsyncParameterClient(feeder.node, "traj_cnn")
+        assert client.wait_for_services(30)
+        for name, value in (("max_distance", -1.0), ("max_distance", float("nan")),
+                            ("mode", "bogus"), ("on_uncertain", "explode"),
+                            ("vad_end_db", 30.0), ("model_path", "/tmp/x.pt")):
+            result = set_remote(feeder.node, client, name, value)
+            assert not result.successful and result.reason, (name, value)
+        assert set_remote(feeder.node, client, "max_distance", 0.0).successful
+        rng = np.random.default_rng(7)
+        before = len(feeder.trajs)
+        feeder.stream(np.concatenate([quiet(0.5, rng), with_noise(words["zero"], rng),
+                                      quiet(1.5, rng)]))
+        assert feeder.spin_until(lambda: len(feeder.trajs) > before, 15)
+        # nothing is within distance 0 of a gesture: uncertain, relaxed
+        assert list(feeder.trajs[-1][1].data) == [0.0] * 5
+        assert feeder.events[-1].decision != "command"
+    finally:
+        log = finish(proc, feeder)
+    assert "parameters set: max_distance=0.0" in log
+
+
+@pytest.fixture
+def ros_context():
+    rclpy.init()
+    yield
+    rclpy.shutdown()
+
+
+def test_parameter_fuzz_at_start_every_bad_value_is_one_sentence(ros_context):
+    from node_common.parameters import ParameterError
+    from node_common.testing import cases
+    from rclpy.parameter import Parameter
+    from traj_cnn.errors import TrajCnnError
+    from traj_cnn.traj_cnn_node import PARAMETERS, TrajCnnNode
+
+    for name, label, value, must_refuse in cases(PARAMETERS):
+        overrides = [Parameter("speaker_gate", value="disabled")] if name != "speaker_gate" \
+            else []
+        try:
+            node = TrajCnnNode(parameter_overrides=[*overrides, Parameter(name, value=value)])
+        except ParameterError as err:
+            assert name in str(err) and "\n" not in str(err), (name, label, str(err))
+            continue
+        except TrajCnnError as err:  # legal value, impossible file or combination
+            assert not must_refuse and "\n" not in str(err), (name, label, value)
+            continue
+        assert not must_refuse, f"{name} accepted {label} value {value!r} at start"
+        node.destroy_node()
+
+
+def test_parameter_fuzz_at_run_time_refused_or_applied_and_alive(words):
+    from node_common.testing import cases, get_remote, set_remote
+    from rclpy.parameter_client import AsyncParameterClient
+    from traj_cnn.traj_cnn_node import PARAMETERS
+
+    proc, feeder = started()
+    try:
+        client = AsyncParameterClient(feeder.node, "traj_cnn")
+        assert client.wait_for_services(30)
+        for name, label, value, must_refuse in cases(PARAMETERS):
+            before = get_remote(feeder.node, client, name)
+            result = set_remote(feeder.node, client, name, value)
+            if must_refuse or not PARAMETERS[name].live:
+                assert not result.successful and result.reason, (name, label, value)
+            if result.successful:
+                assert get_remote(feeder.node, client, name) == value, (name, label)
+                assert set_remote(feeder.node, client, name, before).successful
+            else:
+                assert get_remote(feeder.node, client, name) == before, (name, label)
+        rng = np.random.default_rng(8)
+        before = len(feeder.trajs)
+        feeder.stream(np.concatenate([quiet(0.5, rng), with_noise(words["zero"], rng),
+                                      quiet(1.5, rng)]))
+        assert feeder.spin_until(lambda: len(feeder.trajs) > before, 15), "node stopped"
+        assert proc.poll() is None
+    finally:
+        log = finish(proc, feeder)
+    assert "Traceback" not in log

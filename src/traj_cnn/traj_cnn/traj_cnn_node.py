@@ -28,6 +28,13 @@ a second the window closes before the detector's end-of-speech hangover ends, an
 wait is part of the figure (bench/results/soak.json); the node's own work is
 ``inference_ms``.
 
+Parameters: every one has a range or choices in its descriptor; a bad start value is
+one FATAL line and exit status 2; the decision rule, the detector thresholds, the
+speaker threshold and the chunk limits are live (validated, then applied), the rest
+read-only. Input: chunks outside 8-192 kHz, or at a rate whose ratio to 16 kHz does not
+reduce to small factors (slow to resample), are rejected and counted once each; no
+exception in a callback ends the node (logged, counted as ``callback_errors``).
+
 QoS: audio is subscribed RELIABLE, KEEP_LAST 50 (5 s of 100 ms chunks), matching
 audio_capture, so a short stall loses nothing and a real loss shows as a seq gap. The
 trajectory is RELIABLE, KEEP_LAST 10, VOLATILE: a command must not be dropped, and a
@@ -46,7 +53,14 @@ import rclpy
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from hand_msgs.msg import AudioChunk, UtteranceEvent
-from rcl_interfaces.msg import ParameterDescriptor
+from node_common.guards import Throttle, guarded
+from node_common.parameters import (
+    FATAL_EXIT_CODE,
+    LiveParameters,
+    Param,
+    ParameterError,
+    declare_all,
+)
 from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
@@ -67,6 +81,89 @@ TRAJECTORY_QOS = QoSProfile(
     depth=10, reliability=ReliabilityPolicy.RELIABLE,
     liveliness=LivelinessPolicy.AUTOMATIC, liveliness_lease_duration=Duration(seconds=1.0))
 FINGER_LABEL = "finger:" + ",".join(FINGER_NAMES)
+MIN_RATE_HZ, MAX_RATE_HZ = 8000, 192000
+MAX_RESAMPLE_FACTOR = 1000  # 44.1 kHz is 160/441; 96,001 Hz would be 16000/96001: slow
+LOG_THROTTLE_S = 2.0  # per kind of rejection
+
+PARAMETERS: dict[str, Param] = {
+    "model_path": Param("", "checkpoint file; '' = the shipped default model"),
+    "mode": Param("utterance", "'utterance' (one output per word) or 'continuous' (sliding "
+                  "window)", choices=("utterance", "continuous")),
+    "hop_ms": Param(100.0, "continuous mode: hop", (10.0, 1000.0)),
+    "smoothing": Param("median", "continuous mode: 'median', 'exponential', 'none'",
+                       choices=("median", "exponential", "none")),
+    "smoothing_window": Param(5, "continuous mode: median over this many outputs", (1, 100)),
+    "smoothing_alpha": Param(0.3, "continuous mode: exponential smoothing weight",
+                             (0.01, 1.0)),
+    "max_distance": Param(0.4, "safety rule: largest distance to the nearest vocabulary "
+                          "trajectory that still counts as that gesture", (0.0, 3.0), live=True),
+    "on_uncertain": Param("relax", "not confidently a gesture: 'relax' publishes all-zero, "
+                          "'ignore' publishes nothing", choices=("relax", "ignore"), live=True),
+    "snap_to_vocabulary": Param(False, "publish the nearest vocabulary trajectory instead of "
+                                "the output", live=True),
+    "on_wrong_rate": Param("resample", "chunks not at 16 kHz: 'resample' or 'reject'",
+                           choices=("resample", "reject"), live=True),
+    "max_chunk_ms": Param(1000.0, "larger chunks are rejected", (1.0, 10000.0), live=True),
+    "vad_start_db": Param(12.0, "speech starts this far above the floor", (0.0, 60.0),
+                          live=True),
+    "vad_end_db": Param(6.0, "speech ends below floor + this", (0.0, 60.0), live=True),
+    "vad_min_level_dbfs": Param(-50.0, "quietest speech start", (-120.0, 0.0), live=True),
+    "vad_hangover_ms": Param(250.0, "silence that ends an utterance", (10.0, 5000.0),
+                             live=True),
+    "vad_min_utterance_ms": Param(120.0, "shorter is a click", (0.0, 5000.0), live=True),
+    "vad_max_utterance_ms": Param(1000.0, "longest utterance", (100.0, 10000.0), live=True),
+    "speaker_gate": Param("auto", "only the enrolled voice moves the hand: 'auto' (enabled "
+                          "when speaker_profile exists), 'enabled', 'disabled' (not on/off: "
+                          "YAML booleans)", choices=("auto", "enabled", "disabled")),
+    "speaker_profile": Param("~/.config/speech_hand/voice_profile.json",
+                             "voice profile written by `speech-hand enroll`"),
+    "speaker_threshold": Param(0.0, "cosine similarity needed; 0 = the profile's own "
+                               "threshold", (0.0, 1.0), live=True),
+    "on_speaker_reject": Param("ignore", "another voice: 'ignore' (publish nothing) or "
+                               "'relax' (publish all-zero)", choices=("ignore", "relax"),
+                               live=True),
+    "num_threads": Param(1, "torch threads for the CNN", (1, 64)),
+    "diagnostics_period_s": Param(1.0, "diagnostics period", (0.05, 3600.0)),
+    "diagnostics_warn_hold_s": Param(10.0, "/diagnostics says WARN this long after the last "
+                                     "rejected chunk, seq gap or callback error",
+                                     (0.0, 3600.0), live=True),
+}
+
+
+def detector_config(cfg: dict) -> DetectorConfig:
+    """The detector thresholds of a configuration (TrajCnnError when inconsistent)."""
+    if cfg["vad_end_db"] > cfg["vad_start_db"]:
+        raise TrajCnnError("vad_end_db must not exceed vad_start_db (speech would end above "
+                           "the level that starts it)")
+    if cfg["vad_min_utterance_ms"] >= cfg["vad_max_utterance_ms"]:
+        raise TrajCnnError("vad_min_utterance_ms must be below vad_max_utterance_ms")
+    return DetectorConfig(
+        start_db=cfg["vad_start_db"], end_db=cfg["vad_end_db"],
+        min_level_dbfs=cfg["vad_min_level_dbfs"], hangover_ms=cfg["vad_hangover_ms"],
+        min_utterance_ms=cfg["vad_min_utterance_ms"],
+        max_utterance_ms=cfg["vad_max_utterance_ms"])
+
+
+def resample_factors(sample_rate: int) -> tuple[int, int] | None:
+    """(up, down) for ``resample_poly`` to 16 kHz; None when unsupported or too slow."""
+    if not MIN_RATE_HZ <= sample_rate <= MAX_RATE_HZ:
+        return None
+    g = math.gcd(MODEL_RATE_HZ, sample_rate)
+    up, down = MODEL_RATE_HZ // g, sample_rate // g
+    return (up, down) if max(up, down) <= MAX_RESAMPLE_FACTOR else None
+
+
+def check_weights(predictor) -> None:
+    """A checkpoint whose weights are not all finite is refused at load, not at a word."""
+    model = getattr(predictor, "model", None)
+    if model is None or not hasattr(model, "parameters"):
+        return
+    import torch
+
+    for name, tensor in model.named_parameters():
+        if not bool(torch.isfinite(tensor).all()):
+            raise TrajCnnError(f"checkpoint has non-finite weights ({name}); retrain or use "
+                               "model_path:='' for the shipped model")
 
 
 def _time_msg(ns: int) -> Time:
@@ -88,52 +185,27 @@ def load_predictor(model_path: str, num_threads: int):
 class TrajCnnNode(Node):
     """Turns the audio stream into trajectories, one per utterance or per hop."""
 
-    def __init__(self) -> None:
-        super().__init__("traj_cnn")
-        p = self._declare
-        model_path = str(p("model_path", "", "checkpoint file; '' = the shipped default model"))
-        self.mode = str(p("mode", "utterance", "'utterance' (one output per word) or "
-                                               "'continuous' (sliding window)"))
-        if self.mode not in ("utterance", "continuous"):
-            raise TrajCnnError(f"mode must be 'utterance' or 'continuous', not {self.mode!r}")
-        self.hop = int(MODEL_RATE_HZ * float(p("hop_ms", 100.0, "continuous mode: hop")) / 1000)
-        self.smoother = TrajectorySmoother(
-            str(p("smoothing", "median", "continuous mode: 'median', 'exponential', 'none'")),
-            int(p("smoothing_window", 5, "continuous mode: median over this many outputs")),
-            float(p("smoothing_alpha", 0.3, "continuous mode: exponential smoothing weight")),
-        )
-        self.max_distance = float(p(
-            "max_distance", 0.4, "safety rule: largest distance to the nearest vocabulary "
-                                 "trajectory that still counts as that gesture"))
-        self.on_uncertain = str(p("on_uncertain", "relax", "not confidently a gesture: "
-                                  "'relax' publishes all-zero, 'ignore' publishes nothing"))
-        self.snap = bool(p("snap_to_vocabulary", False,
-                           "publish the nearest vocabulary trajectory instead of the output"))
-        self.on_wrong_rate = str(p("on_wrong_rate", "resample", "chunks not at 16 kHz: "
-                                   "'resample' or 'reject'"))
-        self.max_chunk_ms = float(p("max_chunk_ms", 1000.0, "larger chunks are rejected"))
+    def __init__(self, **kwargs) -> None:
+        super().__init__("traj_cnn", **kwargs)
+        cfg = declare_all(self, PARAMETERS)
+        model_path = cfg["model_path"]
+        self.mode = cfg["mode"]
+        self.hop = int(MODEL_RATE_HZ * cfg["hop_ms"] / 1000)
+        self.smoother = TrajectorySmoother(cfg["smoothing"], cfg["smoothing_window"],
+                                           cfg["smoothing_alpha"])
+        self.max_distance = cfg["max_distance"]
+        self.on_uncertain = cfg["on_uncertain"]
+        self.snap = cfg["snap_to_vocabulary"]
+        self.on_wrong_rate = cfg["on_wrong_rate"]
+        self.max_chunk_ms = cfg["max_chunk_ms"]
         self.pre_roll = int(MODEL_RATE_HZ * 0.05)
-        det = DetectorConfig(
-            start_db=float(p("vad_start_db", 12.0, "speech starts this far above the floor")),
-            end_db=float(p("vad_end_db", 6.0, "speech ends below floor + this")),
-            min_level_dbfs=float(p("vad_min_level_dbfs", -50.0, "quietest speech start")),
-            hangover_ms=float(p("vad_hangover_ms", 250.0, "silence that ends an utterance")),
-            min_utterance_ms=float(p("vad_min_utterance_ms", 120.0, "shorter is a click")),
-            max_utterance_ms=float(p("vad_max_utterance_ms", 1000.0, "longest utterance")),
-        )
-        self.gate_mode = str(p(
-            "speaker_gate", "auto", "only the enrolled voice moves the hand: 'auto' (enabled "
-            "when speaker_profile exists), 'enabled', 'disabled' (not on/off: YAML booleans)"))
-        self.profile_path = str(p("speaker_profile", "~/.config/speech_hand/voice_profile.json",
-                                  "voice profile written by `speech-hand enroll`"))
-        self.speaker_threshold = float(p("speaker_threshold", 0.0, "cosine similarity needed; "
-                                         "0 = the profile's own threshold"))
-        self.on_speaker_reject = str(p("on_speaker_reject", "ignore", "another voice: 'ignore' "
-                                       "(publish nothing) or 'relax' (publish all-zero)"))
-        if self.on_speaker_reject not in ("ignore", "relax"):
-            raise TrajCnnError("on_speaker_reject must be 'ignore' or 'relax'")
-        threads = int(p("num_threads", 1, "torch threads for the CNN"))
-        self.predictor, self.model_path = load_predictor(model_path, threads)
+        det = detector_config(cfg)
+        self.gate_mode = cfg["speaker_gate"]
+        self.profile_path = cfg["speaker_profile"]
+        self.speaker_threshold = cfg["speaker_threshold"]
+        self.on_speaker_reject = cfg["on_speaker_reject"]
+        self.predictor, self.model_path = load_predictor(model_path, cfg["num_threads"])
+        check_weights(self.predictor)
         self.vocabulary = self.predictor.vocabulary
         self.gate = self._load_gate()
         self.detector = UtteranceDetector(det)
@@ -148,22 +220,39 @@ class TrajCnnNode(Node):
         self.counters = {k: 0 for k in (
             "chunks", "rejected_empty", "rejected_malformed", "rejected_oversized",
             "rejected_rate", "resampled", "seq_gaps", "decisions", "commands",
-            "uncertain", "trajectories_published", "speaker_accepted", "speaker_rejected")}
+            "uncertain", "trajectories_published", "speaker_accepted", "speaker_rejected",
+            "callback_errors")}
+        self._throttle = Throttle(LOG_THROTTLE_S)
+        self._last_fault = -math.inf
+        self._reported_errors = 0
+        self._rejected_seqs: set[int] = set()
 
         self.traj_pub = self.create_publisher(
             Float32MultiArray, "/hand/trajectory", TRAJECTORY_QOS)
         self.event_pub = self.create_publisher(UtteranceEvent, "/traj_cnn/utterance", 10)
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.create_subscription(AudioChunk, "/audio/chunks", self.on_chunk, AUDIO_QOS)
-        self.create_timer(float(p("diagnostics_period_s", 1.0, "diagnostics period")),
-                          self.publish_diagnostics)
+        self.create_subscription(AudioChunk, "/audio/chunks",
+                                 guarded(self, self.on_chunk, self.counters), AUDIO_QOS)
+        self.create_timer(cfg["diagnostics_period_s"],
+                          guarded(self, self.publish_diagnostics, self.counters))
+        self.live = LiveParameters(self, PARAMETERS, cfg, detector_config, self._apply_params,
+                                   (TrajCnnError,))
         self.get_logger().info(
             f"model {self.model_path} ({self.mode} mode, words: "
             f"{', '.join(self.vocabulary.words)})")
 
-    def _declare(self, name: str, default, description: str):
-        return self.declare_parameter(
-            name, default, ParameterDescriptor(description=description)).value
+    def _apply_params(self, cfg: dict, changed: set[str]) -> None:
+        """Use an accepted run-time set (validated by ``detector_config`` and the ranges)."""
+        self.max_distance = cfg["max_distance"]
+        self.on_uncertain = cfg["on_uncertain"]
+        self.snap = cfg["snap_to_vocabulary"]
+        self.on_wrong_rate = cfg["on_wrong_rate"]
+        self.max_chunk_ms = cfg["max_chunk_ms"]
+        self.on_speaker_reject = cfg["on_speaker_reject"]
+        self.detector.config = detector_config(cfg)
+        self.speaker_threshold = cfg["speaker_threshold"]
+        if self.gate is not None and "speaker_threshold" in changed:
+            self.gate.threshold = self.speaker_threshold or self.gate.profile.threshold
 
     def _load_gate(self):
         """The speaker gate, or None when off; a missing/corrupt profile when on is fatal."""
@@ -189,9 +278,14 @@ class TrajCnnNode(Node):
         return gate
 
     # --- input ---------------------------------------------------------------------
-    def _reject(self, counter: str, text: str) -> None:
+    def _reject(self, counter: str, text: str, seq: int) -> None:
         self.counters[counter] += 1
-        self.get_logger().warn(f"rejected audio chunk: {text}", throttle_duration_sec=2.0)
+        self._last_fault = time.monotonic()
+        if len(self._rejected_seqs) < 1000:
+            self._rejected_seqs.add(seq)
+        if self._throttle.ready(counter):
+            self.get_logger().warn(f"rejected audio chunk: {text} ({self.counters[counter]} "
+                                   f"{counter} so far)")
 
     def _reset_stream(self) -> None:
         self.ring.clear()
@@ -203,40 +297,55 @@ class TrajCnnNode(Node):
         """Validate, convert and buffer one chunk, then detect and decide."""
         self.counters["chunks"] += 1
         n_values = len(msg.samples)
+        seq = msg.seq
         if n_values == 0 or msg.sample_rate == 0 or msg.channels == 0:
-            self._reject("rejected_empty", f"seq {msg.seq} has no samples, rate or channels")
+            self._reject("rejected_empty", f"seq {seq} has no samples, rate or channels", seq)
             return
         if n_values % msg.channels:
             self._reject("rejected_malformed",
-                         f"seq {msg.seq}: {n_values} values is not a multiple of "
-                         f"{msg.channels} channels")
+                         f"seq {seq}: {n_values} values is not a multiple of "
+                         f"{msg.channels} channels", seq)
+            return
+        factors = resample_factors(msg.sample_rate)
+        if factors is None:
+            self._reject("rejected_rate",
+                         f"seq {seq}: {msg.sample_rate} Hz is not supported (rates "
+                         f"{MIN_RATE_HZ}-{MAX_RATE_HZ} Hz whose ratio to {MODEL_RATE_HZ} Hz "
+                         f"reduces to at most {MAX_RESAMPLE_FACTOR})", seq)
             return
         frames = n_values // msg.channels
         if frames * 1000.0 / msg.sample_rate > self.max_chunk_ms:
             self._reject("rejected_oversized",
-                         f"seq {msg.seq}: {frames / msg.sample_rate * 1000:.0f} ms > "
-                         f"max_chunk_ms {self.max_chunk_ms:.0f}")
+                         f"seq {seq}: {frames / msg.sample_rate * 1000:.0f} ms > "
+                         f"max_chunk_ms {self.max_chunk_ms:.0f}", seq)
             return
         if msg.sample_rate != MODEL_RATE_HZ and self.on_wrong_rate == "reject":
             self._reject("rejected_rate",
                          f"{msg.sample_rate} Hz, the model needs {MODEL_RATE_HZ} Hz "
-                         "(set on_wrong_rate:=resample to convert)")
+                         "(set on_wrong_rate:=resample to convert)", seq)
             return
-        if self.expected_seq is not None and msg.seq != self.expected_seq:
-            self.counters["seq_gaps"] += 1
-            self.get_logger().warn(
-                f"audio seq jumped from {self.expected_seq} to {msg.seq}: chunks lost; "
-                "resetting the buffer", throttle_duration_sec=2.0)
-            self._reset_stream()
-        self.expected_seq = (msg.seq + 1) & 0xFFFFFFFF
+        if self.expected_seq is not None and seq != self.expected_seq:
+            missing = (seq - self.expected_seq) & 0xFFFFFFFF
+            explained = missing <= len(self._rejected_seqs) and all(
+                (self.expected_seq + k) & 0xFFFFFFFF in self._rejected_seqs
+                for k in range(missing))
+            if not explained:  # a rejected chunk is counted once, as a rejection
+                self.counters["seq_gaps"] += 1
+                self._last_fault = time.monotonic()
+                if self._throttle.ready("seq_gaps"):
+                    self.get_logger().warn(
+                        f"audio seq jumped from {self.expected_seq} to {seq}: chunks lost; "
+                        "resetting the buffer")
+            self._reset_stream()  # the audio is discontinuous either way
+        self.expected_seq = (seq + 1) & 0xFFFFFFFF
+        self._rejected_seqs.clear()
 
         x = np.asarray(msg.samples, dtype=np.int16)
         if msg.channels > 1:
             x = x.reshape(frames, msg.channels).mean(axis=1)
         if msg.sample_rate != MODEL_RATE_HZ:
             self.counters["resampled"] += 1
-            g = math.gcd(MODEL_RATE_HZ, msg.sample_rate)
-            x = resample_poly(x.astype(np.float64), MODEL_RATE_HZ // g, msg.sample_rate // g)
+            x = resample_poly(x.astype(np.float64), *factors)
         x = np.clip(np.round(x), -32768, 32767).astype(np.int16)
 
         stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
@@ -341,9 +450,15 @@ class TrajCnnNode(Node):
         status.name = "traj_cnn"
         status.hardware_id = self.model_path
         rejected = sum(v for k, v in self.counters.items() if k.startswith("rejected"))
-        status.level = DiagnosticStatus.WARN if (
-            rejected or self.counters["seq_gaps"]) else DiagnosticStatus.OK
-        status.message = f"{self.counters['decisions']} decisions, {rejected} chunks rejected"
+        if self.counters["callback_errors"] > self._reported_errors:
+            self._reported_errors = self.counters["callback_errors"]
+            self._last_fault = time.monotonic()
+        hold_s = self.live.values["diagnostics_warn_hold_s"]
+        recent = time.monotonic() - self._last_fault < hold_s
+        status.level = DiagnosticStatus.WARN if recent else DiagnosticStatus.OK
+        status.message = (f"{self.counters['decisions']} decisions, {rejected} chunks rejected, "
+                          f"{self.counters['seq_gaps']} seq gaps"
+                          + (f" (a fault within the last {hold_s:g} s)" if recent else ""))
         values = {k: str(v) for k, v in self.counters.items()}
         values["speaker_gate"] = "on" if self.gate is not None else "off"
         for name, stats in (("latency_ms", self.latency), ("inference_ms", self.inference),
@@ -367,9 +482,9 @@ def main(args: list[str] | None = None) -> None:
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except TrajCnnError as err:
-        print(f"[traj_cnn] FATAL: {err}", flush=True)
-        raise SystemExit(2) from None
+    except (TrajCnnError, ParameterError) as err:
+        rclpy.logging.get_logger("traj_cnn").fatal(str(err))
+        raise SystemExit(FATAL_EXIT_CODE) from None
     finally:
         if node is not None:
             node.destroy_node()
