@@ -12,6 +12,10 @@ with time constant ``stale_decay_s``, so the hand relaxes instead of holding the
 voltage. Malformed commands (not five finite numbers) are rejected, logged at a rate
 limit and counted; out-of-range values are clamped to [-1, 1] and counted.
 
+Parameters: ranges in every descriptor, a bad start value is one FATAL line and exit
+status 2; the command timeout and the stale decay are live, the plant is read-only
+(a different plant is a restart). No exception in a callback ends the node.
+
 QoS: both topics are RELIABLE, KEEP_LAST with a small depth, VOLATILE. On one machine
 reliability costs nothing, standard tools (robot_state_publisher, rviz, echo) subscribe
 reliable by default, and a control loop only ever wants the newest sample, so a deep
@@ -25,7 +29,14 @@ import time
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import ParameterDescriptor
+from node_common.guards import Throttle, guarded
+from node_common.parameters import (
+    FATAL_EXIT_CODE,
+    LiveParameters,
+    Param,
+    ParameterError,
+    declare_all,
+)
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -38,60 +49,81 @@ from hand_sim.plant import FINGER_NAMES, FingerPlantParams, FirstOrderHand, tau_
 COMMAND_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
 STATE_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 
+PARAMETERS: dict[str, Param] = {
+    "rate_hz": Param(200.0, "integration and publish rate", (1.0, 2000.0)),
+    "command_timeout_s": Param(0.2, "a command older than this is stale: actuators decay",
+                               (0.005, 10.0), live=True),
+    "stale_decay_s": Param(0.05, "time constant of the decay of stale actuator commands",
+                           (0.001, 10.0), live=True),
+    "full_close_s": Param(0.8, "open-to-closed time at full command", (0.01, 60.0)),
+    "gain": Param(1.25, "static gain K of tau*dx/dt = -x + K*u", (0.01, 100.0)),
+    "tau_s": Param(0.0, "time constant; 0 = derived from full_close_s and gain", (0.0, 60.0)),
+    "dead_time_s": Param(0.0, "actuator dead time", (0.0, 5.0)),
+    "friction_band": Param(0.0, "Coulomb-like dead band (position)", (0.0, 0.5)),
+    "noise_std": Param(0.0, "measurement noise std (position units)", (0.0, 0.5)),
+    "adc_bits": Param(16, "sensor ADC resolution; 0 = no quantisation", (0, 32)),
+    "initial_positions": Param([0.0] * 5, "finger positions at start (thumb..pinky)",
+                               (0.0, 1.0)),
+    "seed": Param(0, "noise seed", (0, 2 ** 31 - 1)),
+}
+
 
 class HandSimNode(Node):
     """Integrates the simulated hand and publishes its joint states."""
 
-    def __init__(self) -> None:
-        super().__init__("hand_sim")
-        p = self._declare
-        self.rate_hz = float(p("rate_hz", 200.0, "integration and publish rate"))
-        self.command_timeout_s = float(p(
-            "command_timeout_s", 0.2, "a command older than this is stale: actuators decay"))
-        self.stale_decay_s = float(p(
-            "stale_decay_s", 0.05, "time constant of the decay of stale actuator commands"))
-        full_close_s = float(p("full_close_s", 0.8, "open-to-closed time at full command"))
-        gain = float(p("gain", 1.25, "static gain K of tau*dx/dt = -x + K*u"))
-        tau_s = float(p("tau_s", 0.0, "time constant; 0 = derived from full_close_s and gain"))
+    def __init__(self, **kwargs) -> None:
+        super().__init__("hand_sim", **kwargs)
+        cfg = declare_all(self, PARAMETERS)
+        self.rate_hz = cfg["rate_hz"]
+        self.command_timeout_s = cfg["command_timeout_s"]
+        self.stale_decay_s = cfg["stale_decay_s"]
+        gain = cfg["gain"]
         params = FingerPlantParams(
-            tau_s=tau_s if tau_s > 0 else tau_for_full_close(full_close_s, gain),
+            tau_s=cfg["tau_s"] if cfg["tau_s"] > 0 else tau_for_full_close(
+                cfg["full_close_s"], gain),
             gain=gain,
-            dead_time_s=float(p("dead_time_s", 0.0, "actuator dead time")),
-            friction_band=float(p("friction_band", 0.0, "Coulomb-like dead band (position)")),
-            noise_std=float(p("noise_std", 0.0, "measurement noise std (position units)")),
-            adc_bits=int(p("adc_bits", 16, "sensor ADC resolution; 0 = no quantisation")) or None,
+            dead_time_s=cfg["dead_time_s"],
+            friction_band=cfg["friction_band"],
+            noise_std=cfg["noise_std"],
+            adc_bits=cfg["adc_bits"] or None,
         )
-        initial = [float(v) for v in p(
-            "initial_positions", [0.0] * 5, "finger positions at start (thumb..pinky)")]
-        self.hand = FirstOrderHand(params, positions=initial, seed=int(p("seed", 0, "noise seed")))
+        self.hand = FirstOrderHand(params, positions=cfg["initial_positions"], seed=cfg["seed"])
         self.commands = [0.0] * 5
         self.last_command_time: float | None = None
         self.stale = True
-        self.counters = {"commands": 0, "rejected": 0, "clamped": 0, "stale_events": 0}
+        self.counters = {"commands": 0, "rejected": 0, "clamped": 0, "stale_events": 0,
+                         "callback_errors": 0}
+        self._throttle = Throttle(1.0)
 
         self.state_pub = self.create_publisher(JointState, "/hand/joint_states", STATE_QOS)
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.create_subscription(
-            Float32MultiArray, "/hand/motor_command", self.on_command, COMMAND_QOS)
+        self.create_subscription(Float32MultiArray, "/hand/motor_command",
+                                 guarded(self, self.on_command, self.counters), COMMAND_QOS)
         self._last_step = time.monotonic()
-        self.create_timer(1.0 / self.rate_hz, self.on_step)
-        self.create_timer(1.0, self.publish_diagnostics)
+        self.create_timer(1.0 / self.rate_hz, guarded(self, self.on_step, self.counters,
+                                                      on_error=self._relax))
+        self.create_timer(1.0, guarded(self, self.publish_diagnostics, self.counters))
+        self.live = LiveParameters(self, PARAMETERS, cfg, lambda _cfg: None, self._apply_params)
         self.get_logger().info(
             f"simulating 5 fingers: tau {params.tau_s:.3f} s, gain {params.gain}, "
             f"full close {params.full_close_s:.2f} s, {self.rate_hz:.0f} Hz")
 
-    def _declare(self, name: str, default, description: str):
-        return self.declare_parameter(
-            name, default, ParameterDescriptor(description=description)).value
+    def _apply_params(self, cfg: dict, _changed: set[str]) -> None:
+        """The live timeouts (their ranges are all the validation they need)."""
+        self.command_timeout_s = cfg["command_timeout_s"]
+        self.stale_decay_s = cfg["stale_decay_s"]
+
+    def _relax(self) -> None:
+        self.commands = [0.0] * 5
 
     def on_command(self, msg: Float32MultiArray) -> None:
         """Validate and store a motor command; malformed ones are rejected."""
         values = list(msg.data)
         if len(values) != 5 or not all(math.isfinite(v) for v in values):
             self.counters["rejected"] += 1
-            self.get_logger().warn(
-                f"rejected motor command {values[:8]}: need 5 finite values (thumb..pinky)",
-                throttle_duration_sec=1.0)
+            if self._throttle.ready("rejected"):
+                self.get_logger().warn(
+                    f"rejected motor command {values[:8]}: need 5 finite values (thumb..pinky)")
             return
         clamped = [min(1.0, max(-1.0, v)) for v in values]
         if clamped != values:
@@ -160,12 +192,9 @@ def main(args: list[str] | None = None) -> None:
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except HandSimError as err:
-        if node is not None:
-            node.get_logger().fatal(str(err))
-        else:
-            print(f"hand_sim: {err}")
-        raise SystemExit(2) from None
+    except (HandSimError, ParameterError) as err:
+        rclpy.logging.get_logger("hand_sim").fatal(str(err))
+        raise SystemExit(FATAL_EXIT_CODE) from None
     finally:
         if node is not None:
             node.destroy_node()

@@ -83,3 +83,62 @@ def get_remote(node: Any, client: Any, name: str, timeout_s: float = 10.0) -> An
     value = parameter_value_to_python(future.result().values[0])
     return list(value) if isinstance(value, (list, tuple)) or hasattr(value, "tolist") \
         else value
+
+
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
+        return True
+    return a == b
+
+
+def fuzz_start(make_node: Any, specs: Mapping[str, Param],
+               node_errors: tuple[type[BaseException], ...]) -> list[str]:
+    """Build the node with each bad value; the problems found (empty: all well).
+
+    ``make_node(overrides)`` constructs the node with a list of rclpy Parameters.
+    A must-refuse value has to raise ParameterError naming the parameter in one line;
+    a legal value may only raise one of ``node_errors`` (an impossible combination).
+    """
+    from rclpy.parameter import Parameter
+
+    from node_common.parameters import ParameterError
+
+    problems = []
+    for name, label, value, refuse in cases(specs):
+        try:
+            node = make_node([Parameter(name, value=value)])
+        except ParameterError as err:
+            if name not in str(err) or "\n" in str(err):
+                problems.append(f"{name} {label}: unclear error {err}")
+            continue
+        except node_errors as err:
+            if refuse:
+                problems.append(f"{name} {label}: not a parameter error: {err}")
+            continue
+        if refuse:
+            problems.append(f"{name} accepted {label} value {value!r} at start")
+        node.destroy_node()
+    return problems
+
+
+def fuzz_run_time(node: Any, client: Any, specs: Mapping[str, Param]) -> list[str]:
+    """Set each bad value on a running node; the problems found (empty: all well)."""
+    problems = []
+    for name, label, value, refuse in cases(specs):
+        before = get_remote(node, client, name)
+        result = set_remote(node, client, name, value)
+        after = get_remote(node, client, name)
+        if (refuse or not specs[name].live) and result.successful:
+            problems.append(f"{name} accepted {label} value {value!r} at run time")
+        if not result.successful:
+            if not result.reason:
+                problems.append(f"{name} {label}: refused without a reason")
+            if not _same(after, before):
+                problems.append(f"{name} {label}: refused but changed")
+            continue
+        if not _same(after, value):
+            problems.append(f"{name} {label}: accepted but reads back {after!r}")
+        set_remote(node, client, name, before)
+    return problems

@@ -273,8 +273,11 @@ class TrajCnnNode(Node):
         profile = VoiceProfile.load(path)  # TrajCnnError with the fix when missing/corrupt
         gate = SpeakerGate(profile, self.speaker_threshold or None)
         gate.encoder.load()
-        self.get_logger().info(f"speaker gate on: profile {path}, threshold "
-                               f"{gate.threshold:.3f}")
+        self.get_logger().warn(
+            f"SPEAKER GATE ON ({self.gate_mode}): only the voice enrolled in {path} moves "
+            f"the hand (threshold {gate.threshold:.3f}); other voices are "
+            f"{'relaxed' if self.on_speaker_reject == 'relax' else 'ignored'}. "
+            "speaker_gate:=disabled turns it off")
         return gate
 
     # --- input ---------------------------------------------------------------------
