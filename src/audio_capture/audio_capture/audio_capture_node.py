@@ -27,8 +27,9 @@ clipped samples. Problems are logged at most every few seconds.
 A device that is missing or disappears gives one error naming the available devices,
 then either retries every ``retry_interval_s`` (``on_device_error:=retry``, quieter
 reminders) or exits with status 1 (``on_device_error:=exit``). A bad parameter or file
-exits with status 1 and one line saying what to change. A file source that is not
-looping exits 0 when the replay is over.
+exits with status 2 and one FATAL line saying what to change; every parameter is
+read-only (a set at run time is refused) and has its range or choices in its
+descriptor. A file source that is not looping exits 0 when the replay is over.
 """
 
 from __future__ import annotations
@@ -43,8 +44,9 @@ import rclpy
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from hand_msgs.msg import AudioChunk
-from rcl_interfaces.msg import ParameterDescriptor
+from node_common.parameters import FATAL_EXIT_CODE, Param
 from rclpy.duration import Duration
+from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -87,6 +89,25 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
 }
 
 
+# Allowed values (shown by `ros2 param describe`, checked at start; all are read-only).
+RANGES: dict[str, tuple[float, float]] = {
+    "input_rate": (0, 384000), "channels": (1, 64), "channel_select": (-1, 63),
+    "block_ms": (1.0, 1000.0), "chunk_ms": (10.0, 2000.0), "output_rate": (8000, 192000),
+    "wait_for_subscribers": (0, 100), "queue_ms": (10.0, 60000.0),
+    "stall_timeout_s": (0.1, 600.0), "retry_interval_s": (0.05, 600.0),
+    "diagnostics_period_s": (0.05, 3600.0),
+}
+CHOICES: dict[str, tuple[str, ...]] = {
+    "source": ("mic", "file"), "on_device_error": ("retry", "exit"),
+    "sample_format": tuple(SAMPLE_FORMATS),
+}
+
+
+def _spec(name: str) -> Param:
+    default, text = PARAMETERS[name]
+    return Param(default, text, RANGES.get(name), CHOICES.get(name))
+
+
 def _coerce(name: str, value: Any, kind: type) -> Any:
     """Accept what a command line naturally gives (2 for 2.0, 1 for '1') and no more."""
     if kind is bool and isinstance(value, bool):
@@ -114,6 +135,9 @@ def _check_choices(cfg: dict[str, Any]) -> None:
         raise AudioCaptureError(
             f"on_device_error {cfg['on_device_error']!r} is unknown; use retry or exit"
         )
+    if cfg["sample_format"] not in SAMPLE_FORMATS:
+        raise AudioCaptureError(f"sample_format {cfg['sample_format']!r} is unknown; use one "
+                                f"of {', '.join(SAMPLE_FORMATS)}")
     if cfg["output_rate"] <= 0 or cfg["input_rate"] < 0:
         raise AudioCaptureError(
             "output_rate must be a positive rate such as 16000, input_rate 0 (device "
@@ -130,8 +154,8 @@ def _check_choices(cfg: dict[str, Any]) -> None:
 class AudioCaptureNode(Node):
     """Publishes one audio source as AudioChunks and its health on /diagnostics."""
 
-    def __init__(self) -> None:
-        super().__init__("audio_capture")
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__("audio_capture", **kwargs)
         self.config = self._declare_parameters()
         cfg = self.config
         _check_choices(cfg)
@@ -162,13 +186,23 @@ class AudioCaptureNode(Node):
 
     def _declare_parameters(self) -> dict[str, Any]:
         config: dict[str, Any] = {}
-        for name, (default, text) in PARAMETERS.items():
+        for name, (default, _text) in PARAMETERS.items():
             # Dynamic typing so `-p chunk_ms:=50` (an int) or `-p device:=2` is not a
             # type error; _coerce then accepts exactly the natural spellings.
-            descriptor = ParameterDescriptor(description=text, read_only=True,
-                                             dynamic_typing=True)
-            value = self.declare_parameter(name, default, descriptor).value
-            config[name] = _coerce(name, value, type(default))
+            spec = _spec(name)
+            descriptor = spec.descriptor()
+            descriptor.dynamic_typing = True
+            try:
+                raw = self.declare_parameter(name, default, descriptor).value
+            except ParameterException:
+                raise AudioCaptureError(f"parameter {name} must be {spec.constraint()}; e.g. "
+                                        f"-p {name}:={default}") from None
+            value = _coerce(name, raw, type(default))
+            problem = spec.problem(value)
+            if problem and name not in CHOICES:  # choices: _check_choices names the fix
+                raise AudioCaptureError(f"parameter {name}: {problem}; e.g. -p {name}:="
+                                        f"{default}")
+            config[name] = value
         return config
 
     # -- lifecycle ------------------------------------------------------------------
@@ -375,9 +409,9 @@ def main(args: list[str] | None = None) -> int:
         node.start()
         rclpy.spin_until_future_complete(node, node.finished)
         code = node.exit_code
-    except AudioCaptureError as err:
+    except AudioCaptureError as err:  # a bad parameter or file: nothing was started
         rclpy.logging.get_logger("audio_capture").fatal(str(err))
-        code = 1
+        code = FATAL_EXIT_CODE
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:

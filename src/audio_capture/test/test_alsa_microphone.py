@@ -8,6 +8,7 @@ audio by cross-correlation; after that it must match sample for sample.
 
 from __future__ import annotations
 
+import time
 import wave
 
 import numpy as np
@@ -94,14 +95,18 @@ def test_missing_device_is_retried_with_one_error_then_quiet_reminders(
         tmp_path, fifo_microphone, start_node):
     mic = fifo_microphone(DEVICE_RATE, np.zeros(0, dtype=np.int16))
     node = start_node({"device": "usb-mic", "retry_interval_s": 0.2}, env=mic.env)
-    assert node.wait(4.0) is None, "the node gave up instead of retrying:\n" + node.output()
+    started = time.monotonic()
+    # Wait for the condition, not a fixed time: a busy machine starts the node slowly.
+    while "still no audio device" not in node.output() and time.monotonic() - started < 60:
+        assert node.wait(0.2) is None, "the node gave up instead of retrying:\n" + node.output()
+    elapsed = time.monotonic() - started
     assert node.stop() == 0
     out = node.output()
     errors = [line for line in out.splitlines() if line.startswith("[ERROR]")]
     reminders = [line for line in out.splitlines() if "still no audio device" in line]
     assert len(errors) == 1 and "available: 0 'filemic'" in errors[0], out
-    # ~10 retries in the ~2 s it runs after start-up; reminders at most every 5 s.
-    assert 1 <= len(reminders) <= 2, out
+    # retries every 0.2 s, reminders at most every 5 s
+    assert 1 <= len(reminders) <= 1 + elapsed / 5, out
     assert "Traceback" not in out
 
 

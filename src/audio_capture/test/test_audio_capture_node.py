@@ -71,13 +71,13 @@ def test_realtime_replay_is_paced_and_its_clipping_is_counted_on_diagnostics(
     assert node.output().count("audio trouble: clipped_samples = ") == 1, node.output()
 
 
-def test_a_bad_parameter_exits_1_with_one_line_saying_what_to_change(tmp_path, start_node):
+def test_a_bad_parameter_exits_2_with_one_line_saying_what_to_change(tmp_path, start_node):
     node = start_node({"source": "radio"})
     missing = start_node({"source": "file", "file": tmp_path / "nope.wav"})
-    assert node.wait(30) == 1
+    assert node.wait(30) == 2
     assert "source 'radio' is unknown; use mic or file" in node.output()
     assert "Traceback" not in node.output()
-    assert missing.wait(30) == 1
+    assert missing.wait(30) == 2
     assert "nope.wav' does not exist; set file:=" in missing.output()
 
 
