@@ -46,9 +46,11 @@ def spoken_file(tmp_path_factory):
 
 
 def overrides(wav, **extra):
-    o = {"audio_capture": {"source": "file", "file": str(wav), "realtime": True}}
+    o = {"audio_capture": {"source": "file", "file": str(wav), "realtime": True},
+         # not the home folder's voice profile: the test voice must move the hand
+         "traj_cnn": {"speaker_gate": "disabled"}}
     if MODEL:
-        o["traj_cnn"] = {"model_path": MODEL}
+        o["traj_cnn"]["model_path"] = MODEL
     for node, values in extra.items():
         o.setdefault(node, {}).update(values)
     return o
@@ -146,8 +148,8 @@ def test_burst_of_malformed_input_is_rejected_and_the_graph_keeps_working(
 
     wav, spoken, duration_s = spoken_file
     vocab = load_vocabulary()
-    with GraphSession(overrides(wav), out=open(tmp_path / "graph.log", "w"),
-                      audio=False) as session:
+    ovr = overrides(wav, hand_driver={"diagnostics_period_s": 0.2})
+    with GraphSession(ovr, out=open(tmp_path / "graph.log", "w"), audio=False) as session:
         assert session.start(), (tmp_path / "graph.log").read_text()
         mon = session.monitor
         node = mon.node
@@ -156,7 +158,12 @@ def test_burst_of_malformed_input_is_rejected_and_the_graph_keeps_working(
         traj = node.create_publisher(Float32MultiArray, "/hand/trajectory", QoSProfile(
             depth=10, liveliness=LivelinessPolicy.AUTOMATIC,
             liveliness_lease_duration=Duration(seconds=1.0)))
-        time.sleep(1.0)
+        assert mon.wait_until(lambda _r: audio.get_subscription_count() >= 1
+                              and traj.get_subscription_count() >= 1, 30)
+
+        def rejected(r, node_name, key):
+            return int(r.diagnostics.get(node_name, {}).get(key, 0))
+
         for k in range(20):
             bad = AudioChunk(seq=k, sample_rate=16000, channels=1)
             bad.samples = [] if k % 2 else list(range(5)) * 0
@@ -165,13 +172,16 @@ def test_burst_of_malformed_input_is_rejected_and_the_graph_keeps_working(
             audio.publish(odd)
             for bad_traj in ([0.5] * (k % 4), [float("nan"), 0, 0, 0, 1], [2.0, 0, 0, 0, 0]):
                 traj.publish(Float32MultiArray(data=bad_traj))
-                time.sleep(0.01)  # a burst, but within the subscriber's queue depth
-        time.sleep(1.5)
-        assert mon.wait_until(lambda r: int(r.diagnostics.get("hand_driver", {}).get(
-            "rejected_trajectories", 0)) == 60, 5), mon.rec.diagnostics.get("hand_driver")
-        assert mon.wait_until(lambda r: int(r.diagnostics.get("traj_cnn", {}).get(
-            "rejected_empty", 0)) == 20 and int(r.diagnostics["traj_cnn"].get(
-                "rejected_malformed", 0)) == 20, 5), mon.rec.diagnostics.get("traj_cnn")
+            # Three at a time, well within the driver's queue of 10; the next burst goes
+            # once the driver has counted these, however busy the machine (finding 7).
+            assert mon.wait_until(lambda r, n=3 * (k + 1): rejected(
+                r, "hand_driver", "rejected_trajectories") >= n, 30), \
+                mon.rec.diagnostics.get("hand_driver")
+        assert mon.wait_until(lambda r: rejected(r, "hand_driver", "rejected_trajectories")
+                              == 60, 10), mon.rec.diagnostics.get("hand_driver")
+        assert mon.wait_until(lambda r: rejected(r, "traj_cnn", "rejected_empty") == 20
+                              and rejected(r, "traj_cnn", "rejected_malformed") == 20, 10), \
+            mon.rec.diagnostics.get("traj_cnn")
         assert max(mon.rec.joint_states[-1][1]) <= 0.05  # nothing moved the hand
         with mon.lock:  # what this test itself published is not the graph's output
             mon.rec.trajectories.clear()
@@ -204,3 +214,80 @@ def test_i2c_backend_on_emulated_boards_with_nacks(spoken_file, tmp_path):
         assert "NACKing address 0x0C" in log and "safe state" in log
         assert int(rec.diagnostics["hand_driver"]["i2c.transfer_errors"]) > 0
         assert all_values_in_range(rec)
+
+
+def test_launch_with_a_file_source_starts_the_audio_when_the_graph_is_ready(
+        spoken_file, tmp_path):
+    """Finding 5: `speech-hand launch --source file` lost the first word to model loading."""
+    import subprocess
+    import sys
+
+    from hand_bringup.graph_monitor import GraphMonitor
+
+    wav, spoken, duration_s = spoken_file
+    vocab = load_vocabulary()
+    mon = GraphMonitor("launch_test_monitor")  # also listens to /audio/chunks: not "ready"
+    argv = [sys.executable, "-m", "hand_bringup.cli", "launch", "--source", "file",
+            "--file", str(wav), "-p", "traj_cnn.speaker_gate:=disabled"]
+    if MODEL:
+        argv += ["--model", MODEL]
+    log = tmp_path / "launch.log"
+    with open(log, "w") as out:
+        proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT,
+                                start_new_session=True)
+    try:
+        assert mon.wait_until(lambda r: r.trajectories, duration_s + 120), log.read_text()
+        first = np.array(mon.rec.trajectories[0][1])
+        assert np.max(np.abs(first - vocab.trajectory(spoken[0].word))) <= GESTURE, \
+            (first, log.read_text())
+        assert proc.wait(timeout=duration_s + 60) == 0, log.read_text()  # the file ended
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGINT)
+            proc.wait(timeout=30)
+        mon.close()
+    text = log.read_text()
+    lines = text.splitlines()
+    ready = next(i for i, line in enumerate(lines) if "graph ready: starting audio_capture"
+                 in line)
+    loaded = next(i for i, line in enumerate(lines) if line.startswith("[traj_cnn]")
+                  and "model " in line)
+    assert loaded < ready, text
+    assert "Traceback" not in text
+
+
+def test_ctrl_c_in_the_demo_stops_quietly_and_counts_unplayed_words(tmp_path):
+    """Finding 8: Ctrl-C printed an ExternalShutdownException traceback and counted the
+    words it never played as "not detected"; finding 6: no home-folder speaker gate."""
+    import subprocess
+    import sys
+
+    if missing_engine_binaries(["flite"]):
+        pytest.skip("flite is not installed; run 'make setup'")
+    argv = [sys.executable, "-m", "hand_bringup.cli", "demo", "--words", "zero,off,zero,off",
+            "--gap-s", "3", "--out", str(tmp_path / "demo"), "--quiet"]
+    if MODEL:
+        argv += ["--model", MODEL]
+    # A voice profile in this HOME would gate every other voice if the demo obeyed it.
+    home = tmp_path / "home"
+    (home / ".config" / "speech_hand").mkdir(parents=True)
+    (home / ".config" / "speech_hand" / "voice_profile.json").write_text("{not a profile")
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            env={**os.environ, "HOME": str(home)}, text=True)
+    lines = []
+    try:
+        for line in proc.stdout:
+            lines.append(line)
+            if "[demo] audio is reaching the graph" in line:
+                break
+        time.sleep(2.0)  # the first word is playing; the last ones are not yet
+        proc.send_signal(signal.SIGINT)
+        rest, _ = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    out = "".join(lines) + rest
+    assert proc.returncode == 0, out
+    assert "Traceback" not in out and "ExternalShutdownException" not in out, out
+    assert "not played" in out and "were not played" in out, out

@@ -62,12 +62,24 @@ def settle_time_s(joint_states, t_from: float, target: list[float], until: float
     return None
 
 
-def analyse(rec, spoken, t0: float, vocabulary) -> list[UtteranceReport]:
-    """Match what was said (onsets relative to ``t0``) to what the graph did."""
+def analyse(rec, spoken, t0: float, vocabulary,
+            stopped_at: float = float("inf")) -> list[UtteranceReport]:
+    """Match what was said (onsets relative to ``t0``) to what the graph did.
+
+    Words whose audio had not finished playing when the demo was stopped (Ctrl-C,
+    ``stopped_at``) are reported as "not played", not as "not detected".
+    """
     from hand_bringup.graph_monitor import stamp_s
 
     reports = []
     for i, word in enumerate(spoken):
+        if t0 + word.onset_s + word.duration_s > stopped_at:
+            reports.append(UtteranceReport(
+                word=word.word, expected=[float(v) for v in vocabulary.trajectory(word.word)],
+                heard=False, decision="not played", nearest_word="", published=None,
+                reached=None, speech_end_to_trajectory_ms=None, node_latency_ms=None,
+                trajectory_to_fingers_ms=None))
+            continue
         start = t0 + word.onset_s
         stop = t0 + word.onset_s + word.duration_s
         until = t0 + spoken[i + 1].onset_s if i + 1 < len(spoken) else float("inf")
@@ -120,10 +132,14 @@ def print_reports(reports: list[UtteranceReport], out=sys.stdout) -> None:
                   f"{_fmt(r.published):<24} {_fmt(r.reached):<24} "
                   f"{_ms(r.speech_end_to_trajectory_ms):>12} {_ms(r.node_latency_ms):>8} "
                   f"{_ms(r.trajectory_to_fingers_ms):>12}\n")
-    ok = sum(1 for r in reports if r.reached is not None and all(
+    played = [r for r in reports if r.decision != "not played"]
+    ok = sum(1 for r in played if r.reached is not None and all(
         abs(a - b) <= 0.25 for a, b in zip(r.reached, r.expected, strict=True)))
-    out.write(f"\n{ok}/{len(reports)} words left the hand in their vocabulary gesture "
+    out.write(f"\n{ok}/{len(played)} words left the hand in their vocabulary gesture "
               "(every finger within 0.25).\n")
+    if len(played) < len(reports):
+        out.write(f"{len(reports) - len(played)} words were not played (the demo was "
+                  "stopped).\n")
 
 
 def write_run_csv(rec, path: Path, t0: float) -> Path:
@@ -164,6 +180,9 @@ def run(args: argparse.Namespace) -> int:
         wav = write_sequence(out_dir / "commands.wav", samples)
         overrides["audio_capture"] = {"source": "file", "file": str(wav.resolve()),
                                       "realtime": True, "loop": False}
+        # A synthetic voice is nobody's enrolled voice: a profile in the home folder
+        # must not silence the demo (the microphone demo keeps the user's gate).
+        overrides["traj_cnn"] = {"speaker_gate": "disabled"}
         duration_s = samples.size / 16000
     else:
         overrides["audio_capture"] = {"source": "mic"}
@@ -171,7 +190,7 @@ def run(args: argparse.Namespace) -> int:
             overrides["audio_capture"]["device"] = args.device
         duration_s = float("inf")
     if args.model:
-        overrides["traj_cnn"] = {"model_path": str(Path(args.model).resolve())}
+        overrides.setdefault("traj_cnn", {})["model_path"] = str(Path(args.model).resolve())
     from hand_bringup.graph_session import GraphSession
 
     try:
@@ -181,6 +200,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"speech-hand demo: {err}", file=sys.stderr)
         return 2
     print("[demo] starting traj_cnn, hand_driver and hand_sim ...")
+    stopped_at = float("inf")
+    monitor = None
     try:
         if not session.start():
             print("[demo] the graph did not come up; see the node output above", file=sys.stderr)
@@ -191,18 +212,22 @@ def run(args: argparse.Namespace) -> int:
             print("[demo] listening to the microphone; speak a command, Ctrl-C to stop.")
         monitor = session.monitor
         assert monitor is not None
-        monitor.wait_until(lambda r: r.first_audio_stamp_s is not None, 60)
-        try:
-            session.sleep(duration_s + 2.0)
-        except KeyboardInterrupt:
-            pass
+        if monitor.wait_until(lambda r: r.first_audio_stamp_s is not None, 60):
+            print("[demo] audio is reaching the graph", flush=True)
+        session.sleep(duration_s + 2.0)
+    except KeyboardInterrupt:  # anywhere: stop the graph, report what was played
+        stopped_at = time.time()
+        print("\n[demo] Ctrl-C: stopping the graph")
     finally:
         status = session.stop()
-
+    if monitor is None:
+        return 1 if stopped_at == float("inf") else 0
     rec = monitor.rec
     t0 = rec.first_audio_stamp_s or (rec.joint_states[0][0] if rec.joint_states else time.time())
+    if rec.first_audio_stamp_s is None and stopped_at < float("inf"):
+        t0 = stopped_at  # stopped before any audio played: no word was played
     if spoken:
-        reports = analyse(rec, spoken, t0, vocabulary)
+        reports = analyse(rec, spoken, t0, vocabulary, stopped_at)
         print_reports(reports)
     else:
         for _, e in rec.events:

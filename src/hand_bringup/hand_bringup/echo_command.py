@@ -53,9 +53,12 @@ def _qos_for(node, topic: str):
 
 
 def _shorten_arrays(data):
+    """Every array of numbers as its length, like `ros2 topic echo --no-arr` (any length)."""
     if isinstance(data, dict):
         return {k: _shorten_arrays(v) for k, v in data.items()}
-    if isinstance(data, list) and len(data) > 8:
+    if isinstance(data, list):
+        if data and all(isinstance(v, dict) for v in data):  # a sequence of messages
+            return [_shorten_arrays(v) for v in data]
         return f"<array of length {len(data)}>"
     return data
 

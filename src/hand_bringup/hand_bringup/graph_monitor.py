@@ -68,8 +68,13 @@ class GraphMonitor:
         self._thread.start()
 
     def _spin(self) -> None:
-        while not self._stop.is_set():
-            self._executor.spin_once(timeout_sec=0.05)
+        from rclpy.executors import ExternalShutdownException
+
+        try:
+            while not self._stop.is_set():
+                self._executor.spin_once(timeout_sec=0.05)
+        except ExternalShutdownException:  # Ctrl-C shut the context down: just stop
+            pass
 
     def _on_traj(self, msg: Float32MultiArray) -> None:
         with self.lock:

@@ -84,6 +84,7 @@ class GraphSession:
             self._supervisor.join(timeout=30)
         if self.monitor is not None:
             self.monitor.close()
+        self.params_file.unlink(missing_ok=True)  # the merged copy is this session's
         return self._status[0] if self._status else 1
 
     def __enter__(self) -> GraphSession:

@@ -71,6 +71,9 @@ def overrides_from_args(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
         put("hand_driver", "backend", args.backend)
     if args.model:
         put("traj_cnn", "model_path", str(Path(args.model).resolve()))
+    source = out.get("audio_capture", {}).get("source")
+    if source == "file":  # discovery of the new publisher: do not speak into the void
+        put("audio_capture", "wait_for_subscribers", 1)
     if args.no_realtime:
         put("audio_capture", "realtime", False)
     if args.loop:
@@ -99,11 +102,63 @@ def build_launcher(args: argparse.Namespace, out=None) -> Launcher:
     return Launcher(graph_nodes(backend), params_file=params, on_exit=args.on_exit, out=out)
 
 
+class GraphReadiness:
+    """Whether traj_cnn (model loaded) and hand_driver have subscribed to their inputs.
+
+    traj_cnn creates its /audio/chunks subscription only after loading its model, so
+    that subscription is the sign that a word spoken now will be heard.
+    """
+
+    def __init__(self, needs_driver: bool = True) -> None:
+        import rclpy
+
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context)
+        self.node = rclpy.create_node("speech_hand_launch_readiness", context=self.context)
+        self.needs_driver = needs_driver
+
+    def _subscribed(self, node_name: str, topic: str) -> bool:
+        return any(info.node_name == node_name
+                   for info in self.node.get_subscriptions_info_by_topic(topic))
+
+    def __call__(self) -> bool:
+        """True once the graph can hear and act (other listeners do not count)."""
+        return self._subscribed("traj_cnn", "/audio/chunks") and (
+            not self.needs_driver or self._subscribed("hand_driver", "/hand/trajectory"))
+
+    def close(self) -> None:
+        """Leave the graph."""
+        self.node.destroy_node()
+        self.context.try_shutdown()
+
+
 def run(args: argparse.Namespace) -> int:
-    """Run the graph until Ctrl-C or a node dies."""
+    """Run the graph until Ctrl-C or a node dies; the audio source starts when it is ready."""
+    temp: Path | None = None
+    readiness: GraphReadiness | None = None
     try:
         launcher = build_launcher(args)
-        return launcher.run()
+        if launcher.params_file != (args.params or default_params_file()):
+            temp = launcher.params_file
+        names = [n.name for n in launcher.nodes]
+        if "audio_capture" not in names or "traj_cnn" not in names:
+            return launcher.run()
+        launcher.start([n for n in names if n != "audio_capture"])
+        readiness = GraphReadiness()
+        launcher.log("audio_capture starts once traj_cnn has loaded its model")
+
+        def ready() -> bool:
+            if not readiness():
+                return False
+            launcher.log("graph ready: starting audio_capture")
+            return True
+
+        return launcher.supervise(then=(ready, ["audio_capture"]))
     except (LaunchError, ParamsError) as err:
         print(f"speech-hand launch: {err}", file=sys.stderr)
         return 2
+    finally:
+        if readiness is not None:
+            readiness.close()
+        if temp is not None:
+            temp.unlink(missing_ok=True)

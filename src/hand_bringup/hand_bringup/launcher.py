@@ -156,10 +156,18 @@ class Launcher:
                 child.signal(signal.SIGKILL)
                 child.proc.wait(timeout=5)
 
-    def supervise(self, until: Callable[[], bool] | None = None, poll_s: float = 0.1) -> int:
-        """Watch the nodes; return 0 when all stopped cleanly, 1 when one failed."""
+    def supervise(self, until: Callable[[], bool] | None = None, poll_s: float = 0.1,
+                  then: tuple[Callable[[], bool], Sequence[str]] | None = None) -> int:
+        """Watch the nodes; return 0 when all stopped cleanly, 1 when one failed.
+
+        ``then = (ready, names)`` starts the nodes ``names`` once ``ready()`` is true
+        (e.g. the audio source once traj_cnn has loaded its model and subscribed).
+        """
         try:
             while not self._stop.is_set() and not (until and until()):
+                if then is not None and then[0]():
+                    self.start(then[1])
+                    then = None
                 for child in self.children:
                     assert child.proc is not None
                     code = child.proc.poll()

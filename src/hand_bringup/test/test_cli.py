@@ -61,3 +61,17 @@ def test_bench_lists_the_repository_benchmarks(monkeypatch, capsys, tmp_path):
     assert module.run(parser.parse_args(["nope"])) == 2
     assert "available: latency" in capsys.readouterr().err
     assert bench_command.run(parser.parse_args(["latency"])) == 0
+
+
+def test_echo_no_arr_prints_every_number_array_as_its_length():
+    """Issue 15, finding 8: a 5-float trajectory was printed element by element."""
+    from hand_bringup.echo_command import _shorten_arrays
+    from hand_bringup.message_yaml import to_plain
+    from std_msgs.msg import Float32MultiArray, MultiArrayDimension
+
+    msg = Float32MultiArray(data=[0.1, 0.2, 0.3, 0.4, 0.5])
+    msg.layout.dim = [MultiArrayDimension(label="finger", size=5, stride=5)]
+    short = _shorten_arrays(to_plain(msg))
+    assert short["data"] == "<array of length 5>"
+    assert short["layout"]["dim"][0]["label"] == "finger"  # messages in a list stay
+    assert _shorten_arrays({"empty": []}) == {"empty": "<array of length 0>"}

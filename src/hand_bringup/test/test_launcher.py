@@ -101,6 +101,7 @@ def test_overrides_are_merged_into_one_standard_params_file():
     overrides = overrides_from_args(args)
     path = merged_params_file(default_params_file(), overrides)
     data = yaml.safe_load(path.read_text())
+    path.unlink()
     assert data["audio_capture"]["ros__parameters"]["source"] == "file"
     assert data["audio_capture"]["ros__parameters"]["file"] == "/x.wav"
     assert data["audio_capture"]["ros__parameters"]["realtime"] is False
@@ -142,3 +143,59 @@ def test_continue_policy_leaves_the_other_nodes_running(fake_nodes):
     assert la.failed == ["bad"]
     assert "[ok] hello" in out.getvalue()
     assert out.getvalue().count("bad exited") == 1
+
+
+def test_then_starts_the_named_nodes_only_once_the_graph_is_ready(fake_nodes):
+    """Issue 15, finding 5: the audio source starts by readiness, not by a sleep."""
+    out = io.StringIO()
+    la = Launcher([NodeSpec("a", "p", "talker"), NodeSpec("audio", "p", "talker")], out=out)
+    la.start(["a"])
+    t0 = time.monotonic()
+    ready_at = []
+
+    def ready() -> bool:
+        if time.monotonic() - t0 > 1.0:
+            ready_at.append(time.monotonic())
+            return True
+        assert la.child("audio") is None  # not before the graph is ready
+        return False
+
+    assert la.supervise(until=lambda: time.monotonic() - t0 > 3.0 and
+                        "[audio] hello" in out.getvalue(), then=(ready, ["audio"])) == 0
+    assert len(ready_at) == 1 and "[audio] hello" in out.getvalue()
+
+
+def test_launch_removes_its_merged_params_file(fake_nodes, monkeypatch, tmp_path):
+    """Issue 15, finding 8: every launch left a /tmp/speech_hand_params_*.yaml behind."""
+    import argparse
+    import tempfile
+
+    from hand_bringup.launch_command import add_arguments
+
+    from hand_bringup import launch_command
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    class Ready:
+        def __call__(self) -> bool:
+            return True
+
+        def close(self) -> None:
+            pass
+
+    monkeypatch.setattr(launch_command, "GraphReadiness", Ready)
+    monkeypatch.setattr(Launcher, "supervise", lambda self, **kw: 0)
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(["--file", "/x.wav"])
+    seen = []
+    original = launch_command.build_launcher
+
+    def build(a):
+        la = original(a)
+        seen.append(la.params_file)
+        return la
+
+    monkeypatch.setattr(launch_command, "build_launcher", build)
+    monkeypatch.setattr(Launcher, "start", lambda self, names=None: None)
+    assert launch_command.run(args) == 0
+    assert seen and seen[0].parent == tmp_path and not seen[0].exists()
