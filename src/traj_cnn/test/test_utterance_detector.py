@@ -48,7 +48,11 @@ def test_clicks_shorter_than_the_minimum_are_discarded():
 
 
 def test_long_sound_is_cut_at_the_maximum_length():
-    found = run_detector(noisy_stream([(0.5, 2.0)], total_s=3.5))
+    # syllable-like 4 Hz level changes: a long utterance, not steady noise
+    x = noisy_stream([(0.5, 2.0)], total_s=3.5).astype(np.float64)
+    t = np.arange(x.size) / RATE
+    x = np.where((t >= 0.5) & (t < 2.5), x * (0.55 + 0.45 * np.sin(2 * np.pi * 4 * t)), x)
+    found = run_detector(x.astype(np.int16))
     assert found and found[0].truncated
     assert (found[0].end - found[0].start) / RATE == pytest.approx(1.0, abs=0.02)
 
@@ -96,3 +100,29 @@ def test_centred_window_centres_the_word_and_fills_the_future_with_background():
     centre = np.argmax(np.convolve(level, np.ones(800) / 800, mode="same"))
     assert abs(centre - RATE // 2) < 0.08 * RATE
     assert last <= ring.end
+
+
+def test_steady_full_scale_noise_triggers_no_utterance():
+    """Issue 15, finding 8: steady full-scale noise gave 3 decisions in 3 s."""
+    import numpy as np
+    from traj_cnn.utterance_detector import UtteranceDetector
+
+    rng = np.random.default_rng(0)
+    silence = (rng.standard_normal(16000) * 30).astype(np.int16)
+    noise = np.clip(rng.standard_normal(16000 * 5) * 12000, -32768, 32767).astype(np.int16)
+    det = UtteranceDetector()
+    found = []
+    for block in np.array_split(np.concatenate([silence, noise]), 60):
+        found += det.push(block)
+    assert found == []
+    # ... and a word-like burst above that noise is still heard
+    word = np.concatenate([np.zeros(1), np.sin(np.arange(6400) / 3) * 32000]) * \
+        np.hanning(6401)
+    loud = np.clip(rng.standard_normal(16000) * 1200, -32768, 32767)
+    det = UtteranceDetector()
+    found = []
+    mix = np.clip(np.concatenate([loud, loud[:6401] + word, loud, loud]), -32768,
+                  32767).astype(np.int16)
+    for block in np.array_split(mix, 40):
+        found += det.push(block)
+    assert len(found) == 1

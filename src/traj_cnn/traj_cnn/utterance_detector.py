@@ -12,7 +12,11 @@ The rule, per 10 ms frame of RMS level L (dBFS):
   min_level_dbfs);
 - it ends after ``hangover_ms`` of frames with L < F + end_db, or when it reaches
   ``max_utterance_ms`` (the model sees 1 s);
-- utterances shorter than ``min_utterance_ms`` are discarded as clicks.
+- utterances shorter than ``min_utterance_ms`` are discarded as clicks;
+- a sound that reaches ``max_utterance_ms`` with its frame levels within
+  ``steady_spread_db`` of each other is steady noise (a fan, a hum, full-scale hiss), not
+  a word: it is discarded and becomes the new floor at once, so it triggers nothing
+  afterwards either. Speech moves by far more than a few dB from frame to frame.
 """
 
 from __future__ import annotations
@@ -37,6 +41,7 @@ class DetectorConfig:
     min_utterance_ms: float = 120.0
     max_utterance_ms: float = 1000.0
     floor_rise_per_s_db: float = 6.0  # how fast the floor may follow a louder background
+    steady_spread_db: float = 3.0  # a max-length sound this flat is noise, not a word
 
     @property
     def frame_len(self) -> int:
@@ -139,7 +144,10 @@ class UtteranceDetector:
                     floor_dbfs=float(self.floor_dbfs),
                     truncated=truncated,
                 )
-                if (end - start) * 1000.0 / cfg.sample_rate >= cfg.min_utterance_ms:
+                steady = truncated and max(voiced) - min(voiced) < cfg.steady_spread_db
+                if steady:  # steady noise: adopt it as the background, publish nothing
+                    self.floor_dbfs = float(min(voiced))
+                elif (end - start) * 1000.0 / cfg.sample_rate >= cfg.min_utterance_ms:
                     done.append(utt)
                 self._active_start = None
                 self._above = 0
