@@ -293,13 +293,15 @@ class AudioCaptureNode(Node):
                         gap_before_next = False
                     self._publish(self.pipeline.push(block))
                     self._log_losses()
-            except AudioCaptureError as err:
+            except AudioCaptureError as mic_err:
+                # The node's own alternative; `record` and the demo name theirs.
+                err = AudioCaptureError(f"{mic_err} (or replay WAV files: source:=file)")
                 gap_before_next = True
                 self.device_error = str(err)
                 if cfg["on_device_error"] == "exit":
-                    raise
+                    raise err from None
                 if not mic.close():
-                    raise  # the driver is stuck: no retry can work in this process
+                    raise err from None  # the driver is stuck: no retry can work here
                 if failures == 0:
                     self.get_logger().error(
                         f"{err} (retrying every {cfg['retry_interval_s']:g} s)"

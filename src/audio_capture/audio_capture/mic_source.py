@@ -54,7 +54,7 @@ def _sounddevice() -> Any:
     except OSError as err:  # sounddevice raises OSError when libportaudio is missing
         raise AudioCaptureError(
             f"PortAudio is not available ({err}); install it (Debian: apt-get install "
-            "libportaudio2) or use source:=file"
+            "libportaudio2)"
         ) from None
     return sounddevice
 
@@ -98,8 +98,7 @@ def resolve_device(spec: str, devices: list[InputDevice], default_index: int | N
     available = describe_devices(devices)
     if not devices:
         raise AudioCaptureError(
-            "no audio input device found; plug in a microphone (check 'arecord -L') or use "
-            "source:=file"
+            "no audio input device found; plug in a microphone (check 'arecord -L')"
         )
     if spec == "":
         for device in devices:

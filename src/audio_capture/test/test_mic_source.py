@@ -133,3 +133,15 @@ def test_bad_settings_are_refused_with_the_fix():
         MicSource(sample_format="int8")
     with pytest.raises(AudioCaptureError, match="channels >= 1"):
         MicSource(channels=0)
+
+
+def test_a_missing_microphone_error_names_no_option_of_another_command():
+    """Issue 15, finding 8: `record` said to use source:=file, an option it does not have;
+    the node adds its own alternative (source:=file), each command its own."""
+    import pytest
+    from audio_capture.capture_error import AudioCaptureError
+    from audio_capture.mic_source import resolve_device
+
+    with pytest.raises(AudioCaptureError) as err:
+        resolve_device("", [])
+    assert "plug in a microphone" in str(err.value) and "source:=" not in str(err.value)

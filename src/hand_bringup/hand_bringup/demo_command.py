@@ -185,7 +185,7 @@ def run(args: argparse.Namespace) -> int:
         overrides["traj_cnn"] = {"speaker_gate": "disabled"}
         duration_s = samples.size / 16000
     else:
-        overrides["audio_capture"] = {"source": "mic"}
+        overrides["audio_capture"] = {"source": "mic", "on_device_error": "exit"}
         if args.device is not None:
             overrides["audio_capture"]["device"] = args.device
         duration_s = float("inf")
@@ -220,6 +220,9 @@ def run(args: argparse.Namespace) -> int:
         print("\n[demo] Ctrl-C: stopping the graph")
     finally:
         status = session.stop()
+    if args.source == "mic" and status != 0:
+        print("[demo] the microphone could not be used (see above); `speech-hand demo` "
+              "without --source mic replays synthesized speech instead", file=sys.stderr)
     if monitor is None:
         return 1 if stopped_at == float("inf") else 0
     rec = monitor.rec
