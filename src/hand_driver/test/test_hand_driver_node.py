@@ -178,3 +178,22 @@ def test_i2c_backend_on_emulated_boards_controls_and_survives_nacks(probe):
     finally:
         log = stop(driver)
     assert "NACKing address 0x0C" in log
+
+
+def test_a_driver_without_any_measurement_says_so():
+    """Issue 15, finding 8: started without hand_sim, the driver logged nothing for a
+    minute that no measurement ever came."""
+    driver = start("hand_driver.hand_driver_node")
+    lines: list[str] = []
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            line = driver.stdout.readline().decode(errors="replace")
+            lines.append(line)
+            if "no position measurement in" in line:
+                break
+    finally:
+        stop(driver)
+    text = "".join(lines)
+    assert "no position measurement in" in text and "is hand_sim on /hand/joint_states" \
+        " running?" in text, text

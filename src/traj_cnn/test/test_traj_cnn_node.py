@@ -314,13 +314,15 @@ def test_speaker_gate_lets_only_the_enrolled_voice_move_the_hand(words, voice_pr
         feeder.spin(0.5)
         rng = np.random.default_rng(5)
         feeder.stream(np.concatenate([quiet(0.5, rng), with_noise(other, rng), quiet(1.5, rng)]))
+        assert feeder.spin_until(lambda: feeder.events, 10)
         assert feeder.trajs == [], "another voice moved the hand"
         assert feeder.events[-1].decision == "speaker_rejected_ignored"
         rejected_score = feeder.events[-1].speaker_score
         feeder.stream(np.concatenate([with_noise(words["zero"], rng), quiet(1.5, rng)]))
-        assert len(feeder.trajs) == 1, [e.decision for e in feeder.events]
+        assert feeder.spin_until(lambda: len(feeder.trajs) == 1, 10), \
+            [e.decision for e in feeder.events]
         assert feeder.events[-1].speaker_score > rejected_score
-        feeder.spin(0.8)
+        assert feeder.spin_until(lambda: feeder.diag.get("speaker_accepted") == "1", 10)
         assert feeder.diag["speaker_gate"] == "on"
         assert feeder.diag["speaker_rejected"] == "1" and feeder.diag["speaker_accepted"] == "1"
         assert float(feeder.diag["speaker_gate_ms.p50"]) > 0
@@ -328,6 +330,9 @@ def test_speaker_gate_lets_only_the_enrolled_voice_move_the_hand(words, voice_pr
         feeder.close()
         os.killpg(proc.pid, signal.SIGINT)
         proc.wait(timeout=10)
+    log = proc.stdout.read().decode(errors="replace")
+    # issue 15, finding 6: the gate announces itself loudly, with the profile
+    assert "SPEAKER GATE ON (enabled)" in log and str(voice_profile) in log, log
 
 
 def test_gate_on_without_a_profile_is_a_clear_error_not_a_silent_pass(tmp_path):
