@@ -208,6 +208,7 @@ class HandDriverNode(Node):
         self.target_time: float | None = None
         self.positions: list[float] | None = None
         self.positions_time: float | None = None
+        self.latest_measurement: tuple[list[float], float] | None = None
         self.safe_reason = "waiting for the first position measurement"
         self.source_lost_since: float | None = None
         self.source_seen = False
@@ -250,6 +251,9 @@ class HandDriverNode(Node):
         self._last_cycle = time.monotonic()
         self._start = self._last_cycle
         self.create_timer(cfg["diagnostics_period_s"], self._guard(self.publish_diagnostics))
+        # Graph queries can be slow during discovery (a peer was just killed): they run
+        # here in the executor, never in the control thread.
+        self.create_timer(0.5, self._guard(self.check_source_in_graph))
         self._stop = threading.Event()
         self._loop = threading.Thread(target=self._control_loop, name="control", daemon=True)
         self.get_logger().info(f"backend {self.backend}, {self.rate_hz:.0f} Hz control loop "
@@ -323,6 +327,15 @@ class HandDriverNode(Node):
             elif info.alive_count > 0:
                 self.source_lost_since = None
 
+    def check_source_in_graph(self) -> None:
+        """The trajectory source left the graph (closed, or its participant expired)."""
+        if not self.source_seen or self.source_lost_since is not None:
+            return
+        if self.count_publishers("/hand/trajectory") == 0:
+            with self.lock:
+                if self.source_lost_since is None:
+                    self._source_lost("left the graph")
+
     def _source_lost(self, why: str) -> None:
         self.source_lost_since = time.monotonic()
         self.counters["source_lost_events"] += 1
@@ -338,9 +351,9 @@ class HandDriverNode(Node):
             positions = [float(by_name[n]) for n in FINGER_NAMES]
         else:
             positions = [float(x) for x in msg.position]
-        with self.lock:
-            self.positions = positions
-            self.positions_time = time.monotonic()
+        # One atomic assignment, no lock: a cycle that holds the lock (an I2C transfer,
+        # a publish) must never delay the arrival of a measurement.
+        self.latest_measurement = (positions, time.monotonic())
 
     # --- the loop (its own thread) -------------------------------------------------------
     def start(self) -> None:
@@ -462,10 +475,8 @@ class HandDriverNode(Node):
         self.counters["cycles"] += 1
         if self.backend == "i2c":
             self._measure_i2c(now, dt)
-        if self.source_seen and self.source_lost_since is None and \
-                self.counters["cycles"] % int(max(1, self.rate_hz / 2)) == 0 and \
-                self.count_publishers("/hand/trajectory") == 0:
-            self._source_lost("left the graph")
+        elif self.latest_measurement is not None:
+            self.positions, self.positions_time = self.latest_measurement
         if self.source_lost_since is not None and not self.source_relaxed and \
                 now - self.source_lost_since >= self.source_lost_hold_s:
             self.source_relaxed = True
