@@ -282,7 +282,7 @@ class TrajCnnNode(Node):
         self.detector.config = detector_config(cfg)
         self.speaker_threshold = cfg["speaker_threshold"]
         if self.gate is not None and "speaker_threshold" in changed:
-            self.gate.threshold = self.speaker_threshold or self.gate.profile.threshold
+            self.gate.set_threshold(self.speaker_threshold or self.gate.profile.threshold)
 
     def _load_gate(self):
         """The speaker gate, or None when off; a missing/corrupt profile when on is fatal."""
