@@ -22,6 +22,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "train": ("traj_cnn.train_command", "train the speech-to-trajectory CNN"),
     "eval": ("traj_cnn.eval_command", "evaluate a model on a Speech Commands-layout folder"),
     "record": ("audio_capture.record_command", "record your own training words"),
+    "personalize": ("traj_cnn.personalize_command", "add a word from takes, or new trajectories"),
     "enroll": ("traj_cnn.enroll_command", "enroll your voice for the speaker gate"),
     "bench": ("hand_bringup.bench_command", "run a benchmark of bench/ (accuracy, latency, ...)"),
     "plot": ("hand_sim.plot_command", "plot a recorded run: setpoints vs positions, the hand"),

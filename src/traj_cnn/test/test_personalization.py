@@ -1,0 +1,156 @@
+"""`speech-hand personalize` on a tiny tone model: a new word from a handful of takes,
+bad takes refused with their reasons, a trajectory-only change without takes.
+
+Tones are not speech, but the frozen front end separates them, so a head trained on a
+few tone "words" must learn one more tone from six takes and keep the old ones right.
+"""
+
+import argparse
+
+import numpy as np
+import pytest
+import scipy.io.wavfile
+import torch
+from tone_corpus import tone_clip, write_tone_corpus
+from traj_cnn.embedding_training import EmbeddingTrainConfig, load_data, train_final
+from traj_cnn.inference import TrajectoryPredictor
+from traj_cnn.personalization import (
+    ReplaySet,
+    level_problem,
+    outlier_takes,
+    replay_path_for,
+)
+from traj_cnn.speech_commands import load_clip
+
+from traj_cnn import personalize_command
+
+torch.set_num_threads(1)
+NEW_HZ = 1200.0  # between "one" (900) and "on" (1600); the front end separates it
+
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory):
+    """A tone corpus and a tiny model trained on it (default vocabulary)."""
+    root = tmp_path_factory.mktemp("personalize")
+    tones = write_tone_corpus(root / "tones", speakers=6, clips_per_speaker=2)
+    config = EmbeddingTrainConfig(
+        data_dirs=[tones], out_dir=root / "run", real_variants=1, synth_variants=0,
+        epochs=12, clips_per_epoch=512, batch_size=64, learning_rate=3e-3, channels=32,
+        cache_dir=None, progress=False, num_threads=1)
+    train_final(config, load_data(config, log=lambda _: None), log=lambda _: None)
+    return root, tones, root / "run" / "model.pt"
+
+
+def _write(folder, word, clips, stem="user0001"):
+    (folder / word).mkdir(parents=True, exist_ok=True)
+    for n, clip in enumerate(clips):
+        scipy.io.wavfile.write(folder / word / f"{stem}_nohash_{n}.wav", 16000,
+                               np.asarray(clip, np.int16))
+
+
+def _personalize(monkeypatch, tmp_path, **options):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    parser = argparse.ArgumentParser()
+    personalize_command.add_arguments(parser)
+    argv = ["--no-progress", "--threads", "1", "--steps", "200", "--variants", "3",
+            "--learning-rate", "3e-3"]
+    for key, value in options.items():
+        argv += [f"--{key.replace('_', '-')}", str(value)]
+    return personalize_command.run(parser.parse_args(argv))
+
+
+def _accuracy(model, folder, word):
+    """Share of ``folder/word`` clips whose five fingers are all within 0.25 of the
+    word's trajectory in the model's own vocabulary."""
+    predictor = TrajectoryPredictor.from_checkpoint(model)
+    waves = np.stack([load_clip(p) for p in sorted((folder / word).glob("*.wav"))])
+    error = np.abs(predictor.predict_waveforms(waves) - predictor.vocabulary.trajectory(word))
+    return float(np.mean(np.all(error <= 0.25, axis=1)))
+
+
+def test_a_new_word_from_six_takes_is_learnt_and_the_old_words_kept(base, tmp_path,
+                                                                      monkeypatch):
+    root, tones, model = base
+    rng = np.random.default_rng(42)
+    _write(tmp_path / "takes", "yes", [tone_clip(NEW_HZ * rng.uniform(0.99, 1.01), rng)
+                                       for _ in range(6)])
+    (tmp_path / "new.yaml").write_text('words:\n  "yes": [0, 1, 1, 1, 1]\n')
+    out = tmp_path / "personal.pt"
+    code = _personalize(monkeypatch, tmp_path, model=model, vocabulary=tmp_path / "new.yaml",
+                        takes=tmp_path / "takes", data=tones, out=out)
+    assert code == 0
+    assert out.is_file() and replay_path_for(out).is_file()
+    predictor = TrajectoryPredictor.from_checkpoint(out)
+    assert "yes" in predictor.vocabulary and "zero" in predictor.vocabulary
+    # fresh clips (other draws, other "speakers") of the new word and two old ones
+    fresh = tmp_path / "fresh"
+    _write(fresh, "yes", [tone_clip(NEW_HZ, rng) for _ in range(6)], "spk99zz")
+    _write(fresh, "zero", [tone_clip(400.0, rng) for _ in range(6)], "spk99zz")
+    _write(fresh, "on", [tone_clip(1600.0, rng) for _ in range(6)], "spk99zz")
+    assert _accuracy(model, fresh, "zero") >= 5 / 6  # the base got them right
+    assert _accuracy(out, fresh, "yes") >= 5 / 6
+    assert _accuracy(out, fresh, "zero") >= 5 / 6
+    assert _accuracy(out, fresh, "on") >= 4 / 6
+    replay = ReplaySet.load(replay_path_for(out))
+    assert "yes" in replay.words  # the next personalisation replays the new word too
+
+
+def test_bad_takes_are_refused_with_their_reasons(base, tmp_path, monkeypatch, capsys):
+    root, tones, model = base
+    rng = np.random.default_rng(3)
+    good = [tone_clip(NEW_HZ, rng) for _ in range(2)]
+    empty = np.zeros(16000)
+    quiet = tone_clip(NEW_HZ, rng).astype(float) / 9000 * 200  # peak ~ -44 dBFS
+    clipped = np.clip(tone_clip(NEW_HZ, rng).astype(float) * 20, -32768, 32767)
+    _write(tmp_path / "takes", "yes", [*good, empty, quiet, clipped])
+    (tmp_path / "new.yaml").write_text('words:\n  "yes": [0, 1, 1, 1, 1]\n')
+    code = _personalize(monkeypatch, tmp_path, model=model, vocabulary=tmp_path / "new.yaml",
+                        takes=tmp_path / "takes", data=tones, out=tmp_path / "no.pt")
+    err = capsys.readouterr().err
+    assert code == 1
+    assert "user0001_nohash_2.wav: empty" in err
+    assert "user0001_nohash_3.wav: too quiet" in err
+    assert "user0001_nohash_4.wav: clipped" in err
+    assert "at least 3 good takes" in err
+    assert not (tmp_path / "no.pt").exists()
+
+
+def test_a_take_unlike_the_others_is_named():
+    rng = np.random.default_rng(0)
+    common = rng.standard_normal((96, 16))
+    maps = [common + 0.3 * rng.standard_normal((96, 16)) for _ in range(7)]
+    maps.append(rng.standard_normal((96, 16)))  # another word
+    assert [i for i, _ in outlier_takes(np.stack(maps))] == [7]
+    assert outlier_takes(np.stack(maps[:7])) == []
+
+
+def test_level_checks_pass_a_normal_take():
+    rng = np.random.default_rng(1)
+    assert level_problem(tone_clip(900.0, rng)) is None
+    assert level_problem(np.zeros(16000)).startswith("empty")
+
+
+def test_a_trajectory_only_change_needs_no_takes(base, tmp_path, monkeypatch):
+    root, tones, model = base
+    (tmp_path / "hand.yaml").write_text('words:\n  "on": [1, 1, 0, 0, 0]\n')
+    out = tmp_path / "hand.pt"
+    code = _personalize(monkeypatch, tmp_path, model=model, vocabulary=tmp_path / "hand.yaml",
+                        data=tones, out=out)
+    assert code == 0
+    predictor = TrajectoryPredictor.from_checkpoint(out)
+    assert predictor.vocabulary.trajectory("on").tolist() == [1, 1, 0, 0, 0]
+    rng = np.random.default_rng(7)
+    fresh = tmp_path / "fresh"
+    _write(fresh, "on", [tone_clip(1600.0, rng) for _ in range(6)], "spk98zz")
+    _write(fresh, "zero", [tone_clip(400.0, rng) for _ in range(6)], "spk98zz")
+    assert _accuracy(out, fresh, "on") >= 5 / 6
+    assert _accuracy(out, fresh, "zero") >= 5 / 6
+
+
+def test_a_new_word_without_takes_is_refused(base, tmp_path, monkeypatch, capsys):
+    root, tones, model = base
+    (tmp_path / "new.yaml").write_text('words:\n  "yes": [0, 1, 1, 1, 1]\n')
+    code = _personalize(monkeypatch, tmp_path, model=model, vocabulary=tmp_path / "new.yaml",
+                        data=tones, out=tmp_path / "no.pt")
+    assert code == 1
+    assert "speech-hand record --words yes" in capsys.readouterr().err

@@ -1,0 +1,429 @@
+"""Personalise a trained embedding model: a new word from a few takes, or new trajectories.
+
+Why this is cheap: the front end (Google's speech_embedding) is frozen, so a take costs
+its embedding maps once (the evaluation placement plus ``variants`` augmented ones, as in
+training: :func:`traj_cnn.embedding_feature.place_clip`), and fine-tuning touches only
+the small trajectory head. Ten takes are few, so every batch mixes them with a *replay*
+set: stored embedding maps of the words the model already knows (and of relaxed words
+and silence), labelled with the *new* vocabulary. The replay is what keeps the old words
+from being forgotten, and it is also all a trajectory-only change needs: relabel, train
+the output layer, no takes.
+
+A replay set (:class:`ReplaySet`) is float16 maps plus their words in one ``.npz``, kept
+beside the checkpoint (``model.replay.npz`` for ``model.pt``); ``personalize`` writes the
+new model's replay beside it (the old replay plus the takes), so personalisations chain.
+
+No ROS here; :mod:`traj_cnn.personalize_command` is the command line.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import hashlib
+import math
+import pathlib
+import time
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from torch.nn import functional
+
+from traj_cnn.checkpoint import Checkpoint
+from traj_cnn.embedding_feature import DEFAULT_AUGMENT, place_clip
+from traj_cnn.errors import TrajCnnError
+from traj_cnn.heads import TemporalConvHead
+from traj_cnn.metrics import OTHER
+from traj_cnn.utterance_detector import DetectorConfig
+from traj_cnn.vocabulary import Vocabulary
+
+REPLAY_SUFFIX = ".replay.npz"
+QUIET_PEAK_DBFS = -30.0  # a take whose loudest sample is below this is too quiet
+EMPTY_PEAK = 64  # int16 units: nothing but the last bits
+CLIPPED_LEVEL = 32000
+CLIPPED_FRACTION = 0.002  # share of samples at full scale that means clipping
+
+
+# --------------------------------------------------------------------------------------
+# Replay sets
+
+
+@dataclasses.dataclass
+class ReplaySet:
+    """Embedding maps (clips, 96, frames) float16 with each map's word."""
+
+    maps: np.ndarray
+    words: list[str]
+
+    def __post_init__(self) -> None:
+        if self.maps.ndim != 3 or len(self.words) != self.maps.shape[0]:
+            raise TrajCnnError("a replay set is (clips, 96, frames) maps with one word each")
+
+    @property
+    def size_bytes(self) -> int:
+        """Bytes of the maps."""
+        return int(self.maps.astype(np.float16).nbytes)
+
+    def save(self, path: str | pathlib.Path) -> pathlib.Path:
+        """Write as a compressed ``.npz`` (float16 maps, words)."""
+        target = pathlib.Path(path)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        with open(target, "wb") as stream:
+            np.savez_compressed(stream, maps=self.maps.astype(np.float16),
+                                words=np.array(self.words, dtype=str))
+        return target
+
+    @classmethod
+    def load(cls, path: str | pathlib.Path) -> ReplaySet:
+        """Read a replay written by ``save``; TrajCnnError when missing or broken."""
+        source = pathlib.Path(path)
+        if not source.is_file():
+            raise TrajCnnError(
+                f"replay set {source} does not exist; pass --replay FILE, or --data DIR (a "
+                "Speech Commands-layout folder of the old words) to build one")
+        try:
+            with np.load(source, allow_pickle=False) as data:
+                return cls(np.asarray(data["maps"], np.float16), [str(w) for w in data["words"]])
+        except (OSError, KeyError, ValueError) as error:
+            raise TrajCnnError(f"{source} is not a replay set ({error}); rebuild it with "
+                               "--data DIR") from None
+
+    @staticmethod
+    def join(sets: Sequence[ReplaySet]) -> ReplaySet:
+        """Concatenate sets of the same map shape."""
+        sets = [s for s in sets if s.words]
+        if not sets:
+            raise TrajCnnError("nothing to replay")
+        return ReplaySet(np.concatenate([s.maps for s in sets]).astype(np.float16),
+                         [w for s in sets for w in s.words])
+
+
+def replay_path_for(model_path: str | pathlib.Path) -> pathlib.Path:
+    """``model.replay.npz`` beside ``model.pt``."""
+    path = pathlib.Path(model_path)
+    return path.with_name(path.stem + REPLAY_SUFFIX)
+
+
+def select_replay(maps: np.ndarray, words: Sequence[str], vocabulary: Vocabulary,
+                  per_word: int = 24, relaxed: int = 160, seed: int = 0) -> ReplaySet:
+    """A compact replay from (variants, clips, 96, frames) maps: up to ``per_word`` clips
+    of each vocabulary word and ``relaxed`` of everything else (unknown words, silence),
+    each clip's variant drawn at random so the set holds clean and augmented placements."""
+    rng = np.random.default_rng([seed, 7])
+    words = list(words)
+    chosen: list[int] = []
+    for word in vocabulary.words:
+        index = np.flatnonzero([w == word for w in words])
+        chosen += list(rng.permutation(index)[:per_word])
+    others = np.flatnonzero([w not in vocabulary for w in words])
+    chosen += list(rng.permutation(others)[:relaxed])
+    chosen_index = np.array(sorted(chosen), dtype=np.int64)
+    variant = rng.integers(0, maps.shape[0], size=chosen_index.size)
+    return ReplaySet(np.asarray(maps[variant, chosen_index], np.float16),
+                     [words[i] for i in chosen_index])
+
+
+# --------------------------------------------------------------------------------------
+# Vocabulary changes
+
+
+@dataclasses.dataclass
+class VocabularyChange:
+    """What a new vocabulary does to the model's."""
+
+    added: list[str]
+    changed: list[str]
+    removed: list[str]
+
+    @property
+    def empty(self) -> bool:
+        """Nothing to learn."""
+        return not (self.added or self.changed or self.removed)
+
+    def describe(self, new: Vocabulary) -> str:
+        """One line per change."""
+        lines = [f"  + {w}: {np.round(new.trajectory(w), 2).tolist()}" for w in self.added]
+        lines += [f"  ~ {w}: now {np.round(new.trajectory(w), 2).tolist()}"
+                  for w in self.changed]
+        lines += [f"  - {w}: now relaxed (unknown)" for w in self.removed]
+        return "\n".join(lines) if lines else "  (no change)"
+
+
+def vocabulary_change(old: Vocabulary, new: Vocabulary) -> VocabularyChange:
+    """Words added, words whose trajectory changed, words removed."""
+    added = [w for w in new.words if w not in old]
+    changed = [w for w in new.words if w in old
+               and not np.allclose(old.trajectory(w), new.trajectory(w))]
+    removed = [w for w in old.words if w not in new]
+    return VocabularyChange(added, changed, removed)
+
+
+# --------------------------------------------------------------------------------------
+# Takes
+
+
+@dataclasses.dataclass
+class TakeProblem:
+    """A take refused before training, and why (a sentence that names the fix)."""
+
+    path: pathlib.Path
+    word: str
+    reason: str
+
+
+def level_problem(wave: np.ndarray) -> str | None:
+    """Empty, too quiet or clipped, judged on the raw 1 s take (int16 scale)."""
+    wave = np.asarray(wave, dtype=np.float64)
+    peak = float(np.max(np.abs(wave))) if wave.size else 0.0
+    if peak < EMPTY_PEAK:
+        return "empty: no sound in it (a muted or unplugged microphone?); record it again"
+    peak_dbfs = 20.0 * math.log10(peak / 32768.0)
+    if peak_dbfs < QUIET_PEAK_DBFS:
+        return (f"too quiet: its loudest sample is {peak_dbfs:.0f} dBFS (need above "
+                f"{QUIET_PEAK_DBFS:.0f}); speak closer or raise the input gain and record "
+                "it again")
+    clipped = float(np.mean(np.abs(wave) >= CLIPPED_LEVEL))
+    if clipped > CLIPPED_FRACTION:
+        return (f"clipped: {100 * clipped:.1f} % of its samples are at full scale; lower the "
+                "input gain or speak further away and record it again")
+    return None
+
+
+def outlier_takes(maps: np.ndarray, threshold: float = 3.5) -> list[tuple[int, float]]:
+    """Takes of one word that sound unlike the others: (index, robust z) of takes whose
+    cosine distance (``maps``: normalised evaluation maps) to the others' mean is ``threshold``
+    robust standard deviations above the median distance, and at least twice it.
+    Needs 4 takes or more (fewer cannot say which one is odd)."""
+    if len(maps) < 4:
+        return []
+    flat = np.asarray(maps, np.float64).reshape(len(maps), -1)
+    distances = []
+    for i in range(len(flat)):
+        rest = np.delete(flat, i, axis=0).mean(axis=0)
+        cosine = flat[i] @ rest / max(np.linalg.norm(flat[i]) * np.linalg.norm(rest), 1e-12)
+        distances.append(1.0 - cosine)
+    d = np.array(distances)
+    median = float(np.median(d))
+    # a few takes give a tiny MAD: floor the spread at a fifth of the median distance
+    spread = max(1.4826 * float(np.median(np.abs(d - median))), 0.2 * median, 1e-6)
+    found = []
+    for i, value in enumerate(d):
+        z = (value - median) / spread
+        if z > threshold and value > 2.0 * median:
+            found.append((i, float(z)))
+    return found
+
+
+@dataclasses.dataclass
+class Takes:
+    """Accepted takes: per word, maps (variants + 1, takes, 96, frames)."""
+
+    maps: dict[str, np.ndarray]
+    paths: dict[str, list[pathlib.Path]]
+    problems: list[TakeProblem]
+    seconds: float
+
+
+def embed_takes(front_end: Any, waves: Mapping[str, Sequence[np.ndarray]],
+                paths: Mapping[str, Sequence[pathlib.Path]], frames: int, variants: int,
+                normaliser: Any, bank: Sequence[np.ndarray] = (), seed: int = 0,
+                progress: Callable[[int], None] | None = None) -> Takes:
+    """Check every take, then embed the accepted ones under the evaluation placement and
+    ``variants`` augmented placements (gain, noise, speed, grid offset, background)."""
+    started = time.monotonic()
+    detector = DetectorConfig()
+    problems: list[TakeProblem] = []
+    out_maps: dict[str, np.ndarray] = {}
+    out_paths: dict[str, list[pathlib.Path]] = {}
+    for word, word_waves in waves.items():
+        kept_waves, kept_paths, spans0 = [], [], []
+        for wave, path in zip(word_waves, paths[word], strict=True):
+            reason = level_problem(wave)
+            span = None
+            if reason is None:
+                span, fired = place_clip(np.asarray(wave, np.float64), frames, detector)
+                if not fired:
+                    reason = ("no word found: the utterance detector heard nothing above "
+                              "the noise; record it again")
+            if reason is not None:
+                problems.append(TakeProblem(pathlib.Path(path), word, reason))
+                continue
+            kept_waves.append(np.asarray(wave, np.float64))
+            kept_paths.append(pathlib.Path(path))
+            spans0.append(span)
+        if not kept_waves:
+            out_maps[word] = np.zeros((variants + 1, 0, 96, frames), np.float16)
+            out_paths[word] = []
+            continue
+        clean = front_end.embed_numpy(np.stack(spans0))
+        if progress:
+            progress(len(kept_waves))
+        odd = outlier_takes(normaliser.apply(np.asarray(clean, np.float32)))
+        drop = {i for i, _ in odd}
+        for i, z in odd:
+            problems.append(TakeProblem(kept_paths[i], word, (
+                f"unlike the other takes of {word!r} (robust z {z:.1f}): another word, a "
+                "cough or a cut-off take? listen to it and record it again")))
+        keep = [i for i in range(len(kept_waves)) if i not in drop]
+        maps = np.zeros((variants + 1, len(keep), 96, frames), np.float16)
+        maps[0] = clean[keep]
+        for v in range(1, variants + 1):
+            spans = []
+            for i in keep:
+                key = hashlib.sha256(f"{kept_paths[i].name}|{word}".encode()).digest()
+                rng = np.random.default_rng([seed, v, int.from_bytes(key[:8], "big")])
+                spans.append(place_clip(kept_waves[i], frames, detector, rng,
+                                        DEFAULT_AUGMENT, bank)[0])
+            maps[v] = front_end.embed_numpy(np.stack(spans))
+            if progress:
+                progress(len(keep))
+        out_maps[word] = maps
+        out_paths[word] = [kept_paths[i] for i in keep]
+    return Takes(out_maps, out_paths, problems, time.monotonic() - started)
+
+
+# --------------------------------------------------------------------------------------
+# Fine-tuning
+
+
+@dataclasses.dataclass
+class PersonalizeConfig:
+    """How the head is fine-tuned."""
+
+    steps: int = 300
+    batch_size: int = 128
+    take_share: float = 0.2  # share of each batch drawn from the takes
+    other_share: float = 0.45  # share of the replay part drawn from relaxed clips
+    learning_rate: float = 1e-3
+    weight_decay: float = 1e-4
+    train: str = "auto"  # "head" (all head layers), "output" (last layer), auto: head
+    # when there are takes, output for a trajectory-only change
+    seed: int = 0
+
+    def validate(self) -> None:
+        """Raise TrajCnnError for values that cannot work."""
+        if self.steps < 1 or self.batch_size < 2 or self.learning_rate <= 0:
+            raise TrajCnnError("need steps >= 1, batch size >= 2 and a positive learning rate")
+        if not 0 < self.take_share < 1 or not 0 < self.other_share < 1:
+            raise TrajCnnError("take and other shares must be in (0, 1)")
+        if self.train not in ("auto", "head", "output"):
+            raise TrajCnnError("--train is auto, head or output")
+
+
+def _replay_weights(words: Sequence[str], vocabulary: Vocabulary, other_share: float
+                    ) -> np.ndarray:
+    groups = np.array([w if w in vocabulary else OTHER for w in words])
+    present = [w for w in vocabulary.words if np.any(groups == w)]
+    weights = np.zeros(len(words))
+    for group in [*present, OTHER]:
+        member = groups == group
+        if member.any():
+            share = other_share if group == OTHER else (1 - other_share) / max(1, len(present))
+            weights[member] = share / member.sum()
+    return weights / weights.sum()
+
+
+def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
+                     takes: Mapping[str, np.ndarray], replay: ReplaySet,
+                     config: PersonalizeConfig | None = None,
+                     progress: Callable[[int], None] | None = None
+                     ) -> tuple[torch.nn.Module, dict[str, Any]]:
+    """A copy of the checkpoint's head fine-tuned for ``vocabulary``: takes (word ->
+    maps (variants, takes, 96, frames)) mixed with the replay relabelled by the new
+    vocabulary. The normaliser and front end stay as they are."""
+    config = config or PersonalizeConfig()
+    config.validate()
+    if not isinstance(checkpoint.model, TemporalConvHead):
+        raise TrajCnnError("personalisation needs a speech_embedding model with the "
+                           "temporal_conv head (train one with embedding_training)")
+    frames = checkpoint.model.in_shape[1]
+    change = vocabulary_change(checkpoint.vocabulary, vocabulary)
+    take_words = [w for w, m in takes.items() if m.shape[1] > 0]
+    missing = [w for w in change.added if w not in take_words
+               and sum(1 for r in replay.words if r == w) < 5]
+    if missing:
+        raise TrajCnnError(
+            f"new word(s) {', '.join(missing)} have no takes; record some with `speech-hand "
+            f"record --words {','.join(missing)} --takes 10 --out DIR` and pass --takes DIR")
+    if replay.maps.shape[1:] != (96, frames) and replay.maps.shape[1] == 96 \
+            and replay.maps.shape[2] >= frames:
+        replay = ReplaySet(replay.maps[..., -frames:], replay.words)
+    if replay.maps.shape[1:] != (96, frames):
+        raise TrajCnnError(f"replay maps are {replay.maps.shape[1:]}, the model reads "
+                           f"(96, {frames})")
+    mode = config.train
+    if mode == "auto":
+        mode = "head" if take_words else "output"
+    model = copy.deepcopy(checkpoint.model)
+    for name, parameter in model.named_parameters():
+        parameter.requires_grad = mode == "head" or name.startswith("output.")
+    if model.aux is not None:
+        for parameter in model.aux.parameters():
+            parameter.requires_grad = False
+    torch.manual_seed(config.seed)
+    rng = np.random.default_rng([config.seed, 19])
+    normaliser = checkpoint.normaliser
+    replay_maps = normaliser.apply(np.asarray(replay.maps, np.float32))
+    replay_targets = np.stack([vocabulary.trajectory(w) for w in replay.words]).astype(
+        np.float32)
+    replay_p = _replay_weights(replay.words, vocabulary, config.other_share)
+    take_maps = {w: normaliser.apply(np.asarray(takes[w][..., -frames:], np.float32))
+                 for w in take_words}
+    n_takes = int(round(config.batch_size * config.take_share)) if take_words else 0
+    optimiser = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad],
+                                  lr=config.learning_rate, weight_decay=config.weight_decay)
+    started = time.monotonic()
+    losses = []
+    model.train()
+    for step in range(config.steps):
+        index = rng.choice(len(replay.words), size=config.batch_size - n_takes, p=replay_p)
+        inputs = [replay_maps[index]]
+        targets = [replay_targets[index]]
+        if n_takes:
+            word_pick = rng.integers(0, len(take_words), size=n_takes)
+            for k, word in enumerate(take_words):
+                count = int(np.sum(word_pick == k))
+                if not count:
+                    continue
+                maps = take_maps[word]
+                variant = rng.integers(0, maps.shape[0], size=count)
+                take = rng.integers(0, maps.shape[1], size=count)
+                inputs.append(maps[variant, take])
+                targets.append(np.repeat(vocabulary.trajectory(word)[None], count, axis=0))
+        lr = config.learning_rate * 0.5 * (1 + math.cos(math.pi * step / config.steps))
+        for group in optimiser.param_groups:
+            group["lr"] = lr
+        output = model(torch.from_numpy(np.concatenate(inputs)))
+        loss = functional.mse_loss(output, torch.from_numpy(np.concatenate(targets)))
+        optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        optimiser.step()
+        losses.append(float(loss.item()))
+        if progress:
+            progress(1)
+    model.eval()
+    for parameter in model.parameters():
+        parameter.requires_grad = True
+    summary = {
+        "added": change.added, "changed": change.changed, "removed": change.removed,
+        "trained": mode, "steps": config.steps,
+        "takes": {w: int(takes[w].shape[1]) for w in take_words},
+        "take_variants": {w: int(takes[w].shape[0]) for w in take_words},
+        "replay_clips": len(replay.words),
+        "final_train_rmse": math.sqrt(float(np.mean(losses[-20:]))),
+        "fine_tune_seconds": time.monotonic() - started,
+        "config": dataclasses.asdict(config),
+    }
+    return model, summary
+
+
+def takes_replay(takes: Mapping[str, np.ndarray], per_word: int = 24) -> ReplaySet | None:
+    """The takes as replay maps (clean and augmented), to chain personalisations."""
+    maps, words = [], []
+    for word, m in takes.items():
+        flat = m.reshape(-1, *m.shape[2:])[:per_word]
+        maps.append(flat)
+        words += [word] * len(flat)
+    return ReplaySet(np.concatenate(maps).astype(np.float16), words) if words else None

@@ -1,0 +1,256 @@
+"""Add a word to a model, or give words new trajectories: `speech-hand personalize`.
+
+    speech-hand record --words yes --takes 10 --out my_takes
+    speech-hand personalize --vocabulary my_words.yaml --takes my_takes --out my_model.pt
+
+The vocabulary YAML (``words: {"yes": [0, 1, 1, 1, 1]}``) lists the words to add or
+change; the model's other words stay (``--replace-vocabulary``: the file is the whole
+new vocabulary, so a word it leaves out becomes relaxed). A new word needs takes: a
+Speech Commands-layout folder, ``DIR/<word>/*.wav`` (what `speech-hand record` writes);
+takes of words already known are used too (the model then fits your voice). A change of
+trajectories only needs no takes.
+
+Each take is checked first (empty, too quiet, clipped, no word found by the utterance
+detector, unlike the word's other takes); a bad take is refused with its reason and
+left out, and a word left with fewer than 3 good takes stops the run. The front end
+stays frozen; the head is fine-tuned on the takes (each under ``--variants`` augmented
+placements) mixed with the model's replay set (``--replay``, default ``MODEL.replay.npz``
+beside the model; or built from the old words' clips with ``--data DIR``). The new
+checkpoint carries its vocabulary (so `speech-hand eval --model` and the node use it),
+and its replay set is written beside it (``OUT.replay.npz``) so personalisations chain.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+import time
+
+MIN_GOOD_TAKES = 3
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Declare `personalize`'s arguments (import-light: torch loads in ``run``)."""
+    parser.add_argument("--model", type=pathlib.Path, metavar="CKPT",
+                        help="checkpoint to start from (default: the packaged default model)")
+    parser.add_argument("--vocabulary", type=pathlib.Path, metavar="YAML", required=True,
+                        help="words to add or change, with their trajectories")
+    parser.add_argument("--replace-vocabulary", action="store_true",
+                        help="the YAML is the whole new vocabulary (words it omits relax)")
+    parser.add_argument("--takes", type=pathlib.Path, metavar="DIR",
+                        help="takes, DIR/<word>/*.wav (needed for a new word)")
+    parser.add_argument("--out", type=pathlib.Path, metavar="CKPT", required=True,
+                        help="where to write the new checkpoint")
+    parser.add_argument("--replay", type=pathlib.Path, metavar="NPZ",
+                        help="replay set of the old words (default: MODEL.replay.npz)")
+    parser.add_argument("--data", type=pathlib.Path, action="append", metavar="DIR",
+                        help="build the replay set from these Speech Commands-layout folders")
+    parser.add_argument("--variants", type=int, default=8,
+                        help="augmented placements per take (default 8)")
+    parser.add_argument("--steps", type=int, default=300, help="fine-tuning steps (default 300)")
+    parser.add_argument("--learning-rate", type=float, default=1e-3,
+                        help="peak learning rate, cosine decay (default 1e-3)")
+    parser.add_argument("--train", choices=("auto", "head", "output"), default="auto",
+                        help="layers to fine-tune: the whole head, or only its output layer "
+                             "(auto: head with takes, output for a trajectory-only change)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed")
+    parser.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _read_takes(root: pathlib.Path) -> tuple[dict, dict, list]:
+    """(word -> waves, word -> paths, unreadable problems) of ``root/<word>/*.wav``."""
+    from traj_cnn.errors import TrajCnnError
+    from traj_cnn.personalization import TakeProblem
+    from traj_cnn.speech_commands import load_clip
+
+    if not root.is_dir():
+        raise TrajCnnError(f"takes folder {root} does not exist; record takes with "
+                           "`speech-hand record --words WORD --takes 10 --out DIR`")
+    waves: dict[str, list] = {}
+    paths: dict[str, list] = {}
+    problems = []
+    for folder in sorted(p for p in root.iterdir() if p.is_dir()):
+        if folder.name.startswith((".", "_")):
+            continue
+        for path in sorted(folder.glob("*.wav")):
+            try:
+                wave = load_clip(path)
+            except TrajCnnError as error:
+                problems.append(TakeProblem(path, folder.name, f"unreadable: {error}"))
+                continue
+            waves.setdefault(folder.name, []).append(wave)
+            paths.setdefault(folder.name, []).append(path)
+    return waves, paths, problems
+
+
+def _noise_bank(data: list[pathlib.Path] | None) -> list:
+    """Background noise for augmentation: the folders' own, else generated noise."""
+    import numpy as np
+
+    from traj_cnn.speech_commands import SpeechCommandsFolder
+
+    bank = [n for d in data or [] for n in SpeechCommandsFolder(d).background_noise()]
+    if bank:
+        return bank
+    rng = np.random.default_rng(20260)
+    white = rng.standard_normal(160000)
+    brown = np.cumsum(rng.standard_normal(160000))
+    brown -= np.convolve(brown, np.ones(1601) / 1601, mode="same")
+    return [white * 300.0, brown / max(np.std(brown), 1e-9) * 300.0]
+
+
+def run(args: argparse.Namespace) -> int:
+    """Personalise and write the checkpoint; 0 on success, 1 when takes are refused,
+    2 for a user error."""
+    from traj_cnn.errors import TrajCnnError
+
+    try:
+        return _run(args)
+    except TrajCnnError as error:
+        print(f"speech-hand personalize: {error}", file=sys.stderr)
+        return 2
+
+
+def _run(args: argparse.Namespace) -> int:
+    import numpy as np
+    import torch
+    from tqdm import tqdm
+
+    from traj_cnn.checkpoint import default_model_path, load_checkpoint, save_checkpoint
+    from traj_cnn.embedding_training import (
+        EmbeddingCache,
+        crop,
+        default_cache_dir,
+        load_set,
+        predict_maps,
+    )
+    from traj_cnn.errors import TrajCnnError
+    from traj_cnn.personalization import (
+        PersonalizeConfig,
+        ReplaySet,
+        embed_takes,
+        personalize_head,
+        replay_path_for,
+        select_replay,
+        takes_replay,
+        vocabulary_change,
+    )
+    from traj_cnn.speech_commands import SpeechCommandsFolder
+    from traj_cnn.vocabulary import Vocabulary, load_vocabulary
+
+    started = time.monotonic()
+    if args.variants < 0 or args.threads < 1:
+        raise TrajCnnError("--variants must be >= 0 and --threads >= 1")
+    torch.set_num_threads(args.threads)
+    model_path = args.model or default_model_path()
+    checkpoint = load_checkpoint(model_path)
+    if checkpoint.front_end is None:
+        raise TrajCnnError(f"{model_path} is not a speech_embedding model; personalisation "
+                           "needs the pretrained front end (train one with embedding_training)")
+    given = load_vocabulary(args.vocabulary)
+    vocabulary = given if args.replace_vocabulary else Vocabulary(
+        {**checkpoint.vocabulary.to_dict(), **given.to_dict()})
+    change = vocabulary_change(checkpoint.vocabulary, vocabulary)
+    if change.empty:
+        raise TrajCnnError(f"{args.vocabulary} changes nothing in the model's vocabulary "
+                           f"({', '.join(checkpoint.vocabulary.words)}); give new words or new "
+                           "trajectories")
+    frames = checkpoint.model.in_shape[1]
+    print(f"model {model_path}; vocabulary changes:\n{change.describe(vocabulary)}")
+
+    # replay of the old words
+    if args.data:
+        front = checkpoint.front_end
+        bank = _noise_bank(args.data)
+        cache = EmbeddingCache(front, default_cache_dir(), bank, 0, not args.no_progress)
+        clips = [c for d in args.data for c in SpeechCommandsFolder(d).split("all")]
+        loaded = load_set(cache, clips, 1, False, "replay")
+        replay = select_replay(crop(loaded.maps, frames).astype(np.float16), loaded.words,
+                               checkpoint.vocabulary, seed=args.seed)
+    else:
+        replay = ReplaySet.load(args.replay or replay_path_for(model_path))
+    print(f"replay: {len(replay.words)} embedding maps of the old words "
+          f"({replay.size_bytes / 1024:.0f} KiB)")
+
+    # takes
+    takes_maps: dict = {}
+    problems: list = []
+    if args.takes is not None:
+        waves, paths, problems = _read_takes(args.takes)
+        unused = [w for w in waves if w not in vocabulary]
+        if unused:
+            print(f"note: takes of {', '.join(unused)} are not in the vocabulary; they teach "
+                  "the relaxed hand")
+        total = sum(len(w) for w in waves.values()) * (args.variants + 1)
+        bar = tqdm(total=total, desc="embedding takes", unit="map", disable=args.no_progress,
+                   file=sys.stderr, leave=False)
+        takes = embed_takes(checkpoint.front_end, waves, paths, frames, args.variants,
+                            checkpoint.normaliser, _noise_bank(args.data), args.seed,
+                            bar.update)
+        bar.close()
+        problems += takes.problems
+        takes_maps = takes.maps
+    for problem in problems:
+        print(f"refused take {problem.path}: {problem.reason}", file=sys.stderr)
+    short = [w for w in change.added
+             if takes_maps.get(w) is None or takes_maps[w].shape[1] < MIN_GOOD_TAKES]
+    if short:
+        counts = {w: (0 if takes_maps.get(w) is None else takes_maps[w].shape[1]) for w in short}
+        print(f"speech-hand personalize: new word(s) need at least {MIN_GOOD_TAKES} good takes "
+              f"each, have {counts}; record more with `speech-hand record --words "
+              f"{','.join(short)} --takes 10 --out {args.takes or 'DIR'}` and run again",
+              file=sys.stderr)
+        return 1
+
+    config = PersonalizeConfig(steps=args.steps, train=args.train, seed=args.seed,
+                               learning_rate=args.learning_rate)
+    bar = tqdm(total=config.steps, desc="fine-tuning head", unit="step",
+               disable=args.no_progress, file=sys.stderr, leave=False)
+    model, summary = personalize_head(checkpoint, vocabulary, takes_maps, replay, config,
+                                      bar.update)
+    bar.close()
+
+    # what changed, on the takes and on the replay (training data: a sanity check)
+    def accuracy(head: torch.nn.Module, maps: np.ndarray, words: list,
+                 vocab: Vocabulary) -> float:
+        if not words:
+            return float("nan")
+        out = predict_maps(head, checkpoint.normaliser, maps)
+        target = np.stack([vocab.trajectory(w) for w in words])
+        return float(np.mean(np.all(np.abs(out - target) <= 0.25, axis=1)))
+
+    lines = []
+    for word, maps in takes_maps.items():
+        if maps.shape[1]:
+            said = [word] * maps.shape[1]
+            before = accuracy(checkpoint.model, maps[0], said, vocabulary)
+            after = accuracy(model, maps[0], said, vocabulary)
+            lines.append(f"  takes of {word!r}: {maps.shape[1]} used, right {before:.0%} "
+                         f"before, {after:.0%} after")
+    kept = [i for i, w in enumerate(replay.words) if w not in change.changed + change.added]
+    kept_words = [replay.words[i] for i in kept]
+    before = accuracy(checkpoint.model, replay.maps[kept], kept_words, vocabulary)
+    after = accuracy(model, replay.maps[kept], kept_words, vocabulary)
+    lines.append(f"  replay of unchanged words: right {before:.0%} before, {after:.0%} after")
+    for word in change.changed:
+        index = [i for i, w in enumerate(replay.words) if w == word]
+        after = accuracy(model, replay.maps[index], [word] * len(index), vocabulary)
+        lines.append(f"  replay of {word!r} (new trajectory): right {after:.0%} after")
+    metrics = dict(checkpoint.metrics)
+    metrics["personalization"] = {**summary, "from_model": str(model_path),
+                                  "refused_takes": [[str(p.path), p.reason] for p in problems],
+                                  "seconds": time.monotonic() - started}
+    path = save_checkpoint(args.out, model, checkpoint.feature_config, checkpoint.normaliser,
+                           vocabulary, metrics, front_end=checkpoint.front_end)
+    extra = takes_replay({w: m for w, m in takes_maps.items() if m.shape[1]})
+    replay_out = ReplaySet.join([replay] + ([extra] if extra else [])).save(
+        replay_path_for(path))
+    print("\n".join(lines))
+    print(f"trained {summary['trained']} for {summary['steps']} steps in "
+          f"{time.monotonic() - started:.0f} s; wrote {path} and {replay_out}")
+    print(json.dumps({"added": change.added, "changed": change.changed,
+                      "removed": change.removed, "refused_takes": len(problems)}))
+    return 0
