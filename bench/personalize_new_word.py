@@ -31,6 +31,7 @@ from traj_cnn.checkpoint import Checkpoint
 from traj_cnn.embedding_training import (
     EmbeddingCache,
     EmbeddingTrainConfig,
+    build_head,
     crop,
     default_cache_dir,
     load_set,
@@ -40,6 +41,7 @@ from traj_cnn.embedding_training import (
     train_head,
 )
 from traj_cnn.features import FeatureConfig
+from traj_cnn.normalisation import FeatureNormaliser
 from traj_cnn.personalization import (
     PersonalizeConfig,
     embed_takes,
@@ -67,9 +69,13 @@ def main() -> int:
     parser.add_argument("--variants", type=int, default=8)
     parser.add_argument("--steps", type=int, default=300)
     parser.add_argument("--base-epochs", type=int, default=20)
-    parser.add_argument("--replay-per-word", type=int, default=24)
-    parser.add_argument("--replay-relaxed", type=int, default=160)
+    parser.add_argument("--replay-per-word", type=int, default=64)
+    parser.add_argument("--replay-relaxed", type=int, default=400)
     parser.add_argument("--train", default="auto")
+    parser.add_argument("--learning-rate", type=float, default=1e-3)
+    parser.add_argument("--anchor-weight", type=float, default=0.0)
+    parser.add_argument("--base-cache", type=pathlib.Path,
+                        help="keep the base heads here and reuse them on the next run")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--out", type=pathlib.Path,
                         default=ROOT / "bench" / "results" / "personalize_new_word.json")
@@ -102,8 +108,21 @@ def main() -> int:
         test_new = real.subset(np.flatnonzero((folds == fold) & (words == args.word)))
         train_set = real.subset(train_index)
         started = time.monotonic()
-        head, normaliser, _ = train_head(train_set, base_vocabulary, config, fold,
-                                         lambda m: print(m, file=sys.stderr))
+        cached = (args.base_cache / f"base-{args.word}-{args.cv_folds}-{fold}-"
+                  f"{args.base_epochs}.pt") if args.base_cache else None
+        if cached is not None and cached.is_file():
+            stored = torch.load(cached, weights_only=True)
+            head = build_head(config, len(base_vocabulary) + 1)
+            head.load_state_dict(stored["head"])
+            head.eval()
+            normaliser = FeatureNormaliser.from_dict(stored["normaliser"])
+        else:
+            head, normaliser, _ = train_head(train_set, base_vocabulary, config, fold,
+                                             lambda m: print(m, file=sys.stderr))
+            if cached is not None:
+                cached.parent.mkdir(parents=True, exist_ok=True)
+                torch.save({"head": head.state_dict(), "normaliser": normaliser.to_dict()},
+                           cached)
         base_seconds = time.monotonic() - started
         frames = config.embedding_frames
         base_old = report_for(predict_maps(head, normaliser, crop(test_old.maps[0], frames)),
@@ -145,7 +164,9 @@ def main() -> int:
                                 normaliser, bank, seed=0)
             model, summary = personalize_head(
                 checkpoint, vocabulary, takes.maps, replay,
-                PersonalizeConfig(steps=args.steps, train=args.train, seed=fold))
+                PersonalizeConfig(steps=args.steps, train=args.train, seed=fold,
+                                  learning_rate=args.learning_rate,
+                                  anchor_weight=args.anchor_weight))
             seconds = time.monotonic() - started
             old = report_for(predict_maps(model, normaliser, crop(test_old.maps[0], frames)),
                              test_old, vocabulary)
@@ -176,7 +197,10 @@ def main() -> int:
                 "seconds_total")}
     out = {"command": " ".join(["python", "bench/personalize_new_word.py", *sys.argv[1:]]),
            "word": args.word, "trajectory": args.trajectory, "variants": args.variants,
-           "steps": args.steps, "threads": args.threads, "folds": results,
+           "steps": args.steps, "learning_rate": args.learning_rate,
+           "anchor_weight": args.anchor_weight, "train": args.train,
+           "replay_per_word": args.replay_per_word, "replay_relaxed": args.replay_relaxed,
+           "threads": args.threads, "folds": results,
            "summary": summary_k}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(out, indent=2) + "\n")

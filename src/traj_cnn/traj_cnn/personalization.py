@@ -107,7 +107,7 @@ def replay_path_for(model_path: str | pathlib.Path) -> pathlib.Path:
 
 
 def select_replay(maps: np.ndarray, words: Sequence[str], vocabulary: Vocabulary,
-                  per_word: int = 24, relaxed: int = 160, seed: int = 0) -> ReplaySet:
+                  per_word: int = 64, relaxed: int = 400, seed: int = 0) -> ReplaySet:
     """A compact replay from (variants, clips, 96, frames) maps: up to ``per_word`` clips
     of each vocabulary word and ``relaxed`` of everything else (unknown words, silence),
     each clip's variant drawn at random so the set holds clean and augmented placements."""
@@ -298,6 +298,7 @@ class PersonalizeConfig:
     other_share: float = 0.45  # share of the replay part drawn from relaxed clips
     learning_rate: float = 1e-3
     weight_decay: float = 1e-4
+    anchor_weight: float = 0.0  # L2 pull of the head's weights towards the base model's
     train: str = "auto"  # "head" (all head layers), "output" (last layer), auto: head
     # when there are takes, output for a trajectory-only change
     seed: int = 0
@@ -308,6 +309,8 @@ class PersonalizeConfig:
             raise TrajCnnError("need steps >= 1, batch size >= 2 and a positive learning rate")
         if not 0 < self.take_share < 1 or not 0 < self.other_share < 1:
             raise TrajCnnError("take and other shares must be in (0, 1)")
+        if self.anchor_weight < 0:
+            raise TrajCnnError("the anchor weight cannot be negative")
         if self.train not in ("auto", "head", "output"):
             raise TrajCnnError("--train is auto, head or output")
 
@@ -372,7 +375,8 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
     take_maps = {w: normaliser.apply(np.asarray(takes[w][..., -frames:], np.float32))
                  for w in take_words}
     n_takes = int(round(config.batch_size * config.take_share)) if take_words else 0
-    optimiser = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad],
+    trained = [(p, p.detach().clone()) for p in model.parameters() if p.requires_grad]
+    optimiser = torch.optim.AdamW([p for p, _ in trained],
                                   lr=config.learning_rate, weight_decay=config.weight_decay)
     started = time.monotonic()
     losses = []
@@ -397,8 +401,12 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
             group["lr"] = lr
         output = model(torch.from_numpy(np.concatenate(inputs)))
         loss = functional.mse_loss(output, torch.from_numpy(np.concatenate(targets)))
+        total = loss
+        if config.anchor_weight:
+            total = loss + config.anchor_weight * sum(
+                torch.sum((p - start) ** 2) for p, start in trained)
         optimiser.zero_grad(set_to_none=True)
-        loss.backward()
+        total.backward()
         optimiser.step()
         losses.append(float(loss.item()))
         if progress:

@@ -35,14 +35,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Declare `personalize`'s arguments (import-light: torch loads in ``run``)."""
     parser.add_argument("--model", type=pathlib.Path, metavar="CKPT",
                         help="checkpoint to start from (default: the packaged default model)")
-    parser.add_argument("--vocabulary", type=pathlib.Path, metavar="YAML", required=True,
+    parser.add_argument("--vocabulary", type=pathlib.Path, metavar="YAML",
                         help="words to add or change, with their trajectories")
     parser.add_argument("--replace-vocabulary", action="store_true",
                         help="the YAML is the whole new vocabulary (words it omits relax)")
     parser.add_argument("--takes", type=pathlib.Path, metavar="DIR",
                         help="takes, DIR/<word>/*.wav (needed for a new word)")
-    parser.add_argument("--out", type=pathlib.Path, metavar="CKPT", required=True,
+    parser.add_argument("--out", type=pathlib.Path, metavar="CKPT",
                         help="where to write the new checkpoint")
+    parser.add_argument("--write-replay", type=pathlib.Path, metavar="NPZ",
+                        help="only build the model's replay set from --data and write it "
+                             "here (e.g. beside a model you ship)")
     parser.add_argument("--replay", type=pathlib.Path, metavar="NPZ",
                         help="replay set of the old words (default: MODEL.replay.npz)")
     parser.add_argument("--data", type=pathlib.Path, action="append", metavar="DIR",
@@ -102,6 +105,23 @@ def _noise_bank(data: list[pathlib.Path] | None) -> list:
     return [white * 300.0, brown / max(np.std(brown), 1e-9) * 300.0]
 
 
+def _replay_from(checkpoint, args: argparse.Namespace, frames: int):
+    """A compact replay set of the model's words from the --data folders (the maps come
+    from the shared embedding cache when computed before)."""
+    import numpy as np
+
+    from traj_cnn.embedding_training import EmbeddingCache, crop, default_cache_dir, load_set
+    from traj_cnn.personalization import select_replay
+    from traj_cnn.speech_commands import SpeechCommandsFolder
+
+    cache = EmbeddingCache(checkpoint.front_end, default_cache_dir(), _noise_bank(args.data),
+                           0, not args.no_progress)
+    clips = [c for d in args.data for c in SpeechCommandsFolder(d).split("all")]
+    loaded = load_set(cache, clips, 1, False, "replay")
+    return select_replay(crop(loaded.maps, frames).astype(np.float16), loaded.words,
+                         checkpoint.vocabulary, seed=args.seed)
+
+
 def run(args: argparse.Namespace) -> int:
     """Personalise and write the checkpoint; 0 on success, 1 when takes are refused,
     2 for a user error."""
@@ -120,13 +140,7 @@ def _run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from traj_cnn.checkpoint import default_model_path, load_checkpoint, save_checkpoint
-    from traj_cnn.embedding_training import (
-        EmbeddingCache,
-        crop,
-        default_cache_dir,
-        load_set,
-        predict_maps,
-    )
+    from traj_cnn.embedding_training import predict_maps
     from traj_cnn.errors import TrajCnnError
     from traj_cnn.personalization import (
         PersonalizeConfig,
@@ -134,11 +148,9 @@ def _run(args: argparse.Namespace) -> int:
         embed_takes,
         personalize_head,
         replay_path_for,
-        select_replay,
         takes_replay,
         vocabulary_change,
     )
-    from traj_cnn.speech_commands import SpeechCommandsFolder
     from traj_cnn.vocabulary import Vocabulary, load_vocabulary
 
     started = time.monotonic()
@@ -150,6 +162,17 @@ def _run(args: argparse.Namespace) -> int:
     if checkpoint.front_end is None:
         raise TrajCnnError(f"{model_path} is not a speech_embedding model; personalisation "
                            "needs the pretrained front end (train one with embedding_training)")
+    frames = checkpoint.model.in_shape[1]
+    if args.write_replay is not None:
+        if not args.data:
+            raise TrajCnnError("--write-replay builds the replay from --data DIR; give it")
+        replay = _replay_from(checkpoint, args, frames)
+        replay.save(args.write_replay)
+        print(f"wrote {args.write_replay}: {len(replay.words)} maps "
+              f"({args.write_replay.stat().st_size / 1024:.0f} KiB on disk)")
+        return 0
+    if args.vocabulary is None or args.out is None:
+        raise TrajCnnError("give --vocabulary YAML and --out CKPT (or --write-replay NPZ)")
     given = load_vocabulary(args.vocabulary)
     vocabulary = given if args.replace_vocabulary else Vocabulary(
         {**checkpoint.vocabulary.to_dict(), **given.to_dict()})
@@ -158,18 +181,11 @@ def _run(args: argparse.Namespace) -> int:
         raise TrajCnnError(f"{args.vocabulary} changes nothing in the model's vocabulary "
                            f"({', '.join(checkpoint.vocabulary.words)}); give new words or new "
                            "trajectories")
-    frames = checkpoint.model.in_shape[1]
     print(f"model {model_path}; vocabulary changes:\n{change.describe(vocabulary)}")
 
     # replay of the old words
     if args.data:
-        front = checkpoint.front_end
-        bank = _noise_bank(args.data)
-        cache = EmbeddingCache(front, default_cache_dir(), bank, 0, not args.no_progress)
-        clips = [c for d in args.data for c in SpeechCommandsFolder(d).split("all")]
-        loaded = load_set(cache, clips, 1, False, "replay")
-        replay = select_replay(crop(loaded.maps, frames).astype(np.float16), loaded.words,
-                               checkpoint.vocabulary, seed=args.seed)
+        replay = _replay_from(checkpoint, args, frames)
     else:
         replay = ReplaySet.load(args.replay or replay_path_for(model_path))
     print(f"replay: {len(replay.words)} embedding maps of the old words "
