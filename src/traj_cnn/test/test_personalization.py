@@ -154,3 +154,14 @@ def test_a_new_word_without_takes_is_refused(base, tmp_path, monkeypatch, capsys
                         data=tones, out=tmp_path / "no.pt")
     assert code == 1
     assert "speech-hand record --words yes" in capsys.readouterr().err
+
+
+def test_write_replay_builds_a_replay_set_that_a_later_run_reads(base, tmp_path,
+                                                                  monkeypatch):
+    root, tones, model = base
+    target = tmp_path / "model.replay.npz"
+    assert _personalize(monkeypatch, tmp_path, model=model, data=tones,
+                        write_replay=target) == 0
+    replay = ReplaySet.load(target)
+    assert {"zero", "on", "cat"} <= set(replay.words)
+    assert replay.maps.shape[1:] == (96, 16) and replay.maps.dtype == np.float16
