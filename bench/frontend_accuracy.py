@@ -88,6 +88,8 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--skip-sphinx", action="store_true")
     parser.add_argument("--runs", type=int, default=2000)
+    parser.add_argument("--sphinx-heldout", action="store_true",
+                        help="also decode the held-out TTS corpus with PocketSphinx (slow)")
     args = parser.parse_args()
     predictor = TrajectoryPredictor.from_checkpoint()
     vocabulary = predictor.vocabulary
@@ -124,7 +126,7 @@ def main() -> int:
             "real_testing": report_for(predictions[test_mask], clip_set(testing, False),
                                        vocabulary),
             "seconds_all_real": time.monotonic() - started}
-        if heldout:
+        if heldout and args.sphinx_heldout:
             held_predictions = sphinx.trajectories(load_waveforms(heldout).astype(np.float64))
             out["pocketsphinx_dictation"]["heldout_synthetic"] = report_for(
                 held_predictions, clip_set(heldout, True), vocabulary)

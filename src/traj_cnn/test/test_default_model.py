@@ -24,7 +24,7 @@ CARD_REPORT = REPO / "src" / "traj_cnn" / "results" / "default_model_real_testin
 needs_real = pytest.mark.skipif(not REAL_DATA.is_dir(),
                                 reason=f"real Speech Commands subset not found at {REAL_DATA}")
 # Testing-split clips of speakers the model never heard, one or more per command word it
-# gets right there (the card's per-clip figures: it gets 14 of the 21 command clips).
+# gets right there (the card's per-clip figures: it gets 16 of the 21 command clips).
 NAMED_COMMANDS = ("zero/ce49cb60_nohash_0.wav", "one/1f3bece8_nohash_1.wav",
                   "three/0a196374_nohash_0.wav", "three/e4a2cf79_nohash_0.wav",
                   "on/67961766_nohash_0.wav", "on/e49428d9_nohash_2.wav")
