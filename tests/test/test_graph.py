@@ -250,8 +250,10 @@ def test_launch_with_a_file_source_starts_the_audio_when_the_graph_is_ready(
     lines = text.splitlines()
     ready = next(i for i, line in enumerate(lines) if "graph ready: starting audio_capture"
                  in line)
+    # traj_cnn logs its gate line after loading the model (its "model ..." line comes
+    # after the subscription that readiness waits for, so it may follow "ready")
     loaded = next(i for i, line in enumerate(lines) if line.startswith("[traj_cnn]")
-                  and "model " in line)
+                  and "speaker gate" in line.lower())
     assert loaded < ready, text
     assert "Traceback" not in text
 
