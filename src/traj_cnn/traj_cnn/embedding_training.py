@@ -34,7 +34,6 @@ import math
 import os
 import pathlib
 import sys
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -46,6 +45,7 @@ from torch.nn import functional
 from traj_cnn.checkpoint import save_checkpoint
 from traj_cnn.embedding_feature import DEFAULT_AUGMENT, WaveAugment, place_clip
 from traj_cnn.errors import TrajCnnError
+from traj_cnn.feature_cache import atomic_save_npy
 from traj_cnn.features import FeatureConfig
 from traj_cnn.heads import TemporalConvHead
 from traj_cnn.metrics import OTHER, trajectory_metrics
@@ -182,16 +182,7 @@ class EmbeddingCache:
                     pass
         maps = self._compute(clips, variant, what)
         if path is not None:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            handle, temporary = tempfile.mkstemp(prefix=path.stem, suffix=".tmp",
-                                                 dir=path.parent)
-            try:
-                with os.fdopen(handle, "wb") as stream:
-                    np.save(stream, maps)
-                os.replace(temporary, path)
-            finally:
-                if os.path.exists(temporary):
-                    os.unlink(temporary)
+            atomic_save_npy(path, maps)
         return maps
 
     def _compute(self, clips: Sequence[Clip], variant: int, what: str) -> np.ndarray:

@@ -65,13 +65,19 @@ def cached_features(clips: Sequence[Clip], waveforms: np.ndarray, config: Featur
         except (OSError, ValueError):
             pass  # unreadable entry: recompute and overwrite it
     features = compute_all(waveforms, config)
+    atomic_save_npy(path, features)
+    return features
+
+
+def atomic_save_npy(path: pathlib.Path, array: np.ndarray) -> None:
+    """``np.save`` to a temporary file beside ``path``, then rename: a reader (another run
+    sharing the cache) never sees half an entry."""
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, temporary = tempfile.mkstemp(prefix=path.stem, suffix=".npy.tmp", dir=path.parent)
     try:
         with os.fdopen(handle, "wb") as stream:
-            np.save(stream, features)
+            np.save(stream, array)
         os.replace(temporary, path)
     finally:
         if os.path.exists(temporary):
             os.unlink(temporary)
-    return features
