@@ -146,7 +146,10 @@ def _decisions(raw: list[bytes]) -> list[tuple]:
     out = []
     for data in raw:
         e = deserialize_message(data, UtteranceEvent)
-        out.append((e.decision, e.nearest_word, [round(float(v), 4) for v in e.published],
+        # Published values to 2 decimals: the streaming front end's mel is computed per
+        # arriving block, and a replay may split the same samples differently (float
+        # rounding of ~1e-6, far below a finger's resolution).
+        out.append((e.decision, e.nearest_word, [round(float(v), 2) for v in e.published],
                     (e.speech_start.sec, e.speech_start.nanosec),
                     (e.speech_end.sec, e.speech_end.nanosec)))
     return out

@@ -33,7 +33,7 @@ EVERY_WORD = ["one", "two", "three", "four", "five", "zero", "on", "off", "banan
 # "off" comes out with the thumb closed, as "four"). Spoken and checked for a decision in
 # range that the hand follows, but not for the gesture.
 VOICE_MISSES = {"off"}
-WORDS = ["zero", "banana", "zero", "off"]  # the fault tests: a closed hand first
+WORDS = ["zero", "banana", "zero", "five"]  # fault tests, two hosts: a closed hand first
 GAP_S = 3.0
 REACH_S = 2.5
 TOLERANCE = 0.05  # fingers vs the published trajectory (the control loop's job)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import re
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -66,9 +67,13 @@ def test_node_info_shows_the_simulators_topics_and_services(hand):
 
 
 def test_topic_list_and_info_match_the_graph(hand):
-    listing = cli("topic", "list", "-t").stdout.splitlines()
-    assert "/hand/joint_states [sensor_msgs/msg/JointState]" in listing
-    assert "/hand/trajectory [std_msgs/msg/Float32MultiArray]" in listing
+    wanted = {"/hand/joint_states [sensor_msgs/msg/JointState]",
+              "/hand/trajectory [std_msgs/msg/Float32MultiArray]"}
+    deadline = time.monotonic() + 60  # discovery is slower on a busy machine
+    listing: list[str] = []
+    while time.monotonic() < deadline and not wanted <= set(listing):
+        listing = cli("topic", "list", "-t", "--spin-time", "2").stdout.splitlines()
+    assert wanted <= set(listing), listing
     info = cli("topic", "info", "/hand/motor_command", "-v")
     assert info.returncode == 0, info.stderr
     assert "Type: std_msgs/msg/Float32MultiArray" in info.stdout
