@@ -232,15 +232,22 @@ def test_i2c_backend_on_emulated_boards_with_nacks(spoken_file, tmp_path):
         assert all_values_in_range(rec)
 
 
-def test_launch_with_a_file_source_starts_the_audio_when_the_graph_is_ready(
-        spoken_file, tmp_path):
-    """Finding 5: `speech-hand launch --source file` lost the first word to model loading."""
+def test_launch_with_a_file_source_starts_the_audio_when_the_graph_is_ready(tmp_path):
+    """Finding 5: `speech-hand launch --source file` lost the first word to model loading.
+
+    The file starts with 2.5 s of room noise, so the first word has the model's whole
+    context before it (what this checks is readiness: a lost first word would make the
+    first trajectory the next word's, the relaxed "banana")."""
     import subprocess
     import sys
 
     from hand_bringup.graph_monitor import GraphMonitor
 
-    wav, spoken, duration_s = spoken_file
+    if missing_engine_binaries(["flite"]):
+        pytest.skip("flite is not installed; run 'make setup'")
+    samples, spoken = command_sequence(WORDS, voice=VOICE, gap_s=GAP_S, lead_s=2.5)
+    wav = write_sequence(tmp_path / "launch.wav", samples)
+    duration_s = samples.size / 16000
     vocab = load_vocabulary()
     mon = GraphMonitor("launch_test_monitor")  # also listens to /audio/chunks: not "ready"
     argv = [sys.executable, "-m", "hand_bringup.cli", "launch", "--source", "file",
