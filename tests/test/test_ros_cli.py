@@ -74,7 +74,12 @@ def test_topic_list_and_info_match_the_graph(hand):
     while time.monotonic() < deadline and not wanted <= set(listing):
         listing = cli("topic", "list", "-t", "--spin-time", "2").stdout.splitlines()
     assert wanted <= set(listing), listing
-    info = cli("topic", "info", "/hand/motor_command", "-v")
+    deadline = time.monotonic() + 60  # both ends discovered, on a busy machine too
+    while True:
+        info = cli("topic", "info", "/hand/motor_command", "-v")
+        both = "Publisher count: 1" in info.stdout and "Subscription count: 1" in info.stdout
+        if both or time.monotonic() > deadline:
+            break
     assert info.returncode == 0, info.stderr
     assert "Type: std_msgs/msg/Float32MultiArray" in info.stdout
     assert "Publisher count: 1" in info.stdout and "Subscription count: 1" in info.stdout
