@@ -8,7 +8,7 @@ the bench-trained regressors at second-conv widths 32/128/256; the CNN-trunk and
 classifiers -> vocabulary table, plain argmax and with a softmax-confidence rejection
 threshold tuned on the real validation split; PocketSphinx keyword spotting (threshold tuned on the
 real validation split) and free dictation -> vocabulary table. Every figure is
-``traj_cnn.metrics.trajectory_metrics``, the definitions of `speech-hand eval`.
+``traj_cnn.training.metrics.trajectory_metrics``, the definitions of `speech-hand eval`.
 Writes bench/results/accuracy.json and accuracy.md. Not part of the test suite.
 """
 
@@ -35,15 +35,15 @@ from benchmark_inputs import (
     real_validation_set,
     write_json,
 )
-from traj_cnn.inference import TrajectoryPredictor
-from traj_cnn.keyword_classifier import (
+from traj_cnn.peers.keyword_classifier import (
     KeywordClassifier,
     load_classifier,
     trajectories_from_probabilities,
 )
-from traj_cnn.metrics import PAPER_RMSE, trajectory_metrics
-from traj_cnn.sphinx_recognizer import SphinxWordRecognizer
-from traj_cnn.trajectory_decision import decide
+from traj_cnn.peers.sphinx_recognizer import SphinxWordRecognizer
+from traj_cnn.runtime.inference import TrajectoryPredictor
+from traj_cnn.runtime.trajectory_decision import decide
+from traj_cnn.training.metrics import PAPER_RMSE, trajectory_metrics
 
 KWS_THRESHOLDS = (1e-10, 1e-5, 1e-2, 1e0, 1e2, 1e3, 1e5, 1e7, 1e10, 1e15)
 CONFIDENCE_THRESHOLDS = (0.0, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95)
@@ -193,7 +193,7 @@ def markdown(report: dict[str, Any]) -> str:
     """One table per held-out set."""
     lines = ["# Accuracy: regressor vs. peers", "",
              f"Recipe: {report['recipe_source']}. Metrics as `speech-hand eval` "
-             "(traj_cnn.metrics); the paper reports RMSE "
+             "(traj_cnn.training.metrics); the paper reports RMSE "
              f"{report['paper_rmse']} on its own validation set.", ""]
     for set_name, about in report["sets"].items():
         lines += [f"## Held-out {set_name}: {about['description']}, {about['n_clips']} clips",

@@ -36,12 +36,12 @@ TABLE1_MODEL = REPO / "src" / "traj_cnn" / "results" / "table1_logmel_model.pt"
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from traj_cnn.augmentation import NO_AUGMENTATION, AugmentConfig  # noqa: E402
-from traj_cnn.checkpoint import load_checkpoint  # noqa: E402
-from traj_cnn.features import FeatureConfig  # noqa: E402
-from traj_cnn.speech_commands import Clip, SpeechCommandsFolder, load_waveforms  # noqa: E402
-from traj_cnn.training import TrainConfig  # noqa: E402
-from traj_cnn.vocabulary import Vocabulary, load_vocabulary  # noqa: E402
+from traj_cnn.datasets.augmentation import NO_AUGMENTATION, AugmentConfig  # noqa: E402
+from traj_cnn.datasets.speech_commands import Clip, SpeechCommandsFolder, load_waveforms  # noqa: E402
+from traj_cnn.runtime.checkpoint import load_checkpoint  # noqa: E402
+from traj_cnn.runtime.features import FeatureConfig  # noqa: E402
+from traj_cnn.runtime.vocabulary import Vocabulary, load_vocabulary  # noqa: E402
+from traj_cnn.training.table1_training import TrainConfig  # noqa: E402
 
 RESULTS_DIR = REPO / "bench" / "results"
 RUNS_DIR = REPO / "out" / "bench"  # trained peers; /out/ is git-ignored

@@ -30,8 +30,10 @@ sys.path.insert(0, str(REPO / "src" / "traj_cnn"))
 sys.path.insert(0, str(REPO / "bench"))
 
 from frontend_levers import BASE, data_dirs  # noqa: E402
-from traj_cnn.embedding_feature import place_clip  # noqa: E402
-from traj_cnn.embedding_training import (  # noqa: E402
+from traj_cnn.datasets.speech_commands import SpeechCommandsFolder, load_waveforms  # noqa: E402
+from traj_cnn.runtime.embedding_feature import place_clip  # noqa: E402
+from traj_cnn.runtime.utterance_detector import DetectorConfig  # noqa: E402
+from traj_cnn.training.embedding_training import (  # noqa: E402
     ClipSet,
     EmbeddingTrainConfig,
     crop,
@@ -43,8 +45,6 @@ from traj_cnn.embedding_training import (  # noqa: E402
     speaker_folds,
     train_head,
 )
-from traj_cnn.speech_commands import SpeechCommandsFolder, load_waveforms  # noqa: E402
-from traj_cnn.utterance_detector import DetectorConfig  # noqa: E402
 
 
 def main() -> int:

@@ -31,15 +31,15 @@ import numpy as np
 REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "src" / "traj_cnn"))
 
-from traj_cnn.embedding_training import (  # noqa: E402
+from traj_cnn.datasets.speech_commands import SpeechCommandsFolder, load_waveforms  # noqa: E402
+from traj_cnn.runtime.inference import TrajectoryPredictor  # noqa: E402
+from traj_cnn.runtime.speech_embedding import StreamingEmbedder  # noqa: E402
+from traj_cnn.training.embedding_training import (  # noqa: E402
     ClipSet,  # noqa: E402
     report_for,
     speaker_folds,
     summarise_folds,
 )
-from traj_cnn.inference import TrajectoryPredictor  # noqa: E402
-from traj_cnn.speech_commands import SpeechCommandsFolder, load_waveforms  # noqa: E402
-from traj_cnn.speech_embedding import StreamingEmbedder  # noqa: E402
 
 REAL = REPO.parent / "shared" / "data" / "speech_commands_real"
 HELDOUT = REPO.parent / "synth_heldout_words"
@@ -111,7 +111,7 @@ def main() -> int:
     out["cv"] = {name: levers[name]["real_cv"] for name in ("tconv_all_aug", "classifier_table")
                  if name in levers}
     if not args.skip_sphinx:
-        from traj_cnn.sphinx_recognizer import SphinxWordRecognizer
+        from traj_cnn.peers.sphinx_recognizer import SphinxWordRecognizer
 
         sphinx = SphinxWordRecognizer(vocabulary, "dictation")
         started = time.monotonic()

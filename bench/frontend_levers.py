@@ -26,7 +26,7 @@ import time
 REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "src" / "traj_cnn"))
 
-from traj_cnn.embedding_training import (  # noqa: E402
+from traj_cnn.training.embedding_training import (  # noqa: E402
     EmbeddingTrainConfig,
     cross_validate,
     default_cache_dir,

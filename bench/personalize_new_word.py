@@ -27,8 +27,13 @@ import time
 
 import numpy as np
 import torch
-from traj_cnn.checkpoint import Checkpoint
-from traj_cnn.embedding_training import (
+from traj_cnn.datasets.speech_commands import SpeechCommandsFolder, load_waveforms
+from traj_cnn.runtime.checkpoint import Checkpoint
+from traj_cnn.runtime.features import FeatureConfig
+from traj_cnn.runtime.normalisation import FeatureNormaliser
+from traj_cnn.runtime.speech_embedding import load_wheel_front_end
+from traj_cnn.runtime.vocabulary import Vocabulary, load_vocabulary
+from traj_cnn.training.embedding_training import (
     EmbeddingCache,
     EmbeddingTrainConfig,
     build_head,
@@ -40,17 +45,12 @@ from traj_cnn.embedding_training import (
     speaker_folds,
     train_head,
 )
-from traj_cnn.features import FeatureConfig
-from traj_cnn.normalisation import FeatureNormaliser
-from traj_cnn.personalization import (
+from traj_cnn.training.personalization import (
     PersonalizeConfig,
     embed_takes,
     personalize_head,
     select_replay,
 )
-from traj_cnn.speech_commands import SpeechCommandsFolder, load_waveforms
-from traj_cnn.speech_embedding import load_wheel_front_end
-from traj_cnn.vocabulary import Vocabulary, load_vocabulary
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 

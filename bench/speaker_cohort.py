@@ -19,8 +19,8 @@ import sys
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from speaker_gate_data import DEFAULT_CACHE, REPO, cached_embeddings, speaker_split  # noqa: E402
-from traj_cnn.speaker_cohort import Cohort  # noqa: E402
-from traj_cnn.speech_commands import SpeechCommandsFolder  # noqa: E402
+from traj_cnn.datasets.speech_commands import SpeechCommandsFolder  # noqa: E402
+from traj_cnn.speaker.speaker_cohort import Cohort  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:

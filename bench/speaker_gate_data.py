@@ -37,7 +37,7 @@ try:
 except ImportError:  # run from a checkout without the colcon install sourced
     sys.path.insert(0, str(REPO / "src" / "traj_cnn"))
 
-from traj_cnn.speech_commands import (  # noqa: E402
+from traj_cnn.datasets.speech_commands import (  # noqa: E402
     SpeechCommandsFolder,
     load_waveforms,
     read_wav,
@@ -112,7 +112,7 @@ def cached_embeddings(folder: SpeechCommandsFolder, setting: str, condition: str
 
     Computed once per (data folder, setting, condition) and kept in ``cache``.
     """
-    from traj_cnn.speaker_gate import SpeakerEncoder
+    from traj_cnn.speaker.speaker_gate import SpeakerEncoder
 
     clips = sorted(folder.clips, key=lambda clip: clip.relative_name)
     names = [clip.relative_name for clip in clips]

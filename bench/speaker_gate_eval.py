@@ -14,7 +14,7 @@ neither the cohort nor the threshold has met the reported speakers; both folds (
 B->A) are given, A->B is the headline and its threshold ships as the default. Rule for
 choosing a threshold: min max(FA / 3 %, FR / 10 %) on the tuning set (the same share of
 both goal budgets). Scores: raw cosine, and AS-norm against the shipped cohort
-(traj_cnn.speaker_cohort); z-, t- and plain s-norm are the levers compared.
+(traj_cnn.speaker.speaker_cohort); z-, t- and plain s-norm are the levers compared.
 
 Same room: the headline is also scored with every clip (enrollment, genuine, impostor)
 passed through one simulated room, microphone and noise (speaker_gate_data.simulate_room)
@@ -52,7 +52,8 @@ from speaker_gate_data import (  # noqa: E402
     cached_embeddings,
     speaker_split,
 )
-from traj_cnn.speaker_cohort import (  # noqa: E402
+from traj_cnn.datasets.speech_commands import SpeechCommandsFolder, load_waveforms  # noqa: E402
+from traj_cnn.speaker.speaker_cohort import (  # noqa: E402
     DEFAULT_TOP_K,
     Cohort,
     as_norm,
@@ -60,14 +61,13 @@ from traj_cnn.speaker_cohort import (  # noqa: E402
     default_cohort_path,
     top_k_stats,
 )
-from traj_cnn.speaker_gate import (  # noqa: E402
+from traj_cnn.speaker.speaker_gate import (  # noqa: E402
     SpeakerEncoder,
     SpeakerGate,
     VoiceProfile,
     mean_embedding,
     mutual_scores,
 )
-from traj_cnn.speech_commands import SpeechCommandsFolder, load_waveforms  # noqa: E402
 
 DEFAULT_ENCODERS = "partials/bfloat16,partials/float32,utterance/bfloat16,utterance/float32"
 GOAL_FA = 0.03
@@ -400,7 +400,7 @@ def main(argv: list[str] | None = None) -> int:
                 if setting == headline_setting and method == "as_norm" and k == headline_k:
                     shipped_threshold = entry[method]["A->B"]["threshold"]
             report["results"][setting][str(k)] = entry
-        # What traj_cnn.speaker_gate ships: per k, the as-norm threshold tuned on A and the
+        # What traj_cnn.speaker.speaker_gate ships: per k, the as-norm threshold tuned on A and the
         # rates it gave on B (DEFAULT_THRESHOLDS, EXPECTED_RATES; a test keeps them equal).
         report["shipped"][setting] = {
             str(k): {key: report["results"][setting][str(k)]["as_norm"]["A->B"][key]

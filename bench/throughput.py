@@ -4,8 +4,8 @@
 
 Against the paper's figure: ~90 s per epoch over ~85k clips on a Jetson TX2 (~940
 clips/s, its GPU). For the recipe's feature and for Table I exactly (129 x 71 log
-spectrogram, conv2=256), one epoch of ``traj_cnn.training.train`` on the default model's
-stage-1 training data (synthetic + real x3):
+spectrogram, conv2=256), one epoch of ``traj_cnn.training.table1_training.train`` on the
+default model's stage-1 training data (synthetic + real x3):
 
 - "cached features": no waveform augmentation, so the clean features come from the
   feature cache (``feature_cache``) and an epoch is only the network's work;
@@ -29,11 +29,11 @@ import time
 from typing import Any
 
 from benchmark_inputs import RESULTS_DIR, default_recipe, fmt, machine_notes, write_json
-from traj_cnn.augmentation import NO_AUGMENTATION, AugmentConfig
-from traj_cnn.feature_cache import cached_features
-from traj_cnn.features import FeatureConfig
-from traj_cnn.speech_commands import SpeechCommandsFolder
-from traj_cnn.training import load_split, train
+from traj_cnn.datasets.augmentation import NO_AUGMENTATION, AugmentConfig
+from traj_cnn.datasets.feature_cache import cached_features
+from traj_cnn.datasets.speech_commands import SpeechCommandsFolder
+from traj_cnn.runtime.features import FeatureConfig
+from traj_cnn.training.table1_training import load_split, train
 
 PAPER_SECONDS_PER_EPOCH = 90.0
 PAPER_CLIPS_PER_EPOCH = 85_000

@@ -15,9 +15,12 @@
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-smbus2</exec_depend>
+  <!-- i2c_bus:=emulated runs hand_sim's emulated boards (DAC, ADC, bus faults) in front of
+       its finger plant, so the ADC reads back a moving finger without hardware. The import
+       is lazy: the sim and real-i2c backends never load hand_sim (test_layout.py). -->
+  <exec_depend>hand_sim</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
-  <test_depend>hand_sim</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

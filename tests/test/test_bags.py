@@ -158,7 +158,7 @@ def _decisions(raw: list[bytes]) -> list[tuple]:
 def test_replaying_recorded_audio_through_traj_cnn_reproduces_its_decisions(tmp_path):
     from hand_bringup.demo_audio import command_sequence, write_sequence
     from hand_msgs.msg import AudioChunk, UtteranceEvent
-    from traj_cnn.synth import missing_engine_binaries
+    from traj_cnn.datasets.synth import missing_engine_binaries
 
     if missing_engine_binaries(["flite"]):
         pytest.skip("flite is not installed; run 'make setup'")

@@ -22,8 +22,8 @@ pytest.importorskip("rclpy")
 from hand_bringup.demo_audio import command_sequence, write_sequence  # noqa: E402
 from hand_bringup.graph_monitor import stamp_s  # noqa: E402
 from hand_bringup.graph_session import GraphSession  # noqa: E402
-from traj_cnn.synth import missing_engine_binaries  # noqa: E402
-from traj_cnn.vocabulary import load_vocabulary  # noqa: E402
+from traj_cnn.datasets.synth import missing_engine_binaries  # noqa: E402
+from traj_cnn.runtime.vocabulary import load_vocabulary  # noqa: E402
 
 pytestmark = pytest.mark.graph
 
@@ -251,7 +251,7 @@ def test_launch_with_a_file_source_starts_the_audio_when_the_graph_is_ready(tmp_
     vocab = load_vocabulary()
     mon = GraphMonitor("launch_test_monitor")  # also listens to /audio/chunks: not "ready"
     argv = [sys.executable, "-m", "hand_bringup.cli", "launch", "--source", "file",
-            "--file", str(wav), "-p", "traj_cnn.speaker_gate:=disabled"]
+            "--file", str(wav), "-p", "traj_cnn.speaker.speaker_gate:=disabled"]
     if MODEL:
         argv += ["--model", MODEL]
     log = tmp_path / "launch.log"

@@ -163,7 +163,7 @@ def report(name: str, figures: dict) -> None:
 @pytest.fixture(scope="module")
 def spoken_file(tmp_path_factory):
     from hand_bringup.demo_audio import command_sequence, write_sequence
-    from traj_cnn.synth import missing_engine_binaries
+    from traj_cnn.datasets.synth import missing_engine_binaries
 
     sys.path.insert(0, str(Path(__file__).parent))
     from test_graph import VOICE, WORDS  # words the default model hears right
@@ -180,7 +180,7 @@ def test_spoken_commands_on_host_a_move_the_hand_on_host_b(hosts, spoken_file, t
                                                             layout, capsys):
     """As on one host: each word's gesture reaches the fingers; the decision -> fingers
     moving latency is measured with the hand on the same host as traj_cnn and across."""
-    from traj_cnn.vocabulary import load_vocabulary
+    from traj_cnn.runtime.vocabulary import load_vocabulary
 
     wav, spoken, duration_s = spoken_file
     vocab = load_vocabulary()

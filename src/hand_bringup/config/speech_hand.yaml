@@ -21,7 +21,7 @@ traj_cnn:
     mode: utterance        # utterance | continuous
     hop_ms: 100.0
     smoothing: median
-    max_distance: 0.4      # safety rule, see traj_cnn/trajectory_decision.py
+    max_distance: 0.4      # safety rule, see traj_cnn/runtime/trajectory_decision.py
     on_uncertain: relax    # relax | ignore
     on_wrong_rate: resample
     num_threads: 1

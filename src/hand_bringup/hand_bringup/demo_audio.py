@@ -1,6 +1,6 @@
 """A spoken command sequence for the demo and the graph tests, made offline with TTS.
 
-Words are said by one synthetic voice (an engine+voice+variant of traj_cnn.synth), trimmed,
+Words are said by one synthetic voice (an engine+voice+variant of traj_cnn.datasets.synth), trimmed,
 and laid on a timeline with ``gap_s`` of quiet room noise between them, so the simulated
 hand has time to reach each gesture. The onsets are returned so what the graph did can be
 matched to what was said.
@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from traj_cnn.synth import Speaker, TtsRequest, synthesize_tts, trim_silence, write_wav
+from traj_cnn.datasets.synth import Speaker, TtsRequest, synthesize_tts, trim_silence, write_wav
 
 RATE_HZ = 16000
 DEFAULT_VOICE = ("flite", "rms", "t0", "rms")  # held out of training

@@ -223,7 +223,7 @@ def stop_bag_recorder(recorder, bag_dir: Path) -> Path | None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the demo; 0 when the graph ran (whatever it heard), 1 when a node failed."""
-    from traj_cnn.vocabulary import load_vocabulary
+    from traj_cnn.runtime.vocabulary import load_vocabulary
 
     from hand_bringup.graph_params import ParamsError
     from hand_bringup.launcher import LaunchError

@@ -34,8 +34,8 @@ def check_voice(model: pathlib.Path | None, voice: str, words: list[str],
                 noise_dbfs: float, seed: int) -> list[dict[str, object]]:
     """One row per word: target, output, gesture_right, false_activation, node decision."""
     from hand_bringup.demo_audio import RATE_HZ, command_sequence
-    from traj_cnn.inference import TrajectoryPredictor
-    from traj_cnn.trajectory_decision import decide
+    from traj_cnn.runtime.inference import TrajectoryPredictor
+    from traj_cnn.runtime.trajectory_decision import decide
 
     predictor = TrajectoryPredictor.from_checkpoint(model, num_threads=1)
     vocabulary = predictor.vocabulary

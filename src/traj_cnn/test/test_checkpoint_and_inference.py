@@ -3,13 +3,13 @@ import time
 import numpy as np
 import pytest
 import torch
-from traj_cnn.checkpoint import default_model_path, load_checkpoint, save_checkpoint
 from traj_cnn.errors import TrajCnnError
-from traj_cnn.features import FeatureConfig, compute_features, prepare_waveform
-from traj_cnn.inference import TrajectoryPredictor
-from traj_cnn.model import TrajCNN
-from traj_cnn.normalisation import FeatureNormaliser
-from traj_cnn.vocabulary import load_vocabulary
+from traj_cnn.runtime.checkpoint import default_model_path, load_checkpoint, save_checkpoint
+from traj_cnn.runtime.features import FeatureConfig, compute_features, prepare_waveform
+from traj_cnn.runtime.inference import TrajectoryPredictor
+from traj_cnn.runtime.model import TrajCNN
+from traj_cnn.runtime.normalisation import FeatureNormaliser
+from traj_cnn.runtime.vocabulary import load_vocabulary
 
 torch.set_num_threads(1)
 

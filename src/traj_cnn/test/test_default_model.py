@@ -11,10 +11,10 @@ import pathlib
 import numpy as np
 import pytest
 import torch
-from traj_cnn.checkpoint import default_model_path, load_checkpoint
-from traj_cnn.evaluation import evaluate
-from traj_cnn.inference import TrajectoryPredictor
-from traj_cnn.speech_commands import SpeechCommandsFolder, load_clip
+from traj_cnn.datasets.speech_commands import SpeechCommandsFolder, load_clip
+from traj_cnn.runtime.checkpoint import default_model_path, load_checkpoint
+from traj_cnn.runtime.inference import TrajectoryPredictor
+from traj_cnn.training.evaluation import evaluate
 
 torch.set_num_threads(1)
 

@@ -11,7 +11,11 @@ import numpy as np
 import pytest
 import torch
 from tone_corpus import write_tone_corpus
-from traj_cnn.embedding_training import (
+from traj_cnn.datasets.speech_commands import Clip
+from traj_cnn.errors import TrajCnnError
+from traj_cnn.runtime.inference import TrajectoryPredictor
+from traj_cnn.runtime.vocabulary import load_vocabulary
+from traj_cnn.training.embedding_training import (
     ClipSet,
     EmbeddingTrainConfig,
     cross_validate,
@@ -21,11 +25,7 @@ from traj_cnn.embedding_training import (
     speaker_folds,
     train_final,
 )
-from traj_cnn.errors import TrajCnnError
-from traj_cnn.evaluation import evaluate
-from traj_cnn.inference import TrajectoryPredictor
-from traj_cnn.speech_commands import Clip
-from traj_cnn.vocabulary import load_vocabulary
+from traj_cnn.training.evaluation import evaluate
 
 torch.set_num_threads(1)
 

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import scipy.signal
 from traj_cnn.errors import TrajCnnError
-from traj_cnn.features import (
+from traj_cnn.runtime.features import (
     FeatureConfig,
     compute_features,
     compute_features_batch,

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 import torch
 from tone_corpus import write_tone_corpus
-from traj_cnn.augmentation import NO_AUGMENTATION
+from traj_cnn.datasets.augmentation import NO_AUGMENTATION
+from traj_cnn.datasets.speech_commands import SpeechCommandsFolder, load_waveforms
 from traj_cnn.errors import TrajCnnError
-from traj_cnn.features import FeatureConfig
-from traj_cnn.keyword_classifier import (
+from traj_cnn.peers.keyword_classifier import (
     DSCNN,
     SILENCE_CLASS,
     UNKNOWN_CLASS,
@@ -18,11 +18,11 @@ from traj_cnn.keyword_classifier import (
     one_hot_targets,
     trajectories_from_probabilities,
 )
-from traj_cnn.keyword_training import train_classifier
-from traj_cnn.model import TrajCNN
-from traj_cnn.speech_commands import SpeechCommandsFolder, load_waveforms
-from traj_cnn.training import TrainConfig
-from traj_cnn.vocabulary import load_vocabulary
+from traj_cnn.peers.keyword_training import train_classifier
+from traj_cnn.runtime.features import FeatureConfig
+from traj_cnn.runtime.model import TrajCNN
+from traj_cnn.runtime.vocabulary import load_vocabulary
+from traj_cnn.training.table1_training import TrainConfig
 
 torch.set_num_threads(1)
 VOCABULARY = load_vocabulary()

@@ -1,7 +1,7 @@
 from torch import nn
-from traj_cnn.keyword_classifier import DSCNN
-from traj_cnn.mac_count import layer_costs, total_macs
-from traj_cnn.model import TrajCNN
+from traj_cnn.peers.keyword_classifier import DSCNN
+from traj_cnn.runtime.model import TrajCNN
+from traj_cnn.training.mac_count import layer_costs, total_macs
 
 
 def test_table_one_macs_are_the_analytic_per_layer_products():

@@ -2,8 +2,8 @@ import math
 
 import numpy as np
 import pytest
-from traj_cnn.metrics import evaluation_report, missing_paper_groups, trajectory_metrics
-from traj_cnn.vocabulary import load_vocabulary
+from traj_cnn.runtime.vocabulary import load_vocabulary
+from traj_cnn.training.metrics import evaluation_report, missing_paper_groups, trajectory_metrics
 
 WORDS = ["zero", "on", "cat", "_silence_", "off"]
 PREDICTIONS = np.array([

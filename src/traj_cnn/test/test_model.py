@@ -1,8 +1,8 @@
 import pytest
 import torch
 from traj_cnn.errors import TrajCnnError
-from traj_cnn.features import FeatureConfig
-from traj_cnn.model import TrajCNN, geometry_for
+from traj_cnn.runtime.features import FeatureConfig
+from traj_cnn.runtime.model import TrajCNN, geometry_for
 
 torch.set_num_threads(1)
 

@@ -12,17 +12,16 @@ import pytest
 import scipy.io.wavfile
 import torch
 from tone_corpus import tone_clip, write_tone_corpus
-from traj_cnn.embedding_training import EmbeddingTrainConfig, load_data, train_final
-from traj_cnn.inference import TrajectoryPredictor
-from traj_cnn.personalization import (
+from traj_cnn.cli import personalize_command
+from traj_cnn.datasets.speech_commands import load_clip
+from traj_cnn.runtime.inference import TrajectoryPredictor
+from traj_cnn.training.embedding_training import EmbeddingTrainConfig, load_data, train_final
+from traj_cnn.training.personalization import (
     ReplaySet,
     level_problem,
     outlier_takes,
     replay_path_for,
 )
-from traj_cnn.speech_commands import load_clip
-
-from traj_cnn import personalize_command
 
 torch.set_num_threads(1)
 NEW_HZ = 1200.0  # between "one" (900) and "on" (1600); the front end separates it

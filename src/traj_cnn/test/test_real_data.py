@@ -4,7 +4,7 @@ import collections
 import pathlib
 
 import pytest
-from traj_cnn.speech_commands import SpeechCommandsFolder
+from traj_cnn.datasets.speech_commands import SpeechCommandsFolder
 
 REAL_DATA = pathlib.Path(__file__).resolve().parents[3].parent / "shared" / "data" / \
     "speech_commands_real"

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 from traj_cnn.errors import TrajCnnError
-from traj_cnn.speaker_cohort import (
+from traj_cnn.speaker.speaker_cohort import (
     Cohort,
     ScoreNormaliser,
     as_norm,
@@ -94,7 +94,7 @@ def test_corrupt_cohort_file_names_the_fix(tmp_path, content):
 
 @pytest.mark.parametrize("scheme", ["partials", "utterance"])
 def test_shipped_cohort_is_small_and_from_this_encoder(scheme):
-    from traj_cnn.speaker_gate import SpeakerEncoder
+    from traj_cnn.speaker.speaker_gate import SpeakerEncoder
 
     path = default_cohort_path(scheme)
     cohort = Cohort.load(path)

@@ -15,16 +15,19 @@ import subprocess
 import numpy as np
 import pytest
 import torch
+from traj_cnn.cli import enroll_command
+from traj_cnn.datasets.speech_commands import read_wav
 from traj_cnn.errors import TrajCnnError
-from traj_cnn.features import to_mono_16k
-from traj_cnn.speaker_cohort import (
+from traj_cnn.runtime.features import to_mono_16k
+from traj_cnn.speaker import speaker_gate
+from traj_cnn.speaker.speaker_cohort import (
     Cohort,
     ScoreNormaliser,
     as_norm,
     cohort_speakers,
     default_cohort_path,
 )
-from traj_cnn.speaker_gate import (
+from traj_cnn.speaker.speaker_gate import (
     DEFAULT_THRESHOLDS,
     EMBEDDING_SIZE,
     EXPECTED_RATES,
@@ -38,9 +41,6 @@ from traj_cnn.speaker_gate import (
     mean_embedding,
     mutual_scores,
 )
-from traj_cnn.speech_commands import read_wav
-
-from traj_cnn import enroll_command, speaker_gate
 
 torch.set_num_threads(1)
 

@@ -3,14 +3,14 @@ import collections
 import numpy as np
 import pytest
 import scipy.io.wavfile
-from traj_cnn.errors import TrajCnnError
-from traj_cnn.speech_commands import (
+from traj_cnn.datasets.speech_commands import (
     SpeechCommandsFolder,
     load_clip,
     load_waveforms,
     speaker_of,
     which_split,
 )
+from traj_cnn.errors import TrajCnnError
 
 
 def _write_layout(root, speakers=120, words=("yes", "zero", "on"), clips=2):

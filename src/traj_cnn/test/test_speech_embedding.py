@@ -10,19 +10,19 @@ import pathlib
 import numpy as np
 import pytest
 import torch
-from traj_cnn.checkpoint import load_checkpoint, save_checkpoint
-from traj_cnn.embedding_feature import (
+from traj_cnn.errors import TrajCnnError
+from traj_cnn.runtime.checkpoint import load_checkpoint, save_checkpoint
+from traj_cnn.runtime.embedding_feature import (
     WINDOW_SPAN,
     decision_instant,
     detection_instant,
     place_clip,
 )
-from traj_cnn.errors import TrajCnnError
-from traj_cnn.features import FeatureConfig
-from traj_cnn.heads import TemporalConvHead
-from traj_cnn.inference import TrajectoryPredictor
-from traj_cnn.normalisation import FeatureNormaliser
-from traj_cnn.speech_embedding import (
+from traj_cnn.runtime.features import FeatureConfig
+from traj_cnn.runtime.heads import TemporalConvHead
+from traj_cnn.runtime.inference import TrajectoryPredictor
+from traj_cnn.runtime.normalisation import FeatureNormaliser
+from traj_cnn.runtime.speech_embedding import (
     ONNX_MEL,
     STEP_SAMPLES,
     MelConfig,
@@ -35,8 +35,8 @@ from traj_cnn.speech_embedding import (
     samples_for_embeddings,
     wheel_onnx_paths,
 )
-from traj_cnn.utterance_detector import DetectorConfig, UtteranceDetector
-from traj_cnn.vocabulary import load_vocabulary
+from traj_cnn.runtime.utterance_detector import DetectorConfig, UtteranceDetector
+from traj_cnn.runtime.vocabulary import load_vocabulary
 
 torch.set_num_threads(1)
 REAL_ZERO = (pathlib.Path(__file__).resolve().parents[3].parent / "shared" / "data"
@@ -58,7 +58,7 @@ def _audio():
     files = sorted(REAL_ZERO.glob("*.wav")) if REAL_ZERO.is_dir() else []
     if not files:
         return _speechlike()
-    from traj_cnn.speech_commands import read_wav
+    from traj_cnn.datasets.speech_commands import read_wav
 
     clip, _ = read_wav(files[0])
     noise = np.random.default_rng(1).integers(-20, 21, 32000)

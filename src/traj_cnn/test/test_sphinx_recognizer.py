@@ -1,14 +1,14 @@
 import numpy as np
 import pytest
+from traj_cnn.datasets.synth import Speaker, TtsRequest, missing_engine_binaries, synthesize_tts
 from traj_cnn.errors import TrajCnnError
-from traj_cnn.sphinx_recognizer import (
+from traj_cnn.peers.sphinx_recognizer import (
     SphinxWordRecognizer,
     dictionary_word,
     first_vocabulary_word,
     trajectories_for_words,
 )
-from traj_cnn.synth import Speaker, TtsRequest, missing_engine_binaries, synthesize_tts
-from traj_cnn.vocabulary import Vocabulary, load_vocabulary
+from traj_cnn.runtime.vocabulary import Vocabulary, load_vocabulary
 
 pytest.importorskip("pocketsphinx")
 VOCABULARY = load_vocabulary()

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from traj_cnn import synth, synth_command
+from traj_cnn.cli import synth_command
+from traj_cnn.datasets import synth
 
 LAYOUT = re.compile(r"^(?P<word>[a-z_]+)/(?P<speaker>[0-9a-f]{8})_nohash_(?P<n>\d+)\.wav$")
 TWO_ENGINES = ("espeak", "flite")

@@ -5,16 +5,21 @@ import json
 import numpy as np
 import pytest
 import torch
-import traj_cnn.eval_command as eval_command
-import traj_cnn.train_command as train_command
+import traj_cnn.cli.eval_command as eval_command
+import traj_cnn.cli.train_command as train_command
 from tone_corpus import write_tone_corpus
-from traj_cnn.augmentation import AugmentConfig, augment_waveforms, make_silence, spec_augment
-from traj_cnn.checkpoint import load_checkpoint
-from traj_cnn.feature_cache import cached_features
-from traj_cnn.features import FeatureConfig
-from traj_cnn.speech_commands import SpeechCommandsFolder, load_waveforms
-from traj_cnn.training import epoch_plan, learning_rate_at
-from traj_cnn.vocabulary import load_vocabulary
+from traj_cnn.datasets.augmentation import (
+    AugmentConfig,
+    augment_waveforms,
+    make_silence,
+    spec_augment,
+)
+from traj_cnn.datasets.feature_cache import cached_features
+from traj_cnn.datasets.speech_commands import SpeechCommandsFolder, load_waveforms
+from traj_cnn.runtime.checkpoint import load_checkpoint
+from traj_cnn.runtime.features import FeatureConfig
+from traj_cnn.runtime.vocabulary import load_vocabulary
+from traj_cnn.training.table1_training import epoch_plan, learning_rate_at
 
 torch.set_num_threads(1)
 
@@ -158,7 +163,7 @@ def test_epoch_plan_honours_repeats_and_the_unknown_and_silence_ratios():
 
 
 def test_cosine_schedule_and_warmup():
-    from traj_cnn.training import TrainConfig
+    from traj_cnn.training.table1_training import TrainConfig
 
     config = TrainConfig(data_dirs=["x"], out_dir="y", epochs=10, learning_rate=1.0,
                          lr_schedule="cosine", lr_min_factor=0.1, warmup_epochs=2)

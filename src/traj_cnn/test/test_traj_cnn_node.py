@@ -23,15 +23,15 @@ from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from hand_msgs.msg import AudioChunk, UtteranceEvent  # noqa: E402
 from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
 from std_msgs.msg import Float32MultiArray  # noqa: E402
-from traj_cnn.checkpoint import default_model_path  # noqa: E402
-from traj_cnn.synth import (  # noqa: E402
+from traj_cnn.datasets.synth import (  # noqa: E402
     Speaker,
     TtsRequest,
     missing_engine_binaries,
     synthesize_tts,
     trim_silence,  # noqa: E402
 )
-from traj_cnn.vocabulary import load_vocabulary  # noqa: E402
+from traj_cnn.runtime.checkpoint import default_model_path  # noqa: E402
+from traj_cnn.runtime.vocabulary import load_vocabulary  # noqa: E402
 
 os.environ.setdefault("ROS_DOMAIN_ID", str(random.randint(1, 100)))
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -277,7 +277,7 @@ OTHER_VOICE = Speaker("espeak", "en-gb", "m3", "espeak-m3")
 @pytest.fixture(scope="module")
 def voice_profile(tmp_path_factory, words):
     pytest.importorskip("resemblyzer")
-    from traj_cnn.speaker_gate import SpeakerEncoder, VoiceProfile
+    from traj_cnn.speaker.speaker_gate import SpeakerEncoder, VoiceProfile
 
     tmp = tmp_path_factory.mktemp("profile")
     enroll = [say(w, tmp) for w in ("three", "four", "hello", "water", "five")]
@@ -460,7 +460,7 @@ def test_a_bad_start_value_is_one_fatal_line_and_exit_2(setting):
 
 def test_a_checkpoint_with_nan_weights_is_refused_at_load(tmp_path):
     import torch
-    from traj_cnn.checkpoint import load_checkpoint, save_checkpoint
+    from traj_cnn.runtime.checkpoint import load_checkpoint, save_checkpoint
 
     ck = load_checkpoint(MODEL or default_model_path())
     with torch.no_grad():

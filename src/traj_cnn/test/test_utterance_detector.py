@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from traj_cnn.audio_ring import AudioRingBuffer
-from traj_cnn.utterance_detector import DetectorConfig, UtteranceDetector, centred_window
+from traj_cnn.runtime.audio_ring import AudioRingBuffer
+from traj_cnn.runtime.utterance_detector import DetectorConfig, UtteranceDetector, centred_window
 
 RATE = 16000
 
@@ -105,7 +105,7 @@ def test_centred_window_centres_the_word_and_fills_the_future_with_background():
 def test_steady_full_scale_noise_triggers_no_utterance():
     """Issue 15, finding 8: steady full-scale noise gave 3 decisions in 3 s."""
     import numpy as np
-    from traj_cnn.utterance_detector import UtteranceDetector
+    from traj_cnn.runtime.utterance_detector import UtteranceDetector
 
     rng = np.random.default_rng(0)
     silence = (rng.standard_normal(16000) * 30).astype(np.int16)

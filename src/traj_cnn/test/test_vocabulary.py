@@ -1,7 +1,12 @@
 import numpy as np
 import pytest
 from traj_cnn.errors import TrajCnnError
-from traj_cnn.vocabulary import FINGER_NAMES, Vocabulary, default_vocabulary_path, load_vocabulary
+from traj_cnn.runtime.vocabulary import (
+    FINGER_NAMES,
+    Vocabulary,
+    default_vocabulary_path,
+    load_vocabulary,
+)
 
 DEFAULT = {
     "zero": [1, 1, 1, 1, 1], "one": [1, 0, 1, 1, 1], "two": [1, 0, 0, 1, 1],

@@ -6,7 +6,7 @@ values in [0, 1], thumb..pinky; the layout's one dimension is labelled with the 
 names so `echo` shows which is which).
 
 Modes (parameter ``mode``):
-- ``utterance`` (default): the energy detector (:mod:`traj_cnn.utterance_detector`)
+- ``utterance`` (default): the energy detector (:mod:`traj_cnn.runtime.utterance_detector`)
   finds an utterance and waits for its end (or 1 s); the model reads it once and one
   trajectory is published, which the hand holds until the next command (the paper's
   stair trajectory). Silence and steady noise publish nothing.
@@ -15,12 +15,12 @@ Modes (parameter ``mode``):
 
 With a pretrained-front-end model (feature ``speech_embedding``, the default model) the
 node computes the embedding map as audio arrives, one embedding per 80 ms
-(:class:`traj_cnn.speech_embedding.StreamingEmbedder`), so at a decision only the head
+(:class:`traj_cnn.runtime.speech_embedding.StreamingEmbedder`), so at a decision only the head
 runs; it reads the newest embeddings that end where the detector ended the utterance,
-exactly as training placed them (:mod:`traj_cnn.embedding_feature`). Older models
+exactly as training placed them (:mod:`traj_cnn.runtime.embedding_feature`). Older models
 (log-spectrogram / log-mel) read the second of audio centred on the utterance.
 
-Every output passes the safety rule of :mod:`traj_cnn.trajectory_decision` (nearest
+Every output passes the safety rule of :mod:`traj_cnn.runtime.trajectory_decision` (nearest
 vocabulary gesture within ``max_distance``, else relaxed or nothing per
 ``on_uncertain``). The debug topic ``/traj_cnn/utterance`` (hand_msgs/UtteranceEvent)
 tells, per decision, when speech started and ended, its level, inference time, latency,
@@ -75,11 +75,11 @@ from rclpy.qos import LivelinessPolicy, QoSProfile, ReliabilityPolicy
 from scipy.signal import resample_poly
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension
 
-from traj_cnn.audio_ring import AudioRingBuffer
 from traj_cnn.errors import TrajCnnError
-from traj_cnn.trajectory_decision import LatencyStats, TrajectorySmoother, decide
-from traj_cnn.utterance_detector import DetectorConfig, UtteranceDetector, centred_window
-from traj_cnn.vocabulary import FINGER_NAMES
+from traj_cnn.runtime.audio_ring import AudioRingBuffer
+from traj_cnn.runtime.trajectory_decision import LatencyStats, TrajectorySmoother, decide
+from traj_cnn.runtime.utterance_detector import DetectorConfig, UtteranceDetector, centred_window
+from traj_cnn.runtime.vocabulary import FINGER_NAMES
 
 MODEL_RATE_HZ = 16000
 WINDOW = MODEL_RATE_HZ  # the model sees one second
@@ -197,8 +197,8 @@ def load_predictor(model_path: str, num_threads: int):
     """The predictor for ``model_path`` ('' = the shipped default model)."""
     import torch
 
-    from traj_cnn.checkpoint import default_model_path
-    from traj_cnn.inference import TrajectoryPredictor
+    from traj_cnn.runtime.checkpoint import default_model_path
+    from traj_cnn.runtime.inference import TrajectoryPredictor
 
     torch.set_num_threads(max(1, num_threads))
     path = model_path or str(default_model_path())
@@ -236,7 +236,7 @@ class TrajCnnNode(Node):
         self.ring = AudioRingBuffer(3 * MODEL_RATE_HZ)
         self.embedder = None
         if self.predictor.front_end is not None:
-            from traj_cnn.speech_embedding import StreamingEmbedder
+            from traj_cnn.runtime.speech_embedding import StreamingEmbedder
 
             self.embedder = StreamingEmbedder(self.predictor.front_end)
         self.expected_seq: int | None = None
@@ -298,7 +298,7 @@ class TrajCnnNode(Node):
                 "speaker gate off" + ("" if self.gate_mode == "disabled" else
                                       f" (no voice profile at {path}; `speech-hand enroll`)"))
             return None
-        from traj_cnn.speaker_gate import SpeakerGate, VoiceProfile
+        from traj_cnn.speaker.speaker_gate import SpeakerGate, VoiceProfile
 
         profile = VoiceProfile.load(path)  # TrajCnnError with the fix when missing/corrupt
         gate = SpeakerGate(profile, self.speaker_threshold or None)
@@ -413,7 +413,7 @@ class TrajCnnNode(Node):
     def on_utterance(self, utt) -> None:
         """Run the model once for the utterance that just ended, publish."""
         if self.embedder is not None:
-            from traj_cnn.embedding_feature import decision_instant
+            from traj_cnn.runtime.embedding_feature import decision_instant
 
             instant = min(self.ring.end, decision_instant(utt, self.detector.config))
             self._decide_and_publish(lambda: self._embedding_output(instant),
@@ -443,8 +443,8 @@ class TrajCnnNode(Node):
         frames = self.predictor.feature_config.embedding_frames
         embedding_map = self.embedder.window_ending(instant, frames)
         if embedding_map is None:
-            from traj_cnn.embedding_feature import clip_floor_rms, eval_bed
-            from traj_cnn.speech_embedding import samples_for_embeddings
+            from traj_cnn.runtime.embedding_feature import clip_floor_rms, eval_bed
+            from traj_cnn.runtime.speech_embedding import samples_for_embeddings
 
             span = samples_for_embeddings(frames)
             held = self.ring.get(max(self.ring.start, instant - span), instant)

@@ -16,10 +16,10 @@ from typing import Any
 
 import numpy as np
 
-from traj_cnn.inference import TrajectoryPredictor
-from traj_cnn.metrics import evaluation_report, group_of, missing_paper_groups
-from traj_cnn.speech_commands import Clip, SpeechCommandsFolder, load_waveforms
-from traj_cnn.vocabulary import Vocabulary
+from traj_cnn.datasets.speech_commands import Clip, SpeechCommandsFolder, load_waveforms
+from traj_cnn.runtime.inference import TrajectoryPredictor
+from traj_cnn.runtime.vocabulary import Vocabulary
+from traj_cnn.training.metrics import evaluation_report, group_of, missing_paper_groups
 
 
 @dataclasses.dataclass

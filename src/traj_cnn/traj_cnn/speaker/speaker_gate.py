@@ -28,7 +28,7 @@ Score: the cosine similarity of the utterance's embedding and the profile's (the
 normalised mean of the enrollment embeddings; GE2E embeddings pass a ReLU, so cosines
 lie in [0, 1]) is the *raw* score. The gate decides on the *normalised* score: AS-norm
 of the raw score against the cohort of other voices shipped in the package
-(traj_cnn.speaker_cohort), in units of cohort standard deviations, so one threshold means
+(traj_cnn.speaker.speaker_cohort), in units of cohort standard deviations, so one threshold means
 the same for every profile. Audio with nothing to embed (under 0.1 s, digital silence)
 scores raw 0.0, normalised -inf, which every threshold rejects.
 
@@ -61,8 +61,8 @@ from typing import Any
 import numpy as np
 
 from traj_cnn.errors import TrajCnnError
-from traj_cnn.features import SAMPLE_RATE_HZ, to_int16_scale
-from traj_cnn.speaker_cohort import (
+from traj_cnn.runtime.features import SAMPLE_RATE_HZ, to_int16_scale
+from traj_cnn.speaker.speaker_cohort import (
     DEFAULT_TOP_K,
     Cohort,
     ScoreNormaliser,

@@ -41,7 +41,7 @@ import numpy as np
 import torch
 from torch.nn import functional
 
-from traj_cnn.augmentation import (
+from traj_cnn.datasets.augmentation import (
     AugmentConfig,
     augment_waveforms,
     generated_noise_bank,
@@ -49,15 +49,20 @@ from traj_cnn.augmentation import (
     spec_augment,
     vtlp_factors,
 )
-from traj_cnn.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
+from traj_cnn.datasets.feature_cache import cached_features, compute_all
+from traj_cnn.datasets.speech_commands import Clip, SpeechCommandsFolder, load_waveforms
 from traj_cnn.errors import TrajCnnError
-from traj_cnn.feature_cache import cached_features, compute_all
-from traj_cnn.features import FeatureConfig, features_from_power, power_spectrogram, warp_frequency
-from traj_cnn.metrics import trajectory_metrics
-from traj_cnn.model import TrajCNN
-from traj_cnn.normalisation import FeatureNormaliser
-from traj_cnn.speech_commands import Clip, SpeechCommandsFolder, load_waveforms
-from traj_cnn.vocabulary import Vocabulary, load_vocabulary
+from traj_cnn.runtime.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
+from traj_cnn.runtime.features import (
+    FeatureConfig,
+    features_from_power,
+    power_spectrogram,
+    warp_frequency,
+)
+from traj_cnn.runtime.model import TrajCNN
+from traj_cnn.runtime.normalisation import FeatureNormaliser
+from traj_cnn.runtime.vocabulary import Vocabulary, load_vocabulary
+from traj_cnn.training.metrics import trajectory_metrics
 
 LR_SCHEDULES = ("constant", "cosine")
 SELECTION_METRICS = ("val_rmse", "val_paper_weighted_rmse")

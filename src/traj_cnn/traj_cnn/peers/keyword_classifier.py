@@ -5,7 +5,7 @@ vocabulary's trajectory for that word (unknown and silence: the relaxed hand). I
 the paper's authors did before the end-to-end regressor, and what most keyword-spotting
 products do. Two networks, on exactly the regressor's features and normalisation:
 
-- ``KeywordCNN``: the Table I trunk of :class:`traj_cnn.model.TrajCNN` (same layers,
+- ``KeywordCNN``: the Table I trunk of :class:`traj_cnn.runtime.model.TrajCNN` (same layers,
   same geometry for any input size), with a softmax head over the classes in place of
   the 5-unit ReLU regression head;
 - ``DSCNN``: the depthwise-separable CNN of "Hello Edge" (Zhang et al. 2017, DS-CNN-S:
@@ -33,12 +33,12 @@ import torch
 from torch import nn
 from torch.nn import functional
 
-from traj_cnn.checkpoint import atomic_torch_save
 from traj_cnn.errors import TrajCnnError
-from traj_cnn.features import FeatureConfig, compute_features_batch
-from traj_cnn.model import geometry_for
-from traj_cnn.normalisation import FeatureNormaliser
-from traj_cnn.vocabulary import Vocabulary
+from traj_cnn.runtime.checkpoint import atomic_torch_save
+from traj_cnn.runtime.features import FeatureConfig, compute_features_batch
+from traj_cnn.runtime.model import geometry_for
+from traj_cnn.runtime.normalisation import FeatureNormaliser
+from traj_cnn.runtime.vocabulary import Vocabulary
 
 UNKNOWN_CLASS = "_unknown_"
 SILENCE_CLASS = "_silence_"

@@ -65,9 +65,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _read_takes(root: pathlib.Path) -> tuple[dict, dict, list]:
     """(word -> waves, word -> paths, unreadable problems) of ``root/<word>/*.wav``."""
+    from traj_cnn.datasets.speech_commands import load_clip
     from traj_cnn.errors import TrajCnnError
-    from traj_cnn.personalization import TakeProblem
-    from traj_cnn.speech_commands import load_clip
+    from traj_cnn.training.personalization import TakeProblem
 
     if not root.is_dir():
         raise TrajCnnError(f"takes folder {root} does not exist; record takes with "
@@ -93,7 +93,7 @@ def _noise_bank(data: list[pathlib.Path] | None) -> list:
     """Background noise for augmentation: the folders' own, else generated noise."""
     import numpy as np
 
-    from traj_cnn.speech_commands import SpeechCommandsFolder
+    from traj_cnn.datasets.speech_commands import SpeechCommandsFolder
 
     bank = [n for d in data or [] for n in SpeechCommandsFolder(d).background_noise()]
     if bank:
@@ -110,9 +110,14 @@ def _replay_from(checkpoint, args: argparse.Namespace, frames: int):
     from the shared embedding cache when computed before)."""
     import numpy as np
 
-    from traj_cnn.embedding_training import EmbeddingCache, crop, default_cache_dir, load_set
-    from traj_cnn.personalization import select_replay
-    from traj_cnn.speech_commands import SpeechCommandsFolder
+    from traj_cnn.datasets.speech_commands import SpeechCommandsFolder
+    from traj_cnn.training.embedding_training import (
+        EmbeddingCache,
+        crop,
+        default_cache_dir,
+        load_set,
+    )
+    from traj_cnn.training.personalization import select_replay
 
     cache = EmbeddingCache(checkpoint.front_end, default_cache_dir(), _noise_bank(args.data),
                            0, not args.no_progress)
@@ -139,10 +144,11 @@ def _run(args: argparse.Namespace) -> int:
     import torch
     from tqdm import tqdm
 
-    from traj_cnn.checkpoint import default_model_path, load_checkpoint, save_checkpoint
-    from traj_cnn.embedding_training import predict_maps
     from traj_cnn.errors import TrajCnnError
-    from traj_cnn.personalization import (
+    from traj_cnn.runtime.checkpoint import default_model_path, load_checkpoint, save_checkpoint
+    from traj_cnn.runtime.vocabulary import Vocabulary, load_vocabulary
+    from traj_cnn.training.embedding_training import predict_maps
+    from traj_cnn.training.personalization import (
         PersonalizeConfig,
         ReplaySet,
         embed_takes,
@@ -151,7 +157,6 @@ def _run(args: argparse.Namespace) -> int:
         takes_replay,
         vocabulary_change,
     )
-    from traj_cnn.vocabulary import Vocabulary, load_vocabulary
 
     started = time.monotonic()
     if args.variants < 0 or args.threads < 1:

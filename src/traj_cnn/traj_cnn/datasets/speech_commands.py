@@ -32,7 +32,7 @@ import numpy as np
 import scipy.io.wavfile
 
 from traj_cnn.errors import TrajCnnError
-from traj_cnn.features import CLIP_SAMPLES, prepare_waveform, to_mono_16k
+from traj_cnn.runtime.features import CLIP_SAMPLES, prepare_waveform, to_mono_16k
 
 SPLITS = ("training", "validation", "testing")
 BACKGROUND_NOISE_FOLDER = "_background_noise_"

@@ -15,7 +15,7 @@ Example:
 
 With --feature speech_embedding the pretrained front end (Google speech_embedding from
 the openwakeword 0.4.0 wheel) is frozen, each clip's embedding map is cached, and a head
-(--head temporal_conv or table1) is trained on it (traj_cnn.embedding_training). Folders
+(--head temporal_conv or table1) is trained on it (traj_cnn.training.embedding_training). Folders
 with synth_info.json are TTS corpora (always trained on); the others are real
 recordings, trained on their --real-splits, scored on their testing split, or split
 into --cv-folds speaker-grouped folds for cross-validation (OUT/cv_report.json);
@@ -168,8 +168,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def embedding_config_from_args(args: argparse.Namespace):
     """The EmbeddingTrainConfig the options describe."""
-    from traj_cnn.embedding_training import EmbeddingTrainConfig, default_cache_dir
     from traj_cnn.errors import TrajCnnError
+    from traj_cnn.training.embedding_training import EmbeddingTrainConfig, default_cache_dir
 
     if args.init is not None:
         raise TrajCnnError("--init is not supported with --feature speech_embedding")
@@ -200,7 +200,7 @@ def run_embedding(args: argparse.Namespace, argv: str) -> int:
     """Train or cross-validate a head on the pretrained front end's map."""
     import json
 
-    from traj_cnn.embedding_training import cross_validate, load_data, train_final
+    from traj_cnn.training.embedding_training import cross_validate, load_data, train_final
 
     config = embedding_config_from_args(args)
     data = load_data(config, log=_log)
@@ -243,11 +243,11 @@ def _log(message: str) -> None:
 
 def config_from_args(args: argparse.Namespace):
     """Build the TrainConfig; raises TrajCnnError for conflicting options."""
-    from traj_cnn.augmentation import NO_AUGMENTATION, AugmentConfig
+    from traj_cnn.datasets.augmentation import NO_AUGMENTATION, AugmentConfig
+    from traj_cnn.datasets.feature_cache import default_cache_dir
     from traj_cnn.errors import TrajCnnError
-    from traj_cnn.feature_cache import default_cache_dir
-    from traj_cnn.features import FeatureConfig
-    from traj_cnn.training import TrainConfig
+    from traj_cnn.runtime.features import FeatureConfig
+    from traj_cnn.training.table1_training import TrainConfig
 
     given = {name: getattr(args, name) for name in FEATURE_OPTIONS
              if getattr(args, name) is not None}
@@ -295,7 +295,7 @@ def config_from_args(args: argparse.Namespace):
 def run(args: argparse.Namespace) -> int:
     """Train; print where the model went. Exit 0, or 2 with a message for a user error."""
     from traj_cnn.errors import TrajCnnError
-    from traj_cnn.training import train
+    from traj_cnn.training.table1_training import train
 
     argv = " ".join(shlex.quote(a) for a in sys.argv)
     if args.feature == "speech_embedding":

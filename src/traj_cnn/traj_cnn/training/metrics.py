@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from traj_cnn.vocabulary import Vocabulary
+from traj_cnn.runtime.vocabulary import Vocabulary
 
 OTHER = "other"
 GESTURE_TOLERANCE = 0.25

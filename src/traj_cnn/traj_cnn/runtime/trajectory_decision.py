@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from traj_cnn.errors import TrajCnnError
-from traj_cnn.vocabulary import Vocabulary
+from traj_cnn.runtime.vocabulary import Vocabulary
 
 RELAXED = np.zeros(5, dtype=np.float32)
 ON_UNCERTAIN = ("relax", "ignore")

@@ -3,7 +3,7 @@
 The front end is frozen here, so each clip's embedding map is computed once per
 placement and cached (``EmbeddingCache``): variant 0 is the deterministic evaluation
 placement, variants 1.. are augmented training placements (background, gain, noise,
-speed, grid offset; :mod:`traj_cnn.embedding_feature`). An epoch draws, per sampled
+speed, grid offset; :mod:`traj_cnn.runtime.embedding_feature`). An epoch draws, per sampled
 clip, one of its cached variants. Training a head then takes seconds per epoch.
 
 Data: Speech Commands-layout folders. A folder with ``synth_info.json`` is a TTS corpus
@@ -42,21 +42,21 @@ import numpy as np
 import torch
 from torch.nn import functional
 
-from traj_cnn.checkpoint import save_checkpoint
-from traj_cnn.embedding_feature import DEFAULT_AUGMENT, WaveAugment, place_clip
+from traj_cnn.datasets.feature_cache import atomic_save_npy
+from traj_cnn.datasets.speech_commands import Clip, SpeechCommandsFolder, load_waveforms
+from traj_cnn.datasets.synth import SILENCE_FOLDER, SPEECH_COMMANDS_OTHER_WORDS
+from traj_cnn.datasets.word_lists import resembles_command
 from traj_cnn.errors import TrajCnnError
-from traj_cnn.feature_cache import atomic_save_npy
-from traj_cnn.features import FeatureConfig
-from traj_cnn.heads import TemporalConvHead
-from traj_cnn.metrics import OTHER, trajectory_metrics
-from traj_cnn.model import TrajCNN
-from traj_cnn.normalisation import FeatureNormaliser
-from traj_cnn.speech_commands import Clip, SpeechCommandsFolder, load_waveforms
-from traj_cnn.speech_embedding import SpeechEmbedding, load_wheel_front_end
-from traj_cnn.synth import SILENCE_FOLDER, SPEECH_COMMANDS_OTHER_WORDS
-from traj_cnn.utterance_detector import DetectorConfig
-from traj_cnn.vocabulary import Vocabulary, load_vocabulary
-from traj_cnn.word_lists import resembles_command
+from traj_cnn.runtime.checkpoint import save_checkpoint
+from traj_cnn.runtime.embedding_feature import DEFAULT_AUGMENT, WaveAugment, place_clip
+from traj_cnn.runtime.features import FeatureConfig
+from traj_cnn.runtime.heads import TemporalConvHead
+from traj_cnn.runtime.model import TrajCNN
+from traj_cnn.runtime.normalisation import FeatureNormaliser
+from traj_cnn.runtime.speech_embedding import SpeechEmbedding, load_wheel_front_end
+from traj_cnn.runtime.utterance_detector import DetectorConfig
+from traj_cnn.runtime.vocabulary import Vocabulary, load_vocabulary
+from traj_cnn.training.metrics import OTHER, trajectory_metrics
 
 CACHE_FRAMES = 16  # embeddings cached per placement; a model reads the newest K <= 16
 PLACEMENT_VERSION = 2  # bump when embedding_feature's placement changes

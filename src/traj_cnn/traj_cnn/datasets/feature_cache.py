@@ -18,8 +18,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from traj_cnn.features import FeatureConfig, compute_features_batch
-from traj_cnn.speech_commands import Clip
+from traj_cnn.datasets.speech_commands import Clip
+from traj_cnn.runtime.features import FeatureConfig, compute_features_batch
 
 FEATURE_CODE_VERSION = 1  # bump when features.py changes what it computes
 _CHUNK = 256

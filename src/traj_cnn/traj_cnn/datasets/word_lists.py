@@ -21,8 +21,12 @@ import pathlib
 import re
 from collections.abc import Iterable, Sequence
 
+from traj_cnn.datasets.synth import (
+    SPEECH_COMMANDS_OTHER_WORDS,
+    VOCABULARY_SOUNDALIKES,
+    VOCABULARY_WORDS,
+)
 from traj_cnn.errors import TrajCnnError
-from traj_cnn.synth import SPEECH_COMMANDS_OTHER_WORDS, VOCABULARY_SOUNDALIKES, VOCABULARY_WORDS
 
 DICTIONARY = pathlib.Path("/usr/share/dict/american-english")
 DEBIAN_PACKAGE = "wamerican"

@@ -33,14 +33,19 @@ import numpy as np
 import scipy.signal
 
 from traj_cnn.errors import TrajCnnError
-from traj_cnn.speech_embedding import (
+from traj_cnn.runtime.speech_embedding import (
     MEL_HOP,
     STEP_SAMPLES,
     STFT_WINDOW,
     WINDOW_FRAMES,
     samples_for_embeddings,
 )
-from traj_cnn.utterance_detector import FRAME_MS, DetectorConfig, Utterance, UtteranceDetector
+from traj_cnn.runtime.utterance_detector import (
+    FRAME_MS,
+    DetectorConfig,
+    Utterance,
+    UtteranceDetector,
+)
 
 SAMPLE_RATE_HZ = 16000
 CLIP_SAMPLES = 16000

@@ -3,7 +3,7 @@
 Same ``TrainConfig``, same data folders and speaker-hash splits, same per-epoch plan
 (repeats, word balance, unknown and silence shares), same augmentation and feature cache,
 same normalisation, same optimiser and learning-rate schedule as
-:func:`traj_cnn.training.train`; only the network, the loss (cross-entropy over the
+:func:`traj_cnn.training.table1_training.train`; only the network, the loss (cross-entropy over the
 vocabulary words + unknown + silence instead of the MSE to a trajectory) and the
 checkpoint differ. The kept epoch is chosen by the same validation figure (``select_by``),
 computed on the trajectories the vocabulary table gives for the predicted words, so the
@@ -29,10 +29,11 @@ import numpy as np
 import torch
 from torch.nn import functional
 
-from traj_cnn.augmentation import make_silence
+from traj_cnn.datasets.augmentation import make_silence
+from traj_cnn.datasets.feature_cache import cached_features, compute_all
+from traj_cnn.datasets.speech_commands import SpeechCommandsFolder
 from traj_cnn.errors import TrajCnnError
-from traj_cnn.feature_cache import cached_features, compute_all
-from traj_cnn.keyword_classifier import (
+from traj_cnn.peers.keyword_classifier import (
     ARCHITECTURES,
     DSCNN,
     KeywordClassifier,
@@ -45,10 +46,10 @@ from traj_cnn.keyword_classifier import (
     save_classifier,
     trajectories_from_probabilities,
 )
-from traj_cnn.metrics import trajectory_metrics
-from traj_cnn.normalisation import FeatureNormaliser
-from traj_cnn.speech_commands import SpeechCommandsFolder
-from traj_cnn.training import (
+from traj_cnn.runtime.normalisation import FeatureNormaliser
+from traj_cnn.runtime.vocabulary import load_vocabulary
+from traj_cnn.training.metrics import trajectory_metrics
+from traj_cnn.training.table1_training import (
     TrainConfig,
     _BatchMaker,
     _log,
@@ -60,7 +61,6 @@ from traj_cnn.training import (
     run_options,
     write_history,
 )
-from traj_cnn.vocabulary import load_vocabulary
 
 HISTORY_COLUMNS = ("epoch", "learning_rate", "train_loss", "train_accuracy", "val_word_accuracy",
                    "val_rmse", "val_paper_weighted_rmse", "val_gesture_accuracy",

@@ -26,10 +26,11 @@ from typing import Any
 
 import numpy as np
 
-from traj_cnn import speaker_gate
+from traj_cnn.datasets.speech_commands import BACKGROUND_NOISE_FOLDER, read_wav, speaker_of
 from traj_cnn.errors import TrajCnnError
-from traj_cnn.features import SAMPLE_RATE_HZ, to_mono_16k
-from traj_cnn.speaker_gate import (
+from traj_cnn.runtime.features import SAMPLE_RATE_HZ, to_mono_16k
+from traj_cnn.speaker import speaker_gate
+from traj_cnn.speaker.speaker_gate import (
     DEFAULT_PROFILE_PATH,
     DEFAULT_WINDOW_SCHEME,
     EXPECTED_RATES,
@@ -41,7 +42,6 @@ from traj_cnn.speaker_gate import (
     VoiceProfile,
     enrollment_quality,
 )
-from traj_cnn.speech_commands import BACKGROUND_NOISE_FOLDER, read_wav, speaker_of
 
 PROMPT_WORDS = ("zero", "one", "two", "three", "four", "five", "on", "off")
 QUIET_PEAK_DBFS = -40.0  # a recording whose loudest 10 ms frame is below this holds no word

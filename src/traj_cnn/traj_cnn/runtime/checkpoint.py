@@ -24,10 +24,10 @@ import numpy as np
 import torch
 
 from traj_cnn.errors import TrajCnnError
-from traj_cnn.features import FeatureConfig
-from traj_cnn.heads import build_model
-from traj_cnn.normalisation import FeatureNormaliser
-from traj_cnn.vocabulary import Vocabulary
+from traj_cnn.runtime.features import FeatureConfig
+from traj_cnn.runtime.heads import build_model
+from traj_cnn.runtime.normalisation import FeatureNormaliser
+from traj_cnn.runtime.vocabulary import Vocabulary
 
 CHECKPOINT_FORMAT = "speech-hand/traj_cnn checkpoint"
 CHECKPOINT_VERSION = 2
@@ -148,7 +148,7 @@ def load_checkpoint(path: str | os.PathLike[str]) -> Checkpoint:
         normaliser = FeatureNormaliser.from_dict(payload["normalisation"])
         vocabulary = Vocabulary.from_dict(payload["vocabulary"])
         if feature_config.name == "speech_embedding":
-            from traj_cnn.speech_embedding import MelConfig, SpeechEmbedding
+            from traj_cnn.runtime.speech_embedding import MelConfig, SpeechEmbedding
 
             if "front_end" not in payload:
                 raise TrajCnnError("a speech_embedding model without its front end weights; "

@@ -21,7 +21,7 @@ import numpy as np
 import scipy.signal
 
 from traj_cnn.errors import TrajCnnError
-from traj_cnn.features import CLIP_SAMPLES, SAMPLE_RATE_HZ
+from traj_cnn.runtime.features import CLIP_SAMPLES, SAMPLE_RATE_HZ
 
 INT16_MIN, INT16_MAX = -32768.0, 32767.0
 

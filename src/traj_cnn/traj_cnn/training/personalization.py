@@ -2,7 +2,7 @@
 
 Why this is cheap: the front end (Google's speech_embedding) is frozen, so a take costs
 its embedding maps once (the evaluation placement plus ``variants`` augmented ones, as in
-training: :func:`traj_cnn.embedding_feature.place_clip`), and fine-tuning touches only
+training: :func:`traj_cnn.runtime.embedding_feature.place_clip`), and fine-tuning touches only
 the small trajectory head. Ten takes are few, so every batch mixes them with a *replay*
 set: stored embedding maps of the words the model already knows (and of relaxed words
 and silence), labelled with the *new* vocabulary. The replay is what keeps the old words
@@ -13,7 +13,7 @@ A replay set (:class:`ReplaySet`) is float16 maps plus their words in one ``.npz
 beside the checkpoint (``model.replay.npz`` for ``model.pt``); ``personalize`` writes the
 new model's replay beside it (the old replay plus the takes), so personalisations chain.
 
-No ROS here; :mod:`traj_cnn.personalize_command` is the command line.
+No ROS here; :mod:`traj_cnn.cli.personalize_command` is the command line.
 """
 
 from __future__ import annotations
@@ -31,13 +31,13 @@ import numpy as np
 import torch
 from torch.nn import functional
 
-from traj_cnn.checkpoint import Checkpoint
-from traj_cnn.embedding_feature import DEFAULT_AUGMENT, place_clip
 from traj_cnn.errors import TrajCnnError
-from traj_cnn.heads import TemporalConvHead
-from traj_cnn.metrics import OTHER
-from traj_cnn.utterance_detector import DetectorConfig
-from traj_cnn.vocabulary import Vocabulary
+from traj_cnn.runtime.checkpoint import Checkpoint
+from traj_cnn.runtime.embedding_feature import DEFAULT_AUGMENT, place_clip
+from traj_cnn.runtime.heads import TemporalConvHead
+from traj_cnn.runtime.utterance_detector import DetectorConfig
+from traj_cnn.runtime.vocabulary import Vocabulary
+from traj_cnn.training.metrics import OTHER
 
 REPLAY_SUFFIX = ".replay.npz"
 QUIET_PEAK_DBFS = -30.0  # a take whose loudest sample is below this is too quiet

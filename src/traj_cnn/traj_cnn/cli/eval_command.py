@@ -43,9 +43,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Evaluate and report. Exit 0, or 2 with a message for a user error."""
     from traj_cnn.errors import TrajCnnError
-    from traj_cnn.evaluation import evaluate, format_report, write_per_clip_csv
-    from traj_cnn.inference import TrajectoryPredictor
-    from traj_cnn.vocabulary import load_vocabulary
+    from traj_cnn.runtime.inference import TrajectoryPredictor
+    from traj_cnn.runtime.vocabulary import load_vocabulary
+    from traj_cnn.training.evaluation import evaluate, format_report, write_per_clip_csv
 
     try:
         predictor = TrajectoryPredictor.from_checkpoint(args.model, num_threads=args.threads)

@@ -6,7 +6,7 @@ the checkpoint's feature, its normalisation, the network in eval mode, then a cl
 since a finger cannot close more than fully).
 
 For a ``speech_embedding`` checkpoint a clip is first placed in a quiet stream the way
-the node sees it (:func:`traj_cnn.embedding_feature.place_clip`, deterministic), the
+the node sees it (:func:`traj_cnn.runtime.embedding_feature.place_clip`, deterministic), the
 checkpoint's front end computes the embedding map of that span, and the head reads it;
 the node computes the map itself, incrementally, and calls ``predict_features``.
 
@@ -23,16 +23,16 @@ import pathlib
 import numpy as np
 import torch
 
-from traj_cnn.checkpoint import Checkpoint, default_model_path, load_checkpoint
 from traj_cnn.errors import TrajCnnError
-from traj_cnn.features import (
+from traj_cnn.runtime.checkpoint import Checkpoint, default_model_path, load_checkpoint
+from traj_cnn.runtime.features import (
     FeatureConfig,
     compute_features_batch,
     features_from_power,
     power_spectrogram,
     prepare_waveform,
 )
-from traj_cnn.vocabulary import Vocabulary
+from traj_cnn.runtime.vocabulary import Vocabulary
 
 
 class TrajectoryPredictor:
@@ -77,8 +77,8 @@ class TrajectoryPredictor:
 
     def embedding_maps(self, waveforms: np.ndarray) -> np.ndarray:
         """Embedding maps (clips x 96 x frames) of 1 s clips, placed as for evaluation."""
-        from traj_cnn.embedding_feature import place_clip
-        from traj_cnn.utterance_detector import DetectorConfig
+        from traj_cnn.runtime.embedding_feature import place_clip
+        from traj_cnn.runtime.utterance_detector import DetectorConfig
 
         detector = DetectorConfig()
         spans = np.stack([place_clip(w, self.feature_config.embedding_frames, detector)[0]

@@ -41,9 +41,9 @@ class FeatureConfig:
 
     ``n_mels``, ``fmin_hz`` and ``fmax_hz`` apply to log_mel and mfcc; ``n_mfcc`` (the
     number of cepstral coefficients kept, c0 included) to mfcc only. ``speech_embedding``
-    is the pretrained front end's map (:mod:`traj_cnn.speech_embedding`): 96 values x
+    is the pretrained front end's map (:mod:`traj_cnn.runtime.speech_embedding`): 96 values x
     ``embedding_frames`` embeddings (80 ms apart) ending where the detector ends the
-    utterance (:mod:`traj_cnn.embedding_feature`); it is computed by the checkpoint's
+    utterance (:mod:`traj_cnn.runtime.embedding_feature`); it is computed by the checkpoint's
     front-end weights, not by the functions of this module.
     """
 

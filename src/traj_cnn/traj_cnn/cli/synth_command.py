@@ -13,7 +13,7 @@ import sys
 import time
 from pathlib import Path
 
-from traj_cnn import synth
+from traj_cnn.datasets import synth
 
 
 def _word_list(text: str) -> tuple[str, ...]:
@@ -28,7 +28,7 @@ def _word_list(text: str) -> tuple[str, ...]:
         return tuple(line.strip() for line in lines if line.strip() and not
                      line.startswith("#"))
     if text.startswith("broad:"):
-        from traj_cnn import word_lists
+        from traj_cnn.datasets import word_lists
 
         parts = text.split(":")
         if len(parts) not in (3, 4) or parts[1] not in ("training", "heldout"):

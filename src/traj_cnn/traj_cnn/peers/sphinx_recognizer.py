@@ -26,7 +26,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from traj_cnn.errors import TrajCnnError
-from traj_cnn.vocabulary import Vocabulary
+from traj_cnn.runtime.vocabulary import Vocabulary
 
 SPHINX_MODES = ("keywords", "dictation")
 KEYWORD_PICKS = ("posterior", "longest")

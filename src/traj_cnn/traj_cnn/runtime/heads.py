@@ -9,7 +9,7 @@ the same pooled features (``aux_classes``) may add a cross-entropy term while tr
 it never runs in the node, which only reads the trajectory.
 
 ``build_model`` rebuilds either this head or the paper's Table I network
-(:class:`traj_cnn.model.TrajCNN`) from a checkpoint's ``model_config``.
+(:class:`traj_cnn.runtime.model.TrajCNN`) from a checkpoint's ``model_config``.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from torch import nn
 from torch.nn import functional
 
 from traj_cnn.errors import TrajCnnError
-from traj_cnn.model import N_OUTPUTS, TrajCNN
+from traj_cnn.runtime.model import N_OUTPUTS, TrajCNN
 
 ARCHITECTURES = ("table1", "temporal_conv")
 
