@@ -36,7 +36,7 @@ from torch.nn import functional
 from traj_cnn.errors import TrajCnnError
 from traj_cnn.runtime.checkpoint import atomic_torch_save
 from traj_cnn.runtime.features import FeatureConfig, compute_features_batch
-from traj_cnn.runtime.model import geometry_for
+from traj_cnn.runtime.model import add_table1_trunk, geometry_for, glorot_uniform, table1_trunk
 from traj_cnn.runtime.normalisation import FeatureNormaliser
 from traj_cnn.runtime.vocabulary import Vocabulary
 
@@ -109,13 +109,6 @@ def probabilities_from_normalised(model: nn.Module, inputs: np.ndarray,
     return np.concatenate(outputs) if outputs else np.zeros((0, 0), dtype=np.float32)
 
 
-def _glorot_uniform(layers: Sequence[nn.Module]) -> None:
-    for layer in layers:
-        nn.init.xavier_uniform_(layer.weight)
-        if layer.bias is not None:
-            nn.init.zeros_(layer.bias)
-
-
 class KeywordCNN(nn.Module):
     """Table I's trunk (conv-ReLU-pool-BN twice, dense 64, dropout) with a softmax head.
 
@@ -132,29 +125,19 @@ class KeywordCNN(nn.Module):
         self.arguments = {"in_shape": list(self.in_shape), "n_classes": n_classes,
                           "conv2_channels": conv2_channels, "dropout": dropout,
                           "conv1_channels": conv1_channels, "dense_units": dense_units}
-        g = geometry_for(self.in_shape)
-        self.conv1 = nn.Conv2d(1, conv1_channels, g.conv1_kernel)
-        self.pool1 = nn.MaxPool2d(g.pool1)
-        self.norm1 = nn.BatchNorm2d(conv1_channels, eps=1e-3, momentum=0.1)
-        self.conv2 = nn.Conv2d(conv1_channels, conv2_channels, g.conv2_kernel)
-        self.pool2 = nn.MaxPool2d(g.pool2)
-        self.norm2 = nn.BatchNorm2d(conv2_channels, eps=1e-3, momentum=0.1)
+        add_table1_trunk(self, geometry_for(self.in_shape), conv1_channels, conv2_channels)
         with torch.no_grad():  # geometry_for makes this Table I's 2 x 3 map
-            flat = self._trunk(torch.zeros(1, 1, *self.in_shape)).shape[1]
+            flat = table1_trunk(self, torch.zeros(1, 1, *self.in_shape)).shape[1]
         self.dense1 = nn.Linear(flat, dense_units)
         self.dropout = nn.Dropout(dropout)
         self.dense2 = nn.Linear(dense_units, n_classes)
-        _glorot_uniform((self.conv1, self.conv2, self.dense1, self.dense2))
+        glorot_uniform((self.conv1, self.conv2, self.dense1, self.dense2))
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         """(batch, rows, frames) or (batch, 1, rows, frames) -> (batch, n_classes) logits."""
         x = features.unsqueeze(1) if features.dim() == 3 else features
-        x = self.dropout(functional.relu(self.dense1(self._trunk(x))))
+        x = self.dropout(functional.relu(self.dense1(table1_trunk(self, x))))
         return self.dense2(x)
-
-    def _trunk(self, x: torch.Tensor) -> torch.Tensor:
-        x = self.norm1(self.pool1(functional.relu(self.conv1(x))))
-        return torch.flatten(self.norm2(self.pool2(functional.relu(self.conv2(x)))), 1)
 
 
 class DSCNN(nn.Module):

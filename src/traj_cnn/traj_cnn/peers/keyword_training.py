@@ -29,8 +29,7 @@ import numpy as np
 import torch
 from torch.nn import functional
 
-from traj_cnn.datasets.augmentation import make_silence
-from traj_cnn.datasets.feature_cache import cached_features, compute_all
+from traj_cnn.datasets.feature_cache import cached_features
 from traj_cnn.datasets.speech_commands import SpeechCommandsFolder
 from traj_cnn.errors import TrajCnnError
 from traj_cnn.peers.keyword_classifier import (
@@ -54,11 +53,12 @@ from traj_cnn.training.table1_training import (
     _BatchMaker,
     _log,
     _noise_bank,
-    epoch_batches,
-    epoch_plan,
-    learning_rate_at,
     load_split,
     run_options,
+    silence_pool_features,
+    start_epoch,
+    stop_reason,
+    validation_columns,
     write_history,
 )
 
@@ -142,13 +142,8 @@ def train_classifier(config: TrainConfig, architecture: str,
              else init.model)
     optimiser = torch.optim.Adam(model.parameters(), lr=config.learning_rate,
                                  weight_decay=config.weight_decay)
-    _, composition = epoch_plan(train_data.words, train_data.sources, vocabulary, repeats,
-                                config.word_balance, config.unknown_ratio,
-                                config.silence_ratio, np.random.default_rng([config.seed, 0]))
-    silence_features = np.zeros((0, *feature.shape), dtype=np.float32)
-    if not config.augment.changes_waveforms and config.silence_ratio > 0:
-        silence_pool = make_silence(int(composition["silence"] * 1.1) + 16, bank, rng)
-        silence_features = compute_all(silence_pool, feature)
+    composition, silence_features = silence_pool_features(
+        config, feature, train_data, vocabulary, repeats, bank, rng)
     make_batch = _BatchMaker(config, feature, normaliser, train_data, train_clean, train_onehot,
                              bank, silence_features)
     log(f"{architecture}: {sum(p.numel() for p in model.parameters())} parameters, "
@@ -162,16 +157,10 @@ def train_classifier(config: TrainConfig, architecture: str,
     classifier = KeywordClassifier(model, architecture, feature, normaliser, vocabulary, names)
     for epoch in range(config.epochs):
         epoch_started = time.monotonic()
-        learning_rate = learning_rate_at(epoch, config)
-        for group in optimiser.param_groups:
-            group["lr"] = learning_rate
-        epoch_rng = np.random.default_rng([config.seed, epoch])
-        plan, _ = epoch_plan(train_data.words, train_data.sources, vocabulary, repeats,
-                             config.word_balance, config.unknown_ratio, config.silence_ratio,
-                             epoch_rng)
+        learning_rate, epoch_rng, batches = start_epoch(epoch, config, optimiser, train_data,
+                                                        vocabulary, repeats)
         model.train()
         loss_sum, correct, seen = 0.0, 0, 0
-        batches = epoch_batches(plan, config.batch_size)
         for batch in batches:
             inputs, targets = make_batch(batch, epoch_rng)
             labels = torch.from_numpy(labels_from_targets(targets.numpy(), names))
@@ -190,11 +179,7 @@ def train_classifier(config: TrainConfig, architecture: str,
             "epoch": epoch + 1, "learning_rate": learning_rate,
             "train_loss": loss_sum / seen, "train_accuracy": correct / seen,
             "val_word_accuracy": float(np.mean(probabilities.argmax(axis=1) == val_labels)),
-            "val_rmse": metrics["rmse"],
-            "val_paper_weighted_rmse": metrics["paper_weighted_rmse"],
-            "val_gesture_accuracy": metrics["gesture_accuracy"],
-            "val_command_accuracy": metrics["command_accuracy"],
-            "val_false_activation_rate": metrics["false_activation_rate"],
+            **validation_columns(metrics),
             "epoch_seconds": time.monotonic() - epoch_started, "best": 0,
         }
         value = row[config.select_by]
@@ -214,10 +199,9 @@ def train_classifier(config: TrainConfig, architecture: str,
             f"val RMSE {row['val_rmse']:.4f} paper-weighted "
             f"{row['val_paper_weighted_rmse']:.4f} {row['epoch_seconds']:.1f} s"
             + ("  *kept*" if row["best"] else ""))
-        if config.patience and without_gain >= config.patience:
-            break
-        if config.time_limit_min and time.monotonic() - started > 60 * config.time_limit_min:
-            log(f"stopping: the {config.time_limit_min} min time limit is reached")
+        reason = stop_reason(config, without_gain, started)
+        if reason:
+            log(f"stopping: {reason}")
             break
     summary = {"checkpoint": str(checkpoint_path), "architecture": architecture,
                "best_epoch": best_epoch, "selected_by": config.select_by,

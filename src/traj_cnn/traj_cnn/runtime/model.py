@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import torch
@@ -81,6 +81,39 @@ def geometry_for(in_shape: tuple[int, int]) -> LayerGeometry:
     return LayerGeometry(**{name: (values[0], values[1]) for name, values in sizes.items()})
 
 
+def add_table1_trunk(module: nn.Module, geometry: LayerGeometry, conv1_channels: int,
+                     conv2_channels: int) -> None:
+    """Give ``module`` Table I's conv1 -> pool1 -> norm1 -> conv2 -> pool2 -> norm2.
+
+    As attributes with these names, in this order, so checkpoints keep their keys and a
+    seed draws the same initial weights. The keyword-classifier peer uses the same trunk.
+    Batch norm: Keras's epsilon (1e-3) but PyTorch's running-average momentum (0.1,
+    Keras 0.01 in PyTorch terms): with Keras's, a few hundred steps on a small set leave
+    the eval-mode statistics far from the batch ones and validation outputs collapse to
+    the relaxed hand.
+    """
+    module.conv1 = nn.Conv2d(1, conv1_channels, geometry.conv1_kernel)
+    module.pool1 = nn.MaxPool2d(geometry.pool1)
+    module.norm1 = nn.BatchNorm2d(conv1_channels, eps=1e-3, momentum=0.1)
+    module.conv2 = nn.Conv2d(conv1_channels, conv2_channels, geometry.conv2_kernel)
+    module.pool2 = nn.MaxPool2d(geometry.pool2)
+    module.norm2 = nn.BatchNorm2d(conv2_channels, eps=1e-3, momentum=0.1)
+
+
+def table1_trunk(module: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """(batch, 1, rows, frames) through :func:`add_table1_trunk`'s layers, flattened."""
+    x = module.norm1(module.pool1(functional.relu(module.conv1(x))))
+    return torch.flatten(module.norm2(module.pool2(functional.relu(module.conv2(x)))), 1)
+
+
+def glorot_uniform(layers: Sequence[nn.Module]) -> None:
+    """Keras defaults, as the paper used: Glorot-uniform kernels, zero biases."""
+    for layer in layers:
+        nn.init.xavier_uniform_(layer.weight)
+        if layer.bias is not None:
+            nn.init.zeros_(layer.bias)
+
+
 class TrajCNN(nn.Module):
     """Table I regressor; see the module docstring for the layers.
 
@@ -112,34 +145,16 @@ class TrajCNN(nn.Module):
         self.final_leak_slope = final_leak_slope
         self.features_frozen = False
 
-        g = self.geometry
-        # Batch norm: Keras's epsilon (1e-3) but PyTorch's running-average momentum (0.1,
-        # Keras 0.01 in PyTorch terms): with Keras's, a few hundred steps on a small set
-        # leave the eval-mode statistics far from the batch ones and validation outputs
-        # collapse to the relaxed hand.
-        self.conv1 = nn.Conv2d(1, conv1_channels, g.conv1_kernel)
-        self.pool1 = nn.MaxPool2d(g.pool1)
-        self.norm1 = nn.BatchNorm2d(conv1_channels, eps=1e-3, momentum=0.1)
-        self.conv2 = nn.Conv2d(conv1_channels, conv2_channels, g.conv2_kernel)
-        self.pool2 = nn.MaxPool2d(g.pool2)
-        self.norm2 = nn.BatchNorm2d(conv2_channels, eps=1e-3, momentum=0.1)
+        add_table1_trunk(self, self.geometry, conv1_channels, conv2_channels)
         self.dense1 = nn.Linear(conv2_channels * _FINAL_MAP[0] * _FINAL_MAP[1], dense_units)
         self.dropout = nn.Dropout(dropout)
         self.dense2 = nn.Linear(dense_units, N_OUTPUTS)
-        self._glorot_uniform()
-
-    def _glorot_uniform(self) -> None:
-        """Keras defaults, as the paper used: Glorot-uniform kernels, zero biases."""
-        for layer in (self.conv1, self.conv2, self.dense1, self.dense2):
-            nn.init.xavier_uniform_(layer.weight)
-            nn.init.zeros_(layer.bias)
+        glorot_uniform((self.conv1, self.conv2, self.dense1, self.dense2))
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         """(batch, rows, frames) or (batch, 1, rows, frames) -> (batch, 5), all >= 0."""
         x = features.unsqueeze(1) if features.dim() == 3 else features
-        x = self.norm1(self.pool1(functional.relu(self.conv1(x))))
-        x = self.norm2(self.pool2(functional.relu(self.conv2(x))))
-        x = self.dropout(functional.relu(self.dense1(torch.flatten(x, 1))))
+        x = self.dropout(functional.relu(self.dense1(table1_trunk(self, x))))
         x = self.dense2(x)
         if self.training and self.final_leak_slope > 0:
             return functional.leaky_relu(x, self.final_leak_slope)

@@ -378,6 +378,60 @@ def plot_history(history: list[dict[str, float]], path: pathlib.Path, title: str
     return path
 
 
+def silence_pool_features(config: TrainConfig, feature: FeatureConfig, train_data: LoadedSplit,
+                          vocabulary: Vocabulary, repeats: np.ndarray,
+                          bank: list[np.ndarray], rng: np.random.Generator,
+                          ) -> tuple[dict[str, int], np.ndarray]:
+    """The first epoch's composition, and the silence clips' features when cached.
+
+    Without waveform augmentation the silence clips are a fixed pool, cycled through;
+    fractional --repeat values make the per-epoch count vary a little, so it has some
+    spare. With augmentation each batch makes its own (an empty pool here).
+    """
+    _, composition = epoch_plan(train_data.words, train_data.sources, vocabulary, repeats,
+                                config.word_balance, config.unknown_ratio,
+                                config.silence_ratio, np.random.default_rng([config.seed, 0]))
+    silence_features = np.zeros((0, *feature.shape), dtype=np.float32)
+    if not config.augment.changes_waveforms and config.silence_ratio > 0:
+        silence_pool = make_silence(int(composition["silence"] * 1.1) + 16, bank, rng)
+        silence_features = compute_all(silence_pool, feature)
+    return composition, silence_features
+
+
+def start_epoch(epoch: int, config: TrainConfig, optimiser: torch.optim.Optimizer,
+                train_data: LoadedSplit, vocabulary: Vocabulary, repeats: np.ndarray,
+                ) -> tuple[float, np.random.Generator, list[np.ndarray]]:
+    """Set the epoch's learning rate and draw its clip plan and batches.
+
+    Shared with the keyword-classifier peer (``peers/keyword_training.py``), so both
+    see the same clips in the same order for a seed: the comparison is of models only.
+    """
+    learning_rate = learning_rate_at(epoch, config)
+    for group in optimiser.param_groups:
+        group["lr"] = learning_rate
+    epoch_rng = np.random.default_rng([config.seed, epoch])
+    plan, _ = epoch_plan(train_data.words, train_data.sources, vocabulary, repeats,
+                         config.word_balance, config.unknown_ratio, config.silence_ratio,
+                         epoch_rng)
+    return learning_rate, epoch_rng, epoch_batches(plan, config.batch_size)
+
+
+def validation_columns(metrics: dict[str, Any]) -> dict[str, Any]:
+    """The history's val_* columns from :func:`trajectory_metrics`' report."""
+    return {f"val_{key}": metrics[key] for key in (
+        "rmse", "paper_weighted_rmse", "gesture_accuracy", "command_accuracy",
+        "false_activation_rate")}
+
+
+def stop_reason(config: TrainConfig, epochs_without_gain: int, started: float) -> str | None:
+    """Why training stops after this epoch (patience or time limit), or None."""
+    if config.patience and epochs_without_gain >= config.patience:
+        return f"no better {config.select_by} for {config.patience} epochs"
+    if config.time_limit_min and time.monotonic() - started > 60 * config.time_limit_min:
+        return f"the {config.time_limit_min} min time limit is reached"
+    return None
+
+
 def _log(message: str) -> None:
     print(message, file=sys.stderr, flush=True)
 
@@ -441,15 +495,8 @@ def train(config: TrainConfig, log: Callable[[str], None] = _log,
     optimiser = torch.optim.Adam([p for p in model.parameters() if p.requires_grad],
                                  lr=config.learning_rate, weight_decay=config.weight_decay)
 
-    _, first_composition = epoch_plan(train_data.words, train_data.sources, vocabulary, repeats,
-                                      config.word_balance, config.unknown_ratio,
-                                      config.silence_ratio, np.random.default_rng([config.seed, 0]))
-    silence_features = np.zeros((0, *feature.shape), dtype=np.float32)
-    if not config.augment.changes_waveforms and config.silence_ratio > 0:
-        # A fixed pool, cycled through; fractional --repeat values make the per-epoch
-        # count vary a little, so it has some spare.
-        silence_pool = make_silence(int(first_composition["silence"] * 1.1) + 16, bank, rng)
-        silence_features = compute_all(silence_pool, feature)
+    first_composition, silence_features = silence_pool_features(
+        config, feature, train_data, vocabulary, repeats, bank, rng)
     make_batch = _BatchMaker(config, feature, normaliser, train_data, train_clean, train_targets,
                              bank, silence_features)
 
@@ -490,16 +537,10 @@ def train(config: TrainConfig, log: Callable[[str], None] = _log,
     options = run_options(config)
     for epoch in range(config.epochs):
         epoch_started = time.monotonic()
-        learning_rate = learning_rate_at(epoch, config)
-        for group in optimiser.param_groups:
-            group["lr"] = learning_rate
-        epoch_rng = np.random.default_rng([config.seed, epoch])
-        plan, _ = epoch_plan(train_data.words, train_data.sources, vocabulary, repeats,
-                             config.word_balance, config.unknown_ratio, config.silence_ratio,
-                             epoch_rng)
+        learning_rate, epoch_rng, batches = start_epoch(epoch, config, optimiser, train_data,
+                                                        vocabulary, repeats)
         model.train()
         squared_sum, seen = 0.0, 0
-        batches = epoch_batches(plan, config.batch_size)
         bar = tqdm(batches, desc=f"epoch {epoch + 1}/{config.epochs}", unit="batch",
                    disable=not config.progress, leave=False, file=sys.stderr)
         for batch in bar:
@@ -519,11 +560,7 @@ def train(config: TrainConfig, log: Callable[[str], None] = _log,
             "epoch": epoch + 1,
             "learning_rate": learning_rate,
             "train_rmse": train_rmse,
-            "val_rmse": val_metrics["rmse"],
-            "val_paper_weighted_rmse": val_metrics["paper_weighted_rmse"],
-            "val_gesture_accuracy": val_metrics["gesture_accuracy"],
-            "val_command_accuracy": val_metrics["command_accuracy"],
-            "val_false_activation_rate": val_metrics["false_activation_rate"],
+            **validation_columns(val_metrics),
             "epoch_seconds": time.monotonic() - epoch_started,
             "best": 0,
         }
@@ -555,11 +592,9 @@ def train(config: TrainConfig, log: Callable[[str], None] = _log,
             f"{_fmt(row['val_command_accuracy'])}  false act "
             f"{_fmt(row['val_false_activation_rate'])}  {row['epoch_seconds']:.1f} s"
             + ("  *kept*" if row["best"] else ""))
-        if config.patience and epochs_without_gain >= config.patience:
-            log(f"stopping: no better {config.select_by} for {config.patience} epochs")
-            break
-        if config.time_limit_min and time.monotonic() - started > 60 * config.time_limit_min:
-            log(f"stopping: the {config.time_limit_min} min time limit is reached")
+        reason = stop_reason(config, epochs_without_gain, started)
+        if reason:
+            log(f"stopping: {reason}")
             break
 
     png_path: pathlib.Path | None = plot_history(
