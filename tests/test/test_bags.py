@@ -196,10 +196,15 @@ def test_replaying_recorded_audio_through_traj_cnn_reproduces_its_decisions(tmp_
         procs.append(node_process("traj_cnn", "traj_cnn_node", tmp_path, "traj_cnn_replay"))
         assert listener.spin_until(
             lambda: listener.node.count_subscribers("/audio/chunks") >= 2, 120)
-        result = cli("bag", "play", str(bag), "--topics", "/audio/chunks", timeout=300)
+        # Both the replaying traj_cnn and this test must hear the bag from its first chunk.
+        result = cli("bag", "play", str(bag), "--topics", "/audio/chunks",
+                     "--min-subscribers", "2", "--wait-for-subscribers-s", "60", timeout=300)
         assert result.returncode == 0, result.stderr
+        assert "fewer than" not in result.stderr, result.stderr
         assert listener.spin_until(
-            lambda: len(listener.got["/traj_cnn/utterance"]) >= len(live), 30)
+            lambda: len(listener.got["/traj_cnn/utterance"]) >= len(live), 30), (
+            f"live {live}, replay {_decisions(listener.got['/traj_cnn/utterance'])}\n"
+            + procs[-1].output())
         listener.spin_until(lambda: False, 2.0)
         assert _decisions(listener.got["/traj_cnn/utterance"]) == live
     finally:

@@ -54,7 +54,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("-r", "--rate", type=float, default=1.0, help="speed factor (2 = twice)")
     p.add_argument("-d", "--delay", type=float, default=0.0, help="seconds before playing")
     p.add_argument("--wait-for-subscribers-s", type=float, default=3.0,
-                   help="wait up to this long for each topic to have a matched subscriber")
+                   help="wait up to this long for each topic to have --min-subscribers "
+                        "matched subscribers")
+    p.add_argument("--min-subscribers", type=int, default=1,
+                   help="matched subscribers per topic to wait for (default 1): a node that "
+                        "must hear the bag from its first message is counted")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p = verbs.add_parser("info", help="a bag's topics, counts and time span")
     p.add_argument("bag", type=Path)
@@ -220,8 +224,13 @@ def run_play(args: argparse.Namespace) -> int:
                 raise GraphCliError(f"cannot play {t.topic}: {err}") from None
         give_up = time.monotonic() + args.wait_for_subscribers_s
         while time.monotonic() < give_up and not all(
-                p.get_subscription_count() > 0 for p in pubs.values()):
+                p.get_subscription_count() >= args.min_subscribers for p in pubs.values()):
             rclpy.spin_once(node, timeout_sec=0.05)
+        short = [t for t, p in pubs.items() if p.get_subscription_count() < args.min_subscribers]
+        if short and not args.quiet:
+            print(f"[bag] playing although {', '.join(short)} has fewer than "
+                  f"{args.min_subscribers} subscribers after {args.wait_for_subscribers_s:g} s",
+                  file=sys.stderr, flush=True)
         if args.delay > 0:
             time.sleep(args.delay)
         if not args.quiet:
