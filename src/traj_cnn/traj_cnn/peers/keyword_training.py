@@ -30,7 +30,6 @@ import torch
 from torch.nn import functional
 
 from traj_cnn.datasets.feature_cache import cached_features
-from traj_cnn.datasets.speech_commands import SpeechCommandsFolder
 from traj_cnn.errors import TrajCnnError
 from traj_cnn.peers.keyword_classifier import (
     ARCHITECTURES,
@@ -53,7 +52,7 @@ from traj_cnn.training.table1_training import (
     _BatchMaker,
     _log,
     _noise_bank,
-    load_split,
+    load_training_splits,
     run_options,
     silence_pool_features,
     start_epoch,
@@ -116,16 +115,7 @@ def train_classifier(config: TrainConfig, architecture: str,
                            "train it from scratch")
     feature = config.feature if init is None else init.feature_config
 
-    folders = [SpeechCommandsFolder(d, config.validation_percent, config.testing_percent)
-               for d in config.data_dirs]
-    repeats = list(config.repeats) if config.repeats is not None else [1.0] * len(folders)
-    train_data = load_split(folders, "training")
-    val_folders = folders if config.validation_dirs is None else [
-        SpeechCommandsFolder(d, config.validation_percent, config.testing_percent)
-        for d in config.validation_dirs]
-    val_data = load_split(val_folders, "validation")
-    if not train_data.clips or not val_data.clips:
-        raise TrajCnnError("the training or validation split is empty; add clips")
+    folders, _, repeats, train_data, val_data = load_training_splits(config)
     bank, bank_source = _noise_bank(folders, config.seed)
     train_clean = cached_features(train_data.clips, train_data.waveforms, feature,
                                   config.cache_dir)

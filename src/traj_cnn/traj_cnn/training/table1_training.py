@@ -180,6 +180,32 @@ def load_split(folders: Sequence[SpeechCommandsFolder], split: str) -> LoadedSpl
     return LoadedSplit(clips, np.asarray(sources, dtype=np.int64), load_waveforms(clips))
 
 
+def load_training_splits(config: TrainConfig) -> tuple[
+        list[SpeechCommandsFolder], list[SpeechCommandsFolder], list[float], LoadedSplit,
+        LoadedSplit]:
+    """Training folders, validation folders, repeat factors, training and validation splits.
+
+    Validation comes from ``config.validation_dirs`` when given, else from the same
+    folders. An empty split is an error that says what to change.
+    """
+    folders = [SpeechCommandsFolder(d, config.validation_percent, config.testing_percent)
+               for d in config.data_dirs]
+    repeats = list(config.repeats) if config.repeats is not None else [1.0] * len(folders)
+    train_data = load_split(folders, "training")
+    val_folders = folders if config.validation_dirs is None else [
+        SpeechCommandsFolder(d, config.validation_percent, config.testing_percent)
+        for d in config.validation_dirs]
+    val_data = load_split(val_folders, "validation")
+    if not train_data.clips:
+        raise TrajCnnError("the training split is empty; add clips or lower the held-out shares")
+    if not val_data.clips:
+        raise TrajCnnError(
+            "the validation split is empty (too few speakers?); raise --validation-percent or "
+            "add a validation_list.txt"
+        )
+    return folders, val_folders, repeats, train_data, val_data
+
+
 def _stochastic_repeat(indices: np.ndarray, weights: np.ndarray,
                        rng: np.random.Generator) -> np.ndarray:
     """Each index floor(w) times, plus once more with probability frac(w)."""
@@ -456,21 +482,7 @@ def train(config: TrainConfig, log: Callable[[str], None] = _log,
         vocabulary = init.vocabulary if init else load_vocabulary()
     feature = init.feature_config if init else config.feature
 
-    folders = [SpeechCommandsFolder(d, config.validation_percent, config.testing_percent)
-               for d in config.data_dirs]
-    repeats = list(config.repeats) if config.repeats is not None else [1.0] * len(folders)
-    train_data = load_split(folders, "training")
-    val_folders = folders if config.validation_dirs is None else [
-        SpeechCommandsFolder(d, config.validation_percent, config.testing_percent)
-        for d in config.validation_dirs]
-    val_data = load_split(val_folders, "validation")
-    if not train_data.clips:
-        raise TrajCnnError("the training split is empty; add clips or lower the held-out shares")
-    if not val_data.clips:
-        raise TrajCnnError(
-            "the validation split is empty (too few speakers?); raise --validation-percent or "
-            "add a validation_list.txt"
-        )
+    folders, val_folders, repeats, train_data, val_data = load_training_splits(config)
     bank, bank_source = _noise_bank(folders, config.seed)
     train_clean = cached_features(train_data.clips, train_data.waveforms, feature,
                                   config.cache_dir)
