@@ -20,7 +20,6 @@ import argparse
 import os
 import pathlib
 import random
-import signal
 import subprocess
 import sys
 import time
@@ -37,6 +36,7 @@ from benchmark_inputs import (
     machine_notes,
     write_json,
 )
+from node_common.testing import stop_node
 
 RATE_HZ = 16000
 
@@ -131,12 +131,7 @@ def main() -> int:
     finally:
         node.destroy_node()
         rclpy.shutdown()
-        if process.poll() is None:
-            os.killpg(process.pid, signal.SIGINT)
-            try:
-                process.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                os.killpg(process.pid, signal.SIGKILL)
+        stop_node(process)
 
     latency = np.array([event.latency_ms for event in events], dtype=np.float64)
     inference = np.array([event.inference_ms for event in events], dtype=np.float64)

@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -33,6 +32,7 @@ from pathlib import Path
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from hand_msgs.msg import FingerControllerState
+from node_common.testing import stop_node
 from rclpy.duration import Duration
 from rclpy.qos import LivelinessPolicy, QoSProfile
 from std_msgs.msg import Float32MultiArray
@@ -47,17 +47,6 @@ def spawn(argv: list[str]) -> subprocess.Popen:
     """A process in its own group, output discarded (the bench reads topics)."""
     return subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
-
-
-def end(proc: subprocess.Popen) -> None:
-    """Ctrl-C the process group, then SIGKILL if it lingers."""
-    if proc.poll() is None:
-        os.killpg(proc.pid, signal.SIGINT)
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
 
 
 def main() -> None:
@@ -128,10 +117,10 @@ def main() -> None:
         elapsed = time.monotonic() - start
     finally:
         for proc in burners:
-            end(proc)
+            stop_node(proc)
         final_diag = dict(diag)
-        end(driver)
-        end(sim)
+        stop_node(driver)
+        stop_node(sim)
         node.destroy_node()
         rclpy.try_shutdown()
 

@@ -4,16 +4,13 @@ from __future__ import annotations
 
 import os
 import random
-import signal
-import subprocess
-import sys
 import time
 
 import pytest
 
 rclpy = pytest.importorskip("rclpy")
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
-from node_common.testing import set_remote  # noqa: E402
+from node_common.testing import set_remote, start_node, stop_node  # noqa: E402
 from rclpy.duration import Duration  # noqa: E402
 from rclpy.parameter_client import AsyncParameterClient  # noqa: E402
 from rclpy.qos import LivelinessPolicy, QoSProfile  # noqa: E402
@@ -30,25 +27,6 @@ TRAJ_QOS = QoSProfile(depth=10, liveliness=LivelinessPolicy.AUTOMATIC,
 def near(values, expected, tol) -> bool:
     return len(values) == len(expected) and all(
         abs(v - e) <= tol for v, e in zip(values, expected, strict=True))
-
-
-def start(module: str, *params: str) -> subprocess.Popen:
-    argv = [sys.executable, "-m", module, "--ros-args"]
-    for p in params:
-        argv += ["-p", p]
-    return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            start_new_session=True)
-
-
-def stop(proc: subprocess.Popen) -> str:
-    if proc.poll() is None:
-        os.killpg(proc.pid, signal.SIGINT)
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-    return proc.stdout.read().decode(errors="replace")
 
 
 class Probe:
@@ -97,8 +75,8 @@ def probe():
 
 
 def test_sim_backend_tracks_a_step_and_rejects_malformed_trajectories(probe):
-    sim = start("hand_sim.hand_sim_node", "adc_bits:=0")
-    driver = start("hand_driver.hand_driver_node")
+    sim = start_node("hand_sim.hand_sim_node", "adc_bits:=0")
+    driver = start_node("hand_driver.hand_driver_node")
     try:
         assert probe.spin_until(lambda: len(probe.joints) > 20, 30), "no joint states"
         assert probe.spin_until(lambda: probe.node.count_subscribers("/hand/trajectory") >= 1, 30)
@@ -112,32 +90,32 @@ def test_sim_backend_tracks_a_step_and_rejects_malformed_trajectories(probe):
         assert probe.spin_until(
             lambda: probe.diags and probe.diags[-1][1]["rejected_trajectories"] == "4", 5)
     finally:
-        log = stop(driver)
-        stop(sim)
+        log = stop_node(driver)
+        stop_node(sim)
     assert "rejected trajectory" in log
 
 
 def test_stale_measurements_put_the_actuators_at_the_relax_command(probe):
-    sim = start("hand_sim.hand_sim_node", "adc_bits:=0")
-    driver = start("hand_driver.hand_driver_node")
+    sim = start_node("hand_sim.hand_sim_node", "adc_bits:=0")
+    driver = start_node("hand_driver.hand_driver_node")
     try:
         assert probe.spin_until(lambda: len(probe.joints) > 20, 30)
         assert probe.spin_until(lambda: probe.node.count_subscribers("/hand/trajectory") >= 1, 30)
         probe.send([1, 1, 1, 1, 1])
         assert probe.spin_until(lambda: probe.commands and min(probe.commands[-1]) > 0.3, 20)
-        stop(sim)  # the plant (and its measurements) vanish
+        stop_node(sim)  # the plant (and its measurements) vanish
         assert probe.spin_until(lambda: probe.commands[-1] == [0.0] * 5, 10)
         assert probe.spin_until(lambda: probe.diags and
                                 probe.diags[-1][0].startswith("safe state"), 5)
     finally:
-        log = stop(driver)
-        stop(sim)
+        log = stop_node(driver)
+        stop_node(sim)
     assert "safe state: no fresh position measurement" in log
 
 
 def test_lost_trajectory_source_holds_then_relaxes(probe):
-    sim = start("hand_sim.hand_sim_node", "adc_bits:=0")
-    driver = start("hand_driver.hand_driver_node", "source_lost_hold_s:=1.0")
+    sim = start_node("hand_sim.hand_sim_node", "adc_bits:=0")
+    driver = start_node("hand_driver.hand_driver_node", "source_lost_hold_s:=1.0")
     try:
         assert probe.spin_until(lambda: len(probe.joints) > 20, 30)
         assert probe.spin_until(lambda: probe.node.count_subscribers("/hand/trajectory") >= 1, 30)
@@ -150,15 +128,15 @@ def test_lost_trajectory_source_holds_then_relaxes(probe):
             assert min(probe.joints[-1]) > 0.95  # still holding
         assert probe.spin_until(lambda: max(probe.joints[-1]) < 0.05, 15)  # relaxed
     finally:
-        log = stop(driver)
-        stop(sim)
+        log = stop_node(driver)
+        stop_node(sim)
     assert "holding for 1.0 s, then relaxing" in log
 
 
 def test_i2c_backend_on_emulated_boards_controls_and_survives_nacks(probe):
     # The NACK window is started by a run-time set once the fingers have converged, so
     # a slow start on a busy machine cannot overlap it with the step (issue 15, finding 7).
-    driver = start("hand_driver.hand_driver_node", "backend:=i2c", "i2c_bus:=emulated",
+    driver = start_node("hand_driver.hand_driver_node", "backend:=i2c", "i2c_bus:=emulated",
                    "emulated_nack_for_s:=1.5")
     client = AsyncParameterClient(probe.node, "hand_driver")
     try:
@@ -176,14 +154,14 @@ def test_i2c_backend_on_emulated_boards_controls_and_survives_nacks(probe):
         assert probe.spin_until(lambda: near(probe.joints[-1], [0, 1, 0, 1, 0], 0.03), 20)
         assert int(probe.diags[-1][1]["i2c.transfer_errors"]) > 0
     finally:
-        log = stop(driver)
+        log = stop_node(driver)
     assert "NACKing address 0x0C" in log
 
 
 def test_a_driver_without_any_measurement_says_so():
     """Issue 15, finding 8: started without hand_sim, the driver logged nothing for a
     minute that no measurement ever came."""
-    driver = start("hand_driver.hand_driver_node")
+    driver = start_node("hand_driver.hand_driver_node")
     lines: list[str] = []
     try:
         deadline = time.monotonic() + 60
@@ -193,7 +171,7 @@ def test_a_driver_without_any_measurement_says_so():
             if "no position measurement in" in line:
                 break
     finally:
-        stop(driver)
+        stop_node(driver)
     text = "".join(lines)
     assert "no position measurement in" in text and "is hand_sim on /hand/joint_states" \
         " running?" in text, text

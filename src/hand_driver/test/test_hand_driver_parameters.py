@@ -25,7 +25,7 @@ from hand_driver.errors import HandDriverError  # noqa: E402
 from hand_driver.hand_driver_node import PARAMETERS, HandDriverNode  # noqa: E402
 from hand_msgs.msg import FingerControllerState  # noqa: E402
 from node_common.parameters import ParameterError  # noqa: E402
-from node_common.testing import cases, get_remote, set_remote  # noqa: E402
+from node_common.testing import cases, get_remote, set_remote, start_node, stop_node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.parameter_client import AsyncParameterClient  # noqa: E402
 from rclpy.qos import QoSProfile  # noqa: E402
@@ -37,25 +37,6 @@ os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
 # What `ros2 topic pub` and a plain rclpy publisher offer: no liveliness lease.
 DEFAULT_QOS = QoSProfile(depth=10)
-
-
-def start(module: str, *params: str) -> subprocess.Popen:
-    argv = [sys.executable, "-m", module, "--ros-args"]
-    for p in params:
-        argv += ["-p", p]
-    return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            start_new_session=True)
-
-
-def stop(proc: subprocess.Popen) -> str:
-    if proc.poll() is None:
-        os.killpg(proc.pid, signal.SIGINT)
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-    return proc.stdout.read().decode(errors="replace")
 
 
 def same(a, b) -> bool:
@@ -108,11 +89,11 @@ def test_every_bad_start_value_is_refused_in_one_sentence(ros):
     "gains.default.output_max:=-1.0",
 ])
 def test_a_bad_start_value_is_one_fatal_line_and_exit_2(setting):
-    proc = start("hand_driver.hand_driver_node", setting)
+    proc = start_node("hand_driver.hand_driver_node", setting)
     try:
         rc = proc.wait(timeout=60)
     finally:
-        out = stop(proc)
+        out = stop_node(proc)
     assert rc == 2, out
     assert "Traceback" not in out, out
     fatal = [line for line in out.splitlines() if "FATAL" in line]
@@ -121,7 +102,7 @@ def test_a_bad_start_value_is_one_fatal_line_and_exit_2(setting):
 
 
 def test_every_bad_run_time_set_is_refused_or_applied_and_the_node_lives(ros):
-    driver = start("hand_driver.hand_driver_node")
+    driver = start_node("hand_driver.hand_driver_node")
     client = AsyncParameterClient(ros, "hand_driver")
     try:
         assert client.wait_for_services(30), "hand_driver parameter services never came"
@@ -140,7 +121,7 @@ def test_every_bad_run_time_set_is_refused_or_applied_and_the_node_lives(ros):
         assert driver.poll() is None, "hand_driver died during the fuzz"
         assert get_remote(ros, client, "rate_hz") == 100.0
     finally:
-        log = stop(driver)
+        log = stop_node(driver)
     assert "Traceback" not in log, log
 
 
@@ -151,8 +132,8 @@ def test_run_time_limits_and_gains_act_on_the_hand_and_bad_ones_are_refused(ros)
                             lambda m: joints.append(list(m.position)), 10)
     ros.create_subscription(FingerControllerState, "/hand/controller_state", states.append, 10)
     pub = ros.create_publisher(Float32MultiArray, "/hand/trajectory", DEFAULT_QOS)
-    sim = start("hand_sim.hand_sim_node", "adc_bits:=0")
-    driver = start("hand_driver.hand_driver_node")
+    sim = start_node("hand_sim.hand_sim_node", "adc_bits:=0")
+    driver = start_node("hand_driver.hand_driver_node")
     client = AsyncParameterClient(ros, "hand_driver")
     try:
         assert client.wait_for_services(30)
@@ -183,8 +164,8 @@ def test_run_time_limits_and_gains_act_on_the_hand_and_bad_ones_are_refused(ros)
                           and max(joints[-1]) < 0.14, 20), joints[-1:]
         assert driver.poll() is None
     finally:
-        log = stop(driver)
-        stop(sim)
+        log = stop_node(driver)
+        stop_node(sim)
     assert "parameters set: limits.max=[0.3, 0.3, 0.3, 0.3, 0.3]" in log, log
 
 
@@ -193,8 +174,8 @@ def test_a_default_qos_publisher_moves_the_hand(ros):
     ros.create_subscription(JointState, "/hand/joint_states",
                             lambda m: joints.append(list(m.position)), 10)
     pub = ros.create_publisher(Float32MultiArray, "/hand/trajectory", DEFAULT_QOS)
-    sim = start("hand_sim.hand_sim_node", "adc_bits:=0")
-    driver = start("hand_driver.hand_driver_node")
+    sim = start_node("hand_sim.hand_sim_node", "adc_bits:=0")
+    driver = start_node("hand_driver.hand_driver_node")
     try:
         assert spin_until(ros, lambda: len(joints) > 20, 30), "no joint states"
         assert spin_until(ros, lambda: pub.get_subscription_count() >= 1, 30), \
@@ -204,8 +185,8 @@ def test_a_default_qos_publisher_moves_the_hand(ros):
                           and min(abs(x - round(x)) for x in joints[-1]) < 0.03, 20), \
             joints[-1:]
     finally:
-        log = stop(driver)
-        stop(sim)
+        log = stop_node(driver)
+        stop_node(sim)
     assert "incompatible" not in log.lower(), log
 
 
@@ -234,8 +215,8 @@ def test_a_sigkilled_lease_publisher_is_detected_within_about_a_second(ros):
         lambda m: states.append((time.monotonic(), list(m.trajectory))), 10)
     # A plain publisher alongside, as `ros2 topic pub` would be: it must not stop the rule.
     ros.create_publisher(Float32MultiArray, "/hand/trajectory", DEFAULT_QOS)
-    sim = start("hand_sim.hand_sim_node", "adc_bits:=0")
-    driver = start("hand_driver.hand_driver_node", "source_lost_hold_s:=0.0")
+    sim = start_node("hand_sim.hand_sim_node", "adc_bits:=0")
+    driver = start_node("hand_driver.hand_driver_node", "source_lost_hold_s:=0.0")
     source = subprocess.Popen([sys.executable, "-c", LEASE_PUBLISHER], stdout=subprocess.PIPE,
                               stderr=subprocess.STDOUT, start_new_session=True)
     try:
@@ -249,6 +230,6 @@ def test_a_sigkilled_lease_publisher_is_detected_within_about_a_second(ros):
         assert relaxed_after - killed < 2.0, f"took {relaxed_after - killed:.2f} s"
     finally:
         source.wait()
-        log = stop(driver)
-        stop(sim)
+        log = stop_node(driver)
+        stop_node(sim)
     assert "trajectory source lost liveliness" in log, log

@@ -9,9 +9,6 @@ from __future__ import annotations
 
 import os
 import random
-import signal
-import subprocess
-import sys
 import time
 
 import pytest
@@ -19,32 +16,13 @@ import pytest
 rclpy = pytest.importorskip("rclpy")
 from hand_sim.errors import HandSimError  # noqa: E402
 from hand_sim.hand_sim_node import PARAMETERS, HandSimNode  # noqa: E402
-from node_common.testing import fuzz_run_time, fuzz_start, set_remote  # noqa: E402
+from node_common.testing import fuzz_run_time, fuzz_start, set_remote, start_node, stop_node  # noqa: E402
 from rclpy.parameter_client import AsyncParameterClient  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import Float32MultiArray  # noqa: E402
 
 os.environ.setdefault("ROS_DOMAIN_ID", str(random.randint(1, 100)))
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-
-
-def start(*params: str) -> subprocess.Popen:
-    argv = [sys.executable, "-m", "hand_sim.hand_sim_node", "--ros-args"]
-    for p in params:
-        argv += ["-p", p]
-    return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            start_new_session=True)
-
-
-def stop(proc: subprocess.Popen) -> str:
-    if proc.poll() is None:
-        os.killpg(proc.pid, signal.SIGINT)
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-    return proc.stdout.read().decode(errors="replace")
 
 
 @pytest.fixture
@@ -65,11 +43,11 @@ def test_parameter_fuzz_at_start(ros):
 @pytest.mark.parametrize("setting", ["rate_hz:=0.0", "gain:=abc", "tau_s:=.nan",
                                      "adc_bits:=99", "gain:=0.5"])
 def test_a_bad_start_value_is_one_fatal_line_and_exit_2(setting):
-    proc = start(setting)
+    proc = start_node("hand_sim.hand_sim_node", setting)
     try:
         rc = proc.wait(timeout=60)
     finally:
-        out = stop(proc)
+        out = stop_node(proc)
     assert rc == 2 and "Traceback" not in out, out
     assert len([line for line in out.splitlines() if "FATAL" in line]) == 1, out
 
@@ -78,7 +56,7 @@ def test_parameter_fuzz_at_run_time_and_a_live_timeout_acts(ros):
     states: list[JointState] = []
     ros.create_subscription(JointState, "/hand/joint_states", states.append, 10)
     pub = ros.create_publisher(Float32MultiArray, "/hand/motor_command", 1)
-    proc = start("adc_bits:=0")
+    proc = start_node("hand_sim.hand_sim_node", "adc_bits:=0")
     client = AsyncParameterClient(ros, "hand_sim")
     try:
         assert client.wait_for_services(30)
@@ -95,5 +73,5 @@ def test_parameter_fuzz_at_run_time_and_a_live_timeout_acts(ros):
         assert states and min(states[-1].position) > 0.9, "a single command stopped early"
         assert proc.poll() is None
     finally:
-        log = stop(proc)
+        log = stop_node(proc)
     assert "Traceback" not in log

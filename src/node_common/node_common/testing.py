@@ -1,4 +1,6 @@
-"""Parameter fuzzing shared by the nodes' tests (no test framework imports here).
+"""Parameter fuzzing and node processes shared by the nodes' tests and benchmarks.
+
+No test framework imports here.
 
 For every declared parameter :func:`bad_values` gives a wrong type, NaN, infinity, a
 negative and an out-of-range value (choices: an unknown string). Each is judged by the
@@ -11,7 +13,11 @@ a NaN per-finger override is legal, and then the node must start (at start) or a
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Mapping
+import os
+import signal
+import subprocess
+import sys
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
 from node_common.parameters import Param
@@ -142,3 +148,30 @@ def fuzz_run_time(node: Any, client: Any, specs: Mapping[str, Param]) -> list[st
             problems.append(f"{name} {label}: accepted but reads back {after!r}")
         set_remote(node, client, name, before)
     return problems
+
+
+def start_node(module: str, *params: str, ros_args: Sequence[str] = (),
+               output: bool = True) -> subprocess.Popen:
+    """``python -m MODULE --ros-args -p P ...`` as its own process group.
+
+    ``params`` are ``name:=value`` strings. Output (stdout and stderr together) is piped
+    for :func:`stop_node` to return, or discarded with ``output=False`` (a long benchmark
+    would otherwise fill the pipe and block the node).
+    """
+    argv = [sys.executable, "-m", module, "--ros-args", *ros_args]
+    for param in params:
+        argv += ["-p", param]
+    sink = subprocess.PIPE if output else subprocess.DEVNULL
+    return subprocess.Popen(argv, stdout=sink, stderr=subprocess.STDOUT, start_new_session=True)
+
+
+def stop_node(proc: subprocess.Popen, timeout_s: float = 10.0) -> str:
+    """Ctrl-C the process group, as a terminal does, SIGKILL if it lingers; its output."""
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGINT)
+        try:
+            proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    return proc.stdout.read().decode(errors="replace") if proc.stdout else ""

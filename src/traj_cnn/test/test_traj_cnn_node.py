@@ -21,6 +21,8 @@ import pytest
 rclpy = pytest.importorskip("rclpy")
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from hand_msgs.msg import AudioChunk, UtteranceEvent  # noqa: E402
+from node_common.testing import start_node as start_process  # noqa: E402
+from node_common.testing import stop_node  # noqa: E402
 from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
 from std_msgs.msg import Float32MultiArray  # noqa: E402
 from traj_cnn.datasets.synth import (  # noqa: E402
@@ -136,12 +138,7 @@ class Feeder:
 @pytest.fixture
 def node_and_feeder():
     # speaker_gate disabled: the test must not depend on a profile in the home folder
-    argv = [sys.executable, "-m", "traj_cnn.traj_cnn_node", "--ros-args",
-            "-p", "diagnostics_period_s:=0.3", "-p", "speaker_gate:=disabled"]
-    if MODEL:
-        argv += ["-p", f"model_path:={MODEL}"]
-    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            start_new_session=True)
+    proc = start_node("diagnostics_period_s:=0.3", "speaker_gate:=disabled")
     feeder = Feeder()
     deadline = time.monotonic() + 60
     while feeder.node.count_subscribers("/audio/chunks") < 1 and time.monotonic() < deadline:
@@ -151,13 +148,7 @@ def node_and_feeder():
     feeder.spin(0.5)
     yield proc, feeder
     feeder.close()
-    if proc.poll() is None:
-        os.killpg(proc.pid, signal.SIGINT)
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-    proc.output = proc.stdout.read().decode(errors="replace")
+    proc.output = stop_node(proc)
 
 
 def quiet(seconds, rng):
@@ -288,13 +279,9 @@ def voice_profile(tmp_path_factory, words):
 
 
 def start_node(*params):
-    argv = [sys.executable, "-m", "traj_cnn.traj_cnn_node", "--ros-args"]
-    for param in params:
-        argv += ["-p", param]
-    if MODEL:
-        argv += ["-p", f"model_path:={MODEL}"]
-    return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            start_new_session=True)
+    """traj_cnn_node with these ``name:=value`` parameters (and SPEECH_HAND_TEST_MODEL's model)."""
+    return start_process("traj_cnn.traj_cnn_node", *params,
+                         *([f"model_path:={MODEL}"] if MODEL else []))
 
 
 def test_speaker_gate_lets_only_the_enrolled_voice_move_the_hand(words, voice_profile, tmp_path):
@@ -388,14 +375,7 @@ def started(*params):
 
 def finish(proc, feeder) -> str:
     feeder.close()
-    if proc.poll() is None:
-        os.killpg(proc.pid, signal.SIGINT)
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-    return proc.stdout.read().decode(errors="replace")
+    return stop_node(proc)
 
 
 def test_absurd_sample_rates_are_rejected_once_each_and_the_node_lives(words):
