@@ -17,7 +17,8 @@
   <exec_depend>python3-smbus2</exec_depend>
   <!-- i2c_bus:=emulated runs hand_sim's emulated boards (DAC, ADC, bus faults) in front of
        its finger plant, so the ADC reads back a moving finger without hardware. The import
-       is lazy: the sim and real-i2c backends never load hand_sim (test_layout.py). -->
+       is lazy: the sim and real-i2c backends never load hand_sim
+       (test/test_simulator_dependency.py). -->
   <exec_depend>hand_sim</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
