@@ -251,7 +251,7 @@ def test_launch_with_a_file_source_starts_the_audio_when_the_graph_is_ready(tmp_
     vocab = load_vocabulary()
     mon = GraphMonitor("launch_test_monitor")  # also listens to /audio/chunks: not "ready"
     argv = [sys.executable, "-m", "hand_bringup.cli", "launch", "--source", "file",
-            "--file", str(wav), "-p", "traj_cnn.speaker.speaker_gate:=disabled"]
+            "--file", str(wav), "-p", "traj_cnn.speaker_gate:=disabled"]
     if MODEL:
         argv += ["--model", MODEL]
     log = tmp_path / "launch.log"

@@ -44,7 +44,7 @@ import rclpy
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from hand_msgs.msg import AudioChunk
-from node_common.parameters import FATAL_EXIT_CODE, Param
+from node_common.parameters import FATAL_EXIT_CODE, Param, undeclared_overrides
 from rclpy.duration import Duration
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
@@ -203,6 +203,9 @@ class AudioCaptureNode(Node):
                 raise AudioCaptureError(f"parameter {name}: {problem}; e.g. -p {name}:="
                                         f"{default}")
             config[name] = value
+        problem = undeclared_overrides(self)
+        if problem:
+            raise AudioCaptureError(problem)
         return config
 
     # -- lifecycle ------------------------------------------------------------------

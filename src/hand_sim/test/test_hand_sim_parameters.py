@@ -41,7 +41,7 @@ def test_parameter_fuzz_at_start(ros):
 
 
 @pytest.mark.parametrize("setting", ["rate_hz:=0.0", "gain:=abc", "tau_s:=.nan",
-                                     "adc_bits:=99", "gain:=0.5"])
+                                     "adc_bits:=99", "gain:=0.5", "gian:=0.5"])
 def test_a_bad_start_value_is_one_fatal_line_and_exit_2(setting):
     proc = start_node("hand_sim.hand_sim_node", setting)
     try:

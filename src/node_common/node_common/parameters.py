@@ -17,6 +17,7 @@ success and is then ignored, and a refused set leaves the node as it was.
 
 from __future__ import annotations
 
+import difflib
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -131,7 +132,36 @@ def declare_all(node: Node, specs: Mapping[str, Param]) -> dict[str, Any]:
             raise ParameterError(f"parameter {name}: {problem} (e.g. -p {name}:="
                                  f"{_example(default)})")
         values[name] = _plain(value)
+    problem = undeclared_overrides(node)
+    if problem:
+        raise ParameterError(problem)
     return values
+
+
+# Declared by rclpy itself, or per publisher/subscription when QoS overrides are allowed.
+_RCLPY_PREFIXES = ("qos_overrides.",)
+_RCLPY_OWN = ("use_sim_time", "start_type_description_service")
+
+
+def undeclared_overrides(node: Node) -> str | None:
+    """A sentence naming each ``-p`` / params-file value the node has not declared, or None.
+
+    rclpy keeps an override for an undeclared name and never applies it, so a typo such
+    as ``-p speaker_gate_mode:=disabled`` would run with the default: accepted and
+    ignored. Call after every parameter is declared.
+    """
+    overrides = getattr(node, "_parameter_overrides", {})  # rclpy has no public getter
+    unknown = sorted(name for name in overrides if not node.has_parameter(name)
+                     and not name.startswith(_RCLPY_PREFIXES))
+    if not unknown:
+        return None
+    declared = sorted(node._parameters)  # noqa: SLF001 - the same: no public listing
+    hints = []
+    for name in unknown:
+        close = difflib.get_close_matches(name.split(".")[-1], declared, n=1)
+        hints.append(f"{name} (did you mean {close[0]}?)" if close else name)
+    return (f"{node.get_name()} has no parameter {', '.join(hints)}; its parameters: "
+            f"{', '.join(n for n in declared if n not in _RCLPY_OWN)}")
 
 
 def _plain(value: Any) -> Any:

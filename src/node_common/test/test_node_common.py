@@ -47,6 +47,19 @@ def test_a_bad_start_value_is_one_sentence_naming_the_parameter(ros, name, value
     node.destroy_node()
 
 
+def test_an_undeclared_override_is_refused_with_the_nearest_name(ros):
+    """rclpy would keep -p gian:=2.0 and never apply it: accepted and ignored."""
+    node = rclpy.create_node("p", parameter_overrides=[Parameter("gian", value=2.0)])
+    with pytest.raises(ParameterError, match=r"no parameter gian \(did you mean gain\?\)"):
+        declare_all(node, SPECS)
+    node.destroy_node()
+    ok = rclpy.create_node("q", parameter_overrides=[
+        Parameter("gain", value=2.0), Parameter("use_sim_time", value=False),
+        Parameter("qos_overrides./x.publisher.depth", value=5)])
+    assert declare_all(ok, SPECS)["gain"] == 2.0
+    ok.destroy_node()
+
+
 def test_live_sets_are_validated_as_a_whole_and_applied_or_refused(ros):
     node = rclpy.create_node("p")
     values = declare_all(node, SPECS)
