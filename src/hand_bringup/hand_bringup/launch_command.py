@@ -78,8 +78,12 @@ def overrides_from_args(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
         put("audio_capture", "realtime", False)
     if args.loop:
         put("audio_capture", "loop", True)
+    known = {spec.name for spec in graph_nodes("sim")}
     for text in args.param:
         node, key, value = parse_override(text)
+        if node not in known:
+            raise ParamsError(f"override {text!r}: the graph has no node {node!r} "
+                              f"(its nodes: {', '.join(sorted(known))})")
         put(node, key, value)
     return out
 

@@ -109,6 +109,10 @@ def test_overrides_are_merged_into_one_standard_params_file():
     assert data["hand_sim"]["ros__parameters"]["rate_hz"] == 100.0
     with pytest.raises(ParamsError, match="node.param:=value"):
         parse_override("mode=continuous")
+    # A misspelt node would be a params-file section nobody reads: refused.
+    typo = parser.parse_args(["-p", "trajcnn.speaker_gate:=disabled"])
+    with pytest.raises(ParamsError, match="no node 'trajcnn'.*traj_cnn"):
+        overrides_from_args(typo)
 
 
 @pytest.mark.skipif(importlib.util.find_spec("launch_ros") is None,
