@@ -24,10 +24,11 @@ Enrollment quality: per profile, the mean of the enrollment clips' mutual cosine
 effect on each profile's FR is tabulated on set A, which sets the enroll command's warn
 and refuse levels, and reported on B.
 
-Latency: the whole gate (encoder, cosine, normalisation) on 300 clips, torch on one
-thread, on this machine as it was (load average in the JSON): wall time of the first
-run, the thread's CPU time, and each utterance's fastest of 3 runs (what a core that
-other jobs leave alone spends).
+Cohort variants: the clean cohort (as shipped before) against cohorts that also hold
+the cohort clips through other simulated rooms (speaker_gate_data.COHORT_ROOMS, never
+the test room), each with its threshold tuned on clean set A; the shipped cohort is the
+clean clips plus one room copy each (bench/speaker_cohort.py). Latency is
+bench/speaker_gate_latency.py's.
 
 Writes the JSON to --out, its tables (.md) and the DET plot (.png) beside it.
 """
@@ -48,11 +49,15 @@ import numpy as np
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import torch  # noqa: E402
 from speaker_gate_data import (  # noqa: E402
+    COHORT_ROOMS,
     DEFAULT_CACHE,
     cached_embeddings,
+    cohort_matrix,
+    cohort_room_embeddings,
+    cohort_rows,
     speaker_split,
 )
-from traj_cnn.datasets.speech_commands import SpeechCommandsFolder, load_waveforms  # noqa: E402
+from traj_cnn.datasets.speech_commands import SpeechCommandsFolder  # noqa: E402
 from traj_cnn.speaker.speaker_cohort import (  # noqa: E402
     DEFAULT_TOP_K,
     Cohort,
@@ -62,18 +67,14 @@ from traj_cnn.speaker.speaker_cohort import (  # noqa: E402
     top_k_stats,
 )
 from traj_cnn.speaker.speaker_gate import (  # noqa: E402
-    SpeakerEncoder,
-    SpeakerGate,
-    VoiceProfile,
     mean_embedding,
     mutual_scores,
 )
 
-DEFAULT_ENCODERS = "partials/bfloat16,partials/float32,utterance/bfloat16,utterance/float32"
+DEFAULT_ENCODERS = "utterance/bfloat16,utterance/float32,partials/bfloat16,partials/float32"
 GOAL_FA = 0.03
 GOAL_FR = 0.10
 TOP_KS = (25, 50, 100, 200, 400)
-LATENCY_REPEATS = 3
 K_COLORS = {3: "tab:red", 5: "tab:blue", 10: "tab:green"}
 LEVERS = ("raw", "z_norm", "t_norm", "s_norm", "as_norm")
 QUALITY_BINS = (0.0, 0.65, 0.70, 0.75, 0.80, 0.85, 1.01)
@@ -206,42 +207,41 @@ def quality_table(embeddings: np.ndarray, trials: Trials, per_profile: list[np.n
     return rows
 
 
-def gate_latency(encoder_setting: str, clips: list, threshold: float, n: int = 300) -> dict:
-    """ms per utterance of SpeakerGate.decide (encoder + cosine + normalisation)."""
-    scheme, _, precision = encoder_setting.partition("/")
-    encoder = SpeakerEncoder(scheme, precision)
-    waveforms = load_waveforms(clips[:n + 5])
-    profile = VoiceProfile.enroll(encoder, list(waveforms[:5]), threshold)
-    gate = SpeakerGate(profile, encoder=encoder)
-    encoder.load()
-    gate.decide(waveforms[5])  # first call pays one-off allocations: not timed
-    total, best, cpu, norm = [], [], [], []
-    for samples in waveforms[5:]:
-        walls = []
-        for attempt in range(LATENCY_REPEATS):
-            start, start_cpu = time.perf_counter(), time.thread_time()
-            decision = gate.decide(samples)
-            walls.append((time.perf_counter() - start) * 1000.0)
-            if attempt == 0:
-                cpu.append((time.thread_time() - start_cpu) * 1000.0)
-        total.append(walls[0])
-        best.append(min(walls))
-        start = time.perf_counter()
-        gate.normaliser.normalise(decision.raw_score, gate.profile_stats,
-                                  gate.profile.embedding)
-        norm.append((time.perf_counter() - start) * 1000.0)
-    return {"encoder": encoder.name, "n_utterances": len(total),
-            "p50_ms": round(float(np.percentile(total, 50)), 2),
-            "p95_ms": round(float(np.percentile(total, 95)), 2),
-            "max_ms": round(float(np.max(total)), 2),
-            # CPU time of the calling thread (torch and BLAS run on it alone).
-            "cpu_p50_ms": round(float(np.percentile(cpu, 50)), 2),
-            "cpu_p95_ms": round(float(np.percentile(cpu, 95)), 2),
-            # Each utterance's fastest of LATENCY_REPEATS runs: what a core that other
-            # jobs leave alone spends (this 2-core machine is shared).
-            f"best_of_{LATENCY_REPEATS}_p50_ms": round(float(np.percentile(best, 50)), 2),
-            f"best_of_{LATENCY_REPEATS}_p95_ms": round(float(np.percentile(best, 95)), 2),
-            "normalisation_p95_ms": round(float(np.percentile(norm, 95)), 3)}
+def cohort_variants(folder: SpeechCommandsFolder, split: dict, scheme: str,
+                    embeddings: np.ndarray, room_embeddings: np.ndarray, trials: dict,
+                    k: int, cache: pathlib.Path) -> dict:
+    """AS-norm with cohorts holding copies of the cohort clips through other rooms.
+
+    Cohorts: the cohort clips clean (what shipped before), plus each clip through every
+    one of speaker_gate_data.COHORT_ROOMS, or plus each clip through one of them in turn.
+    Per cohort (and top_k): the threshold tuned on clean set A, the rates on clean B (and
+    B->A) and in the test room (set B) at that threshold and retuned on the room's set A.
+    """
+    clips, clean, info = cached_embeddings(folder, f"{scheme}/float32", "clean", cache)
+    rows = cohort_rows(clips, set(split["cohort"]))
+    rooms = cohort_room_embeddings(folder, [clips[r] for r in rows], f"{scheme}/float32",
+                                   cache)
+    base = clean[rows]
+    variants = {"clean only (before)": (base, (DEFAULT_TOP_K,)),
+                "clean + 1 room per clip (shipped)": (cohort_matrix(base, rooms),
+                                                      (DEFAULT_TOP_K, 200)),
+                f"clean + all {len(COHORT_ROOMS)} rooms": (np.concatenate([base, *rooms]),
+                                                           (DEFAULT_TOP_K, 400))}
+    out = {}
+    for name, (matrix, top_ks) in variants.items():
+        cohort = Cohort(matrix, scheme, info["version"], "float32", len(split["cohort"]))
+        clean_scorer, room_scorer = Scorer(embeddings, cohort), Scorer(room_embeddings, cohort)
+        for top_k in top_ks:
+            tuned = {s: clean_scorer.score(trials[(s, k)], "as_norm", top_k) for s in "AB"}
+            room = {s: room_scorer.score(trials[(s, k)], "as_norm", top_k) for s in "AB"}
+            forward = fold_report(tuned["A"][:2], tuned["B"][:2])
+            out[f"{name}, top_k {top_k}"] = {
+                "embeddings": len(matrix), "top_k": top_k, "clean_A->B": forward,
+                "clean_B->A": fold_report(tuned["B"][:2], tuned["A"][:2]),
+                "room_at_clean_threshold_A->B": fold_report(room["A"][:2], room["B"][:2],
+                                                             forward["threshold"]),
+                "room_retuned_on_room_A->B": fold_report(room["A"][:2], room["B"][:2])}
+    return out
 
 
 def markdown(report: dict) -> str:
@@ -271,14 +271,18 @@ def markdown(report: dict) -> str:
             if isinstance(row, dict) and "test_false_accept" in row:
                 lines.append(f"| {method} | {when} | {pct(row['test_false_accept'])} / "
                              f"{pct(row['test_false_reject'])} | {pct(row['test_eer'])} |")
-    lines += ["", "Whole gate per 1 s utterance, one torch thread:", "",
-              f"| encoder | p50 | p95 | best of {LATENCY_REPEATS}: p50 | p95 | "
-              "normalisation p95 |", "| --- | --- | --- | --- | --- | --- |"]
-    for setting, row in report["latency_per_1s_utterance"].items():
-        best = f"best_of_{LATENCY_REPEATS}"
-        lines.append(f"| {setting} | {row['p50_ms']} ms | {row['p95_ms']} ms | "
-                     f"{row[best + '_p50_ms']} ms | {row[best + '_p95_ms']} ms | "
-                     f"{row['normalisation_p95_ms']} ms |")
+    lines += ["", "Cohorts with room copies (k = "
+              f"{report['headline']['k']}, {report['headline']['encoder']}; threshold tuned "
+              "on clean set A; room: set B at that threshold):", "",
+              "| cohort | embeddings | clean FA / FR | (B->A) | room FA / FR | room EER |",
+              "| --- | --- | --- | --- | --- | --- |"]
+    for name, row in report["cohort_variants"].items():
+        clean, back, room = (row["clean_A->B"], row["clean_B->A"],
+                             row["room_at_clean_threshold_A->B"])
+        lines.append(f"| {name} | {row['embeddings']} | {pct(clean['test_false_accept'])} / "
+                     f"{pct(clean['test_false_reject'])} | {pct(back['test_false_accept'])} / "
+                     f"{pct(back['test_false_reject'])} | {pct(room['test_false_accept'])} / "
+                     f"{pct(room['test_false_reject'])} | {pct(room['test_eer'])} |")
     lines += ["", f"Load average at start and end: {report['load_average_start_end']}.", ""]
     return "\n".join(lines)
 
@@ -338,7 +342,6 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--cache", type=pathlib.Path, default=DEFAULT_CACHE,
                         help=f"embedding cache folder (default {DEFAULT_CACHE})")
-    parser.add_argument("--no-latency", action="store_true", help="skip the latency run")
     args = parser.parse_args(argv)
     ks = [int(k) for k in args.enroll_clips.split(",")]
     settings = [item.strip() for item in args.encoders.split(",")]
@@ -364,7 +367,7 @@ def main(argv: list[str] | None = None) -> int:
                     "cpu_count": os.cpu_count(), "python": platform.python_version(),
                     "torch": torch.__version__},
         "normalisation": {"method": "as_norm", "top_k": DEFAULT_TOP_K},
-        "encoders": {}, "shipped": {}, "latency_per_1s_utterance": {},
+        "encoders": {}, "shipped": {},
         "results": {}, "levers": {}, "as_norm_top_k_on_set_A": {},
     }
     headline_setting, headline_k = settings[0], ks[0]
@@ -406,10 +409,6 @@ def main(argv: list[str] | None = None) -> int:
             str(k): {key: report["results"][setting][str(k)]["as_norm"]["A->B"][key]
                      for key in ("threshold", "test_false_accept", "test_false_reject")}
             for k in ks}
-        if not args.no_latency:
-            report["latency_per_1s_utterance"][setting] = gate_latency(
-                setting, [c for c in clips if c.speaker in set(split["B"])],
-                report["shipped"][setting][str(headline_k)]["threshold"])
         if setting != headline_setting:
             continue
         # The shipped thresholds: per k, as-norm, tuned on A (the gate interpolates
@@ -492,6 +491,8 @@ def main(argv: list[str] | None = None) -> int:
             report["same_room"]["as_norm_and_raw_floor"][f"{condition}_set_B"] = {
                 "false_accept": round(float(np.mean(passed[1])), 4),
                 "false_reject": round(float(1.0 - np.mean(passed[0])), 4)}
+        report["cohort_variants"] = cohort_variants(
+            folder, split, scheme, embeddings, room_embeddings, trials, headline_k, args.cache)
         room_curves.append(("AS-norm, same room, cohort through the room too", ":",
                             "tab:purple", scores["B"][:2], None))
     headline = report["results"][headline_setting][str(headline_k)]["as_norm"]["A->B"]
@@ -509,9 +510,7 @@ def main(argv: list[str] | None = None) -> int:
              plot_path,
              f"speaker gate on Speech Commands set B ({len(split['B'])} speakers, never in "
              "the cohort or the threshold choice); dots: at the threshold chosen on set A")
-    print(json.dumps({"headline": report["headline"],
-                      "latency": report.get("latency_per_1s_utterance"),
-                      "wall_s": report["wall_s"]}, indent=1))
+    print(json.dumps({"headline": report["headline"], "wall_s": report["wall_s"]}, indent=1))
     print(f"wrote {args.out}, {args.out.with_suffix('.md')} and {plot_path}")
     return 0
 

@@ -103,3 +103,18 @@ def test_shipped_cohort_is_small_and_from_this_encoder(scheme):
     assert cohort.encoder_version == SpeakerEncoder(scheme, "float32").version
     np.testing.assert_allclose(np.linalg.norm(cohort.embeddings, axis=1), 1.0, atol=1e-5)
     assert len(cohort_speakers(path)) == cohort.n_speakers >= 50
+
+
+@pytest.mark.parametrize("scheme", ["partials", "utterance"])
+def test_shipped_cohort_holds_each_clip_clean_and_through_a_room(scheme):
+    """bench/speaker_cohort.py: the clean cohort clips, then each once more through a
+    simulated room, in the same order; a clip and its room copy are far closer than two
+    clips of the cohort in general."""
+    cohort = Cohort.load(default_cohort_path(scheme))
+    half = len(cohort.embeddings) // 2
+    assert len(cohort.embeddings) == 2 * half and "simulated rooms" in cohort.source
+    clean, room = cohort.embeddings[:half], cohort.embeddings[half:]
+    same_clip = np.einsum("ij,ij->i", clean, room)
+    other_clip = np.einsum("ij,ij->i", clean, np.roll(room, 1, axis=0))
+    assert float(np.median(same_clip)) > float(np.median(other_clip)) + 0.1
+    assert float(np.median(same_clip)) < 0.999  # the room changed them

@@ -302,6 +302,127 @@ def test_partials_scheme_matches_resemblyzers_own_embed_utterance(voices):
     np.testing.assert_allclose(ours, theirs, atol=1e-6)
 
 
+def _front_end_inputs(voices: pathlib.Path) -> list[np.ndarray]:
+    """Volume-normalised float audio as the encoder's VAD sees it: TTS words, noise of
+    several lengths, and real clips where ../shared is present."""
+    from resemblyzer import audio
+
+    clips = [samples / 32768.0 for voice in VOICES for samples in _voice(voices, voice)]
+    rng = np.random.default_rng(7)
+    clips += [rng.normal(0.0, 0.1, n) for n in (1600, 1601, 4799, 16000, 25600, 31234)]
+    clips += [_int16(path) / 32768.0 for path in sorted(REAL_DATA.glob("*/*_nohash_0.wav"))
+              [:60:3]] if REAL_DATA.is_dir() else []
+    return [np.clip(audio.normalize_volume(np.asarray(c, np.float32), -30,
+                                           increase_only=True), -1.0, 1.0) for c in clips]
+
+
+def test_vad_trim_and_mel_are_bit_identical_to_resemblyzers(voices):
+    from resemblyzer import audio
+
+    for wav in _front_end_inputs(voices):
+        trimmed = speaker_gate._trim_long_silences(wav)
+        np.testing.assert_array_equal(trimmed, audio.trim_long_silences(wav))
+        for signal in (wav, trimmed):
+            if signal.size > 200:
+                np.testing.assert_array_equal(speaker_gate._mel_spectrogram(signal),
+                                              audio.wav_to_mel_spectrogram(signal))
+
+
+def test_utterance_scheme_is_resemblyzers_network_on_its_own_front_end(voices):
+    from resemblyzer import audio
+
+    encoder = SpeakerEncoder("utterance", "float32")
+    encoder.load()
+    for samples in _voice(voices, "espeak")[:3]:
+        wav = np.clip(audio.normalize_volume((samples / 32768.0).astype(np.float32), -30,
+                                             increase_only=True), -1.0, 1.0)
+        mel = audio.wav_to_mel_spectrogram(audio.trim_long_silences(wav))
+        with torch.inference_mode():
+            theirs = encoder._network(torch.from_numpy(mel[None])).numpy()[0]
+        np.testing.assert_allclose(encoder.embed(samples), theirs, atol=1e-6)
+
+
+def test_default_encoder_is_the_utterance_scheme_with_evaluated_thresholds():
+    encoder = SpeakerEncoder()
+    assert encoder.window_scheme == speaker_gate.DEFAULT_WINDOW_SCHEME == "utterance"
+    assert encoder.name.partition("/")[2] in DEFAULT_THRESHOLDS
+    for setting, (fa, fr) in ((s, EXPECTED_RATES[s][5]) for s in DEFAULT_THRESHOLDS):
+        assert fa <= 0.03 and fr <= 0.10, setting  # the issue's target, k = 5
+
+
+def test_gate_cpu_time_per_utterance_is_far_inside_a_generous_bound(encoder, voices):
+    """The budget is 10 ms p95 (bench/speaker_gate_latency.py measures it); this only
+    catches a gross regression (BLAS threads, a per-call weight cast, the slow LSTM path
+    took 15-60 ms) and times the calling thread's CPU, not the wall clock, so a busy
+    machine cannot fail it."""
+    import time
+
+    gate = SpeakerGate(VoiceProfile.enroll(encoder, _voice(voices, "espeak")[:5]),
+                       encoder=encoder)
+    second = np.zeros(16000, np.int16)
+    word = _voice(voices, "flite")[0][:16000]
+    second[:word.size] = word
+    gate.decide(second)
+    times = []
+    for _ in range(9):
+        start = time.thread_time()
+        gate.decide(second)
+        times.append((time.thread_time() - start) * 1000.0)
+    assert float(np.median(times)) < 40.0, times
+
+
+def test_new_profile_records_its_cohort_and_the_gate_keeps_its_threshold(encoder, voices,
+                                                                        tmp_path):
+    profile = VoiceProfile.enroll(encoder, _voice(voices, "espeak")[:5])
+    shipped = Cohort.load(default_cohort_path(encoder.window_scheme)).digest
+    assert profile.cohort == shipped
+    loaded = VoiceProfile.load(profile.save(tmp_path / "voice_profile.json"))
+    assert loaded.cohort == shipped
+    gate = SpeakerGate(loaded, encoder=encoder)
+    assert gate.threshold == profile.threshold and loaded.notes == []
+
+
+def _earlier_profile(encoder: SpeakerEncoder, voices: pathlib.Path, tmp_path: pathlib.Path,
+                     threshold: float) -> VoiceProfile:
+    """A format-2 profile as written before profiles recorded their cohort."""
+    data = VoiceProfile.enroll(encoder, _voice(voices, "espeak")[:5]).to_json()
+    del data["cohort"]
+    data["threshold"] = threshold
+    path = tmp_path / "voice_profile.json"
+    path.write_text(json.dumps(data))
+    return VoiceProfile.load(path)
+
+
+def test_earlier_profile_at_the_earlier_default_gets_todays_default(encoder, voices,
+                                                                    tmp_path):
+    setting = encoder.name.partition("/")[2]
+    old = speaker_gate.PREVIOUS_DEFAULT_THRESHOLDS[setting][5]
+    profile = _earlier_profile(encoder, voices, tmp_path, old)
+    assert profile.cohort == "" and profile.notes == []
+    gate = SpeakerGate(profile, encoder=encoder)
+    assert gate.threshold == default_threshold(setting, 5) != old
+    assert len(profile.notes) == 1 and "earlier score-normalisation cohort" in \
+        profile.notes[0]
+
+
+def test_earlier_profile_with_its_own_threshold_keeps_it_and_says_so(encoder, voices,
+                                                                     tmp_path):
+    profile = _earlier_profile(encoder, voices, tmp_path, 3.3)
+    gate = SpeakerGate(profile, encoder=encoder)
+    assert gate.threshold == 3.3
+    assert len(profile.notes) == 1 and "may pass more or fewer" in profile.notes[0]
+    assert "speech-hand enroll --overwrite" in profile.notes[0]
+
+
+def test_profile_with_a_malformed_cohort_field_is_refused(encoder, voices, tmp_path):
+    data = VoiceProfile.enroll(encoder, _voice(voices, "espeak")[:5]).to_json()
+    data["cohort"] = 12
+    path = tmp_path / "voice_profile.json"
+    path.write_text(json.dumps(data))
+    with pytest.raises(TrajCnnError, match="corrupt.*cohort"):
+        VoiceProfile.load(path)
+
+
 def test_silence_scores_zero_and_is_rejected(encoder):
     profile = _profile(encoder_name=encoder.name, encoder_version=encoder.version)
     gate = SpeakerGate(profile, encoder=encoder)
@@ -324,23 +445,37 @@ def test_gate_accepts_the_enrolled_voice_and_rejects_another(encoder, voices):
     assert max(score for _, score in impostor) < min(score for _, score in genuine)
 
 
-@pytest.mark.parametrize("own_speaker, other_speaker", [("189cbabe", "4fd1443e"),
-                                                         ("4fd1443e", "189cbabe")])
-def test_gate_on_real_speakers_accepts_mostly_own_held_out_clips(own_speaker, other_speaker):
+def test_gate_on_real_speakers_it_never_met_passes_few_others():
+    """Eight real speakers outside the cohort, each enrolled from 5 clips: their next 10
+    clips are genuine, 10 clips of each of the other seven impostors (80 and 560 trials).
+    The evaluated rates are FA ~2.7 %, FR ~6 % (bench/results/speaker_gate.json); the
+    bounds are three times that, loose enough for eight speakers, tight enough to catch
+    a broken normalisation or threshold."""
     if not REAL_DATA.is_dir():
         pytest.skip(f"real Speech Commands clips not found at {REAL_DATA} (../shared absent)")
     encoder = SpeakerEncoder()
-    cohort = default_cohort_path(encoder.window_scheme)
-    assert not {own_speaker, other_speaker} & set(cohort_speakers(cohort))  # never met
+    met = set(cohort_speakers(default_cohort_path(encoder.window_scheme)))
+    files: dict[str, list[pathlib.Path]] = {}
+    for path in sorted(REAL_DATA.glob("*/*_nohash_*.wav"), key=lambda p: p.name):
+        files.setdefault(path.name.split("_")[0], []).append(path)
+    speakers = sorted(s for s, paths in files.items() if len(paths) >= 15 and s not in met)[:8]
+    assert len(speakers) == 8
+    embeddings = {s: [encoder.embed(_int16(path)) for path in files[s][:15]] for s in speakers}
+    false_rejects = false_accepts = 0
+    for speaker in speakers:
+        gate = SpeakerGate(VoiceProfile.from_embeddings(encoder, embeddings[speaker][:5]),
+                           encoder=encoder)
 
-    def clips(speaker: str) -> list[np.ndarray]:
-        return [_int16(path) for path in sorted(REAL_DATA.glob(f"*/{speaker}_nohash_*.wav"))]
+        def accepted(embedding: np.ndarray, gate: SpeakerGate = gate) -> bool:
+            raw = float(embedding @ gate.profile.embedding)
+            return gate.normaliser.normalise(raw, gate.profile_stats, embedding) >= \
+                gate.threshold
 
-    own, other = clips(own_speaker)[:15], clips(other_speaker)[:10]
-    gate = SpeakerGate(VoiceProfile.enroll(encoder, own[:5]), encoder=encoder)
-    # The evaluated rates are FA ~2.4 %, FR ~6 %: one miss in ten either way is allowed.
-    assert sum(gate.accept(samples)[0] for samples in own[5:]) >= 9
-    assert sum(gate.accept(samples)[0] for samples in other) <= 1
+        false_rejects += sum(not accepted(e) for e in embeddings[speaker][5:])
+        false_accepts += sum(accepted(e) for other in speakers if other != speaker
+                             for e in embeddings[other][:10])
+    assert false_rejects <= 16, f"{false_rejects} of 80 genuine trials rejected"
+    assert false_accepts <= 56, f"{false_accepts} of 560 impostor trials accepted"
 
 
 def test_leave_one_out_flags_the_odd_utterance_out():

@@ -84,8 +84,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "bench/speaker_gate_eval.py)")
     parser.add_argument("--window-scheme", choices=WINDOW_SCHEMES,
                         default=DEFAULT_WINDOW_SCHEME,
-                        help=f"encoder window scheme (default {DEFAULT_WINDOW_SCHEME}; "
-                             "'utterance' is faster without native bfloat16, less accurate)")
+                        help=f"encoder window scheme (default {DEFAULT_WINDOW_SCHEME}, which "
+                             "keeps the gate's latency budget; 'partials' is resemblyzer's "
+                             "own 1.6 s windows: ~1.5x the time, about as accurate)")
     parser.add_argument("--precision", choices=PRECISIONS, default="auto",
                         help="encoder precision (default auto: bfloat16 where the CPU has it)")
 

@@ -19,8 +19,13 @@ With top_k >= the cohort size it is plain s-norm.
 The cohort is built by ``bench/speaker_cohort.py`` from Speech Commands speakers that the
 evaluation (bench/speaker_gate_eval.py) never enrolls or tunes on, and ships in the
 package as ``data/speaker_cohort_<window scheme>.npz``: unit embeddings (float16) and the
-encoder that made them. Cost per utterance: one (cohort x 256) matrix-vector product and a
-partial sort, ~0.05 ms for 400 embeddings.
+encoder that made them. Each cohort clip is in it twice, as recorded and once through a
+simulated room, microphone and noise: crowd-sourced clips each come from their own
+device, and a cohort of those alone made every voice heard through one room look unlike
+the cohort, so impostors in the user's room scored high (21 % false accepts in the
+evaluation's simulated room, 4.4 % with the room copies; bench/results/speaker_gate.json,
+"cohort_variants"). Cost per utterance: one (cohort x 256) matrix-vector product and a
+partial sort, ~0.1 ms for 800 embeddings.
 """
 
 from __future__ import annotations
@@ -37,7 +42,8 @@ from traj_cnn.errors import TrajCnnError
 COHORT_FORMAT = "speech_hand_speaker_cohort"
 COHORT_FORMAT_VERSION = 1
 # On evaluation set A (bench/results/speaker_gate.json, "as_norm_top_k_on_set_A") top_k
-# 25-200 tie (FA at 10 % FR 1.76-1.81 %); all 398 (plain s-norm) is worse (2.29 %).
+# 25-400 of the 796 tie (EER 4.0-4.1 %, FA at 10 % FR 1.0-1.4 %); plain s-norm (all) was
+# worse with the clean-only cohort (2.29 % against 1.76-1.81 %), so 100 stays.
 DEFAULT_TOP_K = 100
 MIN_STD = 1e-3  # a cohort of near-identical scores must not divide by ~0
 

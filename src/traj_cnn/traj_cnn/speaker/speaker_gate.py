@@ -7,22 +7,24 @@ trajectory through only when the two are close enough.
 Encoder: the GE2E speaker encoder of the PyPI package ``resemblyzer`` (a 3-layer LSTM
 over 40-band mel frames, 256-d embedding), whose weights ``pretrained.pt`` ship inside
 the wheel, so nothing is fetched at run time. Its own code is used: the volume
-normalisation and WebRTC-VAD silence trimming of ``preprocess_wav`` (without resampling,
-our audio is 16 kHz already), ``wav_to_mel_spectrogram``, ``compute_partial_slices`` and
-the ``VoiceEncoder`` network; the eight lines of ``embed_utterance`` that join them are
-repeated in ``SpeakerEncoder`` so that the network can run in bfloat16 (the float32
-result is identical to resemblyzer's).
+normalisation of ``preprocess_wav`` (without resampling, our audio is 16 kHz already),
+``compute_partial_slices`` and the ``VoiceEncoder`` network; the eight lines of
+``embed_utterance`` that join them are repeated in ``SpeakerEncoder`` so that the network
+can run in bfloat16 (the float32 result is identical to resemblyzer's). Its WebRTC-VAD
+silence trimming and mel spectrogram are repeated here too, bit for bit, without the
+per-call set-up that made them 1.7 ms of a 5 ms utterance (see ``_mel_spectrogram``).
 
-Window schemes (bench/speaker_gate_eval.py, bench/results/speaker_gate.json):
-``partials`` (default) is resemblyzer's: 1.6 s windows, so a one-second word is
-zero-padded to 160 frames; with AS-norm and 5 clips, EER 3.5-4.9 % on Speech Commands
-speakers the gate never met. ``utterance`` runs the LSTM once over the utterance's own
-(VAD-trimmed, ~65) frames, a third of the work, and scores a little worse (EER 4.0-4.4 %);
-longer utterances still go through partials. In float32 ``partials`` takes ~11 ms p50 per
-utterance on this machine's Xeon (one torch thread), over the 10 ms budget; in bfloat16
-on a CPU with native bfloat16 it takes ~6.5-7 ms with the same error rates, hence
-``precision="auto"``. Without native bfloat16 choose ``utterance`` to stay in budget.
-The normalisation adds ~0.05-0.1 ms.
+Window schemes (bench/speaker_gate_eval.py, bench/results/speaker_gate.json; latency
+bench/speaker_gate_latency.py, bench/results/speaker_gate_latency.json): ``utterance``
+(default) runs the LSTM once over the utterance's own VAD-trimmed frames (~70 for a
+one-second word); ``partials`` is resemblyzer's own, 1.6 s windows, so a one-second word
+is zero-padded to 160 frames and the LSTM, which is most of the time, runs twice as
+long. With AS-norm and 5 clips both meet FA <= 3 % at FR <= 10 % on speakers the gate
+never met; ``utterance`` is the one that keeps the 10 ms p95 budget with margin on a
+busy 2-core machine (~4 ms p50 in bfloat16). Longer utterances go through partials in
+both. bfloat16 halves the LSTM's time on a CPU with native bfloat16 and moves embeddings
+by a cosine of 0.996-0.999, hence ``precision="auto"``; without it float32 ``utterance``
+is the fastest setting. The normalisation adds ~0.1 ms.
 
 Score: the cosine similarity of the utterance's embedding and the profile's (the
 normalised mean of the enrollment embeddings; GE2E embeddings pass a ReLU, so cosines
@@ -48,6 +50,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
+import functools
 import hashlib
 import importlib.metadata
 import json
@@ -71,7 +74,7 @@ from traj_cnn.speaker.speaker_cohort import (
 
 EMBEDDING_SIZE = 256
 WINDOW_SCHEMES = ("utterance", "partials")
-DEFAULT_WINDOW_SCHEME = "partials"
+DEFAULT_WINDOW_SCHEME = "utterance"
 PRECISIONS = ("auto", "float32", "bfloat16")
 # Normalised-score thresholds per encoder setting and number of enrollment clips, chosen
 # by bench/speaker_gate_eval.py on its set A of Speech Commands speakers (AS-norm against
@@ -79,20 +82,29 @@ PRECISIONS = ("auto", "float32", "bfloat16")
 # never used for the cohort or the threshold (bench/results/speaker_gate.json, "shipped";
 # test_speaker_gate keeps the two equal). Other clip counts interpolate in log(k).
 DEFAULT_THRESHOLDS: dict[str, dict[int, float]] = {
+    "utterance/bfloat16": {3: 2.0168, 5: 2.3874, 10: 2.8105},
+    "utterance/float32": {3: 2.0265, 5: 2.3946, 10: 2.8301},
+    "partials/bfloat16": {3: 1.4819, 5: 1.8309, 10: 2.1683},
+    "partials/float32": {3: 1.5954, 5: 1.9364, 10: 2.1971},
+}
+EXPECTED_RATES: dict[str, dict[int, tuple[float, float]]] = {
+    "utterance/bfloat16": {3: (0.0338, 0.091), 5: (0.0268, 0.0618), 10: (0.0268, 0.0461)},
+    "utterance/float32": {3: (0.0339, 0.0906), 5: (0.0268, 0.0623), 10: (0.0263, 0.0485)},
+    "partials/bfloat16": {3: (0.0288, 0.0948), 5: (0.023, 0.0683), 10: (0.0227, 0.0533)},
+    "partials/float32": {3: (0.0281, 0.0929), 5: (0.0224, 0.0721), 10: (0.0245, 0.0493)},
+}
+DEFAULT_THRESHOLD = DEFAULT_THRESHOLDS["utterance/float32"][5]
+# The table before the cohort held room copies (cohorts 0700a91a7774ad98 partials,
+# 3aa24f8d6910ae11 utterance): a profile holding one of these was given the default then,
+# so the gate gives it today's default (VoiceProfile.cohort, SpeakerGate).
+PREVIOUS_DEFAULT_THRESHOLDS: dict[str, dict[int, float]] = {
     "partials/bfloat16": {3: 1.9985, 5: 2.2766, 10: 2.5368},
     "partials/float32": {3: 2.1088, 5: 2.3505, 10: 2.6107},
     "utterance/bfloat16": {3: 2.2331, 5: 2.5311, 10: 2.8874},
     "utterance/float32": {3: 2.2432, 5: 2.5413, 10: 2.892},
 }
-EXPECTED_RATES: dict[str, dict[int, tuple[float, float]]] = {
-    "partials/bfloat16": {3: (0.0283, 0.0901), 5: (0.0235, 0.0612), 10: (0.0248, 0.0446)},
-    "partials/float32": {3: (0.0278, 0.0925), 5: (0.0237, 0.0607), 10: (0.0249, 0.0453)},
-    "utterance/bfloat16": {3: (0.0304, 0.092), 5: (0.0243, 0.0683), 10: (0.0237, 0.0597)},
-    "utterance/float32": {3: (0.0306, 0.0944), 5: (0.0243, 0.0688), 10: (0.0239, 0.0597)},
-}
-DEFAULT_THRESHOLD = DEFAULT_THRESHOLDS["partials/float32"][5]
-# Normalised thresholds are cohort standard deviations above the closest impostors. Below
-# 1 the gate passes >= 7 % of impostors (set A, k = 5); the floor also refuses a cosine
+# Normalised thresholds are cohort standard deviations above the closest impostors. At 1
+# the gate passes 4.5-7 % of impostors (set A, k = 5); the floor also refuses a cosine
 # threshold (0-1] carried over from before normalisation, which would open the gate.
 MIN_THRESHOLD = 1.0
 MAX_THRESHOLD = 20.0
@@ -265,16 +277,19 @@ class SpeakerEncoder:
         return self._embed_loaded(samples)
 
     def _embed_loaded(self, samples: np.ndarray) -> np.ndarray:
-        torch = self._torch
         # The mel projection is a small BLAS product: on a busy 2-core machine OpenBLAS's
         # own threads made it take 10-15 ms instead of 0.8 ms, so BLAS runs on one thread
-        # here (restored on return; 10 us).
+        # here (restored on return; 15 us).
         with self._blas.limit(limits=1, user_api="blas"):
-            mels = torch.from_numpy(self._windows(self._prepared(samples)))
-            with torch.inference_mode():
-                dtype = torch.bfloat16 if self.precision == "bfloat16" else torch.float32
-                partials = self._network(mels.to(dtype)).float().numpy()
-        # resemblyzer's embed_utterance: the normalised mean of the windows' embeddings.
+            return self._embed_windows(self._windows(self._prepared(samples)))
+
+    def _embed_windows(self, mels: np.ndarray) -> np.ndarray:
+        """The network on mel windows (windows x frames x 40), then resemblyzer's
+        embed_utterance: the normalised mean of the windows' embeddings."""
+        torch = self._torch
+        with torch.inference_mode():
+            dtype = torch.bfloat16 if self.precision == "bfloat16" else torch.float32
+            partials = self._network(torch.from_numpy(mels).to(dtype)).float().numpy()
         embedding = partials.astype(np.float64).mean(axis=0)
         norm = float(np.linalg.norm(embedding))
         if not math.isfinite(norm) or norm == 0.0:
@@ -286,18 +301,17 @@ class SpeakerEncoder:
 
         ``partials`` is resemblyzer's embed_utterance cut (its own compute_partial_slices,
         zero padding to the last window's end, one mel spectrogram); the lines are repeated
-        here only so that the network call can run under autocast.
+        here only so that the network call can run in bfloat16.
         """
-        mel_of = self._audio.wav_to_mel_spectrogram
         if self.window_scheme == "utterance":
-            mel = mel_of(wav)
+            mel = _mel_spectrogram(wav)
             if len(mel) <= _PARTIALS_N_FRAMES:
-                return np.ascontiguousarray(mel[None])
+                return mel[None]
         wav_slices, mel_slices = self._network.compute_partial_slices(
             len(wav), rate=_PARTIALS_PER_S, min_coverage=_PARTIALS_MIN_COVERAGE)
         if wav_slices[-1].stop >= len(wav):
             wav = np.pad(wav, (0, wav_slices[-1].stop - len(wav)), "constant")
-        mel = mel_of(wav)
+        mel = _mel_spectrogram(wav)
         return np.ascontiguousarray(np.stack([mel[cut] for cut in mel_slices]))
 
     def _prepared(self, samples: np.ndarray) -> np.ndarray:
@@ -313,8 +327,69 @@ class SpeakerEncoder:
             raise NoVoiceError("the audio is digital silence")
         wav = self._audio.normalize_volume(wav, _NORMALISE_TO_DBFS, increase_only=True)
         wav = np.clip(wav, -1.0, 1.0)  # the VAD packs int16; a clipped peak must not wrap
-        voiced = self._audio.trim_long_silences(wav)
+        voiced = _trim_long_silences(wav)
         return voiced if voiced.size >= MIN_VOICED_SAMPLES else wav
+
+
+# resemblyzer's audio front end (resemblyzer/audio.py, hparams.py), repeated with the
+# same arithmetic minus its per-call set-up: its wav_to_mel_spectrogram rebuilds the mel
+# filterbank and the window on every call (0.3 ms) and goes through librosa.stft's checks
+# (0.2 ms); its trim_long_silences packs the samples for the VAD with struct.pack(*array)
+# (0.6 ms). Both results are bit-identical to resemblyzer's (test_speaker_gate checks it
+# on real and synthetic audio), so embeddings, cohort and thresholds are unchanged.
+_MEL_N_FFT = SAMPLE_RATE_HZ * 25 // 1000  # hparams.mel_window_length 25 ms: 400 samples
+_MEL_HOP = SAMPLE_RATE_HZ * 10 // 1000  # hparams.mel_window_step 10 ms: 160 samples
+_MEL_BANDS = 40  # hparams.mel_n_channels
+_VAD_WINDOW = SAMPLE_RATE_HZ * 30 // 1000  # hparams.vad_window_length 30 ms
+_VAD_AVERAGE_WIDTH = 8  # hparams.vad_moving_average_width
+_VAD_MAX_SILENCE = 6  # hparams.vad_max_silence_length
+_INT16_MAX = (2**15) - 1  # resemblyzer's int16_max
+
+
+@functools.cache
+def _mel_constants() -> tuple[np.ndarray, np.ndarray]:
+    """(mel filterbank 40 x 201, periodic Hann window): librosa's, built once."""
+    import librosa
+
+    basis = librosa.filters.mel(sr=SAMPLE_RATE_HZ, n_fft=_MEL_N_FFT, n_mels=_MEL_BANDS)
+    window = librosa.filters.get_window("hann", _MEL_N_FFT, fftbins=True)
+    return basis, window
+
+
+def _mel_spectrogram(wav: np.ndarray) -> np.ndarray:
+    """resemblyzer's wav_to_mel_spectrogram (librosa's power mel, centred frames), frames x 40.
+
+    ``wav`` must be at least _MEL_N_FFT // 2 + 1 samples (the encoder's inputs are >= 0.1 s).
+    """
+    basis, window = _mel_constants()
+    padded = np.pad(np.asarray(wav, dtype=np.float32), (_MEL_N_FFT // 2, _MEL_N_FFT // 2))
+    frames = np.lib.stride_tricks.sliding_window_view(padded, _MEL_N_FFT)[::_MEL_HOP]
+    spectrum = np.fft.rfft(frames * window, axis=-1).astype(np.complex64)
+    power = np.abs(spectrum) ** 2
+    mel = np.einsum("...ft,mf->...mt", power.T, basis, optimize=True)
+    return np.ascontiguousarray(mel.astype(np.float32).T)
+
+
+def _trim_long_silences(wav: np.ndarray) -> np.ndarray:
+    """resemblyzer's trim_long_silences: WebRTC VAD (mode 3) on 30 ms windows, smoothed and
+    dilated, silences longer than that removed. A fresh Vad per utterance, as there: the VAD
+    keeps state from one window to the next."""
+    import webrtcvad
+    from scipy.ndimage import binary_dilation
+
+    wav = wav[:len(wav) - (len(wav) % _VAD_WINDOW)]
+    pcm = np.round(wav * _INT16_MAX).astype(np.int16).astype("<i2").tobytes()
+    vad = webrtcvad.Vad(mode=3)
+    step = _VAD_WINDOW * 2  # bytes per window
+    flags = np.array([vad.is_speech(pcm[start:start + step], sample_rate=SAMPLE_RATE_HZ)
+                      for start in range(0, len(pcm), step)])
+    width = _VAD_AVERAGE_WIDTH
+    padded = np.concatenate((np.zeros((width - 1) // 2), flags, np.zeros(width // 2)))
+    running = np.cumsum(padded, dtype=float)
+    running[width:] = running[width:] - running[:-width]
+    mask = np.round(running[width - 1:] / width).astype(bool)
+    mask = binary_dilation(mask, np.ones(_VAD_MAX_SILENCE + 1))
+    return wav[np.repeat(mask, _VAD_WINDOW)]
 
 
 def mean_embedding(embeddings: list[np.ndarray] | np.ndarray) -> np.ndarray:
@@ -405,13 +480,14 @@ def enrollment_quality(embeddings: list[np.ndarray] | np.ndarray,
                              verdict)
 
 
-def default_threshold(setting: str, n_utterances: int) -> float:
+def default_threshold(setting: str, n_utterances: int,
+                      table_of: dict[str, dict[int, float]] | None = None) -> float:
     """The evaluated threshold for an encoder setting ("partials/bfloat16") and clip count.
 
     More enrollment clips make a cleaner centroid, so every score, the impostors' too,
     rises: the threshold rises with k (interpolated in log k, held outside 3-10).
     """
-    table = DEFAULT_THRESHOLDS.get(setting)
+    table = (DEFAULT_THRESHOLDS if table_of is None else table_of).get(setting)
     if table is None:
         raise TrajCnnError(f"no evaluated threshold for encoder setting {setting!r}; choose "
                            f"one of {', '.join(DEFAULT_THRESHOLDS)}")
@@ -463,6 +539,9 @@ class VoiceProfile:
     enrollment: np.ndarray | None = None  # n_utterances x EMBEDDING_SIZE; None: format 1
     format_version: int = PROFILE_FORMAT_VERSION
     notes: list[str] = dataclasses.field(default_factory=list)
+    # Digest of the cohort the threshold was chosen against ("" in profiles made before
+    # the cohort was recorded): a threshold means nothing against another cohort.
+    cohort: str = ""
 
     @classmethod
     def enroll(cls, encoder: SpeakerEncoder, utterances: list[np.ndarray],
@@ -487,9 +566,10 @@ class VoiceProfile:
                 f"{len(embeddings)}; record or pass more"
             )
         matrix = np.asarray(embeddings, dtype=np.float32)
+        cohort = Cohort.load(default_cohort_path(encoder.window_scheme)).digest
         return cls(mean_embedding(matrix), encoder.name, encoder.version,
                    check_threshold(threshold, "enroll"), len(matrix), source=source,
-                   enrollment=matrix)
+                   enrollment=matrix, cohort=cohort)
 
     def quality(self) -> EnrollmentQuality | None:
         """The enrollment check, or None for a format-1 profile (no clip embeddings)."""
@@ -507,6 +587,7 @@ class VoiceProfile:
             "encoder_version": self.encoder_version,
             "score": "as_norm",
             "threshold": self.threshold,
+            "cohort": self.cohort,
             "n_utterances": self.n_utterances,
             "created": self.created,
             "source": self.source,
@@ -588,9 +669,12 @@ class VoiceProfile:
                                   dtype=np.float32)
             if float(mean_embedding(enrollment) @ embedding) < 0.999:
                 raise ValueError("embedding is not the centroid of the enrollment embeddings")
+        cohort = data.get("cohort", "") if version == 2 else ""
+        if not isinstance(cohort, str):
+            raise ValueError(f"cohort must be a digest string, got {cohort!r}")
         return cls(embedding, str(data["encoder_name"]), str(data["encoder_version"]),
                    float(threshold), n_utterances, str(data["created"]),
-                   str(data.get("source", "")), enrollment, int(version), notes)
+                   str(data.get("source", "")), enrollment, int(version), notes, cohort)
 
 
 def _unit_vector(values: Any, what: str) -> np.ndarray:
@@ -600,6 +684,33 @@ def _unit_vector(values: Any, what: str) -> np.ndarray:
     if abs(float(np.linalg.norm(vector)) - 1.0) > 1e-3:
         raise ValueError(f"{what} is not unit length")
     return vector.astype(np.float32)
+
+
+def _rethreshold_for_cohort(profile: VoiceProfile, digest: str, shipped: bool) -> None:
+    """A format-2 profile whose threshold was chosen against another cohort than ``digest``.
+
+    A threshold that is the evaluated default of its time (PREVIOUS_DEFAULT_THRESHOLDS,
+    the table before the cohort gained its room copies) is replaced by today's default
+    when the gate uses the shipped cohort, for which today's table was evaluated; any
+    other threshold is kept, with a note that it may no longer suit (the node logs it).
+    """
+    setting = _setting(profile.encoder_name)
+    old_default = (setting in PREVIOUS_DEFAULT_THRESHOLDS and abs(
+        profile.threshold - default_threshold(setting, profile.n_utterances,
+                                              PREVIOUS_DEFAULT_THRESHOLDS)) < 5e-5)
+    if shipped and old_default and setting in DEFAULT_THRESHOLDS:
+        new = default_threshold(setting, profile.n_utterances)
+        profile.notes.append(
+            f"voice profile threshold {profile.threshold:g} was the default for an earlier "
+            f"score-normalisation cohort; the default for the shipped one, {new:g}, is used "
+            "(re-enroll with `speech-hand enroll --overwrite` to store it)")
+        profile.threshold = new
+        return
+    profile.notes.append(
+        f"voice profile threshold {profile.threshold:g} was chosen against score-"
+        f"normalisation cohort {profile.cohort or 'of an earlier build'}, the gate uses "
+        f"{digest}: it may pass more or fewer voices than it did; re-enroll with "
+        "`speech-hand enroll --overwrite` for an evaluated threshold")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -637,6 +748,7 @@ class SpeakerGate:
                 f"{profile.encoder_version}, this build uses {encoder.name} "
                 f"{encoder.version}; re-enroll with `speech-hand enroll --overwrite`"
             )
+        shipped = cohort is None
         if cohort is None:
             cohort = Cohort.load(default_cohort_path(encoder.window_scheme))
         if (cohort.window_scheme, cohort.encoder_version) != (encoder.window_scheme,
@@ -650,6 +762,8 @@ class SpeakerGate:
         self.encoder = encoder
         self.normaliser = ScoreNormaliser(cohort, top_k)
         self.profile_stats = self.normaliser.stats(profile.embedding)
+        if profile.format_version >= 2 and profile.cohort != cohort.digest:
+            _rethreshold_for_cohort(profile, cohort.digest, shipped)
         self.threshold = check_threshold(
             profile.threshold if threshold is None else threshold, "speaker gate")
 
