@@ -15,10 +15,15 @@ script) and ``one_burner`` (one ``yes > /dev/null`` process started here, stoppe
 its block, which keeps one core of this 2-core machine busy). The load average is
 recorded; "quiet" means only that this script adds nothing. Unless --no-pin, the gate runs
 on the first core it may use and the burner on the second. ``gate_cpu`` is the calling
-thread's CPU time (what the gate costs when it has a core to itself).
+thread's CPU time (what the gate costs when it has a core to itself). With --realtime
+the gate runs under SCHED_FIFO, so the machine's other jobs leave its core to it, while
+the burner (normal priority) keeps the other core busy: on a shared machine that is the
+nearest to "the gate has its core, the other one is busy".
 
 Where the time goes: a second pass times the stages separately (volume normalisation +
-WebRTC VAD trim, mel windows, LSTM network, normalisation against the cohort).
+WebRTC VAD trim, mel windows, LSTM network, normalisation against the cohort), and
+resemblyzer's own functions for the first two (``resemblyzer_prepare``, and
+``resemblyzer_mel`` on the trimmed audio), which the encoder repeats bit for bit.
 
 Writes the JSON to --out and its table (.md) beside it.
 """
@@ -50,14 +55,26 @@ from traj_cnn.speaker.speaker_gate import (  # noqa: E402
 
 BUDGET_P95_MS = 10.0
 CONDITIONS = ("quiet", "one_burner")
-STAGES = ("prepare", "mel", "network", "normalise")
+STAGES = ("prepare", "mel", "network", "normalise", "resemblyzer_prepare",
+          "resemblyzer_mel")
 DEFAULT_ENCODERS = "utterance/auto,partials/auto,utterance/float32,partials/float32"
+
+
+def _default_priority() -> None:
+    """In the burner's child process: the normal scheduler, nice 0."""
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 
 
 def _percentiles(values: list[float]) -> dict:
     return {"p50_ms": round(float(np.percentile(values, 50)), 2),
             "p95_ms": round(float(np.percentile(values, 95)), 2),
             "max_ms": round(float(np.max(values)), 2)}
+
+
+def _volume_normalised(encoder: SpeakerEncoder, samples: np.ndarray) -> np.ndarray:
+    """The encoder's input to the VAD trim (as SpeakerEncoder._prepared makes it)."""
+    wav = (np.asarray(samples, np.float64) / 32768.0).astype(np.float32)
+    return np.clip(encoder._audio.normalize_volume(wav, -30.0, increase_only=True), -1, 1)
 
 
 def _stage_times(gate: SpeakerGate, samples: np.ndarray) -> dict[str, float]:
@@ -74,6 +91,16 @@ def _stage_times(gate: SpeakerGate, samples: np.ndarray) -> dict[str, float]:
         start = time.perf_counter()
         embedding = encoder._embed_windows(windows)
         times["network"] = time.perf_counter() - start
+        # What resemblyzer's own functions take for the same two stages (the encoder
+        # repeats them bit for bit without their per-call set-up): volume normalisation
+        # and VAD trim; the mel spectrogram of the trimmed audio (the utterance scheme's
+        # input; partials pads it to 1.6 s first).
+        start = time.perf_counter()
+        encoder._audio.trim_long_silences(_volume_normalised(encoder, samples))
+        times["resemblyzer_prepare"] = time.perf_counter() - start
+        start = time.perf_counter()
+        encoder._audio.wav_to_mel_spectrogram(prepared)
+        times["resemblyzer_mel"] = time.perf_counter() - start
     start = time.perf_counter()
     raw = float(embedding @ gate.profile.embedding)
     gate.normaliser.normalise(raw, gate.profile_stats, embedding)
@@ -102,7 +129,8 @@ def measure(setting: str, waveforms: np.ndarray, block: int, burner_cpu: int | N
         for condition in CONDITIONS:
             burner = None
             if condition == "one_burner":
-                burner = subprocess.Popen(["yes"], stdout=subprocess.DEVNULL)
+                burner = subprocess.Popen(  # at the default priority, whatever ours is
+                    ["yes"], stdout=subprocess.DEVNULL, preexec_fn=_default_priority)
                 if burner_cpu is not None:
                     os.sched_setaffinity(burner.pid, {burner_cpu})
                 time.sleep(0.2)  # let it take its core
@@ -140,7 +168,9 @@ def markdown(report: dict) -> str:
              f"Whole gate (SpeakerGate.decide) per 1 s utterance, one torch thread, "
              f"{report['utterances']} clips; budget p95 <= {BUDGET_P95_MS:g} ms. "
              f"{report['machine']['processor']}, {report['machine']['cpu_count']} cores, "
-             f"native bfloat16: {report['native_bfloat16']}.", "",
+             f"native bfloat16: {report['native_bfloat16']}; gate pinned to core "
+             f"{report['gate_cpu']}, burner to {report['burner_cpu']}, gate "
+             f"{'under SCHED_FIFO' if report['realtime'] else 'at normal priority'}.", "",
              "| encoder | quiet p50 / p95 | one burner p50 / p95 | its CPU time, burner: "
              "p50 / p95 | load (quiet, burner) |", "| --- | --- | --- | --- | --- |"]
     for row in report["settings"].values():
@@ -171,10 +201,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--utterances", type=int, default=300)
     parser.add_argument("--block", type=int, default=50,
                         help="utterances per alternating quiet/burner block (default 50)")
+    parser.add_argument("--realtime", action="store_true",
+                        help="run the gate under SCHED_FIFO (needs root): on a shared "
+                             "machine the others' jobs then leave the gate's core to it, "
+                             "while the burner still loads the other core")
     parser.add_argument("--no-pin", action="store_true",
                         help="do not pin the gate and the burner to two different cores")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
+    if args.realtime:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
     # The gate on one core, the burner on another: "one core busy" means the other one.
     cores = sorted(os.sched_getaffinity(0))
     burner_cpu = None
@@ -192,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
               "utterances": len(waveforms) - 5, "torch_threads": torch.get_num_threads(),
               "native_bfloat16": native_bfloat16(),
               "gate_cpu": cores[0] if burner_cpu is not None else None,
-              "burner_cpu": burner_cpu,
+              "burner_cpu": burner_cpu, "realtime": args.realtime,
               "machine": {"processor": platform.processor() or platform.machine(),
                           "cpu_count": os.cpu_count(), "python": platform.python_version(),
                           "torch": torch.__version__},
