@@ -657,6 +657,24 @@ def test_enroll_add_appends_clips_to_the_existing_profile(voices, tmp_path, caps
     assert "added folder" in grown.source
 
 
+def test_enroll_add_keeps_the_profiles_window_scheme_unless_told(voices, tmp_path, capsys):
+    """A partials profile (the default before) grows with partials embeddings: the
+    default scheme changed, the profile's did not."""
+    out = tmp_path / "voice_profile.json"
+    assert enroll_command.run(_enroll_args(from_folder=voices, speaker="espeak", out=out,
+                                           window_scheme="partials",
+                                           precision="float32")) == 0
+    assert enroll_command.run(_enroll_args(from_folder=voices, speaker="espeak", out=out,
+                                           add=True)) == 0, capsys.readouterr().err
+    grown = VoiceProfile.load(out)
+    assert grown.encoder_name == "resemblyzer-ge2e/partials/float32"
+    assert grown.n_utterances == 2 * len(WORDS)
+    capsys.readouterr()
+    assert enroll_command.run(_enroll_args(from_folder=voices, speaker="espeak", out=out,
+                                           add=True, window_scheme="utterance")) == 2
+    assert "same --window-scheme/--precision" in capsys.readouterr().err
+
+
 def test_enroll_add_to_a_format_1_profile_says_to_start_anew(voices, tmp_path, capsys,
                                                              encoder):
     out = tmp_path / "voice_profile.json"

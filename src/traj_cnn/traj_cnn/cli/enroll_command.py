@@ -82,13 +82,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "utterance needs to pass the gate (default: the evaluated one "
                              "for the encoder and the number of clips, from "
                              "bench/speaker_gate_eval.py)")
-    parser.add_argument("--window-scheme", choices=WINDOW_SCHEMES,
-                        default=DEFAULT_WINDOW_SCHEME,
+    parser.add_argument("--window-scheme", choices=WINDOW_SCHEMES, default=None,
                         help=f"encoder window scheme (default {DEFAULT_WINDOW_SCHEME}, which "
-                             "keeps the gate's latency budget; 'partials' is resemblyzer's "
-                             "own 1.6 s windows: ~1.5x the time, about as accurate)")
-    parser.add_argument("--precision", choices=PRECISIONS, default="auto",
-                        help="encoder precision (default auto: bfloat16 where the CPU has it)")
+                             "keeps the gate's latency budget, or with --add the profile's; "
+                             "'partials' is resemblyzer's own 1.6 s windows: ~1.5x the "
+                             "time, about as accurate)")
+    parser.add_argument("--precision", choices=PRECISIONS, default=None,
+                        help="encoder precision (default auto: bfloat16 where the CPU has "
+                             "it, or with --add the profile's)")
 
 
 def folder_utterances(folder: pathlib.Path, speaker: str | None
@@ -242,7 +243,11 @@ def _enroll(args: argparse.Namespace) -> int:
                            "clips to it, or --out elsewhere")
     if args.speaker is not None and args.from_folder is None:
         raise TrajCnnError("--speaker goes with --from-folder")
-    encoder = SpeakerEncoder(args.window_scheme, args.precision)
+    scheme, precision = args.window_scheme, args.precision
+    if previous is not None:  # --add: the profile's encoder unless told otherwise
+        _, old_scheme, old_precision = (previous.encoder_name.split("/") + ["", ""])[:3]
+        scheme, precision = scheme or old_scheme, precision or old_precision
+    encoder = SpeakerEncoder(scheme or DEFAULT_WINDOW_SCHEME, precision or "auto")
     if previous is not None and (previous.encoder_name, previous.encoder_version) != (
             encoder.name, encoder.version):
         raise TrajCnnError(f"{out} was made with {previous.encoder_name} "
