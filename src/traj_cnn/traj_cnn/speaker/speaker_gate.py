@@ -18,21 +18,22 @@ Window schemes (bench/speaker_gate_eval.py, bench/results/speaker_gate.json; lat
 bench/speaker_gate_latency.py, bench/results/speaker_gate_latency.json): ``utterance``
 (default) runs the LSTM once over the utterance's own VAD-trimmed frames (~70 for a
 one-second word); ``partials`` is resemblyzer's own, 1.6 s windows, so a one-second word
-is zero-padded to 160 frames and the LSTM, which is most of the time, runs twice as
-long. With AS-norm and 5 clips both meet FA <= 3 % at FR <= 10 % on speakers the gate
-never met; ``utterance`` is the one that keeps the 10 ms p95 budget with margin on a
-busy 2-core machine (~4 ms p50 in bfloat16). Longer utterances go through partials in
-both. bfloat16 halves the LSTM's time on a CPU with native bfloat16 and moves embeddings
-by a cosine of 0.996-0.999, hence ``precision="auto"``; without it float32 ``utterance``
-is the fastest setting. The normalisation adds ~0.1 ms.
+is zero-padded to 160 frames and the LSTM, which is most of the time, takes ~1.5-2
+times as long. With AS-norm and 5 clips both meet FA <= 3 % at FR <= 10 % on speakers the
+gate never met; ``utterance`` is the one that keeps the 10 ms p95 budget with margin on
+this 2-core machine with the other core busy (~4-5 ms p50, ~7 ms p95 in bfloat16 when
+the gate has its core). Longer utterances go through partials in both. bfloat16 halves
+the LSTM's time on a CPU with native bfloat16 and moves embeddings by a cosine of
+0.996-0.999, hence ``precision="auto"``; without it float32 ``utterance`` is the fastest
+setting. The normalisation adds ~0.1 ms.
 
 Score: the cosine similarity of the utterance's embedding and the profile's (the
 normalised mean of the enrollment embeddings; GE2E embeddings pass a ReLU, so cosines
 lie in [0, 1]) is the *raw* score. The gate decides on the *normalised* score: AS-norm
 of the raw score against the cohort of other voices shipped in the package
-(traj_cnn.speaker.speaker_cohort), in units of cohort standard deviations, so one threshold means
-the same for every profile. Audio with nothing to embed (under 0.1 s, digital silence)
-scores raw 0.0, normalised -inf, which every threshold rejects.
+(traj_cnn.speaker.speaker_cohort), in units of cohort standard deviations, so one
+threshold means the same for every profile. Audio with nothing to embed (under 0.1 s,
+digital silence) scores raw 0.0, normalised -inf, which every threshold rejects.
 
 Enrollment quality: the mean of the enrollment clips' mutual cosines says how alike the
 clips are; profiles whose clips are spread (a noisy room, several voices, a cough)
