@@ -1,6 +1,6 @@
 """traj_cnn_node's start-up time and resident memory, started as `ros2 run` starts it.
 
-    source env.sh && python bench/node_startup.py [--runs 5] [--home DIR]
+    source env.sh && python bench/node_startup.py [--runs 5] [--home DIR --name STEM]
 
 Each run executes the installed entry point (``install/traj_cnn/lib/traj_cnn/
 traj_cnn_node``, what ``ros2 run traj_cnn traj_cnn_node`` runs) with default parameters,
@@ -95,7 +95,10 @@ def main() -> None:
     parser.add_argument("--runs", type=int, default=5)
     parser.add_argument("--settle-s", type=float, default=3.0)
     parser.add_argument("--timeout-s", type=float, default=120.0)
-    parser.add_argument("--home", default=None, help="HOME for the node (default: empty)")
+    parser.add_argument("--home", default=None, help="HOME for the node (default: empty); "
+                        "one with a voice profile starts the speaker gate")
+    parser.add_argument("--name", default="node_startup",
+                        help="results file stem in bench/results (default node_startup)")
     args = parser.parse_args()
     if not ENTRY_POINT.exists():
         raise SystemExit(f"{ENTRY_POINT} missing: build first (make setup)")
@@ -107,10 +110,10 @@ def main() -> None:
                for key in runs[0]}
     baselines = {label: [baseline(code) for _ in range(3)]
                  for label, code in BASELINES.items()}
-    gate = "auto" if args.home else "auto, no profile (off)"
+    gate = f"auto, HOME={args.home}" if args.home else "auto, no profile (off)"
     result = {"runs": runs, "summary": summary, "baselines": baselines, "speaker_gate": gate,
               "machine": machine_notes()}
-    write_json(RESULTS_DIR / "node_startup.json", result)
+    write_json(RESULTS_DIR / f"{args.name}.json", result)
     rows = ["| measure | median | min | max |", "| --- | ---: | ---: | ---: |"]
     for key, label in (("startup_s", "start-up to model line (s)"),
                        ("rss_at_ready_mib", "resident memory at ready (MiB)"),
@@ -128,7 +131,7 @@ def main() -> None:
             f"{args.runs} runs of the installed entry point, default parameters, speaker gate "
             f"{result['speaker_gate']}; load average {load[0]:.1f} at the end.\n\n"
             + "\n".join(rows) + "\n")
-    (RESULTS_DIR / "node_startup.md").write_text(text)
+    (RESULTS_DIR / f"{args.name}.md").write_text(text)
     print(text)
 
 
