@@ -55,6 +55,20 @@ from traj_cnn.training.personalization import (
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
+def _counts(report: dict, vocabulary: Vocabulary) -> dict[str, int]:
+    """Clip counts behind a report's command accuracy and false-activation rate, so folds
+    pool by clips rather than by averaging rates."""
+    command_words = {w for w in vocabulary.words if np.any(vocabulary.trajectory(w) > 0)}
+    commands = sum(v["clips"] for w, v in report["per_word_accuracy"].items()
+                   if w in command_words)
+    right = sum(round(v["clips"] * v["accuracy"]) for w, v in
+                report["per_word_accuracy"].items() if w in command_words)
+    relaxed = report["n_clips"] - sum(v["clips"] for v in report["per_word_accuracy"].values())
+    false = round((report["false_activation_rate"] or 0.0) * relaxed)
+    return {"commands": commands, "commands_right": right, "relaxed": relaxed,
+            "false_activations": false}
+
+
 def main() -> int:
     """Run the measurement; 0 on success."""
     parser = argparse.ArgumentParser(description=__doc__,
@@ -71,12 +85,19 @@ def main() -> int:
     parser.add_argument("--base-epochs", type=int, default=20)
     parser.add_argument("--replay-per-word", type=int, default=64)
     parser.add_argument("--replay-relaxed", type=int, default=400)
+    parser.add_argument("--replay-placements", type=int, default=3)
     parser.add_argument("--train", default="auto")
     parser.add_argument("--learning-rate", type=float, default=1e-3)
     parser.add_argument("--anchor-weight", type=float, default=0.0)
+    parser.add_argument("--distill", type=float, default=0.0)
+    parser.add_argument("--take-share", type=float, default=0.2)
+    parser.add_argument("--other-share", type=float, default=0.45)
+    parser.add_argument("--expand-channels", type=int, default=32)
+    parser.add_argument("--draws", type=int, default=1,
+                        help="independent draws of the k takes (other speakers) per fold")
     parser.add_argument("--base-cache", type=pathlib.Path,
                         help="keep the base heads here and reuse them on the next run")
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--out", type=pathlib.Path,
                         default=ROOT / "bench" / "results" / "personalize_new_word.json")
     args = parser.parse_args()
@@ -134,17 +155,17 @@ def main() -> int:
                                 normaliser, base_vocabulary, {}, None, front_end)
         replay = select_replay(crop(train_set.maps, frames).astype(np.float16),
                                train_set.words, base_vocabulary, args.replay_per_word,
-                               args.replay_relaxed, seed=fold)
-        # candidate takes: one clip per training-fold speaker of the new word
+                               args.replay_relaxed, seed=fold,
+                               placements=args.replay_placements)
+        # candidate takes: one clip per training-fold speaker of the new word; draw d
+        # deals the speakers in its own random order
         candidates = np.flatnonzero((folds != fold) & (words == args.word))
-        rng = np.random.default_rng([fold, 5])
-        by_speaker: dict[str, int] = {}
-        for i in rng.permutation(candidates):
-            by_speaker.setdefault(real.clips[i].speaker, int(i))
-        speakers = list(by_speaker.values())
+        base_cmd = _counts(base_old, vocabulary)
         row = {"fold": fold, "base_training_seconds": base_seconds,
                "test_speakers": len({c.speaker for c in test_old.clips}),
                "test_new_word_clips": len(test_new.clips), "test_old_clips": len(test_old.clips),
+               "test_command_clips": base_cmd["commands"],
+               "test_relaxed_clips": base_cmd["relaxed"],
                "replay_clips": len(replay.words), "replay_kib": replay.size_bytes / 1024,
                "base": {"command_accuracy": base_old["command_accuracy"],
                         "false_activation_rate": base_old["false_activation_rate"],
@@ -152,53 +173,104 @@ def main() -> int:
                             np.abs(base_new - target) <= 0.25, axis=1)))},
                "k": {}}
         for k in args.ks:
-            if k > len(speakers):
-                print(f"fold {fold}: only {len(speakers)} speakers of {args.word!r}; "
-                      f"skipping k={k}", file=sys.stderr)
-                continue
-            chosen = [real.clips[i] for i in speakers[:k]]
-            started = time.monotonic()
-            waves = load_waveforms(chosen).astype(np.float64)
-            takes = embed_takes(front_end, {args.word: list(waves)},
-                                {args.word: [c.path for c in chosen]}, frames, args.variants,
-                                normaliser, bank, seed=0)
-            model, summary = personalize_head(
-                checkpoint, vocabulary, takes.maps, replay,
-                PersonalizeConfig(steps=args.steps, train=args.train, seed=fold,
-                                  learning_rate=args.learning_rate,
-                                  anchor_weight=args.anchor_weight))
-            seconds = time.monotonic() - started
-            old = report_for(predict_maps(model, normaliser, crop(test_old.maps[0], frames)),
-                             test_old, vocabulary)
-            new = predict_maps(model, normaliser, crop(test_new.maps[0], frames))
-            entry = {
-                "takes_used": sum(m.shape[1] for m in takes.maps.values()),
-                "takes_refused": [(p.path.name, p.reason) for p in takes.problems],
-                "new_word_accuracy": float(np.mean(np.all(np.abs(new - target) <= 0.25,
-                                                          axis=1))),
-                "command_accuracy": old["command_accuracy"],
-                "false_activation_rate": old["false_activation_rate"],
-                "command_accuracy_change": old["command_accuracy"]
-                - base_old["command_accuracy"],
-                "false_activation_change": old["false_activation_rate"]
-                - base_old["false_activation_rate"],
-                "seconds_total": seconds, "seconds_embedding_takes": takes.seconds,
-                "seconds_fine_tune": summary["fine_tune_seconds"],
-            }
-            row["k"][str(k)] = entry
-            print(f"fold {fold} k={k}: {json.dumps(entry)}", file=sys.stderr, flush=True)
+            entries = []
+            for draw in range(args.draws):
+                rng = np.random.default_rng([fold, 5] if draw == 0 else [fold, 5, draw])
+                by_speaker: dict[str, int] = {}
+                for i in rng.permutation(candidates):
+                    by_speaker.setdefault(real.clips[i].speaker, int(i))
+                speakers = list(by_speaker.values())
+                if k > len(speakers):
+                    print(f"fold {fold}: only {len(speakers)} speakers of {args.word!r}; "
+                          f"skipping k={k}", file=sys.stderr)
+                    break
+                chosen = [real.clips[i] for i in speakers[:k]]
+                started = time.monotonic()
+                waves = load_waveforms(chosen).astype(np.float64)
+                takes = embed_takes(front_end, {args.word: list(waves)},
+                                    {args.word: [c.path for c in chosen]}, frames,
+                                    args.variants, normaliser, bank, seed=0)
+                model, summary = personalize_head(
+                    checkpoint, vocabulary, takes.maps, replay,
+                    PersonalizeConfig(steps=args.steps, train=args.train, seed=fold + 100 * draw,
+                                      learning_rate=args.learning_rate,
+                                      anchor_weight=args.anchor_weight,
+                                      distill=args.distill, take_share=args.take_share,
+                                      other_share=args.other_share,
+                                      expand_channels=args.expand_channels))
+                seconds = time.monotonic() - started
+                old = report_for(predict_maps(model, normaliser,
+                                              crop(test_old.maps[0], frames)),
+                                 test_old, vocabulary)
+                new = predict_maps(model, normaliser, crop(test_new.maps[0], frames))
+                new_ok = np.all(np.abs(new - target) <= 0.25, axis=1)
+                counts = _counts(old, vocabulary)
+                entry = {
+                    "draw": draw,
+                    "takes_used": sum(m.shape[1] for m in takes.maps.values()),
+                    "takes_refused": [(p.path.name, p.reason) for p in takes.problems],
+                    "new_word_accuracy": float(np.mean(new_ok)),
+                    "new_word_right": int(new_ok.sum()),
+                    "command_accuracy": old["command_accuracy"],
+                    "false_activation_rate": old["false_activation_rate"],
+                    "commands_right": counts["commands_right"],
+                    "false_activations": counts["false_activations"],
+                    "command_accuracy_change": old["command_accuracy"]
+                    - base_old["command_accuracy"],
+                    "false_activation_change": old["false_activation_rate"]
+                    - base_old["false_activation_rate"],
+                    "fired_words": old["relaxed"]["fired_words"],
+                    "per_word_accuracy": {w: v["accuracy"] for w, v in
+                                          old["per_word_accuracy"].items()},
+                    "seconds_total": seconds, "seconds_embedding_takes": takes.seconds,
+                    "seconds_fine_tune": summary["fine_tune_seconds"],
+                }
+                entries.append(entry)
+                print(f"fold {fold} k={k} draw {draw}: {json.dumps(entry)}", file=sys.stderr,
+                      flush=True)
+            if entries:
+                row["k"][str(k)] = entries
         results.append(row)
     summary_k = {}
     for k in args.ks:
-        rows = [r["k"][str(k)] for r in results if str(k) in r["k"]]
-        if rows:
-            summary_k[str(k)] = {key: float(np.mean([r[key] for r in rows])) for key in (
-                "new_word_accuracy", "command_accuracy_change", "false_activation_change",
-                "seconds_total")}
+        rows = [(r, e) for r in results for e in r["k"].get(str(k), [])]
+        if not rows:
+            continue
+        n_draws = len(rows)
+        commands = sum(r["test_command_clips"] for r, _ in rows)
+        relaxed = sum(r["test_relaxed_clips"] for r, _ in rows)
+        new_clips = sum(r["test_new_word_clips"] for r, _ in rows)
+        base_right = sum(r["base"]["command_accuracy"] * r["test_command_clips"]
+                         for r, _ in rows)
+        base_false = sum(r["base"]["false_activation_rate"] * r["test_relaxed_clips"]
+                         for r, _ in rows)
+        after_right = sum(e["commands_right"] for _, e in rows)
+        after_false = sum(e["false_activations"] for _, e in rows)
+        summary_k[str(k)] = {
+            "folds": sorted({r["fold"] for r, _ in rows}), "personalisations": n_draws,
+            "pooled_new_word_accuracy": sum(e["new_word_right"] for _, e in rows) / new_clips,
+            "pooled_base_command_accuracy": base_right / commands,
+            "pooled_command_accuracy": after_right / commands,
+            "pooled_command_accuracy_change": (after_right - base_right) / commands,
+            "pooled_base_false_activation_rate": base_false / relaxed,
+            "pooled_false_activation_rate": after_false / relaxed,
+            "pooled_false_activation_change": (after_false - base_false) / relaxed,
+            "command_clips_per_draw": commands / n_draws,
+            "relaxed_clips_per_draw": relaxed / n_draws,
+            "worst_fold_command_accuracy_change": min(
+                float(np.mean([e["command_accuracy_change"] for e in r2["k"][str(k)]]))
+                for r2 in results if str(k) in r2["k"]),
+            "mean_seconds_total": float(np.mean([e["seconds_total"] for _, e in rows])),
+            "max_seconds_total": float(np.max([e["seconds_total"] for _, e in rows])),
+        }
     out = {"command": " ".join(["python", "bench/personalize_new_word.py", *sys.argv[1:]]),
            "word": args.word, "trajectory": args.trajectory, "variants": args.variants,
            "steps": args.steps, "learning_rate": args.learning_rate,
            "anchor_weight": args.anchor_weight, "train": args.train,
+           "distill": args.distill, "expand_channels": args.expand_channels,
+           "take_share": args.take_share,
+           "other_share": args.other_share, "draws": args.draws,
+           "replay_placements": args.replay_placements,
            "replay_per_word": args.replay_per_word, "replay_relaxed": args.replay_relaxed,
            "threads": args.threads, "folds": results,
            "summary": summary_k}

@@ -14,10 +14,13 @@ import torch
 from tone_corpus import tone_clip, write_tone_corpus
 from traj_cnn.cli import personalize_command
 from traj_cnn.datasets.speech_commands import load_clip
+from traj_cnn.runtime.checkpoint import load_checkpoint
+from traj_cnn.runtime.heads import TemporalConvHead
 from traj_cnn.runtime.inference import TrajectoryPredictor
 from traj_cnn.training.embedding_training import EmbeddingTrainConfig, load_data, train_final
 from traj_cnn.training.personalization import (
     ReplaySet,
+    expand_head,
     level_problem,
     outlier_takes,
     replay_path_for,
@@ -51,8 +54,7 @@ def _personalize(monkeypatch, tmp_path, **options):
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     parser = argparse.ArgumentParser()
     personalize_command.add_arguments(parser)
-    argv = ["--no-progress", "--threads", "1", "--steps", "200", "--variants", "3",
-            "--learning-rate", "3e-3"]
+    argv = ["--no-progress", "--threads", "1", "--variants", "3"]  # the shipped method
     for key, value in options.items():
         argv += [f"--{key.replace('_', '-')}", str(value)]
     return personalize_command.run(parser.parse_args(argv))
@@ -81,17 +83,43 @@ def test_a_new_word_from_six_takes_is_learnt_and_the_old_words_kept(base, tmp_pa
     assert out.is_file() and replay_path_for(out).is_file()
     predictor = TrajectoryPredictor.from_checkpoint(out)
     assert "yes" in predictor.vocabulary and "zero" in predictor.vocabulary
-    # fresh clips (other draws, other "speakers") of the new word and two old ones
+    # fresh clips (other draws, other "speakers") of the new word and two old ones the
+    # base gets right: "one" (900 Hz) is the old command nearest the new tone, the one a
+    # forgetful method loses first (fine-tuning the whole head at lr 3e-2 gets 0 of 6)
     fresh = tmp_path / "fresh"
     _write(fresh, "yes", [tone_clip(NEW_HZ, rng) for _ in range(6)], "spk99zz")
     _write(fresh, "zero", [tone_clip(400.0, rng) for _ in range(6)], "spk99zz")
-    _write(fresh, "on", [tone_clip(1600.0, rng) for _ in range(6)], "spk99zz")
+    _write(fresh, "one", [tone_clip(900.0, rng) for _ in range(6)], "spk99zz")
     assert _accuracy(model, fresh, "zero") >= 5 / 6  # the base got them right
+    assert _accuracy(model, fresh, "one") >= 5 / 6
+    assert _accuracy(model, fresh, "yes") == 0.0  # and did not know the new word
     assert _accuracy(out, fresh, "yes") >= 5 / 6
     assert _accuracy(out, fresh, "zero") >= 5 / 6
-    assert _accuracy(out, fresh, "on") >= 4 / 6
+    assert _accuracy(out, fresh, "one") >= 5 / 6
     replay = ReplaySet.load(replay_path_for(out))
     assert "yes" in replay.words  # the next personalisation replays the new word too
+    # the shipped method widens the head and leaves every old weight as it was
+    old_head, new_head = load_checkpoint(model).model, load_checkpoint(out).model
+    width = old_head.channels
+    assert new_head.channels > width
+    assert torch.equal(new_head.conv1.weight[:width], old_head.conv1.weight)
+    assert torch.equal(new_head.conv2.weight[:width, :width], old_head.conv2.weight)
+    assert torch.equal(new_head.output.weight[:, :width], old_head.output.weight)
+    assert not new_head.conv2.weight[:width, width:].any()
+
+
+def test_a_widened_head_answers_as_its_base_until_trained():
+    torch.manual_seed(0)
+    base_head = TemporalConvHead((96, 16), channels=24).eval()
+    wide, fixed = expand_head(base_head, 8)
+    wide.eval()
+    maps = torch.randn(32, 96, 16)
+    assert wide.channels == 32
+    assert torch.equal(wide(maps), base_head(maps))
+    assert bool(fixed["conv1.weight"][:24].all()) and not fixed["conv1.weight"][24:].any()
+    assert bool(fixed["output.weight"][:, :24].all())
+    assert not fixed["output.weight"][:, 24:].any()
+    assert bool(fixed["output.bias"].all())
 
 
 def test_bad_takes_are_refused_with_their_reasons(base, tmp_path, monkeypatch, capsys):

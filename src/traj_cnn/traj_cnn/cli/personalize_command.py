@@ -53,11 +53,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--variants", type=int, default=8,
                         help="augmented placements per take (default 8)")
     parser.add_argument("--steps", type=int, default=300, help="fine-tuning steps (default 300)")
-    parser.add_argument("--learning-rate", type=float, default=1e-3,
-                        help="peak learning rate, cosine decay (default 1e-3)")
-    parser.add_argument("--train", choices=("auto", "head", "output"), default="auto",
-                        help="layers to fine-tune: the whole head, or only its output layer "
-                             "(auto: head with takes, output for a trajectory-only change)")
+    parser.add_argument("--learning-rate", type=float, default=None,
+                        help="peak learning rate, cosine decay (default 1e-3; 3e-3 when only "
+                             "the output layer learns)")
+    parser.add_argument("--train", choices=("auto", "expand", "head", "upper", "output"),
+                        default="auto",
+                        help="what learns: expand (the old head frozen, --expand-channels "
+                             "new channels beside it; the old words' answers can only change "
+                             "through them), head (fine-tune every layer), upper (conv2 and "
+                             "output), output (last layer); auto: expand with takes, output "
+                             "for a trajectory-only change")
+    parser.add_argument("--expand-channels", type=int, default=32,
+                        help="new channels per layer for --train expand (default 32)")
+    parser.add_argument("--distill", type=float, default=0.0,
+                        help="weight in [0, 1] of the base model's own outputs in the replay "
+                             "targets of unchanged words (default 0: labels)")
+    parser.add_argument("--replay-placements", type=int, default=3,
+                        help="placements per clip when building a replay set from --data "
+                             "(default 3)")
     parser.add_argument("--seed", type=int, default=0, help="random seed")
     parser.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -122,9 +135,10 @@ def _replay_from(checkpoint, args: argparse.Namespace, frames: int):
     cache = EmbeddingCache(checkpoint.front_end, default_cache_dir(), _noise_bank(args.data),
                            0, not args.no_progress)
     clips = [c for d in args.data for c in SpeechCommandsFolder(d).split("all")]
-    loaded = load_set(cache, clips, 1, False, "replay")
+    loaded = load_set(cache, clips, max(0, args.replay_placements - 1), False, "replay")
     return select_replay(crop(loaded.maps, frames).astype(np.float16), loaded.words,
-                         checkpoint.vocabulary, seed=args.seed)
+                         checkpoint.vocabulary, seed=args.seed,
+                         placements=args.replay_placements)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -159,8 +173,8 @@ def _run(args: argparse.Namespace) -> int:
     )
 
     started = time.monotonic()
-    if args.variants < 0 or args.threads < 1:
-        raise TrajCnnError("--variants must be >= 0 and --threads >= 1")
+    if args.variants < 0 or args.threads < 1 or args.replay_placements < 1:
+        raise TrajCnnError("--variants must be >= 0, --threads and --replay-placements >= 1")
     torch.set_num_threads(args.threads)
     model_path = args.model or default_model_path()
     checkpoint = load_checkpoint(model_path)
@@ -227,7 +241,8 @@ def _run(args: argparse.Namespace) -> int:
         return 1
 
     config = PersonalizeConfig(steps=args.steps, train=args.train, seed=args.seed,
-                               learning_rate=args.learning_rate)
+                               learning_rate=args.learning_rate, distill=args.distill,
+                               expand_channels=args.expand_channels)
     bar = tqdm(total=config.steps, desc="fine-tuning head", unit="step",
                disable=args.no_progress, file=sys.stderr, leave=False)
     model, summary = personalize_head(checkpoint, vocabulary, takes_maps, replay, config,

@@ -107,10 +107,12 @@ def replay_path_for(model_path: str | pathlib.Path) -> pathlib.Path:
 
 
 def select_replay(maps: np.ndarray, words: Sequence[str], vocabulary: Vocabulary,
-                  per_word: int = 64, relaxed: int = 400, seed: int = 0) -> ReplaySet:
+                  per_word: int = 64, relaxed: int = 400, seed: int = 0,
+                  placements: int = 1) -> ReplaySet:
     """A compact replay from (variants, clips, 96, frames) maps: up to ``per_word`` clips
     of each vocabulary word and ``relaxed`` of everything else (unknown words, silence),
-    each clip's variant drawn at random so the set holds clean and augmented placements."""
+    each clip under ``placements`` distinct variants drawn at random (clean and augmented
+    placements), so the set holds (up to) ``placements`` maps per chosen clip."""
     rng = np.random.default_rng([seed, 7])
     words = list(words)
     chosen: list[int] = []
@@ -120,9 +122,11 @@ def select_replay(maps: np.ndarray, words: Sequence[str], vocabulary: Vocabulary
     others = np.flatnonzero([w not in vocabulary for w in words])
     chosen += list(rng.permutation(others)[:relaxed])
     chosen_index = np.array(sorted(chosen), dtype=np.int64)
-    variant = rng.integers(0, maps.shape[0], size=chosen_index.size)
-    return ReplaySet(np.asarray(maps[variant, chosen_index], np.float16),
-                     [words[i] for i in chosen_index])
+    count = max(1, min(int(placements), maps.shape[0]))
+    variants = np.stack([rng.permutation(maps.shape[0])[:count] for _ in chosen_index])
+    rows = np.repeat(chosen_index, count)
+    return ReplaySet(np.asarray(maps[variants.reshape(-1), rows], np.float16),
+                     [words[i] for i in rows])
 
 
 # --------------------------------------------------------------------------------------
@@ -288,6 +292,11 @@ def embed_takes(front_end: Any, waves: Mapping[str, Sequence[np.ndarray]],
 # Fine-tuning
 
 
+TRAIN_MODES = ("auto", "head", "upper", "output", "expand")
+_TRAINED_PREFIXES = {"head": ("conv1.", "conv2.", "output."), "upper": ("conv2.", "output."),
+                     "output": ("output.",)}
+
+
 @dataclasses.dataclass
 class PersonalizeConfig:
     """How the head is fine-tuned."""
@@ -296,23 +305,34 @@ class PersonalizeConfig:
     batch_size: int = 128
     take_share: float = 0.2  # share of each batch drawn from the takes
     other_share: float = 0.45  # share of the replay part drawn from relaxed clips
-    learning_rate: float = 1e-3
+    learning_rate: float | None = None  # peak, cosine decay; None: 1e-3, or 3e-3 when
+    # only the output layer learns (a trajectory-only change: few weights, no takes)
     weight_decay: float = 1e-4
     anchor_weight: float = 0.0  # L2 pull of the head's weights towards the base model's
-    train: str = "auto"  # "head" (all head layers), "output" (last layer), auto: head
-    # when there are takes, output for a trajectory-only change
+    distill: float = 0.0  # weight of the base model's own outputs in the replay targets
+    # of unchanged words (learning without forgetting); 0: labels only, 1: outputs only
+    train: str = "auto"  # "expand": the old head frozen, ``expand_channels`` new channels
+    # beside it (:func:`expand_head`); "head" (all head layers), "upper" (conv2 + output,
+    # conv1 frozen), "output" (last layer); auto: expand with takes, output for a
+    # trajectory-only change
+    expand_channels: int = 32
     seed: int = 0
 
     def validate(self) -> None:
         """Raise TrajCnnError for values that cannot work."""
-        if self.steps < 1 or self.batch_size < 2 or self.learning_rate <= 0:
+        if self.steps < 1 or self.batch_size < 2 or (self.learning_rate is not None
+                                                      and self.learning_rate <= 0):
             raise TrajCnnError("need steps >= 1, batch size >= 2 and a positive learning rate")
         if not 0 < self.take_share < 1 or not 0 < self.other_share < 1:
             raise TrajCnnError("take and other shares must be in (0, 1)")
         if self.anchor_weight < 0:
             raise TrajCnnError("the anchor weight cannot be negative")
-        if self.train not in ("auto", "head", "output"):
-            raise TrajCnnError("--train is auto, head or output")
+        if not 0.0 <= self.distill <= 1.0:
+            raise TrajCnnError("--distill must be in [0, 1]")
+        if self.expand_channels < 1:
+            raise TrajCnnError("--expand-channels must be >= 1")
+        if self.train not in TRAIN_MODES:
+            raise TrajCnnError(f"--train is one of {', '.join(TRAIN_MODES)}")
 
 
 def _replay_weights(words: Sequence[str], vocabulary: Vocabulary, other_share: float
@@ -326,6 +346,60 @@ def _replay_weights(words: Sequence[str], vocabulary: Vocabulary, other_share: f
             share = other_share if group == OTHER else (1 - other_share) / max(1, len(present))
             weights[member] = share / member.sum()
     return weights / weights.sum()
+
+
+def expand_head(model: TemporalConvHead, extra: int, seed: int = 0
+                ) -> tuple[TemporalConvHead, dict[str, torch.Tensor]]:
+    """A wider copy of ``model`` that computes exactly what it computed, plus ``extra``
+    new channels in both convolutions that only the new output weights read.
+
+    Why: fine-tuning the old weights moves the old words' answers for voices the replay
+    does not cover; here the old channels, their weights and the output's old columns
+    stay as they were (a residual adapter inside the same architecture, so the
+    checkpoint is an ordinary, wider temporal_conv head). The new channels read the
+    old first-layer code and the input; the old channels never read them. The new
+    output columns start at zero, so before training the wider head answers exactly as
+    the base. Returns the head and, per parameter name, a mask of the entries that must
+    stay fixed (restore them after every optimiser step)."""
+    old_c = model.channels
+    torch.manual_seed(seed)
+    wide = TemporalConvHead(model.in_shape, old_c + extra, model.dropout_rate,
+                            model.aux_classes)
+    fixed: dict[str, torch.Tensor] = {}
+    with torch.no_grad():
+        wide.conv1.weight[:old_c] = model.conv1.weight
+        wide.conv1.bias[:old_c] = model.conv1.bias
+        wide.conv2.weight[:old_c, :old_c] = model.conv2.weight
+        wide.conv2.weight[:old_c, old_c:] = 0.0  # the old channels never read the new
+        wide.conv2.bias[:old_c] = model.conv2.bias
+        wide.output.weight[:, :old_c] = model.output.weight
+        wide.output.weight[:, old_c:] = 0.0
+        wide.output.bias[:] = model.output.bias
+        if model.aux is not None and wide.aux is not None:
+            wide.aux.weight[:, :old_c] = model.aux.weight
+            wide.aux.weight[:, old_c:] = 0.0
+            wide.aux.bias[:] = model.aux.bias
+    for name, parameter in wide.named_parameters():
+        mask = torch.zeros_like(parameter, dtype=torch.bool)
+        if name.startswith(("conv1.", "conv2.")):
+            mask[:old_c] = True
+        elif name == "output.weight":
+            mask[:, :old_c] = True
+        else:  # output bias, auxiliary classifier
+            mask[:] = True
+        fixed[name] = mask
+    return wide, fixed
+
+
+def _eval_outputs(model: torch.nn.Module, maps: np.ndarray, batch: int = 512) -> np.ndarray:
+    """Eval-mode outputs of already normalised maps."""
+    was_training = model.training
+    model.eval()
+    with torch.inference_mode():
+        out = np.concatenate([model(torch.from_numpy(maps[i:i + batch])).numpy()
+                              for i in range(0, len(maps), batch)])
+    model.train(was_training)
+    return out.astype(np.float32)
 
 
 def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
@@ -358,26 +432,45 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
                            f"(96, {frames})")
     mode = config.train
     if mode == "auto":
-        mode = "head" if take_words else "output"
-    model = copy.deepcopy(checkpoint.model)
-    for name, parameter in model.named_parameters():
-        parameter.requires_grad = mode == "head" or name.startswith("output.")
+        mode = "expand" if take_words else "output"
+    peak_lr = config.learning_rate or (3e-3 if mode == "output" else 1e-3)
+    fixed: dict[str, torch.Tensor] = {}
+    if mode == "expand":
+        model, fixed = expand_head(checkpoint.model, config.expand_channels, config.seed)
+        for name, parameter in model.named_parameters():
+            parameter.requires_grad = not bool(fixed[name].all())
+    else:
+        model = copy.deepcopy(checkpoint.model)
+        for name, parameter in model.named_parameters():
+            parameter.requires_grad = name.startswith(_TRAINED_PREFIXES[mode])
     if model.aux is not None:
         for parameter in model.aux.parameters():
             parameter.requires_grad = False
+    named = dict(model.named_parameters())
+    restore = [(named[n], m, named[n].detach().clone()) for n, m in fixed.items()
+               if named[n].requires_grad and bool(m.any())]
     torch.manual_seed(config.seed)
     rng = np.random.default_rng([config.seed, 19])
     normaliser = checkpoint.normaliser
     replay_maps = normaliser.apply(np.asarray(replay.maps, np.float32))
     replay_targets = np.stack([vocabulary.trajectory(w) for w in replay.words]).astype(
         np.float32)
+    if config.distill > 0:
+        # learning without forgetting: where the word's meaning is unchanged, the target
+        # leans on what the base model itself answered (what the user had), not only the
+        # label; words added or given a new trajectory keep their labels
+        kept = np.array([w not in change.added and w not in change.changed
+                         for w in replay.words])
+        base_out = _eval_outputs(checkpoint.model, replay_maps)
+        replay_targets[kept] = ((1.0 - config.distill) * replay_targets[kept]
+                                + config.distill * base_out[kept])
     replay_p = _replay_weights(replay.words, vocabulary, config.other_share)
     take_maps = {w: normaliser.apply(np.asarray(takes[w][..., -frames:], np.float32))
                  for w in take_words}
     n_takes = int(round(config.batch_size * config.take_share)) if take_words else 0
     trained = [(p, p.detach().clone()) for p in model.parameters() if p.requires_grad]
     optimiser = torch.optim.AdamW([p for p, _ in trained],
-                                  lr=config.learning_rate, weight_decay=config.weight_decay)
+                                  lr=peak_lr, weight_decay=config.weight_decay)
     started = time.monotonic()
     losses = []
     model.train()
@@ -396,7 +489,7 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
                 take = rng.integers(0, maps.shape[1], size=count)
                 inputs.append(maps[variant, take])
                 targets.append(np.repeat(vocabulary.trajectory(word)[None], count, axis=0))
-        lr = config.learning_rate * 0.5 * (1 + math.cos(math.pi * step / config.steps))
+        lr = peak_lr * 0.5 * (1 + math.cos(math.pi * step / config.steps))
         for group in optimiser.param_groups:
             group["lr"] = lr
         output = model(torch.from_numpy(np.concatenate(inputs)))
@@ -408,6 +501,10 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
         optimiser.zero_grad(set_to_none=True)
         total.backward()
         optimiser.step()
+        if restore:
+            with torch.no_grad():
+                for parameter, mask, start in restore:
+                    parameter[mask] = start[mask]
         losses.append(float(loss.item()))
         if progress:
             progress(1)
@@ -416,7 +513,8 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
         parameter.requires_grad = True
     summary = {
         "added": change.added, "changed": change.changed, "removed": change.removed,
-        "trained": mode, "steps": config.steps,
+        "trained": mode, "steps": config.steps, "learning_rate": peak_lr,
+        "channels": {"before": checkpoint.model.channels, "after": model.channels},
         "takes": {w: int(takes[w].shape[1]) for w in take_words},
         "take_variants": {w: int(takes[w].shape[0]) for w in take_words},
         "replay_clips": len(replay.words),
