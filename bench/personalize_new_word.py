@@ -49,6 +49,7 @@ from traj_cnn.training.personalization import (
     PersonalizeConfig,
     embed_takes,
     personalize_head,
+    replay_rows,
     select_replay,
 )
 
@@ -92,6 +93,7 @@ def main() -> int:
     parser.add_argument("--distill", type=float, default=0.0)
     parser.add_argument("--take-share", type=float, default=0.2)
     parser.add_argument("--other-share", type=float, default=0.45)
+    parser.add_argument("--silence-weight", type=float, default=0.0)
     parser.add_argument("--expand-channels", type=int, default=32)
     parser.add_argument("--draws", type=int, default=1,
                         help="independent draws of the k takes (other speakers) per fold")
@@ -157,6 +159,17 @@ def main() -> int:
                                train_set.words, base_vocabulary, args.replay_per_word,
                                args.replay_relaxed, seed=fold,
                                placements=args.replay_placements)
+        # inner validation, inside the training folds only (for choosing a method without
+        # the scored fold's speakers): relaxed clips the replay does not hold, and clips of
+        # the new word from training speakers whose take was not used
+        held = set(replay_rows(train_set.maps.shape[0], train_set.words, base_vocabulary,
+                               args.replay_per_word, args.replay_relaxed, fold,
+                               args.replay_placements)[0].tolist())
+        inner_relaxed = [i for i, w in enumerate(train_set.words)
+                         if w not in vocabulary and i not in held]
+        inner_maps = crop(train_set.maps[0, inner_relaxed], frames)
+        inner_base_fa = float(np.mean(np.any(predict_maps(head, normaliser, inner_maps) > 0.5,
+                                             axis=1)))
         # candidate takes: one clip per training-fold speaker of the new word; draw d
         # deals the speakers in its own random order
         candidates = np.flatnonzero((folds != fold) & (words == args.word))
@@ -197,6 +210,7 @@ def main() -> int:
                                       anchor_weight=args.anchor_weight,
                                       distill=args.distill, take_share=args.take_share,
                                       other_share=args.other_share,
+                                      silence_weight=args.silence_weight,
                                       expand_channels=args.expand_channels))
                 seconds = time.monotonic() - started
                 old = report_for(predict_maps(model, normaliser,
@@ -204,6 +218,12 @@ def main() -> int:
                                  test_old, vocabulary)
                 new = predict_maps(model, normaliser, crop(test_new.maps[0], frames))
                 new_ok = np.all(np.abs(new - target) <= 0.25, axis=1)
+                used = {c.speaker for c in chosen}
+                inner_new = [int(i) for i in candidates if real.clips[i].speaker not in used]
+                inner_new_out = predict_maps(model, normaliser, crop(real.maps[0, inner_new],
+                                                                     frames))
+                inner_fa = float(np.mean(np.any(predict_maps(model, normaliser, inner_maps)
+                                                > 0.5, axis=1)))
                 counts = _counts(old, vocabulary)
                 entry = {
                     "draw": draw,
@@ -220,6 +240,11 @@ def main() -> int:
                     "false_activation_change": old["false_activation_rate"]
                     - base_old["false_activation_rate"],
                     "fired_words": old["relaxed"]["fired_words"],
+                    "inner_new_word_accuracy": float(np.mean(np.all(
+                        np.abs(inner_new_out - target) <= 0.25, axis=1))),
+                    "inner_new_word_clips": len(inner_new),
+                    "inner_false_activation_change": inner_fa - inner_base_fa,
+                    "inner_relaxed_clips": len(inner_relaxed),
                     "per_word_accuracy": {w: v["accuracy"] for w, v in
                                           old["per_word_accuracy"].items()},
                     "seconds_total": seconds, "seconds_embedding_takes": takes.seconds,
@@ -260,6 +285,10 @@ def main() -> int:
             "worst_fold_command_accuracy_change": min(
                 float(np.mean([e["command_accuracy_change"] for e in r2["k"][str(k)]]))
                 for r2 in results if str(k) in r2["k"]),
+            "inner_new_word_accuracy": float(np.mean([e["inner_new_word_accuracy"]
+                                                      for _, e in rows])),
+            "inner_false_activation_change": float(np.mean(
+                [e["inner_false_activation_change"] for _, e in rows])),
             "mean_seconds_total": float(np.mean([e["seconds_total"] for _, e in rows])),
             "max_seconds_total": float(np.max([e["seconds_total"] for _, e in rows])),
         }
@@ -269,7 +298,8 @@ def main() -> int:
            "anchor_weight": args.anchor_weight, "train": args.train,
            "distill": args.distill, "expand_channels": args.expand_channels,
            "take_share": args.take_share,
-           "other_share": args.other_share, "draws": args.draws,
+           "other_share": args.other_share, "silence_weight": args.silence_weight,
+           "draws": args.draws,
            "replay_placements": args.replay_placements,
            "replay_per_word": args.replay_per_word, "replay_relaxed": args.replay_relaxed,
            "threads": args.threads, "folds": results,

@@ -13,11 +13,14 @@ trajectories only needs no takes.
 Each take is checked first (empty, too quiet, clipped, no word found by the utterance
 detector, unlike the word's other takes); a bad take is refused with its reason and
 left out, and a word left with fewer than 3 good takes stops the run. The front end
-stays frozen; the head is fine-tuned on the takes (each under ``--variants`` augmented
-placements) mixed with the model's replay set (``--replay``, default ``MODEL.replay.npz``
-beside the model; or built from the old words' clips with ``--data DIR``). The new
-checkpoint carries its vocabulary (so `speech-hand eval --model` and the node use it),
-and its replay set is written beside it (``OUT.replay.npz``) so personalisations chain.
+stays frozen; with takes the head is widened (``--train expand``: every old weight kept,
+``--expand-channels`` new channels that only new output weights read) and the new
+channels are trained on the takes (each under ``--variants`` augmented placements) mixed
+with the model's replay set (``--replay``, default ``MODEL.replay.npz`` beside the model;
+or built from the old words' clips with ``--data DIR``); a trajectory-only change trains
+the output layer on the relabelled replay. The new checkpoint carries its vocabulary (so
+`speech-hand eval --model` and the node use it), and its replay set is written beside it
+(``OUT.replay.npz``) so personalisations chain (each widening adds its channels).
 """
 
 from __future__ import annotations
@@ -284,6 +287,10 @@ def _run(args: argparse.Namespace) -> int:
     extra = takes_replay({w: m for w, m in takes_maps.items() if m.shape[1]})
     replay_out = ReplaySet.join([replay] + ([extra] if extra else [])).save(
         replay_path_for(path))
+    width = summary["channels"]
+    if width["after"] != width["before"]:
+        lines.append(f"  head widened from {width['before']} to {width['after']} channels; its "
+                     f"old weights are unchanged")
     print("\n".join(lines))
     print(f"trained {summary['trained']} for {summary['steps']} steps in "
           f"{time.monotonic() - started:.0f} s; wrote {path} and {replay_out}")

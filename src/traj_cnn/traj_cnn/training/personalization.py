@@ -2,12 +2,19 @@
 
 Why this is cheap: the front end (Google's speech_embedding) is frozen, so a take costs
 its embedding maps once (the evaluation placement plus ``variants`` augmented ones, as in
-training: :func:`traj_cnn.runtime.embedding_feature.place_clip`), and fine-tuning touches only
-the small trajectory head. Ten takes are few, so every batch mixes them with a *replay*
-set: stored embedding maps of the words the model already knows (and of relaxed words
-and silence), labelled with the *new* vocabulary. The replay is what keeps the old words
-from being forgotten, and it is also all a trajectory-only change needs: relabel, train
-the output layer, no takes.
+training: :func:`traj_cnn.runtime.embedding_feature.place_clip`), and training touches only
+the small trajectory head. Ten takes are few, so every batch mixes them with a *replay* set:
+stored embedding maps of the words the model already knows (and of relaxed words and
+silence), labelled with the *new* vocabulary. A trajectory-only change needs nothing
+else: relabel, train the output layer, no takes.
+
+Why the head is widened, not fine-tuned, for a new word: fine-tuning every head weight
+on takes + replay kept the replay right but moved the old words' answers for voices the
+replay does not hold (-6.1 points of command accuracy on unseen speakers, 5 folds;
+``src/traj_cnn/results/PERSONALIZATION_CARD.md``). :func:`expand_head` instead keeps
+every old weight and adds new channels that only the new output columns read, so the
+old words can change only where the new channels fire, and the replay teaches them not
+to fire there (-0.1 points).
 
 A replay set (:class:`ReplaySet`) is float16 maps plus their words in one ``.npz``, kept
 beside the checkpoint (``model.replay.npz`` for ``model.pt``); ``personalize`` writes the
@@ -113,6 +120,17 @@ def select_replay(maps: np.ndarray, words: Sequence[str], vocabulary: Vocabulary
     of each vocabulary word and ``relaxed`` of everything else (unknown words, silence),
     each clip under ``placements`` distinct variants drawn at random (clean and augmented
     placements), so the set holds (up to) ``placements`` maps per chosen clip."""
+    rows, variants = replay_rows(maps.shape[0], words, vocabulary, per_word, relaxed, seed,
+                                 placements)
+    return ReplaySet(np.asarray(maps[variants, rows], np.float16),
+                     [list(words)[i] for i in rows])
+
+
+def replay_rows(n_variants: int, words: Sequence[str], vocabulary: Vocabulary,
+                per_word: int = 64, relaxed: int = 400, seed: int = 0, placements: int = 1
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """The clip and variant index of each map :func:`select_replay` picks (so a bench can
+    tell the clips the replay holds from those it does not)."""
     rng = np.random.default_rng([seed, 7])
     words = list(words)
     chosen: list[int] = []
@@ -122,11 +140,9 @@ def select_replay(maps: np.ndarray, words: Sequence[str], vocabulary: Vocabulary
     others = np.flatnonzero([w not in vocabulary for w in words])
     chosen += list(rng.permutation(others)[:relaxed])
     chosen_index = np.array(sorted(chosen), dtype=np.int64)
-    count = max(1, min(int(placements), maps.shape[0]))
-    variants = np.stack([rng.permutation(maps.shape[0])[:count] for _ in chosen_index])
-    rows = np.repeat(chosen_index, count)
-    return ReplaySet(np.asarray(maps[variants.reshape(-1), rows], np.float16),
-                     [words[i] for i in rows])
+    count = max(1, min(int(placements), n_variants))
+    variants = np.stack([rng.permutation(n_variants)[:count] for _ in chosen_index])
+    return np.repeat(chosen_index, count), variants.reshape(-1)
 
 
 # --------------------------------------------------------------------------------------
@@ -316,6 +332,8 @@ class PersonalizeConfig:
     # conv1 frozen), "output" (last layer); auto: expand with takes, output for a
     # trajectory-only change
     expand_channels: int = 32
+    silence_weight: float = 0.0  # expand only: penalty on what the new channels add to
+    # the output logits on replay maps of unchanged words (they should add nothing there)
     seed: int = 0
 
     def validate(self) -> None:
@@ -329,6 +347,8 @@ class PersonalizeConfig:
             raise TrajCnnError("the anchor weight cannot be negative")
         if not 0.0 <= self.distill <= 1.0:
             raise TrajCnnError("--distill must be in [0, 1]")
+        if self.silence_weight < 0:
+            raise TrajCnnError("--silence-weight cannot be negative")
         if self.expand_channels < 1:
             raise TrajCnnError("--expand-channels must be >= 1")
         if self.train not in TRAIN_MODES:
@@ -465,6 +485,9 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
         replay_targets[kept] = ((1.0 - config.distill) * replay_targets[kept]
                                 + config.distill * base_out[kept])
     replay_p = _replay_weights(replay.words, vocabulary, config.other_share)
+    replay_kept = np.array([w not in change.added and w not in change.changed
+                            for w in replay.words])
+    old_width = checkpoint.model.channels
     take_maps = {w: normaliser.apply(np.asarray(takes[w][..., -frames:], np.float32))
                  for w in take_words}
     n_takes = int(round(config.batch_size * config.take_share)) if take_words else 0
@@ -492,9 +515,16 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
         lr = peak_lr * 0.5 * (1 + math.cos(math.pi * step / config.steps))
         for group in optimiser.param_groups:
             group["lr"] = lr
-        output = model(torch.from_numpy(np.concatenate(inputs)))
+        hidden = model.pooled(torch.from_numpy(np.concatenate(inputs)))
+        output = torch.sigmoid(model.output(hidden))
         loss = functional.mse_loss(output, torch.from_numpy(np.concatenate(targets)))
         total = loss
+        if fixed and config.silence_weight:
+            # the new channels' share of the logits on replay maps of unchanged words
+            quiet = torch.from_numpy(replay_kept[index])
+            added = hidden[:len(index), old_width:] @ model.output.weight[:, old_width:].T
+            if bool(quiet.any()):
+                total = total + config.silence_weight * torch.mean(added[quiet] ** 2)
         if config.anchor_weight:
             total = loss + config.anchor_weight * sum(
                 torch.sum((p - start) ** 2) for p, start in trained)
