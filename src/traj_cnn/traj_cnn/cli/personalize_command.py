@@ -55,7 +55,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="build the replay set from these Speech Commands-layout folders")
     parser.add_argument("--variants", type=int, default=8,
                         help="augmented placements per take (default 8)")
-    parser.add_argument("--steps", type=int, default=300, help="fine-tuning steps (default 300)")
+    parser.add_argument("--steps", type=int, default=300, help="training steps (default 300)")
     parser.add_argument("--learning-rate", type=float, default=None,
                         help="peak learning rate, cosine decay (default 1e-3; 3e-3 when only "
                              "the output layer learns)")
@@ -246,7 +246,7 @@ def _run(args: argparse.Namespace) -> int:
     config = PersonalizeConfig(steps=args.steps, train=args.train, seed=args.seed,
                                learning_rate=args.learning_rate, distill=args.distill,
                                expand_channels=args.expand_channels)
-    bar = tqdm(total=config.steps, desc="fine-tuning head", unit="step",
+    bar = tqdm(total=config.steps, desc="training head", unit="step",
                disable=args.no_progress, file=sys.stderr, leave=False)
     model, summary = personalize_head(checkpoint, vocabulary, takes_maps, replay, config,
                                       bar.update)

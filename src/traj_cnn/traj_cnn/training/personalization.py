@@ -10,11 +10,11 @@ else: relabel, train the output layer, no takes.
 
 Why the head is widened, not fine-tuned, for a new word: fine-tuning every head weight
 on takes + replay kept the replay right but moved the old words' answers for voices the
-replay does not hold (-6.1 points of command accuracy on unseen speakers, 5 folds;
-``src/traj_cnn/results/PERSONALIZATION_CARD.md``). :func:`expand_head` instead keeps
+replay does not hold (-6.1 points of command accuracy on unseen speakers, 5 folds, 10
+takes; ``src/traj_cnn/results/PERSONALIZATION_CARD.md``). :func:`expand_head` keeps
 every old weight and adds new channels that only the new output columns read, so the
 old words can change only where the new channels fire, and the replay teaches them not
-to fire there (-0.1 points).
+to fire there (-0.7 points).
 
 A replay set (:class:`ReplaySet`) is float16 maps plus their words in one ``.npz``, kept
 beside the checkpoint (``model.replay.npz`` for ``model.pt``); ``personalize`` writes the
