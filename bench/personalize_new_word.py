@@ -95,6 +95,9 @@ def main() -> int:
     parser.add_argument("--other-share", type=float, default=0.45)
     parser.add_argument("--silence-weight", type=float, default=0.0)
     parser.add_argument("--expand-channels", type=int, default=32)
+    parser.add_argument("--nested", action="store_true",
+                        help="leave each --folds fold out and score the next fold instead "
+                             "(choosing a method without the outer fold's speakers)")
     parser.add_argument("--draws", type=int, default=1,
                         help="independent draws of the k takes (other speakers) per fold")
     parser.add_argument("--base-cache", type=pathlib.Path,
@@ -126,12 +129,19 @@ def main() -> int:
                                   epochs=args.base_epochs, progress=False)
     results = []
     for fold in args.folds:
-        train_index = np.flatnonzero((folds != fold) & (words != args.word))
-        test_old = real.subset(np.flatnonzero((folds == fold) & (words != args.word)))
-        test_new = real.subset(np.flatnonzero((folds == fold) & (words == args.word)))
+        # --nested: fold ``fold`` is left out altogether (it is the one a final run
+        # scores); the base learns on 3 folds and is scored on the next fold, so a method
+        # can be chosen on unseen speakers without ever touching the outer fold's
+        scored = (fold + 1) % args.cv_folds if args.nested else fold
+        usable = folds != fold if args.nested else np.ones(len(folds), dtype=bool)
+        learn = usable & (folds != scored)
+        train_index = np.flatnonzero(learn & (words != args.word))
+        test_old = real.subset(np.flatnonzero((folds == scored) & (words != args.word)))
+        test_new = real.subset(np.flatnonzero((folds == scored) & (words == args.word)))
         train_set = real.subset(train_index)
         started = time.monotonic()
-        cached = (args.base_cache / f"base-{args.word}-{args.cv_folds}-{fold}-"
+        tag = f"nested{scored}-" if args.nested else ""
+        cached = (args.base_cache / f"base-{args.word}-{args.cv_folds}-{tag}{fold}-"
                   f"{args.base_epochs}.pt") if args.base_cache else None
         if cached is not None and cached.is_file():
             stored = torch.load(cached, weights_only=True)
@@ -172,9 +182,9 @@ def main() -> int:
                                              axis=1)))
         # candidate takes: one clip per training-fold speaker of the new word; draw d
         # deals the speakers in its own random order
-        candidates = np.flatnonzero((folds != fold) & (words == args.word))
+        candidates = np.flatnonzero(learn & (words == args.word))
         base_cmd = _counts(base_old, vocabulary)
-        row = {"fold": fold, "base_training_seconds": base_seconds,
+        row = {"fold": fold, "scored_fold": scored, "base_training_seconds": base_seconds,
                "test_speakers": len({c.speaker for c in test_old.clips}),
                "test_new_word_clips": len(test_new.clips), "test_old_clips": len(test_old.clips),
                "test_command_clips": base_cmd["commands"],
@@ -299,7 +309,7 @@ def main() -> int:
            "distill": args.distill, "expand_channels": args.expand_channels,
            "take_share": args.take_share,
            "other_share": args.other_share, "silence_weight": args.silence_weight,
-           "draws": args.draws,
+           "draws": args.draws, "nested": args.nested,
            "replay_placements": args.replay_placements,
            "replay_per_word": args.replay_per_word, "replay_relaxed": args.replay_relaxed,
            "threads": args.threads, "folds": results,
