@@ -88,7 +88,8 @@ def main() -> int:
     parser.add_argument("--replay-relaxed", type=int, default=400)
     parser.add_argument("--replay-placements", type=int, default=3)
     parser.add_argument("--train", default="auto")
-    parser.add_argument("--learning-rate", type=float, default=1e-3)
+    parser.add_argument("--learning-rate", type=float, default=None,
+                        help="default: the shipped one for --train (PersonalizeConfig)")
     parser.add_argument("--anchor-weight", type=float, default=0.0)
     parser.add_argument("--distill", type=float, default=0.0)
     parser.add_argument("--take-share", type=float, default=0.2)

@@ -57,8 +57,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="augmented placements per take (default 8)")
     parser.add_argument("--steps", type=int, default=300, help="training steps (default 300)")
     parser.add_argument("--learning-rate", type=float, default=None,
-                        help="peak learning rate, cosine decay (default 1e-3; 3e-3 when only "
-                             "the output layer learns)")
+                        help="peak learning rate, cosine decay (default 3e-3 for expand and "
+                             "output, 1e-3 when old weights are fine-tuned: head, upper)")
     parser.add_argument("--train", choices=("auto", "expand", "head", "upper", "output"),
                         default="auto",
                         help="what learns: expand (the old head frozen, --expand-channels "

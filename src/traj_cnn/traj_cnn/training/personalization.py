@@ -14,7 +14,7 @@ replay does not hold (-6.1 points of command accuracy on unseen speakers, 5 fold
 takes; ``src/traj_cnn/results/PERSONALIZATION_CARD.md``). :func:`expand_head` keeps
 every old weight and adds new channels that only the new output columns read, so the
 old words can change only where the new channels fire, and the replay teaches them not
-to fire there (-0.7 points).
+to fire there (-0.5 points).
 
 A replay set (:class:`ReplaySet`) is float16 maps plus their words in one ``.npz``, kept
 beside the checkpoint (``model.replay.npz`` for ``model.pt``); ``personalize`` writes the
@@ -321,8 +321,8 @@ class PersonalizeConfig:
     batch_size: int = 128
     take_share: float = 0.2  # share of each batch drawn from the takes
     other_share: float = 0.45  # share of the replay part drawn from relaxed clips
-    learning_rate: float | None = None  # peak, cosine decay; None: 1e-3, or 3e-3 when
-    # only the output layer learns (a trajectory-only change: few weights, no takes)
+    learning_rate: float | None = None  # peak, cosine decay; None: 3e-3 for new weights
+    # or the output layer ("expand", "output"), 1e-3 when old weights are fine-tuned
     weight_decay: float = 1e-4
     anchor_weight: float = 0.0  # L2 pull of the head's weights towards the base model's
     distill: float = 0.0  # weight of the base model's own outputs in the replay targets
@@ -453,7 +453,7 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
     mode = config.train
     if mode == "auto":
         mode = "expand" if take_words else "output"
-    peak_lr = config.learning_rate or (3e-3 if mode == "output" else 1e-3)
+    peak_lr = config.learning_rate or (3e-3 if mode in ("expand", "output") else 1e-3)
     fixed: dict[str, torch.Tensor] = {}
     if mode == "expand":
         model, fixed = expand_head(checkpoint.model, config.expand_channels, config.seed)
