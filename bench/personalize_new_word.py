@@ -96,6 +96,10 @@ def main() -> int:
     parser.add_argument("--other-share", type=float, default=0.45)
     parser.add_argument("--silence-weight", type=float, default=0.0)
     parser.add_argument("--expand-channels", type=int, default=32)
+    parser.add_argument("--relaxed-weight", type=float, default=None,
+                        help="default: PersonalizeConfig's")
+    parser.add_argument("--hard-negatives", type=float, default=None,
+                        help="default: PersonalizeConfig's")
     parser.add_argument("--nested", action="store_true",
                         help="leave each --folds fold out and score the next fold instead "
                              "(choosing a method without the outer fold's speakers)")
@@ -125,6 +129,10 @@ def main() -> int:
                  args.word: [float(v) for v in args.trajectory.split(",")]}
     vocabulary = Vocabulary(new_words)
     folds = speaker_folds(real.clips, args.cv_folds, 0)
+    tuning = {name: getattr(args, name) for name in ("relaxed_weight", "hard_negatives")
+              if getattr(args, name) is not None}
+    tuning = {**{name: getattr(PersonalizeConfig(), name) for name in
+                 ("relaxed_weight", "hard_negatives")}, **tuning}
     words = np.array(real.words)
     config = EmbeddingTrainConfig(data_dirs=[args.data], out_dir=pathlib.Path("unused"),
                                   epochs=args.base_epochs, progress=False)
@@ -222,7 +230,8 @@ def main() -> int:
                                       distill=args.distill, take_share=args.take_share,
                                       other_share=args.other_share,
                                       silence_weight=args.silence_weight,
-                                      expand_channels=args.expand_channels))
+                                      expand_channels=args.expand_channels,
+                                      **tuning))
                 seconds = time.monotonic() - started
                 old = report_for(predict_maps(model, normaliser,
                                               crop(test_old.maps[0], frames)),
@@ -308,6 +317,7 @@ def main() -> int:
            "steps": args.steps, "learning_rate": args.learning_rate,
            "anchor_weight": args.anchor_weight, "train": args.train,
            "distill": args.distill, "expand_channels": args.expand_channels,
+           **tuning,
            "take_share": args.take_share,
            "other_share": args.other_share, "silence_weight": args.silence_weight,
            "draws": args.draws, "nested": args.nested,

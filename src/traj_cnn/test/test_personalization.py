@@ -14,12 +14,16 @@ import torch
 from tone_corpus import tone_clip, write_tone_corpus
 from traj_cnn.cli import personalize_command
 from traj_cnn.datasets.speech_commands import load_clip
+from traj_cnn.errors import TrajCnnError
 from traj_cnn.runtime.checkpoint import load_checkpoint
 from traj_cnn.runtime.heads import TemporalConvHead
 from traj_cnn.runtime.inference import TrajectoryPredictor
 from traj_cnn.training.embedding_training import EmbeddingTrainConfig, load_data, train_final
 from traj_cnn.training.personalization import (
+    HARD_FRACTION,
+    PersonalizeConfig,
     ReplaySet,
+    _hard_weights,
     expand_head,
     level_problem,
     outlier_takes,
@@ -120,6 +124,32 @@ def test_a_widened_head_answers_as_its_base_until_trained():
     assert bool(fixed["output.weight"][:, :24].all())
     assert not fixed["output.weight"][:, 24:].any()
     assert bool(fixed["output.bias"].all())
+
+
+def test_hard_negatives_put_their_share_on_the_relaxed_clips_answered_most():
+    torch.manual_seed(0)
+    head = TemporalConvHead((96, 16), channels=8).eval()
+    maps = np.random.default_rng(0).standard_normal((60, 96, 16)).astype(np.float32)
+    relaxed = np.arange(60) >= 20  # 40 relaxed rows, 20 of command words
+    base_p = np.full(60, 1 / 60)
+    weights = _hard_weights(head, maps, relaxed, base_p, 0.5)
+    assert weights.sum() == pytest.approx(1.0)
+    assert np.allclose(weights[:20], base_p[:20])  # command rows untouched
+    assert weights[relaxed].sum() == pytest.approx(base_p[relaxed].sum())
+    with torch.inference_mode():
+        score = head(torch.from_numpy(maps[20:])).numpy().max(axis=1)
+    hard = 20 + np.argsort(-score)[:int(np.ceil(HARD_FRACTION * 40))]
+    # half of the relaxed mass on the hardest tenth, the other half spread as before
+    assert weights[hard].sum() == pytest.approx(0.5 * 40 / 60 + 0.5 * 4 / 60)
+    assert weights[hard].min() > weights[relaxed].max() / 2
+    assert np.allclose(_hard_weights(head, maps, relaxed, base_p, 0.0), base_p)
+
+
+@pytest.mark.parametrize("field, value", [("relaxed_weight", 0.0), ("relaxed_weight", -1.0),
+                                          ("hard_negatives", 1.0), ("hard_negatives", -0.1)])
+def test_bad_relaxed_weights_are_refused(field, value):
+    with pytest.raises(TrajCnnError):
+        PersonalizeConfig(**{field: value}).validate()
 
 
 def test_bad_takes_are_refused_with_their_reasons(base, tmp_path, monkeypatch, capsys):

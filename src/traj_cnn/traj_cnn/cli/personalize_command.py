@@ -71,6 +71,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--distill", type=float, default=0.0,
                         help="weight in [0, 1] of the base model's own outputs in the replay "
                              "targets of unchanged words (default 0: labels)")
+    parser.add_argument("--relaxed-weight", type=float, default=None,
+                        help="loss weight of the replay's relaxed clips (unknown words, "
+                             "silence) against the rest (default: the shipped one, "
+                             "PersonalizeConfig; 1 weighs every clip alike)")
+    parser.add_argument("--hard-negatives", type=float, default=None,
+                        help="share in [0, 1) of the relaxed replay draws given to the "
+                             "tenth of relaxed clips the head answers most strongly on "
+                             "(default: the shipped one, PersonalizeConfig; 0: uniform)")
     parser.add_argument("--replay-placements", type=int, default=3,
                         help="placements per clip when building a replay set from --data "
                              "(default 3)")
@@ -243,9 +251,11 @@ def _run(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 1
 
+    tuning = {name: getattr(args, name) for name in ("relaxed_weight", "hard_negatives")
+              if getattr(args, name) is not None}
     config = PersonalizeConfig(steps=args.steps, train=args.train, seed=args.seed,
                                learning_rate=args.learning_rate, distill=args.distill,
-                               expand_channels=args.expand_channels)
+                               expand_channels=args.expand_channels, **tuning)
     bar = tqdm(total=config.steps, desc="training head", unit="step",
                disable=args.no_progress, file=sys.stderr, leave=False)
     model, summary = personalize_head(checkpoint, vocabulary, takes_maps, replay, config,

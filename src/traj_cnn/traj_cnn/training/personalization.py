@@ -308,6 +308,8 @@ def embed_takes(front_end: Any, waves: Mapping[str, Sequence[np.ndarray]],
 # Fine-tuning
 
 
+HARD_EVERY = 50  # steps between re-scoring the relaxed replay for hard negatives
+HARD_FRACTION = 0.1  # the hardest tenth of the relaxed replay gets ``hard_negatives``
 TRAIN_MODES = ("auto", "head", "upper", "output", "expand")
 _TRAINED_PREFIXES = {"head": ("conv1.", "conv2.", "output."), "upper": ("conv2.", "output."),
                      "output": ("output.",)}
@@ -334,6 +336,11 @@ class PersonalizeConfig:
     expand_channels: int = 32
     silence_weight: float = 0.0  # expand only: penalty on what the new channels add to
     # the output logits on replay maps of unchanged words (they should add nothing there)
+    relaxed_weight: float = 1.0  # loss weight of replay rows of relaxed words (unknown
+    # words, silence): >1 makes a false activation cost more than a missed gesture
+    hard_negatives: float = 0.0  # share of the relaxed replay draws given to the relaxed
+    # clips the head answers most strongly on (re-scored every HARD_EVERY steps from
+    # the first third of training on); 0: relaxed clips drawn uniformly
     seed: int = 0
 
     def validate(self) -> None:
@@ -351,6 +358,10 @@ class PersonalizeConfig:
             raise TrajCnnError("--silence-weight cannot be negative")
         if self.expand_channels < 1:
             raise TrajCnnError("--expand-channels must be >= 1")
+        if not self.relaxed_weight > 0:
+            raise TrajCnnError("--relaxed-weight must be positive")
+        if not 0.0 <= self.hard_negatives < 1.0:
+            raise TrajCnnError("--hard-negatives must be in [0, 1)")
         if self.train not in TRAIN_MODES:
             raise TrajCnnError(f"--train is one of {', '.join(TRAIN_MODES)}")
 
@@ -365,6 +376,23 @@ def _replay_weights(words: Sequence[str], vocabulary: Vocabulary, other_share: f
         if member.any():
             share = other_share if group == OTHER else (1 - other_share) / max(1, len(present))
             weights[member] = share / member.sum()
+    return weights / weights.sum()
+
+
+def _hard_weights(model: torch.nn.Module, replay_maps: np.ndarray, relaxed: np.ndarray,
+                  base_p: np.ndarray, share: float) -> np.ndarray:
+    """Replay sampling weights that give ``share`` of the relaxed rows' probability to
+    the hardest ``HARD_FRACTION`` of them (highest finger output of the current head:
+    the clips closest to a false activation), the rest as in ``base_p``."""
+    rows = np.flatnonzero(relaxed)
+    if share <= 0 or rows.size == 0:
+        return base_p
+    score = _eval_outputs(model, replay_maps[rows]).max(axis=1)
+    hard = rows[np.argsort(-score)[:max(1, int(math.ceil(HARD_FRACTION * rows.size)))]]
+    mass = float(base_p[rows].sum())
+    weights = base_p.copy()
+    weights[rows] *= 1.0 - share
+    weights[hard] += share * mass / hard.size
     return weights / weights.sum()
 
 
@@ -487,6 +515,9 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
     replay_p = _replay_weights(replay.words, vocabulary, config.other_share)
     replay_kept = np.array([w not in change.added and w not in change.changed
                             for w in replay.words])
+    replay_relaxed = np.array([w not in vocabulary for w in replay.words])
+    row_weight = np.where(replay_relaxed, config.relaxed_weight, 1.0).astype(np.float32)
+    sample_p = replay_p
     old_width = checkpoint.model.channels
     take_maps = {w: normaliser.apply(np.asarray(takes[w][..., -frames:], np.float32))
                  for w in take_words}
@@ -498,9 +529,14 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
     losses = []
     model.train()
     for step in range(config.steps):
-        index = rng.choice(len(replay.words), size=config.batch_size - n_takes, p=replay_p)
+        if config.hard_negatives and step >= config.steps // 3 \
+                and (step - config.steps // 3) % HARD_EVERY == 0:
+            sample_p = _hard_weights(model, replay_maps, replay_relaxed, replay_p,
+                                     config.hard_negatives)
+        index = rng.choice(len(replay.words), size=config.batch_size - n_takes, p=sample_p)
         inputs = [replay_maps[index]]
         targets = [replay_targets[index]]
+        weights = [row_weight[index]]
         if n_takes:
             word_pick = rng.integers(0, len(take_words), size=n_takes)
             for k, word in enumerate(take_words):
@@ -512,12 +548,19 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
                 take = rng.integers(0, maps.shape[1], size=count)
                 inputs.append(maps[variant, take])
                 targets.append(np.repeat(vocabulary.trajectory(word)[None], count, axis=0))
+                weights.append(np.ones(count, np.float32))
         lr = peak_lr * 0.5 * (1 + math.cos(math.pi * step / config.steps))
         for group in optimiser.param_groups:
             group["lr"] = lr
         hidden = model.pooled(torch.from_numpy(np.concatenate(inputs)))
         output = torch.sigmoid(model.output(hidden))
-        loss = functional.mse_loss(output, torch.from_numpy(np.concatenate(targets)))
+        target_t = torch.from_numpy(np.concatenate(targets))
+        if config.relaxed_weight == 1.0:  # (kept bit-for-bit as before the weight existed)
+            loss = functional.mse_loss(output, target_t)
+        else:
+            batch_weight = torch.from_numpy(np.concatenate(weights))
+            row_loss = torch.mean((output - target_t) ** 2, dim=1)
+            loss = torch.sum(batch_weight * row_loss) / torch.sum(batch_weight)
         total = loss
         if fixed and config.silence_weight:
             # the new channels' share of the logits on replay maps of unchanged words
