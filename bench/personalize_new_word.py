@@ -47,6 +47,7 @@ from traj_cnn.training.embedding_training import (
 )
 from traj_cnn.training.personalization import (
     PersonalizeConfig,
+    ReplaySet,
     embed_takes,
     personalize_head,
     replay_rows,
@@ -87,6 +88,11 @@ def main() -> int:
     parser.add_argument("--replay-per-word", type=int, default=64)
     parser.add_argument("--replay-relaxed", type=int, default=400)
     parser.add_argument("--replay-placements", type=int, default=3)
+    parser.add_argument("--replay-synth", type=pathlib.Path,
+                        help="a TTS corpus (speech-hand synth) whose words outside the "
+                             "vocabulary and the new word join the replay as relaxed clips")
+    parser.add_argument("--replay-synth-clips", type=int, default=0,
+                        help="how many of its clips (each under --replay-placements)")
     parser.add_argument("--train", default="auto")
     parser.add_argument("--learning-rate", type=float, default=None,
                         help="default: the shipped one for --train (PersonalizeConfig)")
@@ -129,6 +135,14 @@ def main() -> int:
                  args.word: [float(v) for v in args.trajectory.split(",")]}
     vocabulary = Vocabulary(new_words)
     folds = speaker_folds(real.clips, args.cv_folds, 0)
+    synth_set = None
+    if args.replay_synth is not None and args.replay_synth_clips > 0:
+        pool = [c for c in SpeechCommandsFolder(args.replay_synth).split("all")
+                if c.word not in base_vocabulary and c.word != args.word]
+        pick = sorted(np.random.default_rng([0, 23]).permutation(len(pool))
+                      [:args.replay_synth_clips].tolist())
+        synth_set = load_set(cache, [pool[i] for i in pick],
+                             max(0, args.replay_placements - 1), True, "replay synth")
     tuning = {name: getattr(args, name) for name in ("relaxed_weight", "hard_negatives")
               if getattr(args, name) is not None}
     tuning = {**{name: getattr(PersonalizeConfig(), name) for name in
@@ -178,6 +192,11 @@ def main() -> int:
                                train_set.words, base_vocabulary, args.replay_per_word,
                                args.replay_relaxed, seed=fold,
                                placements=args.replay_placements)
+        if synth_set is not None:
+            replay = ReplaySet.join([replay, select_replay(
+                crop(synth_set.maps, frames).astype(np.float16), synth_set.words,
+                base_vocabulary, 0, len(synth_set.words), seed=fold,
+                placements=args.replay_placements)])
         # inner validation, inside the training folds only (for choosing a method without
         # the scored fold's speakers): relaxed clips the replay does not hold, and clips of
         # the new word from training speakers whose take was not used
@@ -323,6 +342,8 @@ def main() -> int:
            "draws": args.draws, "nested": args.nested,
            "replay_placements": args.replay_placements,
            "replay_per_word": args.replay_per_word, "replay_relaxed": args.replay_relaxed,
+           "replay_synth": str(args.replay_synth) if args.replay_synth else None,
+           "replay_synth_clips": args.replay_synth_clips,
            "threads": args.threads, "folds": results,
            "summary": summary_k}
     args.out.parent.mkdir(parents=True, exist_ok=True)
