@@ -152,6 +152,14 @@ def test_bad_relaxed_weights_are_refused(field, value):
         PersonalizeConfig(**{field: value}).validate()
 
 
+def test_a_bad_relaxed_weight_stops_the_command_before_any_work(tmp_path, monkeypatch,
+                                                                capsys):
+    code = _personalize(monkeypatch, tmp_path, model=tmp_path / "missing.pt",
+                        relaxed_weight=0, vocabulary=tmp_path / "v.yaml", out=tmp_path / "o.pt")
+    assert code == 2
+    assert "--relaxed-weight" in capsys.readouterr().err  # not the missing model
+
+
 def test_bad_takes_are_refused_with_their_reasons(base, tmp_path, monkeypatch, capsys):
     root, tones, model = base
     rng = np.random.default_rng(3)

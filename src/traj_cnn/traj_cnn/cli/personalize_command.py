@@ -186,6 +186,12 @@ def _run(args: argparse.Namespace) -> int:
     started = time.monotonic()
     if args.variants < 0 or args.threads < 1 or args.replay_placements < 1:
         raise TrajCnnError("--variants must be >= 0, --threads and --replay-placements >= 1")
+    tuning = {name: getattr(args, name) for name in ("relaxed_weight", "hard_negatives")
+              if getattr(args, name) is not None}
+    config = PersonalizeConfig(steps=args.steps, train=args.train, seed=args.seed,
+                               learning_rate=args.learning_rate, distill=args.distill,
+                               expand_channels=args.expand_channels, **tuning)
+    config.validate()  # before reading the model and embedding the takes
     torch.set_num_threads(args.threads)
     model_path = args.model or default_model_path()
     checkpoint = load_checkpoint(model_path)
@@ -251,11 +257,6 @@ def _run(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 1
 
-    tuning = {name: getattr(args, name) for name in ("relaxed_weight", "hard_negatives")
-              if getattr(args, name) is not None}
-    config = PersonalizeConfig(steps=args.steps, train=args.train, seed=args.seed,
-                               learning_rate=args.learning_rate, distill=args.distill,
-                               expand_channels=args.expand_channels, **tuning)
     bar = tqdm(total=config.steps, desc="training head", unit="step",
                disable=args.no_progress, file=sys.stderr, leave=False)
     model, summary = personalize_head(checkpoint, vocabulary, takes_maps, replay, config,
