@@ -95,8 +95,11 @@ def test_record_info_play_gives_back_the_same_messages(tmp_path):
         listener.got["/hand/joint_states"].clear()  # hand_sim is gone: only the replay now
         result = cli("bag", "play", str(bag))
         assert result.returncode == 0, result.stderr
-        assert listener.spin_until(lambda: len(listener.got["/hand/joint_states"]) >= 100, 30)
-        assert listener.got["/hand/joint_states"] == recorded
+        got = listener.got["/hand/joint_states"]
+        # Samples hand_sim sent before it stopped can still be waiting in this reader's
+        # queue (it was not spun since): they come first, and are live ones.
+        assert listener.spin_until(lambda: got[-100:] == recorded, 30), (len(got), result.stderr)
+        assert all(message in live for message in got[:-100])
     finally:
         listener.close()
 
