@@ -206,6 +206,8 @@ def run_play(args: argparse.Namespace) -> int:
 
     if args.rate <= 0:
         raise GraphCliError("--rate must be > 0")
+    if args.min_subscribers < 0 or not args.wait_for_subscribers_s >= 0:
+        raise GraphCliError("--min-subscribers and --wait-for-subscribers-s must be >= 0")
     summary = summarize(args.bag)
     topics = [absolute_topic(t) for t in args.topics]
     chosen = [t for t in summary.topics if not topics or t.topic in topics]

@@ -82,3 +82,13 @@ def test_echo_no_arr_prints_every_number_array_as_its_length():
     assert short["data"] == "<array of length 5>"
     assert short["layout"]["dim"][0]["label"] == "finger"  # messages in a list stay
     assert _shorten_arrays({"empty": []}) == {"empty": "<array of length 0>"}
+
+
+@pytest.mark.parametrize("option", [["--rate", "0"], ["--min-subscribers", "-1"],
+                                    ["--wait-for-subscribers-s", "nan"]])
+def test_bag_play_refuses_a_bad_pacing_option_before_reading_the_bag(option, tmp_path):
+    result = subprocess.run([sys.executable, "-m", "hand_bringup.cli", "bag", "play",
+                             str(tmp_path / "no_such_bag"), *option],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 1, result.stderr
+    assert "must be" in result.stderr and "Traceback" not in result.stderr
