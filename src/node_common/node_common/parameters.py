@@ -155,7 +155,7 @@ def undeclared_overrides(node: Node) -> str | None:
                      and not name.startswith(_RCLPY_PREFIXES))
     if not unknown:
         return None
-    declared = sorted(node._parameters)  # noqa: SLF001 - the same: no public listing
+    declared = sorted(node.get_parameters_by_prefix(""))
     hints = []
     for name in unknown:
         close = difflib.get_close_matches(name.split(".")[-1], declared, n=1)
