@@ -55,6 +55,9 @@ from traj_cnn.training.personalization import (
 )
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
+# PersonalizeConfig fields a flag may set (None: the config's default)
+TUNED = ("relaxed_weight", "hard_negatives", "ensemble", "additive", "synthetic_share",
+         "bag_takes")
 
 
 def _counts(report: dict, vocabulary: Vocabulary) -> dict[str, int]:
@@ -69,6 +72,30 @@ def _counts(report: dict, vocabulary: Vocabulary) -> dict[str, int]:
     false = round((report["false_activation_rate"] or 0.0) * relaxed)
     return {"commands": commands, "commands_right": right, "relaxed": relaxed,
             "false_activations": false}
+
+
+def _reference(train_set, test_old, test_new, vocabulary: Vocabulary, word: str,
+               config: EmbeddingTrainConfig, fold: int) -> dict:
+    """A head trained from scratch with the new word in its vocabulary, on every training
+    clip of it: what the word reaches when the model has all those speakers, not k takes."""
+    frames = config.embedding_frames
+    started = time.monotonic()
+    head, normaliser, _ = train_head(train_set, vocabulary, config, fold,
+                                     lambda m: print(m, file=sys.stderr))
+    old = report_for(predict_maps(head, normaliser, crop(test_old.maps[0], frames)),
+                     test_old, vocabulary)
+    new = predict_maps(head, normaliser, crop(test_new.maps[0], frames))
+    right = np.all(np.abs(new - vocabulary.trajectory(word)) <= 0.25, axis=1)
+    counts = _counts(old, vocabulary)
+    return {"new_word_clips_trained": int(sum(w == word for w in train_set.words)),
+            "new_word_speakers_trained": len({c.speaker for c in train_set.clips
+                                              if c.word == word}),
+            "new_word_accuracy": float(np.mean(right)), "new_word_right": int(right.sum()),
+            "command_accuracy": old["command_accuracy"],
+            "commands_right": counts["commands_right"],
+            "false_activation_rate": old["false_activation_rate"],
+            "false_activations": counts["false_activations"],
+            "seconds": time.monotonic() - started}
 
 
 def main() -> int:
@@ -106,9 +133,25 @@ def main() -> int:
                         help="default: PersonalizeConfig's")
     parser.add_argument("--hard-negatives", type=float, default=None,
                         help="default: PersonalizeConfig's")
+    parser.add_argument("--additive", action="store_true", default=None,
+                        help="keep the new output columns >= 0")
+    parser.add_argument("--synth-takes", type=pathlib.Path,
+                        help="a TTS corpus (speech-hand synth) with clips of the new word, "
+                             "added as synthetic takes")
+    parser.add_argument("--synth-takes-count", type=int, default=100)
+    parser.add_argument("--synthetic-share", type=float, default=None,
+                        help="default: PersonalizeConfig's")
+    parser.add_argument("--bag-takes", type=float, default=None,
+                        help="with --ensemble: share of the takes each member sees")
+    parser.add_argument("--ensemble", type=int, default=None,
+                        help="default: PersonalizeConfig's")
     parser.add_argument("--nested", action="store_true",
                         help="leave each --folds fold out and score the next fold instead "
                              "(choosing a method without the outer fold's speakers)")
+    parser.add_argument("--reference", action="store_true",
+                        help="also train, per fold, a head whose vocabulary has the new word "
+                             "on every training-fold clip of it (all those speakers, not k "
+                             "takes): the ceiling k takes are measured against")
     parser.add_argument("--draws", type=int, default=1,
                         help="independent draws of the k takes (other speakers) per fold")
     parser.add_argument("--base-cache", type=pathlib.Path,
@@ -143,10 +186,20 @@ def main() -> int:
                       [:args.replay_synth_clips].tolist())
         synth_set = load_set(cache, [pool[i] for i in pick],
                              max(0, args.replay_placements - 1), True, "replay synth")
-    tuning = {name: getattr(args, name) for name in ("relaxed_weight", "hard_negatives")
-              if getattr(args, name) is not None}
-    tuning = {**{name: getattr(PersonalizeConfig(), name) for name in
-                 ("relaxed_weight", "hard_negatives")}, **tuning}
+    synthetic_takes = None
+    if args.synth_takes is not None:
+        pool = [c for c in SpeechCommandsFolder(args.synth_takes).split("all")
+                if c.word == args.word]
+        pick = sorted(np.random.default_rng([0, 29]).permutation(len(pool))
+                      [:args.synth_takes_count].tolist())
+        tts = [pool[i] for i in pick]
+        synthetic_takes = embed_takes(front_end, {args.word: list(load_waveforms(tts).astype(
+            np.float64))}, {args.word: [c.path for c in tts]},
+            EmbeddingTrainConfig(data_dirs=[args.data], out_dir=pathlib.Path("unused"))
+            .embedding_frames, 2, None, bank, seed=0,
+            check_outliers=False)
+    tuning = {name: getattr(args, name) for name in TUNED if getattr(args, name) is not None}
+    tuning = {**{name: getattr(PersonalizeConfig(), name) for name in TUNED}, **tuning}
     words = np.array(real.words)
     config = EmbeddingTrainConfig(data_dirs=[args.data], out_dir=pathlib.Path("unused"),
                                   epochs=args.base_epochs, progress=False)
@@ -223,6 +276,11 @@ def main() -> int:
                         "new_word_accuracy": float(np.mean(np.all(
                             np.abs(base_new - target) <= 0.25, axis=1)))},
                "k": {}}
+        if args.reference:
+            row["reference"] = _reference(real.subset(np.flatnonzero(learn)), test_old,
+                                          test_new, vocabulary, args.word, config, fold)
+            print(f"fold {fold} reference: {json.dumps(row['reference'])}", file=sys.stderr,
+                  flush=True)
         for k in args.ks:
             entries = []
             for draw in range(args.draws):
@@ -250,7 +308,8 @@ def main() -> int:
                                       other_share=args.other_share,
                                       silence_weight=args.silence_weight,
                                       expand_channels=args.expand_channels,
-                                      **tuning))
+                                      **tuning),
+                    synthetic=synthetic_takes.maps if synthetic_takes else None)
                 seconds = time.monotonic() - started
                 old = report_for(predict_maps(model, normaliser,
                                               crop(test_old.maps[0], frames)),
@@ -330,6 +389,17 @@ def main() -> int:
                 [e["inner_false_activation_change"] for _, e in rows])),
             "mean_seconds_total": float(np.mean([e["seconds_total"] for _, e in rows])),
             "max_seconds_total": float(np.max([e["seconds_total"] for _, e in rows])),
+        }
+    references = [r["reference"] for r in results if "reference" in r]
+    if references:
+        summary_k["reference"] = {
+            "folds": [r["fold"] for r in results if "reference" in r],
+            "pooled_new_word_accuracy": sum(x["new_word_right"] for x in references)
+            / sum(r["test_new_word_clips"] for r in results if "reference" in r),
+            "pooled_command_accuracy": sum(x["commands_right"] for x in references)
+            / sum(r["test_command_clips"] for r in results if "reference" in r),
+            "pooled_false_activation_rate": sum(x["false_activations"] for x in references)
+            / sum(r["test_relaxed_clips"] for r in results if "reference" in r),
         }
     out = {"command": " ".join(["python", "bench/personalize_new_word.py", *sys.argv[1:]]),
            "word": args.word, "trajectory": args.trajectory, "variants": args.variants,

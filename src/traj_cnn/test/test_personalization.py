@@ -15,9 +15,12 @@ from tone_corpus import tone_clip, write_tone_corpus
 from traj_cnn.cli import personalize_command
 from traj_cnn.datasets.speech_commands import load_clip
 from traj_cnn.errors import TrajCnnError
-from traj_cnn.runtime.checkpoint import load_checkpoint
+from traj_cnn.runtime.checkpoint import Checkpoint, load_checkpoint
+from traj_cnn.runtime.features import FeatureConfig
 from traj_cnn.runtime.heads import TemporalConvHead
 from traj_cnn.runtime.inference import TrajectoryPredictor
+from traj_cnn.runtime.normalisation import FeatureNormaliser
+from traj_cnn.runtime.vocabulary import Vocabulary
 from traj_cnn.training.embedding_training import EmbeddingTrainConfig, load_data, train_final
 from traj_cnn.training.personalization import (
     HARD_FRACTION,
@@ -26,7 +29,9 @@ from traj_cnn.training.personalization import (
     _hard_weights,
     expand_head,
     level_problem,
+    merge_expansions,
     outlier_takes,
+    personalize_head,
     replay_path_for,
 )
 
@@ -146,7 +151,11 @@ def test_hard_negatives_put_their_share_on_the_relaxed_clips_answered_most():
 
 
 @pytest.mark.parametrize("field, value", [("relaxed_weight", 0.0), ("relaxed_weight", -1.0),
-                                          ("hard_negatives", 1.0), ("hard_negatives", -0.1)])
+                                          ("hard_negatives", 1.0), ("hard_negatives", -0.1),
+                                          ("ensemble", 0), ("ensemble", 9),
+                                          ("bag_takes", 0.0), ("bag_takes", 1.5),
+                                          ("synthetic_share", 1.0),
+                                          ("synthetic_share", -0.1)])
 def test_bad_relaxed_weights_are_refused(field, value):
     with pytest.raises(TrajCnnError):
         PersonalizeConfig(**{field: value}).validate()
@@ -230,3 +239,53 @@ def test_write_replay_builds_a_replay_set_that_a_later_run_reads(base, tmp_path,
     replay = ReplaySet.load(target)
     assert {"zero", "on", "cat"} <= set(replay.words)
     assert replay.maps.shape[1:] == (96, 16) and replay.maps.dtype == np.float16
+
+
+def test_merged_widenings_answer_the_mean_of_their_logits():
+    torch.manual_seed(0)
+    base_head = TemporalConvHead((96, 16), channels=8).eval()
+    members = []
+    for seed in range(3):
+        wide, _ = expand_head(base_head, 4, seed=seed)
+        with torch.no_grad():  # stand in for training: new columns and new channels move
+            wide.output.weight[:, 8:] = torch.randn(5, 4)
+            wide.conv2.weight[8:, 8:] += 0.1
+        members.append(wide.eval())
+    merged = merge_expansions(base_head, members)
+    maps = torch.randn(16, 96, 16)
+
+    def logits(head):
+        with torch.inference_mode():
+            return head.output(head.pooled(maps))
+
+    expected = logits(base_head) + sum(logits(m) - logits(base_head) for m in members) / 3
+    assert merged.channels == 8 + 3 * 4
+    assert torch.allclose(logits(merged), expected, atol=1e-5)
+    # the old channels still read only old channels, a block reads no other block
+    assert not merged.conv2.weight[:8, 8:].any()
+    assert not merged.conv2.weight[8:12, 12:].any() and not merged.conv2.weight[12:16, 8:12].any()
+    with pytest.raises(TrajCnnError, match="widened copies"):
+        merge_expansions(base_head, [base_head])
+
+
+def test_an_ensemble_of_additive_widenings_keeps_its_new_columns_non_negative():
+    torch.manual_seed(0)
+    rng = np.random.default_rng(1)
+    head = TemporalConvHead((96, 16), channels=8).eval()
+    replay_maps = rng.standard_normal((40, 96, 16)).astype(np.float16)
+    old = Vocabulary({"one": [0, 1, 0, 0, 0]})
+    new = Vocabulary({"one": [0, 1, 0, 0, 0], "yes": [0, 1, 1, 1, 1]})
+    normaliser = FeatureNormaliser.fit(replay_maps.astype(np.float32))
+    checkpoint = Checkpoint(head, FeatureConfig(name="speech_embedding", embedding_frames=16),
+                            normaliser, old, {})
+    replay = ReplaySet(replay_maps, ["one"] * 20 + ["_unknown_"] * 20)
+    takes = {"yes": (rng.standard_normal((3, 6, 96, 16)) + 2.0).astype(np.float16)}
+    model, summary = personalize_head(
+        checkpoint, new, takes, replay,
+        PersonalizeConfig(steps=20, batch_size=16, ensemble=2, additive=True,
+                          bag_takes=0.5))
+    assert model.channels == 8 + 2 * 32 and summary["ensemble"] == 2
+    assert summary["takes"] == {"yes": 6}
+    assert bool((model.output.weight[:, 8:] >= 0).all())
+    assert torch.equal(model.output.weight[:, :8], head.output.weight)
+    assert torch.equal(model.conv1.weight[:8], head.conv1.weight)

@@ -249,7 +249,8 @@ class Takes:
 def embed_takes(front_end: Any, waves: Mapping[str, Sequence[np.ndarray]],
                 paths: Mapping[str, Sequence[pathlib.Path]], frames: int, variants: int,
                 normaliser: Any, bank: Sequence[np.ndarray] = (), seed: int = 0,
-                progress: Callable[[int], None] | None = None) -> Takes:
+                progress: Callable[[int], None] | None = None,
+                check_outliers: bool = True) -> Takes:
     """Check every take, then embed the accepted ones under the evaluation placement and
     ``variants`` augmented placements (gain, noise, speed, grid offset, background)."""
     started = time.monotonic()
@@ -280,7 +281,8 @@ def embed_takes(front_end: Any, waves: Mapping[str, Sequence[np.ndarray]],
         clean = front_end.embed_numpy(np.stack(spans0))
         if progress:
             progress(len(kept_waves))
-        odd = outlier_takes(normaliser.apply(np.asarray(clean, np.float32)))
+        odd = (outlier_takes(normaliser.apply(np.asarray(clean, np.float32)))
+               if check_outliers else [])
         drop = {i for i, _ in odd}
         for i, z in odd:
             problems.append(TakeProblem(kept_paths[i], word, (
@@ -341,6 +343,13 @@ class PersonalizeConfig:
     hard_negatives: float = 0.0  # share of the relaxed replay draws given to the relaxed
     # clips the head answers most strongly on (re-scored every HARD_EVERY steps from
     # the first third of training on); 0: relaxed clips drawn uniformly
+    additive: bool = False  # expand only: the new output columns are kept >= 0, so the
+    # new channels can only raise the fingers (they cannot learn to lower an old word)
+    synthetic_share: float = 0.5  # share of a word's take draws given to its synthetic
+    # (TTS) takes, when there are any
+    bag_takes: float = 1.0  # with ensemble > 1: share of the takes each member sees
+    ensemble: int = 1  # expand only: widenings trained apart (their own seeds) and merged
+    # into one head whose new logits are their mean (:func:`merge_expansions`)
     seed: int = 0
 
     def validate(self) -> None:
@@ -362,6 +371,10 @@ class PersonalizeConfig:
             raise TrajCnnError("--relaxed-weight must be positive")
         if not 0.0 <= self.hard_negatives < 1.0:
             raise TrajCnnError("--hard-negatives must be in [0, 1)")
+        if not 1 <= self.ensemble <= 8:
+            raise TrajCnnError("--ensemble must be 1 to 8 widenings")
+        if not 0.0 < self.bag_takes <= 1.0 or not 0.0 <= self.synthetic_share < 1.0:
+            raise TrajCnnError("--bag-takes must be in (0, 1] and --synthetic-share in [0, 1)")
         if self.train not in TRAIN_MODES:
             raise TrajCnnError(f"--train is one of {', '.join(TRAIN_MODES)}")
 
@@ -439,6 +452,54 @@ def expand_head(model: TemporalConvHead, extra: int, seed: int = 0
     return wide, fixed
 
 
+def merge_expansions(base: TemporalConvHead, members: Sequence[TemporalConvHead]
+                     ) -> TemporalConvHead:
+    """One head whose logits are the base's plus the *mean* of what each member's new
+    channels add: every member is :func:`expand_head` of ``base`` trained apart, so its
+    logits are ``base + delta_m``; the merged head holds all members' new channels side
+    by side (each block reads only the input, the old code and itself) with its output
+    columns divided by the member count.
+
+    Why it was tried: if one widening fired on some unknown words of unseen voices by
+    chance (which ones depending on its seed), the mean of independently trained
+    widenings would keep what they agree on (the new word) and damp what one alone does.
+    Measured (card, stage 4): it does not lower the false activations, because every
+    member fires on the same clips; so it is an option, off by default. The result is an
+    ordinary, wider temporal_conv head (one forward pass)."""
+    old_c = base.channels
+    extras = [m.channels - old_c for m in members]
+    if not members or min(extras) < 1:
+        raise TrajCnnError("merging needs widened copies of the base head")
+    merged = TemporalConvHead(base.in_shape, old_c + sum(extras), base.dropout_rate,
+                              base.aux_classes)
+    share = 1.0 / len(members)
+    with torch.no_grad():
+        for parameter in merged.parameters():
+            parameter.zero_()
+        merged.conv1.weight[:old_c] = base.conv1.weight
+        merged.conv1.bias[:old_c] = base.conv1.bias
+        merged.conv2.weight[:old_c, :old_c] = base.conv2.weight
+        merged.conv2.bias[:old_c] = base.conv2.bias
+        merged.output.weight[:, :old_c] = base.output.weight
+        merged.output.bias[:] = base.output.bias
+        if base.aux is not None and merged.aux is not None:
+            merged.aux.weight[:, :old_c] = base.aux.weight
+            merged.aux.bias[:] = base.aux.bias
+        start = old_c
+        for member, extra in zip(members, extras, strict=True):
+            new = slice(start, start + extra)
+            own = slice(old_c, old_c + extra)
+            merged.conv1.weight[new] = member.conv1.weight[own]
+            merged.conv1.bias[new] = member.conv1.bias[own]
+            merged.conv2.weight[new, :old_c] = member.conv2.weight[own, :old_c]
+            merged.conv2.weight[new, new] = member.conv2.weight[own, own]
+            merged.conv2.bias[new] = member.conv2.bias[own]
+            merged.output.weight[:, new] = share * member.output.weight[:, own]
+            start += extra
+    merged.eval()
+    return merged
+
+
 def _eval_outputs(model: torch.nn.Module, maps: np.ndarray, batch: int = 512) -> np.ndarray:
     """Eval-mode outputs of already normalised maps."""
     was_training = model.training
@@ -453,11 +514,13 @@ def _eval_outputs(model: torch.nn.Module, maps: np.ndarray, batch: int = 512) ->
 def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
                      takes: Mapping[str, np.ndarray], replay: ReplaySet,
                      config: PersonalizeConfig | None = None,
-                     progress: Callable[[int], None] | None = None
+                     progress: Callable[[int], None] | None = None,
+                     synthetic: Mapping[str, np.ndarray] | None = None
                      ) -> tuple[torch.nn.Module, dict[str, Any]]:
     """A copy of the checkpoint's head fine-tuned for ``vocabulary``: takes (word ->
     maps (variants, takes, 96, frames)) mixed with the replay relabelled by the new
-    vocabulary. The normaliser and front end stay as they are."""
+    vocabulary; ``synthetic`` (same layout, e.g. TTS clips of a new word) gets a
+    ``synthetic_share`` of that word's take draws. The normaliser and front end stay as they are."""
     config = config or PersonalizeConfig()
     config.validate()
     if not isinstance(checkpoint.model, TemporalConvHead):
@@ -481,6 +544,9 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
     mode = config.train
     if mode == "auto":
         mode = "expand" if take_words else "output"
+    if mode == "expand" and config.ensemble > 1:
+        return _personalize_ensemble(checkpoint, vocabulary, takes, replay, config, progress,
+                                     synthetic)
     peak_lr = config.learning_rate or (3e-3 if mode in ("expand", "output") else 1e-3)
     fixed: dict[str, torch.Tensor] = {}
     if mode == "expand":
@@ -521,6 +587,8 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
     old_width = checkpoint.model.channels
     take_maps = {w: normaliser.apply(np.asarray(takes[w][..., -frames:], np.float32))
                  for w in take_words}
+    synthetic_maps = {w: normaliser.apply(np.asarray(m[..., -frames:], np.float32))
+                      for w, m in (synthetic or {}).items() if w in take_maps and m.shape[1]}
     n_takes = int(round(config.batch_size * config.take_share)) if take_words else 0
     trained = [(p, p.detach().clone()) for p in model.parameters() if p.requires_grad]
     optimiser = torch.optim.AdamW([p for p, _ in trained],
@@ -543,10 +611,14 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
                 count = int(np.sum(word_pick == k))
                 if not count:
                     continue
-                maps = take_maps[word]
-                variant = rng.integers(0, maps.shape[0], size=count)
-                take = rng.integers(0, maps.shape[1], size=count)
-                inputs.append(maps[variant, take])
+                pools = [(take_maps[word], count)]
+                if word in synthetic_maps:
+                    tts = int(rng.binomial(count, config.synthetic_share))
+                    pools = [(take_maps[word], count - tts), (synthetic_maps[word], tts)]
+                for maps, drawn in pools:
+                    variant = rng.integers(0, maps.shape[0], size=drawn)
+                    take = rng.integers(0, maps.shape[1], size=drawn)
+                    inputs.append(maps[variant, take])
                 targets.append(np.repeat(vocabulary.trajectory(word)[None], count, axis=0))
                 weights.append(np.ones(count, np.float32))
         lr = peak_lr * 0.5 * (1 + math.cos(math.pi * step / config.steps))
@@ -578,6 +650,8 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
             with torch.no_grad():
                 for parameter, mask, start in restore:
                     parameter[mask] = start[mask]
+                if config.additive:
+                    model.output.weight[:, old_width:].clamp_(min=0.0)
         losses.append(float(loss.item()))
         if progress:
             progress(1)
@@ -596,6 +670,40 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
         "config": dataclasses.asdict(config),
     }
     return model, summary
+
+
+def _personalize_ensemble(checkpoint: Checkpoint, vocabulary: Vocabulary,
+                          takes: Mapping[str, np.ndarray], replay: ReplaySet,
+                          config: PersonalizeConfig,
+                          progress: Callable[[int], None] | None,
+                          synthetic: Mapping[str, np.ndarray] | None
+                          ) -> tuple[torch.nn.Module, dict[str, Any]]:
+    """``config.ensemble`` widenings, each with its own seed, merged (their mean)."""
+    members, summaries = [], []
+    rng = np.random.default_rng([config.seed, 31])
+    for member in range(config.ensemble):
+        one = dataclasses.replace(config, train="expand", ensemble=1,
+                                  seed=config.seed + 1000 * member)
+        own = dict(takes)
+        if config.bag_takes < 1.0:  # each member learns from its own share of the takes
+            own = {w: m[:, np.sort(rng.permutation(m.shape[1])[
+                :max(1, int(round(config.bag_takes * m.shape[1])))])]
+                for w, m in takes.items()}
+        model, summary = personalize_head(checkpoint, vocabulary, own, replay, one, progress,
+                                          synthetic)
+        members.append(model)
+        summaries.append(summary)
+    merged = merge_expansions(checkpoint.model, members)
+    for parameter in merged.parameters():
+        parameter.requires_grad = True
+    summary = {**summaries[0],
+               "channels": {"before": checkpoint.model.channels, "after": merged.channels},
+               "final_train_rmse": float(np.mean([s["final_train_rmse"] for s in summaries])),
+               "fine_tune_seconds": sum(s["fine_tune_seconds"] for s in summaries),
+               "takes": {w: int(m.shape[1]) for w, m in takes.items() if m.shape[1]},
+               "takes_per_member": summaries[0]["takes"],
+               "ensemble": config.ensemble, "config": dataclasses.asdict(config)}
+    return merged, summary
 
 
 def takes_replay(takes: Mapping[str, np.ndarray], per_word: int = 24) -> ReplaySet | None:
