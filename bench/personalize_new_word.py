@@ -74,6 +74,21 @@ def _counts(report: dict, vocabulary: Vocabulary) -> dict[str, int]:
             "false_activations": false}
 
 
+def _new_false_activations(before: np.ndarray, after: np.ndarray, clips, vocabulary: Vocabulary
+                           ) -> list[dict]:
+    """Relaxed clips (unknown words, silence) that fire (a finger > 0.5) after the
+    personalisation but did not before: word, speaker and both answers."""
+    found = []
+    for i, clip in enumerate(clips.clips):
+        if clips.words[i] in vocabulary:
+            continue
+        if after[i].max() > 0.5 and before[i].max() <= 0.5:
+            found.append({"word": clips.words[i], "speaker": clip.speaker,
+                          "before": [round(float(v), 2) for v in before[i]],
+                          "after": [round(float(v), 2) for v in after[i]]})
+    return found
+
+
 def _reference(train_set, test_old, test_new, vocabulary: Vocabulary, word: str,
                config: EmbeddingTrainConfig, fold: int) -> dict:
     """A head trained from scratch with the new word in its vocabulary, on every training
@@ -234,8 +249,8 @@ def main() -> int:
                            cached)
         base_seconds = time.monotonic() - started
         frames = config.embedding_frames
-        base_old = report_for(predict_maps(head, normaliser, crop(test_old.maps[0], frames)),
-                              test_old, vocabulary)
+        old_base_out = predict_maps(head, normaliser, crop(test_old.maps[0], frames))
+        base_old = report_for(old_base_out, test_old, vocabulary)
         base_new = predict_maps(head, normaliser, crop(test_new.maps[0], frames))
         target = vocabulary.trajectory(args.word)
         checkpoint = Checkpoint(head, FeatureConfig(name="speech_embedding",
@@ -311,9 +326,8 @@ def main() -> int:
                                       **tuning),
                     synthetic=synthetic_takes.maps if synthetic_takes else None)
                 seconds = time.monotonic() - started
-                old = report_for(predict_maps(model, normaliser,
-                                              crop(test_old.maps[0], frames)),
-                                 test_old, vocabulary)
+                old_out = predict_maps(model, normaliser, crop(test_old.maps[0], frames))
+                old = report_for(old_out, test_old, vocabulary)
                 new = predict_maps(model, normaliser, crop(test_new.maps[0], frames))
                 new_ok = np.all(np.abs(new - target) <= 0.25, axis=1)
                 used = {c.speaker for c in chosen}
@@ -338,6 +352,8 @@ def main() -> int:
                     "false_activation_change": old["false_activation_rate"]
                     - base_old["false_activation_rate"],
                     "fired_words": old["relaxed"]["fired_words"],
+                    "new_false_activations": _new_false_activations(
+                        old_base_out, old_out, test_old, vocabulary),
                     "inner_new_word_accuracy": float(np.mean(np.all(
                         np.abs(inner_new_out - target) <= 0.25, axis=1))),
                     "inner_new_word_clips": len(inner_new),
