@@ -386,12 +386,28 @@ class HandDriverNode(Node):
                 with self.lock:
                     self.on_cycle()
             except Exception as err:  # noqa: BLE001 - the loop must outlive any bug
-                self.counters["callback_errors"] += 1
-                if self._log.ready("cycle"):
-                    self.get_logger().error(f"control cycle failed ({type(err).__name__}: "
-                                            f"{err}); actuators at the relax command")
-                self._enter_safe(f"control cycle failed: {type(err).__name__}")
-                self._apply(list(RELAX))
+                if not self.context.ok():
+                    # Ctrl-C: rclpy shut the context down before main() could stop this
+                    # thread, so the publishers are gone; main() relaxes the actuators
+                    break
+                self._cycle_failed(err)
+
+    def _cycle_failed(self, err: Exception) -> None:
+        """A cycle raised: count it, log it (rate-limited), enter the safe state and send
+        the relax command. That send may fail too (the simulator's publisher); the loop
+        must go on either way, so it is caught and counted here as well."""
+        self.counters["callback_errors"] += 1
+        if self._log.ready("cycle"):
+            self.get_logger().error(f"control cycle failed ({type(err).__name__}: {err}); "
+                                    "actuators at the relax command")
+        self._enter_safe(f"control cycle failed: {type(err).__name__}")
+        try:
+            self._apply(list(RELAX))
+        except Exception as again:  # noqa: BLE001 - the loop must outlive any bug
+            self.counters["callback_errors"] += 1
+            if self._log.ready("relax"):
+                self.get_logger().error(f"sending the relax command failed too "
+                                        f"({type(again).__name__}: {again})")
 
     def _measure_i2c(self, now: float, dt: float) -> None:
         assert self.boards is not None

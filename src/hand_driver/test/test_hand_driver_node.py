@@ -175,3 +175,42 @@ def test_a_driver_without_any_measurement_says_so():
     text = "".join(lines)
     assert "no position measurement in" in text and "is hand_sim on /hand/joint_states" \
         " running?" in text, text
+
+
+@pytest.mark.parametrize("backend", ["sim", "i2c"])
+def test_ctrl_c_under_the_running_control_loop_ends_it_without_a_traceback(backend):
+    """Found by `make test` under load: Ctrl-C shuts the rclpy context down before main()
+    stops the control thread; the next cycle's publish failed, and the fallback's own
+    publish raised again out of the thread (a traceback, the loop dead, and an ERROR on
+    an ordinary Ctrl-C). Now the loop ends quietly when the context is gone."""
+    import threading
+
+    from hand_driver.hand_driver_node import HandDriverNode
+    from rclpy.context import Context
+    from rclpy.parameter import Parameter
+
+    escaped = []
+    previous_hook = threading.excepthook
+    threading.excepthook = escaped.append
+    context = Context()
+    rclpy.init(context=context)
+    overrides = [Parameter("backend", value=backend)]
+    if backend == "i2c":
+        overrides.append(Parameter("i2c_bus", value="emulated"))
+    node = HandDriverNode(context=context, parameter_overrides=overrides)
+    try:
+        node.start()
+        deadline = time.monotonic() + 30.0
+        while node.counters.get("cycles", 0) < 5 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        rclpy.shutdown(context=context)  # what the SIGINT handler does
+        node._loop.join(timeout=30.0)
+        assert not node._loop.is_alive(), "the control loop did not end after shutdown"
+        assert escaped == [], [(e.exc_type.__name__, str(e.exc_value)) for e in escaped]
+        assert node.counters["callback_errors"] == 0
+    finally:
+        threading.excepthook = previous_hook
+        node.stop()
+        node.relax_now()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
