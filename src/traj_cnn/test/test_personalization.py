@@ -213,6 +213,12 @@ def test_a_trajectory_only_change_needs_no_takes(base, tmp_path, monkeypatch):
     assert code == 0
     predictor = TrajectoryPredictor.from_checkpoint(out)
     assert predictor.vocabulary.trajectory("on").tolist() == [1, 1, 0, 0, 0]
+    # widened, not retrained: the base's weights are all still there, unchanged
+    before, after = load_checkpoint(model).model, load_checkpoint(out).model
+    assert after.channels == before.channels + 32
+    assert torch.equal(after.output.weight[:, :before.channels], before.output.weight)
+    assert torch.equal(after.conv2.weight[:before.channels, :before.channels],
+                       before.conv2.weight)
     rng = np.random.default_rng(7)
     fresh = tmp_path / "fresh"
     _write(fresh, "on", [tone_clip(1600.0, rng) for _ in range(6)], "spk98zz")
@@ -239,6 +245,24 @@ def test_write_replay_builds_a_replay_set_that_a_later_run_reads(base, tmp_path,
     replay = ReplaySet.load(target)
     assert {"zero", "on", "cat"} <= set(replay.words)
     assert replay.maps.shape[1:] == (96, 16) and replay.maps.dtype == np.float16
+
+
+def test_a_replay_can_leave_the_testing_speakers_out(base, tmp_path, monkeypatch, capsys):
+    root, tones, model = base
+    every, learnt = tmp_path / "all.replay.npz", tmp_path / "learnt.replay.npz"
+    assert _personalize(monkeypatch, tmp_path, model=model, data=tones,
+                        write_replay=every) == 0
+    assert _personalize(monkeypatch, tmp_path, model=model, data=tones,
+                        data_splits="training,validation", write_replay=learnt) == 0
+    # the fixture's corpus has one testing speaker with 2 clips per word
+    words = ReplaySet.load(every).words
+    assert len(ReplaySet.load(learnt).words) == len(words) - 2 * len(set(words)) * 3
+    assert _personalize(monkeypatch, tmp_path, model=model, data=tones, data_splits="tests",
+                        write_replay=tmp_path / "x.npz") == 2
+    assert "unknown split 'tests'" in capsys.readouterr().err
+    assert _personalize(monkeypatch, tmp_path, model=model, data_splits="testing",
+                        write_replay=tmp_path / "y.npz") == 2
+    assert "pass --data DIR too" in capsys.readouterr().err
 
 
 def test_merged_widenings_answer_the_mean_of_their_logits():

@@ -17,9 +17,10 @@ stays frozen; with takes the head is widened (``--train expand``: every old weig
 ``--expand-channels`` new channels that only new output weights read) and the new
 channels are trained on the takes (each under ``--variants`` augmented placements) mixed
 with the model's replay set (``--replay``, default ``MODEL.replay.npz`` beside the model;
-or built from the old words' clips with ``--data DIR``); a trajectory-only change trains
-the output layer on the relabelled replay. The new checkpoint carries its vocabulary (so
-`speech-hand eval --model` and the node use it), and its replay set is written beside it
+or built from the old words' clips with ``--data DIR``); a trajectory-only change widens
+the head the same way and trains the new channels on the relabelled replay, no takes.
+The new checkpoint carries its vocabulary (so `speech-hand eval --model` and the node
+use it), and its replay set is written beside it
 (``OUT.replay.npz``) so personalisations chain (each widening adds its channels).
 """
 
@@ -53,6 +54,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="replay set of the old words (default: MODEL.replay.npz)")
     parser.add_argument("--data", type=pathlib.Path, action="append", metavar="DIR",
                         help="build the replay set from these Speech Commands-layout folders")
+    parser.add_argument("--data-splits", default="all", metavar="SPLITS",
+                        help="which of --data's splits the replay is built from: all, or a "
+                             "comma list of training, validation, testing (default all; the "
+                             "default model's replay uses training,validation, the clips it "
+                             "learnt from, so its testing speakers stay unheard)")
     parser.add_argument("--variants", type=int, default=8,
                         help="augmented placements per take (default 8)")
     parser.add_argument("--steps", type=int, default=300, help="training steps (default 300)")
@@ -64,8 +70,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="what learns: expand (the old head frozen, --expand-channels "
                              "new channels beside it; the old words' answers can only change "
                              "through them), head (fine-tune every layer), upper (conv2 and "
-                             "output), output (last layer); auto: expand with takes, output "
-                             "for a trajectory-only change")
+                             "output), output (last layer); auto: expand, with takes or "
+                             "without (a trajectory-only change)")
     parser.add_argument("--expand-channels", type=int, default=32,
                         help="new channels per layer for --train expand (default 32)")
     parser.add_argument("--distill", type=float, default=0.0,
@@ -135,6 +141,7 @@ def _replay_from(checkpoint, args: argparse.Namespace, frames: int):
     import numpy as np
 
     from traj_cnn.datasets.speech_commands import SpeechCommandsFolder
+    from traj_cnn.errors import TrajCnnError
     from traj_cnn.training.embedding_training import (
         EmbeddingCache,
         crop,
@@ -145,7 +152,11 @@ def _replay_from(checkpoint, args: argparse.Namespace, frames: int):
 
     cache = EmbeddingCache(checkpoint.front_end, default_cache_dir(), _noise_bank(args.data),
                            0, not args.no_progress)
-    clips = [c for d in args.data for c in SpeechCommandsFolder(d).split("all")]
+    splits = [s.strip() for s in args.data_splits.split(",") if s.strip()] or ["all"]
+    clips = [c for d in args.data for name in splits for c in SpeechCommandsFolder(d).split(name)]
+    if not clips:
+        raise TrajCnnError(f"no clips in the {args.data_splits} split(s) of "
+                           f"{', '.join(str(d) for d in args.data)} to build a replay from")
     loaded = load_set(cache, clips, max(0, args.replay_placements - 1), False, "replay")
     return select_replay(crop(loaded.maps, frames).astype(np.float16), loaded.words,
                          checkpoint.vocabulary, seed=args.seed,
@@ -186,6 +197,8 @@ def _run(args: argparse.Namespace) -> int:
     started = time.monotonic()
     if args.variants < 0 or args.threads < 1 or args.replay_placements < 1:
         raise TrajCnnError("--variants must be >= 0, --threads and --replay-placements >= 1")
+    if args.data_splits != "all" and not args.data:
+        raise TrajCnnError("--data-splits chooses splits of --data; pass --data DIR too")
     tuning = {name: getattr(args, name) for name in ("relaxed_weight", "hard_negatives")
               if getattr(args, name) is not None}
     config = PersonalizeConfig(steps=args.steps, train=args.train, seed=args.seed,

@@ -6,7 +6,7 @@ training: :func:`traj_cnn.runtime.embedding_feature.place_clip`), and training t
 the small trajectory head. Ten takes are few, so every batch mixes them with a *replay* set:
 stored embedding maps of the words the model already knows (and of relaxed words and
 silence), labelled with the *new* vocabulary. A trajectory-only change needs nothing
-else: relabel, train the output layer, no takes.
+else: relabel and widen the head the same way, no takes.
 
 Why the head is widened, not fine-tuned, for a new word: fine-tuning every head weight
 on takes + replay kept the replay right but moved the old words' answers for voices the
@@ -333,8 +333,9 @@ class PersonalizeConfig:
     # of unchanged words (learning without forgetting); 0: labels only, 1: outputs only
     train: str = "auto"  # "expand": the old head frozen, ``expand_channels`` new channels
     # beside it (:func:`expand_head`); "head" (all head layers), "upper" (conv2 + output,
-    # conv1 frozen), "output" (last layer); auto: expand with takes, output for a
-    # trajectory-only change
+    # conv1 frozen), "output" (last layer); auto: expand, with takes or without (a
+    # trajectory-only change; cross-validated, it kept the other words better than
+    # retraining the output layer: PERSONALIZATION_CARD.md)
     expand_channels: int = 32
     silence_weight: float = 0.0  # expand only: penalty on what the new channels add to
     # the output logits on replay maps of unchanged words (they should add nothing there)
@@ -543,7 +544,7 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
                            f"(96, {frames})")
     mode = config.train
     if mode == "auto":
-        mode = "expand" if take_words else "output"
+        mode = "expand"
     if mode == "expand" and config.ensemble > 1:
         return _personalize_ensemble(checkpoint, vocabulary, takes, replay, config, progress,
                                      synthetic)
