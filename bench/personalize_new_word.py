@@ -74,6 +74,25 @@ def _counts(report: dict, vocabulary: Vocabulary) -> dict[str, int]:
             "false_activations": false}
 
 
+def load_or_train_base(train_set, vocabulary: Vocabulary, config: EmbeddingTrainConfig,
+                       seed: int, cache: pathlib.Path | None
+                       ) -> tuple[torch.nn.Module, FeatureNormaliser]:
+    """A fold's base head and normaliser: from ``cache`` when it is there, else trained
+    (``train_head``) and kept there, so later runs share the same bases."""
+    if cache is not None and cache.is_file():
+        stored = torch.load(cache, weights_only=True)
+        head = build_head(config, len(vocabulary) + 1)
+        head.load_state_dict(stored["head"])
+        head.eval()
+        return head, FeatureNormaliser.from_dict(stored["normaliser"])
+    head, normaliser, _ = train_head(train_set, vocabulary, config, seed,
+                                     lambda m: print(m, file=sys.stderr))
+    if cache is not None:
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        torch.save({"head": head.state_dict(), "normaliser": normaliser.to_dict()}, cache)
+    return head, normaliser
+
+
 def _new_false_activations(before: np.ndarray, after: np.ndarray, clips, vocabulary: Vocabulary
                            ) -> list[dict]:
     """Relaxed clips (unknown words, silence) that fire (a finger > 0.5) after the
@@ -234,19 +253,7 @@ def main() -> int:
         tag = f"nested{scored}-" if args.nested else ""
         cached = (args.base_cache / f"base-{args.word}-{args.cv_folds}-{tag}{fold}-"
                   f"{args.base_epochs}.pt") if args.base_cache else None
-        if cached is not None and cached.is_file():
-            stored = torch.load(cached, weights_only=True)
-            head = build_head(config, len(base_vocabulary) + 1)
-            head.load_state_dict(stored["head"])
-            head.eval()
-            normaliser = FeatureNormaliser.from_dict(stored["normaliser"])
-        else:
-            head, normaliser, _ = train_head(train_set, base_vocabulary, config, fold,
-                                             lambda m: print(m, file=sys.stderr))
-            if cached is not None:
-                cached.parent.mkdir(parents=True, exist_ok=True)
-                torch.save({"head": head.state_dict(), "normaliser": normaliser.to_dict()},
-                           cached)
+        head, normaliser = load_or_train_base(train_set, base_vocabulary, config, fold, cached)
         base_seconds = time.monotonic() - started
         frames = config.embedding_frames
         old_base_out = predict_maps(head, normaliser, crop(test_old.maps[0], frames))

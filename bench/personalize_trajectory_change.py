@@ -24,24 +24,21 @@ import time
 
 import numpy as np
 import torch
-from personalize_new_word import _counts
+from personalize_new_word import _counts, load_or_train_base
 from traj_cnn.datasets.speech_commands import SpeechCommandsFolder
 from traj_cnn.runtime.checkpoint import Checkpoint
 from traj_cnn.runtime.features import FeatureConfig
-from traj_cnn.runtime.normalisation import FeatureNormaliser
 from traj_cnn.runtime.speech_embedding import load_wheel_front_end
 from traj_cnn.runtime.vocabulary import Vocabulary, load_vocabulary
 from traj_cnn.training.embedding_training import (
     EmbeddingCache,
     EmbeddingTrainConfig,
-    build_head,
     crop,
     default_cache_dir,
     load_set,
     predict_maps,
     report_for,
     speaker_folds,
-    train_head,
 )
 from traj_cnn.training.personalization import (
     PersonalizeConfig,
@@ -51,23 +48,6 @@ from traj_cnn.training.personalization import (
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 GESTURE = 0.25  # all five fingers within this of the target: the gesture is right
-
-
-def _base(train_set, vocabulary: Vocabulary, config: EmbeddingTrainConfig, fold: int,
-          cache: pathlib.Path | None) -> tuple[torch.nn.Module, FeatureNormaliser]:
-    """The fold's base head (default vocabulary), from the cache when it is there."""
-    if cache is not None and cache.is_file():
-        stored = torch.load(cache, weights_only=True)
-        head = build_head(config, len(vocabulary) + 1)
-        head.load_state_dict(stored["head"])
-        head.eval()
-        return head, FeatureNormaliser.from_dict(stored["normaliser"])
-    head, normaliser, _ = train_head(train_set, vocabulary, config, fold,
-                                     lambda m: print(m, file=sys.stderr))
-    if cache is not None:
-        cache.parent.mkdir(parents=True, exist_ok=True)
-        torch.save({"head": head.state_dict(), "normaliser": normaliser.to_dict()}, cache)
-    return head, normaliser
 
 
 def main() -> int:
@@ -128,7 +108,7 @@ def main() -> int:
         tag = f"nested{fold}-" if args.nested else ""
         cached = (args.base_cache / f"base-default-{args.cv_folds}-{tag}{outer}-"
                   f"{args.base_epochs}.pt" if args.base_cache else None)
-        head, normaliser = _base(train_set, base_vocabulary, config, fold, cached)
+        head, normaliser = load_or_train_base(train_set, base_vocabulary, config, fold, cached)
         checkpoint = Checkpoint(head, FeatureConfig(name="speech_embedding",
                                                     embedding_frames=frames),
                                 normaliser, base_vocabulary, {}, None, front_end)
