@@ -214,3 +214,48 @@ def test_ctrl_c_under_the_running_control_loop_ends_it_without_a_traceback(backe
         node.relax_now()
         node.destroy_node()
         rclpy.try_shutdown(context=context)
+
+
+def test_a_failing_cycle_whose_relax_send_fails_too_keeps_the_loop_alive():
+    """A bug in a cycle goes to the safe state and sends the relax command; when that
+    send fails as well (ROS still up), the error is counted and logged and the loop goes
+    on: it must never die from the fallback."""
+    import threading
+
+    from hand_driver.hand_driver_node import HandDriverNode
+    from rclpy.context import Context
+
+    escaped = []
+    previous_hook = threading.excepthook
+    threading.excepthook = escaped.append
+    context = Context()
+    rclpy.init(context=context)
+    node = HandDriverNode(context=context)
+    relax_sends = []
+
+    def broken_cycle():
+        raise RuntimeError("a bug in the cycle")
+
+    def broken_send(commands):
+        relax_sends.append(list(commands))
+        raise RuntimeError("the relax send failed too")
+
+    node.on_cycle = broken_cycle
+    node._apply = broken_send
+    try:
+        node.start()
+        deadline = time.monotonic() + 30.0
+        while node.counters["callback_errors"] < 6 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert node.counters["callback_errors"] >= 6  # two per failed cycle
+        assert node._loop.is_alive()
+        assert escaped == [], [(e.exc_type.__name__, str(e.exc_value)) for e in escaped]
+        assert node.safe_reason == "control cycle failed: RuntimeError"
+        assert relax_sends and all(c == [0.0] * 5 for c in relax_sends)
+    finally:
+        threading.excepthook = previous_hook
+        node.stop()
+        del node._apply  # the real relax for the shutdown path
+        node.relax_now()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
