@@ -313,3 +313,70 @@ def test_an_ensemble_of_additive_widenings_keeps_its_new_columns_non_negative():
     assert bool((model.output.weight[:, 8:] >= 0).all())
     assert torch.equal(model.output.weight[:, :8], head.output.weight)
     assert torch.equal(model.conv1.weight[:8], head.conv1.weight)
+
+
+def test_negatives_keep_the_base_answers_on_their_words_while_the_new_word_is_learnt(
+        base, tmp_path, monkeypatch, capsys):
+    """``--negatives``: the tones beside the new one (1100 and 1300 Hz, which the base
+    answers as it answers them) are where a new word spills over; with them as negatives
+    the new channels learn to add (almost) nothing there, without them they do not."""
+    root, tones, model = base
+    rng = np.random.default_rng(42)
+    _write(tmp_path / "takes", "yes", [tone_clip(NEW_HZ * rng.uniform(0.99, 1.01), rng)
+                                       for _ in range(6)])
+    for hz in (1100.0, 1300.0):
+        _write(tmp_path / "negatives", f"hum{int(hz)}",
+               [tone_clip(hz * rng.uniform(0.98, 1.02), rng) for _ in range(12)], "negs0001")
+        _write(tmp_path / "fresh", f"hum{int(hz)}", [tone_clip(hz, rng) for _ in range(8)],
+               "spk99zz")
+    _write(tmp_path / "fresh", "yes", [tone_clip(NEW_HZ, rng) for _ in range(6)], "spk99zz")
+    _write(tmp_path / "fresh", "zero", [tone_clip(400.0, rng) for _ in range(6)], "spk99zz")
+    (tmp_path / "new.yaml").write_text('words:\n  "yes": [0, 1, 1, 1, 1]\n')
+    plain, guarded = tmp_path / "plain.pt", tmp_path / "guarded.pt"
+    common = dict(model=model, vocabulary=tmp_path / "new.yaml", takes=tmp_path / "takes",
+                  data=tones)
+    assert _personalize(monkeypatch, tmp_path, out=plain, **common) == 0
+    capsys.readouterr()
+    assert _personalize(monkeypatch, tmp_path, out=guarded, negatives=tmp_path / "negatives",
+                        **common) == 0
+    printed = capsys.readouterr().out
+    assert "negatives: 72 embedding maps of 2 words" in printed
+    assert "negatives: fire (a finger > 0.5) on" in printed
+    config = load_checkpoint(guarded).metrics["personalization"]["config"]
+    assert config["distill"] == 1.0 and config["take_share"] == 0.3
+    # the negatives trained this run only: the replay written beside it does not hold them
+    assert not any(w.startswith("hum") for w in ReplaySet.load(replay_path_for(guarded)).words)
+    assert _accuracy(guarded, tmp_path / "fresh", "yes") >= 5 / 6
+    assert _accuracy(guarded, tmp_path / "fresh", "zero") >= 5 / 6
+
+    def change(personal):
+        before = TrajectoryPredictor.from_checkpoint(model)
+        after = TrajectoryPredictor.from_checkpoint(personal)
+        waves = np.stack([load_clip(p) for p in sorted((tmp_path / "fresh").glob("hum*/*.wav"))])
+        return float(np.mean(np.abs(after.predict_waveforms(waves)
+                                    - before.predict_waveforms(waves))))
+
+    assert change(plain) > 0.15  # without negatives the new word spills onto them
+    assert change(guarded) < 0.5 * change(plain)
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--negatives", "{tmp}/nowhere"], "does not exist"),
+    (["--negatives", "{tmp}/known"], "no clips of words outside the vocabulary"),
+    (["--negatives", "{tmp}/known", "--negatives-clips", "0"], "--negatives-clips must be >= 1"),
+])
+def test_bad_negatives_are_refused(base, tmp_path, monkeypatch, capsys, extra, message):
+    root, tones, model = base
+    rng = np.random.default_rng(3)
+    _write(tmp_path / "takes", "yes", [tone_clip(NEW_HZ, rng) for _ in range(4)])
+    _write(tmp_path / "known", "zero", [tone_clip(400.0, rng) for _ in range(3)])
+    (tmp_path / "new.yaml").write_text('words:\n  "yes": [0, 1, 1, 1, 1]\n')
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    parser = argparse.ArgumentParser()
+    personalize_command.add_arguments(parser)
+    argv = ["--no-progress", "--threads", "1", "--model", str(model), "--vocabulary",
+            str(tmp_path / "new.yaml"), "--takes", str(tmp_path / "takes"), "--data", str(tones),
+            "--out", str(tmp_path / "x.pt")] + [a.format(tmp=tmp_path) for a in extra]
+    assert personalize_command.run(parser.parse_args(argv)) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "x.pt").exists()

@@ -74,9 +74,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "without (a trajectory-only change)")
     parser.add_argument("--expand-channels", type=int, default=32,
                         help="new channels per layer for --train expand (default 32)")
-    parser.add_argument("--distill", type=float, default=0.0,
+    parser.add_argument("--distill", type=float, default=None,
                         help="weight in [0, 1] of the base model's own outputs in the replay "
-                             "targets of unchanged words (default 0: labels)")
+                             "targets of unchanged words (default 0: labels; 1 with "
+                             "--negatives)")
+    parser.add_argument("--negatives", type=pathlib.Path, action="append", metavar="DIR",
+                        help="words that must leave the hand relaxed, DIR/<word>/*.wav (e.g. "
+                             "../synth_broad, 4,000 TTS everyday words that "
+                             "scripts/make_training_corpora.sh writes, or your own "
+                             "recordings of such words): they join the replay for this run only, "
+                             "as relaxed clips whose targets are the model's own answers, so "
+                             "the new channels learn to add nothing on them. Fewer false "
+                             "activations, a less often recognised new word (model card)")
+    parser.add_argument("--negatives-clips", type=int, default=1200, metavar="N",
+                        help="at most N clips of --negatives, a seeded draw (default 1200)")
+    parser.add_argument("--take-share", type=float, default=None,
+                        help="share of each batch drawn from the takes (default 0.2; 0.3 "
+                             "with --negatives)")
     parser.add_argument("--relaxed-weight", type=float, default=None,
                         help="loss weight of the replay's relaxed clips (unknown words, "
                              "silence) against the rest (default: the shipped one, "
@@ -163,6 +177,41 @@ def _replay_from(checkpoint, args: argparse.Namespace, frames: int):
                          placements=args.replay_placements)
 
 
+def _negatives_from(checkpoint, args: argparse.Namespace, frames: int, vocabulary):
+    """Embedding maps of up to ``--negatives-clips`` clips of the --negatives folders'
+    words outside ``vocabulary``, as a replay set of relaxed clips (cached like the
+    replay's)."""
+    import numpy as np
+
+    from traj_cnn.datasets.speech_commands import SpeechCommandsFolder
+    from traj_cnn.errors import TrajCnnError
+    from traj_cnn.training.embedding_training import (
+        EmbeddingCache,
+        crop,
+        default_cache_dir,
+        load_set,
+    )
+    from traj_cnn.training.personalization import select_replay
+
+    for folder in args.negatives:
+        if not folder.is_dir():
+            raise TrajCnnError(f"--negatives folder {folder} does not exist")
+    pool = [c for d in args.negatives for c in SpeechCommandsFolder(d).split("all")
+            if c.word not in vocabulary]
+    if not pool:
+        raise TrajCnnError(f"no clips of words outside the vocabulary in "
+                           f"{', '.join(str(d) for d in args.negatives)} (DIR/<word>/*.wav)")
+    pick = sorted(np.random.default_rng([args.seed, 23]).permutation(len(pool))
+                  [:args.negatives_clips].tolist())
+    cache = EmbeddingCache(checkpoint.front_end, default_cache_dir(), _noise_bank(args.data),
+                           0, not args.no_progress)
+    loaded = load_set(cache, [pool[i] for i in pick], max(0, args.replay_placements - 1),
+                      False, "negatives")
+    return select_replay(crop(loaded.maps, frames).astype(np.float16), loaded.words,
+                         vocabulary, 0, len(loaded.words), seed=args.seed,
+                         placements=args.replay_placements)
+
+
 def run(args: argparse.Namespace) -> int:
     """Personalise and write the checkpoint; 0 on success, 1 when takes are refused,
     2 for a user error."""
@@ -199,10 +248,16 @@ def _run(args: argparse.Namespace) -> int:
         raise TrajCnnError("--variants must be >= 0, --threads and --replay-placements >= 1")
     if args.data_splits != "all" and not args.data:
         raise TrajCnnError("--data-splits chooses splits of --data; pass --data DIR too")
-    tuning = {name: getattr(args, name) for name in ("relaxed_weight", "hard_negatives")
+    if args.negatives_clips < 1:
+        raise TrajCnnError("--negatives-clips must be >= 1")
+    tuning = {name: getattr(args, name) for name in ("relaxed_weight", "hard_negatives",
+                                                     "take_share")
               if getattr(args, name) is not None}
+    if args.negatives:  # the setting measured with negatives (model card, stage 5)
+        tuning.setdefault("take_share", 0.3)
+    distill = args.distill if args.distill is not None else (1.0 if args.negatives else 0.0)
     config = PersonalizeConfig(steps=args.steps, train=args.train, seed=args.seed,
-                               learning_rate=args.learning_rate, distill=args.distill,
+                               learning_rate=args.learning_rate, distill=distill,
                                expand_channels=args.expand_channels, **tuning)
     config.validate()  # before reading the model and embedding the takes
     torch.set_num_threads(args.threads)
@@ -239,6 +294,11 @@ def _run(args: argparse.Namespace) -> int:
         replay = ReplaySet.load(args.replay or replay_path_for(model_path))
     print(f"replay: {len(replay.words)} embedding maps of the old words "
           f"({replay.size_bytes / 1024:.0f} KiB)")
+    negatives = None
+    if args.negatives:
+        negatives = _negatives_from(checkpoint, args, frames, vocabulary)
+        print(f"negatives: {len(negatives.words)} embedding maps of "
+              f"{len(set(negatives.words))} words that must stay relaxed (this run only)")
 
     # takes
     takes_maps: dict = {}
@@ -272,8 +332,9 @@ def _run(args: argparse.Namespace) -> int:
 
     bar = tqdm(total=config.steps, desc="training head", unit="step",
                disable=args.no_progress, file=sys.stderr, leave=False)
-    model, summary = personalize_head(checkpoint, vocabulary, takes_maps, replay, config,
-                                      bar.update)
+    model, summary = personalize_head(
+        checkpoint, vocabulary, takes_maps,
+        ReplaySet.join([replay, negatives]) if negatives else replay, config, bar.update)
     bar.close()
 
     # what changed, on the takes and on the replay (training data: a sanity check)
@@ -298,6 +359,12 @@ def _run(args: argparse.Namespace) -> int:
     before = accuracy(checkpoint.model, replay.maps[kept], kept_words, vocabulary)
     after = accuracy(model, replay.maps[kept], kept_words, vocabulary)
     lines.append(f"  replay of unchanged words: right {before:.0%} before, {after:.0%} after")
+    if negatives:
+        def fired(head: torch.nn.Module) -> float:
+            out = predict_maps(head, checkpoint.normaliser, negatives.maps)
+            return float(np.mean(np.any(out > 0.5, axis=1)))
+        lines.append(f"  negatives: fire (a finger > 0.5) on {fired(checkpoint.model):.1%} "
+                     f"before, {fired(model):.1%} after")
     for word in change.changed:
         index = [i for i, w in enumerate(replay.words) if w == word]
         after = accuracy(model, replay.maps[index], [word] * len(index), vocabulary)
