@@ -342,8 +342,9 @@ def test_negatives_keep_the_base_answers_on_their_words_while_the_new_word_is_le
     printed = capsys.readouterr().out
     assert "negatives: 72 embedding maps of 2 words" in printed
     assert "negatives: fire (a finger > 0.5) on" in printed
-    config = load_checkpoint(guarded).metrics["personalization"]["config"]
-    assert config["distill"] == 1.0 and config["take_share"] == 0.3
+    record = load_checkpoint(guarded).metrics["personalization"]
+    assert record["config"]["distill"] == 1.0 and record["config"]["take_share"] == 0.3
+    assert record["negative_maps"] == 72 and record["negatives"] == [str(tmp_path / "negatives")]
     # the negatives trained this run only: the replay written beside it does not hold them
     assert not any(w.startswith("hum") for w in ReplaySet.load(replay_path_for(guarded)).words)
     assert _accuracy(guarded, tmp_path / "fresh", "yes") >= 5 / 6

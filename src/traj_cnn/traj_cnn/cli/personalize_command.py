@@ -22,6 +22,12 @@ the head the same way and trains the new channels on the relabelled replay, no t
 The new checkpoint carries its vocabulary (so `speech-hand eval --model` and the node
 use it), and its replay set is written beside it
 (``OUT.replay.npz``) so personalisations chain (each widening adds its channels).
+
+``--negatives DIR`` (opt-in) adds clips of words that must leave the hand relaxed to this
+run's replay only, with the replay targets of unchanged words set to the model's own
+answers (``--distill 1``): the new channels then learn to add nothing on those words,
+not to correct what the base itself does there, which would lower the old commands too
+(the model card's stages 3 and 5 measured both).
 """
 
 from __future__ import annotations
@@ -372,6 +378,8 @@ def _run(args: argparse.Namespace) -> int:
     metrics = dict(checkpoint.metrics)
     metrics["personalization"] = {**summary, "from_model": str(model_path),
                                   "refused_takes": [[str(p.path), p.reason] for p in problems],
+                                  "negatives": [str(d) for d in args.negatives or []],
+                                  "negative_maps": len(negatives.words) if negatives else 0,
                                   "seconds": time.monotonic() - started}
     path = save_checkpoint(args.out, model, checkpoint.feature_config, checkpoint.normaliser,
                            vocabulary, metrics, front_end=checkpoint.front_end)
