@@ -107,3 +107,27 @@ def test_bad_options_are_refused_with_a_reason(tmp_path):
         EmbeddingTrainConfig(data_dirs=[tmp_path], out_dir=tmp_path, head="x").validate()
     with pytest.raises(TrajCnnError, match="cv-folds"):
         EmbeddingTrainConfig(data_dirs=[tmp_path], out_dir=tmp_path, cv_folds=1).validate()
+
+
+def test_embedding_cache_serves_augmented_maps_only_to_the_same_noise_bank(tones, tmp_path):
+    """Augmented placements mix in the bank's noise, so a cache built with one bank must
+    not hand its augmented maps to another; the evaluation placement uses no noise and
+    is shared."""
+    from traj_cnn.datasets.speech_commands import SpeechCommandsFolder
+    from traj_cnn.runtime.speech_embedding import load_wheel_front_end
+    from traj_cnn.training.embedding_training import EmbeddingCache
+
+    clips = [c for c in SpeechCommandsFolder(tones).split("all") if c.word == "zero"][:4]
+    front_end = load_wheel_front_end()
+    loud = [np.random.default_rng(5).standard_normal(48000) * 8000.0]
+    quiet = [np.random.default_rng(6).standard_normal(48000) * 30.0]
+    first = EmbeddingCache(front_end, tmp_path, loud, progress=False, log=lambda _: None)
+    other = EmbeddingCache(front_end, tmp_path, quiet, progress=False, log=lambda _: None)
+    fresh = EmbeddingCache(front_end, None, quiet, progress=False, log=lambda _: None)
+    np.testing.assert_array_equal(first.maps(clips, 0, "t"), other.maps(clips, 0, "t"))
+    assert len(list(tmp_path.glob("emb-*.npy"))) == 1  # the clean placement is shared
+    served = other.maps(clips, 1, "t")
+    assert len(list(tmp_path.glob("emb-*.npy"))) == 2
+    np.testing.assert_array_equal(served, fresh.maps(clips, 1, "t"))
+    assert not np.array_equal(first.maps(clips, 1, "t"), served)
+    assert len(list(tmp_path.glob("emb-*.npy"))) == 3

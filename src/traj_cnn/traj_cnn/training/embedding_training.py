@@ -158,11 +158,18 @@ class EmbeddingCache:
         self.log = log or _log
         self.detector = DetectorConfig()
         self._digest = _front_end_digest(front_end)
+        # augmented placements mix in background noise from the bank, so their maps
+        # depend on it: another bank must not be served this one's cached maps
+        bank_digest = hashlib.sha256()
+        for noise in self.bank:
+            bank_digest.update(np.ascontiguousarray(noise, np.float64).tobytes())
+        self._bank_digest = bank_digest.hexdigest()[:16]
 
     def _key(self, clips: Sequence[Clip], variant: int) -> str:
         digest = hashlib.sha256(json.dumps(
             [PLACEMENT_VERSION, CACHE_FRAMES, variant, self.seed, self._digest,
-             dataclasses.asdict(DEFAULT_AUGMENT) if variant else None]).encode())
+             dataclasses.asdict(DEFAULT_AUGMENT) if variant else None]
+            + ([self._bank_digest] if variant else [])).encode())
         for clip in clips:
             stat = clip.path.stat()
             digest.update(f"\n{clip.path.resolve()}|{stat.st_size}|{stat.st_mtime_ns}".encode())
