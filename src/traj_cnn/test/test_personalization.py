@@ -63,7 +63,7 @@ def _personalize(monkeypatch, tmp_path, **options):
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     parser = argparse.ArgumentParser()
     personalize_command.add_arguments(parser)
-    argv = ["--no-progress", "--threads", "1", "--variants", "3"]  # the shipped method
+    argv = ["--no-progress", "--threads", "1", "--variants", "3"]  # fewer placements: faster
     for key, value in options.items():
         argv += [f"--{key.replace('_', '-')}", str(value)]
     return personalize_command.run(parser.parse_args(argv))
@@ -381,3 +381,26 @@ def test_bad_negatives_are_refused(base, tmp_path, monkeypatch, capsys, extra, m
     assert personalize_command.run(parser.parse_args(argv)) == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "x.pt").exists()
+
+
+@pytest.mark.parametrize("negatives, placements", [(False, 17), (True, 9)])
+def test_takes_get_the_measured_number_of_placements_by_default(base, tmp_path, monkeypatch,
+                                                                negatives, placements):
+    """16 augmented placements per take plus the evaluation one (8 with --negatives: each
+    setting as the model card measured it)."""
+    root, tones, model = base
+    rng = np.random.default_rng(11)
+    _write(tmp_path / "takes", "yes", [tone_clip(NEW_HZ, rng) for _ in range(4)])
+    _write(tmp_path / "negatives", "hum", [tone_clip(1300.0, rng) for _ in range(3)])
+    (tmp_path / "new.yaml").write_text('words:\n  "yes": [0, 1, 1, 1, 1]\n')
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    parser = argparse.ArgumentParser()
+    personalize_command.add_arguments(parser)
+    argv = ["--no-progress", "--threads", "1", "--steps", "20", "--model", str(model),
+            "--vocabulary", str(tmp_path / "new.yaml"), "--takes", str(tmp_path / "takes"),
+            "--data", str(tones), "--out", str(tmp_path / "x.pt")]
+    if negatives:
+        argv += ["--negatives", str(tmp_path / "negatives")]
+    assert personalize_command.run(parser.parse_args(argv)) == 0
+    record = load_checkpoint(tmp_path / "x.pt").metrics["personalization"]
+    assert record["take_variants"] == {"yes": placements}

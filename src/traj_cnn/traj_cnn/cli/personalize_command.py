@@ -65,8 +65,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "comma list of training, validation, testing (default all; the "
                              "default model's replay uses training,validation, the clips it "
                              "learnt from, so its testing speakers stay unheard)")
-    parser.add_argument("--variants", type=int, default=8,
-                        help="augmented placements per take (default 8)")
+    parser.add_argument("--variants", type=int, default=None,
+                        help="augmented placements per take (default 16; 8 with "
+                             "--negatives, the settings each was measured with)")
     parser.add_argument("--steps", type=int, default=300, help="training steps (default 300)")
     parser.add_argument("--learning-rate", type=float, default=None,
                         help="peak learning rate, cosine decay (default 3e-3 for expand and "
@@ -250,6 +251,8 @@ def _run(args: argparse.Namespace) -> int:
     )
 
     started = time.monotonic()
+    if args.variants is None:  # the settings measured (model card, stage 5)
+        args.variants = 8 if args.negatives else 16
     if args.variants < 0 or args.threads < 1 or args.replay_placements < 1:
         raise TrajCnnError("--variants must be >= 0, --threads and --replay-placements >= 1")
     if args.data_splits != "all" and not args.data:
