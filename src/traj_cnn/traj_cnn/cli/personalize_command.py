@@ -200,9 +200,6 @@ def _negatives_from(checkpoint, args: argparse.Namespace, frames: int, vocabular
     )
     from traj_cnn.training.personalization import select_replay
 
-    for folder in args.negatives:
-        if not folder.is_dir():
-            raise TrajCnnError(f"--negatives folder {folder} does not exist")
     pool = [c for d in args.negatives for c in SpeechCommandsFolder(d).split("all")
             if c.word not in vocabulary]
     if not pool:
@@ -251,18 +248,21 @@ def _run(args: argparse.Namespace) -> int:
     )
 
     started = time.monotonic()
-    if args.variants is None:  # the settings measured (model card, stage 5)
-        args.variants = 8 if args.negatives else 16
-    if args.variants < 0 or args.threads < 1 or args.replay_placements < 1:
+    # unset, each setting as the model card measured it (stages 5 and 5b)
+    variants = args.variants if args.variants is not None else (8 if args.negatives else 16)
+    if variants < 0 or args.threads < 1 or args.replay_placements < 1:
         raise TrajCnnError("--variants must be >= 0, --threads and --replay-placements >= 1")
     if args.data_splits != "all" and not args.data:
         raise TrajCnnError("--data-splits chooses splits of --data; pass --data DIR too")
     if args.negatives_clips < 1:
         raise TrajCnnError("--negatives-clips must be >= 1")
+    for folder in args.negatives or []:
+        if not folder.is_dir():
+            raise TrajCnnError(f"--negatives folder {folder} does not exist")
     tuning = {name: getattr(args, name) for name in ("relaxed_weight", "hard_negatives",
                                                      "take_share")
               if getattr(args, name) is not None}
-    if args.negatives:  # the setting measured with negatives (model card, stage 5)
+    if args.negatives:
         tuning.setdefault("take_share", 0.3)
     distill = args.distill if args.distill is not None else (1.0 if args.negatives else 0.0)
     config = PersonalizeConfig(steps=args.steps, train=args.train, seed=args.seed,
@@ -318,10 +318,10 @@ def _run(args: argparse.Namespace) -> int:
         if unused:
             print(f"note: takes of {', '.join(unused)} are not in the vocabulary; they teach "
                   "the relaxed hand")
-        total = sum(len(w) for w in waves.values()) * (args.variants + 1)
+        total = sum(len(w) for w in waves.values()) * (variants + 1)
         bar = tqdm(total=total, desc="embedding takes", unit="map", disable=args.no_progress,
                    file=sys.stderr, leave=False)
-        takes = embed_takes(checkpoint.front_end, waves, paths, frames, args.variants,
+        takes = embed_takes(checkpoint.front_end, waves, paths, frames, variants,
                             checkpoint.normaliser, _noise_bank(args.data), args.seed,
                             bar.update)
         bar.close()
