@@ -20,6 +20,7 @@ writes bench/results/personalize_new_word.json.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import pathlib
 import sys
@@ -29,6 +30,7 @@ import numpy as np
 import torch
 from traj_cnn.datasets.speech_commands import SpeechCommandsFolder, load_waveforms
 from traj_cnn.runtime.checkpoint import Checkpoint
+from traj_cnn.runtime.embedding_feature import DEFAULT_AUGMENT
 from traj_cnn.runtime.features import FeatureConfig
 from traj_cnn.runtime.normalisation import FeatureNormaliser
 from traj_cnn.runtime.speech_embedding import load_wheel_front_end
@@ -169,6 +171,10 @@ def main() -> int:
                         help="default: PersonalizeConfig's")
     parser.add_argument("--additive", action="store_true", default=None,
                         help="keep the new output columns >= 0")
+    parser.add_argument("--take-speed", type=float, nargs=2, metavar=("MIN", "MAX"),
+                        help="speed range of the takes' augmented placements (default: the "
+                             "training placements' 0.9-1.1), e.g. 0.8 1.25 to stand in for "
+                             "other voices")
     parser.add_argument("--synth-takes", type=pathlib.Path,
                         help="a TTS corpus (speech-hand synth) with clips of the new word, "
                              "added as synthetic takes")
@@ -220,6 +226,8 @@ def main() -> int:
                       [:args.replay_synth_clips].tolist())
         synth_set = load_set(cache, [pool[i] for i in pick],
                              max(0, args.replay_placements - 1), True, "replay synth")
+    take_augment = DEFAULT_AUGMENT if args.take_speed is None else dataclasses.replace(
+        DEFAULT_AUGMENT, speed_range=tuple(args.take_speed))
     synthetic_takes = None
     if args.synth_takes is not None:
         pool = [c for c in SpeechCommandsFolder(args.synth_takes).split("all")
@@ -320,7 +328,8 @@ def main() -> int:
                 waves = load_waveforms(chosen).astype(np.float64)
                 takes = embed_takes(front_end, {args.word: list(waves)},
                                     {args.word: [c.path for c in chosen]}, frames,
-                                    args.variants, normaliser, bank, seed=0)
+                                    args.variants, normaliser, bank, seed=0,
+                                    augment=take_augment)
                 model, summary = personalize_head(
                     checkpoint, vocabulary, takes.maps, replay,
                     PersonalizeConfig(steps=args.steps, train=args.train, seed=fold + 100 * draw,
@@ -437,6 +446,7 @@ def main() -> int:
            "replay_per_word": args.replay_per_word, "replay_relaxed": args.replay_relaxed,
            "replay_synth": str(args.replay_synth) if args.replay_synth else None,
            "replay_synth_clips": args.replay_synth_clips,
+           "take_speed": args.take_speed,
            "threads": args.threads, "folds": results,
            "summary": summary_k}
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -27,6 +27,7 @@ from traj_cnn.training.personalization import (
     PersonalizeConfig,
     ReplaySet,
     _hard_weights,
+    embed_takes,
     expand_head,
     level_problem,
     merge_expansions,
@@ -404,3 +405,26 @@ def test_takes_get_the_measured_number_of_placements_by_default(base, tmp_path, 
     assert personalize_command.run(parser.parse_args(argv)) == 0
     record = load_checkpoint(tmp_path / "x.pt").metrics["personalization"]
     assert record["take_variants"] == {"yes": placements}
+
+
+def test_the_takes_augmentation_can_be_chosen_and_leaves_the_clean_placement(base):
+    """``embed_takes(augment=...)`` (the bench's ``--take-speed``): a wider speed range
+    changes the augmented placements only; the evaluation placement is the same."""
+    import dataclasses
+
+    from traj_cnn.runtime.embedding_feature import DEFAULT_AUGMENT
+
+    root, tones, model = base
+    checkpoint = load_checkpoint(model)
+    rng = np.random.default_rng(5)
+    waves = {"yes": [tone_clip(NEW_HZ, rng).astype(np.float64) for _ in range(4)]}
+    paths = {"yes": [root / f"take{n}.wav" for n in range(4)]}
+    frames = checkpoint.model.in_shape[1]
+    wide = dataclasses.replace(DEFAULT_AUGMENT, speed_prob=1.0, speed_range=(0.6, 0.7))
+    plain = embed_takes(checkpoint.front_end, waves, paths, frames, 2, checkpoint.normaliser)
+    again = embed_takes(checkpoint.front_end, waves, paths, frames, 2, checkpoint.normaliser)
+    slow = embed_takes(checkpoint.front_end, waves, paths, frames, 2, checkpoint.normaliser,
+                       augment=wide)
+    np.testing.assert_array_equal(plain.maps["yes"], again.maps["yes"])  # seeded
+    np.testing.assert_array_equal(plain.maps["yes"][0], slow.maps["yes"][0])
+    assert not np.array_equal(plain.maps["yes"][1:], slow.maps["yes"][1:])

@@ -40,7 +40,7 @@ from torch.nn import functional
 
 from traj_cnn.errors import TrajCnnError
 from traj_cnn.runtime.checkpoint import Checkpoint
-from traj_cnn.runtime.embedding_feature import DEFAULT_AUGMENT, place_clip
+from traj_cnn.runtime.embedding_feature import DEFAULT_AUGMENT, WaveAugment, place_clip
 from traj_cnn.runtime.heads import TemporalConvHead
 from traj_cnn.runtime.utterance_detector import DetectorConfig
 from traj_cnn.runtime.vocabulary import Vocabulary
@@ -250,9 +250,11 @@ def embed_takes(front_end: Any, waves: Mapping[str, Sequence[np.ndarray]],
                 paths: Mapping[str, Sequence[pathlib.Path]], frames: int, variants: int,
                 normaliser: Any, bank: Sequence[np.ndarray] = (), seed: int = 0,
                 progress: Callable[[int], None] | None = None,
-                check_outliers: bool = True) -> Takes:
+                check_outliers: bool = True,
+                augment: WaveAugment = DEFAULT_AUGMENT) -> Takes:
     """Check every take, then embed the accepted ones under the evaluation placement and
-    ``variants`` augmented placements (gain, noise, speed, grid offset, background)."""
+    ``variants`` augmented placements (gain, noise, speed, grid offset, background, as
+    ``augment`` says)."""
     started = time.monotonic()
     detector = DetectorConfig()
     problems: list[TakeProblem] = []
@@ -297,7 +299,7 @@ def embed_takes(front_end: Any, waves: Mapping[str, Sequence[np.ndarray]],
                 key = hashlib.sha256(f"{kept_paths[i].name}|{word}".encode()).digest()
                 rng = np.random.default_rng([seed, v, int.from_bytes(key[:8], "big")])
                 spans.append(place_clip(kept_waves[i], frames, detector, rng,
-                                        DEFAULT_AUGMENT, bank)[0])
+                                        augment, bank)[0])
             maps[v] = front_end.embed_numpy(np.stack(spans))
             if progress:
                 progress(len(keep))
