@@ -60,14 +60,26 @@ def _write(folder, word, clips, stem="user0001"):
                                np.asarray(clip, np.int16))
 
 
-def _personalize(monkeypatch, tmp_path, **options):
+def _run_cli(monkeypatch, tmp_path, argv):
+    """`speech-hand personalize ARGV` in-process, its embedding cache under tmp_path."""
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     parser = argparse.ArgumentParser()
     personalize_command.add_arguments(parser)
-    argv = ["--no-progress", "--threads", "1", "--variants", "3"]  # fewer placements: faster
+    return personalize_command.run(parser.parse_args(["--no-progress", "--threads", "1"]
+                                                     + [str(a) for a in argv]))
+
+
+def _personalize(monkeypatch, tmp_path, **options):
+    argv = ["--variants", "3"]  # fewer placements: faster
     for key, value in options.items():
         argv += [f"--{key.replace('_', '-')}", str(value)]
-    return personalize_command.run(parser.parse_args(argv))
+    return _run_cli(monkeypatch, tmp_path, argv)
+
+
+def _four_takes_of_yes(tmp_path, rng):
+    """Four takes of the new tone word and the vocabulary YAML that adds it."""
+    _write(tmp_path / "takes", "yes", [tone_clip(NEW_HZ, rng) for _ in range(4)])
+    (tmp_path / "new.yaml").write_text('words:\n  "yes": [0, 1, 1, 1, 1]\n')
 
 
 def _accuracy(model, folder, word):
@@ -366,20 +378,17 @@ def test_negatives_keep_the_base_answers_on_their_words_while_the_new_word_is_le
     (["--negatives", "{tmp}/nowhere"], "does not exist"),
     (["--negatives", "{tmp}/known"], "no clips of words outside the vocabulary"),
     (["--negatives", "{tmp}/known", "--negatives-clips", "0"], "--negatives-clips must be >= 1"),
+    (["--take-share", "1.5"], "take and other shares must be in (0, 1)"),
+    (["--negatives", "{tmp}/known", "--take-share", "0"], "take and other shares must be in"),
 ])
 def test_bad_negatives_are_refused(base, tmp_path, monkeypatch, capsys, extra, message):
     root, tones, model = base
     rng = np.random.default_rng(3)
-    _write(tmp_path / "takes", "yes", [tone_clip(NEW_HZ, rng) for _ in range(4)])
+    _four_takes_of_yes(tmp_path, rng)
     _write(tmp_path / "known", "zero", [tone_clip(400.0, rng) for _ in range(3)])
-    (tmp_path / "new.yaml").write_text('words:\n  "yes": [0, 1, 1, 1, 1]\n')
-    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
-    parser = argparse.ArgumentParser()
-    personalize_command.add_arguments(parser)
-    argv = ["--no-progress", "--threads", "1", "--model", str(model), "--vocabulary",
-            str(tmp_path / "new.yaml"), "--takes", str(tmp_path / "takes"), "--data", str(tones),
-            "--out", str(tmp_path / "x.pt")] + [a.format(tmp=tmp_path) for a in extra]
-    assert personalize_command.run(parser.parse_args(argv)) == 2
+    argv = ["--model", model, "--vocabulary", tmp_path / "new.yaml", "--takes",
+            tmp_path / "takes", "--data", tones, "--out", tmp_path / "x.pt"]
+    assert _run_cli(monkeypatch, tmp_path, argv + [a.format(tmp=tmp_path) for a in extra]) == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "x.pt").exists()
 
@@ -391,18 +400,13 @@ def test_takes_get_the_measured_number_of_placements_by_default(base, tmp_path, 
     setting as the model card measured it)."""
     root, tones, model = base
     rng = np.random.default_rng(11)
-    _write(tmp_path / "takes", "yes", [tone_clip(NEW_HZ, rng) for _ in range(4)])
+    _four_takes_of_yes(tmp_path, rng)
     _write(tmp_path / "negatives", "hum", [tone_clip(1300.0, rng) for _ in range(3)])
-    (tmp_path / "new.yaml").write_text('words:\n  "yes": [0, 1, 1, 1, 1]\n')
-    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
-    parser = argparse.ArgumentParser()
-    personalize_command.add_arguments(parser)
-    argv = ["--no-progress", "--threads", "1", "--steps", "20", "--model", str(model),
-            "--vocabulary", str(tmp_path / "new.yaml"), "--takes", str(tmp_path / "takes"),
-            "--data", str(tones), "--out", str(tmp_path / "x.pt")]
+    argv = ["--steps", "20", "--model", model, "--vocabulary", tmp_path / "new.yaml",
+            "--takes", tmp_path / "takes", "--data", tones, "--out", tmp_path / "x.pt"]
     if negatives:
-        argv += ["--negatives", str(tmp_path / "negatives")]
-    assert personalize_command.run(parser.parse_args(argv)) == 0
+        argv += ["--negatives", tmp_path / "negatives"]
+    assert _run_cli(monkeypatch, tmp_path, argv) == 0
     record = load_checkpoint(tmp_path / "x.pt").metrics["personalization"]
     assert record["take_variants"] == {"yes": placements}
 
