@@ -134,20 +134,48 @@ def _reference(train_set, test_old, test_new, vocabulary: Vocabulary, word: str,
             "seconds": time.monotonic() - started}
 
 
+def add_protocol_arguments(parser: argparse.ArgumentParser, word: str, trajectory: str,
+                           folds: list[int], out: str) -> None:
+    """The arguments both personalisation benches share: the data, the word and its new
+    trajectory, the speaker folds, the base heads, the nested protocol and the result."""
+    parser.add_argument("--data", type=pathlib.Path,
+                        default=ROOT.parent / "shared" / "data" / "speech_commands_real")
+    parser.add_argument("--word", default=word)
+    parser.add_argument("--trajectory", default=trajectory, help="the word's new 5 positions")
+    parser.add_argument("--cv-folds", type=int, default=5)
+    parser.add_argument("--folds", type=int, nargs="+", default=folds)
+    parser.add_argument("--base-epochs", type=int, default=20)
+    parser.add_argument("--base-cache", type=pathlib.Path,
+                        help="keep the base heads here and reuse them on the next run")
+    parser.add_argument("--nested", action="store_true",
+                        help="leave each --folds fold out and score the next fold instead "
+                             "(choosing a method without the outer fold's speakers)")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--out", type=pathlib.Path, default=ROOT / "bench" / "results" / out)
+
+
+def load_real_clips(data: pathlib.Path):
+    """(front end, background noise, every clip of ``data`` under the evaluation
+    placement and 2 augmented ones), or None when ``data`` is missing (said on stderr)."""
+    if not data.is_dir():
+        print(f"no data at {data}; pass --data DIR", file=sys.stderr)
+        return None
+    folder = SpeechCommandsFolder(data)
+    bank = folder.background_noise()
+    front_end = load_wheel_front_end()
+    cache = EmbeddingCache(front_end, default_cache_dir(), bank, 0, progress=False)
+    return front_end, bank, cache, load_set(cache, list(folder.split("all")), 2, False,
+                                            "real")
+
+
 def main() -> int:
     """Run the measurement; 0 on success."""
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--data", type=pathlib.Path,
-                        default=ROOT.parent / "shared" / "data" / "speech_commands_real")
-    parser.add_argument("--word", default="yes")
-    parser.add_argument("--trajectory", default="0,1,1,1,1", help="the new word's 5 positions")
-    parser.add_argument("--cv-folds", type=int, default=5)
-    parser.add_argument("--folds", type=int, nargs="+", default=[0])
+    add_protocol_arguments(parser, "yes", "0,1,1,1,1", [0], "personalize_new_word.json")
     parser.add_argument("--ks", type=int, nargs="+", default=[5, 10, 20])
     parser.add_argument("--variants", type=int, default=8)
     parser.add_argument("--steps", type=int, default=300)
-    parser.add_argument("--base-epochs", type=int, default=20)
     parser.add_argument("--replay-per-word", type=int, default=64)
     parser.add_argument("--replay-relaxed", type=int, default=400)
     parser.add_argument("--replay-placements", type=int, default=3)
@@ -185,31 +213,21 @@ def main() -> int:
                         help="with --ensemble: share of the takes each member sees")
     parser.add_argument("--ensemble", type=int, default=None,
                         help="default: PersonalizeConfig's")
-    parser.add_argument("--nested", action="store_true",
-                        help="leave each --folds fold out and score the next fold instead "
-                             "(choosing a method without the outer fold's speakers)")
     parser.add_argument("--reference", action="store_true",
                         help="also train, per fold, a head whose vocabulary has the new word "
                              "on every training-fold clip of it (all those speakers, not k "
                              "takes): the ceiling k takes are measured against")
     parser.add_argument("--draws", type=int, default=1,
                         help="independent draws of the k takes (other speakers) per fold")
-    parser.add_argument("--base-cache", type=pathlib.Path,
-                        help="keep the base heads here and reuse them on the next run")
-    parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--out", type=pathlib.Path,
-                        default=ROOT / "bench" / "results" / "personalize_new_word.json")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    if not args.data.is_dir():
-        print(f"no data at {args.data}; pass --data DIR", file=sys.stderr)
+    if args.take_speed is not None and not 0 < args.take_speed[0] <= args.take_speed[1]:
+        print("--take-speed MIN MAX needs 0 < MIN <= MAX", file=sys.stderr)
         return 2
-    folder = SpeechCommandsFolder(args.data)
-    bank = folder.background_noise()
-    front_end = load_wheel_front_end()
-    cache = EmbeddingCache(front_end, default_cache_dir(), bank, 0, progress=False)
-    clips = list(folder.split("all"))
-    real = load_set(cache, clips, 2, False, "real")
+    loaded = load_real_clips(args.data)
+    if loaded is None:
+        return 2
+    front_end, bank, cache, real = loaded
     base_vocabulary = load_vocabulary()
     if args.word in base_vocabulary:
         print(f"{args.word!r} is already in the vocabulary", file=sys.stderr)

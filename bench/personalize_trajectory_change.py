@@ -24,18 +24,18 @@ import time
 
 import numpy as np
 import torch
-from personalize_new_word import _counts, load_or_train_base
-from traj_cnn.datasets.speech_commands import SpeechCommandsFolder
+from personalize_new_word import (
+    _counts,
+    add_protocol_arguments,
+    load_or_train_base,
+    load_real_clips,
+)
 from traj_cnn.runtime.checkpoint import Checkpoint
 from traj_cnn.runtime.features import FeatureConfig
-from traj_cnn.runtime.speech_embedding import load_wheel_front_end
 from traj_cnn.runtime.vocabulary import Vocabulary, load_vocabulary
 from traj_cnn.training.embedding_training import (
-    EmbeddingCache,
     EmbeddingTrainConfig,
     crop,
-    default_cache_dir,
-    load_set,
     predict_maps,
     report_for,
     speaker_folds,
@@ -54,23 +54,10 @@ def main() -> int:
     """Run the measurement; 0 on success, 2 on bad arguments."""
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--data", type=pathlib.Path,
-                        default=ROOT.parent / "shared" / "data" / "speech_commands_real")
-    parser.add_argument("--word", default="on")
-    parser.add_argument("--trajectory", default="1,1,0,0,0", help="its new 5 positions")
-    parser.add_argument("--cv-folds", type=int, default=5)
-    parser.add_argument("--folds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
-    parser.add_argument("--base-epochs", type=int, default=20)
-    parser.add_argument("--base-cache", type=pathlib.Path,
-                        help="keep the base heads here and reuse them on the next run")
+    add_protocol_arguments(parser, "on", "1,1,0,0,0", [0, 1, 2, 3, 4],
+                           "personalize_trajectory_change.json")
     parser.add_argument("--train", default="auto", help="PersonalizeConfig.train")
     parser.add_argument("--distill", type=float, default=0.0)
-    parser.add_argument("--nested", action="store_true",
-                        help="leave each --folds fold out and score the next fold instead "
-                             "(choosing a method without the outer fold's speakers)")
-    parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--out", type=pathlib.Path,
-                        default=ROOT / "bench" / "results" / "personalize_trajectory_change.json")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     base_vocabulary = load_vocabulary()
@@ -80,14 +67,10 @@ def main() -> int:
         return 2
     new_trajectory = [float(v) for v in args.trajectory.split(",")]
     vocabulary = Vocabulary({**base_vocabulary.to_dict(), args.word: new_trajectory})
-    if not args.data.is_dir():
-        print(f"no data at {args.data}; pass --data DIR", file=sys.stderr)
+    loaded = load_real_clips(args.data)
+    if loaded is None:
         return 2
-    folder = SpeechCommandsFolder(args.data)
-    front_end = load_wheel_front_end()
-    cache = EmbeddingCache(front_end, default_cache_dir(), folder.background_noise(), 0,
-                           progress=False)
-    real = load_set(cache, list(folder.split("all")), 2, False, "real")
+    front_end, _, _, real = loaded
     words = np.array(real.words)
     folds = speaker_folds(real.clips, args.cv_folds, 0)
     config = EmbeddingTrainConfig(data_dirs=[args.data], out_dir=pathlib.Path("unused"),
