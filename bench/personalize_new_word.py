@@ -59,7 +59,7 @@ from traj_cnn.training.personalization import (
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 # PersonalizeConfig fields a flag may set (None: the config's default)
 TUNED = ("relaxed_weight", "hard_negatives", "ensemble", "additive", "synthetic_share",
-         "bag_takes")
+         "bag_takes", "take_masking", "mask_replay")
 
 
 def _counts(report: dict, vocabulary: Vocabulary) -> dict[str, int]:
@@ -209,6 +209,11 @@ def main() -> int:
     parser.add_argument("--synth-takes-count", type=int, default=100)
     parser.add_argument("--synthetic-share", type=float, default=None,
                         help="default: PersonalizeConfig's")
+    parser.add_argument("--take-masking", type=float, default=None,
+                        help="share of take rows given feature-space masks (default: "
+                             "PersonalizeConfig's)")
+    parser.add_argument("--mask-replay", action="store_true", default=None,
+                        help="with --take-masking: mask the replay rows the same way")
     parser.add_argument("--bag-takes", type=float, default=None,
                         help="with --ensemble: share of the takes each member sees")
     parser.add_argument("--ensemble", type=int, default=None,

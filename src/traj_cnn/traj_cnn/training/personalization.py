@@ -314,6 +314,8 @@ def embed_takes(front_end: Any, waves: Mapping[str, Sequence[np.ndarray]],
 
 HARD_EVERY = 50  # steps between re-scoring the relaxed replay for hard negatives
 HARD_FRACTION = 0.1  # the hardest tenth of the relaxed replay gets ``hard_negatives``
+MASK_DIMS = 12  # at most this many embedding dimensions masked per masked take row
+MASK_FRAMES = 2  # at most this many frames in a masked take row's time mask
 TRAIN_MODES = ("auto", "head", "upper", "output", "expand")
 _TRAINED_PREFIXES = {"head": ("conv1.", "conv2.", "output."), "upper": ("conv2.", "output."),
                      "output": ("output.",)}
@@ -351,6 +353,10 @@ class PersonalizeConfig:
     synthetic_share: float = 0.5  # share of a word's take draws given to its synthetic
     # (TTS) takes, when there are any
     bag_takes: float = 1.0  # with ensemble > 1: share of the takes each member sees
+    take_masking: float = 0.0  # share of the take rows in a batch given SpecAugment-style
+    # masks in feature space: one time mask (1-2 frames) and up to MASK_DIMS of the 96
+    # embedding dimensions set to the training mean (0 after normalisation); 0: none
+    mask_replay: bool = False  # with take_masking: mask the replay rows the same way
     ensemble: int = 1  # expand only: widenings trained apart (their own seeds) and merged
     # into one head whose new logits are their mean (:func:`merge_expansions`)
     seed: int = 0
@@ -374,6 +380,8 @@ class PersonalizeConfig:
             raise TrajCnnError("--relaxed-weight must be positive")
         if not 0.0 <= self.hard_negatives < 1.0:
             raise TrajCnnError("--hard-negatives must be in [0, 1)")
+        if not 0.0 <= self.take_masking <= 1.0:
+            raise TrajCnnError("--take-masking must be in [0, 1]")
         if not 1 <= self.ensemble <= 8:
             raise TrajCnnError("--ensemble must be 1 to 8 widenings")
         if not 0.0 < self.bag_takes <= 1.0 or not 0.0 <= self.synthetic_share < 1.0:
@@ -410,6 +418,25 @@ def _hard_weights(model: torch.nn.Module, replay_maps: np.ndarray, relaxed: np.n
     weights[rows] *= 1.0 - share
     weights[hard] += share * mass / hard.size
     return weights / weights.sum()
+
+
+def mask_maps(maps: np.ndarray, share: float, rng: np.random.Generator) -> np.ndarray:
+    """A copy of (rows, 96, frames) normalised maps in which about ``share`` of the rows
+    get one time mask (1 to ``MASK_FRAMES`` frames) and 1 to ``MASK_DIMS`` embedding
+    dimensions set to 0 (the training mean).
+
+    Why: ten takes are ten voices; masking parts of their code in feature space (as
+    SpecAugment does on spectrograms) keeps the new channels from resting on a few
+    dimensions or frames of those voices."""
+    out = np.array(maps, np.float32, copy=True)
+    frames = out.shape[2]
+    for row in np.flatnonzero(rng.random(len(out)) < share):
+        width = int(rng.integers(1, min(MASK_FRAMES, frames) + 1))
+        start = int(rng.integers(0, frames - width + 1))
+        out[row, :, start:start + width] = 0.0
+        dims = rng.permutation(out.shape[1])[:int(rng.integers(1, MASK_DIMS + 1))]
+        out[row, dims, :] = 0.0
+    return out
 
 
 def expand_head(model: TemporalConvHead, extra: int, seed: int = 0
@@ -605,7 +632,8 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
             sample_p = _hard_weights(model, replay_maps, replay_relaxed, replay_p,
                                      config.hard_negatives)
         index = rng.choice(len(replay.words), size=config.batch_size - n_takes, p=sample_p)
-        inputs = [replay_maps[index]]
+        inputs = [replay_maps[index] if not (config.mask_replay and config.take_masking)
+                  else mask_maps(replay_maps[index], config.take_masking, rng)]
         targets = [replay_targets[index]]
         weights = [row_weight[index]]
         if n_takes:
@@ -621,7 +649,10 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
                 for maps, drawn in pools:
                     variant = rng.integers(0, maps.shape[0], size=drawn)
                     take = rng.integers(0, maps.shape[1], size=drawn)
-                    inputs.append(maps[variant, take])
+                    drawn_maps = maps[variant, take]
+                    if config.take_masking > 0:
+                        drawn_maps = mask_maps(drawn_maps, config.take_masking, rng)
+                    inputs.append(drawn_maps)
                 targets.append(np.repeat(vocabulary.trajectory(word)[None], count, axis=0))
                 weights.append(np.ones(count, np.float32))
         lr = peak_lr * 0.5 * (1 + math.cos(math.pi * step / config.steps))
