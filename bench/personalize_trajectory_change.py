@@ -58,6 +58,9 @@ def main() -> int:
                            "personalize_trajectory_change.json")
     parser.add_argument("--train", default="auto", help="PersonalizeConfig.train")
     parser.add_argument("--distill", type=float, default=0.0)
+    parser.add_argument("--replay-relaxed", type=int, default=400,
+                        help="relaxed clips in each fold's replay (the CLI's shipped replay "
+                             "holds every one: pass 1600)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     base_vocabulary = load_vocabulary()
@@ -96,7 +99,8 @@ def main() -> int:
                                                     embedding_frames=frames),
                                 normaliser, base_vocabulary, {}, None, front_end)
         replay = select_replay(crop(train_set.maps, frames).astype(np.float16),
-                               train_set.words, base_vocabulary, seed=fold, placements=3)
+                               train_set.words, base_vocabulary, relaxed=args.replay_relaxed,
+                               seed=fold, placements=3)
         started = time.monotonic()
         model, summary = personalize_head(checkpoint, vocabulary, {}, replay,
                                           PersonalizeConfig(seed=fold, train=args.train,
@@ -153,6 +157,7 @@ def main() -> int:
                                 *sys.argv[1:]]),
            "word": args.word, "old_trajectory": old_target.tolist(),
            "new_trajectory": new_trajectory, "train": args.train, "distill": args.distill,
+           "replay_relaxed": args.replay_relaxed,
            "nested": args.nested, "threads": args.threads, "folds": rows,
            "summary": summary}
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -24,12 +24,15 @@ from traj_cnn.runtime.vocabulary import Vocabulary
 from traj_cnn.training.embedding_training import EmbeddingTrainConfig, load_data, train_final
 from traj_cnn.training.personalization import (
     HARD_FRACTION,
+    MASK_DIMS,
+    MASK_FRAMES,
     PersonalizeConfig,
     ReplaySet,
     _hard_weights,
     embed_takes,
     expand_head,
     level_problem,
+    mask_maps,
     merge_expansions,
     outlier_takes,
     personalize_head,
@@ -168,10 +171,31 @@ def test_hard_negatives_put_their_share_on_the_relaxed_clips_answered_most():
                                           ("ensemble", 0), ("ensemble", 9),
                                           ("bag_takes", 0.0), ("bag_takes", 1.5),
                                           ("synthetic_share", 1.0),
-                                          ("synthetic_share", -0.1)])
+                                          ("synthetic_share", -0.1),
+                                          ("take_masking", -0.1), ("take_masking", 1.5)])
 def test_bad_relaxed_weights_are_refused(field, value):
     with pytest.raises(TrajCnnError):
         PersonalizeConfig(**{field: value}).validate()
+
+
+def test_take_masking_masks_the_chosen_share_of_rows_within_its_bounds():
+    maps = np.random.default_rng(0).normal(size=(400, 96, 16)).astype(np.float32) + 5.0
+    masked = mask_maps(maps, 0.5, np.random.default_rng(1))
+    assert masked.shape == maps.shape and not np.shares_memory(masked, maps)
+    changed = np.any(masked != maps, axis=(1, 2))
+    assert 0.4 < changed.mean() < 0.6
+    for row in np.flatnonzero(changed):
+        zero = masked[row] == 0.0
+        dims = np.flatnonzero(zero.all(axis=1))
+        frames = np.flatnonzero(zero.all(axis=0))
+        assert 1 <= len(dims) <= MASK_DIMS and 1 <= len(frames) <= MASK_FRAMES
+        assert np.all(np.diff(frames) == 1)  # one contiguous time mask
+        keep = np.ones((96, 16), bool)
+        keep[dims] = False
+        keep[:, frames] = False
+        assert np.array_equal(masked[row][keep], maps[row][keep])  # nothing else moved
+    assert np.array_equal(masked[~changed], maps[~changed])
+    assert np.array_equal(mask_maps(maps, 0.0, np.random.default_rng(1)), maps)
 
 
 def test_a_bad_relaxed_weight_stops_the_command_before_any_work(tmp_path, monkeypatch,
@@ -238,6 +262,10 @@ def test_a_trajectory_only_change_needs_no_takes(base, tmp_path, monkeypatch):
     _write(fresh, "zero", [tone_clip(400.0, rng) for _ in range(6)], "spk98zz")
     assert _accuracy(out, fresh, "on") >= 5 / 6
     assert _accuracy(out, fresh, "zero") >= 5 / 6
+    # the new-word settings (hard negatives, masked takes) are not used: it was measured
+    # without them
+    config = load_checkpoint(out).metrics["personalization"]["config"]
+    assert config["hard_negatives"] == 0.0 and config["take_masking"] == 0.0
 
 
 def test_a_new_word_without_takes_is_refused(base, tmp_path, monkeypatch, capsys):
@@ -393,11 +421,13 @@ def test_bad_negatives_are_refused(base, tmp_path, monkeypatch, capsys, extra, m
     assert not (tmp_path / "x.pt").exists()
 
 
-@pytest.mark.parametrize("negatives, placements", [(False, 17), (True, 9)])
-def test_takes_get_the_measured_number_of_placements_by_default(base, tmp_path, monkeypatch,
-                                                                negatives, placements):
-    """16 augmented placements per take plus the evaluation one (8 with --negatives: each
-    setting as the model card measured it)."""
+@pytest.mark.parametrize("negatives, placements, hard, masking",
+                         [(False, 17, 0.5, 1.0), (True, 9, 0.0, 0.0)])
+def test_takes_get_the_measured_settings_by_default(base, tmp_path, monkeypatch, negatives,
+                                                    placements, hard, masking):
+    """A new word: 16 augmented placements per take plus the evaluation one, hard negatives
+    0.5 and every take row masked (with --negatives: 8 placements, neither of the others;
+    each setting as the model card measured it)."""
     root, tones, model = base
     rng = np.random.default_rng(11)
     _four_takes_of_yes(tmp_path, rng)
@@ -409,6 +439,42 @@ def test_takes_get_the_measured_number_of_placements_by_default(base, tmp_path, 
     assert _run_cli(monkeypatch, tmp_path, argv) == 0
     record = load_checkpoint(tmp_path / "x.pt").metrics["personalization"]
     assert record["take_variants"] == {"yes": placements}
+    assert record["config"]["hard_negatives"] == hard
+    assert record["config"]["take_masking"] == masking
+
+
+def test_the_new_word_settings_can_be_turned_off(base, tmp_path, monkeypatch):
+    root, tones, model = base
+    _four_takes_of_yes(tmp_path, np.random.default_rng(12))
+    argv = ["--steps", "20", "--model", model, "--vocabulary", tmp_path / "new.yaml",
+            "--takes", tmp_path / "takes", "--data", tones, "--out", tmp_path / "x.pt",
+            "--hard-negatives", "0", "--take-masking", "0"]
+    assert _run_cli(monkeypatch, tmp_path, argv) == 0
+    config = load_checkpoint(tmp_path / "x.pt").metrics["personalization"]["config"]
+    assert config["hard_negatives"] == 0.0 and config["take_masking"] == 0.0
+
+
+def test_a_written_replay_holds_every_relaxed_clip_unless_capped(base, tmp_path,
+                                                                  monkeypatch, capsys):
+    root, tones, model = base
+    vocabulary = load_checkpoint(model).vocabulary
+    written = {}
+    for n in ("2", None):  # None: the default, every relaxed clip
+        out = tmp_path / f"replay{n}.npz"
+        argv = ["--model", model, "--data", tones, "--write-replay", out,
+                "--replay-placements", "1"] + (["--replay-relaxed", n] if n else [])
+        assert _run_cli(monkeypatch, tmp_path, argv) == 0
+        written[n] = sum(w not in vocabulary for w in ReplaySet.load(out).words)
+    relaxed_in_corpus = sum(1 for folder in tones.iterdir() if folder.is_dir()
+                            and folder.name not in vocabulary and not folder.name.startswith("_")
+                            for _ in folder.glob("*.wav"))
+    assert written == {"2": 2, None: relaxed_in_corpus} and relaxed_in_corpus > 2
+    capsys.readouterr()
+    argv = ["--model", model, "--data", tones, "--write-replay", tmp_path / "bad.npz",
+            "--replay-relaxed", "-1"]
+    assert _run_cli(monkeypatch, tmp_path, argv) == 2
+    assert "--replay-relaxed must be >= 0" in capsys.readouterr().err
+    assert not (tmp_path / "bad.npz").exists()
 
 
 def test_the_takes_augmentation_can_be_chosen_and_leaves_the_clean_placement(base):

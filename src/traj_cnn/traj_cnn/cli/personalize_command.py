@@ -19,6 +19,10 @@ channels are trained on the takes (each under ``--variants`` augmented placement
 with the model's replay set (``--replay``, default ``MODEL.replay.npz`` beside the model;
 or built from the old words' clips with ``--data DIR``); a trajectory-only change widens
 the head the same way and trains the new channels on the relabelled replay, no takes.
+A new word's training draws the relaxed replay clips the head answers most strongly on
+more often (``--hard-negatives``) and masks parts of each take's embedding map
+(``--take-masking``): with the replay's every relaxed clip, that halved the new false
+activations at the same accuracy (model card, stage 6b).
 The new checkpoint carries its vocabulary (so `speech-hand eval --model` and the node
 use it), and its replay set is written beside it
 (``OUT.replay.npz``) so personalisations chain (each widening adds its channels).
@@ -33,12 +37,18 @@ not to correct what the base itself does there, which would lower the old comman
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import pathlib
 import sys
 import time
 
 MIN_GOOD_TAKES = 3
+# a new word's training, as the model card's stage 6b chose it (nested, 5 folds): the
+# hardest relaxed replay clips drawn more often, every take row masked in feature space,
+# over a replay that holds every relaxed clip of the model's training data (--replay-relaxed)
+NEW_WORD_HARD_NEGATIVES = 0.5
+NEW_WORD_TAKE_MASKING = 1.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -105,10 +115,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--hard-negatives", type=float, default=None,
                         help="share in [0, 1) of the relaxed replay draws given to the "
                              "tenth of relaxed clips the head answers most strongly on "
-                             "(default: the shipped one, PersonalizeConfig; 0: uniform)")
+                             f"(default {NEW_WORD_HARD_NEGATIVES} when a word is added, "
+                             "else 0: uniform; 0 with --negatives)")
+    parser.add_argument("--take-masking", type=float, default=None,
+                        help="share in [0, 1] of the take rows per batch given feature-space "
+                             "masks (a time mask and some embedding dimensions; default "
+                             f"{NEW_WORD_TAKE_MASKING} when a word is added, 0 with "
+                             "--negatives)")
     parser.add_argument("--replay-placements", type=int, default=3,
                         help="placements per clip when building a replay set from --data "
                              "(default 3)")
+    parser.add_argument("--replay-relaxed", type=int, default=None, metavar="N",
+                        help="relaxed clips (unknown words, silence) when building a replay "
+                             "set from --data: up to N, a seeded draw (default: every one, "
+                             "as the model card measured it; it used to be 400)")
     parser.add_argument("--seed", type=int, default=0, help="random seed")
     parser.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -181,6 +201,8 @@ def _replay_from(checkpoint, args: argparse.Namespace, frames: int):
     loaded = load_set(cache, clips, max(0, args.replay_placements - 1), False, "replay")
     return select_replay(crop(loaded.maps, frames).astype(np.float16), loaded.words,
                          checkpoint.vocabulary, seed=args.seed,
+                         relaxed=len(loaded.words) if args.replay_relaxed is None
+                         else args.replay_relaxed,
                          placements=args.replay_placements)
 
 
@@ -250,8 +272,10 @@ def _run(args: argparse.Namespace) -> int:
     started = time.monotonic()
     # unset, each setting as the model card measured it (stages 5 and 5b)
     variants = args.variants if args.variants is not None else (8 if args.negatives else 16)
-    if variants < 0 or args.threads < 1 or args.replay_placements < 1:
-        raise TrajCnnError("--variants must be >= 0, --threads and --replay-placements >= 1")
+    if variants < 0 or args.threads < 1 or args.replay_placements < 1 \
+            or (args.replay_relaxed is not None and args.replay_relaxed < 0):
+        raise TrajCnnError("--variants and --replay-relaxed must be >= 0, --threads and "
+                           "--replay-placements >= 1")
     if args.data_splits != "all" and not args.data:
         raise TrajCnnError("--data-splits chooses splits of --data; pass --data DIR too")
     if args.negatives_clips < 1:
@@ -260,7 +284,7 @@ def _run(args: argparse.Namespace) -> int:
         if not folder.is_dir():
             raise TrajCnnError(f"--negatives folder {folder} does not exist")
     tuning = {name: getattr(args, name) for name in ("relaxed_weight", "hard_negatives",
-                                                     "take_share")
+                                                     "take_share", "take_masking")
               if getattr(args, name) is not None}
     if args.negatives:
         tuning.setdefault("take_share", 0.3)
@@ -295,6 +319,12 @@ def _run(args: argparse.Namespace) -> int:
                            f"({', '.join(checkpoint.vocabulary.words)}); give new words or new "
                            "trajectories")
     print(f"model {model_path}; vocabulary changes:\n{change.describe(vocabulary)}")
+    if change.added and not args.negatives:
+        # a new word: hard negatives and masked takes, as the model card measured them
+        # (stage 6b); a trajectory-only change and --negatives keep what they were measured with
+        config = dataclasses.replace(
+            config, hard_negatives=tuning.get("hard_negatives", NEW_WORD_HARD_NEGATIVES),
+            take_masking=tuning.get("take_masking", NEW_WORD_TAKE_MASKING))
 
     # replay of the old words
     if args.data:
