@@ -21,8 +21,9 @@ or built from the old words' clips with ``--data DIR``); a trajectory-only chang
 the head the same way and trains the new channels on the relabelled replay, no takes.
 A new word's training draws the relaxed replay clips the head answers most strongly on
 more often (``--hard-negatives``) and masks parts of each take's embedding map
-(``--take-masking``): with the replay's every relaxed clip, that halved the new false
-activations at the same accuracy (model card, stage 6b).
+(``--take-masking``), over a replay of every relaxed clip; chosen on the nested protocol
+(model card, stage 6b), it cut the new false activations on the scored folds by a third
+for "yes" (more of it right, too) and by half for "stop" (4 points less of it right).
 The new checkpoint carries its vocabulary (so `speech-hand eval --model` and the node
 use it), and its replay set is written beside it
 (``OUT.replay.npz``) so personalisations chain (each widening adds its channels).
@@ -101,8 +102,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "scripts/make_training_corpora.sh writes, or your own "
                              "recordings of such words): they join the replay for this run only, "
                              "as relaxed clips whose targets are the model's own answers, so "
-                             "the new channels learn to add nothing on them. Fewer false "
-                             "activations, a less often recognised new word (model card)")
+                             "the new channels learn to add nothing on them. Measured with "
+                             "the TTS words: no better than the default since stage 6b "
+                             "(model card); no hard negatives or masked takes with it")
     parser.add_argument("--negatives-clips", type=int, default=1200, metavar="N",
                         help="at most N clips of --negatives, a seeded draw (default 1200)")
     parser.add_argument("--take-share", type=float, default=None,
