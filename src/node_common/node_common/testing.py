@@ -17,6 +17,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
@@ -65,28 +66,49 @@ def cases(specs: Mapping[str, Param]) -> Iterator[tuple[str, str, Any, bool]]:
             yield name, label, value, must_refuse(spec, value)
 
 
-def set_remote(node: Any, client: Any, name: str, value: Any, timeout_s: float = 10.0):
-    """Set ``name`` on a running node through its SetParameters service; the result."""
+# a service answer normally takes milliseconds. Right after discovery a request can be
+# lost (the server's reply writer has not matched the client yet), which happened once on
+# a CI rehearsal with both cores busy: so a request without an answer is sent again every
+# REMOTE_RETRY_S, until a generous deadline. Getting and setting a parameter are both
+# idempotent, so a repeated request answers as the first would have.
+REMOTE_DEADLINE_S = 60.0
+REMOTE_RETRY_S = 5.0
+
+
+def _call_until_answered(node: Any, send: Any, what: str, timeout_s: float) -> Any:
     import rclpy
+
+    deadline = time.monotonic() + timeout_s
+    while True:
+        future = send()
+        left = deadline - time.monotonic()
+        rclpy.spin_until_future_complete(node, future, timeout_sec=min(REMOTE_RETRY_S,
+                                                                       max(left, 0.0)))
+        if future.done():
+            return future.result()
+        if time.monotonic() >= deadline:
+            raise TimeoutError(f"no answer to {what} within {timeout_s} s")
+
+
+def set_remote(node: Any, client: Any, name: str, value: Any,
+               timeout_s: float = REMOTE_DEADLINE_S):
+    """Set ``name`` on a running node through its SetParameters service; the result."""
     from rclpy.parameter import Parameter
 
-    future = client.set_parameters([Parameter(name, value=value)])
-    rclpy.spin_until_future_complete(node, future, timeout_sec=timeout_s)
-    if not future.done():
-        raise TimeoutError(f"no answer to set {name}={value!r} within {timeout_s} s")
-    return future.result().results[0]
+    answer = _call_until_answered(
+        node, lambda: client.set_parameters([Parameter(name, value=value)]),
+        f"set {name}={value!r}", timeout_s)
+    return answer.results[0]
 
 
-def get_remote(node: Any, client: Any, name: str, timeout_s: float = 10.0) -> Any:
+def get_remote(node: Any, client: Any, name: str,
+               timeout_s: float = REMOTE_DEADLINE_S) -> Any:
     """The current value of ``name`` on a running node (plain Python)."""
-    import rclpy
     from rclpy.parameter import parameter_value_to_python
 
-    future = client.get_parameters([name])
-    rclpy.spin_until_future_complete(node, future, timeout_sec=timeout_s)
-    if not future.done():
-        raise TimeoutError(f"no answer to get {name} within {timeout_s} s")
-    value = parameter_value_to_python(future.result().values[0])
+    answer = _call_until_answered(node, lambda: client.get_parameters([name]),
+                                  f"get {name}", timeout_s)
+    value = parameter_value_to_python(answer.values[0])
     return list(value) if isinstance(value, (list, tuple)) or hasattr(value, "tolist") \
         else value
 

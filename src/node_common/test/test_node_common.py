@@ -99,3 +99,29 @@ def test_a_guarded_callback_logs_counts_and_runs_the_safe_action(ros):
 def test_throttles_are_separate_per_key():
     t = Throttle(60.0)
     assert t.ready("a") and t.ready("b") and not t.ready("a")
+
+
+def test_a_parameter_request_without_an_answer_is_sent_again_until_answered(ros, monkeypatch):
+    """A request lost right after discovery is repeated (get and set are idempotent)."""
+    from rclpy.task import Future
+
+    from node_common import testing
+
+    monkeypatch.setattr(testing, "REMOTE_RETRY_S", 0.05)
+    node = rclpy.create_node("retry_probe")
+    sent = []
+
+    def send():
+        future = Future()
+        sent.append(future)
+        if len(sent) == 3:  # the first two requests are lost
+            future.set_result("answer")
+        return future
+
+    try:
+        assert testing._call_until_answered(node, send, "get x", 5.0) == "answer"
+        assert len(sent) == 3
+        with pytest.raises(TimeoutError, match="no answer to get y within 0.2 s"):
+            testing._call_until_answered(node, lambda: Future(), "get y", 0.2)
+    finally:
+        node.destroy_node()
