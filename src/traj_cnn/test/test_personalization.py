@@ -407,6 +407,8 @@ def test_negatives_keep_the_base_answers_on_their_words_while_the_new_word_is_le
     (["--negatives", "{tmp}/known"], "no clips of words outside the vocabulary"),
     (["--negatives", "{tmp}/known", "--negatives-clips", "0"], "--negatives-clips must be >= 1"),
     (["--take-share", "1.5"], "take and other shares must be in (0, 1)"),
+    (["--take-masking", "1.5"], "--take-masking must be in [0, 1]"),
+    (["--hard-negatives", "1"], "--hard-negatives must be in [0, 1)"),
     (["--negatives", "{tmp}/known", "--take-share", "0"], "take and other shares must be in"),
 ])
 def test_bad_negatives_are_refused(base, tmp_path, monkeypatch, capsys, extra, message):
