@@ -145,9 +145,17 @@ def test_i2c_backend_on_emulated_boards_controls_and_survives_nacks(probe):
         probe.send([1, 0, 1, 0, 1])
         assert probe.spin_until(lambda: near(probe.joints[-1], [1, 0, 1, 0, 1], 0.03), 20)
         assert client.wait_for_services(10)
+        assert probe.spin_until(lambda: len(probe.diags) > 0, 30), "no diagnostics"
+
+        def entries() -> int:
+            return int(probe.diags[-1][1]["safe_state_entries"])
+
+        before = entries()
         assert set_remote(probe.node, client, "emulated_nack_address", 12).successful
-        assert probe.spin_until(lambda: any(m.startswith("safe state") for m, _ in probe.diags),
-                                10), "NACKs did not put the driver in the safe state"
+        # the counter, not the status message: the safe state lasts only while the 1.5 s
+        # of NACKs do, and a 1 s diagnostics timer stalled by a busy machine can miss it
+        assert probe.spin_until(lambda: entries() > before, 30), \
+            "NACKs did not put the driver in the safe state"
         assert probe.spin_until(lambda: probe.diags[-1][0] == "control active", 15), \
             "driver did not recover after the NACKs stopped"
         probe.send([0, 1, 0, 1, 0])
