@@ -29,16 +29,24 @@ STAGE_FILES = {"personalize_nested_selection.json": "stage 2",
                "personalize_stage4_selection.json": "stage 4",
                "personalize_stage5_selection.json": "stage 5",
                "personalize_stage5b_selection.json": "stage 5b",
-               "personalize_stage6_selection.json": "stage 6"}
+               "personalize_stage6_selection.json": "stage 6",
+               "personalize_stage7_selection.json": "stage 7"}
 
 
 def load_rows(paths: list[pathlib.Path]) -> list[dict]:
-    """Every row of the stage files, tagged with its stage file's name."""
-    rows = []
+    """Every row of the stage files, tagged with its stage file's name; a row that repeats
+    an earlier stage's setting (same word and flags: a later stage's baseline) is drawn
+    once, as the earlier stage's."""
+    rows, seen = [], set()
     for path in paths:
         record = json.loads(path.read_text())
         for row in record["rows"]:
-            rows.append({"word": "yes", **row, "stage": STAGE_FILES.get(path.name, path.stem)})
+            row = {"word": "yes", **row, "stage": STAGE_FILES.get(path.name, path.stem)}
+            key = (row["word"], row.get("flags"))
+            if row.get("flags") is not None and key in seen:
+                continue
+            seen.add(key)
+            rows.append(row)
     return rows
 
 
@@ -102,7 +110,10 @@ def main() -> int:
         axis.set_ylabel(f'"{word}" right (share of unseen speakers\' clips)')
         axis.set_title(f'"{word}" added from 10 takes: every nested setting')
         axis.grid(alpha=0.3)
-        axis.legend(fontsize=7, loc="lower right")
+        # the legend where no setting is: below the points when the best are near the
+        # target, above them when every one is far under it
+        best = max(r["new_word_accuracy"] for r in mine)
+        axis.legend(fontsize=7, loc="lower right" if best >= TARGET_RIGHT else "upper right")
     figure.suptitle("Nested selection (5 outer folds x 2 draws; never the scored folds)",
                     fontsize=10)
     figure.tight_layout()

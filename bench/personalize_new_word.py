@@ -59,7 +59,7 @@ from traj_cnn.training.personalization import (
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 # PersonalizeConfig fields a flag may set (None: the config's default)
 TUNED = ("relaxed_weight", "hard_negatives", "ensemble", "additive", "synthetic_share",
-         "bag_takes", "take_masking", "mask_replay")
+         "bag_takes", "take_masking", "mask_replay", "take_mixup", "loss")
 
 
 def _counts(report: dict, vocabulary: Vocabulary) -> dict[str, int]:
@@ -83,7 +83,9 @@ def load_or_train_base(train_set, vocabulary: Vocabulary, config: EmbeddingTrain
     (``train_head``) and kept there, so later runs share the same bases."""
     if cache is not None and cache.is_file():
         stored = torch.load(cache, weights_only=True)
-        head = build_head(config, len(vocabulary) + 1)
+        classes = stored["head"]["aux.weight"].shape[0] if "aux.weight" in stored["head"] \
+            else len(vocabulary) + 1
+        head = build_head(config, classes)
         head.load_state_dict(stored["head"])
         head.eval()
         return head, FeatureNormaliser.from_dict(stored["normaliser"])
@@ -93,6 +95,14 @@ def load_or_train_base(train_set, vocabulary: Vocabulary, config: EmbeddingTrain
         cache.parent.mkdir(parents=True, exist_ok=True)
         torch.save({"head": head.state_dict(), "normaliser": normaliser.to_dict()}, cache)
     return head, normaliser
+
+
+def _aux_tag(args: argparse.Namespace) -> str:
+    """The base cache's name part for an auxiliary classifier ("" without one, so the
+    earlier caches keep their names)."""
+    if not args.base_aux_weight:
+        return ""
+    return f"-aux{args.base_aux_weight:g}{args.base_aux_classes}"
 
 
 def _new_false_activations(before: np.ndarray, after: np.ndarray, clips, vocabulary: Vocabulary
@@ -145,6 +155,12 @@ def add_protocol_arguments(parser: argparse.ArgumentParser, word: str, trajector
     parser.add_argument("--cv-folds", type=int, default=5)
     parser.add_argument("--folds", type=int, nargs="+", default=folds)
     parser.add_argument("--base-epochs", type=int, default=20)
+    parser.add_argument("--base-aux-weight", type=float, default=0.0,
+                        help="train the bases with an auxiliary word classifier of this "
+                             "weight (EmbeddingTrainConfig.aux_weight); 0: none, as shipped")
+    parser.add_argument("--base-aux-classes", choices=("vocabulary", "words"),
+                        default="vocabulary",
+                        help="its classes: the vocabulary's words + other, or every word")
     parser.add_argument("--base-cache", type=pathlib.Path,
                         help="keep the base heads here and reuse them on the next run")
     parser.add_argument("--nested", action="store_true",
@@ -214,6 +230,11 @@ def main() -> int:
                              "PersonalizeConfig's)")
     parser.add_argument("--mask-replay", action="store_true", default=None,
                         help="with --take-masking: mask the replay rows the same way")
+    parser.add_argument("--take-mixup", type=float, default=None,
+                        help="share of take rows mixed with another take of the word "
+                             "(default: PersonalizeConfig's)")
+    parser.add_argument("--loss", choices=("mse", "bce"), default=None,
+                        help="default: PersonalizeConfig's")
     parser.add_argument("--bag-takes", type=float, default=None,
                         help="with --ensemble: share of the takes each member sees")
     parser.add_argument("--ensemble", type=int, default=None,
@@ -267,7 +288,9 @@ def main() -> int:
     tuning = {**{name: getattr(PersonalizeConfig(), name) for name in TUNED}, **tuning}
     words = np.array(real.words)
     config = EmbeddingTrainConfig(data_dirs=[args.data], out_dir=pathlib.Path("unused"),
-                                  epochs=args.base_epochs, progress=False)
+                                  epochs=args.base_epochs, progress=False,
+                                  aux_weight=args.base_aux_weight,
+                                  aux_classes=args.base_aux_classes)
     results = []
     for fold in args.folds:
         # --nested: fold ``fold`` is left out altogether (it is the one a final run
@@ -283,7 +306,7 @@ def main() -> int:
         started = time.monotonic()
         tag = f"nested{scored}-" if args.nested else ""
         cached = (args.base_cache / f"base-{args.word}-{args.cv_folds}-{tag}{fold}-"
-                  f"{args.base_epochs}.pt") if args.base_cache else None
+                  f"{args.base_epochs}{_aux_tag(args)}.pt") if args.base_cache else None
         head, normaliser = load_or_train_base(train_set, base_vocabulary, config, fold, cached)
         base_seconds = time.monotonic() - started
         frames = config.embedding_frames
@@ -470,6 +493,7 @@ def main() -> int:
            "replay_synth": str(args.replay_synth) if args.replay_synth else None,
            "replay_synth_clips": args.replay_synth_clips,
            "take_speed": args.take_speed,
+           "base_aux_weight": args.base_aux_weight, "base_aux_classes": args.base_aux_classes,
            "threads": args.threads, "folds": results,
            "summary": summary_k}
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -59,6 +59,8 @@ def row_for(name: str, run: dict, k: str) -> dict:
     return {
         "name": name, "word": run["word"], "flags": setting_flags(run["command"]),
         "command": run["command"],
+        "base_command_accuracy": round(summary["pooled_base_command_accuracy"], 4),
+        "base_false_activation_rate": round(summary["pooled_base_false_activation_rate"], 4),
         "new_word_accuracy": round(summary["pooled_new_word_accuracy"], 4),
         "command_accuracy_change_pts": round(100 * summary["pooled_command_accuracy_change"],
                                              2),

@@ -25,6 +25,7 @@ import time
 import numpy as np
 import torch
 from personalize_new_word import (
+    _aux_tag,
     _counts,
     add_protocol_arguments,
     load_or_train_base,
@@ -77,7 +78,9 @@ def main() -> int:
     words = np.array(real.words)
     folds = speaker_folds(real.clips, args.cv_folds, 0)
     config = EmbeddingTrainConfig(data_dirs=[args.data], out_dir=pathlib.Path("unused"),
-                                  epochs=args.base_epochs, progress=False)
+                                  epochs=args.base_epochs, progress=False,
+                                  aux_weight=args.base_aux_weight,
+                                  aux_classes=args.base_aux_classes)
     frames = config.embedding_frames
     old_target = base_vocabulary.trajectory(args.word)
     new_target = vocabulary.trajectory(args.word)
@@ -93,7 +96,7 @@ def main() -> int:
         test = real.subset(np.flatnonzero(folds == fold))
         tag = f"nested{fold}-" if args.nested else ""
         cached = (args.base_cache / f"base-default-{args.cv_folds}-{tag}{outer}-"
-                  f"{args.base_epochs}.pt" if args.base_cache else None)
+                  f"{args.base_epochs}{_aux_tag(args)}.pt" if args.base_cache else None)
         head, normaliser = load_or_train_base(train_set, base_vocabulary, config, fold, cached)
         checkpoint = Checkpoint(head, FeatureConfig(name="speech_embedding",
                                                     embedding_frames=frames),

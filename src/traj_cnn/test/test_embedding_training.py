@@ -24,6 +24,7 @@ from traj_cnn.training.embedding_training import (
     sampling_weights,
     speaker_folds,
     train_final,
+    train_head,
 )
 from traj_cnn.training.evaluation import evaluate
 
@@ -107,6 +108,22 @@ def test_bad_options_are_refused_with_a_reason(tmp_path):
         EmbeddingTrainConfig(data_dirs=[tmp_path], out_dir=tmp_path, head="x").validate()
     with pytest.raises(TrajCnnError, match="cv-folds"):
         EmbeddingTrainConfig(data_dirs=[tmp_path], out_dir=tmp_path, cv_folds=1).validate()
+    with pytest.raises(TrajCnnError, match="aux classes"):
+        EmbeddingTrainConfig(data_dirs=[tmp_path], out_dir=tmp_path,
+                             aux_classes="speakers").validate()
+
+
+@pytest.mark.parametrize("aux_classes", ["vocabulary", "words"])
+def test_the_auxiliary_classifier_has_a_class_per_vocabulary_word_or_per_word(
+        tones, tmp_path, aux_classes):
+    config = _config(tones, tmp_path / "run", aux_weight=0.5, aux_classes=aux_classes,
+                     epochs=2)
+    data = load_data(config, log=lambda _: None)
+    head, _, history = train_head(data.real, data.vocabulary, config, 0, lambda _: None)
+    words = set(data.real.words)
+    assert words - set(data.vocabulary.words)  # the corpus has words outside the vocabulary
+    expected = len(words) if aux_classes == "words" else len(data.vocabulary) + 1
+    assert head.aux.out_features == expected and len(history) == 2
 
 
 def test_embedding_cache_serves_augmented_maps_only_to_the_same_noise_bank(tones, tmp_path):

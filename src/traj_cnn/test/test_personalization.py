@@ -34,6 +34,7 @@ from traj_cnn.training.personalization import (
     level_problem,
     mask_maps,
     merge_expansions,
+    mix_takes,
     outlier_takes,
     personalize_head,
     replay_path_for,
@@ -172,7 +173,9 @@ def test_hard_negatives_put_their_share_on_the_relaxed_clips_answered_most():
                                           ("bag_takes", 0.0), ("bag_takes", 1.5),
                                           ("synthetic_share", 1.0),
                                           ("synthetic_share", -0.1),
-                                          ("take_masking", -0.1), ("take_masking", 1.5)])
+                                          ("take_masking", -0.1), ("take_masking", 1.5),
+                                          ("take_mixup", -0.1), ("take_mixup", 1.5),
+                                          ("loss", "l1")])
 def test_bad_relaxed_weights_are_refused(field, value):
     with pytest.raises(TrajCnnError):
         PersonalizeConfig(**{field: value}).validate()
@@ -196,6 +199,28 @@ def test_take_masking_masks_the_chosen_share_of_rows_within_its_bounds():
         assert np.array_equal(masked[row][keep], maps[row][keep])  # nothing else moved
     assert np.array_equal(masked[~changed], maps[~changed])
     assert np.array_equal(mask_maps(maps, 0.0, np.random.default_rng(1)), maps)
+
+
+def test_take_mixup_mixes_the_chosen_share_of_rows_between_takes_of_the_word():
+    rng = np.random.default_rng(0)
+    maps = rng.normal(size=(4, 5, 96, 16)).astype(np.float32)  # (variants, takes, ...)
+    drawn = maps[rng.integers(0, 4, 300), rng.integers(0, 5, 300)]
+    mixed = mix_takes(maps, drawn, 0.5, np.random.default_rng(1))
+    assert mixed.shape == drawn.shape and not np.shares_memory(mixed, drawn)
+    changed = np.any(mixed != drawn, axis=(1, 2))
+    assert 0.4 < changed.mean() < 0.6
+    pool = maps.reshape(-1, 96, 16)
+    for row in np.flatnonzero(changed)[:20]:
+        # w * row + (1 - w) * some take: one of the pool solves it with w in [0, 1]
+        fits = []
+        for other in pool:
+            d = drawn[row] - other
+            w = float(np.sum((mixed[row] - other) * d) / max(np.sum(d * d), 1e-9))
+            fits.append((np.abs(w * drawn[row] + (1 - w) * other - mixed[row]).max(), w))
+        error, w = min(fits)
+        assert error < 1e-4 and -1e-4 <= w <= 1 + 1e-4
+    assert np.array_equal(mixed[~changed], drawn[~changed])
+    assert np.array_equal(mix_takes(maps, drawn, 0.0, np.random.default_rng(1)), drawn)
 
 
 def test_a_bad_relaxed_weight_stops_the_command_before_any_work(tmp_path, monkeypatch,
@@ -354,6 +379,31 @@ def test_an_ensemble_of_additive_widenings_keeps_its_new_columns_non_negative():
     assert bool((model.output.weight[:, 8:] >= 0).all())
     assert torch.equal(model.output.weight[:, :8], head.output.weight)
     assert torch.equal(model.conv1.weight[:8], head.conv1.weight)
+
+
+@pytest.mark.parametrize("loss, mixup", [("bce", 0.0), ("mse", 1.0), ("bce", 0.5)])
+def test_the_bce_loss_and_take_mixup_learn_the_new_word(loss, mixup):
+    torch.manual_seed(0)
+    rng = np.random.default_rng(1)
+    head = TemporalConvHead((96, 16), channels=8).eval()
+    replay_maps = rng.standard_normal((40, 96, 16)).astype(np.float16)
+    old = Vocabulary({"one": [0, 1, 0, 0, 0]})
+    new = Vocabulary({"one": [0, 1, 0, 0, 0], "yes": [0, 1, 1, 1, 1]})
+    normaliser = FeatureNormaliser.fit(replay_maps.astype(np.float32))
+    checkpoint = Checkpoint(head, FeatureConfig(name="speech_embedding", embedding_frames=16),
+                            normaliser, old, {})
+    replay = ReplaySet(replay_maps, ["one"] * 20 + ["_unknown_"] * 20)
+    takes = {"yes": (rng.standard_normal((3, 6, 96, 16)) + 2.0).astype(np.float16)}
+    model, summary = personalize_head(
+        checkpoint, new, takes, replay,
+        PersonalizeConfig(steps=400, batch_size=32, loss=loss, take_mixup=mixup))
+    assert summary["config"]["loss"] == loss and summary["config"]["take_mixup"] == mixup
+    assert np.isfinite(summary["final_train_rmse"])
+    fresh = normaliser.apply((rng.standard_normal((6, 96, 16)) + 2.0).astype(np.float32))
+    with torch.inference_mode():
+        out = model(torch.from_numpy(fresh)).numpy()
+    assert np.all(np.abs(out - new.trajectory("yes")) <= 0.25)
+    assert torch.equal(model.output.weight[:, :8], head.output.weight)  # old weights kept
 
 
 def test_negatives_keep_the_base_answers_on_their_words_while_the_new_word_is_learnt(

@@ -81,6 +81,9 @@ class EmbeddingTrainConfig:
     channels: int = 128
     dropout: float = 0.2
     aux_weight: float = 0.0
+    aux_classes: str = "vocabulary"  # the auxiliary classifier's classes: "vocabulary"
+    # (each vocabulary word, then "other") or "words" (every word of the training clips its
+    # own class: the first layer then has to tell the unknown words apart too)
     objective: str = "trajectory"  # or "classifier": softmax + table (bench peer only)
     real_variants: int = 2
     synth_variants: int = 0
@@ -118,6 +121,8 @@ class EmbeddingTrainConfig:
             raise TrajCnnError("--other-share must be in (0, 1) and --real-weight positive")
         if self.cv_folds == 1 or self.cv_folds < 0:
             raise TrajCnnError("--cv-folds is 0 (no cross-validation) or at least 2")
+        if self.aux_classes not in ("vocabulary", "words"):
+            raise TrajCnnError("aux classes are 'vocabulary' or 'words'")
         if self.aux_weight and self.head != "temporal_conv":
             raise TrajCnnError("--aux-weight needs --head temporal_conv")
         if self.objective not in ("trajectory", "classifier"):
@@ -368,8 +373,13 @@ def train_head(train: ClipSet, vocabulary: Vocabulary, config: EmbeddingTrainCon
     frames = config.embedding_frames
     normaliser = FeatureNormaliser.fit(crop(train.maps[0], frames))
     targets = np.stack([vocabulary.trajectory(w) for w in train.words]).astype(np.float32)
-    classes = class_index(train.words, vocabulary)
-    model = build_head(config, len(vocabulary) + 1)
+    if config.aux_classes == "words":
+        names = sorted(set(train.words))
+        classes = np.array([names.index(w) for w in train.words], dtype=np.int64)
+        model = build_head(config, len(names))
+    else:
+        classes = class_index(train.words, vocabulary)
+        model = build_head(config, len(vocabulary) + 1)
     optimiser = torch.optim.AdamW(model.parameters(), lr=config.learning_rate,
                                   weight_decay=config.weight_decay)
     probability = sampling_weights(train, vocabulary, config)

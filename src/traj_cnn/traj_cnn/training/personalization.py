@@ -317,6 +317,7 @@ HARD_FRACTION = 0.1  # the hardest tenth of the relaxed replay gets ``hard_negat
 MASK_DIMS = 12  # at most this many embedding dimensions masked per masked take row
 MASK_FRAMES = 2  # at most this many frames in a masked take row's time mask
 TRAIN_MODES = ("auto", "head", "upper", "output", "expand")
+LOSSES = ("mse", "bce")
 _TRAINED_PREFIXES = {"head": ("conv1.", "conv2.", "output."), "upper": ("conv2.", "output."),
                      "output": ("output.",)}
 
@@ -357,6 +358,12 @@ class PersonalizeConfig:
     # masks in feature space: one time mask (1-2 frames) and up to MASK_DIMS of the 96
     # embedding dimensions set to the training mean (0 after normalisation); 0: none
     mask_replay: bool = False  # with take_masking: mask the replay rows the same way
+    take_mixup: float = 0.0  # share of the take rows replaced by a convex mix of two takes
+    # of the same word (feature space, weight drawn uniformly): voices in between the
+    # recorded ones; 0: none
+    loss: str = "mse"  # "mse" on the sigmoid outputs (the base's loss), or "bce": binary
+    # cross-entropy on the logits with the same (soft) targets, whose gradient does not
+    # fade on a take the head answers near 0 (a missed word)
     ensemble: int = 1  # expand only: widenings trained apart (their own seeds) and merged
     # into one head whose new logits are their mean (:func:`merge_expansions`)
     seed: int = 0
@@ -386,6 +393,10 @@ class PersonalizeConfig:
             raise TrajCnnError("--ensemble must be 1 to 8 widenings")
         if not 0.0 < self.bag_takes <= 1.0 or not 0.0 <= self.synthetic_share < 1.0:
             raise TrajCnnError("--bag-takes must be in (0, 1] and --synthetic-share in [0, 1)")
+        if not 0.0 <= self.take_mixup <= 1.0:
+            raise TrajCnnError("--take-mixup must be in [0, 1]")
+        if self.loss not in LOSSES:
+            raise TrajCnnError(f"--loss is one of {', '.join(LOSSES)}")
         if self.train not in TRAIN_MODES:
             raise TrajCnnError(f"--train is one of {', '.join(TRAIN_MODES)}")
 
@@ -436,6 +447,24 @@ def mask_maps(maps: np.ndarray, share: float, rng: np.random.Generator) -> np.nd
         out[row, :, start:start + width] = 0.0
         dims = rng.permutation(out.shape[1])[:int(rng.integers(1, MASK_DIMS + 1))]
         out[row, dims, :] = 0.0
+    return out
+
+
+def mix_takes(maps: np.ndarray, drawn: np.ndarray, share: float, rng: np.random.Generator
+              ) -> np.ndarray:
+    """A copy of ``drawn`` (rows of one word's takes) in which about ``share`` of the rows
+    are replaced by ``w * row + (1 - w) * other``, ``other`` a random row of ``maps`` (any
+    placement of any take of that word), ``w`` uniform in [0, 1].
+
+    Why: ten takes are ten voices; a mix of two of them (mixup within one label, in
+    feature space) is a point between them that the head should also call the word."""
+    out = np.array(drawn, np.float32, copy=True)
+    rows = np.flatnonzero(rng.random(len(out)) < share)
+    if rows.size:
+        pool = maps.reshape(-1, *maps.shape[2:])
+        other = pool[rng.integers(0, len(pool), size=rows.size)]
+        weight = rng.random(rows.size).astype(np.float32)[:, None, None]
+        out[rows] = weight * out[rows] + (1.0 - weight) * other
     return out
 
 
@@ -650,6 +679,8 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
                     variant = rng.integers(0, maps.shape[0], size=drawn)
                     take = rng.integers(0, maps.shape[1], size=drawn)
                     drawn_maps = maps[variant, take]
+                    if config.take_mixup > 0:
+                        drawn_maps = mix_takes(maps, drawn_maps, config.take_mixup, rng)
                     if config.take_masking > 0:
                         drawn_maps = mask_maps(drawn_maps, config.take_masking, rng)
                     inputs.append(drawn_maps)
@@ -659,9 +690,15 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
         for group in optimiser.param_groups:
             group["lr"] = lr
         hidden = model.pooled(torch.from_numpy(np.concatenate(inputs)))
-        output = torch.sigmoid(model.output(hidden))
+        logits = model.output(hidden)
+        output = torch.sigmoid(logits)
         target_t = torch.from_numpy(np.concatenate(targets))
-        if config.relaxed_weight == 1.0:  # (kept bit-for-bit as before the weight existed)
+        if config.loss == "bce":
+            batch_weight = torch.from_numpy(np.concatenate(weights))
+            row_loss = torch.mean(functional.binary_cross_entropy_with_logits(
+                logits, target_t, reduction="none"), dim=1)
+            loss = torch.sum(batch_weight * row_loss) / torch.sum(batch_weight)
+        elif config.relaxed_weight == 1.0:  # (kept bit-for-bit as before the weight existed)
             loss = functional.mse_loss(output, target_t)
         else:
             batch_weight = torch.from_numpy(np.concatenate(weights))
@@ -686,7 +723,8 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
                     parameter[mask] = start[mask]
                 if config.additive:
                     model.output.weight[:, old_width:].clamp_(min=0.0)
-        losses.append(float(loss.item()))
+        losses.append(float(loss.item()) if config.loss == "mse" else float(
+            functional.mse_loss(output.detach(), target_t).item()))  # an RMSE either way
         if progress:
             progress(1)
     model.eval()
