@@ -219,6 +219,9 @@ def main() -> int:
                         help="speed range of the takes' augmented placements (default: the "
                              "training placements' 0.9-1.1), e.g. 0.8 1.25 to stand in for "
                              "other voices")
+    parser.add_argument("--take-vtlp", type=float, nargs=2, metavar=("LOW", "HIGH"),
+                        help="warp each augmented placement's spectrum by a vocal tract "
+                             "length factor in this range (e.g. 0.9 1.1); default: none")
     parser.add_argument("--synth-takes", type=pathlib.Path,
                         help="a TTS corpus (speech-hand synth) with clips of the new word, "
                              "added as synthetic takes")
@@ -247,6 +250,9 @@ def main() -> int:
                         help="independent draws of the k takes (other speakers) per fold")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    if args.take_vtlp is not None and not 0.5 <= args.take_vtlp[0] <= args.take_vtlp[1] <= 2:
+        print("--take-vtlp LOW HIGH needs 0.5 <= LOW <= HIGH <= 2", file=sys.stderr)
+        return 2
     if args.take_speed is not None and not 0 < args.take_speed[0] <= args.take_speed[1]:
         print("--take-speed MIN MAX needs 0 < MIN <= MAX", file=sys.stderr)
         return 2
@@ -375,7 +381,8 @@ def main() -> int:
                 takes = embed_takes(front_end, {args.word: list(waves)},
                                     {args.word: [c.path for c in chosen]}, frames,
                                     args.variants, normaliser, bank, seed=0,
-                                    augment=take_augment)
+                                    augment=take_augment,
+                                    vtlp=tuple(args.take_vtlp) if args.take_vtlp else None)
                 model, summary = personalize_head(
                     checkpoint, vocabulary, takes.maps, replay,
                     PersonalizeConfig(steps=args.steps, train=args.train, seed=fold + 100 * draw,
@@ -492,7 +499,7 @@ def main() -> int:
            "replay_per_word": args.replay_per_word, "replay_relaxed": args.replay_relaxed,
            "replay_synth": str(args.replay_synth) if args.replay_synth else None,
            "replay_synth_clips": args.replay_synth_clips,
-           "take_speed": args.take_speed,
+           "take_speed": args.take_speed, "take_vtlp": args.take_vtlp,
            "base_aux_weight": args.base_aux_weight, "base_aux_classes": args.base_aux_classes,
            "threads": args.threads, "folds": results,
            "summary": summary_k}

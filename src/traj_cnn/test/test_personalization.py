@@ -531,7 +531,8 @@ def test_a_written_replay_holds_every_relaxed_clip_unless_capped(base, tmp_path,
 
 def test_the_takes_augmentation_can_be_chosen_and_leaves_the_clean_placement(base):
     """``embed_takes(augment=...)`` (the bench's ``--take-speed``): a wider speed range
-    changes the augmented placements only; the evaluation placement is the same."""
+    changes the augmented placements only; the evaluation placement is the same. So does
+    a vocal tract warp (``vtlp``, the bench's ``--take-vtlp``)."""
     import dataclasses
 
     from traj_cnn.runtime.embedding_feature import DEFAULT_AUGMENT
@@ -550,3 +551,10 @@ def test_the_takes_augmentation_can_be_chosen_and_leaves_the_clean_placement(bas
     np.testing.assert_array_equal(plain.maps["yes"], again.maps["yes"])  # seeded
     np.testing.assert_array_equal(plain.maps["yes"][0], slow.maps["yes"][0])
     assert not np.array_equal(plain.maps["yes"][1:], slow.maps["yes"][1:])
+    warped = embed_takes(checkpoint.front_end, waves, paths, frames, 2, checkpoint.normaliser,
+                         vtlp=(0.85, 0.9))
+    np.testing.assert_array_equal(plain.maps["yes"][0], warped.maps["yes"][0])
+    assert not np.array_equal(plain.maps["yes"][1:], warped.maps["yes"][1:])
+    with pytest.raises(TrajCnnError, match="vocal tract"):
+        embed_takes(checkpoint.front_end, waves, paths, frames, 2, checkpoint.normaliser,
+                    vtlp=(1.2, 1.1))

@@ -33,6 +33,7 @@ from traj_cnn.runtime.speech_embedding import (
     n_embeddings,
     one_lsb_mel_power,
     samples_for_embeddings,
+    warp_frequencies,
     wheel_onnx_paths,
 )
 from traj_cnn.runtime.utterance_detector import DetectorConfig, UtteranceDetector
@@ -210,6 +211,24 @@ def test_checkpoint_with_nan_weights_is_refused_at_load(tmp_path, runtime_front_
         front_end=runtime_front_end)
     with pytest.raises(TrajCnnError, match="NaN or infinite weights"):
         load_checkpoint(path)
+
+
+def test_a_vocal_tract_warp_moves_the_spectrum_and_keeps_the_band():
+    power = torch.zeros(3, 2, 257)
+    power[:, :, 50] = 1.0  # low in the band: a pure scaling there
+    power[:, :, 256] = 3.0  # the Nyquist bin stays where it is
+    warped = warp_frequencies(power, torch.tensor([1.0, 1.1, 0.9]))
+    assert torch.equal(warped[0], power[0])  # factor 1: the spectrum as it was
+    assert int(warped[1, 0, :200].argmax()) == 55 and int(warped[2, 0, :200].argmax()) == 45
+    assert float(warped[1, 0, 256]) == 3.0 and float(warped[2, 0, 256]) == 3.0
+    assert torch.all(warped >= 0) and torch.isfinite(warped).all()
+
+
+def test_a_warped_embedding_differs_and_factor_one_is_the_plain_one(runtime_front_end):
+    audio = _speechlike()[None].astype(np.float32)
+    plain = runtime_front_end.embed_numpy(audio)
+    np.testing.assert_array_equal(runtime_front_end.embed_numpy(audio, warp=np.ones(1)), plain)
+    assert np.abs(runtime_front_end.embed_numpy(audio, warp=np.array([1.1])) - plain).max() > 0.1
 
 
 def test_mel_config_round_trips():

@@ -120,6 +120,36 @@ def samples_for_embeddings(count: int) -> int:
     return STFT_WINDOW + (frames - 1) * MEL_HOP
 
 
+VTLP_EDGE = 0.8  # share of the band below which a warp is a pure scaling (see below)
+
+
+def warp_frequencies(power: torch.Tensor, factors: torch.Tensor) -> torch.Tensor:
+    """Vocal tract length perturbation of a power spectrum (batch, frames, freqs): clip
+    ``b``'s spectrum as its speaker's would be with a vocal tract ``factors[b]`` times
+    shorter, i.e. its energy at frequency f moved to ``factor x f`` (Jaitly and Hinton
+    2013), linearly interpolated between bins. Below ``VTLP_EDGE`` of the band the warp
+    is that scaling; above it, a straight line to the Nyquist frequency, which stays
+    where it is, so no energy leaves the band and none is invented beyond it.
+
+    Why: a few takes are a few vocal tracts; warping their spectra is a cheap stand-in
+    for other speakers' formants, without the change of tempo speed perturbation has."""
+    bins = power.shape[-1]
+    top = float(bins - 1)
+    target = torch.arange(bins, dtype=power.dtype, device=power.device)[None, :]
+    alpha = factors.to(power.dtype)[:, None]
+    edge = VTLP_EDGE * top * torch.minimum(alpha, torch.ones_like(alpha))
+    # source frequency whose energy lands at each target bin (inverse of the warp)
+    below = target / alpha
+    above = edge / alpha + (target - edge) * (top - edge / alpha) / (top - edge)
+    source = torch.where(target <= edge, below, above).clamp(0.0, top)
+    low = source.floor().long().clamp(max=bins - 2)
+    weight = (source - low.to(power.dtype))[:, None, :]
+    index = low[:, None, :].expand(-1, power.shape[1], -1)
+    left = torch.gather(power, 2, index)
+    right = torch.gather(power, 2, index + 1)
+    return left + weight * (right - left)
+
+
 class LogMel(nn.Module):
     """The fixed-parameter mel front end of ``melspectrogram.onnx`` plus openwakeword's
     ``x / 10 + 2`` (which makes it match Google's TF implementation)."""
@@ -131,12 +161,16 @@ class LogMel(nn.Module):
         self.register_buffer("stft_imag", torch.zeros(N_FREQS, 1, STFT_WINDOW))
         self.register_buffer("mel_weights", torch.zeros(N_FREQS, N_MELS))
 
-    def forward(self, waveforms: torch.Tensor) -> torch.Tensor:
-        """(batch, samples) on the int16 scale -> (batch, frames, 32)."""
+    def forward(self, waveforms: torch.Tensor, warp: torch.Tensor | None = None
+                ) -> torch.Tensor:
+        """(batch, samples) on the int16 scale -> (batch, frames, 32); ``warp`` (batch,):
+        per-clip vocal tract length factors (:func:`warp_frequencies`), None: none."""
         x = waveforms.unsqueeze(1)
         real = functional.conv1d(x, self.stft_real, stride=MEL_HOP)
         imag = functional.conv1d(x, self.stft_imag, stride=MEL_HOP)
         power = (real.square() + imag.square()).transpose(1, 2)  # batch, frames, freqs
+        if warp is not None:
+            power = warp_frequencies(power, warp)
         mel = (power @ self.mel_weights).clamp_min(self.config.power_floor)
         decibels = 10.0 * torch.log10(mel)
         if self.config.top_db is not None:
@@ -215,8 +249,10 @@ class SpeechEmbedding(nn.Module):
         """(batch, samples) on the int16 scale -> (batch, 96, windows)."""
         return self.embed_mel(self.mel(waveforms))
 
-    def embed_numpy(self, waveforms: np.ndarray, batch_size: int = 64) -> np.ndarray:
-        """Eval-mode embedding maps of prepared waveforms, float32 (clips, 96, windows)."""
+    def embed_numpy(self, waveforms: np.ndarray, batch_size: int = 64,
+                    warp: np.ndarray | None = None) -> np.ndarray:
+        """Eval-mode embedding maps of prepared waveforms, float32 (clips, 96, windows);
+        ``warp``: per-clip vocal tract length factors (training augmentation only)."""
         was_training = self.training
         self.eval()
         outputs = []
@@ -224,7 +260,12 @@ class SpeechEmbedding(nn.Module):
             for start in range(0, len(waveforms), batch_size):
                 block = torch.from_numpy(np.ascontiguousarray(
                     waveforms[start:start + batch_size], dtype=np.float32))
-                outputs.append(self(block).numpy())
+                if warp is None:
+                    outputs.append(self(block).numpy())
+                else:
+                    factors = torch.from_numpy(np.asarray(
+                        warp[start:start + batch_size], dtype=np.float32))
+                    outputs.append(self.embed_mel(self.mel(block, factors)).numpy())
         self.train(was_training)
         if not outputs:
             return np.zeros((0, EMBEDDING_SIZE, n_embeddings(waveforms.shape[-1])), np.float32)

@@ -251,10 +251,15 @@ def embed_takes(front_end: Any, waves: Mapping[str, Sequence[np.ndarray]],
                 normaliser: Any, bank: Sequence[np.ndarray] = (), seed: int = 0,
                 progress: Callable[[int], None] | None = None,
                 check_outliers: bool = True,
-                augment: WaveAugment = DEFAULT_AUGMENT) -> Takes:
+                augment: WaveAugment = DEFAULT_AUGMENT,
+                vtlp: tuple[float, float] | None = None) -> Takes:
     """Check every take, then embed the accepted ones under the evaluation placement and
     ``variants`` augmented placements (gain, noise, speed, grid offset, background, as
-    ``augment`` says)."""
+    ``augment`` says; ``vtlp`` (low, high): each augmented placement's spectrum also
+    warped by a vocal tract length factor drawn in that range, see
+    ``speech_embedding.warp_frequencies``)."""
+    if vtlp is not None and not 0.5 <= vtlp[0] <= vtlp[1] <= 2.0:
+        raise TrajCnnError("vocal tract length factors must satisfy 0.5 <= low <= high <= 2")
     started = time.monotonic()
     detector = DetectorConfig()
     problems: list[TakeProblem] = []
@@ -294,13 +299,16 @@ def embed_takes(front_end: Any, waves: Mapping[str, Sequence[np.ndarray]],
         maps = np.zeros((variants + 1, len(keep), 96, frames), np.float16)
         maps[0] = clean[keep]
         for v in range(1, variants + 1):
-            spans = []
+            spans, warps = [], []
             for i in keep:
                 key = hashlib.sha256(f"{kept_paths[i].name}|{word}".encode()).digest()
                 rng = np.random.default_rng([seed, v, int.from_bytes(key[:8], "big")])
                 spans.append(place_clip(kept_waves[i], frames, detector, rng,
                                         augment, bank)[0])
-            maps[v] = front_end.embed_numpy(np.stack(spans))
+                if vtlp is not None:
+                    warps.append(rng.uniform(*vtlp))
+            maps[v] = front_end.embed_numpy(np.stack(spans),
+                                            warp=np.array(warps) if warps else None)
             if progress:
                 progress(len(keep))
         out_maps[word] = maps
