@@ -358,7 +358,11 @@ def test_merged_widenings_answer_the_mean_of_their_logits():
         merge_expansions(base_head, [base_head])
 
 
-def test_an_ensemble_of_additive_widenings_keeps_its_new_columns_non_negative():
+def _noise_base():
+    """A random 8-channel head that knows "one", its replay (20 clips of "one", 20
+    unknown) and 6 takes of "yes" that lie apart from them (+2 in every value): the
+    smallest setting a widening can be trained in. Returns (head, checkpoint, the new
+    vocabulary, takes, replay, rng)."""
     torch.manual_seed(0)
     rng = np.random.default_rng(1)
     head = TemporalConvHead((96, 16), channels=8).eval()
@@ -370,6 +374,11 @@ def test_an_ensemble_of_additive_widenings_keeps_its_new_columns_non_negative():
                             normaliser, old, {})
     replay = ReplaySet(replay_maps, ["one"] * 20 + ["_unknown_"] * 20)
     takes = {"yes": (rng.standard_normal((3, 6, 96, 16)) + 2.0).astype(np.float16)}
+    return head, checkpoint, new, takes, replay, rng
+
+
+def test_an_ensemble_of_additive_widenings_keeps_its_new_columns_non_negative():
+    head, checkpoint, new, takes, replay, _ = _noise_base()
     model, summary = personalize_head(
         checkpoint, new, takes, replay,
         PersonalizeConfig(steps=20, batch_size=16, ensemble=2, additive=True,
@@ -383,23 +392,14 @@ def test_an_ensemble_of_additive_widenings_keeps_its_new_columns_non_negative():
 
 @pytest.mark.parametrize("loss, mixup", [("bce", 0.0), ("mse", 1.0), ("bce", 0.5)])
 def test_the_bce_loss_and_take_mixup_learn_the_new_word(loss, mixup):
-    torch.manual_seed(0)
-    rng = np.random.default_rng(1)
-    head = TemporalConvHead((96, 16), channels=8).eval()
-    replay_maps = rng.standard_normal((40, 96, 16)).astype(np.float16)
-    old = Vocabulary({"one": [0, 1, 0, 0, 0]})
-    new = Vocabulary({"one": [0, 1, 0, 0, 0], "yes": [0, 1, 1, 1, 1]})
-    normaliser = FeatureNormaliser.fit(replay_maps.astype(np.float32))
-    checkpoint = Checkpoint(head, FeatureConfig(name="speech_embedding", embedding_frames=16),
-                            normaliser, old, {})
-    replay = ReplaySet(replay_maps, ["one"] * 20 + ["_unknown_"] * 20)
-    takes = {"yes": (rng.standard_normal((3, 6, 96, 16)) + 2.0).astype(np.float16)}
+    head, checkpoint, new, takes, replay, rng = _noise_base()
     model, summary = personalize_head(
         checkpoint, new, takes, replay,
         PersonalizeConfig(steps=400, batch_size=32, loss=loss, take_mixup=mixup))
     assert summary["config"]["loss"] == loss and summary["config"]["take_mixup"] == mixup
     assert np.isfinite(summary["final_train_rmse"])
-    fresh = normaliser.apply((rng.standard_normal((6, 96, 16)) + 2.0).astype(np.float32))
+    fresh = checkpoint.normaliser.apply((rng.standard_normal((6, 96, 16)) + 2.0)
+                                        .astype(np.float32))
     with torch.inference_mode():
         out = model(torch.from_numpy(fresh)).numpy()
     assert np.all(np.abs(out - new.trajectory("yes")) <= 0.25)
