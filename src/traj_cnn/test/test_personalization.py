@@ -6,6 +6,9 @@ few tone "words" must learn one more tone from six takes and keep the old ones r
 """
 
 import argparse
+import pathlib
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -558,3 +561,17 @@ def test_the_takes_augmentation_can_be_chosen_and_leaves_the_clean_placement(bas
     with pytest.raises(TrajCnnError, match="vocal tract"):
         embed_takes(checkpoint.front_end, waves, paths, frames, 2, checkpoint.normaliser,
                     vtlp=(1.2, 1.1))
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--take-vtlp", "1.2", "1.1"], "--take-vtlp LOW HIGH needs"),
+    (["--take-vtlp", "0.4", "1.1"], "--take-vtlp LOW HIGH needs"),
+    (["--take-speed", "0", "1.1"], "--take-speed MIN MAX needs")])
+def test_the_bench_refuses_a_bad_take_augmentation_range_before_any_work(tmp_path, flags,
+                                                                        message):
+    bench = pathlib.Path(__file__).resolve().parents[3] / "bench" / "personalize_new_word.py"
+    out = tmp_path / "result.json"
+    done = subprocess.run([sys.executable, str(bench), *flags, "--data", str(tmp_path),
+                           "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 2 and message in done.stderr
+    assert not out.exists()

@@ -374,9 +374,9 @@ def train_head(train: ClipSet, vocabulary: Vocabulary, config: EmbeddingTrainCon
     normaliser = FeatureNormaliser.fit(crop(train.maps[0], frames))
     targets = np.stack([vocabulary.trajectory(w) for w in train.words]).astype(np.float32)
     if config.aux_classes == "words":
-        names = sorted(set(train.words))
-        classes = np.array([names.index(w) for w in train.words], dtype=np.int64)
-        model = build_head(config, len(names))
+        lookup = {w: i for i, w in enumerate(sorted(set(train.words)))}
+        classes = np.array([lookup[w] for w in train.words], dtype=np.int64)
+        model = build_head(config, len(lookup))
     else:
         classes = class_index(train.words, vocabulary)
         model = build_head(config, len(vocabulary) + 1)

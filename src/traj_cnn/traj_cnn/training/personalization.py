@@ -701,16 +701,14 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
         logits = model.output(hidden)
         output = torch.sigmoid(logits)
         target_t = torch.from_numpy(np.concatenate(targets))
-        if config.loss == "bce":
-            batch_weight = torch.from_numpy(np.concatenate(weights))
-            row_loss = torch.mean(functional.binary_cross_entropy_with_logits(
-                logits, target_t, reduction="none"), dim=1)
-            loss = torch.sum(batch_weight * row_loss) / torch.sum(batch_weight)
-        elif config.relaxed_weight == 1.0:  # (kept bit-for-bit as before the weight existed)
-            loss = functional.mse_loss(output, target_t)
+        if config.loss == "mse" and config.relaxed_weight == 1.0:
+            loss = functional.mse_loss(output, target_t)  # (bit-for-bit as before weights)
         else:
+            per_value = (functional.binary_cross_entropy_with_logits(
+                logits, target_t, reduction="none") if config.loss == "bce"
+                else (output - target_t) ** 2)
             batch_weight = torch.from_numpy(np.concatenate(weights))
-            row_loss = torch.mean((output - target_t) ** 2, dim=1)
+            row_loss = torch.mean(per_value, dim=1)
             loss = torch.sum(batch_weight * row_loss) / torch.sum(batch_weight)
         total = loss
         if fixed and config.silence_weight:
