@@ -41,6 +41,7 @@ from traj_cnn.training.personalization import (
     outlier_takes,
     personalize_head,
     replay_path_for,
+    take_rng,
 )
 
 torch.set_num_threads(1)
@@ -570,6 +571,34 @@ def test_the_takes_augmentation_can_be_chosen_and_leaves_the_clean_placement(bas
 def test_the_bench_refuses_a_bad_take_augmentation_range_before_any_work(tmp_path, flags,
                                                                         message):
     bench = pathlib.Path(__file__).resolve().parents[3] / "bench" / "personalize_new_word.py"
+    out = tmp_path / "result.json"
+    done = subprocess.run([sys.executable, str(bench), *flags, "--data", str(tmp_path),
+                           "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 2 and message in done.stderr
+    assert not out.exists()
+
+
+def test_a_takes_placements_are_keyed_by_its_file_name_and_word():
+    first = take_rng(0, 1, pathlib.Path("a/take_03.wav"), "yes").random(4)
+    np.testing.assert_array_equal(take_rng(0, 1, pathlib.Path("b/take_03.wav"), "yes")
+                                  .random(4), first)
+    for other in (take_rng(0, 2, pathlib.Path("take_03.wav"), "yes"),
+                  take_rng(1, 1, pathlib.Path("take_03.wav"), "yes"),
+                  take_rng(0, 1, pathlib.Path("take_04.wav"), "yes"),
+                  take_rng(0, 1, pathlib.Path("take_03.wav"), "stop")):
+        assert not np.array_equal(other.random(4), first)
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--layers", "20"], "--layers needs distinct"),
+    (["--layers", "6", "6"], "--layers needs distinct"),
+    (["--fa", "0"], "--fa rates"),
+    (["--C", "0"], "--C must be"),
+    (["--k", "0"], "--k and --draws"),
+    (["--folds", "5"], "--folds must lie")])
+def test_the_layer_probe_bench_refuses_bad_arguments_before_any_work(tmp_path, flags,
+                                                                    message):
+    bench = pathlib.Path(__file__).resolve().parents[3] / "bench" / "personalize_layer_probe.py"
     out = tmp_path / "result.json"
     done = subprocess.run([sys.executable, str(bench), *flags, "--data", str(tmp_path),
                            "--out", str(out)], capture_output=True, text=True, timeout=300)

@@ -122,6 +122,19 @@ def test_fully_convolutional_pass_equals_the_windowed_network(runtime_front_end)
     torch.testing.assert_close(whole.T, each, atol=1e-4, rtol=0)
 
 
+def test_layer_outputs_end_in_the_embedding_and_refuse_bad_layers(runtime_front_end):
+    audio = torch.from_numpy(_speechlike(2.5).astype(np.float32)[None])
+    with torch.inference_mode():
+        mel = runtime_front_end.mel(audio)
+        early, last = runtime_front_end.embedding.layer_outputs(mel, [10, 19])
+        whole = runtime_front_end.embedding.sequence(mel)
+    assert early.shape[:2] == (1, 72) and last.shape[1] == 96
+    torch.testing.assert_close(last[:, :, :whole.shape[2], 0], whole, atol=0, rtol=0)
+    for bad in ([], [20], [-1], [5, 5]):
+        with pytest.raises(TrajCnnError, match="distinct indices"):
+            runtime_front_end.embedding.layer_outputs(mel, bad)
+
+
 def test_streaming_gives_the_offline_embeddings_for_any_chunk_size(runtime_front_end):
     audio = _speechlike(3.0)
     offline = runtime_front_end.embed_numpy(audio[None].astype(np.float32))[0]

@@ -46,7 +46,7 @@ from __future__ import annotations
 import dataclasses
 import importlib.util
 import pathlib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -208,9 +208,25 @@ class EmbeddingNet(nn.Module):
         sequence gives exactly the embeddings of the windows (1/5 of the work of running
         each overlapping window; ``test_speech_embedding`` checks they are equal).
         """
-        x = functional.pad(mel.unsqueeze(1), (1, 1))  # the mel axis, as ZeroPadding2D
+        x = self.layer_outputs(mel, (len(self.convs) - 1,))[0]
+        count = (mel.shape[1] - WINDOW_FRAMES) // STEP_FRAMES + 1
+        return x[:, :, :count, 0]
+
+    def layer_outputs(self, mel: torch.Tensor, layers: Sequence[int]) -> list[torch.Tensor]:
+        """(batch, frames, 32) -> each listed layer's output (batch, channels, time, mel),
+        after its activation and max-pool; the last layer's is the embedding sequence.
+
+        Why: to ask where in the network a word is best told apart (the personalisation
+        layer probe, ``bench/personalize_layer_probe.py``), not only at its end.
+        """
         last = len(self.convs) - 1
-        for index, conv in enumerate(self.convs):
+        if (not layers or len(set(layers)) != len(layers)
+                or any(not 0 <= layer <= last for layer in layers)):
+            raise TrajCnnError(f"layers must be distinct indices 0..{last}, got {list(layers)}")
+        wanted = {layer: index for index, layer in enumerate(layers)}
+        outputs: list[torch.Tensor | None] = [None] * len(layers)
+        x = functional.pad(mel.unsqueeze(1), (1, 1))  # the mel axis, as ZeroPadding2D
+        for index, conv in enumerate(self.convs[:max(layers) + 1]):
             x = conv(x)
             if index == 0:
                 x = self.stem_norm(functional.relu(x))
@@ -218,8 +234,9 @@ class EmbeddingNet(nn.Module):
                 x = functional.leaky_relu(x, LEAK).clamp_min(ACTIVATION_FLOOR)
             if self.pools[index] is not None:
                 x = functional.max_pool2d(x, self.pools[index])
-        count = (mel.shape[1] - WINDOW_FRAMES) // STEP_FRAMES + 1
-        return x[:, :, :count, 0]
+            if index in wanted:
+                outputs[wanted[index]] = x
+        return outputs  # type: ignore[return-value]
 
     def forward(self, windows: torch.Tensor) -> torch.Tensor:
         """(batch, 76, 32) windows -> (batch, 96), as the ONNX model."""

@@ -246,6 +246,14 @@ class Takes:
     seconds: float
 
 
+def take_rng(seed: int, variant: int, path: pathlib.Path, word: str) -> np.random.Generator:
+    """The generator of one take's augmented placement ``variant``: keyed by the take's
+    file name and word, not its position, so a take keeps its placements when others are
+    refused (and a bench can redraw exactly the placements ``embed_takes`` used)."""
+    key = hashlib.sha256(f"{pathlib.Path(path).name}|{word}".encode()).digest()
+    return np.random.default_rng([seed, variant, int.from_bytes(key[:8], "big")])
+
+
 def embed_takes(front_end: Any, waves: Mapping[str, Sequence[np.ndarray]],
                 paths: Mapping[str, Sequence[pathlib.Path]], frames: int, variants: int,
                 normaliser: Any, bank: Sequence[np.ndarray] = (), seed: int = 0,
@@ -301,8 +309,7 @@ def embed_takes(front_end: Any, waves: Mapping[str, Sequence[np.ndarray]],
         for v in range(1, variants + 1):
             spans, warps = [], []
             for i in keep:
-                key = hashlib.sha256(f"{kept_paths[i].name}|{word}".encode()).digest()
-                rng = np.random.default_rng([seed, v, int.from_bytes(key[:8], "big")])
+                rng = take_rng(seed, v, kept_paths[i], word)
                 spans.append(place_clip(kept_waves[i], frames, detector, rng,
                                         augment, bank)[0])
                 if vtlp is not None:
