@@ -76,6 +76,18 @@ def _counts(report: dict, vocabulary: Vocabulary) -> dict[str, int]:
             "false_activations": false}
 
 
+def _share(hits: np.ndarray) -> float | None:
+    """The share of true values; None (JSON null, not NaN) when there are none, e.g. the
+    inner relaxed clips when ``--replay-relaxed`` puts every one in the replay."""
+    return float(np.mean(hits)) if hits.size else None
+
+
+def _mean_known(values: list[float | None]) -> float | None:
+    """Mean of the values that exist; None when none does."""
+    known = [v for v in values if v is not None]
+    return float(np.mean(known)) if known else None
+
+
 def load_or_train_base(train_set, vocabulary: Vocabulary, config: EmbeddingTrainConfig,
                        seed: int, cache: pathlib.Path | None
                        ) -> tuple[torch.nn.Module, FeatureNormaliser]:
@@ -341,8 +353,8 @@ def main() -> int:
         inner_relaxed = [i for i, w in enumerate(train_set.words)
                          if w not in vocabulary and i not in held]
         inner_maps = crop(train_set.maps[0, inner_relaxed], frames)
-        inner_base_fa = float(np.mean(np.any(predict_maps(head, normaliser, inner_maps) > 0.5,
-                                             axis=1)))
+        inner_base_fa = _share(np.any(predict_maps(head, normaliser, inner_maps) > 0.5,
+                                      axis=1))
         # candidate takes: one clip per training-fold speaker of the new word; draw d
         # deals the speakers in its own random order
         candidates = np.flatnonzero(learn & (words == args.word))
@@ -403,8 +415,8 @@ def main() -> int:
                 inner_new = [int(i) for i in candidates if real.clips[i].speaker not in used]
                 inner_new_out = predict_maps(model, normaliser, crop(real.maps[0, inner_new],
                                                                      frames))
-                inner_fa = float(np.mean(np.any(predict_maps(model, normaliser, inner_maps)
-                                                > 0.5, axis=1)))
+                inner_fa = _share(np.any(predict_maps(model, normaliser, inner_maps) > 0.5,
+                                         axis=1))
                 counts = _counts(old, vocabulary)
                 entry = {
                     "draw": draw,
@@ -423,10 +435,12 @@ def main() -> int:
                     "fired_words": old["relaxed"]["fired_words"],
                     "new_false_activations": _new_false_activations(
                         old_base_out, old_out, test_old, vocabulary),
-                    "inner_new_word_accuracy": float(np.mean(np.all(
-                        np.abs(inner_new_out - target) <= 0.25, axis=1))),
+                    "inner_new_word_accuracy": _share(np.all(
+                        np.abs(inner_new_out - target) <= 0.25, axis=1)),
                     "inner_new_word_clips": len(inner_new),
-                    "inner_false_activation_change": inner_fa - inner_base_fa,
+                    "inner_false_activation_change": (
+                        None if inner_fa is None or inner_base_fa is None
+                        else inner_fa - inner_base_fa),
                     "inner_relaxed_clips": len(inner_relaxed),
                     "per_word_accuracy": {w: v["accuracy"] for w, v in
                                           old["per_word_accuracy"].items()},
@@ -468,10 +482,10 @@ def main() -> int:
             "worst_fold_command_accuracy_change": min(
                 float(np.mean([e["command_accuracy_change"] for e in r2["k"][str(k)]]))
                 for r2 in results if str(k) in r2["k"]),
-            "inner_new_word_accuracy": float(np.mean([e["inner_new_word_accuracy"]
-                                                      for _, e in rows])),
-            "inner_false_activation_change": float(np.mean(
-                [e["inner_false_activation_change"] for _, e in rows])),
+            "inner_new_word_accuracy": _mean_known(
+                [e["inner_new_word_accuracy"] for _, e in rows]),
+            "inner_false_activation_change": _mean_known(
+                [e["inner_false_activation_change"] for _, e in rows]),
             "mean_seconds_total": float(np.mean([e["seconds_total"] for _, e in rows])),
             "max_seconds_total": float(np.max([e["seconds_total"] for _, e in rows])),
         }
@@ -504,7 +518,7 @@ def main() -> int:
            "threads": args.threads, "folds": results,
            "summary": summary_k}
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(out, indent=2) + "\n")
+    args.out.write_text(json.dumps(out, indent=2, allow_nan=False) + "\n")
     print(json.dumps(summary_k, indent=2))
     return 0
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import pathlib
 import shlex
 import sys
@@ -37,6 +38,14 @@ def setting_flags(command: str) -> str:
         elif not skip:
             kept.append(word)
     return " ".join(kept)
+
+
+def _rounded(value: float | None, scale: float, digits: int) -> float | None:
+    """``value * scale`` rounded; None (JSON null) for a figure a run could not measure,
+    written as null or, by runs before that was fixed, as NaN."""
+    if value is None or math.isnan(value):
+        return None
+    return round(scale * value, digits)
 
 
 def row_for(name: str, run: dict, k: str) -> dict:
@@ -68,9 +77,9 @@ def row_for(name: str, run: dict, k: str) -> dict:
             100 * summary["worst_fold_command_accuracy_change"], 2),
         "false_activation_change_pts": round(100 * summary["pooled_false_activation_change"],
                                              2),
-        "inner_new_word_accuracy": round(summary["inner_new_word_accuracy"], 4),
-        "inner_false_activation_change_pts": round(
-            100 * summary["inner_false_activation_change"], 2),
+        "inner_new_word_accuracy": _rounded(summary["inner_new_word_accuracy"], 1, 4),
+        "inner_false_activation_change_pts": _rounded(
+            summary["inner_false_activation_change"], 100, 2),
         "relaxed_clips_pooled": round(summary["relaxed_clips_per_draw"]
                                       * summary["personalisations"]),
         "mean_seconds": round(summary["mean_seconds_total"], 1),
@@ -98,7 +107,7 @@ def main() -> int:
         rows.append(row_for(name, run, args.k))
     record = {"what": args.what, "k": int(args.k), "chosen": args.chosen, "rows": rows}
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(record, indent=1) + "\n")
+    args.out.write_text(json.dumps(record, indent=1, allow_nan=False) + "\n")
     for r in rows:
         print(f"{r['name']:<44} {r['word']:<5} right {r['new_word_accuracy']:.3f} "
               f"commands {r['command_accuracy_change_pts']:+.2f} "

@@ -6,6 +6,8 @@ few tone "words" must learn one more tone from six takes and keep the old ones r
 """
 
 import argparse
+import importlib.util
+import json
 import pathlib
 import subprocess
 import sys
@@ -604,3 +606,46 @@ def test_the_layer_probe_bench_refuses_bad_arguments_before_any_work(tmp_path, f
                            "--out", str(out)], capture_output=True, text=True, timeout=300)
     assert done.returncode == 2 and message in done.stderr
     assert not out.exists()
+
+
+@pytest.mark.parametrize("unmeasured", [None, float("nan")])
+def test_the_selection_table_writes_an_unmeasured_inner_figure_as_null(tmp_path, unmeasured):
+    """A nested run whose replay holds every relaxed clip has no inner relaxed clips; its
+    inner false-activation change (null, or NaN from runs before the fix) stays null."""
+    entry = {"new_word_right": 30, "commands_right": 40, "false_activations": 4}
+    fold = {"fold": 0, "scored_fold": 1, "test_new_word_clips": 38, "test_command_clips": 57,
+            "test_relaxed_clips": 323, "base": {"false_activation_rate": 0.01},
+            "k": {"10": [entry]}}
+    summary = {"pooled_base_command_accuracy": 0.7, "pooled_base_false_activation_rate": 0.01,
+               "pooled_new_word_accuracy": 0.79, "pooled_command_accuracy_change": -0.01,
+               "worst_fold_command_accuracy_change": -0.02,
+               "pooled_false_activation_change": 0.004, "inner_new_word_accuracy": 0.8,
+               "inner_false_activation_change": unmeasured, "relaxed_clips_per_draw": 323.0,
+               "personalisations": 1, "mean_seconds_total": 9.0}
+    run = tmp_path / "run.json"
+    run.write_text(json.dumps({"command": "python bench/personalize_new_word.py --nested "
+                                          "--steps 150", "word": "stop", "nested": True,
+                               "folds": [fold], "summary": {"10": summary}}))
+    bench = (pathlib.Path(__file__).resolve().parents[3] / "bench"
+             / "personalize_selection_table.py")
+    out = tmp_path / "table.json"
+    done = subprocess.run([sys.executable, str(bench), f"steps={run}",
+                           "--what", "test", "--chosen", "none", "--out", str(out)],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    text = out.read_text()
+    assert "NaN" not in text
+    (row,) = json.loads(text)["rows"]
+    assert row["inner_false_activation_change_pts"] is None
+    assert row["inner_new_word_accuracy"] == 0.8 and row["flags"] == "--steps 150"
+
+
+def test_the_bench_reads_no_clips_as_unmeasured_not_nan():
+    path = pathlib.Path(__file__).resolve().parents[3] / "bench" / "personalize_new_word.py"
+    spec = importlib.util.spec_from_file_location("personalize_new_word_bench", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    assert bench._share(np.zeros(0, dtype=bool)) is None
+    assert bench._share(np.array([True, False, False, False])) == 0.25
+    assert bench._mean_known([None, None]) is None
+    assert bench._mean_known([0.1, None, 0.3]) == pytest.approx(0.2)
