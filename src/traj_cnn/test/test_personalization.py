@@ -47,6 +47,7 @@ from traj_cnn.training.personalization import (
 )
 
 torch.set_num_threads(1)
+BENCH = pathlib.Path(__file__).resolve().parents[3] / "bench"  # the benches a test runs
 NEW_HZ = 1200.0  # between "one" (900) and "on" (1600); the front end separates it
 
 
@@ -566,16 +567,22 @@ def test_the_takes_augmentation_can_be_chosen_and_leaves_the_clean_placement(bas
                     vtlp=(1.2, 1.1))
 
 
-@pytest.mark.parametrize("flags, message", [
-    (["--take-vtlp", "1.2", "1.1"], "--take-vtlp LOW HIGH needs"),
-    (["--take-vtlp", "0.4", "1.1"], "--take-vtlp LOW HIGH needs"),
-    (["--take-speed", "0", "1.1"], "--take-speed MIN MAX needs")])
-def test_the_bench_refuses_a_bad_take_augmentation_range_before_any_work(tmp_path, flags,
-                                                                        message):
-    bench = pathlib.Path(__file__).resolve().parents[3] / "bench" / "personalize_new_word.py"
+@pytest.mark.parametrize("bench, flags, message", [
+    ("personalize_new_word", ["--take-vtlp", "1.2", "1.1"], "--take-vtlp LOW HIGH needs"),
+    ("personalize_new_word", ["--take-vtlp", "0.4", "1.1"], "--take-vtlp LOW HIGH needs"),
+    ("personalize_new_word", ["--take-speed", "0", "1.1"], "--take-speed MIN MAX needs"),
+    ("personalize_layer_probe", ["--layers", "20"], "--layers needs distinct"),
+    ("personalize_layer_probe", ["--layers", "6", "6"], "--layers needs distinct"),
+    ("personalize_layer_probe", ["--fa", "0"], "--fa rates"),
+    ("personalize_layer_probe", ["--C", "0"], "--C must be"),
+    ("personalize_layer_probe", ["--k", "0"], "--k and --draws"),
+    ("personalize_layer_probe", ["--folds", "5"], "--folds must lie")])
+def test_a_personalisation_bench_refuses_bad_arguments_before_any_work(tmp_path, bench, flags,
+                                                                       message):
     out = tmp_path / "result.json"
-    done = subprocess.run([sys.executable, str(bench), *flags, "--data", str(tmp_path),
-                           "--out", str(out)], capture_output=True, text=True, timeout=300)
+    done = subprocess.run([sys.executable, str(BENCH / f"{bench}.py"), *flags, "--data",
+                           str(tmp_path), "--out", str(out)],
+                          capture_output=True, text=True, timeout=300)
     assert done.returncode == 2 and message in done.stderr
     assert not out.exists()
 
@@ -589,23 +596,6 @@ def test_a_takes_placements_are_keyed_by_its_file_name_and_word():
                   take_rng(0, 1, pathlib.Path("take_04.wav"), "yes"),
                   take_rng(0, 1, pathlib.Path("take_03.wav"), "stop")):
         assert not np.array_equal(other.random(4), first)
-
-
-@pytest.mark.parametrize("flags, message", [
-    (["--layers", "20"], "--layers needs distinct"),
-    (["--layers", "6", "6"], "--layers needs distinct"),
-    (["--fa", "0"], "--fa rates"),
-    (["--C", "0"], "--C must be"),
-    (["--k", "0"], "--k and --draws"),
-    (["--folds", "5"], "--folds must lie")])
-def test_the_layer_probe_bench_refuses_bad_arguments_before_any_work(tmp_path, flags,
-                                                                    message):
-    bench = pathlib.Path(__file__).resolve().parents[3] / "bench" / "personalize_layer_probe.py"
-    out = tmp_path / "result.json"
-    done = subprocess.run([sys.executable, str(bench), *flags, "--data", str(tmp_path),
-                           "--out", str(out)], capture_output=True, text=True, timeout=300)
-    assert done.returncode == 2 and message in done.stderr
-    assert not out.exists()
 
 
 @pytest.mark.parametrize("unmeasured", [None, float("nan")])
@@ -626,8 +616,7 @@ def test_the_selection_table_writes_an_unmeasured_inner_figure_as_null(tmp_path,
     run.write_text(json.dumps({"command": "python bench/personalize_new_word.py --nested "
                                           "--steps 150", "word": "stop", "nested": True,
                                "folds": [fold], "summary": {"10": summary}}))
-    bench = (pathlib.Path(__file__).resolve().parents[3] / "bench"
-             / "personalize_selection_table.py")
+    bench = BENCH / "personalize_selection_table.py"
     out = tmp_path / "table.json"
     done = subprocess.run([sys.executable, str(bench), f"steps={run}",
                            "--what", "test", "--chosen", "none", "--out", str(out)],
@@ -641,7 +630,7 @@ def test_the_selection_table_writes_an_unmeasured_inner_figure_as_null(tmp_path,
 
 
 def test_the_bench_reads_no_clips_as_unmeasured_not_nan():
-    path = pathlib.Path(__file__).resolve().parents[3] / "bench" / "personalize_new_word.py"
+    path = BENCH / "personalize_new_word.py"
     spec = importlib.util.spec_from_file_location("personalize_new_word_bench", path)
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
