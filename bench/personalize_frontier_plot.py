@@ -30,7 +30,8 @@ STAGE_FILES = {"personalize_nested_selection.json": "stage 2",
                "personalize_stage5_selection.json": "stage 5",
                "personalize_stage5b_selection.json": "stage 5b",
                "personalize_stage6_selection.json": "stage 6",
-               "personalize_stage7_selection.json": "stage 7"}
+               "personalize_stage7_selection.json": "stage 7",
+               "personalize_stage8_selection.json": "stage 8"}
 
 
 def load_rows(paths: list[pathlib.Path]) -> list[dict]:
@@ -110,13 +111,20 @@ def main() -> int:
         axis.set_ylabel(f'"{word}" right (share of unseen speakers\' clips)')
         axis.set_title(f'"{word}" added from 10 takes: every nested setting')
         axis.grid(alpha=0.3)
-        # the legend where no setting is: below the points when the best are near the
-        # target, above them when every one is far under it
-        best = max(r["new_word_accuracy"] for r in mine)
-        axis.legend(fontsize=7, loc="lower right" if best >= TARGET_RIGHT else "upper right")
+    # one legend for both panels, below them: the settings now spread over every corner
+    entries: dict[str, object] = {}
+    for axis in axes[0]:
+        for handle, label in zip(*axis.get_legend_handles_labels(), strict=True):
+            entries.setdefault(label, handle)
+    order = ["#19 target (10 takes)"] + [label for stage in stages
+                                         for label in (stage, f"{stage}, chosen")]
+    labels_shown = [label for label in order if label in entries]
+    figure.legend([entries[label] for label in labels_shown], labels_shown, fontsize=8,
+                  loc="lower center", ncol=min(7, len(labels_shown)), frameon=False)
     figure.suptitle("Nested selection (5 outer folds x 2 draws; never the scored folds)",
                     fontsize=10)
-    figure.tight_layout()
+    rows_of_legend = -(-len(labels_shown) // min(7, len(labels_shown)))
+    figure.tight_layout(rect=(0, 0.045 * rows_of_legend + 0.02, 1, 1))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(args.out, dpi=110)
     print(f"wrote {args.out} ({len(rows)} settings)")

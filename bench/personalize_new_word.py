@@ -59,7 +59,8 @@ from traj_cnn.training.personalization import (
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 # PersonalizeConfig fields a flag may set (None: the config's default)
 TUNED = ("relaxed_weight", "hard_negatives", "ensemble", "additive", "synthetic_share",
-         "bag_takes", "take_masking", "mask_replay", "take_mixup", "loss")
+         "bag_takes", "take_masking", "mask_replay", "take_mixup", "take_shift",
+         "take_shift_scale", "loss")
 
 
 def _counts(report: dict, vocabulary: Vocabulary) -> dict[str, int]:
@@ -248,6 +249,12 @@ def main() -> int:
     parser.add_argument("--take-mixup", type=float, default=None,
                         help="share of take rows mixed with another take of the word "
                              "(default: PersonalizeConfig's)")
+    parser.add_argument("--take-shift", type=float, default=None,
+                        help="share of take rows given a replay row's deviation from its "
+                             "word's mean (default: PersonalizeConfig's)")
+    parser.add_argument("--take-shift-scale", type=float, default=None,
+                        help="with --take-shift: scale of the deviations (default: "
+                             "PersonalizeConfig's)")
     parser.add_argument("--loss", choices=("mse", "bce"), default=None,
                         help="default: PersonalizeConfig's")
     parser.add_argument("--bag-takes", type=float, default=None,

@@ -43,7 +43,9 @@ from traj_cnn.training.personalization import (
     outlier_takes,
     personalize_head,
     replay_path_for,
+    shift_takes,
     take_rng,
+    word_deviations,
 )
 
 torch.set_num_threads(1)
@@ -182,6 +184,9 @@ def test_hard_negatives_put_their_share_on_the_relaxed_clips_answered_most():
                                           ("synthetic_share", -0.1),
                                           ("take_masking", -0.1), ("take_masking", 1.5),
                                           ("take_mixup", -0.1), ("take_mixup", 1.5),
+                                          ("take_shift", -0.1), ("take_shift", 1.5),
+                                          ("take_shift_scale", 0.0),
+                                          ("take_shift_scale", 2.5),
                                           ("loss", "l1")])
 def test_bad_relaxed_weights_are_refused(field, value):
     with pytest.raises(TrajCnnError):
@@ -228,6 +233,28 @@ def test_take_mixup_mixes_the_chosen_share_of_rows_between_takes_of_the_word():
         assert error < 1e-4 and -1e-4 <= w <= 1 + 1e-4
     assert np.array_equal(mixed[~changed], drawn[~changed])
     assert np.array_equal(mix_takes(maps, drawn, 0.0, np.random.default_rng(1)), drawn)
+
+
+def test_take_shift_adds_other_words_deviations_from_their_own_mean():
+    rng = np.random.default_rng(0)
+    maps = rng.normal(size=(30, 96, 16)).astype(np.float32)
+    words = ["on"] * 10 + ["dog"] * 12 + ["off"] * 8
+    deviations = word_deviations(maps[:29], words[:29])  # "off" has 7 rows: too few
+    assert deviations.shape == (22, 96, 16)
+    np.testing.assert_allclose(deviations[:12].mean(axis=0), 0, atol=1e-5)  # "dog" first
+    np.testing.assert_allclose(deviations[12:] + maps[:10].mean(axis=0), maps[:10],
+                               atol=1e-5)
+    assert word_deviations(maps[:5], ["on"] * 5).shape == (0, 96, 16)
+    drawn = rng.normal(size=(400, 96, 16)).astype(np.float32)
+    shifted = shift_takes(drawn, deviations, 0.5, np.random.default_rng(1))
+    assert not np.shares_memory(shifted, drawn)
+    changed = np.any(shifted != drawn, axis=(1, 2))
+    assert 0.4 < changed.mean() < 0.6
+    for row in np.flatnonzero(changed)[:20]:
+        assert np.min(np.abs(shifted[row] - drawn[row] - deviations).max(axis=(1, 2))) < 1e-5
+    assert np.array_equal(shift_takes(drawn, deviations, 0.0, np.random.default_rng(1)), drawn)
+    assert np.array_equal(shift_takes(drawn, deviations[:0], 1.0, np.random.default_rng(1)),
+                          drawn)
 
 
 def test_a_bad_relaxed_weight_stops_the_command_before_any_work(tmp_path, monkeypatch,
@@ -294,10 +321,11 @@ def test_a_trajectory_only_change_needs_no_takes(base, tmp_path, monkeypatch):
     _write(fresh, "zero", [tone_clip(400.0, rng) for _ in range(6)], "spk98zz")
     assert _accuracy(out, fresh, "on") >= 5 / 6
     assert _accuracy(out, fresh, "zero") >= 5 / 6
-    # the new-word settings (hard negatives, masked takes) are not used: it was measured
-    # without them
+    # the new-word settings (hard negatives, masked and shifted takes, relaxed weight)
+    # are not used: it was measured without them
     config = load_checkpoint(out).metrics["personalization"]["config"]
     assert config["hard_negatives"] == 0.0 and config["take_masking"] == 0.0
+    assert config["take_shift"] == 0.0 and config["relaxed_weight"] == 1.0
 
 
 def test_a_new_word_without_takes_is_refused(base, tmp_path, monkeypatch, capsys):
@@ -397,13 +425,16 @@ def test_an_ensemble_of_additive_widenings_keeps_its_new_columns_non_negative():
     assert torch.equal(model.conv1.weight[:8], head.conv1.weight)
 
 
-@pytest.mark.parametrize("loss, mixup", [("bce", 0.0), ("mse", 1.0), ("bce", 0.5)])
-def test_the_bce_loss_and_take_mixup_learn_the_new_word(loss, mixup):
+@pytest.mark.parametrize("loss, mixup, shift", [("bce", 0.0, 0.0), ("mse", 1.0, 0.0),
+                                               ("bce", 0.5, 0.0), ("mse", 0.0, 0.5)])
+def test_the_bce_loss_take_mixup_and_take_shift_learn_the_new_word(loss, mixup, shift):
     head, checkpoint, new, takes, replay, rng = _noise_base()
     model, summary = personalize_head(
         checkpoint, new, takes, replay,
-        PersonalizeConfig(steps=400, batch_size=32, loss=loss, take_mixup=mixup))
+        PersonalizeConfig(steps=400, batch_size=32, loss=loss, take_mixup=mixup,
+                          take_shift=shift))
     assert summary["config"]["loss"] == loss and summary["config"]["take_mixup"] == mixup
+    assert summary["config"]["take_shift"] == shift
     assert np.isfinite(summary["final_train_rmse"])
     fresh = checkpoint.normaliser.apply((rng.standard_normal((6, 96, 16)) + 2.0)
                                         .astype(np.float32))
@@ -466,6 +497,9 @@ def test_negatives_keep_the_base_answers_on_their_words_while_the_new_word_is_le
     (["--take-share", "1.5"], "take and other shares must be in (0, 1)"),
     (["--take-masking", "1.5"], "--take-masking must be in [0, 1]"),
     (["--hard-negatives", "1"], "--hard-negatives must be in [0, 1)"),
+    (["--take-shift", "-0.5"], "--take-shift must be in [0, 1]"),
+    (["--take-shift-scale", "0"], "--take-shift-scale must be in (0, 2]"),
+    (["--relaxed-weight", "0"], "--relaxed-weight must be positive"),
     (["--negatives", "{tmp}/known", "--take-share", "0"], "take and other shares must be in"),
 ])
 def test_bad_negatives_are_refused(base, tmp_path, monkeypatch, capsys, extra, message):
@@ -480,13 +514,16 @@ def test_bad_negatives_are_refused(base, tmp_path, monkeypatch, capsys, extra, m
     assert not (tmp_path / "x.pt").exists()
 
 
-@pytest.mark.parametrize("negatives, placements, hard, masking",
-                         [(False, 17, 0.5, 1.0), (True, 9, 0.0, 0.0)])
+@pytest.mark.parametrize("negatives, placements, hard, masking, shift, scale, relaxed",
+                         [(False, 17, 0.5, 1.0, 1.0, 0.5, 2.0),
+                          (True, 9, 0.0, 0.0, 0.0, 1.0, 1.0)])
 def test_takes_get_the_measured_settings_by_default(base, tmp_path, monkeypatch, negatives,
-                                                    placements, hard, masking):
+                                                    placements, hard, masking, shift, scale,
+                                                    relaxed):
     """A new word: 16 augmented placements per take plus the evaluation one, hard negatives
-    0.5 and every take row masked (with --negatives: 8 placements, neither of the others;
-    each setting as the model card measured it)."""
+    0.5, every take row masked and shifted by half a replay deviation, relaxed clips
+    weighted 2 (with --negatives: 8 placements, none of the others; each setting as the
+    model card measured it)."""
     root, tones, model = base
     rng = np.random.default_rng(11)
     _four_takes_of_yes(tmp_path, rng)
@@ -500,6 +537,9 @@ def test_takes_get_the_measured_settings_by_default(base, tmp_path, monkeypatch,
     assert record["take_variants"] == {"yes": placements}
     assert record["config"]["hard_negatives"] == hard
     assert record["config"]["take_masking"] == masking
+    assert record["config"]["take_shift"] == shift
+    assert record["config"]["take_shift_scale"] == scale
+    assert record["config"]["relaxed_weight"] == relaxed
 
 
 def test_the_new_word_settings_can_be_turned_off(base, tmp_path, monkeypatch):
@@ -507,10 +547,12 @@ def test_the_new_word_settings_can_be_turned_off(base, tmp_path, monkeypatch):
     _four_takes_of_yes(tmp_path, np.random.default_rng(12))
     argv = ["--steps", "20", "--model", model, "--vocabulary", tmp_path / "new.yaml",
             "--takes", tmp_path / "takes", "--data", tones, "--out", tmp_path / "x.pt",
-            "--hard-negatives", "0", "--take-masking", "0"]
+            "--hard-negatives", "0", "--take-masking", "0", "--take-shift", "0",
+            "--relaxed-weight", "1"]
     assert _run_cli(monkeypatch, tmp_path, argv) == 0
     config = load_checkpoint(tmp_path / "x.pt").metrics["personalization"]["config"]
     assert config["hard_negatives"] == 0.0 and config["take_masking"] == 0.0
+    assert config["take_shift"] == 0.0 and config["relaxed_weight"] == 1.0
 
 
 def test_a_written_replay_holds_every_relaxed_clip_unless_capped(base, tmp_path,
@@ -638,3 +680,15 @@ def test_the_bench_reads_no_clips_as_unmeasured_not_nan():
     assert bench._share(np.array([True, False, False, False])) == 0.25
     assert bench._mean_known([None, None]) is None
     assert bench._mean_known([0.1, None, 0.3]) == pytest.approx(0.2)
+
+
+def test_the_take_shift_scale_changes_what_is_learnt():
+    head, checkpoint, new, takes, replay, _ = _noise_base()
+    weights = []
+    for scale in (1.0, 0.5, 0.5):
+        model, summary = personalize_head(
+            checkpoint, new, takes, replay,
+            PersonalizeConfig(steps=20, batch_size=32, take_shift=1.0, take_shift_scale=scale))
+        assert summary["config"]["take_shift_scale"] == scale
+        weights.append(model.output.weight.detach().clone())
+    assert not torch.equal(weights[0], weights[1]) and torch.equal(weights[1], weights[2])

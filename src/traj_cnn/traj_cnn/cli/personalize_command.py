@@ -24,6 +24,10 @@ more often (``--hard-negatives``) and masks parts of each take's embedding map
 (``--take-masking``), over a replay of every relaxed clip; chosen on the nested protocol
 (model card, stage 6b), it cut the new false activations on the scored folds by a third
 for "yes" (more of it right, too) and by half for "stop" (4 points less of it right).
+Each take row is also shifted by half of one replay map's deviation from its own word's
+mean, a stand-in for the voices ten takes lack (``--take-shift``, ``--take-shift-scale``),
+and the relaxed replay clips weigh 2 (``--relaxed-weight``); chosen the same way (stage
+8), it got 6 points more of "stop" right at the same false activations.
 The new checkpoint carries its vocabulary (so `speech-hand eval --model` and the node
 use it), and its replay set is written beside it
 (``OUT.replay.npz``) so personalisations chain (each widening adds its channels).
@@ -50,6 +54,11 @@ MIN_GOOD_TAKES = 3
 # over a replay that holds every relaxed clip of the model's training data (--replay-relaxed)
 NEW_WORD_HARD_NEGATIVES = 0.5
 NEW_WORD_TAKE_MASKING = 1.0
+# and, as its stage 8 chose: every take row given half of how another voice departs from
+# its word's average (replay deviations), with relaxed replay clips weighted twice
+NEW_WORD_TAKE_SHIFT = 1.0
+NEW_WORD_TAKE_SHIFT_SCALE = 0.5
+NEW_WORD_RELAXED_WEIGHT = 2.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -112,8 +121,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "with --negatives)")
     parser.add_argument("--relaxed-weight", type=float, default=None,
                         help="loss weight of the replay's relaxed clips (unknown words, "
-                             "silence) against the rest (default: the shipped one, "
-                             "PersonalizeConfig; 1 weighs every clip alike)")
+                             f"silence) against the rest (default {NEW_WORD_RELAXED_WEIGHT} "
+                             "when a word is added, else 1: every clip alike)")
     parser.add_argument("--hard-negatives", type=float, default=None,
                         help="share in [0, 1) of the relaxed replay draws given to the "
                              "tenth of relaxed clips the head answers most strongly on "
@@ -124,6 +133,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "masks (a time mask and some embedding dimensions; default "
                              f"{NEW_WORD_TAKE_MASKING} when a word is added, 0 with "
                              "--negatives)")
+    parser.add_argument("--take-shift", type=float, default=None,
+                        help="share in [0, 1] of the take rows per batch given a replay "
+                             "clip's deviation from its own word's mean, a stand-in for "
+                             f"another voice (default {NEW_WORD_TAKE_SHIFT} when a word is "
+                             "added, 0 with --negatives)")
+    parser.add_argument("--take-shift-scale", type=float, default=None,
+                        help="scale in (0, 2] of those deviations (default "
+                             f"{NEW_WORD_TAKE_SHIFT_SCALE} when a word is added, else 1)")
     parser.add_argument("--replay-placements", type=int, default=3,
                         help="placements per clip when building a replay set from --data "
                              "(default 3)")
@@ -286,7 +303,8 @@ def _run(args: argparse.Namespace) -> int:
         if not folder.is_dir():
             raise TrajCnnError(f"--negatives folder {folder} does not exist")
     tuning = {name: getattr(args, name) for name in ("relaxed_weight", "hard_negatives",
-                                                     "take_share", "take_masking")
+                                                     "take_share", "take_masking",
+                                                     "take_shift", "take_shift_scale")
               if getattr(args, name) is not None}
     if args.negatives:
         tuning.setdefault("take_share", 0.3)
@@ -322,11 +340,16 @@ def _run(args: argparse.Namespace) -> int:
                            "trajectories")
     print(f"model {model_path}; vocabulary changes:\n{change.describe(vocabulary)}")
     if change.added and not args.negatives:
-        # a new word: hard negatives and masked takes, as the model card measured them
-        # (stage 6b); a trajectory-only change and --negatives keep what they were measured with
+        # a new word: hard negatives and masked takes (stage 6b), shifted takes and
+        # relaxed clips weighted twice (stage 8), as the model card measured them; a
+        # trajectory-only change and --negatives keep what they were measured with
         config = dataclasses.replace(
             config, hard_negatives=tuning.get("hard_negatives", NEW_WORD_HARD_NEGATIVES),
-            take_masking=tuning.get("take_masking", NEW_WORD_TAKE_MASKING))
+            take_masking=tuning.get("take_masking", NEW_WORD_TAKE_MASKING),
+            take_shift=tuning.get("take_shift", NEW_WORD_TAKE_SHIFT),
+            take_shift_scale=tuning.get("take_shift_scale", NEW_WORD_TAKE_SHIFT_SCALE),
+            relaxed_weight=tuning.get("relaxed_weight", NEW_WORD_RELAXED_WEIGHT))
+        config.validate()
 
     # replay of the old words
     if args.data:

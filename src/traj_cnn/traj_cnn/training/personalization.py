@@ -331,6 +331,7 @@ HARD_EVERY = 50  # steps between re-scoring the relaxed replay for hard negative
 HARD_FRACTION = 0.1  # the hardest tenth of the relaxed replay gets ``hard_negatives``
 MASK_DIMS = 12  # at most this many embedding dimensions masked per masked take row
 MASK_FRAMES = 2  # at most this many frames in a masked take row's time mask
+SHIFT_MIN_ROWS = 8  # a replay word lends its deviations to the takes from this many rows
 TRAIN_MODES = ("auto", "head", "upper", "output", "expand")
 LOSSES = ("mse", "bce")
 _TRAINED_PREFIXES = {"head": ("conv1.", "conv2.", "output."), "upper": ("conv2.", "output."),
@@ -376,6 +377,10 @@ class PersonalizeConfig:
     take_mixup: float = 0.0  # share of the take rows replaced by a convex mix of two takes
     # of the same word (feature space, weight drawn uniformly): voices in between the
     # recorded ones; 0: none
+    take_shift: float = 0.0  # share of the take rows given a replay row's deviation from
+    # its own word's mean (feature space; words with >= SHIFT_MIN_ROWS replay rows): how
+    # other voices vary a word, moved onto the takes; 0: none
+    take_shift_scale: float = 1.0  # with take_shift: the deviations are scaled by this
     loss: str = "mse"  # "mse" on the sigmoid outputs (the base's loss), or "bce": binary
     # cross-entropy on the logits with the same (soft) targets, whose gradient does not
     # fade on a take the head answers near 0 (a missed word)
@@ -410,6 +415,10 @@ class PersonalizeConfig:
             raise TrajCnnError("--bag-takes must be in (0, 1] and --synthetic-share in [0, 1)")
         if not 0.0 <= self.take_mixup <= 1.0:
             raise TrajCnnError("--take-mixup must be in [0, 1]")
+        if not 0.0 <= self.take_shift <= 1.0:
+            raise TrajCnnError("--take-shift must be in [0, 1]")
+        if not 0.0 < self.take_shift_scale <= 2.0:
+            raise TrajCnnError("--take-shift-scale must be in (0, 2]")
         if self.loss not in LOSSES:
             raise TrajCnnError(f"--loss is one of {', '.join(LOSSES)}")
         if self.train not in TRAIN_MODES:
@@ -480,6 +489,40 @@ def mix_takes(maps: np.ndarray, drawn: np.ndarray, share: float, rng: np.random.
         other = pool[rng.integers(0, len(pool), size=rows.size)]
         weight = rng.random(rows.size).astype(np.float32)[:, None, None]
         out[rows] = weight * out[rows] + (1.0 - weight) * other
+    return out
+
+
+def word_deviations(maps: np.ndarray, words: Sequence[str],
+                    min_rows: int = SHIFT_MIN_ROWS) -> np.ndarray:
+    """Every row of ``maps`` minus the mean of its word's rows, for words with at least
+    ``min_rows`` rows; (rows, ...) float32, empty when no word has that many.
+
+    Why: the replay holds many voices of each old word; how one of them departs from its
+    word's average is mostly how that voice (and its placement, level, room) differs.
+    Added to a take (:func:`shift_takes`), it stands in for a voice the ten takes lack
+    (feature hallucination, Hariharan and Girshick 2017)."""
+    words_array = np.asarray(words)
+    out = []
+    for word in sorted(set(words_array.tolist())):
+        rows = np.flatnonzero(words_array == word)
+        if rows.size >= min_rows:
+            block = np.asarray(maps[rows], np.float32)
+            out.append(block - block.mean(axis=0, keepdims=True))
+    if not out:
+        return np.zeros((0, *maps.shape[1:]), np.float32)
+    return np.concatenate(out)
+
+
+def shift_takes(drawn: np.ndarray, deviations: np.ndarray, share: float,
+                rng: np.random.Generator) -> np.ndarray:
+    """A copy of ``drawn`` in which about ``share`` of the rows get a random row of
+    ``deviations`` added (:func:`word_deviations`); unchanged when there are none."""
+    out = np.array(drawn, np.float32, copy=True)
+    if not len(deviations):
+        return out
+    rows = np.flatnonzero(rng.random(len(out)) < share)
+    if rows.size:
+        out[rows] += deviations[rng.integers(0, len(deviations), size=rows.size)]
     return out
 
 
@@ -658,6 +701,9 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
     replay_relaxed = np.array([w not in vocabulary for w in replay.words])
     row_weight = np.where(replay_relaxed, config.relaxed_weight, 1.0).astype(np.float32)
     sample_p = replay_p
+    deviations = (config.take_shift_scale * word_deviations(replay_maps, replay.words)
+                  if config.take_shift > 0
+                  else np.zeros((0, *replay_maps.shape[1:]), np.float32))
     old_width = checkpoint.model.channels
     take_maps = {w: normaliser.apply(np.asarray(takes[w][..., -frames:], np.float32))
                  for w in take_words}
@@ -696,6 +742,9 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
                     drawn_maps = maps[variant, take]
                     if config.take_mixup > 0:
                         drawn_maps = mix_takes(maps, drawn_maps, config.take_mixup, rng)
+                    if config.take_shift > 0:
+                        drawn_maps = shift_takes(drawn_maps, deviations, config.take_shift,
+                                                 rng)
                     if config.take_masking > 0:
                         drawn_maps = mask_maps(drawn_maps, config.take_masking, rng)
                     inputs.append(drawn_maps)
