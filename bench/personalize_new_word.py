@@ -60,7 +60,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 # PersonalizeConfig fields a flag may set (None: the config's default)
 TUNED = ("relaxed_weight", "hard_negatives", "ensemble", "additive", "synthetic_share",
          "bag_takes", "take_masking", "mask_replay", "take_mixup", "take_shift",
-         "take_shift_scale", "loss")
+         "take_shift_scale", "take_shift_nearest", "loss")
 
 
 def _counts(report: dict, vocabulary: Vocabulary) -> dict[str, int]:
@@ -255,6 +255,9 @@ def main() -> int:
     parser.add_argument("--take-shift-scale", type=float, default=None,
                         help="with --take-shift: scale of the deviations (default: "
                              "PersonalizeConfig's)")
+    parser.add_argument("--take-shift-nearest", type=int, default=None,
+                        help="with --take-shift: only the N replay words nearest the takes "
+                             "(default: PersonalizeConfig's, 0: every word)")
     parser.add_argument("--loss", choices=("mse", "bce"), default=None,
                         help="default: PersonalizeConfig's")
     parser.add_argument("--bag-takes", type=float, default=None,

@@ -187,6 +187,7 @@ def test_hard_negatives_put_their_share_on_the_relaxed_clips_answered_most():
                                           ("take_shift", -0.1), ("take_shift", 1.5),
                                           ("take_shift_scale", 0.0),
                                           ("take_shift_scale", 2.5),
+                                          ("take_shift_nearest", -1),
                                           ("loss", "l1")])
 def test_bad_relaxed_weights_are_refused(field, value):
     with pytest.raises(TrajCnnError):
@@ -255,6 +256,22 @@ def test_take_shift_adds_other_words_deviations_from_their_own_mean():
     assert np.array_equal(shift_takes(drawn, deviations, 0.0, np.random.default_rng(1)), drawn)
     assert np.array_equal(shift_takes(drawn, deviations[:0], 1.0, np.random.default_rng(1)),
                           drawn)
+
+
+def test_take_shift_nearest_keeps_the_words_nearest_the_takes():
+    rng = np.random.default_rng(3)
+    centres = {"far": 9.0, "near": 1.0, "mid": 4.0}
+    maps = np.concatenate([rng.normal(c, 1.0, size=(10, 96, 16)) for c in centres.values()])
+    words = [w for w in centres for _ in range(10)]
+    near = np.zeros((96, 16), np.float32)  # the takes' mean
+    every = word_deviations(maps, words)
+    kept = word_deviations(maps, words, near=near, nearest=1)
+    assert every.shape[0] == 30 and kept.shape[0] == 10
+    np.testing.assert_allclose(kept, maps[10:20] - maps[10:20].mean(axis=0), atol=1e-5)
+    two = word_deviations(maps, words, near=near, nearest=2)
+    np.testing.assert_allclose(np.sort(two.ravel()), np.sort(np.concatenate(
+        [maps[10:20] - maps[10:20].mean(axis=0),
+         maps[20:30] - maps[20:30].mean(axis=0)]).ravel()), atol=1e-5)
 
 
 def test_a_bad_relaxed_weight_stops_the_command_before_any_work(tmp_path, monkeypatch,
@@ -682,13 +699,16 @@ def test_the_bench_reads_no_clips_as_unmeasured_not_nan():
     assert bench._mean_known([0.1, None, 0.3]) == pytest.approx(0.2)
 
 
-def test_the_take_shift_scale_changes_what_is_learnt():
-    head, checkpoint, new, takes, replay, _ = _noise_base()
+def test_the_take_shift_scale_and_nearest_change_what_is_learnt():
+    head, checkpoint, new, takes, replay, _ = _noise_base()  # 2 replay words of 20 rows
     weights = []
-    for scale in (1.0, 0.5, 0.5):
+    for scale, nearest in ((1.0, 0), (0.5, 0), (0.5, 0), (0.5, 1)):
         model, summary = personalize_head(
             checkpoint, new, takes, replay,
-            PersonalizeConfig(steps=20, batch_size=32, take_shift=1.0, take_shift_scale=scale))
+            PersonalizeConfig(steps=20, batch_size=32, take_shift=1.0, take_shift_scale=scale,
+                              take_shift_nearest=nearest))
         assert summary["config"]["take_shift_scale"] == scale
+        assert summary["config"]["take_shift_nearest"] == nearest
         weights.append(model.output.weight.detach().clone())
     assert not torch.equal(weights[0], weights[1]) and torch.equal(weights[1], weights[2])
+    assert not torch.equal(weights[2], weights[3])

@@ -381,6 +381,8 @@ class PersonalizeConfig:
     # its own word's mean (feature space; words with >= SHIFT_MIN_ROWS replay rows): how
     # other voices vary a word, moved onto the takes; 0: none
     take_shift_scale: float = 1.0  # with take_shift: the deviations are scaled by this
+    take_shift_nearest: int = 0  # with take_shift: only the deviations of the replay words
+    # whose mean map lies nearest the new word's takes' mean, this many; 0: every word
     loss: str = "mse"  # "mse" on the sigmoid outputs (the base's loss), or "bce": binary
     # cross-entropy on the logits with the same (soft) targets, whose gradient does not
     # fade on a take the head answers near 0 (a missed word)
@@ -419,6 +421,8 @@ class PersonalizeConfig:
             raise TrajCnnError("--take-shift must be in [0, 1]")
         if not 0.0 < self.take_shift_scale <= 2.0:
             raise TrajCnnError("--take-shift-scale must be in (0, 2]")
+        if self.take_shift_nearest < 0:
+            raise TrajCnnError("--take-shift-nearest must be >= 0 (0: every word)")
         if self.loss not in LOSSES:
             raise TrajCnnError(f"--loss is one of {', '.join(LOSSES)}")
         if self.train not in TRAIN_MODES:
@@ -493,21 +497,27 @@ def mix_takes(maps: np.ndarray, drawn: np.ndarray, share: float, rng: np.random.
 
 
 def word_deviations(maps: np.ndarray, words: Sequence[str],
-                    min_rows: int = SHIFT_MIN_ROWS) -> np.ndarray:
+                    min_rows: int = SHIFT_MIN_ROWS, near: np.ndarray | None = None,
+                    nearest: int = 0) -> np.ndarray:
     """Every row of ``maps`` minus the mean of its word's rows, for words with at least
     ``min_rows`` rows; (rows, ...) float32, empty when no word has that many.
 
     Why: the replay holds many voices of each old word; how one of them departs from its
     word's average is mostly how that voice (and its placement, level, room) differs.
     Added to a take (:func:`shift_takes`), it stands in for a voice the ten takes lack
-    (feature hallucination, Hariharan and Girshick 2017)."""
+    (feature hallucination, Hariharan and Girshick 2017). ``nearest`` > 0 keeps only the
+    words whose mean map is nearest ``near`` (the new word's takes' mean), whose voices
+    vary the way the new word's would if any do."""
     words_array = np.asarray(words)
-    out = []
+    blocks = {}
     for word in sorted(set(words_array.tolist())):
         rows = np.flatnonzero(words_array == word)
         if rows.size >= min_rows:
-            block = np.asarray(maps[rows], np.float32)
-            out.append(block - block.mean(axis=0, keepdims=True))
+            blocks[word] = np.asarray(maps[rows], np.float32)
+    if nearest > 0 and near is not None:
+        distance = {w: float(np.sum((b.mean(axis=0) - near) ** 2)) for w, b in blocks.items()}
+        blocks = {w: blocks[w] for w in sorted(blocks, key=distance.get)[:nearest]}
+    out = [block - block.mean(axis=0, keepdims=True) for block in blocks.values()]
     if not out:
         return np.zeros((0, *maps.shape[1:]), np.float32)
     return np.concatenate(out)
@@ -701,12 +711,13 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
     replay_relaxed = np.array([w not in vocabulary for w in replay.words])
     row_weight = np.where(replay_relaxed, config.relaxed_weight, 1.0).astype(np.float32)
     sample_p = replay_p
-    deviations = (config.take_shift_scale * word_deviations(replay_maps, replay.words)
-                  if config.take_shift > 0
-                  else np.zeros((0, *replay_maps.shape[1:]), np.float32))
     old_width = checkpoint.model.channels
     take_maps = {w: normaliser.apply(np.asarray(takes[w][..., -frames:], np.float32))
                  for w in take_words}
+    deviations = {w: config.take_shift_scale * word_deviations(
+        replay_maps, replay.words, near=take_maps[w].mean(axis=(0, 1)),
+        nearest=config.take_shift_nearest) if config.take_shift > 0
+        else np.zeros((0, *replay_maps.shape[1:]), np.float32) for w in take_words}
     synthetic_maps = {w: normaliser.apply(np.asarray(m[..., -frames:], np.float32))
                       for w, m in (synthetic or {}).items() if w in take_maps and m.shape[1]}
     n_takes = int(round(config.batch_size * config.take_share)) if take_words else 0
@@ -743,8 +754,8 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
                     if config.take_mixup > 0:
                         drawn_maps = mix_takes(maps, drawn_maps, config.take_mixup, rng)
                     if config.take_shift > 0:
-                        drawn_maps = shift_takes(drawn_maps, deviations, config.take_shift,
-                                                 rng)
+                        drawn_maps = shift_takes(drawn_maps, deviations[word],
+                                                 config.take_shift, rng)
                     if config.take_masking > 0:
                         drawn_maps = mask_maps(drawn_maps, config.take_masking, rng)
                     inputs.append(drawn_maps)
