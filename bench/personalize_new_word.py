@@ -241,23 +241,19 @@ def main() -> int:
     parser.add_argument("--synth-takes-count", type=int, default=100)
     parser.add_argument("--synthetic-share", type=float, default=None,
                         help="default: PersonalizeConfig's")
-    parser.add_argument("--take-masking", type=float, default=None,
-                        help="share of take rows given feature-space masks (default: "
-                             "PersonalizeConfig's)")
     parser.add_argument("--mask-replay", action="store_true", default=None,
                         help="with --take-masking: mask the replay rows the same way")
-    parser.add_argument("--take-mixup", type=float, default=None,
-                        help="share of take rows mixed with another take of the word "
-                             "(default: PersonalizeConfig's)")
-    parser.add_argument("--take-shift", type=float, default=None,
-                        help="share of take rows given a replay row's deviation from its "
-                             "word's mean (default: PersonalizeConfig's)")
-    parser.add_argument("--take-shift-scale", type=float, default=None,
-                        help="with --take-shift: scale of the deviations (default: "
-                             "PersonalizeConfig's)")
-    parser.add_argument("--take-shift-nearest", type=int, default=None,
-                        help="with --take-shift: only the N replay words nearest the takes "
-                             "(default: PersonalizeConfig's, 0: every word)")
+    # feature-space changes of the take rows; unset: PersonalizeConfig's default
+    for flag, kind, what in (
+            ("--take-masking", float, "share of take rows given feature-space masks"),
+            ("--take-mixup", float, "share of take rows mixed with another take of the word"),
+            ("--take-shift", float, "share of take rows given a replay row's deviation from "
+                                    "its word's mean"),
+            ("--take-shift-scale", float, "with --take-shift: scale of the deviations"),
+            ("--take-shift-nearest", int, "with --take-shift: only the N replay words "
+                                          "nearest the takes (0: every word)")):
+        parser.add_argument(flag, type=kind, default=None,
+                            help=f"{what} (default: PersonalizeConfig's)")
     parser.add_argument("--loss", choices=("mse", "bce"), default=None,
                         help="default: PersonalizeConfig's")
     parser.add_argument("--bag-takes", type=float, default=None,

@@ -61,6 +61,15 @@ NEW_WORD_TAKE_SHIFT_SCALE = 0.5
 NEW_WORD_RELAXED_WEIGHT = 2.0
 
 
+def _take_row_share(parser: argparse.ArgumentParser, flag: str, given: str,
+                    new_word_default: float) -> None:
+    """A flag for the share of take rows per batch that get a feature-space change."""
+    parser.add_argument(flag, type=float, default=None,
+                        help=f"share in [0, 1] of the take rows per batch given {given} "
+                             f"(default {new_word_default} when a word is added, 0 with "
+                             "--negatives)")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Declare `personalize`'s arguments (import-light: torch loads in ``run``)."""
     parser.add_argument("--model", type=pathlib.Path, metavar="CKPT",
@@ -128,16 +137,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "tenth of relaxed clips the head answers most strongly on "
                              f"(default {NEW_WORD_HARD_NEGATIVES} when a word is added, "
                              "else 0: uniform; 0 with --negatives)")
-    parser.add_argument("--take-masking", type=float, default=None,
-                        help="share in [0, 1] of the take rows per batch given feature-space "
-                             "masks (a time mask and some embedding dimensions; default "
-                             f"{NEW_WORD_TAKE_MASKING} when a word is added, 0 with "
-                             "--negatives)")
-    parser.add_argument("--take-shift", type=float, default=None,
-                        help="share in [0, 1] of the take rows per batch given a replay "
-                             "clip's deviation from its own word's mean, a stand-in for "
-                             f"another voice (default {NEW_WORD_TAKE_SHIFT} when a word is "
-                             "added, 0 with --negatives)")
+    _take_row_share(parser, "--take-masking", "feature-space masks (a time mask and some "
+                    "embedding dimensions)", NEW_WORD_TAKE_MASKING)
+    _take_row_share(parser, "--take-shift", "a replay clip's deviation from its own word's "
+                    "mean, a stand-in for another voice", NEW_WORD_TAKE_SHIFT)
     parser.add_argument("--take-shift-scale", type=float, default=None,
                         help="scale in (0, 2] of those deviations (default "
                              f"{NEW_WORD_TAKE_SHIFT_SCALE} when a word is added, else 1)")
