@@ -83,7 +83,7 @@ def _run_cli(monkeypatch, tmp_path, argv):
 
 
 def _personalize(monkeypatch, tmp_path, **options):
-    argv = ["--variants", "3"]  # fewer placements: faster
+    argv = ["--variants", "3"] if "takes" in options else []  # fewer placements: faster
     for key, value in options.items():
         argv += [f"--{key.replace('_', '-')}", str(value)]
     return _run_cli(monkeypatch, tmp_path, argv)
@@ -517,6 +517,8 @@ def test_negatives_keep_the_base_answers_on_their_words_while_the_new_word_is_le
     (["--take-shift", "-0.5"], "--take-shift must be in [0, 1]"),
     (["--take-shift-scale", "0"], "--take-shift-scale must be in (0, 2]"),
     (["--relaxed-weight", "0"], "--relaxed-weight must be positive"),
+    (["--negatives", "{tmp}/known", "--take-shift-scale", "0.7"],
+     "--take-shift-scale scales the shifted take rows"),
     (["--negatives", "{tmp}/known", "--take-share", "0"], "take and other shares must be in"),
 ])
 def test_bad_negatives_are_refused(base, tmp_path, monkeypatch, capsys, extra, message):
@@ -712,3 +714,16 @@ def test_the_take_shift_scale_and_nearest_change_what_is_learnt():
         weights.append(model.output.weight.detach().clone())
     assert not torch.equal(weights[0], weights[1]) and torch.equal(weights[1], weights[2])
     assert not torch.equal(weights[2], weights[3])
+
+
+@pytest.mark.parametrize("flags", [["--take-masking", "0.5"], ["--variants", "4"],
+                                   ["--take-shift", "1", "--take-share", "0.3"]])
+def test_take_settings_without_takes_are_refused(base, tmp_path, monkeypatch, capsys, flags):
+    """A trajectory-only change has no takes: a take setting would be accepted and ignored."""
+    root, tones, model = base
+    (tmp_path / "on.yaml").write_text('words:\n  "on": [1, 1, 0, 0, 0]\n')
+    argv = ["--model", model, "--vocabulary", tmp_path / "on.yaml", "--data", tones,
+            "--out", tmp_path / "x.pt", *flags]
+    assert _run_cli(monkeypatch, tmp_path, argv) == 2
+    assert "act on the takes and there are none" in capsys.readouterr().err
+    assert not (tmp_path / "x.pt").exists()

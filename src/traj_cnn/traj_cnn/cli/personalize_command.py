@@ -305,6 +305,13 @@ def _run(args: argparse.Namespace) -> int:
     for folder in args.negatives or []:
         if not folder.is_dir():
             raise TrajCnnError(f"--negatives folder {folder} does not exist")
+    take_flags = [flag for flag, value in (
+        ("--variants", args.variants), ("--take-share", args.take_share),
+        ("--take-masking", args.take_masking), ("--take-shift", args.take_shift),
+        ("--take-shift-scale", args.take_shift_scale)) if value is not None]
+    if take_flags and args.takes is None:
+        raise TrajCnnError(f"{', '.join(take_flags)} act on the takes and there are none; "
+                           "give --takes DIR or leave them out")
     tuning = {name: getattr(args, name) for name in ("relaxed_weight", "hard_negatives",
                                                      "take_share", "take_masking",
                                                      "take_shift", "take_shift_scale")
@@ -353,6 +360,10 @@ def _run(args: argparse.Namespace) -> int:
             take_shift_scale=tuning.get("take_shift_scale", NEW_WORD_TAKE_SHIFT_SCALE),
             relaxed_weight=tuning.get("relaxed_weight", NEW_WORD_RELAXED_WEIGHT))
         config.validate()
+    if args.take_shift_scale is not None and config.take_shift == 0:
+        raise TrajCnnError("--take-shift-scale scales the shifted take rows and there are "
+                           "none (--take-shift is 0 here); give --take-shift too or leave "
+                           "it out")
 
     # replay of the old words
     if args.data:
