@@ -274,6 +274,11 @@ def main() -> int:
     if args.take_speed is not None and not 0 < args.take_speed[0] <= args.take_speed[1]:
         print("--take-speed MIN MAX needs 0 < MIN <= MAX", file=sys.stderr)
         return 2
+    if (args.take_shift_scale is not None or args.take_shift_nearest is not None) \
+            and not (args.take_shift or 0) > 0:
+        print("--take-shift-scale and --take-shift-nearest need --take-shift > 0",
+              file=sys.stderr)
+        return 2
     loaded = load_real_clips(args.data)
     if loaded is None:
         return 2
