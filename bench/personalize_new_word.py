@@ -60,7 +60,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 # PersonalizeConfig fields a flag may set (None: the config's default)
 TUNED = ("relaxed_weight", "hard_negatives", "ensemble", "additive", "synthetic_share",
          "bag_takes", "take_masking", "mask_replay", "take_mixup", "take_shift",
-         "take_shift_scale", "take_shift_nearest", "loss")
+         "take_shift_scale", "take_shift_nearest", "shift_replay", "loss")
 
 
 def _counts(report: dict, vocabulary: Vocabulary) -> dict[str, int]:
@@ -243,6 +243,8 @@ def main() -> int:
                         help="default: PersonalizeConfig's")
     parser.add_argument("--mask-replay", action="store_true", default=None,
                         help="with --take-masking: mask the replay rows the same way")
+    parser.add_argument("--shift-replay", action="store_true", default=None,
+                        help="with --take-shift: shift the relaxed replay rows the same way")
     # feature-space changes of the take rows; unset: PersonalizeConfig's default
     for flag, kind, what in (
             ("--take-masking", float, "share of take rows given feature-space masks"),

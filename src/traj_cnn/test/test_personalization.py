@@ -188,6 +188,7 @@ def test_hard_negatives_put_their_share_on_the_relaxed_clips_answered_most():
                                           ("take_shift_scale", 0.0),
                                           ("take_shift_scale", 2.5),
                                           ("take_shift_nearest", -1),
+                                          ("shift_replay", True),
                                           ("loss", "l1")])
 def test_bad_relaxed_weights_are_refused(field, value):
     with pytest.raises(TrajCnnError):
@@ -704,19 +705,20 @@ def test_the_bench_reads_no_clips_as_unmeasured_not_nan():
     assert bench._mean_known([0.1, None, 0.3]) == pytest.approx(0.2)
 
 
-def test_the_take_shift_scale_and_nearest_change_what_is_learnt():
+def test_the_take_shift_scale_nearest_and_replay_shift_change_what_is_learnt():
     head, checkpoint, new, takes, replay, _ = _noise_base()  # 2 replay words of 20 rows
     weights = []
-    for scale, nearest in ((1.0, 0), (0.5, 0), (0.5, 0), (0.5, 1)):
+    for scale, nearest, on_replay in ((1.0, 0, False), (0.5, 0, False), (0.5, 0, False),
+                                      (0.5, 1, False), (0.5, 0, True)):
         model, summary = personalize_head(
             checkpoint, new, takes, replay,
             PersonalizeConfig(steps=20, batch_size=32, take_shift=1.0, take_shift_scale=scale,
-                              take_shift_nearest=nearest))
+                              take_shift_nearest=nearest, shift_replay=on_replay))
         assert summary["config"]["take_shift_scale"] == scale
         assert summary["config"]["take_shift_nearest"] == nearest
         weights.append(model.output.weight.detach().clone())
     assert not torch.equal(weights[0], weights[1]) and torch.equal(weights[1], weights[2])
-    assert not torch.equal(weights[2], weights[3])
+    assert not torch.equal(weights[2], weights[3]) and not torch.equal(weights[2], weights[4])
 
 
 @pytest.mark.parametrize("flags", [["--take-masking", "0.5"], ["--variants", "4"],

@@ -383,6 +383,8 @@ class PersonalizeConfig:
     take_shift_scale: float = 1.0  # with take_shift: the deviations are scaled by this
     take_shift_nearest: int = 0  # with take_shift: only the deviations of the replay words
     # whose mean map lies nearest the new word's takes' mean, this many; 0: every word
+    shift_replay: bool = False  # with take_shift: the relaxed replay rows get the same
+    # shift (every word's deviations), so the unknown words are broadened as the takes are
     loss: str = "mse"  # "mse" on the sigmoid outputs (the base's loss), or "bce": binary
     # cross-entropy on the logits with the same (soft) targets, whose gradient does not
     # fade on a take the head answers near 0 (a missed word)
@@ -423,6 +425,8 @@ class PersonalizeConfig:
             raise TrajCnnError("--take-shift-scale must be in (0, 2]")
         if self.take_shift_nearest < 0:
             raise TrajCnnError("--take-shift-nearest must be >= 0 (0: every word)")
+        if self.shift_replay and self.take_shift == 0:
+            raise TrajCnnError("--shift-replay needs --take-shift > 0")
         if self.loss not in LOSSES:
             raise TrajCnnError(f"--loss is one of {', '.join(LOSSES)}")
         if self.train not in TRAIN_MODES:
@@ -718,6 +722,8 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
         replay_maps, replay.words, near=take_maps[w].mean(axis=(0, 1)),
         nearest=config.take_shift_nearest) if config.take_shift > 0
         else np.zeros((0, *replay_maps.shape[1:]), np.float32) for w in take_words}
+    replay_deviations = (config.take_shift_scale * word_deviations(replay_maps, replay.words)
+                         if config.shift_replay else None)
     synthetic_maps = {w: normaliser.apply(np.asarray(m[..., -frames:], np.float32))
                       for w, m in (synthetic or {}).items() if w in take_maps and m.shape[1]}
     n_takes = int(round(config.batch_size * config.take_share)) if take_words else 0
@@ -735,6 +741,12 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
         index = rng.choice(len(replay.words), size=config.batch_size - n_takes, p=sample_p)
         inputs = [replay_maps[index] if not (config.mask_replay and config.take_masking)
                   else mask_maps(replay_maps[index], config.take_masking, rng)]
+        if replay_deviations is not None:
+            relaxed_rows = replay_relaxed[index]
+            shifted = np.array(inputs[0], np.float32, copy=True)
+            shifted[relaxed_rows] = shift_takes(shifted[relaxed_rows], replay_deviations,
+                                                config.take_shift, rng)
+            inputs[0] = shifted
         targets = [replay_targets[index]]
         weights = [row_weight[index]]
         if n_takes:
