@@ -718,12 +718,17 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
     old_width = checkpoint.model.channels
     take_maps = {w: normaliser.apply(np.asarray(takes[w][..., -frames:], np.float32))
                  for w in take_words}
-    deviations = {w: config.take_shift_scale * word_deviations(
-        replay_maps, replay.words, near=take_maps[w].mean(axis=(0, 1)),
-        nearest=config.take_shift_nearest) if config.take_shift > 0
-        else np.zeros((0, *replay_maps.shape[1:]), np.float32) for w in take_words}
-    replay_deviations = (config.take_shift_scale * word_deviations(replay_maps, replay.words)
-                         if config.shift_replay else None)
+    # the replay's deviations, computed once (a copy of the replay) and shared by every
+    # take word unless each keeps only its own nearest words
+    every_word = (config.take_shift_scale * word_deviations(replay_maps, replay.words)
+                  if config.take_shift > 0 and (config.shift_replay
+                                                or not config.take_shift_nearest) else None)
+    deviations = {w: every_word if not config.take_shift_nearest
+                  else config.take_shift_scale * word_deviations(
+                      replay_maps, replay.words, near=take_maps[w].mean(axis=(0, 1)),
+                      nearest=config.take_shift_nearest)
+                  for w in take_words} if config.take_shift > 0 else {}
+    replay_deviations = every_word if config.shift_replay else None
     synthetic_maps = {w: normaliser.apply(np.asarray(m[..., -frames:], np.float32))
                       for w, m in (synthetic or {}).items() if w in take_maps and m.shape[1]}
     n_takes = int(round(config.batch_size * config.take_share)) if take_words else 0
