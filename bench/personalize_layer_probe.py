@@ -107,13 +107,21 @@ def main() -> int:
     torch.set_num_threads(args.threads)
     out_path = args.out or ROOT / "bench" / "results" / f"personalize_layer_probe_{args.word}.json"
     started = time.monotonic()
-    clips = list(SpeechCommandsFolder(args.data).split("all"))
     vocabulary = load_vocabulary()
     if args.word in vocabulary:
         print(f"{args.word!r} is already in the vocabulary", file=sys.stderr)
         return 2
+    clips = list(SpeechCommandsFolder(args.data).split("all"))
     words = np.array([c.word for c in clips])
     folds = speaker_folds(clips, args.cv_folds, 0)
+    for fold in args.folds:  # enough speakers of the word for k takes, before any work
+        learn = (folds != fold) & (folds != (fold + 1) % args.cv_folds)
+        speakers = {clips[i].speaker for i in np.flatnonzero(learn & (words == args.word))}
+        if len(speakers) < args.k:
+            print(f"fold {fold}: {len(speakers)} speakers of {args.word!r} in its training "
+                  f"folds, fewer than --k {args.k}; lower --k or check --word",
+                  file=sys.stderr)
+            return 2
     relaxed = np.array([w not in vocabulary and w != args.word for w in words])
     front_end = load_wheel_front_end()
     bank = SpeechCommandsFolder(args.data).background_noise()

@@ -641,13 +641,18 @@ def test_the_takes_augmentation_can_be_chosen_and_leaves_the_clean_placement(bas
     ("personalize_layer_probe", ["--fa", "0"], "--fa rates"),
     ("personalize_layer_probe", ["--C", "0"], "--C must be"),
     ("personalize_layer_probe", ["--k", "0"], "--k and --draws"),
-    ("personalize_layer_probe", ["--folds", "5"], "--folds must lie")])
+    ("personalize_layer_probe", ["--folds", "5"], "--folds must lie"),
+    ("personalize_layer_probe", ["--data", "{tmp}/nowhere"], "no data at"),
+    ("personalize_layer_probe", ["--word", "on"], "is already in the vocabulary"),
+    ("personalize_layer_probe", ["--word", "banana"], "0 speakers of 'banana'")])
 def test_a_personalisation_bench_refuses_bad_arguments_before_any_work(tmp_path, bench, flags,
                                                                        message):
     out = tmp_path / "result.json"
-    done = subprocess.run([sys.executable, str(BENCH / f"{bench}.py"), *flags, "--data",
-                           str(tmp_path), "--out", str(out)],
-                          capture_output=True, text=True, timeout=300)
+    _write(tmp_path, "dog", [np.zeros(16000)])  # a data folder without the word
+    flags = [flag.format(tmp=tmp_path) for flag in flags]
+    data = [] if "--data" in flags else ["--data", str(tmp_path)]
+    done = subprocess.run([sys.executable, str(BENCH / f"{bench}.py"), *flags, *data,
+                           "--out", str(out)], capture_output=True, text=True, timeout=300)
     assert done.returncode == 2 and message in done.stderr
     assert not out.exists()
 
