@@ -29,6 +29,7 @@ import time
 import numpy as np
 import torch
 from traj_cnn.datasets.speech_commands import SpeechCommandsFolder, load_waveforms
+from traj_cnn.errors import TrajCnnError
 from traj_cnn.runtime.checkpoint import Checkpoint
 from traj_cnn.runtime.embedding_feature import DEFAULT_AUGMENT
 from traj_cnn.runtime.features import FeatureConfig
@@ -281,6 +282,18 @@ def main() -> int:
         print("--take-shift-scale and --take-shift-nearest need --take-shift > 0",
               file=sys.stderr)
         return 2
+    tuning = {name: getattr(args, name) for name in TUNED if getattr(args, name) is not None}
+    recipe = PersonalizeConfig(steps=args.steps, train=args.train,
+                               learning_rate=args.learning_rate,
+                               anchor_weight=args.anchor_weight, distill=args.distill,
+                               take_share=args.take_share, other_share=args.other_share,
+                               silence_weight=args.silence_weight,
+                               expand_channels=args.expand_channels, **tuning)
+    try:
+        recipe.validate()  # a bad setting stops the run before any data is read
+    except TrajCnnError as error:
+        print(error, file=sys.stderr)
+        return 2
     loaded = load_real_clips(args.data)
     if loaded is None:
         return 2
@@ -315,8 +328,6 @@ def main() -> int:
             EmbeddingTrainConfig(data_dirs=[args.data], out_dir=pathlib.Path("unused"))
             .embedding_frames, 2, None, bank, seed=0,
             check_outliers=False)
-    tuning = {name: getattr(args, name) for name in TUNED if getattr(args, name) is not None}
-    tuning = {**{name: getattr(PersonalizeConfig(), name) for name in TUNED}, **tuning}
     words = np.array(real.words)
     config = EmbeddingTrainConfig(data_dirs=[args.data], out_dir=pathlib.Path("unused"),
                                   epochs=args.base_epochs, progress=False,
@@ -410,14 +421,7 @@ def main() -> int:
                                     vtlp=tuple(args.take_vtlp) if args.take_vtlp else None)
                 model, summary = personalize_head(
                     checkpoint, vocabulary, takes.maps, replay,
-                    PersonalizeConfig(steps=args.steps, train=args.train, seed=fold + 100 * draw,
-                                      learning_rate=args.learning_rate,
-                                      anchor_weight=args.anchor_weight,
-                                      distill=args.distill, take_share=args.take_share,
-                                      other_share=args.other_share,
-                                      silence_weight=args.silence_weight,
-                                      expand_channels=args.expand_channels,
-                                      **tuning),
+                    dataclasses.replace(recipe, seed=fold + 100 * draw),
                     synthetic=synthetic_takes.maps if synthetic_takes else None)
                 seconds = time.monotonic() - started
                 old_out = predict_maps(model, normaliser, crop(test_old.maps[0], frames))
@@ -518,7 +522,7 @@ def main() -> int:
            "steps": args.steps, "learning_rate": args.learning_rate,
            "anchor_weight": args.anchor_weight, "train": args.train,
            "distill": args.distill, "expand_channels": args.expand_channels,
-           **tuning,
+           **{name: getattr(recipe, name) for name in TUNED},
            "take_share": args.take_share,
            "other_share": args.other_share, "silence_weight": args.silence_weight,
            "draws": args.draws, "nested": args.nested,
