@@ -80,6 +80,8 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "realtime": (True, "file: pace the replay by the wall clock like a microphone"),
     "loop": (False, "file: start again after the last file, forever"),
     "wait_for_subscribers": (0, "file: wait for this many subscribers before replaying"),
+    "wait_for_node": ("", "file: also wait until this node (e.g. traj_cnn) subscribes and "
+                          "every discovered subscriber is matched; '' = any subscriber"),
     "queue_ms": (2000.0, "mic: audio buffered between the callback and the publisher, ms"),
     "stall_timeout_s": (2.0, "mic: no audio for this long means the device is gone"),
     "on_device_error": ("retry", "missing/vanished device: 'retry' or 'exit' (status 1)"),
@@ -252,10 +254,28 @@ class AudioCaptureNode(Node):
 
     # -- sources --------------------------------------------------------------------
 
+    def _subscribers_ready(self) -> bool:
+        """Whether a file replay may start: ``wait_for_subscribers`` matched, and with
+        ``wait_for_node`` that node among the topic's subscribers and every discovered
+        subscriber matched. Why: a monitor or `topic echo` already on the topic would
+        satisfy a bare count while the model's own subscription is still being
+        discovered, and the first word would be spoken into the void."""
+        cfg = self.config
+        matched = self.chunk_pub.get_subscription_count()
+        if matched < cfg["wait_for_subscribers"]:
+            return False
+        if not cfg["wait_for_node"]:
+            return True
+        found = self.get_subscriptions_info_by_topic(self.chunk_pub.topic_name)
+        return (any(info.node_name == cfg["wait_for_node"] for info in found)
+                and matched >= len(found))
+
     def _replay_files(self, source: WavFileSource) -> None:
         cfg = self.config
-        wanted = cfg["wait_for_subscribers"]
-        while wanted > 0 and self.chunk_pub.get_subscription_count() < wanted:
+        if cfg["wait_for_node"]:
+            self.get_logger().info(f"file replay waits for {cfg['wait_for_node']} to "
+                                   f"subscribe to {self.chunk_pub.topic_name}")
+        while not self._subscribers_ready():
             if self._stop.wait(0.05):
                 return
         names = ", ".join(str(r.path) for r in source.readers[:3])

@@ -16,6 +16,7 @@ audio_capture:
     realtime: true             # pace file replay by the wall clock
     loop: false                # replay the files forever
     wait_for_subscribers: 0    # file: wait for this many subscribers before replaying
+    wait_for_node: ''          # file: also wait for this node's subscription ('' = any)
     queue_ms: 2000.0           # audio buffered between the callback and the publisher
     stall_timeout_s: 2.0       # no audio for this long = the device is gone
     on_device_error: retry     # missing/vanished device: retry, or exit with status 1

@@ -45,6 +45,39 @@ def test_fast_replay_publishes_the_file_resampled_with_contiguous_seq(
     assert "replay finished: 15 chunks published" in node.output()
 
 
+def test_a_file_replay_waits_for_the_named_node_not_any_subscriber(
+        tmp_path, start_node, listener):
+    """`speech-hand launch --source file` names traj_cnn: a monitor already on the topic
+    must not start the replay before the model's own subscription is there."""
+    import rclpy
+    from hand_msgs.msg import AudioChunk
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    rng = np.random.default_rng(9)
+    write_wav(tmp_path / "speech.wav", (rng.standard_normal((16000, 1)) * 3000), 16000)
+    chunks = listener.subscribe_chunks()  # the monitor
+    node = start_node({"source": "file", "file": tmp_path / "speech.wav", "realtime": False,
+                       "wait_for_subscribers": 1, "wait_for_node": "traj_cnn"})
+    assert listener.spin_until(
+        lambda: listener.publishers("/audio/chunks") > 0
+        and "waits for traj_cnn" in node.output(), 30), node.output()
+    listener.spin_until(lambda: bool(chunks), 2.0)  # matched with the monitor by now
+    assert not chunks and node.proc.poll() is None, node.output()
+    model = []
+    traj_cnn = rclpy.create_node("traj_cnn", context=listener.context)
+    traj_cnn.create_subscription(AudioChunk, "/audio/chunks", model.append,
+                                 QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE))
+    listener.executor.add_node(traj_cnn)
+    try:
+        assert listener.spin_until(lambda: node.proc.poll() is not None and len(model) >= 10,
+                                   30), node.output()
+        assert node.proc.returncode == 0, node.output()
+        assert [m.seq for m in model] == list(range(10))  # nothing spoken into the void
+    finally:
+        listener.executor.remove_node(traj_cnn)
+        traj_cnn.destroy_node()
+
+
 def test_realtime_replay_is_paced_and_its_clipping_is_counted_on_diagnostics(
         tmp_path, start_node, listener):
     hot = np.zeros(32000, dtype=np.float32)  # 2 s

@@ -74,6 +74,7 @@ def overrides_from_args(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
     source = out.get("audio_capture", {}).get("source")
     if source == "file":  # discovery of the new publisher: do not speak into the void
         put("audio_capture", "wait_for_subscribers", 1)
+        put("audio_capture", "wait_for_node", "traj_cnn")  # not only a monitor or echo
     if args.no_realtime:
         put("audio_capture", "realtime", False)
     if args.loop:
