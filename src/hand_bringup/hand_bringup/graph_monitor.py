@@ -75,6 +75,12 @@ class GraphMonitor:
                 self._executor.spin_once(timeout_sec=0.05)
         except ExternalShutdownException:  # Ctrl-C shut the context down: just stop
             pass
+        except Exception:
+            # Ctrl-C can also shut the context down between the executor's own check and
+            # its wait set, which then fails with an RCLError ("the given context is not
+            # valid"): the same stop. Anything while the context is alive is a real error.
+            if self.node.context.ok():
+                raise
 
     def _on_traj(self, msg: Float32MultiArray) -> None:
         with self.lock:
