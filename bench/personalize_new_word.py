@@ -61,7 +61,8 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 # PersonalizeConfig fields a flag may set (None: the config's default)
 TUNED = ("relaxed_weight", "hard_negatives", "ensemble", "additive", "synthetic_share",
          "bag_takes", "take_masking", "mask_replay", "take_mixup", "take_shift",
-         "take_shift_scale", "take_shift_nearest", "shift_replay", "loss")
+         "take_shift_scale", "take_shift_nearest", "take_extrapolate",
+         "shift_replay", "loss")
 
 
 def _counts(report: dict, vocabulary: Vocabulary) -> dict[str, int]:
@@ -254,7 +255,9 @@ def main() -> int:
                                     "its word's mean"),
             ("--take-shift-scale", float, "with --take-shift: scale of the deviations"),
             ("--take-shift-nearest", int, "with --take-shift: only the N replay words "
-                                          "nearest the takes (0: every word)")):
+                                          "nearest the takes (0: every word)"),
+            ("--take-extrapolate", float, "share of take rows moved away from another take "
+                                          "of the word")):
         parser.add_argument(flag, type=kind, default=None,
                             help=f"{what} (default: PersonalizeConfig's)")
     parser.add_argument("--loss", choices=("mse", "bce"), default=None,

@@ -28,6 +28,7 @@ from traj_cnn.runtime.normalisation import FeatureNormaliser
 from traj_cnn.runtime.vocabulary import Vocabulary
 from traj_cnn.training.embedding_training import EmbeddingTrainConfig, load_data, train_final
 from traj_cnn.training.personalization import (
+    EXTRAPOLATE_MAX,
     HARD_FRACTION,
     MASK_DIMS,
     MASK_FRAMES,
@@ -184,6 +185,8 @@ def test_hard_negatives_put_their_share_on_the_relaxed_clips_answered_most():
                                           ("synthetic_share", -0.1),
                                           ("take_masking", -0.1), ("take_masking", 1.5),
                                           ("take_mixup", -0.1), ("take_mixup", 1.5),
+                                          ("take_extrapolate", -0.1),
+                                          ("take_extrapolate", 1.5),
                                           ("take_shift", -0.1), ("take_shift", 1.5),
                                           ("take_shift_scale", 0.0),
                                           ("take_shift_scale", 2.5),
@@ -235,6 +238,30 @@ def test_take_mixup_mixes_the_chosen_share_of_rows_between_takes_of_the_word():
         assert error < 1e-4 and -1e-4 <= w <= 1 + 1e-4
     assert np.array_equal(mixed[~changed], drawn[~changed])
     assert np.array_equal(mix_takes(maps, drawn, 0.0, np.random.default_rng(1)), drawn)
+
+
+def test_take_extrapolation_moves_the_chosen_share_of_rows_away_from_another_take():
+    rng = np.random.default_rng(0)
+    maps = rng.normal(size=(4, 5, 96, 16)).astype(np.float32)
+    drawn = maps[rng.integers(0, 4, 300), rng.integers(0, 5, 300)]
+    moved = mix_takes(maps, drawn, 0.5, np.random.default_rng(1), 1.0, 1.0 + EXTRAPOLATE_MAX)
+    changed = np.any(moved != drawn, axis=(1, 2))
+    assert 0.4 < changed.mean() < 0.6
+    pool = maps.reshape(-1, 96, 16)
+    weights = []
+    for row in np.flatnonzero(changed)[:20]:
+        fits = []
+        for other in pool:
+            d = drawn[row] - other
+            if not np.any(d):
+                continue
+            w = float(np.sum((moved[row] - other) * d) / np.sum(d * d))
+            fits.append((np.abs(w * drawn[row] + (1 - w) * other - moved[row]).max(), w))
+        error, w = min(fits)
+        assert error < 1e-4 and 1 - 1e-4 <= w <= 1 + EXTRAPOLATE_MAX + 1e-4  # past the row
+        weights.append(w)
+    assert max(weights) > 1.1  # they do move
+    assert np.array_equal(moved[~changed], drawn[~changed])
 
 
 def test_take_shift_adds_other_words_deviations_from_their_own_mean():
@@ -443,16 +470,20 @@ def test_an_ensemble_of_additive_widenings_keeps_its_new_columns_non_negative():
     assert torch.equal(model.conv1.weight[:8], head.conv1.weight)
 
 
-@pytest.mark.parametrize("loss, mixup, shift", [("bce", 0.0, 0.0), ("mse", 1.0, 0.0),
-                                               ("bce", 0.5, 0.0), ("mse", 0.0, 0.5)])
-def test_the_bce_loss_take_mixup_and_take_shift_learn_the_new_word(loss, mixup, shift):
+@pytest.mark.parametrize("loss, mixup, shift, extrapolate",
+                         [("bce", 0.0, 0.0, 0.0), ("mse", 1.0, 0.0, 0.0),
+                          ("bce", 0.5, 0.0, 0.0), ("mse", 0.0, 0.5, 0.0),
+                          ("mse", 0.0, 0.0, 1.0)])
+def test_the_bce_loss_take_mixup_shift_and_extrapolation_learn_the_new_word(
+        loss, mixup, shift, extrapolate):
     head, checkpoint, new, takes, replay, rng = _noise_base()
     model, summary = personalize_head(
         checkpoint, new, takes, replay,
         PersonalizeConfig(steps=400, batch_size=32, loss=loss, take_mixup=mixup,
-                          take_shift=shift))
+                          take_shift=shift, take_extrapolate=extrapolate))
     assert summary["config"]["loss"] == loss and summary["config"]["take_mixup"] == mixup
     assert summary["config"]["take_shift"] == shift
+    assert summary["config"]["take_extrapolate"] == extrapolate
     assert np.isfinite(summary["final_train_rmse"])
     fresh = checkpoint.normaliser.apply((rng.standard_normal((6, 96, 16)) + 2.0)
                                         .astype(np.float32))
@@ -635,6 +666,8 @@ def test_the_takes_augmentation_can_be_chosen_and_leaves_the_clean_placement(bas
     ("personalize_new_word", ["--take-speed", "0", "1.1"], "--take-speed MIN MAX needs"),
     ("personalize_new_word", ["--take-shift-scale", "0.5"], "need --take-shift > 0"),
     ("personalize_new_word", ["--take-mixup", "1.5"], "--take-mixup must be in [0, 1]"),
+    ("personalize_new_word", ["--take-extrapolate", "-0.5"],
+     "--take-extrapolate must be in [0, 1]"),
     ("personalize_new_word", ["--take-shift", "1", "--take-shift-nearest", "-1"],
      "--take-shift-nearest must be >= 0"),
     ("personalize_new_word", ["--take-shift", "0", "--take-shift-nearest", "4"],

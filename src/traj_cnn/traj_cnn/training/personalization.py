@@ -331,6 +331,8 @@ HARD_EVERY = 50  # steps between re-scoring the relaxed replay for hard negative
 HARD_FRACTION = 0.1  # the hardest tenth of the relaxed replay gets ``hard_negatives``
 MASK_DIMS = 12  # at most this many embedding dimensions masked per masked take row
 MASK_FRAMES = 2  # at most this many frames in a masked take row's time mask
+EXTRAPOLATE_MAX = 0.5  # an extrapolated take row moves at most half the way again past
+# itself, away from the other take (DeVries and Taylor 2017 used 0.5)
 SHIFT_MIN_ROWS = 8  # a replay word lends its deviations to the takes from this many rows
 TRAIN_MODES = ("auto", "head", "upper", "output", "expand")
 LOSSES = ("mse", "bce")
@@ -383,6 +385,9 @@ class PersonalizeConfig:
     take_shift_scale: float = 1.0  # with take_shift: the deviations are scaled by this
     take_shift_nearest: int = 0  # with take_shift: only the deviations of the replay words
     # whose mean map lies nearest the new word's takes' mean, this many; 0: every word
+    take_extrapolate: float = 0.0  # share of the take rows moved away from another take of
+    # the same word (``row + w * (row - other)``, w uniform in [0, EXTRAPOLATE_MAX]): the
+    # spread of the takes themselves, pushed past the recorded voices; 0: none
     shift_replay: bool = False  # with take_shift: the relaxed replay rows get the same
     # shift (every word's deviations), so the unknown words are broadened as the takes are
     loss: str = "mse"  # "mse" on the sigmoid outputs (the base's loss), or "bce": binary
@@ -425,6 +430,8 @@ class PersonalizeConfig:
             raise TrajCnnError("--take-shift-scale must be in (0, 2]")
         if self.take_shift_nearest < 0:
             raise TrajCnnError("--take-shift-nearest must be >= 0 (0: every word)")
+        if not 0.0 <= self.take_extrapolate <= 1.0:
+            raise TrajCnnError("--take-extrapolate must be in [0, 1]")
         if self.shift_replay and self.take_shift == 0:
             raise TrajCnnError("--shift-replay needs --take-shift > 0")
         if self.loss not in LOSSES:
@@ -482,20 +489,23 @@ def mask_maps(maps: np.ndarray, share: float, rng: np.random.Generator) -> np.nd
     return out
 
 
-def mix_takes(maps: np.ndarray, drawn: np.ndarray, share: float, rng: np.random.Generator
-              ) -> np.ndarray:
+def mix_takes(maps: np.ndarray, drawn: np.ndarray, share: float, rng: np.random.Generator,
+              low: float = 0.0, high: float = 1.0) -> np.ndarray:
     """A copy of ``drawn`` (rows of one word's takes) in which about ``share`` of the rows
     are replaced by ``w * row + (1 - w) * other``, ``other`` a random row of ``maps`` (any
-    placement of any take of that word), ``w`` uniform in [0, 1].
+    placement of any take of that word), ``w`` uniform in [low, high].
 
     Why: ten takes are ten voices; a mix of two of them (mixup within one label, in
-    feature space) is a point between them that the head should also call the word."""
+    feature space, w in [0, 1]) is a point between them that the head should also call
+    the word. With w > 1 the row moves past itself, away from the other take
+    (extrapolation, DeVries and Taylor 2017): a voice beyond the recorded ones, in a
+    direction the word's own takes vary in."""
     out = np.array(drawn, np.float32, copy=True)
     rows = np.flatnonzero(rng.random(len(out)) < share)
     if rows.size:
         pool = maps.reshape(-1, *maps.shape[2:])
         other = pool[rng.integers(0, len(pool), size=rows.size)]
-        weight = rng.random(rows.size).astype(np.float32)[:, None, None]
+        weight = rng.uniform(low, high, size=rows.size).astype(np.float32)[:, None, None]
         out[rows] = weight * out[rows] + (1.0 - weight) * other
     return out
 
@@ -770,6 +780,9 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
                     drawn_maps = maps[variant, take]
                     if config.take_mixup > 0:
                         drawn_maps = mix_takes(maps, drawn_maps, config.take_mixup, rng)
+                    if config.take_extrapolate > 0:
+                        drawn_maps = mix_takes(maps, drawn_maps, config.take_extrapolate, rng,
+                                               1.0, 1.0 + EXTRAPOLATE_MAX)
                     if config.take_shift > 0:
                         drawn_maps = shift_takes(drawn_maps, deviations[word],
                                                  config.take_shift, rng)
