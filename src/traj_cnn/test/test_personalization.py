@@ -6,6 +6,7 @@ few tone "words" must learn one more tone from six takes and keep the old ones r
 """
 
 import argparse
+import collections
 import importlib.util
 import json
 import pathlib
@@ -672,6 +673,10 @@ def test_the_takes_augmentation_can_be_chosen_and_leaves_the_clean_placement(bas
      "--take-shift-nearest must be >= 0"),
     ("personalize_new_word", ["--take-shift", "0", "--take-shift-nearest", "4"],
      "need --take-shift > 0"),
+    ("personalize_one_user", ["--takes", "2"], "--takes must be >= 3"),
+    ("personalize_one_user", ["--nested"], "--nested is not offered"),
+    ("personalize_one_user", ["--word", "on"], "is already in the vocabulary"),
+    ("personalize_one_user", ["--data", "{tmp}/nowhere"], "no data at"),
     ("personalize_layer_probe", ["--layers", "20"], "--layers needs distinct"),
     ("personalize_layer_probe", ["--layers", "6", "6"], "--layers needs distinct"),
     ("personalize_layer_probe", ["--fa", "0"], "--fa rates"),
@@ -744,6 +749,42 @@ def test_the_bench_reads_no_clips_as_unmeasured_not_nan():
     assert bench._share(np.array([True, False, False, False])) == 0.25
     assert bench._mean_known([None, None]) is None
     assert bench._mean_known([0.1, None, 0.3]) == pytest.approx(0.2)
+
+
+def test_the_one_user_bench_takes_a_speakers_first_clips_and_pools_by_clips(monkeypatch):
+    monkeypatch.syspath_prepend(str(BENCH))
+    spec = importlib.util.spec_from_file_location("personalize_one_user_bench",
+                                                  BENCH / "personalize_one_user.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    clip = collections.namedtuple("clip", "path speaker")
+    clips = [clip(pathlib.Path(f"stop/{s}_nohash_{n}.wav"), s)
+             for s, n in (("b", 2), ("a", 1), ("b", 0), ("a", 0), ("b", 1), ("b", 3),
+                          ("c", 0), ("a", 2))]
+    users = bench.users_of(clips, np.arange(len(clips)), 2)
+    assert users == {"a": [3, 1, 7], "b": [2, 4, 0, 5]}  # c has too few; by file name
+    assert bench.users_of(clips, np.array([0, 2, 4]), 3) == {}
+    entries = [{"user_clips": 1, "user_right": 1, "commands_right": 40,
+                "base_commands_right": 41, "command_clips": 50, "false_activations": 3,
+                "base_false_activations": 2, "relaxed_clips": 300, "user_relaxed_clips": 10,
+                "user_false_activations": 1, "base_user_false_activations": 0, "seconds": 9.0},
+               {"user_clips": 3, "user_right": 1, "commands_right": 41,
+                "base_commands_right": 41, "command_clips": 50, "false_activations": 2,
+                "base_false_activations": 2, "relaxed_clips": 300, "user_relaxed_clips": 12,
+                "user_false_activations": 0, "base_user_false_activations": 0,
+                "seconds": 11.0}]
+    summary = bench.pooled(entries)
+    assert summary["user_accuracy"] == 0.5  # 2 of 4 clips
+    assert summary["user_accuracy_mean_of_users"] == pytest.approx((1 + 1 / 3) / 2)
+    assert summary["users_all_right"] == 1
+    assert summary["command_accuracy_change"] == pytest.approx(-1 / 100)
+    assert summary["false_activation_change"] == pytest.approx(1 / 600)
+    assert (summary["user_relaxed_clips"], summary["user_false_activations_before"],
+            summary["user_false_activations_after"]) == (22, 0, 1)
+    assert bench.pooled([]) == {"users": 0}
+    shipped = bench.SETTINGS["shipped"]
+    assert shipped.take_shift > 0 and bench.SETTINGS["no-shift"].take_shift == 0
+    assert bench.SETTINGS["no-shift"].hard_negatives == shipped.hard_negatives
 
 
 def test_the_take_shift_scale_nearest_and_replay_shift_change_what_is_learnt():
