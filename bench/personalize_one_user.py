@@ -18,10 +18,14 @@ apart, the user's own unknown words and silence that fire (what their own hand w
 do). Pooled by clips over the users.
 
 Settings: ``shipped``, what the command does for a new word (its ``NEW_WORD_*``
-defaults: hard negatives, masked takes, shifted takes, relaxed clips weighted 2); and
+defaults: hard negatives, masked takes, shifted takes, relaxed clips weighted 2);
 ``no-shift``, the same without the shifted takes and the relaxed weight (the stage-6b
 method), so what the shift (chosen to stand in for the voices ten takes of ten speakers
-lack) costs or gives one voice shows. Nothing is chosen on these figures.
+lack) costs or gives one voice shows; and ``own-negatives``, shipped with half of the
+user's own unknown words (every other word of theirs, alphabetically: what a user could
+record besides the takes) added to the replay as relaxed clips. The user's own false
+activations are also counted on the other half of their words alone, which no setting
+trained on. Nothing is chosen on these figures.
 
     python bench/personalize_one_user.py --word stop --base-cache /tmp/bases
 
@@ -68,6 +72,7 @@ from traj_cnn.training.embedding_training import (
 )
 from traj_cnn.training.personalization import (
     PersonalizeConfig,
+    ReplaySet,
     embed_takes,
     personalize_head,
     select_replay,
@@ -80,7 +85,9 @@ SHIPPED = PersonalizeConfig(hard_negatives=NEW_WORD_HARD_NEGATIVES,
                             relaxed_weight=NEW_WORD_RELAXED_WEIGHT)
 SETTINGS = {"shipped": SHIPPED,
             "no-shift": dataclasses.replace(SHIPPED, take_shift=0.0, take_shift_scale=1.0,
-                                            relaxed_weight=1.0)}
+                                            relaxed_weight=1.0),
+            "own-negatives": SHIPPED}  # shipped, plus half the user's own unknown words
+# (every other one of their words, alphabetically) in the replay as relaxed clips
 VARIANTS = 16  # the command's placements per take for a new word
 REPLAY_PER_WORD = 64
 REPLAY_RELAXED = 1600  # more than any fold has: every relaxed clip, as the shipped replay
@@ -93,6 +100,13 @@ def users_of(clips, indices: np.ndarray, takes: int) -> dict[str, list[int]]:
     for i in sorted(indices.tolist(), key=lambda i: clips[i].path.name):
         by_speaker[clips[i].speaker].append(int(i))
     return {s: v for s, v in sorted(by_speaker.items()) if len(v) > takes}
+
+
+def split_own_words(words: list[str]) -> tuple[set[str], set[str]]:
+    """The user's unknown words split in two by alphabetical turns: (recorded as
+    negatives, kept to score), so no word scored was trained on."""
+    ordered = sorted(set(words))
+    return set(ordered[0::2]), set(ordered[1::2])
 
 
 def pooled(entries: list[dict]) -> dict:
@@ -117,6 +131,11 @@ def pooled(entries: list[dict]) -> dict:
         "user_relaxed_clips": sum(e["user_relaxed_clips"] for e in users),
         "user_false_activations_before": sum(e["base_user_false_activations"] for e in users),
         "user_false_activations_after": sum(e["user_false_activations"] for e in users),
+        "user_heldout_relaxed_clips": sum(e["user_heldout_relaxed_clips"] for e in users),
+        "user_heldout_false_activations_before": sum(
+            e["base_user_heldout_false_activations"] for e in users),
+        "user_heldout_false_activations_after": sum(
+            e["user_heldout_false_activations"] for e in users),
         "mean_seconds": float(np.mean([e["seconds"] for e in users])),
     }
 
@@ -185,6 +204,10 @@ def main() -> int:
             own_relaxed = np.array([c.speaker == speaker and w not in vocabulary
                                     for c, w in zip(test_old.clips, test_old.words,
                                                     strict=True)])
+            own_words = np.array(test_old.words)
+            recorded, kept = split_own_words(own_words[own_relaxed].tolist())
+            own_heldout = own_relaxed & np.isin(own_words, sorted(kept))
+            own_negative = np.flatnonzero(own_relaxed & np.isin(own_words, sorted(recorded)))
             started = time.monotonic()
             takes = embed_takes(front_end, {args.word: list(load_waveforms(chosen)
                                                             .astype(np.float64))},
@@ -203,7 +226,13 @@ def main() -> int:
                 continue
             for name in args.settings:
                 started = time.monotonic()
-                model, _ = personalize_head(checkpoint, vocabulary, takes.maps, replay,
+                used = replay
+                if name == "own-negatives" and own_negative.size:
+                    used = ReplaySet.join([replay, select_replay(
+                        crop(test_old.maps[:, own_negative], frames).astype(np.float16),
+                        [test_old.words[i] for i in own_negative], vocabulary, 0,
+                        int(own_negative.size), seed=fold, placements=3)])
+                model, _ = personalize_head(checkpoint, vocabulary, takes.maps, used,
                                             dataclasses.replace(SETTINGS[name], seed=fold))
                 seconds = embed_seconds + time.monotonic() - started
                 new = predict_maps(model, normaliser, crop(real.maps[0, heard], frames))
@@ -224,6 +253,12 @@ def main() -> int:
                                                          > 0.5)),
                     "base_user_false_activations": int(np.sum(
                         base_out[own_relaxed].max(axis=1) > 0.5)),
+                    "user_negatives": int(own_negative.size),
+                    "user_heldout_relaxed_clips": int(own_heldout.sum()),
+                    "user_heldout_false_activations": int(np.sum(
+                        old_out[own_heldout].max(axis=1) > 0.5)),
+                    "base_user_heldout_false_activations": int(np.sum(
+                        base_out[own_heldout].max(axis=1) > 0.5)),
                     "seconds": seconds}
             rows.append(row)
             print(f"fold {fold} {speaker}: {json.dumps(row['settings'])}", file=sys.stderr,

@@ -767,12 +767,15 @@ def test_the_one_user_bench_takes_a_speakers_first_clips_and_pools_by_clips(monk
     entries = [{"user_clips": 1, "user_right": 1, "commands_right": 40,
                 "base_commands_right": 41, "command_clips": 50, "false_activations": 3,
                 "base_false_activations": 2, "relaxed_clips": 300, "user_relaxed_clips": 10,
-                "user_false_activations": 1, "base_user_false_activations": 0, "seconds": 9.0},
+                "user_false_activations": 1, "base_user_false_activations": 0,
+                "user_heldout_relaxed_clips": 5, "user_heldout_false_activations": 1,
+                "base_user_heldout_false_activations": 0, "seconds": 9.0},
                {"user_clips": 3, "user_right": 1, "commands_right": 41,
                 "base_commands_right": 41, "command_clips": 50, "false_activations": 2,
                 "base_false_activations": 2, "relaxed_clips": 300, "user_relaxed_clips": 12,
                 "user_false_activations": 0, "base_user_false_activations": 0,
-                "seconds": 11.0}]
+                "user_heldout_relaxed_clips": 6, "user_heldout_false_activations": 0,
+                "base_user_heldout_false_activations": 0, "seconds": 11.0}]
     summary = bench.pooled(entries)
     assert summary["user_accuracy"] == 0.5  # 2 of 4 clips
     assert summary["user_accuracy_mean_of_users"] == pytest.approx((1 + 1 / 3) / 2)
@@ -781,7 +784,11 @@ def test_the_one_user_bench_takes_a_speakers_first_clips_and_pools_by_clips(monk
     assert summary["false_activation_change"] == pytest.approx(1 / 600)
     assert (summary["user_relaxed_clips"], summary["user_false_activations_before"],
             summary["user_false_activations_after"]) == (22, 0, 1)
+    assert (summary["user_heldout_relaxed_clips"], summary["user_heldout_false_activations_after"]
+            ) == (11, 1)
     assert bench.pooled([]) == {"users": 0}
+    recorded, kept = bench.split_own_words(["dog", "bed", "up", "dog", "cat", "go"])
+    assert (recorded, kept) == ({"bed", "dog", "up"}, {"cat", "go"})  # no word in both
     shipped = bench.SETTINGS["shipped"]
     assert shipped.take_shift > 0 and bench.SETTINGS["no-shift"].take_shift == 0
     assert bench.SETTINGS["no-shift"].hard_negatives == shipped.hard_negatives
