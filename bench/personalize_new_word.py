@@ -185,6 +185,14 @@ def add_protocol_arguments(parser: argparse.ArgumentParser, word: str, trajector
     parser.add_argument("--out", type=pathlib.Path, default=ROOT / "bench" / "results" / out)
 
 
+def write_result(path: pathlib.Path, record: dict) -> None:
+    """Write a run's record as strict JSON (a figure that cannot be measured is null, never
+    NaN) and print its summary."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(record, indent=2, allow_nan=False) + "\n")
+    print(json.dumps(record["summary"], indent=2))
+
+
 def load_real_clips(data: pathlib.Path):
     """(front end, background noise, every clip of ``data`` under the evaluation
     placement and 2 augmented ones), or None when ``data`` is missing (said on stderr)."""
@@ -537,9 +545,7 @@ def main() -> int:
            "base_aux_weight": args.base_aux_weight, "base_aux_classes": args.base_aux_classes,
            "threads": args.threads, "folds": results,
            "summary": summary_k}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(out, indent=2, allow_nan=False) + "\n")
-    print(json.dumps(summary_k, indent=2))
+    write_result(args.out, out)
     return 0
 
 

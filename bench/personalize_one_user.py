@@ -49,6 +49,7 @@ from personalize_new_word import (
     add_protocol_arguments,
     load_or_train_base,
     load_real_clips,
+    write_result,
 )
 from traj_cnn.cli.personalize_command import (
     MIN_GOOD_TAKES,
@@ -270,9 +271,7 @@ def main() -> int:
            "variants": VARIANTS, "replay_relaxed": REPLAY_RELAXED,
            "settings": {n: dataclasses.asdict(SETTINGS[n]) for n in args.settings},
            "users": rows, "summary": summary}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(out, indent=2, allow_nan=False) + "\n")
-    print(json.dumps(summary, indent=2))
+    write_result(args.out, out)
     return 0
 
 

@@ -740,7 +740,7 @@ def test_the_selection_table_writes_an_unmeasured_inner_figure_as_null(tmp_path,
     assert row["inner_new_word_accuracy"] == 0.8 and row["flags"] == "--steps 150"
 
 
-def test_the_bench_reads_no_clips_as_unmeasured_not_nan():
+def test_the_bench_reads_no_clips_as_unmeasured_not_nan(tmp_path):
     path = BENCH / "personalize_new_word.py"
     spec = importlib.util.spec_from_file_location("personalize_new_word_bench", path)
     bench = importlib.util.module_from_spec(spec)
@@ -749,6 +749,11 @@ def test_the_bench_reads_no_clips_as_unmeasured_not_nan():
     assert bench._share(np.array([True, False, False, False])) == 0.25
     assert bench._mean_known([None, None]) is None
     assert bench._mean_known([0.1, None, 0.3]) == pytest.approx(0.2)
+    bench.write_result(tmp_path / "deep" / "run.json", {"summary": {"right": None}})
+    assert json.loads((tmp_path / "deep" / "run.json").read_text()) == {
+        "summary": {"right": None}}
+    with pytest.raises(ValueError):  # strict JSON: a NaN is a bug to fix, not a figure
+        bench.write_result(tmp_path / "nan.json", {"summary": {"right": float("nan")}})
 
 
 def test_the_one_user_bench_takes_a_speakers_first_clips_and_pools_by_clips(monkeypatch):
