@@ -21,11 +21,12 @@ Settings: ``shipped``, what the command does for a new word (its ``NEW_WORD_*``
 defaults: hard negatives, masked takes, shifted takes, relaxed clips weighted 2);
 ``no-shift``, the same without the shifted takes and the relaxed weight (the stage-6b
 method), so what the shift (chosen to stand in for the voices ten takes of ten speakers
-lack) costs or gives one voice shows; and ``own-negatives``, shipped with half of the
-user's own unknown words (every other word of theirs, alphabetically: what a user could
+lack) costs or gives one voice shows; and ``own-negatives``, shipped with one clip of
+every other one of the user's own unknown words (alphabetically: what a user could
 record besides the takes) added to the replay as relaxed clips. The user's own false
-activations are also counted on the other half of their words alone, which no setting
-trained on. Nothing is chosen on these figures.
+activations are also counted apart on what no setting trained on: the recorded words
+said again (their later clips) and the words never recorded. Nothing is chosen on these
+figures.
 
     python bench/personalize_one_user.py --word stop --base-cache /tmp/bases
 
@@ -87,8 +88,8 @@ SHIPPED = PersonalizeConfig(hard_negatives=NEW_WORD_HARD_NEGATIVES,
 SETTINGS = {"shipped": SHIPPED,
             "no-shift": dataclasses.replace(SHIPPED, take_shift=0.0, take_shift_scale=1.0,
                                             relaxed_weight=1.0),
-            "own-negatives": SHIPPED}  # shipped, plus half the user's own unknown words
-# (every other one of their words, alphabetically) in the replay as relaxed clips
+            "own-negatives": SHIPPED}  # shipped, plus one clip of every other one of the
+# user's own unknown words (alphabetically) in the replay as relaxed clips
 VARIANTS = 16  # the command's placements per take for a new word
 REPLAY_PER_WORD = 64
 REPLAY_RELAXED = 1600  # more than any fold has: every relaxed clip, as the shipped replay
@@ -103,11 +104,23 @@ def users_of(clips, indices: np.ndarray, takes: int) -> dict[str, list[int]]:
     return {s: v for s, v in sorted(by_speaker.items()) if len(v) > takes}
 
 
-def split_own_words(words: list[str]) -> tuple[set[str], set[str]]:
-    """The user's unknown words split in two by alphabetical turns: (recorded as
-    negatives, kept to score), so no word scored was trained on."""
-    ordered = sorted(set(words))
-    return set(ordered[0::2]), set(ordered[1::2])
+def split_own_clips(clips, words: list[str], rows: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The user's unknown-word clips (``rows``) in three: (recorded as negatives: the
+    first clip by file name of every other word, alphabetically; the same words said
+    again: their later clips; words never recorded: the other half, every clip).
+
+    Why: a user records an everyday word once; the hand then hears it again, and hears
+    words nobody recorded. Neither of those was trained on."""
+    by_word: dict[str, list[int]] = collections.defaultdict(list)
+    for i in sorted(rows.tolist(), key=lambda i: clips[i].path.name):
+        by_word[words[i]].append(int(i))
+    ordered = sorted(by_word)
+    recorded = [by_word[w][0] for w in ordered[0::2]]
+    again = [i for w in ordered[0::2] for i in by_word[w][1:]]
+    never = [i for w in ordered[1::2] for i in by_word[w]]
+    return (np.array(sorted(recorded), int), np.array(sorted(again), int),
+            np.array(sorted(never), int))
 
 
 def pooled(entries: list[dict]) -> dict:
@@ -132,6 +145,11 @@ def pooled(entries: list[dict]) -> dict:
         "user_relaxed_clips": sum(e["user_relaxed_clips"] for e in users),
         "user_false_activations_before": sum(e["base_user_false_activations"] for e in users),
         "user_false_activations_after": sum(e["user_false_activations"] for e in users),
+        "user_again_relaxed_clips": sum(e["user_again_relaxed_clips"] for e in users),
+        "user_again_false_activations_before": sum(
+            e["base_user_again_false_activations"] for e in users),
+        "user_again_false_activations_after": sum(
+            e["user_again_false_activations"] for e in users),
         "user_heldout_relaxed_clips": sum(e["user_heldout_relaxed_clips"] for e in users),
         "user_heldout_false_activations_before": sum(
             e["base_user_heldout_false_activations"] for e in users),
@@ -205,10 +223,8 @@ def main() -> int:
             own_relaxed = np.array([c.speaker == speaker and w not in vocabulary
                                     for c, w in zip(test_old.clips, test_old.words,
                                                     strict=True)])
-            own_words = np.array(test_old.words)
-            recorded, kept = split_own_words(own_words[own_relaxed].tolist())
-            own_heldout = own_relaxed & np.isin(own_words, sorted(kept))
-            own_negative = np.flatnonzero(own_relaxed & np.isin(own_words, sorted(recorded)))
+            own_negative, own_again, own_heldout = split_own_clips(
+                test_old.clips, test_old.words, np.flatnonzero(own_relaxed))
             started = time.monotonic()
             takes = embed_takes(front_end, {args.word: list(load_waveforms(chosen)
                                                             .astype(np.float64))},
@@ -255,7 +271,12 @@ def main() -> int:
                     "base_user_false_activations": int(np.sum(
                         base_out[own_relaxed].max(axis=1) > 0.5)),
                     "user_negatives": int(own_negative.size),
-                    "user_heldout_relaxed_clips": int(own_heldout.sum()),
+                    "user_again_relaxed_clips": int(own_again.size),
+                    "user_again_false_activations": int(np.sum(
+                        old_out[own_again].max(axis=1) > 0.5)) if own_again.size else 0,
+                    "base_user_again_false_activations": int(np.sum(
+                        base_out[own_again].max(axis=1) > 0.5)) if own_again.size else 0,
+                    "user_heldout_relaxed_clips": int(own_heldout.size),
                     "user_heldout_false_activations": int(np.sum(
                         old_out[own_heldout].max(axis=1) > 0.5)),
                     "base_user_heldout_false_activations": int(np.sum(

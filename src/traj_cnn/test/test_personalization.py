@@ -773,12 +773,16 @@ def test_the_one_user_bench_takes_a_speakers_first_clips_and_pools_by_clips(monk
                 "base_commands_right": 41, "command_clips": 50, "false_activations": 3,
                 "base_false_activations": 2, "relaxed_clips": 300, "user_relaxed_clips": 10,
                 "user_false_activations": 1, "base_user_false_activations": 0,
+                "user_again_relaxed_clips": 2, "user_again_false_activations": 1,
+                "base_user_again_false_activations": 1,
                 "user_heldout_relaxed_clips": 5, "user_heldout_false_activations": 1,
                 "base_user_heldout_false_activations": 0, "seconds": 9.0},
                {"user_clips": 3, "user_right": 1, "commands_right": 41,
                 "base_commands_right": 41, "command_clips": 50, "false_activations": 2,
                 "base_false_activations": 2, "relaxed_clips": 300, "user_relaxed_clips": 12,
                 "user_false_activations": 0, "base_user_false_activations": 0,
+                "user_again_relaxed_clips": 0, "user_again_false_activations": 0,
+                "base_user_again_false_activations": 0,
                 "user_heldout_relaxed_clips": 6, "user_heldout_false_activations": 0,
                 "base_user_heldout_false_activations": 0, "seconds": 11.0}]
     summary = bench.pooled(entries)
@@ -791,9 +795,17 @@ def test_the_one_user_bench_takes_a_speakers_first_clips_and_pools_by_clips(monk
             summary["user_false_activations_after"]) == (22, 0, 1)
     assert (summary["user_heldout_relaxed_clips"], summary["user_heldout_false_activations_after"]
             ) == (11, 1)
+    assert (summary["user_again_relaxed_clips"], summary["user_again_false_activations_before"]
+            ) == (2, 1)
     assert bench.pooled([]) == {"users": 0}
-    recorded, kept = bench.split_own_words(["dog", "bed", "up", "dog", "cat", "go"])
-    assert (recorded, kept) == ({"bed", "dog", "up"}, {"cat", "go"})  # no word in both
+    own = [clip(pathlib.Path(f"{w}/a_nohash_{n}.wav"), "a")
+           for w, n in (("dog", 1), ("bed", 0), ("up", 0), ("dog", 0), ("cat", 0), ("go", 0),
+                        ("up", 1), ("cat", 1))]
+    recorded, again, never = bench.split_own_clips(own, [c.path.parent.name for c in own],
+                                                   np.arange(len(own)))
+    # words bed, cat, dog, go, up: bed, dog, up recorded once (their first clip by name)
+    assert recorded.tolist() == [1, 2, 3] and again.tolist() == [0, 6]
+    assert never.tolist() == [4, 5, 7]  # cat and go, every clip
     shipped = bench.SETTINGS["shipped"]
     assert shipped.take_shift > 0 and bench.SETTINGS["no-shift"].take_shift == 0
     assert bench.SETTINGS["no-shift"].hard_negatives == shipped.hard_negatives
