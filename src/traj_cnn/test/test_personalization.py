@@ -769,22 +769,20 @@ def test_the_one_user_bench_takes_a_speakers_first_clips_and_pools_by_clips(monk
     users = bench.users_of(clips, np.arange(len(clips)), 2)
     assert users == {"a": [3, 1, 7], "b": [2, 4, 0, 5]}  # c has too few; by file name
     assert bench.users_of(clips, np.array([0, 2, 4]), 3) == {}
-    entries = [{"user_clips": 1, "user_right": 1, "commands_right": 40,
-                "base_commands_right": 41, "command_clips": 50, "false_activations": 3,
-                "base_false_activations": 2, "relaxed_clips": 300, "user_relaxed_clips": 10,
-                "user_false_activations": 1, "base_user_false_activations": 0,
-                "user_again_relaxed_clips": 2, "user_again_false_activations": 1,
-                "base_user_again_false_activations": 1,
-                "user_heldout_relaxed_clips": 5, "user_heldout_false_activations": 1,
-                "base_user_heldout_false_activations": 0, "seconds": 9.0},
-               {"user_clips": 3, "user_right": 1, "commands_right": 41,
-                "base_commands_right": 41, "command_clips": 50, "false_activations": 2,
-                "base_false_activations": 2, "relaxed_clips": 300, "user_relaxed_clips": 12,
-                "user_false_activations": 0, "base_user_false_activations": 0,
-                "user_again_relaxed_clips": 0, "user_again_false_activations": 0,
-                "base_user_again_false_activations": 0,
-                "user_heldout_relaxed_clips": 6, "user_heldout_false_activations": 0,
-                "base_user_heldout_false_activations": 0, "seconds": 11.0}]
+    first = {"user_clips": 1, "user_right": 1, "commands_right": 40,
+             "base_commands_right": 41, "command_clips": 50, "false_activations": 3,
+             "base_false_activations": 2, "relaxed_clips": 300, "user_relaxed_clips": 10,
+             "user_false_activations": 1, "base_user_false_activations": 0,
+             "user_again_relaxed_clips": 2, "user_again_false_activations": 1,
+             "base_user_again_false_activations": 1,
+             "user_heldout_relaxed_clips": 5, "user_heldout_false_activations": 1,
+             "base_user_heldout_false_activations": 0, "seconds": 9.0}
+    entries = [first, {**first, "user_clips": 3, "commands_right": 41, "false_activations": 2,
+                       "user_relaxed_clips": 12, "user_false_activations": 0,
+                       "user_again_relaxed_clips": 0, "user_again_false_activations": 0,
+                       "base_user_again_false_activations": 0,
+                       "user_heldout_relaxed_clips": 6, "user_heldout_false_activations": 0,
+                       "seconds": 11.0}]
     summary = bench.pooled(entries)
     assert summary["user_accuracy"] == 0.5  # 2 of 4 clips
     assert summary["user_accuracy_mean_of_users"] == pytest.approx((1 + 1 / 3) / 2)
