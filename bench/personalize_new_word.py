@@ -185,6 +185,20 @@ def add_protocol_arguments(parser: argparse.ArgumentParser, word: str, trajector
     parser.add_argument("--out", type=pathlib.Path, default=ROOT / "bench" / "results" / out)
 
 
+def vocabulary_with(base: Vocabulary, word: str, trajectory: str) -> Vocabulary:
+    """``base`` plus the new ``word`` at ``trajectory`` ("thumb,index,middle,ring,pinky");
+    TrajCnnError for a word already in it or a trajectory that is not five positions in
+    [0, 1], so a bench refuses it before reading any data."""
+    if word in base:
+        raise TrajCnnError(f"{word!r} is already in the vocabulary")
+    try:
+        values = [float(v) for v in trajectory.split(",")]
+    except ValueError:
+        raise TrajCnnError(f"--trajectory {trajectory!r}: give five comma-separated "
+                           "positions in [0, 1], e.g. 0,1,1,1,1") from None
+    return Vocabulary({**base.to_dict(), word: values})
+
+
 def write_result(path: pathlib.Path, record: dict) -> None:
     """Write a run's record as strict JSON (a figure that cannot be measured is null, never
     NaN) and print its summary."""
@@ -300,8 +314,10 @@ def main() -> int:
                                take_share=args.take_share, other_share=args.other_share,
                                silence_weight=args.silence_weight,
                                expand_channels=args.expand_channels, **tuning)
+    base_vocabulary = load_vocabulary()
     try:
         recipe.validate()  # a bad setting stops the run before any data is read
+        vocabulary = vocabulary_with(base_vocabulary, args.word, args.trajectory)
     except TrajCnnError as error:
         print(error, file=sys.stderr)
         return 2
@@ -309,13 +325,6 @@ def main() -> int:
     if loaded is None:
         return 2
     front_end, bank, cache, real = loaded
-    base_vocabulary = load_vocabulary()
-    if args.word in base_vocabulary:
-        print(f"{args.word!r} is already in the vocabulary", file=sys.stderr)
-        return 2
-    new_words = {**base_vocabulary.to_dict(),
-                 args.word: [float(v) for v in args.trajectory.split(",")]}
-    vocabulary = Vocabulary(new_words)
     folds = speaker_folds(real.clips, args.cv_folds, 0)
     synth_set = None
     if args.replay_synth is not None and args.replay_synth_clips > 0:

@@ -50,6 +50,7 @@ from personalize_new_word import (
     add_protocol_arguments,
     load_or_train_base,
     load_real_clips,
+    vocabulary_with,
     write_result,
 )
 from traj_cnn.cli.personalize_command import (
@@ -61,10 +62,11 @@ from traj_cnn.cli.personalize_command import (
     NEW_WORD_TAKE_SHIFT_SCALE,
 )
 from traj_cnn.datasets.speech_commands import load_waveforms
+from traj_cnn.errors import TrajCnnError
 from traj_cnn.runtime.checkpoint import Checkpoint
 from traj_cnn.runtime.embedding_feature import DEFAULT_AUGMENT
 from traj_cnn.runtime.features import FeatureConfig
-from traj_cnn.runtime.vocabulary import Vocabulary, load_vocabulary
+from traj_cnn.runtime.vocabulary import load_vocabulary
 from traj_cnn.training.embedding_training import (
     EmbeddingTrainConfig,
     crop,
@@ -182,17 +184,21 @@ def main() -> int:
     if args.out.name == "personalize_one_user_WORD.json":
         args.out = args.out.with_name(f"personalize_one_user_{args.word}.json")
     base_vocabulary = load_vocabulary()
-    if args.word in base_vocabulary:
-        print(f"{args.word!r} is already in the vocabulary", file=sys.stderr)
+    try:
+        vocabulary = vocabulary_with(base_vocabulary, args.word, args.trajectory)
+    except TrajCnnError as error:
+        print(error, file=sys.stderr)
         return 2
     loaded = load_real_clips(args.data)
     if loaded is None:
         return 2
     front_end, bank, _, real = loaded
-    vocabulary = Vocabulary({**base_vocabulary.to_dict(),
-                             args.word: [float(v) for v in args.trajectory.split(",")]})
     target = vocabulary.trajectory(args.word)
     words = np.array(real.words)
+    if not users_of(real.clips, np.flatnonzero(words == args.word), args.takes):
+        print(f"no speaker in {args.data} has more than {args.takes} clips of "
+              f"{args.word!r}: nobody to use as a user", file=sys.stderr)
+        return 2
     folds = speaker_folds(real.clips, args.cv_folds, 0)
     config = EmbeddingTrainConfig(data_dirs=[args.data], out_dir=pathlib.Path("unused"),
                                   epochs=args.base_epochs, progress=False)
