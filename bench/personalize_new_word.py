@@ -28,6 +28,7 @@ import time
 
 import numpy as np
 import torch
+from traj_cnn.datasets.augmentation import ChannelAugment
 from traj_cnn.datasets.speech_commands import SpeechCommandsFolder, load_waveforms
 from traj_cnn.errors import TrajCnnError
 from traj_cnn.runtime.checkpoint import Checkpoint
@@ -259,6 +260,12 @@ def main() -> int:
     parser.add_argument("--take-vtlp", type=float, nargs=2, metavar=("LOW", "HIGH"),
                         help="warp each augmented placement's spectrum by a vocal tract "
                              "length factor in this range (e.g. 0.9 1.1); default: none")
+    parser.add_argument("--take-eq", type=float, default=0.0, metavar="DB",
+                        help="give each augmented placement a random microphone response "
+                             "(smooth gains within +-DB dB); default 0: none")
+    parser.add_argument("--take-reverb", type=float, default=0.0, metavar="P",
+                        help="chance of a synthetic room (reverberation) per augmented "
+                             "placement; default 0: none")
     parser.add_argument("--synth-takes", type=pathlib.Path,
                         help="a TTS corpus (speech-hand synth) with clips of the new word, "
                              "added as synthetic takes")
@@ -298,6 +305,11 @@ def main() -> int:
     torch.set_num_threads(args.threads)
     if args.take_vtlp is not None and not 0.5 <= args.take_vtlp[0] <= args.take_vtlp[1] <= 2:
         print("--take-vtlp LOW HIGH needs 0.5 <= LOW <= HIGH <= 2", file=sys.stderr)
+        return 2
+    try:
+        take_channel = ChannelAugment(eq_db=args.take_eq, reverb_prob=args.take_reverb)
+    except TrajCnnError as error:
+        print(f"--take-eq/--take-reverb: {error}", file=sys.stderr)
         return 2
     if args.take_speed is not None and not 0 < args.take_speed[0] <= args.take_speed[1]:
         print("--take-speed MIN MAX needs 0 < MIN <= MAX", file=sys.stderr)
@@ -438,7 +450,8 @@ def main() -> int:
                                     {args.word: [c.path for c in chosen]}, frames,
                                     args.variants, normaliser, bank, seed=0,
                                     augment=take_augment,
-                                    vtlp=tuple(args.take_vtlp) if args.take_vtlp else None)
+                                    vtlp=tuple(args.take_vtlp) if args.take_vtlp else None,
+                                    channel=take_channel)
                 model, summary = personalize_head(
                     checkpoint, vocabulary, takes.maps, replay,
                     dataclasses.replace(recipe, seed=fold + 100 * draw),
@@ -551,6 +564,7 @@ def main() -> int:
            "replay_synth": str(args.replay_synth) if args.replay_synth else None,
            "replay_synth_clips": args.replay_synth_clips,
            "take_speed": args.take_speed, "take_vtlp": args.take_vtlp,
+           "take_eq": args.take_eq, "take_reverb": args.take_reverb,
            "base_aux_weight": args.base_aux_weight, "base_aux_classes": args.base_aux_classes,
            "threads": args.threads, "folds": results,
            "summary": summary_k}

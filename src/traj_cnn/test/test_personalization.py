@@ -659,12 +659,23 @@ def test_the_takes_augmentation_can_be_chosen_and_leaves_the_clean_placement(bas
     with pytest.raises(TrajCnnError, match="vocal tract"):
         embed_takes(checkpoint.front_end, waves, paths, frames, 2, checkpoint.normaliser,
                     vtlp=(1.2, 1.1))
+    from traj_cnn.datasets.augmentation import ChannelAugment
+
+    roomy = embed_takes(checkpoint.front_end, waves, paths, frames, 2, checkpoint.normaliser,
+                        channel=ChannelAugment(eq_db=6.0, reverb_prob=1.0))
+    np.testing.assert_array_equal(plain.maps["yes"][0], roomy.maps["yes"][0])
+    assert not np.array_equal(plain.maps["yes"][1:], roomy.maps["yes"][1:])
+    off = embed_takes(checkpoint.front_end, waves, paths, frames, 2, checkpoint.normaliser,
+                      channel=ChannelAugment())
+    np.testing.assert_array_equal(plain.maps["yes"], off.maps["yes"])  # off: unchanged
 
 
 @pytest.mark.parametrize("bench, flags, message", [
     ("personalize_new_word", ["--take-vtlp", "1.2", "1.1"], "--take-vtlp LOW HIGH needs"),
     ("personalize_new_word", ["--take-vtlp", "0.4", "1.1"], "--take-vtlp LOW HIGH needs"),
     ("personalize_new_word", ["--take-speed", "0", "1.1"], "--take-speed MIN MAX needs"),
+    ("personalize_new_word", ["--take-eq", "-1"], "the EQ range must be in [0, 20] dB"),
+    ("personalize_new_word", ["--take-reverb", "1.5"], "the reverb probability must be in"),
     ("personalize_new_word", ["--take-shift-scale", "0.5"], "need --take-shift > 0"),
     ("personalize_new_word", ["--take-mixup", "1.5"], "--take-mixup must be in [0, 1]"),
     ("personalize_new_word", ["--take-extrapolate", "-0.5"],

@@ -9,13 +9,17 @@ import traj_cnn.cli.eval_command as eval_command
 import traj_cnn.cli.train_command as train_command
 from tone_corpus import write_tone_corpus
 from traj_cnn.datasets.augmentation import (
+    EQ_KNOTS,
     AugmentConfig,
+    ChannelAugment,
     augment_waveforms,
     make_silence,
+    random_channel,
     spec_augment,
 )
 from traj_cnn.datasets.feature_cache import cached_features
 from traj_cnn.datasets.speech_commands import SpeechCommandsFolder, load_waveforms
+from traj_cnn.errors import TrajCnnError
 from traj_cnn.runtime.checkpoint import load_checkpoint
 from traj_cnn.runtime.features import FeatureConfig
 from traj_cnn.runtime.vocabulary import load_vocabulary
@@ -199,6 +203,33 @@ def test_noise_is_mixed_at_the_asked_snr_and_augmentation_is_seeded():
     np.testing.assert_array_equal(a, b)
     silence = make_silence(20, bank, np.random.default_rng(0))
     assert silence.shape == (20, 16000) and np.abs(silence).max() <= 32767
+
+
+def test_a_random_channel_keeps_the_level_and_colours_or_reverberates_the_sound():
+    """The microphone EQ keeps the RMS and changes the band energies by at most the asked
+    range; a room spreads a click's energy over the reverberation time; off is identity."""
+    rng = np.random.default_rng(0)
+    white = rng.standard_normal(16000) * 1000
+    np.testing.assert_array_equal(random_channel(white, ChannelAugment(), rng), white)
+    coloured = random_channel(white, ChannelAugment(eq_db=6.0), np.random.default_rng(1))
+    assert coloured.shape == white.shape
+    assert np.sqrt(np.mean(coloured**2)) == pytest.approx(np.sqrt(np.mean(white**2)))
+    bands_in = np.abs(np.fft.rfft(white))[:8000].reshape(40, -1)
+    bands_out = np.abs(np.fft.rfft(coloured))[:8000].reshape(40, -1)
+    change_db = 20 * np.log10(np.sqrt((bands_out**2).mean(1) / (bands_in**2).mean(1)))
+    assert np.ptp(change_db) > 3.0  # coloured, not a plain gain
+    assert np.ptp(change_db) <= 2 * 6.0 + 0.5
+    click = np.zeros(16000)
+    click[1000] = 10000.0
+    room = random_channel(click, ChannelAugment(reverb_prob=1.0, drr_db=(0.0, 0.0)),
+                          np.random.default_rng(2))
+    late = np.sum(room[1000 + 160:] ** 2) / np.sum(room**2)
+    assert 0.3 < late < 0.7  # DRR 0 dB: about as much reverberant energy as direct
+    assert np.abs(room).max() <= 32767 and EQ_KNOTS >= 2
+    for bad in ({"eq_db": -1.0}, {"reverb_prob": 1.5}, {"rt60_s": (0.6, 0.1)},
+                {"drr_db": (5.0, 0.0)}):
+        with pytest.raises(TrajCnnError):
+            ChannelAugment(**bad)
 
 
 def test_spec_augment_masks_bands_with_the_mean():

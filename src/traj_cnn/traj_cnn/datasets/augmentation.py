@@ -174,3 +174,80 @@ def spec_augment(features: np.ndarray, config: AugmentConfig,
             start = int(rng.integers(0, frames - width + 1))
             clip[:, start:start + width] = 0.0
     return masked
+
+
+EQ_KNOTS = 6  # random gains at this many points evenly spaced on the mel scale, 0-8 kHz
+REVERB_ONSET_S = 0.005  # the room's reflections start this long after the direct sound
+
+
+@dataclasses.dataclass(frozen=True)
+class ChannelAugment:
+    """A random microphone and room for a training waveform (both off by default).
+
+    Why: Speech Commands was recorded on its speakers' own phones and laptops, in their
+    own rooms, so ten takes of a new word are also ten microphones and ten rooms. Speed,
+    vocal tract and noise augmentation do not vary those. ``eq_db`` gives each waveform
+    a smooth random frequency response (EQ_KNOTS gains uniform in +-``eq_db`` dB,
+    interpolated on the mel scale), as a different microphone would; ``reverb_prob`` is
+    the chance of a synthetic room: an exponentially decaying noise tail with a
+    reverberation time drawn in ``rt60_s`` and a direct-to-reverberant energy ratio drawn
+    in ``drr_db`` (the usual stand-in for measured room responses). The level (RMS) of
+    the waveform is kept, so the gain augmentation still sets it.
+    """
+
+    eq_db: float = 0.0
+    reverb_prob: float = 0.0
+    rt60_s: tuple[float, float] = (0.15, 0.6)
+    drr_db: tuple[float, float] = (0.0, 12.0)
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.eq_db <= 20:
+            raise TrajCnnError(f"the EQ range must be in [0, 20] dB, got {self.eq_db}")
+        if not 0 <= self.reverb_prob <= 1:
+            raise TrajCnnError(f"the reverb probability must be in [0, 1], got "
+                               f"{self.reverb_prob}")
+        if not 0.05 <= self.rt60_s[0] <= self.rt60_s[1] <= 2.0:
+            raise TrajCnnError("reverberation times must satisfy 0.05 <= low <= high <= 2 s")
+        if not self.drr_db[0] <= self.drr_db[1]:
+            raise TrajCnnError("the direct-to-reverberant range is empty")
+
+    @property
+    def active(self) -> bool:
+        """True when it changes waveforms at all."""
+        return bool(self.eq_db or self.reverb_prob)
+
+
+def _mel(hz: np.ndarray) -> np.ndarray:
+    return 2595.0 * np.log10(1.0 + hz / 700.0)
+
+
+def random_channel(waveform: np.ndarray, config: ChannelAugment,
+                   rng: np.random.Generator) -> np.ndarray:
+    """``waveform`` (int16 scale) as heard through a random microphone and room
+    (:class:`ChannelAugment`), same length and RMS, clipped to the int16 range."""
+    clip = np.asarray(waveform, np.float64)
+    if not config.active or clip.size == 0:
+        return clip.copy()
+    level = float(np.sqrt(np.mean(np.square(clip))))
+    out = clip
+    if config.eq_db:
+        knots_db = rng.uniform(-config.eq_db, config.eq_db, size=EQ_KNOTS)
+        frequency = np.fft.rfftfreq(clip.size, d=1.0 / SAMPLE_RATE_HZ)
+        position = _mel(frequency) / _mel(np.array(SAMPLE_RATE_HZ / 2.0))
+        gain_db = np.interp(position, np.linspace(0.0, 1.0, EQ_KNOTS), knots_db)
+        out = np.fft.irfft(np.fft.rfft(out) * 10.0 ** (gain_db / 20.0), n=clip.size)
+    if config.reverb_prob and rng.random() < config.reverb_prob:
+        rt60 = rng.uniform(*config.rt60_s)
+        drr_db = rng.uniform(*config.drr_db)
+        length = int(rt60 * SAMPLE_RATE_HZ)
+        t = np.arange(length) / SAMPLE_RATE_HZ
+        tail = rng.standard_normal(length) * np.exp(-6.908 * t / rt60)  # -60 dB at rt60
+        tail[:int(REVERB_ONSET_S * SAMPLE_RATE_HZ)] = 0.0
+        tail *= np.sqrt(10.0 ** (-drr_db / 10.0) / max(float(np.sum(np.square(tail))), 1e-12))
+        tail[0] = 1.0  # the direct sound
+        size = 1 << int(np.ceil(np.log2(clip.size + length - 1)))
+        out = np.fft.irfft(np.fft.rfft(out, size) * np.fft.rfft(tail, size), size)[:clip.size]
+    now = float(np.sqrt(np.mean(np.square(out))))
+    if now > 0:
+        out = out * (level / now)
+    return np.clip(out, INT16_MIN, INT16_MAX)

@@ -38,6 +38,7 @@ import numpy as np
 import torch
 from torch.nn import functional
 
+from traj_cnn.datasets.augmentation import ChannelAugment, random_channel
 from traj_cnn.errors import TrajCnnError
 from traj_cnn.runtime.checkpoint import Checkpoint
 from traj_cnn.runtime.embedding_feature import DEFAULT_AUGMENT, WaveAugment, place_clip
@@ -260,12 +261,14 @@ def embed_takes(front_end: Any, waves: Mapping[str, Sequence[np.ndarray]],
                 progress: Callable[[int], None] | None = None,
                 check_outliers: bool = True,
                 augment: WaveAugment = DEFAULT_AUGMENT,
-                vtlp: tuple[float, float] | None = None) -> Takes:
+                vtlp: tuple[float, float] | None = None,
+                channel: ChannelAugment | None = None) -> Takes:
     """Check every take, then embed the accepted ones under the evaluation placement and
     ``variants`` augmented placements (gain, noise, speed, grid offset, background, as
     ``augment`` says; ``vtlp`` (low, high): each augmented placement's spectrum also
     warped by a vocal tract length factor drawn in that range, see
-    ``speech_embedding.warp_frequencies``)."""
+    ``speech_embedding.warp_frequencies``; ``channel``: each augmented placement also
+    heard through a random microphone and room, ``augmentation.random_channel``)."""
     if vtlp is not None and not 0.5 <= vtlp[0] <= vtlp[1] <= 2.0:
         raise TrajCnnError("vocal tract length factors must satisfy 0.5 <= low <= high <= 2")
     started = time.monotonic()
@@ -310,10 +313,12 @@ def embed_takes(front_end: Any, waves: Mapping[str, Sequence[np.ndarray]],
             spans, warps = [], []
             for i in keep:
                 rng = take_rng(seed, v, kept_paths[i], word)
-                spans.append(place_clip(kept_waves[i], frames, detector, rng,
-                                        augment, bank)[0])
+                span = place_clip(kept_waves[i], frames, detector, rng, augment, bank)[0]
                 if vtlp is not None:
                     warps.append(rng.uniform(*vtlp))
+                if channel is not None and channel.active:
+                    span = random_channel(span, channel, rng)
+                spans.append(span)
             maps[v] = front_end.embed_numpy(np.stack(spans),
                                             warp=np.array(warps) if warps else None)
             if progress:
