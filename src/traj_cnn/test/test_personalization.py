@@ -756,6 +756,46 @@ def test_the_selection_table_writes_an_unmeasured_inner_figure_as_null(tmp_path,
     assert row["inner_new_word_accuracy"] == 0.8 and row["flags"] == "--steps 150"
 
 
+def _scored_run(path, right, commands_change, false_change, seconds=9.0, reference=None):
+    entry = {"new_word_right": right}
+    fold = {"fold": 0, "test_new_word_clips": 40, "k": {"10": [entry, entry]}}
+    summary = {"10": {"pooled_new_word_accuracy": right / 40,
+                      "pooled_command_accuracy_change": commands_change,
+                      "worst_fold_command_accuracy_change": commands_change,
+                      "pooled_false_activation_change": false_change,
+                      "mean_seconds_total": seconds, "max_seconds_total": seconds}}
+    if reference is not None:
+        summary["reference"] = {"pooled_new_word_accuracy": reference}
+    path.write_text(json.dumps({"folds": [fold], "summary": summary}))
+    return path
+
+
+def test_the_words_table_says_per_word_whether_the_targets_hold(tmp_path):
+    """One row per word: right (per fold), changes in points, reference, and the verdict
+    on #19's targets, which fails on any one of them; a bad argument exits 2."""
+    bench = BENCH / "personalize_words_table.py"
+    good = _scored_run(tmp_path / "good.json", 36, -0.005, 0.004)
+    missed = _scored_run(tmp_path / "missed.json", 31, 0.0, 0.001, reference=0.87)
+    noisy = _scored_run(tmp_path / "noisy.json", 38, 0.0, 0.006)
+    slow = _scored_run(tmp_path / "slow.json", 38, 0.0, 0.0, seconds=200.0)
+    reference = _scored_run(tmp_path / "ref.json", 0, 0.0, 0.0, reference=0.94)
+    done = subprocess.run([sys.executable, str(bench), "--reference", f"good={reference}",
+                           f"good={good}", f"missed={missed}", f"noisy={noisy}",
+                           f"slow={slow}"], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    rows = {line.split("|")[1].strip(): line for line in done.stdout.splitlines()[2:]}
+    assert rows["good"].startswith("| good | 90.0 % (90) | -0.50 (worst fold -0.5) | +0.40 "
+                                   "| 94.0 % |")
+    assert rows["good"].endswith("| yes |")
+    assert "| 87.0 % |" in rows["missed"]
+    for word in ("missed", "noisy", "slow"):
+        assert rows[word].endswith("| no |"), rows[word]
+    for bad in (["nothing"], [f"x={tmp_path / 'absent.json'}"], ["--k", "5", f"good={good}"]):
+        done = subprocess.run([sys.executable, str(bench), *bad], capture_output=True,
+                              text=True, timeout=300)
+        assert done.returncode == 2 and "personalize_words_table:" in done.stderr
+
+
 def test_the_bench_reads_no_clips_as_unmeasured_not_nan(tmp_path):
     path = BENCH / "personalize_new_word.py"
     spec = importlib.util.spec_from_file_location("personalize_new_word_bench", path)

@@ -1,0 +1,98 @@
+"""One table of `bench/personalize_new_word.py` scored runs, one row per new word.
+
+Why: "yes" and "stop" alone do not say how the new-word method fares on a word a user
+might pick. Every Speech Commands word of ``../shared`` with enough speakers and not in
+the vocabulary was added the same way (its own run and JSON); this reads those runs and
+prints, per word and for one k, the pooled figures the model card's table shows: the
+new word right on unseen speakers, the old words' command and false-activation change
+(points, with the worst fold's command change), the reference trained on every
+training-fold speaker of the word (when the run had ``--reference``), the time, and
+whether #19's targets hold (accuracy, forgetting, false activations, time).
+
+    python bench/personalize_words_table.py --k 10 \
+        "yes=bench/results/personalize_new_word_stage8.json" \
+        "stop=bench/results/personalize_new_word_stop_stage8.json" ...
+
+Each argument is ``WORD=RUN.json``; ``--reference WORD=RUN.json`` takes a word's
+reference from another run. Prints a Markdown table to stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+
+TARGET_RIGHT = 0.85  # #19: the new word right on >= 85 % of unseen speakers' clips
+TARGET_COMMANDS = -0.02  # the old words' command accuracy drops by at most 2 points
+TARGET_FALSE = 0.005  # false activations rise by at most 0.5 points
+TARGET_SECONDS = 180.0  # under 3 minutes
+
+
+def row(word: str, run: dict, k: str) -> str:
+    """One Markdown row for ``word``'s run at ``k`` takes."""
+    summary = run["summary"]
+    if k not in summary:
+        raise KeyError(f"{word}: the run has no k = {k} (it has {sorted(summary)})")
+    s = summary[k]
+    reference = summary.get("reference")
+    per_fold = []
+    for fold in run["folds"]:
+        entries = fold["k"].get(k, [])
+        if entries:
+            right = sum(e["new_word_right"] for e in entries)
+            per_fold.append(f"{100 * right / (len(entries) * fold['test_new_word_clips']):.0f}")
+    met = (s["pooled_new_word_accuracy"] >= TARGET_RIGHT
+           and s["max_seconds_total"] < TARGET_SECONDS
+           and s["pooled_command_accuracy_change"] >= TARGET_COMMANDS
+           and s["pooled_false_activation_change"] <= TARGET_FALSE)
+    ref = (f"{100 * reference['pooled_new_word_accuracy']:.1f} %" if reference else "-")
+    return (f"| {word} | {100 * s['pooled_new_word_accuracy']:.1f} %"
+            + (f" ({', '.join(per_fold)})" if per_fold else "")
+            + f" | {100 * s['pooled_command_accuracy_change']:+.2f} "
+            f"(worst fold {100 * s['worst_fold_command_accuracy_change']:+.1f})"
+            f" | {100 * s['pooled_false_activation_change']:+.2f} | {ref}"
+            f" | {s['mean_seconds_total']:.0f} ({s['max_seconds_total']:.0f})"
+            f" | {'yes' if met else 'no'} |")
+
+
+def _pairs(items: list[str]) -> list[tuple[str, pathlib.Path]]:
+    pairs = []
+    for item in items:
+        word, sep, path = item.partition("=")
+        if not sep or not word or not path:
+            raise ValueError(f"give WORD=RUN.json, got {item!r}")
+        pairs.append((word, pathlib.Path(path)))
+    return pairs
+
+
+def main() -> int:
+    """Print the table; exit 2 on a malformed argument or an unreadable run."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--k", default="10", help="the number of takes to tabulate")
+    parser.add_argument("--reference", action="append", default=[], metavar="WORD=RUN.json",
+                        help="a run with --reference for WORD, when its own run had none")
+    parser.add_argument("runs", nargs="+", metavar="WORD=RUN.json")
+    args = parser.parse_args()
+    rows = []
+    try:
+        references = dict(_pairs(args.reference))
+        for word, path in _pairs(args.runs):
+            run = json.loads(path.read_text())
+            if word in references:
+                reference = json.loads(references[word].read_text())["summary"]["reference"]
+                run["summary"]["reference"] = reference
+            rows.append(row(word, run, args.k))
+    except (OSError, ValueError, KeyError) as error:
+        print(f"personalize_words_table: {error}", file=sys.stderr)
+        return 2
+    print("| new word | right, unseen speakers (per fold) | commands (pts) | false act. (pts) "
+          "| reference | s (max) | targets met |")
+    print("|---|---:|---:|---:|---:|---:|:---:|")
+    print("\n".join(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
