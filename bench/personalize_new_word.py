@@ -56,6 +56,7 @@ from traj_cnn.training.personalization import (
     personalize_head,
     replay_rows,
     select_replay,
+    voices_of,
 )
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -90,6 +91,18 @@ def _mean_known(values: list[float | None]) -> float | None:
     """Mean of the values that exist; None when none does."""
     known = [v for v in values if v is not None]
     return float(np.mean(known)) if known else None
+
+
+def _voice_clips(clips, per_speaker: int, seed: int) -> dict[str, np.ndarray]:
+    """Up to ``per_speaker`` clips of every speaker of ``clips`` (a seeded draw), loaded:
+    the voices the takes may be said in (``--take-voices``)."""
+    by_speaker: dict[str, list] = {}
+    for i in np.random.default_rng([seed, 31]).permutation(len(clips)):
+        chosen = by_speaker.setdefault(clips[i].speaker, [])
+        if len(chosen) < per_speaker:
+            chosen.append(clips[i])
+    return {speaker: load_waveforms(chosen).astype(np.float64)
+            for speaker, chosen in sorted(by_speaker.items())}
 
 
 def load_or_train_base(train_set, vocabulary: Vocabulary, config: EmbeddingTrainConfig,
@@ -266,6 +279,14 @@ def main() -> int:
     parser.add_argument("--take-reverb", type=float, default=0.0, metavar="P",
                         help="chance of a synthetic room (reverberation) per augmented "
                              "placement; default 0: none")
+    parser.add_argument("--take-voices", type=float, default=0.0, metavar="SHARE",
+                        help="share of the augmented placements said in a training-fold "
+                             "speaker's voice (nearest-neighbour conversion of log-mel "
+                             "frames); default 0: none")
+    parser.add_argument("--take-voice-clips", type=int, default=6, metavar="N",
+                        help="with --take-voices: clips per speaker that make its voice")
+    parser.add_argument("--take-voice-neighbours", type=int, default=4, metavar="K",
+                        help="with --take-voices: frames averaged per converted frame")
     parser.add_argument("--synth-takes", type=pathlib.Path,
                         help="a TTS corpus (speech-hand synth) with clips of the new word, "
                              "added as synthetic takes")
@@ -310,6 +331,11 @@ def main() -> int:
         take_channel = ChannelAugment(eq_db=args.take_eq, reverb_prob=args.take_reverb)
     except TrajCnnError as error:
         print(f"--take-eq/--take-reverb: {error}", file=sys.stderr)
+        return 2
+    if not 0 <= args.take_voices <= 1 or args.take_voice_clips < 1 \
+            or args.take_voice_neighbours < 1:
+        print("--take-voices must be in [0, 1], --take-voice-clips and "
+              "--take-voice-neighbours >= 1", file=sys.stderr)
         return 2
     if args.take_speed is not None and not 0 < args.take_speed[0] <= args.take_speed[1]:
         print("--take-speed MIN MAX needs 0 < MIN <= MAX", file=sys.stderr)
@@ -400,6 +426,10 @@ def main() -> int:
                 crop(synth_set.maps, frames).astype(np.float16), synth_set.words,
                 base_vocabulary, 0, len(synth_set.words), seed=fold,
                 placements=args.replay_placements)])
+        voices = []
+        if args.take_voices:
+            voices = voices_of(front_end, _voice_clips(train_set.clips, args.take_voice_clips,
+                                                       fold), frames)
         # inner validation, inside the training folds only (for choosing a method without
         # the scored fold's speakers): relaxed clips the replay does not hold, and clips of
         # the new word from training speakers whose take was not used
@@ -451,7 +481,9 @@ def main() -> int:
                                     args.variants, normaliser, bank, seed=0,
                                     augment=take_augment,
                                     vtlp=tuple(args.take_vtlp) if args.take_vtlp else None,
-                                    channel=take_channel)
+                                    channel=take_channel, voices=voices,
+                                    voice_share=args.take_voices,
+                                    voice_neighbours=args.take_voice_neighbours)
                 model, summary = personalize_head(
                     checkpoint, vocabulary, takes.maps, replay,
                     dataclasses.replace(recipe, seed=fold + 100 * draw),
@@ -565,6 +597,8 @@ def main() -> int:
            "replay_synth_clips": args.replay_synth_clips,
            "take_speed": args.take_speed, "take_vtlp": args.take_vtlp,
            "take_eq": args.take_eq, "take_reverb": args.take_reverb,
+           "take_voices": args.take_voices, "take_voice_clips": args.take_voice_clips,
+           "take_voice_neighbours": args.take_voice_neighbours,
            "base_aux_weight": args.base_aux_weight, "base_aux_classes": args.base_aux_classes,
            "threads": args.threads, "folds": results,
            "summary": summary_k}

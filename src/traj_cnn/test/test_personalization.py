@@ -47,6 +47,7 @@ from traj_cnn.training.personalization import (
     replay_path_for,
     shift_takes,
     take_rng,
+    voices_of,
     word_deviations,
 )
 
@@ -668,6 +669,20 @@ def test_the_takes_augmentation_can_be_chosen_and_leaves_the_clean_placement(bas
     off = embed_takes(checkpoint.front_end, waves, paths, frames, 2, checkpoint.normaliser,
                       channel=ChannelAugment())
     np.testing.assert_array_equal(plain.maps["yes"], off.maps["yes"])  # off: unchanged
+    others = {"b": [tone_clip(900.0, rng).astype(np.float64) for _ in range(2)]}
+    voices = voices_of(checkpoint.front_end, others, frames)
+    assert len(voices) == 1 and voices[0].frames.shape[1] == 32
+    said = embed_takes(checkpoint.front_end, waves, paths, frames, 2, checkpoint.normaliser,
+                       voices=voices, voice_share=1.0)
+    np.testing.assert_array_equal(plain.maps["yes"][0], said.maps["yes"][0])
+    assert not np.array_equal(plain.maps["yes"][1:], said.maps["yes"][1:])
+    unsaid = embed_takes(checkpoint.front_end, waves, paths, frames, 2, checkpoint.normaliser,
+                         voices=voices, voice_share=0.0)
+    np.testing.assert_array_equal(plain.maps["yes"], unsaid.maps["yes"])
+    for share, given, message in ((1.5, voices, "voice share"), (0.5, [], "needs voices")):
+        with pytest.raises(TrajCnnError, match=message):
+            embed_takes(checkpoint.front_end, waves, paths, frames, 2, checkpoint.normaliser,
+                        voices=given, voice_share=share)
 
 
 @pytest.mark.parametrize("bench, flags, message", [
@@ -675,6 +690,8 @@ def test_the_takes_augmentation_can_be_chosen_and_leaves_the_clean_placement(bas
     ("personalize_new_word", ["--take-vtlp", "0.4", "1.1"], "--take-vtlp LOW HIGH needs"),
     ("personalize_new_word", ["--take-speed", "0", "1.1"], "--take-speed MIN MAX needs"),
     ("personalize_new_word", ["--take-eq", "-1"], "the EQ range must be in [0, 20] dB"),
+    ("personalize_new_word", ["--take-voices", "1.5"], "--take-voices must be in [0, 1]"),
+    ("personalize_new_word", ["--take-voice-neighbours", "0"], "--take-voice-neighbours"),
     ("personalize_new_word", ["--take-reverb", "1.5"], "the reverb probability must be in"),
     ("personalize_new_word", ["--take-shift-scale", "0.5"], "need --take-shift > 0"),
     ("personalize_new_word", ["--take-mixup", "1.5"], "--take-mixup must be in [0, 1]"),

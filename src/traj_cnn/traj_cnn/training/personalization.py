@@ -46,6 +46,7 @@ from traj_cnn.runtime.heads import TemporalConvHead
 from traj_cnn.runtime.utterance_detector import DetectorConfig
 from traj_cnn.runtime.vocabulary import Vocabulary
 from traj_cnn.training.metrics import OTHER
+from traj_cnn.training.voice_conversion import Voice, convert, make_voice
 
 REPLAY_SUFFIX = ".replay.npz"
 QUIET_PEAK_DBFS = -30.0  # a take whose loudest sample is below this is too quiet
@@ -262,13 +263,21 @@ def embed_takes(front_end: Any, waves: Mapping[str, Sequence[np.ndarray]],
                 check_outliers: bool = True,
                 augment: WaveAugment = DEFAULT_AUGMENT,
                 vtlp: tuple[float, float] | None = None,
-                channel: ChannelAugment | None = None) -> Takes:
+                channel: ChannelAugment | None = None,
+                voices: Sequence[Voice] = (), voice_share: float = 0.0,
+                voice_neighbours: int = 4) -> Takes:
     """Check every take, then embed the accepted ones under the evaluation placement and
     ``variants`` augmented placements (gain, noise, speed, grid offset, background, as
     ``augment`` says; ``vtlp`` (low, high): each augmented placement's spectrum also
     warped by a vocal tract length factor drawn in that range, see
     ``speech_embedding.warp_frequencies``; ``channel``: each augmented placement also
-    heard through a random microphone and room, ``augmentation.random_channel``)."""
+    heard through a random microphone and room, ``augmentation.random_channel``;
+    ``voice_share`` of the augmented placements said in one of ``voices``, drawn at
+    random, by ``voice_conversion.convert`` with ``voice_neighbours``)."""
+    if not 0.0 <= voice_share <= 1.0:
+        raise TrajCnnError(f"the voice share must be in [0, 1], got {voice_share}")
+    if voice_share and not voices:
+        raise TrajCnnError("a voice share needs voices to convert the takes to")
     if vtlp is not None and not 0.5 <= vtlp[0] <= vtlp[1] <= 2.0:
         raise TrajCnnError("vocal tract length factors must satisfy 0.5 <= low <= high <= 2")
     started = time.monotonic()
@@ -310,7 +319,7 @@ def embed_takes(front_end: Any, waves: Mapping[str, Sequence[np.ndarray]],
         maps = np.zeros((variants + 1, len(keep), 96, frames), np.float16)
         maps[0] = clean[keep]
         for v in range(1, variants + 1):
-            spans, warps = [], []
+            spans, warps, targets = [], [], []
             for i in keep:
                 rng = take_rng(seed, v, kept_paths[i], word)
                 span = place_clip(kept_waves[i], frames, detector, rng, augment, bank)[0]
@@ -319,13 +328,49 @@ def embed_takes(front_end: Any, waves: Mapping[str, Sequence[np.ndarray]],
                 if channel is not None and channel.active:
                     span = random_channel(span, channel, rng)
                 spans.append(span)
-            maps[v] = front_end.embed_numpy(np.stack(spans),
-                                            warp=np.array(warps) if warps else None)
+                targets.append(voices[int(rng.integers(len(voices)))]
+                               if voice_share and rng.random() < voice_share else None)
+            if any(target is not None for target in targets):
+                maps[v] = _embed_in_voices(front_end, np.stack(spans),
+                                           np.array(warps) if warps else None, targets,
+                                           voice_neighbours)
+            else:
+                maps[v] = front_end.embed_numpy(np.stack(spans),
+                                                warp=np.array(warps) if warps else None)
             if progress:
                 progress(len(keep))
         out_maps[word] = maps
         out_paths[word] = [kept_paths[i] for i in keep]
     return Takes(out_maps, out_paths, problems, time.monotonic() - started)
+
+
+def _embed_in_voices(front_end: Any, spans: np.ndarray, warps: np.ndarray | None,
+                     targets: Sequence[Voice | None], neighbours: int) -> np.ndarray:
+    """Embedding maps of ``spans``, each one with a voice in ``targets`` said in it."""
+    with torch.inference_mode():
+        block = torch.from_numpy(np.ascontiguousarray(spans, dtype=np.float32))
+        factors = None if warps is None else torch.from_numpy(warps.astype(np.float32))
+        mel = front_end.mel(block, factors).numpy().copy()
+        for row, target in enumerate(targets):
+            if target is not None:
+                mel[row] = convert(mel[row], target, neighbours)
+        return front_end.embed_mel(torch.from_numpy(mel)).numpy()
+
+
+def voices_of(front_end: Any, waves: Mapping[str, Sequence[np.ndarray]], frames: int
+              ) -> list[Voice]:
+    """One :class:`voice_conversion.Voice` per speaker of ``waves`` (speaker -> clips),
+    from the log-mel frames of each clip's evaluation placement."""
+    detector = DetectorConfig()
+    voices = []
+    for clips in waves.values():
+        spans = [place_clip(np.asarray(w, np.float64), frames, detector)[0] for w in clips]
+        if not spans:
+            continue
+        with torch.inference_mode():
+            mel = front_end.mel(torch.from_numpy(np.stack(spans).astype(np.float32))).numpy()
+        voices.append(make_voice(list(mel)))
+    return voices
 
 
 # --------------------------------------------------------------------------------------
