@@ -676,6 +676,12 @@ def test_the_takes_augmentation_can_be_chosen_and_leaves_the_clean_placement(bas
                        voices=voices, voice_share=1.0)
     np.testing.assert_array_equal(plain.maps["yes"][0], said.maps["yes"][0])
     assert not np.array_equal(plain.maps["yes"][1:], said.maps["yes"][1:])
+    checkpoint.front_end.train()  # a front end left in training mode: same maps, mode kept
+    again = embed_takes(checkpoint.front_end, waves, paths, frames, 2, checkpoint.normaliser,
+                        voices=voices_of(checkpoint.front_end, others, frames), voice_share=1.0)
+    assert checkpoint.front_end.training
+    checkpoint.front_end.eval()
+    np.testing.assert_array_equal(said.maps["yes"], again.maps["yes"])
     unsaid = embed_takes(checkpoint.front_end, waves, paths, frames, 2, checkpoint.normaliser,
                          voices=voices, voice_share=0.0)
     np.testing.assert_array_equal(plain.maps["yes"], unsaid.maps["yes"])

@@ -25,13 +25,14 @@ No ROS here; :mod:`traj_cnn.cli.personalize_command` is the command line.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import hashlib
 import math
 import pathlib
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -344,10 +345,23 @@ def embed_takes(front_end: Any, waves: Mapping[str, Sequence[np.ndarray]],
     return Takes(out_maps, out_paths, problems, time.monotonic() - started)
 
 
+@contextlib.contextmanager
+def _evaluating(front_end: Any) -> Iterator[None]:
+    """The front end in eval mode (its batch norm on its stored statistics, as
+    ``embed_numpy`` runs it) and without gradients; its mode restored afterwards."""
+    was_training = front_end.training
+    front_end.eval()
+    try:
+        with torch.inference_mode():
+            yield
+    finally:
+        front_end.train(was_training)
+
+
 def _embed_in_voices(front_end: Any, spans: np.ndarray, warps: np.ndarray | None,
                      targets: Sequence[Voice | None], neighbours: int) -> np.ndarray:
     """Embedding maps of ``spans``, each one with a voice in ``targets`` said in it."""
-    with torch.inference_mode():
+    with _evaluating(front_end):
         block = torch.from_numpy(np.ascontiguousarray(spans, dtype=np.float32))
         factors = None if warps is None else torch.from_numpy(warps.astype(np.float32))
         mel = front_end.mel(block, factors).numpy().copy()
@@ -367,7 +381,7 @@ def voices_of(front_end: Any, waves: Mapping[str, Sequence[np.ndarray]], frames:
         spans = [place_clip(np.asarray(w, np.float64), frames, detector)[0] for w in clips]
         if not spans:
             continue
-        with torch.inference_mode():
+        with _evaluating(front_end):
             mel = front_end.mel(torch.from_numpy(np.stack(spans).astype(np.float32))).numpy()
         voices.append(make_voice(list(mel)))
     return voices
