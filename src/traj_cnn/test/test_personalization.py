@@ -724,7 +724,15 @@ def test_the_takes_augmentation_can_be_chosen_and_leaves_the_clean_placement(bas
     ("personalize_layer_probe", ["--folds", "5"], "--folds must lie"),
     ("personalize_layer_probe", ["--data", "{tmp}/nowhere"], "no data at"),
     ("personalize_layer_probe", ["--word", "on"], "is already in the vocabulary"),
-    ("personalize_layer_probe", ["--word", "banana"], "0 speakers of 'banana'")])
+    ("personalize_layer_probe", ["--word", "banana"], "0 speakers of 'banana'"),
+    ("personalize_frontend_top_probe", ["--first", "0"], "--first must lie"),
+    ("personalize_frontend_top_probe", ["--fa", "1"], "--fa rates"),
+    ("personalize_frontend_top_probe", ["--lr", "0"], "--C and --lr must be"),
+    ("personalize_frontend_top_probe", ["--epochs", "0"], "--k, --draws, --epochs"),
+    ("personalize_frontend_top_probe", ["--folds", "7"], "--folds must lie"),
+    ("personalize_frontend_top_probe", ["--data", "{tmp}/nowhere"], "no data at"),
+    ("personalize_frontend_top_probe", ["--word", "on"], "is already in the vocabulary"),
+    ("personalize_frontend_top_probe", ["--word", "banana"], "no clips of 'banana'")])
 def test_a_personalisation_bench_refuses_bad_arguments_before_any_work(tmp_path, bench, flags,
                                                                        message):
     out = tmp_path / "result.json"

@@ -135,6 +135,19 @@ def test_layer_outputs_end_in_the_embedding_and_refuse_bad_layers(runtime_front_
             runtime_front_end.embedding.layer_outputs(mel, bad)
 
 
+def test_layers_from_a_cached_layer_give_the_embedding_and_refuse_bad_starts(
+        runtime_front_end):
+    audio = torch.from_numpy(_speechlike(2.0).astype(np.float32)[None])
+    with torch.inference_mode():
+        mel = runtime_front_end.mel(audio)
+        lower, last = runtime_front_end.embedding.layer_outputs(mel, [14, 19])
+        top = runtime_front_end.embedding.layers_from(lower, 15)
+    torch.testing.assert_close(top, last, atol=0, rtol=0)
+    for bad in (0, 20, -3):
+        with pytest.raises(TrajCnnError, match="first must lie"):
+            runtime_front_end.embedding.layers_from(lower, bad)
+
+
 def test_streaming_gives_the_offline_embeddings_for_any_chunk_size(runtime_front_end):
     audio = _speechlike(3.0)
     offline = runtime_front_end.embed_numpy(audio[None].astype(np.float32))[0]

@@ -226,17 +226,36 @@ class EmbeddingNet(nn.Module):
         wanted = {layer: index for index, layer in enumerate(layers)}
         outputs: list[torch.Tensor | None] = [None] * len(layers)
         x = functional.pad(mel.unsqueeze(1), (1, 1))  # the mel axis, as ZeroPadding2D
-        for index, conv in enumerate(self.convs[:max(layers) + 1]):
-            x = conv(x)
-            if index == 0:
-                x = self.stem_norm(functional.relu(x))
-            if index < last:
-                x = functional.leaky_relu(x, LEAK).clamp_min(ACTIVATION_FLOOR)
-            if self.pools[index] is not None:
-                x = functional.max_pool2d(x, self.pools[index])
+        for index in range(max(layers) + 1):
+            x = self._layer(index, x)
             if index in wanted:
                 outputs[wanted[index]] = x
         return outputs  # type: ignore[return-value]
+
+    def layers_from(self, x: torch.Tensor, first: int) -> torch.Tensor:
+        """Layer ``first - 1``'s output (as ``layer_outputs`` gives it) -> the embedding
+        sequence (batch, 96, time, 1), running layers ``first``.. only.
+
+        Why: to fine-tune the top of the network on cached lower-layer outputs
+        (``bench/personalize_frontend_top_probe.py``) without rerunning the frozen part.
+        """
+        last = len(self.convs) - 1
+        if not 1 <= first <= last:
+            raise TrajCnnError(f"first must lie in 1..{last}, got {first}")
+        for index in range(first, last + 1):
+            x = self._layer(index, x)
+        return x
+
+    def _layer(self, index: int, x: torch.Tensor) -> torch.Tensor:
+        """One convolution with its activation and max-pool, as the ONNX graph has it."""
+        x = self.convs[index](x)
+        if index == 0:
+            x = self.stem_norm(functional.relu(x))
+        if index < len(self.convs) - 1:
+            x = functional.leaky_relu(x, LEAK).clamp_min(ACTIVATION_FLOOR)
+        if self.pools[index] is not None:
+            x = functional.max_pool2d(x, self.pools[index])
+        return x
 
     def forward(self, windows: torch.Tensor) -> torch.Tensor:
         """(batch, 76, 32) windows -> (batch, 96), as the ONNX model."""
