@@ -733,16 +733,35 @@ def test_the_takes_augmentation_can_be_chosen_and_leaves_the_clean_placement(bas
     ("personalize_frontend_top_probe", ["--data", "{tmp}/nowhere"], "no data at"),
     ("personalize_frontend_top_probe", ["--word", "on"], "is already in the vocabulary"),
     ("personalize_frontend_top_probe", ["--word", "banana"], "no clips of 'banana'")])
-def test_a_personalisation_bench_refuses_bad_arguments_before_any_work(tmp_path, bench, flags,
-                                                                       message):
+def test_a_personalisation_bench_refuses_bad_arguments_before_any_work(
+        tmp_path, monkeypatch, capsys, bench, flags, message):
+    """Run in this process (its main() with the arguments), not as a subprocess: ~3 s of
+    interpreter and torch start-up saved per row. The benches' entry lines are the
+    same ``sys.exit(main())`` that other tests here run as subprocesses."""
     out = tmp_path / "result.json"
     _write(tmp_path, "dog", [np.zeros(16000)])  # a data folder without the word
     flags = [flag.format(tmp=tmp_path) for flag in flags]
     data = [] if "--data" in flags else ["--data", str(tmp_path)]
-    done = subprocess.run([sys.executable, str(BENCH / f"{bench}.py"), *flags, *data,
-                           "--out", str(out)], capture_output=True, text=True, timeout=300)
-    assert done.returncode == 2 and message in done.stderr
+    module = _bench_module(bench, monkeypatch)
+    monkeypatch.setattr(sys, "argv", [f"{bench}.py", *flags, *data, "--out", str(out)])
+    threads = torch.get_num_threads()
+    try:
+        code = module.main()
+    except SystemExit as exit_:  # argparse's own refusals
+        code = exit_.code
+    finally:
+        torch.set_num_threads(threads)  # a bench sets its own; the other tests keep theirs
+    assert code == 2 and message in capsys.readouterr().err
     assert not out.exists()
+
+
+def _bench_module(name: str, monkeypatch):
+    """A bench script loaded as a module (bench/ on the path for its own imports)."""
+    monkeypatch.syspath_prepend(str(BENCH))
+    spec = importlib.util.spec_from_file_location(f"{name}_bench", BENCH / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def test_a_takes_placements_are_keyed_by_its_file_name_and_word():
@@ -827,11 +846,8 @@ def test_the_words_table_says_per_word_whether_the_targets_hold(tmp_path):
         assert done.returncode == 2 and "personalize_words_table:" in done.stderr
 
 
-def test_the_bench_reads_no_clips_as_unmeasured_not_nan(tmp_path):
-    path = BENCH / "personalize_new_word.py"
-    spec = importlib.util.spec_from_file_location("personalize_new_word_bench", path)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+def test_the_bench_reads_no_clips_as_unmeasured_not_nan(tmp_path, monkeypatch):
+    bench = _bench_module("personalize_new_word", monkeypatch)
     assert bench._share(np.zeros(0, dtype=bool)) is None
     assert bench._share(np.array([True, False, False, False])) == 0.25
     assert bench._mean_known([None, None]) is None
@@ -844,11 +860,7 @@ def test_the_bench_reads_no_clips_as_unmeasured_not_nan(tmp_path):
 
 
 def test_the_one_user_bench_takes_a_speakers_first_clips_and_pools_by_clips(monkeypatch):
-    monkeypatch.syspath_prepend(str(BENCH))
-    spec = importlib.util.spec_from_file_location("personalize_one_user_bench",
-                                                  BENCH / "personalize_one_user.py")
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = _bench_module("personalize_one_user", monkeypatch)
     clip = collections.namedtuple("clip", "path speaker")
     clips = [clip(pathlib.Path(f"stop/{s}_nohash_{n}.wav"), s)
              for s, n in (("b", 2), ("a", 1), ("b", 0), ("a", 0), ("b", 1), ("b", 3),
