@@ -35,7 +35,7 @@ import time
 
 import numpy as np
 import torch
-from personalize_layer_probe import LAST_LAYER, recall_at
+from personalize_layer_probe import LAST_LAYER, probe_scores, recall_at, take_spans
 from traj_cnn.datasets.speech_commands import SpeechCommandsFolder, load_waveforms
 from traj_cnn.runtime.embedding_feature import DEFAULT_AUGMENT, place_clip
 from traj_cnn.runtime.speech_embedding import load_wheel_front_end
@@ -48,7 +48,6 @@ from traj_cnn.training.front_end_tuning import (
     top_embeddings,
     tune_top,
 )
-from traj_cnn.training.personalization import take_rng
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -102,8 +101,6 @@ def main() -> int:
     if not args.data.is_dir():
         print(f"no data at {args.data}; pass --data DIR", file=sys.stderr)
         return 2
-    from sklearn.linear_model import LogisticRegression
-
     torch.set_num_threads(args.threads)
     out_path = args.out or (ROOT / "bench" / "results"
                             / f"personalize_frontend_top_probe_{args.word}.json")
@@ -159,18 +156,8 @@ def main() -> int:
         test_word = np.flatnonzero((folds == scored) & (words == args.word))
         test_relaxed = np.flatnonzero((folds == scored) & relaxed)
         for draw in range(args.draws):
-            rng = np.random.default_rng([fold, 5] if draw == 0 else [fold, 5, draw])
-            by_speaker: dict[str, int] = {}
-            for i in rng.permutation(candidates):
-                by_speaker.setdefault(clips[i].speaker, int(i))
-            chosen = [clips[i] for i in list(by_speaker.values())[:args.k]]
-            take_waves = load_waveforms(chosen).astype(np.float64)
-            spans = [place_clip(w, frames, detector)[0] for w in take_waves]
-            for variant in range(1, args.variants + 1):
-                spans += [place_clip(w, frames, detector,
-                                     take_rng(0, variant, c.path, args.word),
-                                     DEFAULT_AUGMENT, bank)[0]
-                          for w, c in zip(take_waves, chosen, strict=True)]
+            chosen, spans = take_spans(clips, candidates, fold, draw, args, frames,
+                                       detector, bank)
             take_lower = lower_outputs(front_end, spans, args.first)
             row = {"fold": fold, "scored_fold": scored, "draw": draw, "takes": len(chosen),
                    "negatives": len(negatives), "test_word_clips": len(test_word),
@@ -179,15 +166,9 @@ def main() -> int:
             for name, net, features in (("frozen", front_end.embedding, frozen_pooled),
                                         ("fine_tuned", tuned, tuned_pooled)):
                 positive = pooled(top_embeddings(net, take_lower, args.first))
-                negative = features[negatives]
-                mean, scale = negative.mean(0), negative.std(0) + 1e-3
-                x = (np.concatenate([positive, negative]) - mean) / scale
-                y = np.r_[np.ones(len(positive)), np.zeros(len(negative))]
-                probe = LogisticRegression(C=args.C, max_iter=3000, class_weight="balanced")
-                probe.fit(x, y)
-                word_scores = probe.decision_function((features[test_word] - mean) / scale)
-                relaxed_scores = probe.decision_function(
-                    (features[test_relaxed] - mean) / scale)
+                word_scores, relaxed_scores = probe_scores(
+                    positive, features[negatives], features[test_word],
+                    features[test_relaxed], args.C)
                 for rate in args.fa:
                     key = f"relaxed pass {rate}"
                     value = recall_at(word_scores, relaxed_scores, rate)

@@ -58,6 +58,41 @@ def pooled_layers(front_end, spans: list[np.ndarray], layers: list[int],
     return {layer: np.concatenate(v) for layer, v in out.items()}
 
 
+def take_spans(clips, candidates: np.ndarray, fold: int, draw: int,
+               args: argparse.Namespace, frames: int, detector: DetectorConfig,
+               bank) -> tuple[list, list[np.ndarray]]:
+    """Draw ``draw``'s takes (one clip from each of ``args.k`` speakers among
+    ``candidates``, dealt as ``personalize_new_word.py`` deals them) and their audio
+    spans: the evaluation placement, then ``args.variants`` augmented ones each."""
+    rng = np.random.default_rng([fold, 5] if draw == 0 else [fold, 5, draw])
+    by_speaker: dict[str, int] = {}
+    for i in rng.permutation(candidates):
+        by_speaker.setdefault(clips[i].speaker, int(i))
+    chosen = [clips[i] for i in list(by_speaker.values())[:args.k]]
+    take_waves = load_waveforms(chosen).astype(np.float64)
+    spans = [place_clip(w, frames, detector)[0] for w in take_waves]
+    for variant in range(1, args.variants + 1):
+        spans += [place_clip(w, frames, detector, take_rng(0, variant, c.path, args.word),
+                             DEFAULT_AUGMENT, bank)[0]
+                  for w, c in zip(take_waves, chosen, strict=True)]
+    return chosen, spans
+
+
+def probe_scores(positive: np.ndarray, negative: np.ndarray, word: np.ndarray,
+                 relaxed: np.ndarray, c: float) -> tuple[np.ndarray, np.ndarray]:
+    """A class-balanced logistic probe fitted on ``positive`` against ``negative`` rows
+    (standardised by the negatives), and its scores of the ``word`` and ``relaxed`` rows."""
+    from sklearn.linear_model import LogisticRegression
+
+    mean, scale = negative.mean(0), negative.std(0) + 1e-3
+    x = (np.concatenate([positive, negative]) - mean) / scale
+    y = np.r_[np.ones(len(positive)), np.zeros(len(negative))]
+    probe = LogisticRegression(C=c, max_iter=3000, class_weight="balanced")
+    probe.fit(x, y)
+    return (probe.decision_function((word - mean) / scale),
+            probe.decision_function((relaxed - mean) / scale))
+
+
 def recall_at(scores_word: np.ndarray, scores_relaxed: np.ndarray, rate: float) -> float:
     """Share of the word's scores above the threshold that ``rate`` of relaxed ones pass."""
     threshold = np.quantile(scores_relaxed, 1.0 - rate)
@@ -102,8 +137,6 @@ def main() -> int:
     if not args.data.is_dir():
         print(f"no data at {args.data}; pass --data DIR", file=sys.stderr)
         return 2
-    from sklearn.linear_model import LogisticRegression
-
     torch.set_num_threads(args.threads)
     out_path = args.out or ROOT / "bench" / "results" / f"personalize_layer_probe_{args.word}.json"
     started = time.monotonic()
@@ -145,34 +178,18 @@ def main() -> int:
                                                             & (words == args.word))]
         test_relaxed = [row_of[int(i)] for i in np.flatnonzero((folds == scored) & relaxed)]
         for draw in range(args.draws):
-            rng = np.random.default_rng([fold, 5] if draw == 0 else [fold, 5, draw])
-            by_speaker: dict[str, int] = {}
-            for i in rng.permutation(candidates):
-                by_speaker.setdefault(clips[i].speaker, int(i))
-            chosen = [clips[i] for i in list(by_speaker.values())[:args.k]]
-            take_waves = load_waveforms(chosen).astype(np.float64)
-            spans = [place_clip(w, frames, detector)[0] for w in take_waves]
-            for variant in range(1, args.variants + 1):
-                spans += [place_clip(w, frames, detector,
-                                     take_rng(0, variant, c.path, args.word),
-                                     DEFAULT_AUGMENT, bank)[0]
-                          for w, c in zip(take_waves, chosen, strict=True)]
+            chosen, spans = take_spans(clips, candidates, fold, draw, args, frames, detector,
+                                       bank)
             take_features = pooled_layers(front_end, spans, args.layers)
             row = {"fold": fold, "scored_fold": scored, "draw": draw, "takes": len(chosen),
                    "negatives": len(negatives), "test_word_clips": len(test_word),
                    "test_relaxed_clips": len(test_relaxed), "recall": {}}
             for layer in args.layers:
                 positive, negative = take_features[layer], features[layer][negatives]
-                mean, scale = negative.mean(0), negative.std(0) + 1e-3
-                x = (np.concatenate([positive, negative]) - mean) / scale
-                y = np.r_[np.ones(len(positive)), np.zeros(len(negative))]
                 for c in args.C:
-                    probe = LogisticRegression(C=c, max_iter=3000, class_weight="balanced")
-                    probe.fit(x, y)
-                    word_scores = probe.decision_function(
-                        (features[layer][test_word] - mean) / scale)
-                    relaxed_scores = probe.decision_function(
-                        (features[layer][test_relaxed] - mean) / scale)
+                    word_scores, relaxed_scores = probe_scores(
+                        positive, negative, features[layer][test_word],
+                        features[layer][test_relaxed], c)
                     for rate in args.fa:
                         key = f"layer {layer}, C {c}, relaxed pass {rate}"
                         value = recall_at(word_scores, relaxed_scores, rate)
