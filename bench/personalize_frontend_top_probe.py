@@ -35,7 +35,14 @@ import time
 
 import numpy as np
 import torch
-from personalize_layer_probe import LAST_LAYER, probe_scores, recall_at, take_spans
+from personalize_layer_probe import (
+    LAST_LAYER,
+    add_probe_arguments,
+    probe_scores,
+    recall_at,
+    refuse_protocol,
+    take_spans,
+)
 from traj_cnn.datasets.speech_commands import SpeechCommandsFolder, load_waveforms
 from traj_cnn.runtime.embedding_feature import DEFAULT_AUGMENT, place_clip
 from traj_cnn.runtime.speech_embedding import load_wheel_front_end
@@ -61,15 +68,7 @@ def main() -> int:
     """Run the probe; 0 on success, 2 on bad arguments or missing data."""
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--data", type=pathlib.Path,
-                        default=ROOT.parent / "shared" / "data" / "speech_commands_real")
-    parser.add_argument("--word", default="stop")
-    parser.add_argument("--cv-folds", type=int, default=5)
-    parser.add_argument("--folds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
-    parser.add_argument("--k", type=int, default=10, help="takes, from k speakers")
-    parser.add_argument("--draws", type=int, default=2)
-    parser.add_argument("--variants", type=int, default=16,
-                        help="augmented placements per take, as the layer probe")
+    add_probe_arguments(parser, draws=2)
     parser.add_argument("--first", type=int, default=15,
                         help=f"first fine-tuned convolution (1..{LAST_LAYER})")
     parser.add_argument("--placements", type=int, default=4,
@@ -93,22 +92,13 @@ def main() -> int:
             or args.placements < 0 or args.epochs < 1 or args.batch < 1):
         problems.append("--k, --draws, --epochs and --batch need >= 1, --variants and "
                         "--placements >= 0, --cv-folds >= 3")
-    if any(not 0 <= f < args.cv_folds for f in args.folds):
-        problems.append(f"--folds must lie in 0..{args.cv_folds - 1}")
-    if problems:
-        print("; ".join(problems), file=sys.stderr)
-        return 2
-    if not args.data.is_dir():
-        print(f"no data at {args.data}; pass --data DIR", file=sys.stderr)
+    vocabulary = load_vocabulary()
+    if refuse_protocol(args, problems, vocabulary):
         return 2
     torch.set_num_threads(args.threads)
     out_path = args.out or (ROOT / "bench" / "results"
                             / f"personalize_frontend_top_probe_{args.word}.json")
     started = time.monotonic()
-    vocabulary = load_vocabulary()
-    if args.word in vocabulary:
-        print(f"{args.word!r} is already in the vocabulary", file=sys.stderr)
-        return 2
     clips = list(SpeechCommandsFolder(args.data).split("all"))
     words = np.array([c.word for c in clips])
     if args.word not in set(words):

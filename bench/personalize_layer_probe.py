@@ -93,6 +93,35 @@ def probe_scores(positive: np.ndarray, negative: np.ndarray, word: np.ndarray,
             probe.decision_function((relaxed - mean) / scale))
 
 
+def add_probe_arguments(parser: argparse.ArgumentParser, draws: int) -> None:
+    """The protocol arguments both probes share: data, word, folds, takes and draws."""
+    parser.add_argument("--data", type=pathlib.Path,
+                        default=ROOT.parent / "shared" / "data" / "speech_commands_real")
+    parser.add_argument("--word", default="stop")
+    parser.add_argument("--cv-folds", type=int, default=5)
+    parser.add_argument("--folds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    parser.add_argument("--k", type=int, default=10, help="takes, from k speakers")
+    parser.add_argument("--draws", type=int, default=draws)
+    parser.add_argument("--variants", type=int, default=16,
+                        help="augmented placements per take")
+
+
+def refuse_protocol(args: argparse.Namespace, problems: list[str], vocabulary) -> bool:
+    """Say on stderr why a probe cannot run (``problems`` found by the caller, bad folds,
+    missing data, a word already in the vocabulary) and return True; False if it can."""
+    if any(not 0 <= f < args.cv_folds for f in args.folds):
+        problems.append(f"--folds must lie in 0..{args.cv_folds - 1}")
+    if problems:
+        print("; ".join(problems), file=sys.stderr)
+    elif not args.data.is_dir():
+        print(f"no data at {args.data}; pass --data DIR", file=sys.stderr)
+    elif args.word in vocabulary:
+        print(f"{args.word!r} is already in the vocabulary", file=sys.stderr)
+    else:
+        return False
+    return True
+
+
 def recall_at(scores_word: np.ndarray, scores_relaxed: np.ndarray, rate: float) -> float:
     """Share of the word's scores above the threshold that ``rate`` of relaxed ones pass."""
     threshold = np.quantile(scores_relaxed, 1.0 - rate)
@@ -103,14 +132,7 @@ def main() -> int:
     """Run the probe; 0 on success, 2 on bad arguments or missing data."""
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--data", type=pathlib.Path,
-                        default=ROOT.parent / "shared" / "data" / "speech_commands_real")
-    parser.add_argument("--word", default="stop")
-    parser.add_argument("--cv-folds", type=int, default=5)
-    parser.add_argument("--folds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
-    parser.add_argument("--k", type=int, default=10, help="takes, from k speakers")
-    parser.add_argument("--draws", type=int, default=1)
-    parser.add_argument("--variants", type=int, default=16)
+    add_probe_arguments(parser, draws=1)
     parser.add_argument("--layers", type=int, nargs="+", default=[6, 10, 14, 18, LAST_LAYER],
                         help=f"convolution indices 0..{LAST_LAYER} ({LAST_LAYER}: the embedding)")
     parser.add_argument("--fa", type=float, nargs="+", default=[0.005, 0.01, 0.02],
@@ -129,21 +151,12 @@ def main() -> int:
         problems.append("--C must be > 0")
     if args.k < 1 or args.draws < 1 or args.variants < 0 or args.cv_folds < 3:
         problems.append("--k and --draws need >= 1, --variants >= 0, --cv-folds >= 3")
-    if any(not 0 <= f < args.cv_folds for f in args.folds):
-        problems.append(f"--folds must lie in 0..{args.cv_folds - 1}")
-    if problems:
-        print("; ".join(problems), file=sys.stderr)
-        return 2
-    if not args.data.is_dir():
-        print(f"no data at {args.data}; pass --data DIR", file=sys.stderr)
+    vocabulary = load_vocabulary()
+    if refuse_protocol(args, problems, vocabulary):
         return 2
     torch.set_num_threads(args.threads)
     out_path = args.out or ROOT / "bench" / "results" / f"personalize_layer_probe_{args.word}.json"
     started = time.monotonic()
-    vocabulary = load_vocabulary()
-    if args.word in vocabulary:
-        print(f"{args.word!r} is already in the vocabulary", file=sys.stderr)
-        return 2
     clips = list(SpeechCommandsFolder(args.data).split("all"))
     words = np.array([c.word for c in clips])
     folds = speaker_folds(clips, args.cv_folds, 0)
