@@ -74,3 +74,18 @@ def test_bad_labels_are_refused(front_end):
         tune_top(front_end.embedding, lower, np.array([0, 1]), 2, TopTuneConfig())
     with pytest.raises(TrajCnnError, match="labels must lie"):
         tune_top(front_end.embedding, lower, np.array([0, 1, 2]), 2, TopTuneConfig())
+
+
+def test_tuning_is_seeded_by_its_config_and_leaves_the_callers_generator_alone(front_end):
+    rng = np.random.default_rng(0)
+    lower = rng.normal(size=(12, 96, 12, 2)).astype(np.float32)
+    labels = rng.integers(0, 2, 12)
+    config = TopTuneConfig(epochs=1, batch_size=4, seed=3)
+    torch.manual_seed(5)
+    expected = torch.rand(1)
+    torch.manual_seed(5)
+    first, _ = tune_top(front_end.embedding, lower, labels, 2, config)
+    torch.testing.assert_close(torch.rand(1), expected, atol=0, rtol=0)
+    again, _ = tune_top(front_end.embedding, lower, labels, 2, config)
+    np.testing.assert_array_equal(top_embeddings(first, lower, 15),
+                                  top_embeddings(again, lower, 15))

@@ -95,7 +95,14 @@ def tune_top(net: EmbeddingNet, lower: np.ndarray, labels: np.ndarray, classes: 
                            f"for {len(lower)} rows")
     if labels.min() < 0 or labels.max() >= classes:
         raise TrajCnnError(f"labels must lie in 0..{classes - 1}")
-    torch.manual_seed(config.seed)
+    with torch.random.fork_rng():  # seeded here without moving the caller's generator
+        torch.manual_seed(config.seed)
+        return _tune_top(net, lower, labels, classes, config)
+
+
+def _tune_top(net: EmbeddingNet, lower: np.ndarray, labels: np.ndarray, classes: int,
+              config: TopTuneConfig) -> tuple[EmbeddingNet, list[float]]:
+    """``tune_top``'s training, under its seeded generator."""
     start = torch.from_numpy(top_embeddings(net, lower, config.first).max(2))
     centre, spread = start.mean(0), start.std(0) + 1e-3
     tuned = copy.deepcopy(net)
