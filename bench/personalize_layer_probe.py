@@ -34,14 +34,14 @@ import numpy as np
 import torch
 from traj_cnn.datasets.speech_commands import SpeechCommandsFolder, load_waveforms
 from traj_cnn.runtime.embedding_feature import DEFAULT_AUGMENT, place_clip
-from traj_cnn.runtime.speech_embedding import load_wheel_front_end
+from traj_cnn.runtime.speech_embedding import LAST_CONV, load_wheel_front_end
 from traj_cnn.runtime.utterance_detector import DetectorConfig
 from traj_cnn.runtime.vocabulary import load_vocabulary
 from traj_cnn.training.embedding_training import EmbeddingTrainConfig, speaker_folds
 from traj_cnn.training.personalization import take_rng
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-LAST_LAYER = 19  # the embedding itself (speech_embedding._LAYERS has 20 convolutions)
+LAST_LAYER = LAST_CONV  # the embedding itself
 
 
 def pooled_layers(front_end, spans: list[np.ndarray], layers: list[int],

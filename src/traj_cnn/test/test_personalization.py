@@ -732,7 +732,14 @@ def test_the_takes_augmentation_can_be_chosen_and_leaves_the_clean_placement(bas
     ("personalize_frontend_top_probe", ["--folds", "7"], "--folds must lie"),
     ("personalize_frontend_top_probe", ["--data", "{tmp}/nowhere"], "no data at"),
     ("personalize_frontend_top_probe", ["--word", "on"], "is already in the vocabulary"),
-    ("personalize_frontend_top_probe", ["--word", "banana"], "no clips of 'banana'")])
+    ("personalize_frontend_top_probe", ["--word", "banana"], "no clips of 'banana'"),
+    ("personalize_wordnet_probe", ["--fa", "0"], "--fa rates"),
+    ("personalize_wordnet_probe", ["--C", "0"], "--C must be"),
+    ("personalize_wordnet_probe", ["--draws", "0"], "--k and --draws"),
+    ("personalize_wordnet_probe", ["--threads", "0"], "--threads must be"),
+    ("personalize_wordnet_probe", ["--folds", "5"], "--folds must lie"),
+    ("personalize_wordnet_probe", ["--data", "{tmp}/nowhere"], "no data at"),
+    ("personalize_wordnet_probe", ["--word", "on"], "is already in the vocabulary")])
 def test_a_personalisation_bench_refuses_bad_arguments_before_any_work(
         tmp_path, monkeypatch, capsys, bench, flags, message):
     """Run in this process (its main() with the arguments), not as a subprocess: ~3 s of
@@ -753,6 +760,22 @@ def test_a_personalisation_bench_refuses_bad_arguments_before_any_work(
         torch.set_num_threads(threads)  # a bench sets its own; the other tests keep theirs
     assert code == 2 and message in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_the_word_network_probe_says_how_to_install_a_missing_network(
+        tmp_path, monkeypatch, capsys):
+    _write(tmp_path, "stop", [np.zeros(16000)])
+    module = _bench_module("personalize_wordnet_probe", monkeypatch)
+    monkeypatch.setattr(module.importlib.util, "find_spec", lambda name: None)
+    monkeypatch.setattr(sys, "argv", ["personalize_wordnet_probe.py", "--data", str(tmp_path),
+                                      "--out", str(tmp_path / "result.json")])
+    threads = torch.get_num_threads()
+    try:
+        assert module.main() == 2
+    finally:
+        torch.set_num_threads(threads)
+    assert "pip install --no-deps EfficientWord-Net==1.0.5" in capsys.readouterr().err
+    assert not (tmp_path / "result.json").exists()
 
 
 def _bench_module(name: str, monkeypatch):

@@ -73,7 +73,10 @@ def test_the_kept_checkpoint_is_the_best_validation_epoch(trained):
     best = min(history, key=lambda row: float(row["val_rmse"]))
     checkpoint = load_checkpoint(trained / "model.pt")
     assert checkpoint.metrics["best_epoch"] == int(best["epoch"])
-    assert checkpoint.metrics["validation"]["rmse"] == pytest.approx(float(best["val_rmse"]))
+    # history.csv writes 6 decimals, so the two agree to within one unit of its last
+    # digit (a relative 1e-6 failed whenever the rounding exceeded 1e-6 of the value)
+    assert checkpoint.metrics["validation"]["rmse"] == pytest.approx(float(best["val_rmse"]),
+                                                                     rel=0, abs=1e-6)
     summary = json.loads((trained / "train_summary.json").read_text())
     assert summary["best_epoch"] == int(best["epoch"])
     assert summary["data"]["epoch_composition"]["silence_share"] == pytest.approx(0.1, abs=0.02)

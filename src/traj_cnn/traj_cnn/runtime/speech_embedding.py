@@ -77,6 +77,9 @@ _LAYERS: tuple[tuple[int, tuple[int, int], tuple[int, int] | None], ...] = (
     (96, (1, 3), None), (96, (3, 1), None), (96, (1, 3), None), (96, (3, 1), (2, 2)),
     (96, (3, 1), None),
 )
+# Index of the last convolution, whose output is the embedding (``layer_outputs`` and
+# ``layers_from`` count convolutions from 0).
+LAST_CONV = len(_LAYERS) - 1
 WHEEL = "openwakeword==0.4.0"
 MEL_ONNX = "melspectrogram.onnx"
 EMBEDDING_ONNX = "embedding_model.onnx"

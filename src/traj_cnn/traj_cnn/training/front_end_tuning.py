@@ -26,9 +26,12 @@ import torch
 from torch.nn import functional
 
 from traj_cnn.errors import TrajCnnError
-from traj_cnn.runtime.speech_embedding import EMBEDDING_SIZE, EmbeddingNet, SpeechEmbedding
-
-LAST_CONV = 19  # the embedding's own convolution (speech_embedding has 20)
+from traj_cnn.runtime.speech_embedding import (
+    EMBEDDING_SIZE,
+    LAST_CONV,
+    EmbeddingNet,
+    SpeechEmbedding,
+)
 
 
 @dataclasses.dataclass

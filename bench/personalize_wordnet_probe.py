@@ -1,0 +1,227 @@
+"""Would a front end trained on word identities tell a new word apart from 10 takes? A probe.
+
+Why: the personalised head finds ~78 % of "stop" of unseen speakers from 10 takes
+(target 85 %); the layer probe (``personalize_layer_probe.py``) found no layer of
+``speech_embedding`` better than its embedding, where "stop" lies close to "up", "dog"
+and "down", and tuning its top on the training words (``personalize_frontend_top_probe.py``)
+did not move them. A different pretrained network could: EfficientWord-Net's
+``resnet_50_arc`` (Apache 2.0, PyPI ``EfficientWord-Net==1.0.5``, 2048-d) was trained
+with an ArcFace loss to give the same word in any voice the same direction, on MLCommons'
+Multilingual Spoken Words (from Common Voice, not Speech Commands). It reads 1.5 s of
+audio as a 64-band log filterbank.
+
+Nested protocol only, exactly the layer probe's (the same folds, take speakers and
+draws, take placements, negatives, class-balanced logistic probe ``--C`` and read-out):
+for each ``--folds`` fold f, fold f is left out altogether, the probe is fitted on the
+takes (evaluation placement + ``--variants`` augmented ones) against every relaxed clip
+of the three training folds and read on fold f + 1: the share of the new word's clips
+above the threshold that lets through ``--fa`` of that fold's relaxed clips. Each clip is
+the central 1.5 s of the audio span the product's front end reads. Rows: the
+speech_embedding embedding pooled over time (max and mean, the layer probe's layer 19),
+the word network's embedding, both concatenated, and a score that trains nothing (the
+mean cosine similarity to the takes' evaluation placements, the engine's own use).
+A probe of the features, not the product.
+
+    pip install --no-deps EfficientWord-Net==1.0.5    # the network (101 MB wheel)
+    python bench/personalize_wordnet_probe.py --word stop
+
+writes bench/results/personalize_wordnet_probe_WORD.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import pathlib
+import sys
+import time
+
+import numpy as np
+import torch
+from personalize_layer_probe import (
+    LAST_LAYER,
+    add_probe_arguments,
+    pooled_layers,
+    probe_scores,
+    recall_at,
+    refuse_protocol,
+    take_spans,
+)
+from traj_cnn.datasets.speech_commands import SpeechCommandsFolder, load_waveforms
+from traj_cnn.runtime.embedding_feature import place_clip
+from traj_cnn.runtime.speech_embedding import load_wheel_front_end
+from traj_cnn.runtime.utterance_detector import DetectorConfig
+from traj_cnn.runtime.vocabulary import load_vocabulary
+from traj_cnn.training.embedding_training import EmbeddingTrainConfig, speaker_folds
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+WINDOW = 24_000  # the word network reads 1.5 s at 16 kHz
+MODEL_FILE = "models/resnet_50_arc/slim_93%_accuracy_72.7390%.onnx"
+
+
+class WordNetwork:
+    """EfficientWord-Net's resnet_50_arc through onnxruntime, on 1.5 s windows."""
+
+    def __init__(self, package_dir: pathlib.Path, threads: int) -> None:
+        import onnxruntime
+        from eff_word_net.audio_utils import logfbank
+
+        options = onnxruntime.SessionOptions()
+        options.intra_op_num_threads = threads
+        self._session = onnxruntime.InferenceSession(str(package_dir / MODEL_FILE), options,
+                                                     providers=["CPUExecutionProvider"])
+        self._input = self._session.get_inputs()[0].name
+        self._logfbank = logfbank
+
+    def embed(self, spans: list[np.ndarray]) -> np.ndarray:
+        """(clips, 2048) unit vectors, one per span (int16 scale), of its central 1.5 s."""
+        out = []
+        for span in spans:
+            audio = np.asarray(span, dtype=np.float64) / 32768.0
+            if audio.size >= WINDOW:
+                start = (audio.size - WINDOW) // 2
+                audio = audio[start:start + WINDOW]
+            else:
+                pad = WINDOW - audio.size
+                audio = np.pad(audio, (pad // 2, pad - pad // 2))
+            bank = self._logfbank(audio, samplerate=16000, winlen=0.025, winstep=0.01,
+                                  nfilt=64, nfft=512, preemph=0.0)
+            vector = self._session.run(None, {self._input: bank[None, None].astype(
+                np.float32)})[0][0]
+            out.append(vector / max(float(np.linalg.norm(vector)), 1e-9))
+        return np.stack(out)
+
+
+def main() -> int:
+    """Run the probe; 0 on success, 2 on bad arguments, missing data or network."""
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_probe_arguments(parser, draws=2)
+    parser.add_argument("--fa", type=float, nargs="+", default=[0.005, 0.01, 0.02],
+                        help="relaxed pass rates to read the recall at")
+    parser.add_argument("--C", type=float, default=0.01)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--out", type=pathlib.Path)
+    args = parser.parse_args()
+    problems = []
+    if any(not 0 < rate < 1 for rate in args.fa):
+        problems.append("--fa rates must lie in (0, 1)")
+    if args.C <= 0:
+        problems.append("--C must be > 0")
+    if args.k < 1 or args.draws < 1 or args.variants < 0 or args.cv_folds < 3:
+        problems.append("--k and --draws need >= 1, --variants >= 0, --cv-folds >= 3")
+    if args.threads < 1:
+        problems.append("--threads must be >= 1")
+    vocabulary = load_vocabulary()
+    if refuse_protocol(args, problems, vocabulary):
+        return 2
+    spec = importlib.util.find_spec("eff_word_net")
+    if spec is None or spec.origin is None:
+        print("the word network is not installed: pip install --no-deps "
+              "EfficientWord-Net==1.0.5", file=sys.stderr)
+        return 2
+    package_dir = pathlib.Path(spec.origin).parent
+    if not (package_dir / MODEL_FILE).is_file():
+        print(f"no {MODEL_FILE} in {package_dir}; reinstall EfficientWord-Net==1.0.5",
+              file=sys.stderr)
+        return 2
+    torch.set_num_threads(args.threads)
+    out_path = args.out or (ROOT / "bench" / "results"
+                            / f"personalize_wordnet_probe_{args.word}.json")
+    started = time.monotonic()
+    clips = list(SpeechCommandsFolder(args.data).split("all"))
+    words = np.array([c.word for c in clips])
+    folds = speaker_folds(clips, args.cv_folds, 0)
+    for fold in args.folds:  # enough speakers of the word for k takes, before any work
+        learn = (folds != fold) & (folds != (fold + 1) % args.cv_folds)
+        speakers = {clips[i].speaker for i in np.flatnonzero(learn & (words == args.word))}
+        if len(speakers) < args.k:
+            print(f"fold {fold}: {len(speakers)} speakers of {args.word!r} in its training "
+                  f"folds, fewer than --k {args.k}; lower --k or check --word",
+                  file=sys.stderr)
+            return 2
+    relaxed = np.array([w not in vocabulary and w != args.word for w in words])
+    front_end = load_wheel_front_end()
+    network = WordNetwork(package_dir, args.threads)
+    bank = SpeechCommandsFolder(args.data).background_noise()
+    frames = EmbeddingTrainConfig(data_dirs=[args.data], out_dir=pathlib.Path("unused")
+                                  ).embedding_frames
+    detector = DetectorConfig()
+    used = np.flatnonzero(relaxed | (words == args.word))
+    row_of = {int(c): j for j, c in enumerate(used)}
+    waves = load_waveforms([clips[i] for i in used]).astype(np.float64)
+    spans = [place_clip(w, frames, detector)[0] for w in waves]
+
+    def features(clip_spans: list[np.ndarray]) -> dict[str, np.ndarray]:
+        speech = pooled_layers(front_end, clip_spans, [LAST_LAYER])[LAST_LAYER]
+        word = network.embed(clip_spans)
+        return {"speech_embedding": speech, "word network": word,
+                "both": np.concatenate([speech, word], 1)}
+
+    every = features(spans)
+    print(f"embedded {len(spans)} clips in {time.monotonic() - started:.0f} s",
+          file=sys.stderr, flush=True)
+    names = [*every, "word network, mean cosine to the takes"]
+    scores: dict[str, list[dict]] = {}
+    passing_words: dict[str, dict[str, int]] = {}
+    rows = []
+    for fold in args.folds:
+        scored = (fold + 1) % args.cv_folds
+        learn = (folds != fold) & (folds != scored)
+        candidates = np.flatnonzero(learn & (words == args.word))
+        negatives = [row_of[int(i)] for i in np.flatnonzero(learn & relaxed)]
+        test_word = [row_of[int(i)] for i in np.flatnonzero((folds == scored)
+                                                            & (words == args.word))]
+        test_relaxed = [row_of[int(i)] for i in np.flatnonzero((folds == scored) & relaxed)]
+        for draw in range(args.draws):
+            chosen, take_audio = take_spans(clips, candidates, fold, draw, args, frames,
+                                            detector, bank)
+            takes = features(take_audio)
+            row = {"fold": fold, "scored_fold": scored, "draw": draw, "takes": len(chosen),
+                   "negatives": len(negatives), "test_word_clips": len(test_word),
+                   "test_relaxed_clips": len(test_relaxed), "recall": {}}
+            for name in names:
+                if name in every:
+                    word_scores, relaxed_scores = probe_scores(
+                        takes[name], every[name][negatives], every[name][test_word],
+                        every[name][test_relaxed], args.C)
+                else:  # the evaluation placements of the takes come first
+                    references = takes["word network"][:len(chosen)]
+                    word_scores = (every["word network"][test_word] @ references.T).mean(1)
+                    relaxed_scores = (every["word network"][test_relaxed]
+                                      @ references.T).mean(1)
+                for rate in args.fa:
+                    key = f"{name}, relaxed pass {rate}"
+                    value = recall_at(word_scores, relaxed_scores, rate)
+                    row["recall"][key] = value
+                    scores.setdefault(key, []).append({"recall": value,
+                                                       "clips": len(test_word)})
+                    passing = relaxed_scores > np.quantile(relaxed_scores, 1.0 - rate)
+                    counts = passing_words.setdefault(key, {})
+                    for i in np.flatnonzero(passing):
+                        relaxed_word = clips[used[test_relaxed[i]]].word
+                        counts[relaxed_word] = counts.get(relaxed_word, 0) + 1
+            rows.append(row)
+            shown = f"relaxed pass {args.fa[0]}"
+            print(f"fold {fold}->{scored} draw {draw} ({shown}): " + ", ".join(
+                f"{name} {row['recall'][f'{name}, {shown}']:.2f}" for name in names),
+                file=sys.stderr, flush=True)
+    pooled = {key: sum(v["recall"] * v["clips"] for v in values)
+              / sum(v["clips"] for v in values) for key, values in scores.items()}
+    result = {"command": "python bench/personalize_wordnet_probe.py " + " ".join(sys.argv[1:]),
+              "word": args.word, "k": args.k, "draws": args.draws, "variants": args.variants,
+              "fa": args.fa, "C": args.C, "nested": True, "network": MODEL_FILE,
+              "folds": rows, "pooled_recall": pooled,
+              "passing_relaxed_words": {key: dict(sorted(counts.items(), key=lambda kv: -kv[1]))
+                                        for key, counts in passing_words.items()},
+              "seconds": time.monotonic() - started}
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    out_path.write_text(json.dumps(result, indent=1) + "\n")
+    for key, value in pooled.items():
+        print(f"{key}: {value:.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
