@@ -93,6 +93,32 @@ class WordNetwork:
         return np.stack(out)
 
 
+def clip_features(front_end, network: WordNetwork,
+                  spans: list[np.ndarray]) -> dict[str, np.ndarray]:
+    """Each span's features by source: the speech_embedding embedding pooled over time
+    (max and mean, the layer probe's layer 19), the word network's embedding, and both."""
+    speech = pooled_layers(front_end, spans, [LAST_LAYER])[LAST_LAYER]
+    word = network.embed(spans)
+    return {"speech_embedding": speech, "word network": word,
+            "both": np.concatenate([speech, word], 1)}
+
+
+def find_network() -> pathlib.Path | None:
+    """The installed EfficientWord-Net package's folder, if its network file is there;
+    None (with the reason on stderr) if not."""
+    spec = importlib.util.find_spec("eff_word_net")
+    if spec is None or spec.origin is None:
+        print("the word network is not installed: pip install --no-deps "
+              "EfficientWord-Net==1.0.5", file=sys.stderr)
+        return None
+    package_dir = pathlib.Path(spec.origin).parent
+    if not (package_dir / MODEL_FILE).is_file():
+        print(f"no {MODEL_FILE} in {package_dir}; reinstall EfficientWord-Net==1.0.5",
+              file=sys.stderr)
+        return None
+    return package_dir
+
+
 def main() -> int:
     """Run the probe; 0 on success, 2 on bad arguments, missing data or network."""
     parser = argparse.ArgumentParser(description=__doc__,
@@ -116,15 +142,8 @@ def main() -> int:
     vocabulary = load_vocabulary()
     if refuse_protocol(args, problems, vocabulary):
         return 2
-    spec = importlib.util.find_spec("eff_word_net")
-    if spec is None or spec.origin is None:
-        print("the word network is not installed: pip install --no-deps "
-              "EfficientWord-Net==1.0.5", file=sys.stderr)
-        return 2
-    package_dir = pathlib.Path(spec.origin).parent
-    if not (package_dir / MODEL_FILE).is_file():
-        print(f"no {MODEL_FILE} in {package_dir}; reinstall EfficientWord-Net==1.0.5",
-              file=sys.stderr)
+    package_dir = find_network()
+    if package_dir is None:
         return 2
     torch.set_num_threads(args.threads)
     out_path = args.out or (ROOT / "bench" / "results"
@@ -153,13 +172,7 @@ def main() -> int:
     waves = load_waveforms([clips[i] for i in used]).astype(np.float64)
     spans = [place_clip(w, frames, detector)[0] for w in waves]
 
-    def features(clip_spans: list[np.ndarray]) -> dict[str, np.ndarray]:
-        speech = pooled_layers(front_end, clip_spans, [LAST_LAYER])[LAST_LAYER]
-        word = network.embed(clip_spans)
-        return {"speech_embedding": speech, "word network": word,
-                "both": np.concatenate([speech, word], 1)}
-
-    every = features(spans)
+    every = clip_features(front_end, network, spans)
     print(f"embedded {len(spans)} clips in {time.monotonic() - started:.0f} s",
           file=sys.stderr, flush=True)
     names = [*every, "word network, mean cosine to the takes"]
@@ -177,7 +190,7 @@ def main() -> int:
         for draw in range(args.draws):
             chosen, take_audio = take_spans(clips, candidates, fold, draw, args, frames,
                                             detector, bank)
-            takes = features(take_audio)
+            takes = clip_features(front_end, network, take_audio)
             row = {"fold": fold, "scored_fold": scored, "draw": draw, "takes": len(chosen),
                    "negatives": len(negatives), "test_word_clips": len(test_word),
                    "test_relaxed_clips": len(test_relaxed), "recall": {}}

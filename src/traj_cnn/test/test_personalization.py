@@ -12,6 +12,7 @@ import json
 import pathlib
 import subprocess
 import sys
+import types
 
 import numpy as np
 import pytest
@@ -739,7 +740,15 @@ def test_the_takes_augmentation_can_be_chosen_and_leaves_the_clean_placement(bas
     ("personalize_wordnet_probe", ["--threads", "0"], "--threads must be"),
     ("personalize_wordnet_probe", ["--folds", "5"], "--folds must lie"),
     ("personalize_wordnet_probe", ["--data", "{tmp}/nowhere"], "no data at"),
-    ("personalize_wordnet_probe", ["--word", "on"], "is already in the vocabulary")])
+    ("personalize_wordnet_probe", ["--word", "on"], "is already in the vocabulary"),
+    ("personalize_word_gate", ["--pass-rate", "0"], "--pass-rate must lie"),
+    ("personalize_word_gate", ["--C", "-1"], "--C must be"),
+    ("personalize_word_gate", ["--k", "0"], "--k and --draws"),
+    ("personalize_word_gate", ["--splits", "1"], "--splits must be"),
+    ("personalize_word_gate", ["--protocol", "peek"], "invalid choice"),
+    ("personalize_word_gate", ["--folds", "5"], "--folds must lie"),
+    ("personalize_word_gate", ["--data", "{tmp}/nowhere"], "no data at"),
+    ("personalize_word_gate", ["--word", "on"], "is already in the vocabulary")])
 def test_a_personalisation_bench_refuses_bad_arguments_before_any_work(
         tmp_path, monkeypatch, capsys, bench, flags, message):
     """Run in this process (its main() with the arguments), not as a subprocess: ~3 s of
@@ -762,12 +771,13 @@ def test_a_personalisation_bench_refuses_bad_arguments_before_any_work(
     assert not out.exists()
 
 
-def test_the_word_network_probe_says_how_to_install_a_missing_network(
-        tmp_path, monkeypatch, capsys):
+@pytest.mark.parametrize("bench", ["personalize_wordnet_probe", "personalize_word_gate"])
+def test_the_word_network_benches_say_how_to_install_a_missing_network(
+        tmp_path, monkeypatch, capsys, bench):
     _write(tmp_path, "stop", [np.zeros(16000)])
-    module = _bench_module("personalize_wordnet_probe", monkeypatch)
-    monkeypatch.setattr(module.importlib.util, "find_spec", lambda name: None)
-    monkeypatch.setattr(sys, "argv", ["personalize_wordnet_probe.py", "--data", str(tmp_path),
+    module = _bench_module(bench, monkeypatch)
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name: None)
+    monkeypatch.setattr(sys, "argv", [f"{bench}.py", "--data", str(tmp_path),
                                       "--out", str(tmp_path / "result.json")])
     threads = torch.get_num_threads()
     try:
@@ -776,6 +786,44 @@ def test_the_word_network_probe_says_how_to_install_a_missing_network(
         torch.set_num_threads(threads)
     assert "pip install --no-deps EfficientWord-Net==1.0.5" in capsys.readouterr().err
     assert not (tmp_path / "result.json").exists()
+
+
+def test_a_word_gate_passes_its_share_of_unseen_negatives_and_finds_the_word(monkeypatch):
+    """Many dimensions, few negatives, weak regularisation: the fit overfits its own
+    negatives (they pass far less often than asked), so only a threshold from the
+    cross-fitted scores lets through about the asked 5 % of negatives it never saw (one
+    from the fitted scores lets through 8-11 % here). The word's rows all pass."""
+    gate_bench = _bench_module("personalize_word_gate", monkeypatch)
+    rng = np.random.default_rng(0)
+    direction = rng.normal(size=200)
+    direction *= 6 / np.linalg.norm(direction)
+    positive = rng.normal(size=(60, 200)) + direction
+    negative, unseen = rng.normal(size=(500, 200)), rng.normal(size=(4000, 200))
+    gate, fitted_pass = gate_bench.fitted_gate(positive, negative, np.arange(500) % 5,
+                                               1.0, 0.05, 5)
+    word = rng.normal(size=(200, 200)) + direction
+    assert np.mean(gate.scores(word) > gate.threshold) > 0.95
+    assert 0.025 < np.mean(gate.scores(unseen) > gate.threshold) < 0.07
+    assert fitted_pass < 0.025
+
+
+def test_word_gate_features_are_cached_for_the_same_clips_only(tmp_path, monkeypatch):
+    gate_bench = _bench_module("personalize_word_gate", monkeypatch)
+    clips = [types.SimpleNamespace(path=pathlib.Path(f"w/{i}.wav")) for i in range(3)]
+    features = {"speech_embedding": np.ones((3, 2)), "word network": np.zeros((3, 4))}
+    calls = []
+
+    def compute():
+        calls.append(1)
+        return features | {"both": np.concatenate(list(features.values()), 1)}
+
+    cache = tmp_path / "features.npz"
+    first = gate_bench.cached_features(cache, clips, compute)
+    again = gate_bench.cached_features(cache, clips, compute)
+    assert len(calls) == 1 and again["both"].shape == (3, 6)
+    np.testing.assert_array_equal(again["both"], first["both"])
+    gate_bench.cached_features(cache, clips[:2] + clips[:1], compute)  # other clips
+    assert len(calls) == 2
 
 
 def _bench_module(name: str, monkeypatch):
