@@ -10,7 +10,9 @@ head fine-tuned (``personalization.personalize_head``). Scored on the held-out f
 the new word's gesture accuracy (all five fingers within 0.25), and the old words'
 command accuracy and false activations before and after. Time = checking + embedding the
 takes + fine-tuning, on this machine. Embedding maps of ../shared come from the shared
-cache (~/.cache/speech-hand/embeddings).
+cache (~/.cache/speech-hand/embeddings). ``--word-gate FEATURES`` adds stage 13's word
+gate (``personalize_word_gate.py``; needs EfficientWord-Net): where it fires on a scored
+clip, that clip's answer is the new word's trajectory instead of the head's.
 
     python bench/personalize_new_word.py --word yes --folds 0 1 --ks 5 10 20
 
@@ -28,14 +30,18 @@ import time
 
 import numpy as np
 import torch
+from personalize_layer_probe import take_spans
+from personalize_word_gate import cached_features, fitted_gate, speaker_groups
+from personalize_wordnet_probe import WordNetwork, clip_features, find_network
 from traj_cnn.datasets.augmentation import ChannelAugment
 from traj_cnn.datasets.speech_commands import SpeechCommandsFolder, load_waveforms
 from traj_cnn.errors import TrajCnnError
 from traj_cnn.runtime.checkpoint import Checkpoint
-from traj_cnn.runtime.embedding_feature import DEFAULT_AUGMENT
+from traj_cnn.runtime.embedding_feature import DEFAULT_AUGMENT, place_clip
 from traj_cnn.runtime.features import FeatureConfig
 from traj_cnn.runtime.normalisation import FeatureNormaliser
 from traj_cnn.runtime.speech_embedding import load_wheel_front_end
+from traj_cnn.runtime.utterance_detector import DetectorConfig
 from traj_cnn.runtime.vocabulary import Vocabulary, load_vocabulary
 from traj_cnn.training.embedding_training import (
     EmbeddingCache,
@@ -61,6 +67,7 @@ from traj_cnn.training.personalization import (
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 # PersonalizeConfig fields a flag may set (None: the config's default)
+GATE_SPLITS = 5  # speaker groups for the word gate's cross-fitted threshold
 TUNED = ("relaxed_weight", "hard_negatives", "ensemble", "additive", "synthetic_share",
          "bag_takes", "take_masking", "mask_replay", "take_mixup", "take_shift",
          "take_shift_scale", "take_shift_nearest", "take_extrapolate",
@@ -322,8 +329,25 @@ def main() -> int:
                              "takes): the ceiling k takes are measured against")
     parser.add_argument("--draws", type=int, default=1,
                         help="independent draws of the k takes (other speakers) per fold")
+    parser.add_argument("--word-gate", choices=("both", "word network"),
+                        help="also a word gate on these features (personalize_word_gate.py): "
+                             "where it fires the hand takes the new word's trajectory, "
+                             "elsewhere the personalised head answers")
+    parser.add_argument("--word-gate-pass-rate", type=float, default=0.0025,
+                        help="share of the gate's cross-fitted negative scores it lets through")
+    parser.add_argument("--word-gate-cache", type=pathlib.Path,
+                        help="an .npz of every clip's gate features (personalize_word_gate.py "
+                             "--cache writes the same)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    network_dir = None
+    if args.word_gate is not None:
+        if not 0 < args.word_gate_pass_rate < 1:
+            print("--word-gate-pass-rate must lie in (0, 1)", file=sys.stderr)
+            return 2
+        network_dir = find_network()
+        if network_dir is None:
+            return 2
     if args.take_vtlp is not None and not 0.5 <= args.take_vtlp[0] <= args.take_vtlp[1] <= 2:
         print("--take-vtlp LOW HIGH needs 0.5 <= LOW <= HIGH <= 2", file=sys.stderr)
         return 2
@@ -391,6 +415,18 @@ def main() -> int:
                                   epochs=args.base_epochs, progress=False,
                                   aux_weight=args.base_aux_weight,
                                   aux_classes=args.base_aux_classes)
+    gate_features = clip_speakers = None
+    if network_dir is not None:
+        gate_detector = DetectorConfig()
+        network = WordNetwork(network_dir, args.threads)
+
+        def every_clip() -> dict[str, np.ndarray]:
+            return clip_features(front_end, network, [
+                place_clip(w, config.embedding_frames, gate_detector)[0]
+                for w in load_waveforms(real.clips).astype(np.float64)])
+
+        gate_features = cached_features(args.word_gate_cache, real.clips, every_clip)
+        clip_speakers = np.array([c.speaker for c in real.clips])
     results = []
     for fold in args.folds:
         # --nested: fold ``fold`` is left out altogether (it is the one a final run
@@ -400,8 +436,10 @@ def main() -> int:
         usable = folds != fold if args.nested else np.ones(len(folds), dtype=bool)
         learn = usable & (folds != scored)
         train_index = np.flatnonzero(learn & (words != args.word))
-        test_old = real.subset(np.flatnonzero((folds == scored) & (words != args.word)))
-        test_new = real.subset(np.flatnonzero((folds == scored) & (words == args.word)))
+        test_old_index = np.flatnonzero((folds == scored) & (words != args.word))
+        test_new_index = np.flatnonzero((folds == scored) & (words == args.word))
+        test_old = real.subset(test_old_index)
+        test_new = real.subset(test_new_index)
         train_set = real.subset(train_index)
         started = time.monotonic()
         tag = f"nested{scored}-" if args.nested else ""
@@ -444,6 +482,9 @@ def main() -> int:
         # candidate takes: one clip per training-fold speaker of the new word; draw d
         # deals the speakers in its own random order
         candidates = np.flatnonzero(learn & (words == args.word))
+        if gate_features is not None:
+            gate_negatives = np.flatnonzero(learn & (words != args.word))
+            gate_groups = speaker_groups(clip_speakers[gate_negatives], fold, GATE_SPLITS)
         base_cmd = _counts(base_old, vocabulary)
         row = {"fold": fold, "scored_fold": scored, "base_training_seconds": base_seconds,
                "test_speakers": len({c.speaker for c in test_old.clips}),
@@ -490,15 +531,38 @@ def main() -> int:
                     synthetic=synthetic_takes.maps if synthetic_takes else None)
                 seconds = time.monotonic() - started
                 old_out = predict_maps(model, normaliser, crop(test_old.maps[0], frames))
-                old = report_for(old_out, test_old, vocabulary)
                 new = predict_maps(model, normaliser, crop(test_new.maps[0], frames))
-                new_ok = np.all(np.abs(new - target) <= 0.25, axis=1)
                 used = {c.speaker for c in chosen}
                 inner_new = [int(i) for i in candidates if real.clips[i].speaker not in used]
                 inner_new_out = predict_maps(model, normaliser, crop(real.maps[0, inner_new],
                                                                      frames))
-                inner_fa = _share(np.any(predict_maps(model, normaliser, inner_maps) > 0.5,
-                                         axis=1))
+                inner_out = predict_maps(model, normaliser, inner_maps)
+                gate_fired = None
+                if gate_features is not None:  # the gate's answer wins where it fires
+                    gate_chosen, take_audio = take_spans(
+                        real.clips, candidates, fold, draw,
+                        argparse.Namespace(k=k, variants=args.variants, word=args.word),
+                        frames, gate_detector, bank)
+                    if [c.path for c in gate_chosen] != [c.path for c in chosen]:
+                        raise RuntimeError("the gate's takes are not the head's")
+                    gate, _ = fitted_gate(
+                        clip_features(front_end, network, take_audio)[args.word_gate],
+                        gate_features[args.word_gate][gate_negatives], gate_groups, 0.01,
+                        args.word_gate_pass_rate, GATE_SPLITS)
+                    gate_fired = {}
+                    for name, outputs, index in (
+                            ("old", old_out, test_old_index), ("new", new, test_new_index),
+                            ("inner_new", inner_new_out, np.array(inner_new, dtype=int)),
+                            ("inner_relaxed", inner_out,
+                             train_index[np.array(inner_relaxed, dtype=int)])):
+                        if index.size:  # no inner relaxed clips when the replay has all
+                            fires = gate.scores(gate_features[args.word_gate][index]) \
+                                > gate.threshold
+                            outputs[fires] = target
+                            gate_fired[name] = int(fires.sum())
+                old = report_for(old_out, test_old, vocabulary)
+                new_ok = np.all(np.abs(new - target) <= 0.25, axis=1)
+                inner_fa = _share(np.any(inner_out > 0.5, axis=1))
                 counts = _counts(old, vocabulary)
                 entry = {
                     "draw": draw,
@@ -526,6 +590,7 @@ def main() -> int:
                     "inner_relaxed_clips": len(inner_relaxed),
                     "per_word_accuracy": {w: v["accuracy"] for w, v in
                                           old["per_word_accuracy"].items()},
+                    "word_gate_fired": gate_fired,
                     "seconds_total": seconds, "seconds_embedding_takes": takes.seconds,
                     "seconds_fine_tune": summary["fine_tune_seconds"],
                 }
@@ -600,7 +665,9 @@ def main() -> int:
            "take_voices": args.take_voices, "take_voice_clips": args.take_voice_clips,
            "take_voice_neighbours": args.take_voice_neighbours,
            "base_aux_weight": args.base_aux_weight, "base_aux_classes": args.base_aux_classes,
-           "threads": args.threads, "folds": results,
+           "threads": args.threads, "word_gate": args.word_gate,
+           "word_gate_pass_rate": args.word_gate_pass_rate if args.word_gate else None,
+           "folds": results,
            "summary": summary_k}
     write_result(args.out, out)
     return 0

@@ -102,6 +102,13 @@ def cached_features(cache: pathlib.Path | None, clips, compute) -> dict[str, np.
     return features
 
 
+def speaker_groups(speakers: np.ndarray, fold: int, splits: int) -> np.ndarray:
+    """Each row's speaker group 0..splits-1, speakers dealt in a fixed random order per fold."""
+    order = np.random.default_rng([fold, 41]).permutation(sorted(set(speakers)))
+    group_of = {speaker: i % splits for i, speaker in enumerate(order)}
+    return np.array([group_of[s] for s in speakers])
+
+
 def main() -> int:
     """Run the estimate; 0 on success, 2 on bad arguments, missing data or network."""
     parser = argparse.ArgumentParser(description=__doc__,
@@ -176,10 +183,7 @@ def main() -> int:
         learn, scored = learn_and_scored(fold)
         candidates = np.flatnonzero(learn & (words == args.word))
         negatives = np.flatnonzero(learn & (words != args.word))
-        # speaker groups of the negatives, dealt in a fixed random order per fold
-        order = np.random.default_rng([fold, 41]).permutation(sorted(set(speakers[negatives])))
-        group_of = {speaker: i % args.splits for i, speaker in enumerate(order)}
-        groups = np.array([group_of[s] for s in speakers[negatives]])
+        groups = speaker_groups(speakers[negatives], fold, args.splits)
         test = {"word": np.flatnonzero((folds == scored) & (words == args.word)),
                 "commands": np.flatnonzero((folds == scored) & command),
                 "relaxed": np.flatnonzero((folds == scored) & relaxed)}

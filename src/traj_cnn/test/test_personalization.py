@@ -741,6 +741,9 @@ def test_the_takes_augmentation_can_be_chosen_and_leaves_the_clean_placement(bas
     ("personalize_wordnet_probe", ["--folds", "5"], "--folds must lie"),
     ("personalize_wordnet_probe", ["--data", "{tmp}/nowhere"], "no data at"),
     ("personalize_wordnet_probe", ["--word", "on"], "is already in the vocabulary"),
+    ("personalize_new_word", ["--word-gate", "both", "--word-gate-pass-rate", "1"],
+     "--word-gate-pass-rate must lie"),
+    ("personalize_new_word", ["--word-gate", "all"], "invalid choice"),
     ("personalize_word_gate", ["--pass-rate", "0"], "--pass-rate must lie"),
     ("personalize_word_gate", ["--C", "-1"], "--C must be"),
     ("personalize_word_gate", ["--k", "0"], "--k and --draws"),
@@ -771,13 +774,15 @@ def test_a_personalisation_bench_refuses_bad_arguments_before_any_work(
     assert not out.exists()
 
 
-@pytest.mark.parametrize("bench", ["personalize_wordnet_probe", "personalize_word_gate"])
+@pytest.mark.parametrize(("bench", "flags"), [
+    ("personalize_wordnet_probe", []), ("personalize_word_gate", []),
+    ("personalize_new_word", ["--word-gate", "both"])])
 def test_the_word_network_benches_say_how_to_install_a_missing_network(
-        tmp_path, monkeypatch, capsys, bench):
+        tmp_path, monkeypatch, capsys, bench, flags):
     _write(tmp_path, "stop", [np.zeros(16000)])
     module = _bench_module(bench, monkeypatch)
     monkeypatch.setattr(importlib.util, "find_spec", lambda name: None)
-    monkeypatch.setattr(sys, "argv", [f"{bench}.py", "--data", str(tmp_path),
+    monkeypatch.setattr(sys, "argv", [f"{bench}.py", *flags, "--data", str(tmp_path),
                                       "--out", str(tmp_path / "result.json")])
     threads = torch.get_num_threads()
     try:
