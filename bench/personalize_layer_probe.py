@@ -122,10 +122,72 @@ def refuse_protocol(args: argparse.Namespace, problems: list[str], vocabulary) -
     return True
 
 
+def protocol_clips(args: argparse.Namespace, scored_of=None):
+    """Every clip of ``args.data``, their words and speaker folds, or None (said on
+    stderr) when some fold's learn folds hold fewer than ``args.k`` speakers of the word:
+    checked before any work. ``scored_of(fold)`` is the fold a run scores (default the
+    next one: the nested protocol); the learn folds are the others but ``fold``."""
+    clips = list(SpeechCommandsFolder(args.data).split("all"))
+    words = np.array([c.word for c in clips])
+    folds = speaker_folds(clips, args.cv_folds, 0)
+    for fold in args.folds:
+        scored = (fold + 1) % args.cv_folds if scored_of is None else scored_of(fold)
+        learn = (folds != fold) & (folds != scored)
+        speakers = {clips[i].speaker for i in np.flatnonzero(learn & (words == args.word))}
+        if len(speakers) < args.k:
+            print(f"fold {fold}: {len(speakers)} speakers of {args.word!r} in its training "
+                  f"folds, fewer than --k {args.k}; lower --k or check --word",
+                  file=sys.stderr)
+            return None
+    return clips, words, folds
+
+
+def placement_inputs(args: argparse.Namespace) -> tuple:
+    """The front end, the background noise bank, the embedding frames and the detector
+    settings that place a clip as the product and ``personalize_new_word.py`` do."""
+    frames = EmbeddingTrainConfig(data_dirs=[args.data], out_dir=pathlib.Path("unused")
+                                  ).embedding_frames
+    return (load_wheel_front_end(), SpeechCommandsFolder(args.data).background_noise(),
+            frames, DetectorConfig())
+
+
 def recall_at(scores_word: np.ndarray, scores_relaxed: np.ndarray, rate: float) -> float:
     """Share of the word's scores above the threshold that ``rate`` of relaxed ones pass."""
     threshold = np.quantile(scores_relaxed, 1.0 - rate)
     return float(np.mean(scores_word > threshold))
+
+
+def nested_rows(fold: int, args: argparse.Namespace, folds: np.ndarray, words: np.ndarray,
+                relaxed: np.ndarray, row_of: dict[int, int]) -> tuple:
+    """Outer fold ``fold``'s scored fold (the next one), its take candidates (clip indices
+    of the new word in the learn folds) and the feature rows (``row_of`` a clip's row) of
+    the learn folds' relaxed clips and of the scored fold's new-word and relaxed clips."""
+    scored = (fold + 1) % args.cv_folds
+    learn = (folds != fold) & (folds != scored)
+    candidates = np.flatnonzero(learn & (words == args.word))
+    negatives = [row_of[int(i)] for i in np.flatnonzero(learn & relaxed)]
+    test_word = [row_of[int(i)] for i in np.flatnonzero((folds == scored)
+                                                        & (words == args.word))]
+    test_relaxed = [row_of[int(i)] for i in np.flatnonzero((folds == scored) & relaxed)]
+    return scored, candidates, negatives, test_word, test_relaxed
+
+
+def write_probe_result(out_path: pathlib.Path, script: str, settings: dict, rows: list,
+                       scores: dict[str, list[dict]], passing_words: dict[str, dict[str, int]],
+                       started: float) -> None:
+    """Write a probe's JSON (its command, ``settings``, per-fold ``rows``, the recalls of
+    ``scores`` pooled over clips, the relaxed words that passed) and print the pooled."""
+    pooled = {key: sum(v["recall"] * v["clips"] for v in values)
+              / sum(v["clips"] for v in values) for key, values in scores.items()}
+    result = {"command": f"python bench/{script} " + " ".join(sys.argv[1:]), **settings,
+              "folds": rows, "pooled_recall": pooled,
+              "passing_relaxed_words": {key: dict(sorted(counts.items(), key=lambda kv: -kv[1]))
+                                        for key, counts in passing_words.items()},
+              "seconds": time.monotonic() - started}
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    out_path.write_text(json.dumps(result, indent=1) + "\n")
+    for key, value in pooled.items():
+        print(f"{key}: {value:.3f}")
 
 
 def main() -> int:
@@ -157,23 +219,12 @@ def main() -> int:
     torch.set_num_threads(args.threads)
     out_path = args.out or ROOT / "bench" / "results" / f"personalize_layer_probe_{args.word}.json"
     started = time.monotonic()
-    clips = list(SpeechCommandsFolder(args.data).split("all"))
-    words = np.array([c.word for c in clips])
-    folds = speaker_folds(clips, args.cv_folds, 0)
-    for fold in args.folds:  # enough speakers of the word for k takes, before any work
-        learn = (folds != fold) & (folds != (fold + 1) % args.cv_folds)
-        speakers = {clips[i].speaker for i in np.flatnonzero(learn & (words == args.word))}
-        if len(speakers) < args.k:
-            print(f"fold {fold}: {len(speakers)} speakers of {args.word!r} in its training "
-                  f"folds, fewer than --k {args.k}; lower --k or check --word",
-                  file=sys.stderr)
-            return 2
+    loaded = protocol_clips(args)
+    if loaded is None:
+        return 2
+    clips, words, folds = loaded
     relaxed = np.array([w not in vocabulary and w != args.word for w in words])
-    front_end = load_wheel_front_end()
-    bank = SpeechCommandsFolder(args.data).background_noise()
-    frames = EmbeddingTrainConfig(data_dirs=[args.data], out_dir=pathlib.Path("unused")
-                                  ).embedding_frames
-    detector = DetectorConfig()
+    front_end, bank, frames, detector = placement_inputs(args)
     used = np.flatnonzero(relaxed | (words == args.word))
     row_of = {int(c): j for j, c in enumerate(used)}
     waves = load_waveforms([clips[i] for i in used]).astype(np.float64)
@@ -183,13 +234,8 @@ def main() -> int:
     passing_words: dict[str, dict[str, int]] = {}  # the last layer's, first --C
     rows = []
     for fold in args.folds:
-        scored = (fold + 1) % args.cv_folds
-        learn = (folds != fold) & (folds != scored)
-        candidates = np.flatnonzero(learn & (words == args.word))
-        negatives = [row_of[int(i)] for i in np.flatnonzero(learn & relaxed)]
-        test_word = [row_of[int(i)] for i in np.flatnonzero((folds == scored)
-                                                            & (words == args.word))]
-        test_relaxed = [row_of[int(i)] for i in np.flatnonzero((folds == scored) & relaxed)]
+        scored, candidates, negatives, test_word, test_relaxed = nested_rows(
+            fold, args, folds, words, relaxed, row_of)
         for draw in range(args.draws):
             chosen, spans = take_spans(clips, candidates, fold, draw, args, frames, detector,
                                        bank)
@@ -220,19 +266,10 @@ def main() -> int:
             print(f"fold {fold}->{scored} draw {draw} ({shown}): " + ", ".join(
                 f"layer {layer} {row['recall'][f'layer {layer}, {shown}']:.2f}"
                 for layer in args.layers), file=sys.stderr, flush=True)
-    pooled = {key: sum(v["recall"] * v["clips"] for v in values)
-              / sum(v["clips"] for v in values) for key, values in scores.items()}
-    result = {"command": "python bench/personalize_layer_probe.py " + " ".join(sys.argv[1:]),
-              "word": args.word, "k": args.k, "draws": args.draws, "variants": args.variants,
-              "layers": args.layers, "fa": args.fa, "C": args.C, "nested": True,
-              "folds": rows, "pooled_recall": pooled,
-              "passing_relaxed_words": {key: dict(sorted(counts.items(), key=lambda kv: -kv[1]))
-                                        for key, counts in passing_words.items()},
-              "seconds": time.monotonic() - started}
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    out_path.write_text(json.dumps(result, indent=1) + "\n")
-    for key, value in pooled.items():
-        print(f"{key}: {value:.3f}")
+    write_probe_result(out_path, "personalize_layer_probe.py",
+                       {"word": args.word, "k": args.k, "draws": args.draws,
+                        "variants": args.variants, "layers": args.layers, "fa": args.fa,
+                        "C": args.C, "nested": True}, rows, scores, passing_words, started)
     return 0
 
 

@@ -39,14 +39,17 @@ import time
 
 import numpy as np
 import torch
-from personalize_layer_probe import add_probe_arguments, refuse_protocol, take_spans
+from personalize_layer_probe import (
+    add_probe_arguments,
+    placement_inputs,
+    protocol_clips,
+    refuse_protocol,
+    take_spans,
+)
 from personalize_wordnet_probe import WordNetwork, clip_features, find_network
-from traj_cnn.datasets.speech_commands import SpeechCommandsFolder, load_waveforms
+from traj_cnn.datasets.speech_commands import load_waveforms
 from traj_cnn.runtime.embedding_feature import place_clip
-from traj_cnn.runtime.speech_embedding import load_wheel_front_end
-from traj_cnn.runtime.utterance_detector import DetectorConfig
 from traj_cnn.runtime.vocabulary import load_vocabulary
-from traj_cnn.training.embedding_training import EmbeddingTrainConfig, speaker_folds
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 FEATURES = ("word network", "both", "speech_embedding")
@@ -144,32 +147,23 @@ def main() -> int:
     out_path = args.out or (ROOT / "bench" / "results"
                             / f"personalize_word_gate_{args.word}_{args.protocol}.json")
     started = time.monotonic()
-    clips = list(SpeechCommandsFolder(args.data).split("all"))
-    words = np.array([c.word for c in clips])
-    speakers = np.array([c.speaker for c in clips])
-    folds = speaker_folds(clips, args.cv_folds, 0)
     nested = args.protocol == "nested"
 
-    def learn_and_scored(fold: int) -> tuple[np.ndarray, int]:
-        scored = (fold + 1) % args.cv_folds if nested else fold
-        return (folds != fold) & (folds != scored), scored
+    def scored_of(fold: int) -> int:
+        return (fold + 1) % args.cv_folds if nested else fold
 
-    for fold in args.folds:  # enough speakers of the word for k takes, before any work
-        learn, _ = learn_and_scored(fold)
-        found = set(speakers[learn & (words == args.word)])
-        if len(found) < args.k:
-            print(f"fold {fold}: {len(found)} speakers of {args.word!r} in its training "
-                  f"folds, fewer than --k {args.k}; lower --k or check --word",
-                  file=sys.stderr)
-            return 2
+    loaded = protocol_clips(args, scored_of)
+    if loaded is None:
+        return 2
+    clips, words, folds = loaded
+    speakers = np.array([c.speaker for c in clips])
+
+    def learn_and_scored(fold: int) -> tuple[np.ndarray, int]:
+        return (folds != fold) & (folds != scored_of(fold)), scored_of(fold)
     command = np.array([w in vocabulary for w in words])
     relaxed = ~command & (words != args.word)
-    front_end = load_wheel_front_end()
+    front_end, bank, frames, detector = placement_inputs(args)
     network = WordNetwork(package_dir, args.threads)
-    bank = SpeechCommandsFolder(args.data).background_noise()
-    frames = EmbeddingTrainConfig(data_dirs=[args.data], out_dir=pathlib.Path("unused")
-                                  ).embedding_frames
-    detector = DetectorConfig()
     every = cached_features(args.cache, clips, lambda: clip_features(
         front_end, network, [place_clip(w, frames, detector)[0]
                              for w in load_waveforms(clips).astype(np.float64)]))

@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
-import json
 import pathlib
 import sys
 import time
@@ -42,18 +41,19 @@ import torch
 from personalize_layer_probe import (
     LAST_LAYER,
     add_probe_arguments,
+    nested_rows,
+    placement_inputs,
     pooled_layers,
     probe_scores,
+    protocol_clips,
     recall_at,
     refuse_protocol,
     take_spans,
+    write_probe_result,
 )
-from traj_cnn.datasets.speech_commands import SpeechCommandsFolder, load_waveforms
+from traj_cnn.datasets.speech_commands import load_waveforms
 from traj_cnn.runtime.embedding_feature import place_clip
-from traj_cnn.runtime.speech_embedding import load_wheel_front_end
-from traj_cnn.runtime.utterance_detector import DetectorConfig
 from traj_cnn.runtime.vocabulary import load_vocabulary
-from traj_cnn.training.embedding_training import EmbeddingTrainConfig, speaker_folds
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 WINDOW = 24_000  # the word network reads 1.5 s at 16 kHz
@@ -149,24 +149,13 @@ def main() -> int:
     out_path = args.out or (ROOT / "bench" / "results"
                             / f"personalize_wordnet_probe_{args.word}.json")
     started = time.monotonic()
-    clips = list(SpeechCommandsFolder(args.data).split("all"))
-    words = np.array([c.word for c in clips])
-    folds = speaker_folds(clips, args.cv_folds, 0)
-    for fold in args.folds:  # enough speakers of the word for k takes, before any work
-        learn = (folds != fold) & (folds != (fold + 1) % args.cv_folds)
-        speakers = {clips[i].speaker for i in np.flatnonzero(learn & (words == args.word))}
-        if len(speakers) < args.k:
-            print(f"fold {fold}: {len(speakers)} speakers of {args.word!r} in its training "
-                  f"folds, fewer than --k {args.k}; lower --k or check --word",
-                  file=sys.stderr)
-            return 2
+    loaded = protocol_clips(args)
+    if loaded is None:
+        return 2
+    clips, words, folds = loaded
     relaxed = np.array([w not in vocabulary and w != args.word for w in words])
-    front_end = load_wheel_front_end()
+    front_end, bank, frames, detector = placement_inputs(args)
     network = WordNetwork(package_dir, args.threads)
-    bank = SpeechCommandsFolder(args.data).background_noise()
-    frames = EmbeddingTrainConfig(data_dirs=[args.data], out_dir=pathlib.Path("unused")
-                                  ).embedding_frames
-    detector = DetectorConfig()
     used = np.flatnonzero(relaxed | (words == args.word))
     row_of = {int(c): j for j, c in enumerate(used)}
     waves = load_waveforms([clips[i] for i in used]).astype(np.float64)
@@ -180,13 +169,8 @@ def main() -> int:
     passing_words: dict[str, dict[str, int]] = {}
     rows = []
     for fold in args.folds:
-        scored = (fold + 1) % args.cv_folds
-        learn = (folds != fold) & (folds != scored)
-        candidates = np.flatnonzero(learn & (words == args.word))
-        negatives = [row_of[int(i)] for i in np.flatnonzero(learn & relaxed)]
-        test_word = [row_of[int(i)] for i in np.flatnonzero((folds == scored)
-                                                            & (words == args.word))]
-        test_relaxed = [row_of[int(i)] for i in np.flatnonzero((folds == scored) & relaxed)]
+        scored, candidates, negatives, test_word, test_relaxed = nested_rows(
+            fold, args, folds, words, relaxed, row_of)
         for draw in range(args.draws):
             chosen, take_audio = take_spans(clips, candidates, fold, draw, args, frames,
                                             detector, bank)
@@ -220,19 +204,10 @@ def main() -> int:
             print(f"fold {fold}->{scored} draw {draw} ({shown}): " + ", ".join(
                 f"{name} {row['recall'][f'{name}, {shown}']:.2f}" for name in names),
                 file=sys.stderr, flush=True)
-    pooled = {key: sum(v["recall"] * v["clips"] for v in values)
-              / sum(v["clips"] for v in values) for key, values in scores.items()}
-    result = {"command": "python bench/personalize_wordnet_probe.py " + " ".join(sys.argv[1:]),
-              "word": args.word, "k": args.k, "draws": args.draws, "variants": args.variants,
-              "fa": args.fa, "C": args.C, "nested": True, "network": MODEL_FILE,
-              "folds": rows, "pooled_recall": pooled,
-              "passing_relaxed_words": {key: dict(sorted(counts.items(), key=lambda kv: -kv[1]))
-                                        for key, counts in passing_words.items()},
-              "seconds": time.monotonic() - started}
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    out_path.write_text(json.dumps(result, indent=1) + "\n")
-    for key, value in pooled.items():
-        print(f"{key}: {value:.3f}")
+    write_probe_result(out_path, "personalize_wordnet_probe.py",
+                       {"word": args.word, "k": args.k, "draws": args.draws,
+                        "variants": args.variants, "fa": args.fa, "C": args.C, "nested": True,
+                        "network": MODEL_FILE}, rows, scores, passing_words, started)
     return 0
 
 
