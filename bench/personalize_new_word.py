@@ -66,8 +66,8 @@ from traj_cnn.training.personalization import (
 )
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-# PersonalizeConfig fields a flag may set (None: the config's default)
 GATE_SPLITS = 5  # speaker groups for the word gate's cross-fitted threshold
+# PersonalizeConfig fields a flag may set (None: the config's default)
 TUNED = ("relaxed_weight", "hard_negatives", "ensemble", "additive", "synthetic_share",
          "bag_takes", "take_masking", "mask_replay", "take_mixup", "take_shift",
          "take_shift_scale", "take_shift_nearest", "take_extrapolate",
