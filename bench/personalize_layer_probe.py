@@ -78,19 +78,31 @@ def take_spans(clips, candidates: np.ndarray, fold: int, draw: int,
     return chosen, spans
 
 
+class Gate:
+    """A class-balanced logistic regression fitted on ``positive`` against ``negative``
+    rows (standardised by the negatives), and a threshold (none until one is set)."""
+
+    def __init__(self, positive: np.ndarray, negative: np.ndarray, c: float) -> None:
+        from sklearn.linear_model import LogisticRegression
+
+        self.mean, self.scale = negative.mean(0), negative.std(0) + 1e-3
+        x = (np.concatenate([positive, negative]) - self.mean) / self.scale
+        y = np.r_[np.ones(len(positive)), np.zeros(len(negative))]
+        self._model = LogisticRegression(C=c, max_iter=3000, class_weight="balanced")
+        self._model.fit(x, y)
+        self.threshold = float("inf")
+
+    def scores(self, rows: np.ndarray) -> np.ndarray:
+        """The logistic's decision values of ``rows``."""
+        return self._model.decision_function((rows - self.mean) / self.scale)
+
+
 def probe_scores(positive: np.ndarray, negative: np.ndarray, word: np.ndarray,
                  relaxed: np.ndarray, c: float) -> tuple[np.ndarray, np.ndarray]:
-    """A class-balanced logistic probe fitted on ``positive`` against ``negative`` rows
-    (standardised by the negatives), and its scores of the ``word`` and ``relaxed`` rows."""
-    from sklearn.linear_model import LogisticRegression
-
-    mean, scale = negative.mean(0), negative.std(0) + 1e-3
-    x = (np.concatenate([positive, negative]) - mean) / scale
-    y = np.r_[np.ones(len(positive)), np.zeros(len(negative))]
-    probe = LogisticRegression(C=c, max_iter=3000, class_weight="balanced")
-    probe.fit(x, y)
-    return (probe.decision_function((word - mean) / scale),
-            probe.decision_function((relaxed - mean) / scale))
+    """A probe (``Gate``) fitted on ``positive`` against ``negative`` rows, and its scores
+    of the ``word`` and ``relaxed`` rows."""
+    probe = Gate(positive, negative, c)
+    return probe.scores(word), probe.scores(relaxed)
 
 
 def add_probe_arguments(parser: argparse.ArgumentParser, draws: int) -> None:

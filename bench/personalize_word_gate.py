@@ -40,6 +40,7 @@ import time
 import numpy as np
 import torch
 from personalize_layer_probe import (
+    Gate,
     add_probe_arguments,
     placement_inputs,
     protocol_clips,
@@ -53,24 +54,6 @@ from traj_cnn.runtime.vocabulary import load_vocabulary
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 FEATURES = ("word network", "both", "speech_embedding")
-
-
-class Gate:
-    """A class-balanced logistic regression on standardised features and a threshold."""
-
-    def __init__(self, positive: np.ndarray, negative: np.ndarray, c: float) -> None:
-        from sklearn.linear_model import LogisticRegression
-
-        self.mean, self.scale = negative.mean(0), negative.std(0) + 1e-3
-        x = (np.concatenate([positive, negative]) - self.mean) / self.scale
-        y = np.r_[np.ones(len(positive)), np.zeros(len(negative))]
-        self._model = LogisticRegression(C=c, max_iter=3000, class_weight="balanced")
-        self._model.fit(x, y)
-        self.threshold = float("inf")
-
-    def scores(self, rows: np.ndarray) -> np.ndarray:
-        """The logistic's decision values of ``rows``."""
-        return self._model.decision_function((rows - self.mean) / self.scale)
 
 
 def fitted_gate(positive: np.ndarray, negative: np.ndarray, groups: np.ndarray, c: float,
