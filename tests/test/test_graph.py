@@ -38,6 +38,7 @@ GAP_S = 3.0
 REACH_S = 2.5
 TOLERANCE = 0.05  # fingers vs the published trajectory (the control loop's job)
 GESTURE = 0.25  # published trajectory vs the vocabulary gesture (gesture accuracy)
+WATCHDOG_S = 1.0  # sensor and command watchdogs in the every-word test (defaults 0.2 s)
 MODEL = os.environ.get("SPEECH_HAND_TEST_MODEL", "")
 
 
@@ -81,6 +82,13 @@ def position_at(rec, t):
     return np.array(before[-1]) if before else None
 
 
+def watchdog_counters(rec):
+    """How often the two watchdogs fired, for a failure message."""
+    return {"hand_driver.safe_state_entries":
+            rec.diagnostics.get("hand_driver", {}).get("safe_state_entries"),
+            "hand_sim.stale_events": rec.diagnostics.get("hand_sim", {}).get("stale_events")}
+
+
 def all_values_in_range(rec):
     trajectories = [v for _, d in rec.trajectories for v in d]
     positions = [v for _, p in rec.joint_states for v in p]
@@ -93,7 +101,12 @@ def test_every_vocabulary_word_moves_the_simulated_hand_to_its_gesture(every_wor
                                                                       tmp_path):
     wav, spoken, duration_s = every_word_file
     vocab = load_vocabulary()
-    with GraphSession(overrides(wav), out=open(tmp_path / "graph.log", "w")) as session:
+    # This test is about gestures and holds, not the watchdogs: on a loaded 2-core machine
+    # a process can be descheduled for more than their 0.2 s, which dips the held hand
+    # (the fault tests and the nodes' own tests cover the watchdogs at their defaults).
+    ovr = overrides(wav, hand_driver={"measurement_timeout_s": WATCHDOG_S},
+                    hand_sim={"command_timeout_s": WATCHDOG_S})
+    with GraphSession(ovr, out=open(tmp_path / "graph.log", "w")) as session:
         assert session.start(), (tmp_path / "graph.log").read_text()
         rec = session.monitor.rec
         assert session.monitor.wait_until(lambda r: r.first_audio_stamp_s is not None, 60)
@@ -113,7 +126,9 @@ def test_every_vocabulary_word_moves_the_simulated_hand_to_its_gesture(every_wor
                 f"trajectory {published.round(2)}")
             if i + 1 < len(spoken):  # it holds until the next word
                 later = position_at(rec, until)
-                assert np.max(np.abs(later - published)) <= TOLERANCE
+                assert np.max(np.abs(later - published)) <= TOLERANCE, (
+                    f"'{word.word}': fingers at {later.round(3)} at the next onset, holding "
+                    f"{published.round(3)}; watchdogs: {watchdog_counters(rec)}")
         # One decision per word: silence between words publishes nothing.
         assert len(rec.events) == len(spoken), [e.decision for _, e in rec.events]
         assert all_values_in_range(rec)
