@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import pathlib
 import sys
 import time
@@ -31,7 +32,7 @@ import time
 import numpy as np
 import torch
 from personalize_layer_probe import take_spans
-from personalize_word_gate import cached_features, fitted_gate, speaker_groups
+from personalize_word_gate import cached_features, fitted_gate, speaker_groups, take_recall
 from personalize_wordnet_probe import WordNetwork, clip_features, find_network
 from traj_cnn.datasets.augmentation import ChannelAugment
 from traj_cnn.datasets.speech_commands import SpeechCommandsFolder, load_waveforms
@@ -67,6 +68,7 @@ from traj_cnn.training.personalization import (
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 GATE_SPLITS = 5  # speaker groups for the word gate's cross-fitted threshold
+CHOICE_RECALLS = (0.9, 1.0)  # stage 14: the gate where its take recall reaches this
 # PersonalizeConfig fields a flag may set (None: the config's default)
 TUNED = ("relaxed_weight", "hard_negatives", "ensemble", "additive", "synthetic_share",
          "bag_takes", "take_masking", "mask_replay", "take_mixup", "take_shift",
@@ -86,6 +88,35 @@ def _counts(report: dict, vocabulary: Vocabulary) -> dict[str, int]:
     false = round((report["false_activation_rate"] or 0.0) * relaxed)
     return {"commands": commands, "commands_right": right, "relaxed": relaxed,
             "false_activations": false}
+
+
+def _gate_on_base(gate, features: np.ndarray, old_out: np.ndarray, new_out: np.ndarray,
+                  old_index: np.ndarray, new_index: np.ndarray, test_old, vocabulary,
+                  target: np.ndarray, base_old: dict) -> dict:
+    """Stage 14's other arm: the base head, not widened, with the word gate's trajectory
+    wherever the gate fires; exact counts on the scored fold (``*_out`` are overwritten)."""
+    old_out[gate.scores(features[old_index]) > gate.threshold] = target
+    new_out[gate.scores(features[new_index]) > gate.threshold] = target
+    old = report_for(old_out, test_old, vocabulary)
+    counts = _counts(old, vocabulary)
+    new_ok = np.all(np.abs(new_out - target) <= 0.25, axis=1)
+    return {"new_word_right": int(new_ok.sum()), "commands_right": counts["commands_right"],
+            "false_activations": counts["false_activations"],
+            "command_accuracy_change": old["command_accuracy"] - base_old["command_accuracy"],
+            "false_activation_change": old["false_activation_rate"]
+            - base_old["false_activation_rate"]}
+
+
+def _pooled_choice(chosen: list[dict], new_clips: int, commands: int, relaxed: int,
+                   base_right: float, base_false: float) -> dict:
+    """Stage 14's pooled figures when each personalisation used the arm in ``chosen``
+    (an entry's own counts or its ``word_gate_on_base`` counts)."""
+    return {"personalisations_gated": sum("take_recall" in e for e in chosen),
+            "new_word_accuracy": sum(e["new_word_right"] for e in chosen) / new_clips,
+            "command_change_points": 100.0 * (sum(e["commands_right"] for e in chosen)
+                                              - base_right) / commands,
+            "false_activation_change_points": 100.0 * (
+                sum(e["false_activations"] for e in chosen) - base_false) / relaxed}
 
 
 def _share(hits: np.ndarray) -> float | None:
@@ -335,12 +366,19 @@ def main() -> int:
                              "elsewhere the personalised head answers")
     parser.add_argument("--word-gate-pass-rate", type=float, default=0.0025,
                         help="share of the gate's cross-fitted negative scores it lets through")
+    parser.add_argument("--word-gate-choice", action="store_true",
+                        help="stage 14: instead of the union, also score the gate on the "
+                             "base (not widened) head and the gate's leave-one-take-out "
+                             "recall, for a per-personalisation choice between the two")
     parser.add_argument("--word-gate-cache", type=pathlib.Path,
                         help="an .npz of every clip's gate features (personalize_word_gate.py "
                              "--cache writes the same)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     network_dir = None
+    if args.word_gate_choice and args.word_gate is None:
+        print("--word-gate-choice needs --word-gate", file=sys.stderr)
+        return 2
     if args.word_gate is not None:
         if not 0 < args.word_gate_pass_rate < 1:
             print("--word-gate-pass-rate must lie in (0, 1)", file=sys.stderr)
@@ -537,7 +575,7 @@ def main() -> int:
                 inner_new_out = predict_maps(model, normaliser, crop(real.maps[0, inner_new],
                                                                      frames))
                 inner_out = predict_maps(model, normaliser, inner_maps)
-                gate_fired = None
+                gate_fired = gate_alone = None
                 if gate_features is not None:  # the gate's answer wins where it fires
                     gate_chosen, take_audio = take_spans(
                         real.clips, candidates, fold, draw,
@@ -545,12 +583,20 @@ def main() -> int:
                         frames, gate_detector, bank)
                     if [c.path for c in gate_chosen] != [c.path for c in chosen]:
                         raise RuntimeError("the gate's takes are not the head's")
+                    take_rows = clip_features(front_end, network, take_audio)[args.word_gate]
                     gate, _ = fitted_gate(
-                        clip_features(front_end, network, take_audio)[args.word_gate],
-                        gate_features[args.word_gate][gate_negatives], gate_groups, 0.01,
-                        args.word_gate_pass_rate, GATE_SPLITS)
+                        take_rows, gate_features[args.word_gate][gate_negatives], gate_groups,
+                        0.01, args.word_gate_pass_rate, GATE_SPLITS)
                     gate_fired = {}
-                    for name, outputs, index in (
+                    if args.word_gate_choice:  # the head stays as trained; the gate on the base
+                        gate_alone = _gate_on_base(
+                            gate, gate_features[args.word_gate], old_base_out.copy(),
+                            base_new.copy(), test_old_index, test_new_index, test_old,
+                            vocabulary, target, base_old)
+                        gate_alone["take_recall"] = take_recall(
+                            take_rows, k, gate_features[args.word_gate][gate_negatives],
+                            gate_groups, 0.01, args.word_gate_pass_rate, GATE_SPLITS)
+                    for name, outputs, index in () if args.word_gate_choice else (
                             ("old", old_out, test_old_index), ("new", new, test_new_index),
                             ("inner_new", inner_new_out, np.array(inner_new, dtype=int)),
                             ("inner_relaxed", inner_out,
@@ -591,6 +637,7 @@ def main() -> int:
                     "per_word_accuracy": {w: v["accuracy"] for w, v in
                                           old["per_word_accuracy"].items()},
                     "word_gate_fired": gate_fired,
+                    "word_gate_on_base": gate_alone,
                     "seconds_total": seconds, "seconds_embedding_takes": takes.seconds,
                     "seconds_fine_tune": summary["fine_tune_seconds"],
                 }
@@ -636,6 +683,18 @@ def main() -> int:
             "mean_seconds_total": float(np.mean([e["seconds_total"] for _, e in rows])),
             "max_seconds_total": float(np.max([e["seconds_total"] for _, e in rows])),
         }
+        if args.word_gate_choice:
+            arms = {"always (the gate on the base)": 0.0,
+                    **{f"take_recall >= {r:g}": r for r in CHOICE_RECALLS},
+                    "never (the head alone)": math.inf}
+            summary_k[str(k)]["word_gate_choice"] = {
+                name: _pooled_choice([e["word_gate_on_base"]
+                                      if e["word_gate_on_base"]["take_recall"] >= r else e
+                                      for _, e in rows],
+                                     new_clips, commands, relaxed, base_right, base_false)
+                for name, r in arms.items()}
+            summary_k[str(k)]["take_recalls"] = [
+                e["word_gate_on_base"]["take_recall"] for _, e in rows]
     references = [r["reference"] for r in results if "reference" in r]
     if references:
         summary_k["reference"] = {

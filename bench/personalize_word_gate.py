@@ -70,6 +70,21 @@ def fitted_gate(positive: np.ndarray, negative: np.ndarray, groups: np.ndarray, 
     return gate, float(np.mean(gate.scores(negative) > gate.threshold))
 
 
+def take_recall(takes: np.ndarray, k: int, negative: np.ndarray, groups: np.ndarray,
+                c: float, pass_rate: float, splits: int) -> float:
+    """The share of the k takes a gate fitted without them lets through: take j (its
+    evaluation placement, row j, and its augmented ones, rows j + k, j + 2k, ...) left
+    out, the gate fitted on the rest as ``fitted_gate`` fits it, take j's evaluation
+    placement scored against that fit's threshold. A user's takes are all a product has
+    of the new word, so this is its only estimate of how well the gate knows the word."""
+    take_of_row = np.arange(len(takes)) % k
+    passed = 0
+    for j in range(k):
+        gate, _ = fitted_gate(takes[take_of_row != j], negative, groups, c, pass_rate, splits)
+        passed += int(gate.scores(takes[j:j + 1])[0] > gate.threshold)
+    return passed / k
+
+
 def cached_features(cache: pathlib.Path | None, clips, compute) -> dict[str, np.ndarray]:
     """Every clip's features (evaluation placement), from ``cache`` if it holds these
     clips' (the runs of one protocol share them), else computed and written there."""

@@ -744,6 +744,7 @@ def test_the_takes_augmentation_can_be_chosen_and_leaves_the_clean_placement(bas
     ("personalize_new_word", ["--word-gate", "both", "--word-gate-pass-rate", "1"],
      "--word-gate-pass-rate must lie"),
     ("personalize_new_word", ["--word-gate", "all"], "invalid choice"),
+    ("personalize_new_word", ["--word-gate-choice"], "--word-gate-choice needs --word-gate"),
     ("personalize_word_gate", ["--pass-rate", "0"], "--pass-rate must lie"),
     ("personalize_word_gate", ["--C", "-1"], "--C must be"),
     ("personalize_word_gate", ["--k", "0"], "--k and --draws"),
@@ -751,7 +752,10 @@ def test_the_takes_augmentation_can_be_chosen_and_leaves_the_clean_placement(bas
     ("personalize_word_gate", ["--protocol", "peek"], "invalid choice"),
     ("personalize_word_gate", ["--folds", "5"], "--folds must lie"),
     ("personalize_word_gate", ["--data", "{tmp}/nowhere"], "no data at"),
-    ("personalize_word_gate", ["--word", "on"], "is already in the vocabulary")])
+    ("personalize_word_gate", ["--word", "on"], "is already in the vocabulary"),
+    ("word_network_latency", ["--utterances", "0"], "--utterances and --threads"),
+    ("word_network_latency", ["--threads", "0"], "--utterances and --threads"),
+    ("word_network_latency", ["--data", "{tmp}/nowhere"], "no data at")])
 def test_a_personalisation_bench_refuses_bad_arguments_before_any_work(
         tmp_path, monkeypatch, capsys, bench, flags, message):
     """Run in this process (its main() with the arguments), not as a subprocess: ~3 s of
@@ -776,7 +780,7 @@ def test_a_personalisation_bench_refuses_bad_arguments_before_any_work(
 
 @pytest.mark.parametrize(("bench", "flags"), [
     ("personalize_wordnet_probe", []), ("personalize_word_gate", []),
-    ("personalize_new_word", ["--word-gate", "both"])])
+    ("personalize_new_word", ["--word-gate", "both"]), ("word_network_latency", [])])
 def test_the_word_network_benches_say_how_to_install_a_missing_network(
         tmp_path, monkeypatch, capsys, bench, flags):
     _write(tmp_path, "stop", [np.zeros(16000)])
@@ -810,6 +814,24 @@ def test_a_word_gate_passes_its_share_of_unseen_negatives_and_finds_the_word(mon
     assert np.mean(gate.scores(word) > gate.threshold) > 0.95
     assert 0.025 < np.mean(gate.scores(unseen) > gate.threshold) < 0.07
     assert fitted_pass < 0.025
+
+
+def test_take_recall_leaves_each_take_out_and_misses_a_take_unlike_the_others(monkeypatch):
+    """Ten takes of a word, each with three augmented rows (take j's rows are j, j + 10,
+    j + 20, j + 30). With every take on the word's direction all ten pass; a take that is
+    a negative in disguise passes only while its own rows are in the fit, so leaving it
+    out (as take_recall does) counts it as missed."""
+    gate_bench = _bench_module("personalize_word_gate", monkeypatch)
+    rng = np.random.default_rng(1)
+    direction = np.zeros(20)
+    direction[0] = 8.0
+    negative = rng.normal(size=(400, 20))
+    groups = np.arange(400) % 5
+    takes = rng.normal(size=(40, 20)) + direction
+    assert gate_bench.take_recall(takes, 10, negative, groups, 1.0, 0.01, 5) == 1.0
+    odd = takes.copy()
+    odd[3::10] = rng.normal(size=(4, 20))  # take 3, all four rows, looks like a negative
+    assert gate_bench.take_recall(odd, 10, negative, groups, 1.0, 0.01, 5) == 0.9
 
 
 def test_word_gate_features_are_cached_for_the_same_clips_only(tmp_path, monkeypatch):
