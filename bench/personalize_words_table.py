@@ -30,18 +30,53 @@ TARGET_FALSE = 0.005  # false activations rise by at most 0.5 points
 TARGET_SECONDS = 180.0  # under 3 minutes
 
 
-def row(word: str, run: dict, k: str) -> str:
-    """One Markdown row for ``word``'s run at ``k`` takes."""
+def chosen(entry: dict, take_recall: float | None) -> dict:
+    """The counts a personalisation's choice used (stage 14, a run with
+    ``--word-gate-choice``): the gate on the base where its take recall reaches
+    ``take_recall``, else the head's own; the head's when ``take_recall`` is None."""
+    gate = entry.get("word_gate_on_base")
+    if take_recall is None:
+        return entry
+    if gate is None:
+        raise KeyError("--take-recall needs a run with --word-gate-choice")
+    return gate if gate["take_recall"] >= take_recall else entry
+
+
+def choice_summary(run: dict, k: str, take_recall: float) -> dict:
+    """``run["summary"][k]``'s pooled figures recomputed from the entries with each
+    personalisation's chosen arm (the head's time stays: the gate's fit is not timed)."""
+    s = dict(run["summary"][k])
+    pairs = [(fold, chosen(e, take_recall)) for fold in run["folds"]
+             for e in fold["k"].get(k, [])]
+    commands = sum(f["test_command_clips"] for f, _ in pairs)
+    relaxed = sum(f["test_relaxed_clips"] for f, _ in pairs)
+    s["pooled_new_word_accuracy"] = (sum(c["new_word_right"] for _, c in pairs)
+                                     / sum(f["test_new_word_clips"] for f, _ in pairs))
+    s["pooled_command_accuracy_change"] = sum(
+        c["commands_right"] - f["base"]["command_accuracy"] * f["test_command_clips"]
+        for f, c in pairs) / commands
+    s["pooled_false_activation_change"] = sum(
+        c["false_activations"] - f["base"]["false_activation_rate"] * f["test_relaxed_clips"]
+        for f, c in pairs) / relaxed
+    s["worst_fold_command_accuracy_change"] = min(
+        sum(chosen(e, take_recall)["command_accuracy_change"] for e in f["k"][k])
+        / len(f["k"][k]) for f in run["folds"] if f["k"].get(k))
+    return s
+
+
+def row(word: str, run: dict, k: str, take_recall: float | None = None) -> str:
+    """One Markdown row for ``word``'s run at ``k`` takes (stage 14's choice at
+    ``take_recall`` if given)."""
     summary = run["summary"]
     if k not in summary:
         raise KeyError(f"{word}: the run has no k = {k} (it has {sorted(summary)})")
-    s = summary[k]
+    s = summary[k] if take_recall is None else choice_summary(run, k, take_recall)
     reference = summary.get("reference")
     per_fold = []
     for fold in run["folds"]:
         entries = fold["k"].get(k, [])
         if entries:
-            right = sum(e["new_word_right"] for e in entries)
+            right = sum(chosen(e, take_recall)["new_word_right"] for e in entries)
             per_fold.append(f"{100 * right / (len(entries) * fold['test_new_word_clips']):.0f}")
     met = (s["pooled_new_word_accuracy"] >= TARGET_RIGHT
            and s["max_seconds_total"] < TARGET_SECONDS
@@ -73,6 +108,9 @@ def main() -> int:
     parser.add_argument("--k", default="10", help="the number of takes to tabulate")
     parser.add_argument("--reference", action="append", default=[], metavar="WORD=RUN.json",
                         help="a run with --reference for WORD, when its own run had none")
+    parser.add_argument("--take-recall", type=float, metavar="R",
+                        help="stage 14 (runs with --word-gate-choice): each personalisation "
+                             "takes the word gate on the base where its take recall >= R")
     parser.add_argument("runs", nargs="+", metavar="WORD=RUN.json")
     args = parser.parse_args()
     rows = []
@@ -83,7 +121,7 @@ def main() -> int:
             if word in references:
                 reference = json.loads(references[word].read_text())["summary"]["reference"]
                 run["summary"]["reference"] = reference
-            rows.append(row(word, run, args.k))
+            rows.append(row(word, run, args.k, args.take_recall))
     except (OSError, ValueError, KeyError) as error:
         print(f"personalize_words_table: {error}", file=sys.stderr)
         return 2

@@ -1033,3 +1033,52 @@ def test_take_settings_without_takes_are_refused(base, tmp_path, monkeypatch, ca
     assert _run_cli(monkeypatch, tmp_path, argv) == 2
     assert "act on the takes and there are none" in capsys.readouterr().err
     assert not (tmp_path / "x.pt").exists()
+
+
+def test_stage_14_pools_each_personalisation_with_the_arm_its_take_recall_chose(monkeypatch):
+    """Two personalisations of 10 new-word clips, 20 command and 100 relaxed clips each:
+    the first's takes all passed the gate (it takes the gate's counts), the second's did
+    not (it keeps the head's). Changes are against the base's pooled counts."""
+    bench = _bench_module("personalize_new_word", monkeypatch)
+    head = [{"new_word_right": 6, "commands_right": 15, "false_activations": 2},
+            {"new_word_right": 7, "commands_right": 14, "false_activations": 3}]
+    gate = {"new_word_right": 9, "commands_right": 16, "false_activations": 1,
+            "take_recall": 1.0}
+    pooled = bench._pooled_choice([gate, head[1]], 20, 40, 200, base_right=30.0,
+                                  base_false=2.0)
+    assert pooled["personalisations_gated"] == 1
+    assert pooled["new_word_accuracy"] == pytest.approx(16 / 20)
+    assert pooled["command_change_points"] == pytest.approx(0.0)
+    assert pooled["false_activation_change_points"] == pytest.approx(100 * 2 / 200)
+
+
+def test_the_words_table_recomputes_stage_14_s_choice_from_the_entries(tmp_path):
+    """Two personalisations of one fold (40 new-word, 50 command, 200 relaxed clips each):
+    take recalls 1.0 and 0.8, so at R = 0.9 the first takes the gate on the base and the
+    second the head; at R = 0 both take the gate. A run without the gate's arm exits 2."""
+    bench = BENCH / "personalize_words_table.py"
+
+    def arm(right, commands, false, change, recall=None):
+        counts = {"new_word_right": right, "commands_right": commands,
+                  "false_activations": false, "command_accuracy_change": change}
+        return counts if recall is None else counts | {"take_recall": recall}
+
+    entries = [arm(30, 35, 3, -0.02) | {"word_gate_on_base": arm(38, 36, 2, 0.0, 1.0)},
+               arm(32, 35, 3, -0.02) | {"word_gate_on_base": arm(20, 36, 2, 0.0, 0.8)}]
+    fold = {"fold": 0, "test_new_word_clips": 40, "test_command_clips": 50,
+            "test_relaxed_clips": 200,
+            "base": {"command_accuracy": 0.72, "false_activation_rate": 0.01},
+            "k": {"10": entries}}
+    summary = {"10": {"mean_seconds_total": 20.0, "max_seconds_total": 25.0}}
+    run = tmp_path / "run.json"
+    run.write_text(json.dumps({"folds": [fold], "summary": summary}))
+    for recall, expected in (("0.9", "| stop | 87.5 % (88) | -1.00 (worst fold -1.0) | +0.25 "),
+                             ("0", "| stop | 72.5 % (72) | +0.00 (worst fold +0.0) | +0.00 ")):
+        done = subprocess.run([sys.executable, str(bench), "--take-recall", recall,
+                               f"stop={run}"], capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr
+        assert done.stdout.splitlines()[2].startswith(expected), done.stdout
+    plain = _scored_run(tmp_path / "plain.json", 36, -0.005, 0.004)
+    done = subprocess.run([sys.executable, str(bench), "--take-recall", "0.9",
+                           f"stop={plain}"], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 2 and "--word-gate-choice" in done.stderr
