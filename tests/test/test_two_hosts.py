@@ -117,6 +117,7 @@ class Graph:
     def __exit__(self, *exc_info: object) -> None:
         for proc in reversed(self.procs):
             proc.stop()
+        self.params.unlink(missing_ok=True)  # the merged copy in /tmp is this graph's
 
 
 def near(a, b, tol: float = TOLERANCE) -> bool:
