@@ -34,6 +34,7 @@ import torch
 from personalize_layer_probe import take_spans
 from personalize_word_gate import cached_features, fitted_gate, speaker_groups, take_recall
 from personalize_wordnet_probe import WordNetwork, clip_features, find_network
+from personalize_words_table import chosen as chosen_arm
 from traj_cnn.datasets.augmentation import ChannelAugment
 from traj_cnn.datasets.speech_commands import SpeechCommandsFolder, load_waveforms
 from traj_cnn.errors import TrajCnnError
@@ -688,9 +689,7 @@ def main() -> int:
                     **{f"take_recall >= {r:g}": r for r in CHOICE_RECALLS},
                     "never (the head alone)": math.inf}
             summary_k[str(k)]["word_gate_choice"] = {
-                name: _pooled_choice([e["word_gate_on_base"]
-                                      if e["word_gate_on_base"]["take_recall"] >= r else e
-                                      for _, e in rows],
+                name: _pooled_choice([chosen_arm(e, r) for _, e in rows],
                                      new_clips, commands, relaxed, base_right, base_false)
                 for name, r in arms.items()}
             summary_k[str(k)]["take_recalls"] = [
