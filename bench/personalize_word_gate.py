@@ -40,7 +40,6 @@ import time
 import numpy as np
 import torch
 from personalize_layer_probe import (
-    Gate,
     add_probe_arguments,
     placement_inputs,
     protocol_clips,
@@ -51,38 +50,25 @@ from personalize_wordnet_probe import WordNetwork, clip_features, find_network
 from traj_cnn.datasets.speech_commands import load_waveforms
 from traj_cnn.runtime.embedding_feature import place_clip
 from traj_cnn.runtime.vocabulary import load_vocabulary
+from traj_cnn.training.word_gate_fit import fit_word_gate
+from traj_cnn.training.word_gate_fit import take_recall as product_take_recall
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 FEATURES = ("word network", "both", "speech_embedding")
 
 
 def fitted_gate(positive: np.ndarray, negative: np.ndarray, groups: np.ndarray, c: float,
-                pass_rate: float, splits: int) -> tuple[Gate, float]:
-    """A gate fitted on every row, its threshold at ``pass_rate`` of the negatives'
-    cross-fitted scores (each speaker group scored by a fit without it); also the pass
-    rate that threshold gives the negatives it was fitted on (how optimistic those are)."""
-    held_out = np.empty(len(negative))
-    for group in range(splits):
-        out = groups == group
-        held_out[out] = Gate(positive, negative[~out], c).scores(negative[out])
-    gate = Gate(positive, negative, c)
-    gate.threshold = float(np.quantile(held_out, 1.0 - pass_rate))
-    return gate, float(np.mean(gate.scores(negative) > gate.threshold))
+                pass_rate: float, splits: int):
+    """The product's gate fit (``traj_cnn.training.word_gate_fit.fit_word_gate``): the
+    bench scores exactly what `speech-hand personalize` fits."""
+    return fit_word_gate(positive, negative, groups, c=c, pass_rate=pass_rate, splits=splits)
 
 
 def take_recall(takes: np.ndarray, k: int, negative: np.ndarray, groups: np.ndarray,
                 c: float, pass_rate: float, splits: int) -> float:
-    """The share of the k takes a gate fitted without them lets through: take j (its
-    evaluation placement, row j, and its augmented ones, rows j + k, j + 2k, ...) left
-    out, the gate fitted on the rest as ``fitted_gate`` fits it, take j's evaluation
-    placement scored against that fit's threshold. A user's takes are all a product has
-    of the new word, so this is its only estimate of how well the gate knows the word."""
-    take_of_row = np.arange(len(takes)) % k
-    passed = 0
-    for j in range(k):
-        gate, _ = fitted_gate(takes[take_of_row != j], negative, groups, c, pass_rate, splits)
-        passed += int(gate.scores(takes[j:j + 1])[0] > gate.threshold)
-    return passed / k
+    """The product's take recall (``traj_cnn.training.word_gate_fit.take_recall``)."""
+    return product_take_recall(takes, k, negative, groups, c=c, pass_rate=pass_rate,
+                               splits=splits)
 
 
 def cached_features(cache: pathlib.Path | None, clips, compute) -> dict[str, np.ndarray]:

@@ -54,43 +54,19 @@ from personalize_layer_probe import (
 from traj_cnn.datasets.speech_commands import load_waveforms
 from traj_cnn.runtime.embedding_feature import place_clip
 from traj_cnn.runtime.vocabulary import load_vocabulary
+from traj_cnn.runtime.word_gate import WORD_NETWORK_FILE
+from traj_cnn.runtime.word_gate import WordNetwork as ProductWordNetwork
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-WINDOW = 24_000  # the word network reads 1.5 s at 16 kHz
-MODEL_FILE = "models/resnet_50_arc/slim_93%_accuracy_72.7390%.onnx"
+MODEL_FILE = WORD_NETWORK_FILE
 
 
-class WordNetwork:
-    """EfficientWord-Net's resnet_50_arc through onnxruntime, on 1.5 s windows."""
+class WordNetwork(ProductWordNetwork):
+    """The product's word network (``traj_cnn.runtime.word_gate.WordNetwork``), found
+    in the installed package's folder."""
 
     def __init__(self, package_dir: pathlib.Path, threads: int) -> None:
-        import onnxruntime
-        from eff_word_net.audio_utils import logfbank
-
-        options = onnxruntime.SessionOptions()
-        options.intra_op_num_threads = threads
-        self._session = onnxruntime.InferenceSession(str(package_dir / MODEL_FILE), options,
-                                                     providers=["CPUExecutionProvider"])
-        self._input = self._session.get_inputs()[0].name
-        self._logfbank = logfbank
-
-    def embed(self, spans: list[np.ndarray]) -> np.ndarray:
-        """(clips, 2048) unit vectors, one per span (int16 scale), of its central 1.5 s."""
-        out = []
-        for span in spans:
-            audio = np.asarray(span, dtype=np.float64) / 32768.0
-            if audio.size >= WINDOW:
-                start = (audio.size - WINDOW) // 2
-                audio = audio[start:start + WINDOW]
-            else:
-                pad = WINDOW - audio.size
-                audio = np.pad(audio, (pad // 2, pad - pad // 2))
-            bank = self._logfbank(audio, samplerate=16000, winlen=0.025, winstep=0.01,
-                                  nfilt=64, nfft=512, preemph=0.0)
-            vector = self._session.run(None, {self._input: bank[None, None].astype(
-                np.float32)})[0][0]
-            out.append(vector / max(float(np.linalg.norm(vector)), 1e-9))
-        return np.stack(out)
+        super().__init__(package_dir / MODEL_FILE, threads)
 
 
 def clip_features(front_end, network: WordNetwork,

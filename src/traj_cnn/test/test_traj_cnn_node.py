@@ -540,3 +540,50 @@ def test_parameter_fuzz_at_run_time_refused_or_applied_and_alive(words):
     finally:
         log = finish(proc, feeder)
     assert "Traceback" not in log
+
+
+def _gated_model(tmp_path, fires: bool) -> Path:
+    """The shipped model with a word gate for "stop" that fires on everything (or on
+    nothing): it tests the node's wiring of the gate, not a gate's accuracy."""
+    from traj_cnn.runtime.checkpoint import load_checkpoint, save_checkpoint
+    from traj_cnn.runtime.vocabulary import Vocabulary
+    from traj_cnn.runtime.word_gate import (
+        GATE_FEATURE_DIM,
+        WordGate,
+        file_sha256,
+        find_word_network,
+    )
+
+    ck = load_checkpoint(MODEL or default_model_path())
+    vocabulary = Vocabulary({**ck.vocabulary.to_dict(), "stop": [0, 1, 1, 1, 1]})
+    gate = WordGate("stop", [0, 1, 1, 1, 1], np.zeros(GATE_FEATURE_DIM),
+                    np.ones(GATE_FEATURE_DIM), np.zeros(GATE_FEATURE_DIM),
+                    1.0 if fires else -1.0, 0.0)
+    return save_checkpoint(tmp_path / "gated.pt", ck.model, ck.feature_config, ck.normaliser,
+                           vocabulary, ck.metrics, front_end=ck.front_end, word_gates=[gate],
+                           word_network_sha256=file_sha256(find_word_network()))
+
+
+def test_a_word_gate_that_fires_gives_its_trajectory_and_is_counted(words, tmp_path):
+    """Where a model's word gate fires the node publishes the gate's trajectory (here
+    for "zero", which the head alone closes fully), counts it on /diagnostics and names
+    the gate at start."""
+    model = _gated_model(tmp_path, fires=True)
+    proc = start_process("traj_cnn.traj_cnn_node", f"model_path:={model}",
+                         "speaker_gate:=disabled", "diagnostics_period_s:=0.3")
+    feeder = Feeder()
+    try:
+        assert feeder.spin_until(lambda: feeder.node.count_subscribers("/audio/chunks") >= 1,
+                                 90), "traj_cnn never subscribed"
+        rng = np.random.default_rng(11)
+        feeder.stream(np.concatenate([quiet(1.0, rng), with_noise(words["zero"], rng),
+                                      quiet(1.5, rng)]))
+        assert feeder.spin_until(lambda: len(feeder.trajs) >= 1, 30), "no trajectory"
+        data = np.array(feeder.trajs[0][1].data)
+        assert np.allclose(data, [0, 1, 1, 1, 1]), data
+        assert feeder.spin_until(lambda: feeder.diag.get("word_gate_fired", "0") != "0", 30)
+        assert feeder.events[-1].nearest_word == "stop"
+    finally:
+        feeder.close()
+        output = stop_node(proc)
+    assert "word gates for stop" in output and "word gate 'stop' fired" in output, output

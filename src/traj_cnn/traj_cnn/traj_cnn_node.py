@@ -251,7 +251,7 @@ class TrajCnnNode(Node):
             "chunks", "rejected_empty", "rejected_malformed", "rejected_oversized",
             "rejected_rate", "resampled", "seq_gaps", "decisions", "commands",
             "uncertain", "trajectories_published", "speaker_accepted", "speaker_rejected",
-            "callback_errors")}
+            "word_gate_fired", "callback_errors")}
         self._throttle = Throttle(LOG_THROTTLE_S)
         self._last_fault = -math.inf
         self._reported_errors = 0
@@ -269,7 +269,9 @@ class TrajCnnNode(Node):
                                    (TrajCnnError,))
         self.get_logger().info(
             f"model {self.model_path} ({self.mode} mode, words: "
-            f"{', '.join(self.vocabulary.words)})")
+            f"{', '.join(self.vocabulary.words)})"
+            + (f"; word gates for {', '.join(g.word for g in self.predictor.word_gates)} "
+               "(the word network runs on each decision)" if self.predictor.word_gates else ""))
 
     def _apply_params(self, cfg: dict, changed: set[str]) -> None:
         """Use an accepted run-time set (validated by ``detector_config`` and the ranges)."""
@@ -442,16 +444,26 @@ class TrajCnnNode(Node):
         floor, as in evaluation."""
         frames = self.predictor.feature_config.embedding_frames
         embedding_map = self.embedder.window_ending(instant, frames)
-        if embedding_map is None:
+        audio = None
+        if embedding_map is None or self.predictor.word_gates:
+            # the audio those embeddings read (a word gate reads it too)
             from traj_cnn.runtime.embedding_feature import clip_floor_rms, eval_bed
             from traj_cnn.runtime.speech_embedding import samples_for_embeddings
 
             span = samples_for_embeddings(frames)
             held = self.ring.get(max(self.ring.start, instant - span), instant)
             held = held.astype(np.float64)
-            audio = np.concatenate([eval_bed(span - held.size, clip_floor_rms(held)), held])
+            audio = held if held.size >= span else np.concatenate(
+                [eval_bed(span - held.size, clip_floor_rms(held)), held])
+        if embedding_map is None:
             embedding_map = self.predictor.front_end.embed_numpy(audio[None])[0]
-        return self.predictor.predict_features(embedding_map[None])[0]
+        output = self.predictor.predict_features(
+            embedding_map[None], audio[None] if self.predictor.word_gates else None)[0]
+        fired = self.predictor.last_gate_words[0]
+        if fired is not None:
+            self.counters["word_gate_fired"] += 1
+            self.get_logger().info(f"word gate {fired!r} fired: the hand takes its trajectory")
+        return output
 
     def on_window(self) -> None:
         """Continuous mode: the newest audio."""

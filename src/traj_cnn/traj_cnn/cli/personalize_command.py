@@ -32,6 +32,22 @@ The new checkpoint carries its vocabulary (so `speech-hand eval --model` and the
 use it), and its replay set is written beside it
 (``OUT.replay.npz``) so personalisations chain (each widening adds its channels).
 
+A new word also gets a *word gate* (``--word-gate auto``, the default; model card,
+stage 14): a linear gate on a second pretrained network, EfficientWord-Net's word
+embedding (installed by `make setup`; read from its wheel, never copied), beside the
+pooled speech_embedding, fitted on the takes against the gate features of the clips the
+model learnt from (``MODEL.gate.npz`` beside the model, ``--gate-negatives``; the
+default model ships its own, and ``--write-gate-negatives NPZ --data DIR`` makes one).
+Its threshold passes 0.25 % of those clips' speaker-grouped cross-fitted scores. Each
+take is then left out in turn and the gate refitted: if the refitted gates pass at least
+90 % of the left-out takes, the new model is the old head *as it was* (not widened) plus
+the gate, whose word's trajectory wins wherever it fires; otherwise the widened head
+alone, as above. On the scored folds this took "stop" from 77 % to 94 % of unseen
+speakers' clips at the same cost to the old words. The gate is only tried when the run
+adds words from their own takes and changes nothing else; a gated model runs the word
+network on every decision (a median 40 ms on one core). A trajectory-only change keeps
+the gates (with the new trajectory); removing a word drops its gate.
+
 ``--negatives DIR`` (opt-in) adds clips of words that must leave the hand relaxed to this
 run's replay only, with the replay targets of unchanged words set to the model's own
 answers (``--distill 1``): the new channels then learn to add nothing on those words,
@@ -42,6 +58,7 @@ not to correct what the base itself does there, which would lower the old comman
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import json
 import pathlib
@@ -59,6 +76,7 @@ NEW_WORD_TAKE_MASKING = 1.0
 NEW_WORD_TAKE_SHIFT = 1.0
 NEW_WORD_TAKE_SHIFT_SCALE = 0.5
 NEW_WORD_RELAXED_WEIGHT = 2.0
+CHOICE_TAKE_RECALL = 0.9  # as traj_cnn.training.word_gate_fit (kept import-light here)
 
 
 def _take_row_share(parser: argparse.ArgumentParser, flag: str, given: str,
@@ -85,6 +103,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--write-replay", type=pathlib.Path, metavar="NPZ",
                         help="only build the model's replay set from --data and write it "
                              "here (e.g. beside a model you ship)")
+    parser.add_argument("--write-gate-negatives", type=pathlib.Path, metavar="NPZ",
+                        help="only compute the word gate's negatives (every --data clip's gate "
+                             "features, its word and speaker) and write them here (beside a "
+                             "model you ship: MODEL.gate.npz; needs EfficientWord-Net)")
+    parser.add_argument("--word-gate", choices=("auto", "off"), default="auto",
+                        help="auto (default): for a new word, also fit a word gate on the "
+                             "word network and use it, on the head as it was, when it passes "
+                             f"at least {CHOICE_TAKE_RECALL:.0%} of the takes left out in turn; "
+                             "else (or with off) the widened head alone")
+    parser.add_argument("--gate-negatives", type=pathlib.Path, metavar="NPZ",
+                        help="the word gate's negatives (default: MODEL.gate.npz)")
     parser.add_argument("--replay", type=pathlib.Path, metavar="NPZ",
                         help="replay set of the old words (default: MODEL.replay.npz)")
     parser.add_argument("--data", type=pathlib.Path, action="append", metavar="DIR",
@@ -260,6 +289,130 @@ def _negatives_from(checkpoint, args: argparse.Namespace, frames: int, vocabular
                          placements=args.replay_placements)
 
 
+def _gate_negatives_from(checkpoint, args: argparse.Namespace, frames: int):
+    """The word gate's negatives from the --data folders' --data-splits: each clip's
+    gate features (its evaluation placement), word and speaker."""
+    import numpy as np
+    from tqdm import tqdm
+
+    from traj_cnn.datasets.speech_commands import SpeechCommandsFolder, load_waveforms
+    from traj_cnn.errors import TrajCnnError
+    from traj_cnn.runtime.embedding_feature import place_clip
+    from traj_cnn.runtime.utterance_detector import DetectorConfig
+    from traj_cnn.runtime.word_gate import WordNetwork, gate_features
+    from traj_cnn.training.word_gate_fit import GateNegatives
+
+    splits = [s.strip() for s in args.data_splits.split(",") if s.strip()] or ["all"]
+    clips = [c for d in args.data for name in splits for c in SpeechCommandsFolder(d).split(name)]
+    if not clips:
+        raise TrajCnnError(f"no clips in the {args.data_splits} split(s) of "
+                           f"{', '.join(str(d) for d in args.data)} for the gate's negatives")
+    network = WordNetwork()
+    detector = DetectorConfig()
+    rows = []
+    bar = tqdm(total=len(clips), desc="gate negatives", unit="clip",
+               disable=args.no_progress, file=sys.stderr, leave=False)
+    for start in range(0, len(clips), 64):
+        batch = clips[start:start + 64]
+        spans = np.stack([place_clip(w, frames, detector)[0]
+                          for w in load_waveforms(batch).astype(np.float64)])
+        rows.append(gate_features(checkpoint.front_end.embed_numpy(spans), list(spans), network))
+        bar.update(len(batch))
+    bar.close()
+    return GateNegatives(np.concatenate(rows), [c.word for c in clips],
+                         [c.speaker for c in clips])
+
+
+def _why_no_gate(args: argparse.Namespace, change, takes_maps: dict, negatives) -> str | None:
+    """Why this run cannot use a word gate (None: it can try). A gate stands for whole
+    new words on the head as it was, so the run must only add words, from their takes."""
+    if args.word_gate == "off":
+        return "--word-gate off"
+    if not change.added:
+        return "no word is added"
+    if change.changed or change.removed:
+        return "the run also changes or removes words (the head learns those)"
+    other = [w for w, m in takes_maps.items() if m.shape[1] and w not in change.added]
+    if other:
+        return f"takes of known words ({', '.join(other)}) teach the head your voice"
+    if negatives is not None or args.train not in ("auto", "expand"):
+        return "--negatives and --train other than auto are head-only settings"
+    return None
+
+
+def _fit_gates(checkpoint, args: argparse.Namespace, vocabulary, takes, model_path,
+               gate_negatives_path):
+    """Try the word gate for each added word: (gates, negatives, network sha256, take
+    rows, note). ``gates`` is None when it cannot be tried (``note`` says why) or a list
+    of fitted gates, each with its take recall."""
+    import numpy as np
+    from tqdm import tqdm
+
+    from traj_cnn.errors import TrajCnnError
+    from traj_cnn.runtime.word_gate import WordNetwork, file_sha256, gate_features
+    from traj_cnn.training.word_gate_fit import (
+        GateNegatives,
+        fit_word_gate,
+        speaker_groups,
+        take_recall,
+    )
+
+    try:
+        network = WordNetwork()
+        negatives = GateNegatives.load(gate_negatives_path)
+    except TrajCnnError as error:
+        return None, None, None, {}, str(error)
+    sha256 = file_sha256(network.path)
+    if checkpoint.word_gates and checkpoint.word_network_sha256 != sha256:
+        return None, None, None, {}, ("the model's gates were fitted on another word network "
+                                      "file")
+    gates, rows = [], {}
+    for word, spans in takes.spans.items():
+        maps = takes.maps[word]
+        k = maps.shape[1]
+        bar = tqdm(total=len(spans) + k, desc=f"word gate {word!r}", unit="step",
+                   disable=args.no_progress, file=sys.stderr, leave=False)
+        # the maps again in float32 from the spans (the takes' maps are float16)
+        embedded = np.concatenate([checkpoint.front_end.embed_numpy(np.stack(spans[i:i + 64]))
+                                   for i in range(0, len(spans), 64)])
+        rows[word] = gate_features(embedded, spans, network)
+        bar.update(len(spans))
+        others = negatives.without([word])
+        groups = speaker_groups(others.speakers, args.seed)
+        gate, _ = fit_word_gate(rows[word], others.features, groups, word,
+                                vocabulary.trajectory(word))
+        gate.take_recall = take_recall(rows[word], k, others.features, groups,
+                                       progress=bar.update)
+        bar.close()
+        gates.append(gate)
+    return gates, negatives, sha256, rows, None
+
+
+def _chain_gate_negatives(loaded, source: pathlib.Path, rows: dict, takes_maps: dict,
+                          model_out: pathlib.Path):
+    """Write OUT.gate.npz (the negatives plus the new takes' evaluation placements, so
+    a later gate learns not to fire on this run's words) when the model had one; the
+    path written, or None."""
+    from traj_cnn.errors import TrajCnnError
+    from traj_cnn.training.word_gate_fit import GateNegatives, gate_path_for
+
+    if loaded is None:
+        if not source.is_file():
+            return None
+        try:
+            loaded = GateNegatives.load(source)
+        except TrajCnnError as error:
+            print(f"note: {error}; no {gate_path_for(model_out).name} written", file=sys.stderr)
+            return None
+    missing = [w for w, m in takes_maps.items() if m.shape[1] and w not in rows]
+    if missing:
+        print(f"note: the takes of {', '.join(missing)} are not among the word gate's "
+              "negatives of the new model (the word gate was not tried)", file=sys.stderr)
+    extra = [GateNegatives(rows[w][:takes_maps[w].shape[1]], [w] * takes_maps[w].shape[1],
+                           ["your takes"] * takes_maps[w].shape[1]) for w in rows]
+    return GateNegatives.join([loaded, *extra]).save(gate_path_for(model_out))
+
+
 def run(args: argparse.Namespace) -> int:
     """Personalise and write the checkpoint; 0 on success, 1 when takes are refused,
     2 for a user error."""
@@ -280,6 +433,7 @@ def _run(args: argparse.Namespace) -> int:
     from traj_cnn.errors import TrajCnnError
     from traj_cnn.runtime.checkpoint import default_model_path, load_checkpoint, save_checkpoint
     from traj_cnn.runtime.vocabulary import Vocabulary, load_vocabulary
+    from traj_cnn.runtime.word_gate import apply_word_gates
     from traj_cnn.training.embedding_training import predict_maps
     from traj_cnn.training.personalization import (
         PersonalizeConfig,
@@ -290,6 +444,7 @@ def _run(args: argparse.Namespace) -> int:
         takes_replay,
         vocabulary_change,
     )
+    from traj_cnn.training.word_gate_fit import gate_path_for
 
     started = time.monotonic()
     # unset, each setting as the model card measured it (stages 5 and 5b)
@@ -330,13 +485,20 @@ def _run(args: argparse.Namespace) -> int:
         raise TrajCnnError(f"{model_path} is not a speech_embedding model; personalisation "
                            "needs the pretrained front end (train one with embedding_training)")
     frames = checkpoint.model.in_shape[1]
-    if args.write_replay is not None:
+    if args.write_replay is not None or args.write_gate_negatives is not None:
         if not args.data:
-            raise TrajCnnError("--write-replay builds the replay from --data DIR; give it")
-        replay = _replay_from(checkpoint, args, frames)
-        replay.save(args.write_replay)
-        print(f"wrote {args.write_replay}: {len(replay.words)} maps "
-              f"({args.write_replay.stat().st_size / 1024:.0f} KiB on disk)")
+            raise TrajCnnError("--write-replay and --write-gate-negatives build from --data "
+                               "DIR; give it")
+        if args.write_replay is not None:
+            replay = _replay_from(checkpoint, args, frames)
+            replay.save(args.write_replay)
+            print(f"wrote {args.write_replay}: {len(replay.words)} maps "
+                  f"({args.write_replay.stat().st_size / 1024:.0f} KiB on disk)")
+        if args.write_gate_negatives is not None:
+            gate_negatives = _gate_negatives_from(checkpoint, args, frames)
+            gate_negatives.save(args.write_gate_negatives)
+            print(f"wrote {args.write_gate_negatives}: {len(gate_negatives.words)} clips' gate "
+                  f"features ({args.write_gate_negatives.stat().st_size / 1024:.0f} KiB)")
         return 0
     if args.vocabulary is None or args.out is None:
         raise TrajCnnError("give --vocabulary YAML and --out CKPT (or --write-replay NPZ)")
@@ -381,6 +543,7 @@ def _run(args: argparse.Namespace) -> int:
     # takes
     takes_maps: dict = {}
     problems: list = []
+    takes = None
     if args.takes is not None:
         waves, paths, problems = _read_takes(args.takes)
         unused = [w for w in waves if w not in vocabulary]
@@ -392,7 +555,7 @@ def _run(args: argparse.Namespace) -> int:
                    file=sys.stderr, leave=False)
         takes = embed_takes(checkpoint.front_end, waves, paths, frames, variants,
                             checkpoint.normaliser, _noise_bank(args.data), args.seed,
-                            bar.update)
+                            bar.update, keep_spans=args.word_gate != "off")
         bar.close()
         problems += takes.problems
         takes_maps = takes.maps
@@ -408,19 +571,55 @@ def _run(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 1
 
-    bar = tqdm(total=config.steps, desc="training head", unit="step",
-               disable=args.no_progress, file=sys.stderr, leave=False)
-    model, summary = personalize_head(
-        checkpoint, vocabulary, takes_maps,
-        ReplaySet.join([replay, negatives]) if negatives else replay, config, bar.update)
-    bar.close()
+    # the word gate (stage 14): fitted for each added word, used where its take recall
+    # reaches CHOICE_TAKE_RECALL, on the head as it was
+    gate_negatives_path = args.gate_negatives or gate_path_for(model_path)
+    why_not = _why_no_gate(args, change, takes_maps, negatives)
+    gates = gate_negatives = None
+    gate_rows: dict = {}
+    gate_sha256 = checkpoint.word_network_sha256
+    if why_not is None:
+        gates, gate_negatives, new_sha256, gate_rows, why_not = _fit_gates(
+            checkpoint, args, vocabulary, takes, model_path, gate_negatives_path)
+    if gates is None and args.word_gate != "off" and change.added:
+        print(f"word gate not tried: {why_not}")
+    for gate in gates or []:
+        print(f"word gate {gate.word!r}: passes {gate.take_recall:.0%} of its takes left "
+              f"out in turn (uses it at {CHOICE_TAKE_RECALL:.0%} or more)")
+    use_gates = bool(gates) and all(g.take_recall >= CHOICE_TAKE_RECALL for g in gates)
+    if use_gates:
+        gate_sha256 = new_sha256
+        model = copy.deepcopy(checkpoint.model).eval()
+        summary = {"added": change.added, "changed": change.changed,
+                   "removed": change.removed, "trained": "word gate (the head as it was)",
+                   "steps": 0, "channels": {"before": checkpoint.model.channels,
+                                            "after": checkpoint.model.channels},
+                   "takes": {w: int(m.shape[1]) for w, m in takes_maps.items() if m.shape[1]},
+                   "replay_clips": len(replay.words)}
+    else:
+        bar = tqdm(total=config.steps, desc="training head", unit="step",
+                   disable=args.no_progress, file=sys.stderr, leave=False)
+        model, summary = personalize_head(
+            checkpoint, vocabulary, takes_maps,
+            ReplaySet.join([replay, negatives]) if negatives else replay, config, bar.update)
+        bar.close()
+    word_gates = [dataclasses.replace(g, trajectory=vocabulary.trajectory(g.word))
+                  for g in checkpoint.word_gates if g.word in vocabulary]
+    word_gates += list(gates) if use_gates else []
+    summary["word_gate"] = {
+        "tried": gates is not None, "why_not": why_not, "used": use_gates,
+        "take_recall": {g.word: g.take_recall for g in gates or []},
+        "choice_take_recall": CHOICE_TAKE_RECALL,
+        "gates": [g.word for g in word_gates]}
 
     # what changed, on the takes and on the replay (training data: a sanity check)
     def accuracy(head: torch.nn.Module, maps: np.ndarray, words: list,
-                 vocab: Vocabulary) -> float:
+                 vocab: Vocabulary, rows: np.ndarray | None = None) -> float:
         if not words:
             return float("nan")
         out = predict_maps(head, checkpoint.normaliser, maps)
+        if rows is not None and use_gates:
+            out = apply_word_gates(out, rows, word_gates)[0]
         target = np.stack([vocab.trajectory(w) for w in words])
         return float(np.mean(np.all(np.abs(out - target) <= 0.25, axis=1)))
 
@@ -429,7 +628,8 @@ def _run(args: argparse.Namespace) -> int:
         if maps.shape[1]:
             said = [word] * maps.shape[1]
             before = accuracy(checkpoint.model, maps[0], said, vocabulary)
-            after = accuracy(model, maps[0], said, vocabulary)
+            after = accuracy(model, maps[0], said, vocabulary,
+                             gate_rows[word][:maps.shape[1]] if word in gate_rows else None)
             lines.append(f"  takes of {word!r}: {maps.shape[1]} used, right {before:.0%} "
                          f"before, {after:.0%} after")
     kept = [i for i, w in enumerate(replay.words) if w not in change.changed + change.added]
@@ -454,17 +654,27 @@ def _run(args: argparse.Namespace) -> int:
                                   "negative_maps": len(negatives.words) if negatives else 0,
                                   "seconds": time.monotonic() - started}
     path = save_checkpoint(args.out, model, checkpoint.feature_config, checkpoint.normaliser,
-                           vocabulary, metrics, front_end=checkpoint.front_end)
+                           vocabulary, metrics, front_end=checkpoint.front_end,
+                           word_gates=word_gates,
+                           word_network_sha256=gate_sha256 if word_gates else None)
     extra = takes_replay({w: m for w, m in takes_maps.items() if m.shape[1]})
     replay_out = ReplaySet.join([replay] + ([extra] if extra else [])).save(
         replay_path_for(path))
+    gate_out = _chain_gate_negatives(gate_negatives, gate_negatives_path, gate_rows,
+                                     takes_maps, path)
+    if gate_out is not None:
+        replay_out = f"{replay_out} and {gate_out}"
+    if use_gates:
+        lines.append("  the head is as it was; where the word gate fires the hand takes "
+                     f"the new word's trajectory ({', '.join(g.word for g in gates)})")
     width = summary["channels"]
     if width["after"] != width["before"]:
         lines.append(f"  head widened from {width['before']} to {width['after']} channels; its "
                      f"old weights are unchanged")
     print("\n".join(lines))
-    print(f"trained {summary['trained']} for {summary['steps']} steps in "
-          f"{time.monotonic() - started:.0f} s; wrote {path} and {replay_out}")
+    done = ("fitted the word gate" if use_gates
+            else f"trained {summary['trained']} for {summary['steps']} steps")
+    print(f"{done} in {time.monotonic() - started:.0f} s; wrote {path} and {replay_out}")
     print(json.dumps({"added": change.added, "changed": change.changed,
                       "removed": change.removed, "refused_takes": len(problems)}))
     return 0

@@ -6,7 +6,10 @@ the training metrics (history, data composition, split settings, options); a mod
 the ``speech_embedding`` feature also carries its front end's weights (version 2), so the
 node needs neither the ONNX files nor onnx to run it. It is a
 ``torch.save`` of plain data and tensors only, read back with ``weights_only=True`` so a
-checkpoint from elsewhere cannot run code when loaded.
+checkpoint from elsewhere cannot run code when loaded. A personalised model may carry
+word gates (``traj_cnn.runtime.word_gate``, version 3): their weights, and the SHA-256 of
+the word network file they read, which stays in its wheel (a checkpoint names it; it
+does not copy 90 MB of someone else's network).
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ import json
 import os
 import pathlib
 import tempfile
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -31,7 +34,9 @@ from traj_cnn.runtime.vocabulary import Vocabulary
 
 CHECKPOINT_FORMAT = "speech-hand/traj_cnn checkpoint"
 CHECKPOINT_VERSION = 2
-READABLE_VERSIONS = (1, 2)  # 1: no front end (the log-spectrogram / log-mel models)
+GATED_CHECKPOINT_VERSION = 3  # a model with word gates (older code must refuse it, not
+# run its head without them)
+READABLE_VERSIONS = (1, 2, 3)  # 1: no front end (the log-spectrogram / log-mel models)
 TRAIN_HINT = (
     "train one with `speech-hand train --data DIR --out RUN_DIR` (it writes RUN_DIR/model.pt)"
 )
@@ -48,6 +53,8 @@ class Checkpoint:
     metrics: dict[str, Any]
     path: pathlib.Path | None = None
     front_end: Any = None  # SpeechEmbedding for the speech_embedding feature, else None
+    word_gates: list = dataclasses.field(default_factory=list)  # runtime.word_gate.WordGate
+    word_network_sha256: str | None = None  # the network file the gates were fitted on
 
 
 def default_model_path() -> pathlib.Path:
@@ -72,19 +79,26 @@ def save_checkpoint(
     vocabulary: Vocabulary,
     metrics: Mapping[str, Any] | None = None,
     front_end: Any = None,
+    word_gates: Sequence[Any] = (),
+    word_network_sha256: str | None = None,
 ) -> pathlib.Path:
-    """Write a checkpoint atomically (a reader never sees half a file); return its path."""
+    """Write a checkpoint atomically (a reader never sees half a file); return its path.
+
+    ``word_gates`` (``runtime.word_gate.WordGate``, each for a word of ``vocabulary``
+    with its trajectory) make it a version-3 checkpoint naming the word network file by
+    its SHA-256 (the file stays in its wheel)."""
     if tuple(model.in_shape) != feature_config.shape:
         raise TrajCnnError(
             f"model input {model.in_shape} does not match feature shape {feature_config.shape}"
         )
     if (feature_config.name == "speech_embedding") != (front_end is not None):
         raise TrajCnnError("a speech_embedding model is saved with its front end, and only it")
+    _check_gates(word_gates, vocabulary, word_network_sha256, front_end)
     target = pathlib.Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
     payload = {
         "format": CHECKPOINT_FORMAT,
-        "version": CHECKPOINT_VERSION,
+        "version": GATED_CHECKPOINT_VERSION if word_gates else CHECKPOINT_VERSION,
         "model_config": _plain(model.config()),
         "state_dict": {k: v.detach().clone().cpu() for k, v in model.state_dict().items()},
         "feature_config": feature_config.to_dict(),
@@ -98,7 +112,35 @@ def save_checkpoint(
             "state_dict": {k: v.detach().clone().cpu()
                            for k, v in front_end.state_dict().items()},
         }
+    if word_gates:
+        payload["word_gates"] = {"network_sha256": word_network_sha256,
+                                 "gates": [_plain(g.to_dict()) for g in word_gates]}
     return atomic_torch_save(payload, target)
+
+
+def _check_gates(gates: Sequence[Any], vocabulary: Vocabulary, sha256: str | None,
+                 front_end: Any) -> None:
+    """Word gates belong to a speech_embedding model, one per vocabulary word, each
+    with that word's trajectory, and name their network by its SHA-256."""
+    if not gates:
+        return
+    if front_end is None:
+        raise TrajCnnError("word gates sit on a speech_embedding model only")
+    if not isinstance(sha256, str) or len(sha256) != 64:
+        raise TrajCnnError("word gates need the SHA-256 of the word network they were fit on")
+    words = [g.word for g in gates]
+    if len(set(words)) != len(words):
+        raise TrajCnnError(f"two word gates for one word: {words}")
+    from traj_cnn.runtime.word_gate import GATE_FEATURE_DIM
+
+    for gate in gates:
+        if gate.coef.size != GATE_FEATURE_DIM:
+            raise TrajCnnError(f"word gate {gate.word!r} reads {gate.coef.size} features, "
+                               f"not the {GATE_FEATURE_DIM} this code computes")
+        if gate.word not in vocabulary or not np.allclose(
+                vocabulary.trajectory(gate.word), gate.trajectory, atol=1e-6):
+            raise TrajCnnError(f"word gate {gate.word!r} does not match the vocabulary "
+                               "(its word or trajectory)")
 
 
 def atomic_torch_save(payload: dict[str, Any], target: pathlib.Path) -> pathlib.Path:
@@ -141,6 +183,8 @@ def load_checkpoint(path: str | os.PathLike[str]) -> Checkpoint:
             "`speech-hand train`"
         )
     front_end = None
+    gates: list = []
+    sha256 = None
     try:
         model = build_model(payload["model_config"])
         model.load_state_dict(payload["state_dict"], strict=True)
@@ -156,6 +200,15 @@ def load_checkpoint(path: str | os.PathLike[str]) -> Checkpoint:
             front_end = SpeechEmbedding(MelConfig.from_dict(payload["front_end"]["mel_config"]))
             front_end.load_state_dict(payload["front_end"]["state_dict"], strict=True)
             front_end.eval()
+        if payload.get("version") == GATED_CHECKPOINT_VERSION:
+            from traj_cnn.runtime.word_gate import WordGate
+
+            stored = payload["word_gates"]
+            sha256 = stored["network_sha256"]
+            gates = [WordGate.from_dict(g) for g in stored["gates"]]
+            if not gates:
+                raise TrajCnnError("a version-3 checkpoint without word gates")
+            _check_gates(gates, vocabulary, sha256, front_end)
     except TrajCnnError as error:
         raise TrajCnnError(f"{source}: {error}") from None
     except (KeyError, TypeError, ValueError, RuntimeError) as error:
@@ -175,4 +228,4 @@ def load_checkpoint(path: str | os.PathLike[str]) -> Checkpoint:
                            f"training); {TRAIN_HINT}")
     model.eval()
     return Checkpoint(model, feature_config, normaliser, vocabulary,
-                      dict(payload.get("metrics") or {}), source, front_end)
+                      dict(payload.get("metrics") or {}), source, front_end, gates, sha256)

@@ -10,6 +10,11 @@ the node sees it (:func:`traj_cnn.runtime.embedding_feature.place_clip`, determi
 checkpoint's front end computes the embedding map of that span, and the head reads it;
 the node computes the map itself, incrementally, and calls ``predict_features``.
 
+A checkpoint with word gates (``traj_cnn.runtime.word_gate``, added by `speech-hand
+personalize`) also runs the word network on the same audio span, and where a gate
+fires the hand takes its word's trajectory; that needs the span, so the node calls
+``predict_features`` with ``spans``.
+
 Non-finite audio, or a non-finite network output (only possible with corrupt weights),
 raises ``TrajCnnError`` rather than returning a guess: the caller decides what the hand
 does then, and the node's choice is the relaxed hand.
@@ -44,6 +49,19 @@ class TrajectoryPredictor:
             torch.set_num_threads(max(1, int(num_threads)))
         self.checkpoint = checkpoint
         self.model = checkpoint.model.eval()
+        self.word_gates = list(checkpoint.word_gates)
+        self.word_network = None
+        self.last_gate_words: list[str | None] = []  # per row of the last prediction
+        if self.word_gates:
+            from traj_cnn.runtime.word_gate import WordNetwork, file_sha256, find_word_network
+
+            path = find_word_network()  # TrajCnnError naming the install when missing
+            if file_sha256(path) != checkpoint.word_network_sha256:
+                raise TrajCnnError(
+                    f"{checkpoint.path}: its word gates were fitted on another word network "
+                    f"file than {path}; reinstall EfficientWord-Net==1.0.5 or personalise "
+                    "again")
+            self.word_network = WordNetwork(path)
 
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike[str] | None = None,
@@ -75,24 +93,36 @@ class TrajectoryPredictor:
         features = features_from_power(power_spectrogram(waveform), self.feature_config)
         return self.predict_features(features[None])[0]
 
-    def embedding_maps(self, waveforms: np.ndarray) -> np.ndarray:
-        """Embedding maps (clips x 96 x frames) of 1 s clips, placed as for evaluation."""
+    def placed_spans(self, waveforms: np.ndarray) -> np.ndarray:
+        """The audio spans (clips x samples) the front end reads for 1 s clips, each
+        placed in a quiet stream as for evaluation."""
         from traj_cnn.runtime.embedding_feature import place_clip
         from traj_cnn.runtime.utterance_detector import DetectorConfig
 
         detector = DetectorConfig()
-        spans = np.stack([place_clip(w, self.feature_config.embedding_frames, detector)[0]
-                          for w in np.asarray(waveforms, dtype=np.float64)])
-        return self.front_end.embed_numpy(spans)
+        return np.stack([place_clip(w, self.feature_config.embedding_frames, detector)[0]
+                         for w in np.asarray(waveforms, dtype=np.float64)])
+
+    def embedding_maps(self, waveforms: np.ndarray) -> np.ndarray:
+        """Embedding maps (clips x 96 x frames) of 1 s clips, placed as for evaluation."""
+        return self.front_end.embed_numpy(self.placed_spans(waveforms))
 
     def predict_waveforms(self, waveforms: np.ndarray) -> np.ndarray:
         """Prepared waveforms (clips x 16000, int16 scale) -> trajectories (clips x 5)."""
         if self.front_end is not None:
-            return self.predict_features(self.embedding_maps(waveforms))
+            spans = self.placed_spans(waveforms)
+            return self.predict_features(self.front_end.embed_numpy(spans),
+                                         spans if self.word_gates else None)
         return self.predict_features(compute_features_batch(waveforms, self.feature_config))
 
-    def predict_features(self, features: np.ndarray) -> np.ndarray:
-        """Un-normalised features (clips x rows x frames) -> trajectories (clips x 5)."""
+    def predict_features(self, features: np.ndarray,
+                         spans: np.ndarray | None = None) -> np.ndarray:
+        """Un-normalised features (clips x rows x frames) -> trajectories (clips x 5);
+        a model with word gates also needs each map's audio ``spans`` (int16 scale), and
+        ``last_gate_words`` then says which gate fired on each row."""
+        if self.word_gates and (spans is None or len(spans) != len(features)):
+            raise TrajCnnError("this model has word gates: each embedding map needs its "
+                               "audio span too")
         normalised = self.checkpoint.normaliser.apply(features)
         with torch.inference_mode():
             output = self.model(torch.from_numpy(normalised)).clamp_(0.0, 1.0).numpy()
@@ -101,4 +131,14 @@ class TrajectoryPredictor:
                 "the model produced a non-finite trajectory; the checkpoint is corrupt, "
                 "retrain it or reinstall the default model"
             )
-        return output.astype(np.float32, copy=False)
+        output = output.astype(np.float32, copy=False)
+        self.last_gate_words = [None] * len(output)
+        if self.word_gates:
+            from traj_cnn.runtime.word_gate import apply_word_gates, gate_features
+
+            rows = gate_features(features, list(spans), self.word_network)
+            if not np.all(np.isfinite(rows)):
+                raise TrajCnnError("the word gate's features are not finite (non-finite "
+                                   "audio?)")
+            output, self.last_gate_words = apply_word_gates(output, rows, self.word_gates)
+        return output

@@ -247,6 +247,9 @@ class Takes:
     paths: dict[str, list[pathlib.Path]]
     problems: list[TakeProblem]
     seconds: float
+    # per word with ``keep_spans``: the audio spans of the maps, evaluation placements
+    # of every kept take first, then each augmented placement's (the maps' order)
+    spans: dict[str, list[np.ndarray]] = dataclasses.field(default_factory=dict)
 
 
 def take_rng(seed: int, variant: int, path: pathlib.Path, word: str) -> np.random.Generator:
@@ -266,7 +269,7 @@ def embed_takes(front_end: Any, waves: Mapping[str, Sequence[np.ndarray]],
                 vtlp: tuple[float, float] | None = None,
                 channel: ChannelAugment | None = None,
                 voices: Sequence[Voice] = (), voice_share: float = 0.0,
-                voice_neighbours: int = 4) -> Takes:
+                voice_neighbours: int = 4, keep_spans: bool = False) -> Takes:
     """Check every take, then embed the accepted ones under the evaluation placement and
     ``variants`` augmented placements (gain, noise, speed, grid offset, background, as
     ``augment`` says; ``vtlp`` (low, high): each augmented placement's spectrum also
@@ -274,7 +277,8 @@ def embed_takes(front_end: Any, waves: Mapping[str, Sequence[np.ndarray]],
     ``speech_embedding.warp_frequencies``; ``channel``: each augmented placement also
     heard through a random microphone and room, ``augmentation.random_channel``;
     ``voice_share`` of the augmented placements said in one of ``voices``, drawn at
-    random, by ``voice_conversion.convert`` with ``voice_neighbours``)."""
+    random, by ``voice_conversion.convert`` with ``voice_neighbours``). ``keep_spans``
+    also keeps the audio span of every map (the word gate reads them)."""
     if not 0.0 <= voice_share <= 1.0:
         raise TrajCnnError(f"the voice share must be in [0, 1], got {voice_share}")
     if voice_share and not voices:
@@ -286,6 +290,7 @@ def embed_takes(front_end: Any, waves: Mapping[str, Sequence[np.ndarray]],
     problems: list[TakeProblem] = []
     out_maps: dict[str, np.ndarray] = {}
     out_paths: dict[str, list[pathlib.Path]] = {}
+    out_spans: dict[str, list[np.ndarray]] = {}
     for word, word_waves in waves.items():
         kept_waves, kept_paths, spans0 = [], [], []
         for wave, path in zip(word_waves, paths[word], strict=True):
@@ -319,6 +324,8 @@ def embed_takes(front_end: Any, waves: Mapping[str, Sequence[np.ndarray]],
         keep = [i for i in range(len(kept_waves)) if i not in drop]
         maps = np.zeros((variants + 1, len(keep), 96, frames), np.float16)
         maps[0] = clean[keep]
+        if keep_spans:
+            out_spans[word] = [np.asarray(spans0[i], np.float32) for i in keep]
         for v in range(1, variants + 1):
             spans, warps, targets = [], [], []
             for i in keep:
@@ -329,6 +336,8 @@ def embed_takes(front_end: Any, waves: Mapping[str, Sequence[np.ndarray]],
                 if channel is not None and channel.active:
                     span = random_channel(span, channel, rng)
                 spans.append(span)
+                if keep_spans:
+                    out_spans[word].append(np.asarray(span, np.float32))
                 targets.append(voices[int(rng.integers(len(voices)))]
                                if voice_share and rng.random() < voice_share else None)
             if any(target is not None for target in targets):
@@ -342,7 +351,7 @@ def embed_takes(front_end: Any, waves: Mapping[str, Sequence[np.ndarray]],
                 progress(len(keep))
         out_maps[word] = maps
         out_paths[word] = [kept_paths[i] for i in keep]
-    return Takes(out_maps, out_paths, problems, time.monotonic() - started)
+    return Takes(out_maps, out_paths, problems, time.monotonic() - started, out_spans)
 
 
 @contextlib.contextmanager

@@ -1,0 +1,171 @@
+"""Fit a word gate from a user's takes, and decide from the takes alone whether to use it.
+
+The method is the model card's stage 14, as it was chosen on the nested protocol and
+then scored (5 folds x 3 draws): "stop" 93.7 % right on unseen speakers (the head alone:
+77.2 %), the old commands -0.12 points, false activations +0.39 points.
+
+- ``fit_word_gate``: a class-balanced logistic regression (``C`` 0.01) on the takes'
+  gate rows (their evaluation placement and augmented placements) against every
+  negative row: the gate features of the clips the model learnt from, other than the
+  new word (``GateNegatives``, shipped beside the model as ``MODEL.gate.npz``). Its
+  threshold lets through ``pass_rate`` (0.25 %) of the negatives' *cross-fitted* scores:
+  the negatives dealt into ``splits`` speaker groups, each scored by a fit without it,
+  so the threshold is not set on rows the gate has learnt.
+- ``take_recall``: each take left out in turn (its evaluation and augmented rows), the
+  gate refitted on the rest and the left-out take's evaluation placement scored. A
+  user's takes are all a product has of the new word; this is its one estimate of how
+  well the gate knows the word in a voice it has not heard.
+- At a take recall of at least ``CHOICE_TAKE_RECALL`` (0.9) the gate is used on the base
+  head, not widened; below it the widened head alone (the stage-8 method).
+
+No ROS here; scikit-learn does the fitting.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+from collections.abc import Sequence
+
+import numpy as np
+
+from traj_cnn.errors import TrajCnnError
+from traj_cnn.runtime.word_gate import GATE_FEATURE_DIM, WordGate
+
+GATE_C = 0.01
+GATE_PASS_RATE = 0.0025
+GATE_SPLITS = 5
+CHOICE_TAKE_RECALL = 0.9
+GATE_SUFFIX = ".gate.npz"
+MIN_GATE_NEGATIVES = 50
+
+
+def gate_path_for(model_path: str | pathlib.Path) -> pathlib.Path:
+    """``model.gate.npz`` beside ``model.pt``."""
+    path = pathlib.Path(model_path)
+    return path.with_name(path.stem + GATE_SUFFIX)
+
+
+@dataclasses.dataclass
+class GateNegatives:
+    """Gate rows (clips, 2240) of clips a model knows, each with its word and speaker."""
+
+    features: np.ndarray
+    words: list[str]
+    speakers: list[str]
+
+    def __post_init__(self) -> None:
+        self.features = np.asarray(self.features, np.float32)
+        if self.features.ndim != 2 or self.features.shape[1] != GATE_FEATURE_DIM \
+                or not len(self.words) == len(self.speakers) == len(self.features):
+            raise TrajCnnError(f"gate negatives are (clips, {GATE_FEATURE_DIM}) rows with one "
+                               "word and one speaker each")
+        if not np.all(np.isfinite(self.features)):
+            raise TrajCnnError("gate negatives hold non-finite values; rebuild them")
+
+    def save(self, path: str | pathlib.Path) -> pathlib.Path:
+        """A compressed ``.npz`` (float16 rows: the word network's unit vectors lose
+        nothing that moves a threshold at 0.25 %)."""
+        target = pathlib.Path(path)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        with open(target, "wb") as stream:
+            np.savez_compressed(stream, features=self.features.astype(np.float16),
+                                words=np.array(self.words, dtype=str),
+                                speakers=np.array(self.speakers, dtype=str))
+        return target
+
+    @classmethod
+    def load(cls, path: str | pathlib.Path) -> GateNegatives:
+        """Read one ``save`` wrote; TrajCnnError when missing or broken."""
+        source = pathlib.Path(path)
+        if not source.is_file():
+            raise TrajCnnError(f"gate negatives {source} do not exist; build them with "
+                               "`speech-hand personalize --write-gate-negatives NPZ --data DIR`")
+        try:
+            with np.load(source, allow_pickle=False) as data:
+                return cls(np.asarray(data["features"], np.float32),
+                           [str(w) for w in data["words"]], [str(s) for s in data["speakers"]])
+        except (OSError, KeyError, ValueError) as error:
+            raise TrajCnnError(f"{source} is not a gate negatives file ({error}); rebuild it "
+                               "with --write-gate-negatives") from None
+
+    @staticmethod
+    def join(sets: Sequence[GateNegatives]) -> GateNegatives:
+        """Concatenate."""
+        return GateNegatives(np.concatenate([s.features for s in sets]),
+                             [w for s in sets for w in s.words],
+                             [p for s in sets for p in s.speakers])
+
+    def without(self, words: Sequence[str]) -> GateNegatives:
+        """The rows of every other word."""
+        keep = [i for i, w in enumerate(self.words) if w not in set(words)]
+        return GateNegatives(self.features[keep], [self.words[i] for i in keep],
+                             [self.speakers[i] for i in keep])
+
+
+def speaker_groups(speakers: Sequence[str], seed: int, splits: int = GATE_SPLITS) -> np.ndarray:
+    """Each row's speaker group 0..splits-1, the speakers dealt in a seeded random order."""
+    order = np.random.default_rng([seed, 41]).permutation(sorted(set(speakers)))
+    group_of = {speaker: i % splits for i, speaker in enumerate(order)}
+    return np.array([group_of[s] for s in speakers])
+
+
+def _logistic(positive: np.ndarray, negative: np.ndarray, c: float
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """(mean, scale, coef, intercept) of a class-balanced logistic regression on rows
+    standardised by the negatives."""
+    from sklearn.linear_model import LogisticRegression
+
+    mean, scale = negative.mean(0), negative.std(0) + 1e-3
+    x = (np.concatenate([positive, negative]) - mean) / scale
+    y = np.r_[np.ones(len(positive)), np.zeros(len(negative))]
+    model = LogisticRegression(C=c, max_iter=3000, class_weight="balanced").fit(x, y)
+    return mean, scale, model.coef_[0], float(model.intercept_[0])
+
+
+def fit_word_gate(positive: np.ndarray, negative: np.ndarray, groups: np.ndarray,
+                  word: str = "word", trajectory: Sequence[float] = (0, 0, 0, 0, 0),
+                  c: float = GATE_C, pass_rate: float = GATE_PASS_RATE,
+                  splits: int = GATE_SPLITS) -> tuple[WordGate, float]:
+    """A gate fitted on every row, its threshold at ``pass_rate`` of the negatives'
+    cross-fitted scores (each speaker group scored by a fit without it); also the pass
+    rate that threshold gives the negatives it was fitted on (how optimistic those are)."""
+    positive = np.asarray(positive, np.float64)
+    negative = np.asarray(negative, np.float64)
+    if not 0 < pass_rate < 1 or c <= 0 or splits < 2:
+        raise TrajCnnError("a word gate needs a pass rate in (0, 1), C > 0 and >= 2 splits")
+    if len(positive) < 2 or len(negative) < MIN_GATE_NEGATIVES:
+        raise TrajCnnError(f"a word gate needs >= 2 take rows and >= {MIN_GATE_NEGATIVES} "
+                           f"negatives, got {len(positive)} and {len(negative)}")
+    if len(set(np.asarray(groups).tolist())) < splits:
+        raise TrajCnnError(f"the negatives hold fewer than {splits} speaker groups")
+    held_out = np.empty(len(negative))
+    for group in range(splits):
+        out = groups == group
+        mean, scale, coef, intercept = _logistic(positive, negative[~out], c)
+        held_out[out] = ((negative[out] - mean) / scale) @ coef + intercept
+    gate = WordGate(word, trajectory, *_logistic(positive, negative, c),
+                    threshold=float(np.quantile(held_out, 1.0 - pass_rate)))
+    return gate, float(np.mean(gate.scores(negative) > gate.threshold))
+
+
+def take_recall(takes: np.ndarray, k: int, negative: np.ndarray, groups: np.ndarray,
+                c: float = GATE_C, pass_rate: float = GATE_PASS_RATE,
+                splits: int = GATE_SPLITS, progress=None) -> float:
+    """The share of the k takes a gate fitted without them lets through: take j (its
+    evaluation placement, row j, and its augmented ones, rows j + k, j + 2k, ...) left
+    out, the gate fitted on the rest as ``fit_word_gate`` fits it, take j's evaluation
+    placement scored against that fit's threshold."""
+    takes = np.asarray(takes, np.float64)
+    if k < 2 or len(takes) % k:
+        raise TrajCnnError(f"take rows come in whole placements of k >= 2 takes; got "
+                           f"{len(takes)} rows for k = {k}")
+    take_of_row = np.arange(len(takes)) % k
+    passed = 0
+    for j in range(k):
+        gate, _ = fit_word_gate(takes[take_of_row != j], negative, groups, c=c,
+                                pass_rate=pass_rate, splits=splits)
+        passed += int(gate.scores(takes[j:j + 1])[0] > gate.threshold)
+        if progress:
+            progress(1)
+    return passed / k
