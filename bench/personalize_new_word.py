@@ -66,6 +66,7 @@ from traj_cnn.training.personalization import (
     select_replay,
     voices_of,
 )
+from traj_cnn.training.word_gate_fit import noise_clips
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 GATE_SPLITS = 5  # speaker groups for the word gate's cross-fitted threshold
@@ -371,12 +372,19 @@ def main() -> int:
                         help="stage 14: instead of the union, also score the gate on the "
                              "base (not widened) head and the gate's leave-one-take-out "
                              "recall, for a per-personalisation choice between the two")
+    parser.add_argument("--word-gate-noise", action="store_true",
+                        help="stage 15: the gate's negatives also hold noise and silence "
+                             "(word_gate_fit.noise_clips of the augmentation's noise bank), "
+                             "as `speech-hand personalize` fits it")
     parser.add_argument("--word-gate-cache", type=pathlib.Path,
                         help="an .npz of every clip's gate features (personalize_word_gate.py "
                              "--cache writes the same)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     network_dir = None
+    if args.word_gate_noise and args.word_gate is None:
+        print("--word-gate-noise needs --word-gate", file=sys.stderr)
+        return 2
     if args.word_gate_choice and args.word_gate is None:
         print("--word-gate-choice needs --word-gate", file=sys.stderr)
         return 2
@@ -466,6 +474,12 @@ def main() -> int:
 
         gate_features = cached_features(args.word_gate_cache, real.clips, every_clip)
         clip_speakers = np.array([c.speaker for c in real.clips])
+        noise_rows, noise_sources = np.zeros((0, gate_features[args.word_gate].shape[1])), []
+        if args.word_gate_noise:  # as `speech-hand personalize` fits it (stage 15)
+            noises, noise_sources = noise_clips(bank, 0)
+            noise_rows = clip_features(front_end, network, [
+                place_clip(np.asarray(w, np.float64), config.embedding_frames,
+                           gate_detector)[0] for w in noises])[args.word_gate]
     results = []
     for fold in args.folds:
         # --nested: fold ``fold`` is left out altogether (it is the one a final run
@@ -523,7 +537,10 @@ def main() -> int:
         candidates = np.flatnonzero(learn & (words == args.word))
         if gate_features is not None:
             gate_negatives = np.flatnonzero(learn & (words != args.word))
-            gate_groups = speaker_groups(clip_speakers[gate_negatives], fold, GATE_SPLITS)
+            gate_negative_rows = np.concatenate([
+                gate_features[args.word_gate][gate_negatives], noise_rows])
+            gate_groups = speaker_groups(np.r_[clip_speakers[gate_negatives], noise_sources],
+                                         fold, GATE_SPLITS)
         base_cmd = _counts(base_old, vocabulary)
         row = {"fold": fold, "scored_fold": scored, "base_training_seconds": base_seconds,
                "test_speakers": len({c.speaker for c in test_old.clips}),
@@ -586,7 +603,7 @@ def main() -> int:
                         raise RuntimeError("the gate's takes are not the head's")
                     take_rows = clip_features(front_end, network, take_audio)[args.word_gate]
                     gate, _ = fitted_gate(
-                        take_rows, gate_features[args.word_gate][gate_negatives], gate_groups,
+                        take_rows, gate_negative_rows, gate_groups,
                         0.01, args.word_gate_pass_rate, GATE_SPLITS)
                     gate_fired = {}
                     if args.word_gate_choice:  # the head stays as trained; the gate on the base
@@ -595,7 +612,7 @@ def main() -> int:
                             base_new.copy(), test_old_index, test_new_index, test_old,
                             vocabulary, target, base_old)
                         gate_alone["take_recall"] = take_recall(
-                            take_rows, k, gate_features[args.word_gate][gate_negatives],
+                            take_rows, k, gate_negative_rows,
                             gate_groups, 0.01, args.word_gate_pass_rate, GATE_SPLITS)
                     for name, outputs, index in () if args.word_gate_choice else (
                             ("old", old_out, test_old_index), ("new", new, test_new_index),
@@ -724,6 +741,7 @@ def main() -> int:
            "take_voice_neighbours": args.take_voice_neighbours,
            "base_aux_weight": args.base_aux_weight, "base_aux_classes": args.base_aux_classes,
            "threads": args.threads, "word_gate": args.word_gate,
+           "word_gate_noise": args.word_gate_noise,
            "word_gate_pass_rate": args.word_gate_pass_rate if args.word_gate else None,
            "folds": results,
            "summary": summary_k}

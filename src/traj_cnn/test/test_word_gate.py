@@ -31,9 +31,12 @@ from traj_cnn.runtime.word_gate import (
 from traj_cnn.training.embedding_training import EmbeddingTrainConfig, load_data, train_final
 from traj_cnn.training.word_gate_fit import (
     CHOICE_TAKE_RECALL,
+    NOISE_LEVELS,
+    NOISE_WORD,
     GateNegatives,
     fit_word_gate,
     gate_path_for,
+    noise_clips,
     speaker_groups,
     take_recall,
 )
@@ -165,6 +168,17 @@ def test_gate_negatives_round_trip_and_refuse_a_broken_file(tmp_path):
     assert gate_path_for(tmp_path / "m.pt") == tmp_path / "m.gate.npz"
 
 
+def test_noise_clips_cut_each_recording_at_three_gains_and_add_coloured_noise_and_silence():
+    recording = np.random.default_rng(4).normal(0, 1000, 5 * 16000)
+    clips, sources = noise_clips([recording], seed=0, every_s=2.0, per_level=2)
+    assert len(clips) == len(sources) == 3 * 3 + 3 * len(NOISE_LEVELS) * 2 + 1
+    assert sources.count("noise:recording0") == 9 and sources[-1] == "noise:silence"
+    assert all(c.shape == (16000,) and np.all(np.abs(c) <= 32768) for c in clips)
+    white = [c for c, s in zip(clips, sources, strict=True) if s == "noise:white"]
+    assert np.allclose([np.std(c) for c in white[::2]], NOISE_LEVELS, rtol=0.05)
+    assert not np.any(clips[-1])
+
+
 def test_the_command_line_uses_the_fitting_codes_take_recall_bar():
     assert personalize_command.CHOICE_TAKE_RECALL == CHOICE_TAKE_RECALL
 
@@ -260,6 +274,7 @@ def test_personalize_fits_a_word_gate_and_uses_it_on_the_head_as_it_was(base, tm
     root, tones, model = base
     assert _run(monkeypatch, tmp_path, "--model", model, "--data", tones,
                 "--write-gate-negatives", gate_path_for(model)) == 0
+    assert NOISE_WORD in GateNegatives.load(gate_path_for(model)).words
     rng = np.random.default_rng(5)
     _write(tmp_path / "takes", "yes", [tone_clip(NEW_HZ * rng.uniform(0.99, 1.01), rng)
                                        for _ in range(6)])
@@ -282,6 +297,11 @@ def test_personalize_fits_a_word_gate_and_uses_it_on_the_head_as_it_was(base, tm
     assert np.all(np.abs(predictor.predict_waveforms(fresh) - [0, 1, 1, 1, 1]) <= 0.25)
     zero = np.stack([tone_clip(400.0, rng) for _ in range(4)]).astype(np.float64)
     assert np.all(np.abs(predictor.predict_waveforms(zero) - 1.0) <= 0.25)
+    # noise and silence it never saw: the gate stays shut, as the head does
+    noise = np.stack([rng.normal(0, level, 16000) for level in (10, 100, 1000, 5000)
+                      for _ in range(3)] + [np.zeros(16000)])
+    predictor.predict_waveforms(np.clip(noise, -32768, 32767))
+    assert predictor.last_gate_words == [None] * len(noise)
 
     (tmp_path / "grasp.yaml").write_text('words:\n  "yes": [1, 1, 0, 0, 0]\n')
     changed = tmp_path / "changed.pt"

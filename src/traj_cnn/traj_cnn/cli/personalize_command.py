@@ -291,7 +291,9 @@ def _negatives_from(checkpoint, args: argparse.Namespace, frames: int, vocabular
 
 def _gate_negatives_from(checkpoint, args: argparse.Namespace, frames: int):
     """The word gate's negatives from the --data folders' --data-splits: each clip's
-    gate features (its evaluation placement), word and speaker."""
+    gate features (its evaluation placement), word and speaker; and noise and silence
+    (``word_gate_fit.noise_clips`` of the folders' background noise), which the words
+    alone never show a gate."""
     import numpy as np
     from tqdm import tqdm
 
@@ -300,27 +302,30 @@ def _gate_negatives_from(checkpoint, args: argparse.Namespace, frames: int):
     from traj_cnn.runtime.embedding_feature import place_clip
     from traj_cnn.runtime.utterance_detector import DetectorConfig
     from traj_cnn.runtime.word_gate import WordNetwork, gate_features
-    from traj_cnn.training.word_gate_fit import GateNegatives
+    from traj_cnn.training.word_gate_fit import NOISE_WORD, GateNegatives, noise_clips
 
     splits = [s.strip() for s in args.data_splits.split(",") if s.strip()] or ["all"]
     clips = [c for d in args.data for name in splits for c in SpeechCommandsFolder(d).split(name)]
     if not clips:
         raise TrajCnnError(f"no clips in the {args.data_splits} split(s) of "
                            f"{', '.join(str(d) for d in args.data)} for the gate's negatives")
+    noises, sources = noise_clips(_noise_bank(args.data), args.seed)
     network = WordNetwork()
     detector = DetectorConfig()
     rows = []
-    bar = tqdm(total=len(clips), desc="gate negatives", unit="clip",
+    bar = tqdm(total=len(clips) + len(noises), desc="gate negatives", unit="clip",
                disable=args.no_progress, file=sys.stderr, leave=False)
-    for start in range(0, len(clips), 64):
-        batch = clips[start:start + 64]
-        spans = np.stack([place_clip(w, frames, detector)[0]
-                          for w in load_waveforms(batch).astype(np.float64)])
+    batches = [load_waveforms(clips[i:i + 64]) for i in range(0, len(clips), 64)]
+    batches += [noises[i:i + 64] for i in range(0, len(noises), 64)]
+    for waves in batches:
+        spans = np.stack([place_clip(np.asarray(w, np.float64), frames, detector)[0]
+                          for w in waves])
         rows.append(gate_features(checkpoint.front_end.embed_numpy(spans), list(spans), network))
-        bar.update(len(batch))
+        bar.update(len(waves))
     bar.close()
-    return GateNegatives(np.concatenate(rows), [c.word for c in clips],
-                         [c.speaker for c in clips])
+    return GateNegatives(np.concatenate(rows),
+                         [c.word for c in clips] + [NOISE_WORD] * len(noises),
+                         [c.speaker for c in clips] + sources)
 
 
 def _why_no_gate(args: argparse.Namespace, change, takes_maps: dict, negatives) -> str | None:

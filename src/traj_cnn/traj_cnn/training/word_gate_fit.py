@@ -103,6 +103,43 @@ class GateNegatives:
                              [self.speakers[i] for i in keep])
 
 
+NOISE_WORD = "_noise_"
+NOISE_GAINS = (0.25, 1.0, 4.0)  # each recorded noise segment at these gains (clipped)
+NOISE_LEVELS = (10.0, 30.0, 100.0, 300.0, 1000.0, 3000.0)  # generated noise, int16 RMS
+
+
+def noise_clips(bank: Sequence[np.ndarray], seed: int = 0, every_s: float = 2.0,
+                per_level: int = 4) -> tuple[list[np.ndarray], list[str]]:
+    """1 s clips of noise and silence with their source: each recording of ``bank``
+    cut every ``every_s`` seconds, each cut at ``NOISE_GAINS``; white, pink and brown
+    noise, ``per_level`` clips at each of ``NOISE_LEVELS``; digital silence.
+
+    Why: the Speech Commands clips hold only words, so a gate fitted on them alone never
+    saw a hiss, a fan or a running tap, and fired on about 1 % of such clips where the
+    head fires on none. The gate's negatives hold these too."""
+    rng = np.random.default_rng([seed, 43])
+    clips, sources = [], []
+    step = int(every_s * 16000)
+    for n, recording in enumerate(bank):
+        recording = np.asarray(recording, np.float64)
+        for start in range(0, recording.size - 16000 + 1, step):
+            for gain in NOISE_GAINS:
+                clips.append(np.clip(recording[start:start + 16000] * gain, -32768, 32767))
+                sources.append(f"noise:recording{n}")
+    for colour, exponent in (("white", 0.0), ("pink", 1.0), ("brown", 2.0)):
+        for level in NOISE_LEVELS:
+            for _ in range(per_level):
+                spectrum = np.fft.rfft(rng.standard_normal(16000))
+                spectrum /= np.maximum(np.arange(spectrum.size), 1) ** (exponent / 2)
+                wave = np.fft.irfft(spectrum, 16000)
+                clips.append(np.clip(wave / max(float(np.std(wave)), 1e-12) * level,
+                                     -32768, 32767))
+                sources.append(f"noise:{colour}")
+    clips.append(np.zeros(16000))
+    sources.append("noise:silence")
+    return clips, sources
+
+
 def speaker_groups(speakers: Sequence[str], seed: int, splits: int = GATE_SPLITS) -> np.ndarray:
     """Each row's speaker group 0..splits-1, the speakers dealt in a seeded random order."""
     order = np.random.default_rng([seed, 41]).permutation(sorted(set(speakers)))
