@@ -33,17 +33,18 @@ use it), and its replay set is written beside it
 (``OUT.replay.npz``) so personalisations chain (each widening adds its channels).
 
 A new word also gets a *word gate* (``--word-gate auto``, the default; model card,
-stage 14): a linear gate on a second pretrained network, EfficientWord-Net's word
+stages 14 and 15): a linear gate on a second pretrained network, EfficientWord-Net's word
 embedding (installed by `make setup`; read from its wheel, never copied), beside the
 pooled speech_embedding, fitted on the takes against the gate features of the clips the
-model learnt from (``MODEL.gate.npz`` beside the model, ``--gate-negatives``; the
+model learnt from and of noise and silence (``MODEL.gate.npz`` beside the model,
+``--gate-negatives``; the
 default model ships its own, and ``--write-gate-negatives NPZ --data DIR`` makes one).
 Its threshold passes 0.25 % of those clips' speaker-grouped cross-fitted scores. Each
 take is then left out in turn and the gate refitted: if the refitted gates pass at least
 90 % of the left-out takes, the new model is the old head *as it was* (not widened) plus
 the gate, whose word's trajectory wins wherever it fires; otherwise the widened head
-alone, as above. On the scored folds this took "stop" from 77 % to 94 % of unseen
-speakers' clips at the same cost to the old words. The gate is only tried when the run
+alone, as above. On the scored folds this took "stop" from 78 % to 93 % of unseen
+speakers' clips within every target (stage 15). The gate is only tried when the run
 adds words from their own takes and changes nothing else; a gated model runs the word
 network on every decision (a median 40 ms on one core). A trajectory-only change keeps
 the gates (with the new trajectory); removing a word drops its gate.
@@ -110,8 +111,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--word-gate", choices=("auto", "off"), default="auto",
                         help="auto (default): for a new word, also fit a word gate on the "
                              "word network and use it, on the head as it was, when it passes "
-                             f"at least {CHOICE_TAKE_RECALL:.0%} of the takes left out in turn; "
-                             "else (or with off) the widened head alone")
+                             f"at least {CHOICE_TAKE_RECALL * 100:.0f} %% of the takes left "
+                             "out in turn; else (or with off) the widened head alone")
     parser.add_argument("--gate-negatives", type=pathlib.Path, metavar="NPZ",
                         help="the word gate's negatives (default: MODEL.gate.npz)")
     parser.add_argument("--replay", type=pathlib.Path, metavar="NPZ",
