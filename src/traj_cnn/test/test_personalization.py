@@ -16,9 +16,8 @@ import types
 
 import numpy as np
 import pytest
-import scipy.io.wavfile
 import torch
-from tone_corpus import tone_clip, write_tone_corpus
+from tone_corpus import tiny_tone_model, tone_clip, write_clips
 from traj_cnn.cli import personalize_command
 from traj_cnn.datasets.speech_commands import load_clip
 from traj_cnn.errors import TrajCnnError
@@ -28,7 +27,6 @@ from traj_cnn.runtime.heads import TemporalConvHead
 from traj_cnn.runtime.inference import TrajectoryPredictor
 from traj_cnn.runtime.normalisation import FeatureNormaliser
 from traj_cnn.runtime.vocabulary import Vocabulary
-from traj_cnn.training.embedding_training import EmbeddingTrainConfig, load_data, train_final
 from traj_cnn.training.personalization import (
     EXTRAPOLATE_MAX,
     HARD_FRACTION,
@@ -61,20 +59,8 @@ NEW_HZ = 1200.0  # between "one" (900) and "on" (1600); the front end separates 
 def base(tmp_path_factory):
     """A tone corpus and a tiny model trained on it (default vocabulary)."""
     root = tmp_path_factory.mktemp("personalize")
-    tones = write_tone_corpus(root / "tones", speakers=6, clips_per_speaker=2)
-    config = EmbeddingTrainConfig(
-        data_dirs=[tones], out_dir=root / "run", real_variants=1, synth_variants=0,
-        epochs=12, clips_per_epoch=512, batch_size=64, learning_rate=3e-3, channels=32,
-        cache_dir=None, progress=False, num_threads=1)
-    train_final(config, load_data(config, log=lambda _: None), log=lambda _: None)
-    return root, tones, root / "run" / "model.pt"
-
-
-def _write(folder, word, clips, stem="user0001"):
-    (folder / word).mkdir(parents=True, exist_ok=True)
-    for n, clip in enumerate(clips):
-        scipy.io.wavfile.write(folder / word / f"{stem}_nohash_{n}.wav", 16000,
-                               np.asarray(clip, np.int16))
+    tones, model = tiny_tone_model(root)
+    return root, tones, model
 
 
 def _run_cli(monkeypatch, tmp_path, argv):
@@ -95,7 +81,7 @@ def _personalize(monkeypatch, tmp_path, **options):
 
 def _four_takes_of_yes(tmp_path, rng):
     """Four takes of the new tone word and the vocabulary YAML that adds it."""
-    _write(tmp_path / "takes", "yes", [tone_clip(NEW_HZ, rng) for _ in range(4)])
+    write_clips(tmp_path / "takes", "yes", [tone_clip(NEW_HZ, rng) for _ in range(4)])
     (tmp_path / "new.yaml").write_text('words:\n  "yes": [0, 1, 1, 1, 1]\n')
 
 
@@ -112,7 +98,7 @@ def test_a_new_word_from_six_takes_is_learnt_and_the_old_words_kept(base, tmp_pa
                                                                       monkeypatch):
     root, tones, model = base
     rng = np.random.default_rng(42)
-    _write(tmp_path / "takes", "yes", [tone_clip(NEW_HZ * rng.uniform(0.99, 1.01), rng)
+    write_clips(tmp_path / "takes", "yes", [tone_clip(NEW_HZ * rng.uniform(0.99, 1.01), rng)
                                        for _ in range(6)])
     (tmp_path / "new.yaml").write_text('words:\n  "yes": [0, 1, 1, 1, 1]\n')
     out = tmp_path / "personal.pt"
@@ -126,9 +112,9 @@ def test_a_new_word_from_six_takes_is_learnt_and_the_old_words_kept(base, tmp_pa
     # base gets right: "one" (900 Hz) is the old command nearest the new tone, the one a
     # forgetful method loses first (fine-tuning the whole head at lr 3e-2 gets 0 of 6)
     fresh = tmp_path / "fresh"
-    _write(fresh, "yes", [tone_clip(NEW_HZ, rng) for _ in range(6)], "spk99zz")
-    _write(fresh, "zero", [tone_clip(400.0, rng) for _ in range(6)], "spk99zz")
-    _write(fresh, "one", [tone_clip(900.0, rng) for _ in range(6)], "spk99zz")
+    write_clips(fresh, "yes", [tone_clip(NEW_HZ, rng) for _ in range(6)], "spk99zz")
+    write_clips(fresh, "zero", [tone_clip(400.0, rng) for _ in range(6)], "spk99zz")
+    write_clips(fresh, "one", [tone_clip(900.0, rng) for _ in range(6)], "spk99zz")
     assert _accuracy(model, fresh, "zero") >= 5 / 6  # the base got them right
     assert _accuracy(model, fresh, "one") >= 5 / 6
     assert _accuracy(model, fresh, "yes") == 0.0  # and did not know the new word
@@ -320,7 +306,7 @@ def test_bad_takes_are_refused_with_their_reasons(base, tmp_path, monkeypatch, c
     empty = np.zeros(16000)
     quiet = tone_clip(NEW_HZ, rng).astype(float) / 9000 * 200  # peak ~ -44 dBFS
     clipped = np.clip(tone_clip(NEW_HZ, rng).astype(float) * 20, -32768, 32767)
-    _write(tmp_path / "takes", "yes", [*good, empty, quiet, clipped])
+    write_clips(tmp_path / "takes", "yes", [*good, empty, quiet, clipped])
     (tmp_path / "new.yaml").write_text('words:\n  "yes": [0, 1, 1, 1, 1]\n')
     code = _personalize(monkeypatch, tmp_path, model=model, vocabulary=tmp_path / "new.yaml",
                         takes=tmp_path / "takes", data=tones, out=tmp_path / "no.pt")
@@ -365,8 +351,8 @@ def test_a_trajectory_only_change_needs_no_takes(base, tmp_path, monkeypatch):
                        before.conv2.weight)
     rng = np.random.default_rng(7)
     fresh = tmp_path / "fresh"
-    _write(fresh, "on", [tone_clip(1600.0, rng) for _ in range(6)], "spk98zz")
-    _write(fresh, "zero", [tone_clip(400.0, rng) for _ in range(6)], "spk98zz")
+    write_clips(fresh, "on", [tone_clip(1600.0, rng) for _ in range(6)], "spk98zz")
+    write_clips(fresh, "zero", [tone_clip(400.0, rng) for _ in range(6)], "spk98zz")
     assert _accuracy(out, fresh, "on") >= 5 / 6
     assert _accuracy(out, fresh, "zero") >= 5 / 6
     # the new-word settings (hard negatives, masked and shifted takes, relaxed weight)
@@ -503,15 +489,15 @@ def test_negatives_keep_the_base_answers_on_their_words_while_the_new_word_is_le
     the new channels learn to add (almost) nothing there, without them they do not."""
     root, tones, model = base
     rng = np.random.default_rng(42)
-    _write(tmp_path / "takes", "yes", [tone_clip(NEW_HZ * rng.uniform(0.99, 1.01), rng)
+    write_clips(tmp_path / "takes", "yes", [tone_clip(NEW_HZ * rng.uniform(0.99, 1.01), rng)
                                        for _ in range(6)])
     for hz in (1100.0, 1300.0):
-        _write(tmp_path / "negatives", f"hum{int(hz)}",
+        write_clips(tmp_path / "negatives", f"hum{int(hz)}",
                [tone_clip(hz * rng.uniform(0.98, 1.02), rng) for _ in range(12)], "negs0001")
-        _write(tmp_path / "fresh", f"hum{int(hz)}", [tone_clip(hz, rng) for _ in range(8)],
+        write_clips(tmp_path / "fresh", f"hum{int(hz)}", [tone_clip(hz, rng) for _ in range(8)],
                "spk99zz")
-    _write(tmp_path / "fresh", "yes", [tone_clip(NEW_HZ, rng) for _ in range(6)], "spk99zz")
-    _write(tmp_path / "fresh", "zero", [tone_clip(400.0, rng) for _ in range(6)], "spk99zz")
+    write_clips(tmp_path / "fresh", "yes", [tone_clip(NEW_HZ, rng) for _ in range(6)], "spk99zz")
+    write_clips(tmp_path / "fresh", "zero", [tone_clip(400.0, rng) for _ in range(6)], "spk99zz")
     (tmp_path / "new.yaml").write_text('words:\n  "yes": [0, 1, 1, 1, 1]\n')
     plain, guarded = tmp_path / "plain.pt", tmp_path / "guarded.pt"
     common = dict(model=model, vocabulary=tmp_path / "new.yaml", takes=tmp_path / "takes",
@@ -560,7 +546,7 @@ def test_bad_negatives_are_refused(base, tmp_path, monkeypatch, capsys, extra, m
     root, tones, model = base
     rng = np.random.default_rng(3)
     _four_takes_of_yes(tmp_path, rng)
-    _write(tmp_path / "known", "zero", [tone_clip(400.0, rng) for _ in range(3)])
+    write_clips(tmp_path / "known", "zero", [tone_clip(400.0, rng) for _ in range(3)])
     argv = ["--model", model, "--vocabulary", tmp_path / "new.yaml", "--takes",
             tmp_path / "takes", "--data", tones, "--out", tmp_path / "x.pt"]
     assert _run_cli(monkeypatch, tmp_path, argv + [a.format(tmp=tmp_path) for a in extra]) == 2
@@ -581,7 +567,7 @@ def test_takes_get_the_measured_settings_by_default(base, tmp_path, monkeypatch,
     root, tones, model = base
     rng = np.random.default_rng(11)
     _four_takes_of_yes(tmp_path, rng)
-    _write(tmp_path / "negatives", "hum", [tone_clip(1300.0, rng) for _ in range(3)])
+    write_clips(tmp_path / "negatives", "hum", [tone_clip(1300.0, rng) for _ in range(3)])
     argv = ["--steps", "20", "--model", model, "--vocabulary", tmp_path / "new.yaml",
             "--takes", tmp_path / "takes", "--data", tones, "--out", tmp_path / "x.pt"]
     if negatives:
@@ -768,7 +754,7 @@ def test_a_personalisation_bench_refuses_bad_arguments_before_any_work(
     interpreter and torch start-up saved per row. The benches' entry lines are the
     same ``sys.exit(main())`` that other tests here run as subprocesses."""
     out = tmp_path / "result.json"
-    _write(tmp_path, "dog", [np.zeros(16000)])  # a data folder without the word
+    write_clips(tmp_path, "dog", [np.zeros(16000)])  # a data folder without the word
     flags = [flag.format(tmp=tmp_path) for flag in flags]
     data = [] if "--data" in flags else ["--data", str(tmp_path)]
     module = _bench_module(bench, monkeypatch)
@@ -789,7 +775,7 @@ def test_a_personalisation_bench_refuses_bad_arguments_before_any_work(
     ("personalize_new_word", ["--word-gate", "both"]), ("word_network_latency", [])])
 def test_the_word_network_benches_say_how_to_install_a_missing_network(
         tmp_path, monkeypatch, capsys, bench, flags):
-    _write(tmp_path, "stop", [np.zeros(16000)])
+    write_clips(tmp_path, "stop", [np.zeros(16000)])
     module = _bench_module(bench, monkeypatch)
     monkeypatch.setattr(importlib.util, "find_spec", lambda name: None)
     monkeypatch.setattr(sys, "argv", [f"{bench}.py", *flags, "--data", str(tmp_path),
@@ -803,41 +789,21 @@ def test_the_word_network_benches_say_how_to_install_a_missing_network(
     assert not (tmp_path / "result.json").exists()
 
 
-def test_a_word_gate_passes_its_share_of_unseen_negatives_and_finds_the_word(monkeypatch):
-    """Many dimensions, few negatives, weak regularisation: the fit overfits its own
-    negatives (they pass far less often than asked), so only a threshold from the
-    cross-fitted scores lets through about the asked 5 % of negatives it never saw (one
-    from the fitted scores lets through 8-11 % here). The word's rows all pass."""
-    gate_bench = _bench_module("personalize_word_gate", monkeypatch)
-    rng = np.random.default_rng(0)
-    direction = rng.normal(size=200)
-    direction *= 6 / np.linalg.norm(direction)
-    positive = rng.normal(size=(60, 200)) + direction
-    negative, unseen = rng.normal(size=(500, 200)), rng.normal(size=(4000, 200))
-    gate, fitted_pass = gate_bench.fitted_gate(positive, negative, np.arange(500) % 5,
-                                               1.0, 0.05, 5)
-    word = rng.normal(size=(200, 200)) + direction
-    assert np.mean(gate.scores(word) > gate.threshold) > 0.95
-    assert 0.025 < np.mean(gate.scores(unseen) > gate.threshold) < 0.07
-    assert fitted_pass < 0.025
+def test_the_word_gate_bench_fits_and_scores_with_the_products_code(monkeypatch):
+    """The benches' gate is `speech-hand personalize`'s (test_word_gate.py tests it):
+    the same threshold and take recall from the same rows."""
+    from traj_cnn.training import word_gate_fit
 
-
-def test_take_recall_leaves_each_take_out_and_misses_a_take_unlike_the_others(monkeypatch):
-    """Ten takes of a word, each with three augmented rows (take j's rows are j, j + 10,
-    j + 20, j + 30). With every take on the word's direction all ten pass; a take that is
-    a negative in disguise passes only while its own rows are in the fit, so leaving it
-    out (as take_recall does) counts it as missed."""
     gate_bench = _bench_module("personalize_word_gate", monkeypatch)
     rng = np.random.default_rng(1)
-    direction = np.zeros(20)
-    direction[0] = 8.0
-    negative = rng.normal(size=(400, 20))
-    groups = np.arange(400) % 5
-    takes = rng.normal(size=(40, 20)) + direction
-    assert gate_bench.take_recall(takes, 10, negative, groups, 1.0, 0.01, 5) == 1.0
-    odd = takes.copy()
-    odd[3::10] = rng.normal(size=(4, 20))  # take 3, all four rows, looks like a negative
-    assert gate_bench.take_recall(odd, 10, negative, groups, 1.0, 0.01, 5) == 0.9
+    negative, groups = rng.normal(size=(200, 12)), np.arange(200) % 5
+    takes = rng.normal(size=(20, 12)) + 3.0
+    bench_gate, _ = gate_bench.fitted_gate(takes, negative, groups, 0.5, 0.02, 5)
+    product_gate, _ = word_gate_fit.fit_word_gate(takes, negative, groups, c=0.5,
+                                                  pass_rate=0.02, splits=5)
+    assert bench_gate.threshold == product_gate.threshold
+    assert gate_bench.take_recall(takes, 10, negative, groups, 0.5, 0.02, 5) == \
+        word_gate_fit.take_recall(takes, 10, negative, groups, c=0.5, pass_rate=0.02)
 
 
 def test_word_gate_features_are_cached_for_the_same_clips_only(tmp_path, monkeypatch):

@@ -11,9 +11,8 @@ import dataclasses
 
 import numpy as np
 import pytest
-import scipy.io.wavfile
 import torch
-from tone_corpus import tone_clip, write_tone_corpus
+from tone_corpus import tiny_tone_model, tone_clip, write_clips
 from traj_cnn.cli import personalize_command
 from traj_cnn.datasets.speech_commands import load_clip
 from traj_cnn.errors import TrajCnnError
@@ -28,7 +27,6 @@ from traj_cnn.runtime.word_gate import (
     find_word_network,
     pooled_maps,
 )
-from traj_cnn.training.embedding_training import EmbeddingTrainConfig, load_data, train_final
 from traj_cnn.training.word_gate_fit import (
     CHOICE_TAKE_RECALL,
     NOISE_LEVELS,
@@ -188,15 +186,10 @@ def test_the_command_line_uses_the_fitting_codes_take_recall_bar():
 
 @pytest.fixture(scope="module")
 def base(tmp_path_factory):
-    """A tone corpus, a tiny model trained on it and the gate negatives of its clips."""
+    """A tone corpus and a tiny model trained on it."""
     root = tmp_path_factory.mktemp("word_gate")
-    tones = write_tone_corpus(root / "tones", speakers=6, clips_per_speaker=2)
-    config = EmbeddingTrainConfig(
-        data_dirs=[tones], out_dir=root / "run", real_variants=1, synth_variants=0,
-        epochs=12, clips_per_epoch=512, batch_size=64, learning_rate=3e-3, channels=32,
-        cache_dir=None, progress=False, num_threads=1)
-    train_final(config, load_data(config, log=lambda _: None), log=lambda _: None)
-    return root, tones, root / "run" / "model.pt"
+    tones, model = tiny_tone_model(root)
+    return root, tones, model
 
 
 def _run(monkeypatch, tmp_path, *argv):
@@ -205,13 +198,6 @@ def _run(monkeypatch, tmp_path, *argv):
     personalize_command.add_arguments(parser)
     return personalize_command.run(parser.parse_args(
         ["--no-progress", "--threads", "1", *[str(a) for a in argv]]))
-
-
-def _write(folder, word, clips, stem="user0001"):
-    (folder / word).mkdir(parents=True, exist_ok=True)
-    for n, clip in enumerate(clips):
-        scipy.io.wavfile.write(folder / word / f"{stem}_nohash_{n}.wav", 16000,
-                               np.asarray(clip, np.int16))
 
 
 def _gated_copy(model, tmp_path, gate: WordGate, sha256=None):
@@ -276,7 +262,7 @@ def test_personalize_fits_a_word_gate_and_uses_it_on_the_head_as_it_was(base, tm
                 "--write-gate-negatives", gate_path_for(model)) == 0
     assert NOISE_WORD in GateNegatives.load(gate_path_for(model)).words
     rng = np.random.default_rng(5)
-    _write(tmp_path / "takes", "yes", [tone_clip(NEW_HZ * rng.uniform(0.99, 1.01), rng)
+    write_clips(tmp_path / "takes", "yes", [tone_clip(NEW_HZ * rng.uniform(0.99, 1.01), rng)
                                        for _ in range(6)])
     (tmp_path / "new.yaml").write_text('words:\n  "yes": [0, 1, 1, 1, 1]\n')
     out = tmp_path / "gated.pt"
@@ -317,7 +303,7 @@ def test_without_gate_negatives_or_with_word_gate_off_the_head_learns_the_word(
         base, tmp_path, monkeypatch, capsys):
     _, tones, model = base
     rng = np.random.default_rng(6)
-    _write(tmp_path / "takes", "yes", [tone_clip(NEW_HZ, rng) for _ in range(4)])
+    write_clips(tmp_path / "takes", "yes", [tone_clip(NEW_HZ, rng) for _ in range(4)])
     (tmp_path / "new.yaml").write_text('words:\n  "yes": [0, 1, 1, 1, 1]\n')
     for extra, said in (([ "--gate-negatives", tmp_path / "none.gate.npz"],
                          "word gate not tried: gate negatives"),

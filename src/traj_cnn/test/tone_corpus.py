@@ -56,3 +56,30 @@ def write_tone_corpus(root: pathlib.Path, speakers: int = 8, clips_per_speaker: 
     noise = noise / np.abs(noise).max() * 2000
     scipy.io.wavfile.write(noise_dir / "noise.wav", 16000, noise.astype(np.int16))
     return root
+
+
+def write_clips(folder: pathlib.Path, word: str, clips, stem: str = "user0001") -> None:
+    """``clips`` (int16-scale arrays) as ``folder/word/STEM_nohash_N.wav``, the layout of
+    a user's takes (`speech-hand record`)."""
+    (folder / word).mkdir(parents=True, exist_ok=True)
+    for n, clip in enumerate(clips):
+        scipy.io.wavfile.write(folder / word / f"{stem}_nohash_{n}.wav", 16000,
+                               np.asarray(clip, np.int16))
+
+
+def tiny_tone_model(root: pathlib.Path) -> tuple[pathlib.Path, pathlib.Path]:
+    """A tone corpus under ``root`` (6 speakers, 2 clips each) and a tiny speech_embedding
+    model trained on it (default vocabulary, 32 channels): (corpus, model path)."""
+    from traj_cnn.training.embedding_training import (
+        EmbeddingTrainConfig,
+        load_data,
+        train_final,
+    )
+
+    tones = write_tone_corpus(root / "tones", speakers=6, clips_per_speaker=2)
+    config = EmbeddingTrainConfig(
+        data_dirs=[tones], out_dir=root / "run", real_variants=1, synth_variants=0,
+        epochs=12, clips_per_epoch=512, batch_size=64, learning_rate=3e-3, channels=32,
+        cache_dir=None, progress=False, num_threads=1)
+    train_final(config, load_data(config, log=lambda _: None), log=lambda _: None)
+    return tones, root / "run" / "model.pt"
