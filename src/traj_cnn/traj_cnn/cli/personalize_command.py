@@ -346,7 +346,7 @@ def _why_no_gate(args: argparse.Namespace, change, takes_maps: dict, negatives) 
     return None
 
 
-def _fit_gates(checkpoint, args: argparse.Namespace, vocabulary, takes, model_path,
+def _fit_gates(checkpoint, args: argparse.Namespace, vocabulary, takes,
                gate_negatives_path):
     """Try the word gate for each added word: (gates, negatives, network sha256, take
     rows, note). ``gates`` is None when it cannot be tried (``note`` says why) or a list
@@ -586,7 +586,7 @@ def _run(args: argparse.Namespace) -> int:
     gate_sha256 = checkpoint.word_network_sha256
     if why_not is None:
         gates, gate_negatives, new_sha256, gate_rows, why_not = _fit_gates(
-            checkpoint, args, vocabulary, takes, model_path, gate_negatives_path)
+            checkpoint, args, vocabulary, takes, gate_negatives_path)
     if gates is None and args.word_gate != "off" and change.added:
         print(f"word gate not tried: {why_not}")
     for gate in gates or []:
