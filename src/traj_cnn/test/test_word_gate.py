@@ -154,6 +154,7 @@ def test_gate_negatives_round_trip_and_refuse_a_broken_file(tmp_path):
     negatives = GateNegatives(rows, ["a"] * 3 + ["b"] * 3, ["s1", "s2", "s3"] * 2)
     path = negatives.save(tmp_path / "m.gate.npz")
     again = GateNegatives.load(path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.gate.npz"]  # no temporary left
     assert again.words == negatives.words and np.allclose(again.features, rows, atol=1e-2)
     assert again.without(["a"]).words == ["b"] * 3
     (tmp_path / "bad.gate.npz").write_bytes(b"not a zip")

@@ -157,6 +157,22 @@ def atomic_torch_save(payload: dict[str, Any], target: pathlib.Path) -> pathlib.
     return target
 
 
+def atomic_savez(target: str | os.PathLike[str], **arrays: np.ndarray) -> pathlib.Path:
+    """``np.savez_compressed`` to a temporary file beside ``target``, then rename (the
+    replay and gate files beside a model, like the model itself, are never half-written)."""
+    target = pathlib.Path(target)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    handle, temporary = tempfile.mkstemp(prefix=target.name, suffix=".tmp", dir=target.parent)
+    try:
+        with os.fdopen(handle, "wb") as stream:
+            np.savez_compressed(stream, **arrays)
+        os.replace(temporary, target)
+    finally:
+        if os.path.exists(temporary):
+            os.unlink(temporary)
+    return target
+
+
 def load_checkpoint(path: str | os.PathLike[str]) -> Checkpoint:
     """Read a checkpoint written by ``save_checkpoint``; TrajCnnError if it is not one."""
     source = pathlib.Path(path)

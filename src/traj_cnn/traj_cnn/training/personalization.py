@@ -41,7 +41,7 @@ from torch.nn import functional
 
 from traj_cnn.datasets.augmentation import ChannelAugment, random_channel
 from traj_cnn.errors import TrajCnnError
-from traj_cnn.runtime.checkpoint import Checkpoint
+from traj_cnn.runtime.checkpoint import Checkpoint, atomic_savez
 from traj_cnn.runtime.embedding_feature import DEFAULT_AUGMENT, WaveAugment, place_clip
 from traj_cnn.runtime.heads import TemporalConvHead
 from traj_cnn.runtime.utterance_detector import DetectorConfig
@@ -78,12 +78,8 @@ class ReplaySet:
 
     def save(self, path: str | pathlib.Path) -> pathlib.Path:
         """Write as a compressed ``.npz`` (float16 maps, words)."""
-        target = pathlib.Path(path)
-        target.parent.mkdir(parents=True, exist_ok=True)
-        with open(target, "wb") as stream:
-            np.savez_compressed(stream, maps=self.maps.astype(np.float16),
-                                words=np.array(self.words, dtype=str))
-        return target
+        return atomic_savez(path, maps=self.maps.astype(np.float16),
+                            words=np.array(self.words, dtype=str))
 
     @classmethod
     def load(cls, path: str | pathlib.Path) -> ReplaySet:

@@ -66,13 +66,11 @@ class GateNegatives:
     def save(self, path: str | pathlib.Path) -> pathlib.Path:
         """A compressed ``.npz`` (float16 rows: the word network's unit vectors lose
         nothing that moves a threshold at 0.25 %)."""
-        target = pathlib.Path(path)
-        target.parent.mkdir(parents=True, exist_ok=True)
-        with open(target, "wb") as stream:
-            np.savez_compressed(stream, features=self.features.astype(np.float16),
-                                words=np.array(self.words, dtype=str),
-                                speakers=np.array(self.speakers, dtype=str))
-        return target
+        from traj_cnn.runtime.checkpoint import atomic_savez
+
+        return atomic_savez(path, features=self.features.astype(np.float16),
+                            words=np.array(self.words, dtype=str),
+                            speakers=np.array(self.speakers, dtype=str))
 
     @classmethod
     def load(cls, path: str | pathlib.Path) -> GateNegatives:
