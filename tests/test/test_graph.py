@@ -296,6 +296,74 @@ def test_launch_with_a_file_source_starts_the_audio_when_the_graph_is_ready(tmp_
     assert "Traceback" not in text
 
 
+def _launched_pids(text: str) -> list[int]:
+    """The node pids a launcher's log names ("started NAME (PKG/EXE, pid N)")."""
+    import re
+
+    return [int(m) for m in re.findall(r"\[launch\] (?:started|restarting) .*pid (\d+)", text)]
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        state = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    return state != "Z"
+
+
+@pytest.mark.parametrize("sig_name", ["SIGTERM", "SIGKILL"])
+def test_a_terminated_launcher_leaves_no_node_running(spoken_file, tmp_path, sig_name):
+    """Issue 41, item 1: SIGTERM to `speech-hand launch` left all four nodes running,
+    orphaned, with the looping audio still driving the hand, and its params file behind.
+    SIGTERM: the nodes are stopped within the grace period and the file removed; SIGKILL
+    (nothing can be cleaned up by the launcher): the nodes get the kernel's death signal."""
+    import subprocess
+    import sys
+
+    wav, _spoken, _duration_s = spoken_file
+    argv = [sys.executable, "-m", "hand_bringup.cli", "launch", "--source", "file",
+            "--file", str(wav), "--loop", "-p", "traj_cnn.speaker_gate:=disabled"]
+    if MODEL:
+        argv += ["--model", MODEL]
+    log = tmp_path / "launch.log"
+    with open(log, "w") as out:
+        proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT,
+                                start_new_session=True)
+    pids: list[int] = []
+    try:
+        deadline = time.monotonic() + 120
+        while "started audio_capture" not in log.read_text() and time.monotonic() < deadline:
+            assert proc.poll() is None, log.read_text()
+            time.sleep(0.2)
+        text = log.read_text()
+        pids = _launched_pids(text)
+        assert len(pids) == 4, text
+        params = text.split("[launch] parameters: ", 1)[1].split("\n", 1)[0]
+        assert os.path.exists(params), text
+        proc.send_signal(getattr(signal, sig_name))
+        status = proc.wait(timeout=60)
+        # Nodes stop within the launcher's 5 s grace (SIGKILL after it), plus load.
+        deadline = time.monotonic() + 30
+        while any(_process_alive(p) for p in pids) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not [p for p in pids if _process_alive(p)], log.read_text()
+        if sig_name == "SIGTERM":
+            assert status == 128 + signal.SIGTERM, log.read_text()
+            assert not os.path.exists(params), log.read_text()
+            assert "SIGTERM: stopping all nodes" in log.read_text()
+            assert "Traceback" not in log.read_text()
+        else:
+            assert status == -signal.SIGKILL
+            os.unlink(params)  # the one thing a SIGKILLed launcher cannot clean up
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=30)
+        for pid in pids:
+            if _process_alive(pid):
+                os.kill(pid, signal.SIGKILL)
+
+
 def test_ctrl_c_in_the_demo_stops_quietly_and_counts_unplayed_words(tmp_path):
     """Finding 8: Ctrl-C printed an ExternalShutdownException traceback and counted the
     words it never played as "not detected"; finding 6: no home-folder speaker gate."""

@@ -2,9 +2,11 @@
 
 audio_capture, traj_cnn, hand_driver and (with the sim backend) hand_sim run from their
 installed executables with one shared parameter file (default: the installed
-config/speech_hand.yaml), their output prefixed by node name. Ctrl-C stops all of them;
-a node that dies stops the others (``--on-exit stop_all``) or is restarted
-(``--on-exit restart``). The exit status is non-zero when a node failed.
+config/speech_hand.yaml), their output prefixed by node name. Ctrl-C, SIGTERM and SIGHUP
+stop all of them (SIGINT, then SIGTERM, then SIGKILL after bounded grace periods); a node
+that dies stops the others (``--on-exit stop_all``) or is restarted (``--on-exit
+restart``). The exit status is 0, 1 when a node failed, 2 for a bad argument, or 128 +
+the signal when the launcher was terminated.
 """
 
 from __future__ import annotations
@@ -116,9 +118,12 @@ class GraphReadiness:
 
     def __init__(self, needs_driver: bool = True) -> None:
         import rclpy
+        from rclpy.signals import SignalHandlerOptions
 
         self.context = rclpy.Context()
-        rclpy.init(context=self.context)
+        # The launcher's own SIGTERM/SIGHUP handling stops the graph; rclpy's would end
+        # this process at once and orphan the nodes.
+        rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
         self.node = rclpy.create_node("speech_hand_launch_readiness", context=self.context)
         self.needs_driver = needs_driver
 
@@ -132,9 +137,11 @@ class GraphReadiness:
             not self.needs_driver or self._subscribed("hand_driver", "/hand/trajectory"))
 
     def close(self) -> None:
-        """Leave the graph."""
-        self.node.destroy_node()
-        self.context.try_shutdown()
+        """Leave the graph (idempotent)."""
+        if self.node is not None:
+            self.node.destroy_node()
+            self.node = None
+            self.context.try_shutdown()
 
 
 def run(args: argparse.Namespace) -> int:
@@ -145,17 +152,21 @@ def run(args: argparse.Namespace) -> int:
         launcher = build_launcher(args)
         if launcher.params_file != (args.params or default_params_file()):
             temp = launcher.params_file
+        launcher.log(f"parameters: {launcher.params_file}")
         names = [n.name for n in launcher.nodes]
         if "audio_capture" not in names or "traj_cnn" not in names:
             return launcher.run()
+        launcher.catch_terminating_signals()
         launcher.start([n for n in names if n != "audio_capture"])
         readiness = GraphReadiness()
         launcher.log("audio_capture starts once traj_cnn has loaded its model")
 
         def ready() -> bool:
+            assert readiness is not None
             if not readiness():
                 return False
             launcher.log("graph ready: starting audio_capture")
+            readiness.close()  # its helper node would stay in `node list` for the whole run
             return True
 
         return launcher.supervise(then=(ready, ["audio_capture"]))

@@ -223,3 +223,113 @@ def test_launch_removes_its_merged_params_file(fake_nodes, monkeypatch, tmp_path
     monkeypatch.setattr(Launcher, "start", lambda self, names=None: None)
     assert launch_command.run(args) == 0
     assert seen and seen[0].parent == tmp_path and not seen[0].exists()
+
+
+LAUNCHER_SCRIPT = """
+import sys
+from hand_bringup import launcher as launcher_module
+from hand_bringup.launcher import Launcher, NodeSpec
+paths = dict(arg.split("=", 1) for arg in sys.argv[1:])
+launcher_module.node_command = lambda spec, params: [paths[spec.executable]]
+sys.exit(Launcher([NodeSpec("a", "p", "talker"), NodeSpec("b", "p", "stubborn")]).run())
+"""
+
+CHILD_SCRIPTS = {
+    # Writes its pid, then runs until signalled (SIGINT ends it as Python does by default).
+    "talker": "import os, sys, time\nopen(sys.argv[0] + '.pid', 'w').write(str(os.getpid()))\n"
+              "print('hello', flush=True)\ntry:\n    while True: time.sleep(0.05)\n"
+              "except KeyboardInterrupt:\n    pass\n",
+    # Ignores SIGINT and SIGTERM: only SIGKILL ends it (the escalation's last step).
+    "stubborn": "import os, signal, sys, time\nsignal.signal(signal.SIGINT, signal.SIG_IGN)\n"
+                "signal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
+                "open(sys.argv[0] + '.pid', 'w').write(str(os.getpid()))\n"
+                "print('hello', flush=True)\nwhile True: time.sleep(0.05)\n",
+}
+
+
+def _alive(pid: int) -> bool:
+    """Whether ``pid`` exists and is not a zombie."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    return state != "Z"
+
+
+def _wait_for(condition, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        time.sleep(0.05)
+    return condition()
+
+
+@pytest.fixture
+def launcher_process(tmp_path):
+    """A real launcher process over two fake nodes; yields (proc, pid files, log path)."""
+    import subprocess
+
+    argv = [sys.executable, "-c", LAUNCHER_SCRIPT]
+    pid_files = []
+    for name, code in CHILD_SCRIPTS.items():
+        path = tmp_path / name
+        path.write_text(f"#!{sys.executable}\n{code}")
+        path.chmod(0o755)
+        argv.append(f"{name}={path}")
+        pid_files.append(Path(f"{path}.pid"))
+    log = tmp_path / "launcher.log"
+    with open(log, "w") as out:
+        proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT,
+                                start_new_session=True)
+    try:
+        assert _wait_for(lambda: all(p.exists() and p.read_text() for p in pid_files), 60), \
+            log.read_text()
+        yield proc, [int(p.read_text()) for p in pid_files], log
+    finally:
+        import os
+        import signal
+
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        for pid_file in pid_files:
+            if pid_file.exists() and _alive(int(pid_file.read_text())):
+                os.kill(int(pid_file.read_text()), signal.SIGKILL)
+
+
+@pytest.mark.parametrize("sig_name", ["SIGTERM", "SIGHUP"])
+def test_a_terminating_signal_stops_every_node_and_says_so(launcher_process, sig_name):
+    """Issue 41, item 1: SIGTERM to the launcher left every node running, orphaned."""
+    import signal
+
+    proc, pids, log = launcher_process
+    sig = getattr(signal, sig_name)
+    proc.send_signal(sig)
+    # The 5 s grace before the stubborn node's SIGKILL, plus load.
+    assert proc.wait(timeout=60) == 128 + sig, log.read_text()
+    assert not any(_alive(pid) for pid in pids), log.read_text()
+    text = log.read_text()
+    assert f"{sig_name}: stopping all nodes" in text
+    assert "b still running 5 s after SIGTERM; sending SIGKILL" in text
+    assert "Traceback" not in text
+
+
+def test_nodes_of_a_sigkilled_launcher_are_terminated_with_it(launcher_process):
+    """The kernel's parent-death signal: no orphaned node keeps driving the hand."""
+    proc, pids, log = launcher_process
+    talker = pids[0]  # the stubborn one ignores SIGTERM by design; it is cleaned up below
+    proc.kill()
+    proc.wait(timeout=30)
+    assert _wait_for(lambda: not _alive(talker), 30), log.read_text()
+
+
+def test_exit_status_reports_a_termination_before_a_failure():
+    import signal
+
+    la = Launcher([])
+    assert la.exit_status() == 0
+    la.failed.append("x")
+    assert la.exit_status() == 1
+    la.terminated_by = signal.SIGTERM
+    assert la.exit_status() == 143
