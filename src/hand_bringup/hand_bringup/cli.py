@@ -30,7 +30,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "launch": ("hand_bringup.launch_command", "start the whole graph as separate processes"),
     "topic": ("hand_bringup.topic_command", "topic list|info|hz|echo|pub, like `ros2 topic`"),
     "node": ("hand_bringup.node_command", "node list|info, like `ros2 node`"),
-    "param": ("hand_bringup.param_command", "param list|get|set|describe|dump, like `ros2 param`"),
+    "param": ("hand_bringup.param_command",
+              "param list|get|set|describe|dump|load|delete, like `ros2 param`"),
     "bag": ("hand_bringup.bag_command", "bag record|play|info (rosbag2, MCAP), like `ros2 bag`"),
     "view": ("hand_bringup.view_command", "live view in Foxglove: topics, URDF, TF (WebSocket)"),
 }
@@ -60,6 +61,29 @@ def build_subcommand_parser(name: str) -> tuple[argparse.ArgumentParser, object]
     )
     module.add_arguments(parser)
     return parser, module
+
+
+def _chosen_parser(parser: argparse.ArgumentParser,
+                   args: argparse.Namespace) -> argparse.ArgumentParser:
+    """The deepest (sub)parser ``args`` went through, e.g. `topic echo`'s for `topic echo`."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            chosen = action.choices.get(getattr(args, action.dest, None) or "")
+            if chosen is not None:
+                return _chosen_parser(chosen, args)
+    return parser
+
+
+def parse(parser: argparse.ArgumentParser, argv: Sequence[str]) -> argparse.Namespace:
+    """``parser.parse_args``, but an unknown option is reported with its verb's usage.
+
+    argparse leaves unknown arguments to the top parser, whose usage does not show the
+    options the verb does take.
+    """
+    args, extras = parser.parse_known_args(list(argv))
+    if extras:
+        _chosen_parser(parser, args).error(f"unrecognized arguments: {' '.join(extras)}")
+    return args
 
 
 def version() -> str:
@@ -95,7 +119,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if name not in SUBCOMMANDS:
         top.error(f"unknown subcommand {name!r}; choose from {', '.join(sorted(SUBCOMMANDS))}")
     parser, module = build_subcommand_parser(name)
-    args = parser.parse_args(rest)
+    args = parse(parser, rest)
     try:
         return int(module.run(args) or 0)
     except KeyboardInterrupt:
