@@ -45,7 +45,14 @@ def parse_override(text: str) -> tuple[str, str, Any]:
         raise ParamsError(f"override {text!r} is not of the form node.param:=value")
     key, raw = text.split(":=", 1)
     node, param = key.split(".", 1)
-    return node, param, yaml.safe_load(raw) if raw != "" else ""
+    if raw == "":
+        return node, param, ""
+    try:
+        return node, param, yaml.safe_load(raw)
+    except yaml.YAMLError as err:
+        where = f" ({err.problem})" if getattr(err, "problem", None) else ""
+        raise ParamsError(f"override {text!r}: {raw!r} is not a YAML value{where}; quote a "
+                          f"string, e.g. {node}.{param}:=\"'{raw}'\"") from None
 
 
 def merged_params_file(base: Path, overrides: dict[str, dict[str, Any]]) -> Path:

@@ -5,18 +5,33 @@
   speech-hand param set /traj_cnn max_distance 0.35
   speech-hand param describe /hand_sim rate_hz
   speech-hand param dump /hand_driver > hand_driver.yaml
+  speech-hand param load /hand_driver hand_driver.yaml
+  speech-hand param delete /some_node some_parameter
 
 Each verb calls the node's ``~/list_parameters``, ``~/get_parameters``,
 ``~/set_parameters`` or ``~/describe_parameters`` service through rclpy's
 AsyncParameterClient, so it works with any ROS 2 node, not only this project's.
+Values are typed as ros2cli types them (YAML; what is no parameter type stays a string).
 """
 
 from __future__ import annotations
 
 import argparse
+import time
+from pathlib import Path
 from typing import Any
 
-from hand_bringup.graph_cli import GraphCliError, cli_node, fail, settle, visible_nodes
+from hand_bringup.graph_cli import (
+    GraphCliError,
+    cli_node,
+    fail,
+    non_negative_float,
+    settle,
+    visible_nodes,
+    yaml_error_line,
+)
+
+INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
 
 TYPE_NAMES = {0: "not set", 1: "boolean", 2: "integer", 3: "double", 4: "string",
               5: "byte array", 6: "boolean array", 7: "integer array", 8: "double array",
@@ -51,10 +66,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p = verbs.add_parser("dump", help="all of a node's parameters as a --params-file YAML")
     p.add_argument("node_name")
     _common(p)
+    p = verbs.add_parser("load", help="set the parameters a --params-file YAML gives the node")
+    p.add_argument("node_name")
+    p.add_argument("parameter_file", type=Path)
+    p.add_argument("--no-use-wildcard", action="store_true",
+                   help="ignore the file's '/**' section (used by default, as in ros2cli)")
+    _common(p)
+    p = verbs.add_parser("delete", help="undeclare a parameter (the node may refuse)")
+    p.add_argument("node_name")
+    p.add_argument("parameter_name")
+    _common(p)
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--timeout", type=float, default=10.0,
+    p.add_argument("--timeout", type=non_negative_float, default=10.0,
                    help="seconds to wait for the node's parameter services")
 
 
@@ -79,7 +104,9 @@ class _Client:
     def call(self, future: Any) -> Any:
         import rclpy
 
-        rclpy.spin_until_future_complete(self.node, future, timeout_sec=self.timeout)
+        deadline = time.monotonic() + self.timeout
+        while not future.done() and time.monotonic() < deadline:  # short spins: Ctrl-C works
+            rclpy.spin_once(self.node, timeout_sec=0.1)
         if not future.done() or future.result() is None:
             raise GraphCliError(f"{self.remote} did not answer in {self.timeout} s")
         return future.result()
@@ -92,6 +119,59 @@ class _Client:
 
     def describe(self, names: list[str]) -> list[Any]:
         return list(self.call(self.client.describe_parameters(names)).descriptors)
+
+
+def _check_int64(value: int, text: str) -> int:
+    if not INT64_MIN <= value <= INT64_MAX:
+        raise GraphCliError(f"{text!r} is out of range: an integer parameter is 64-bit "
+                            f"({INT64_MIN} .. {INT64_MAX}); quote it to send a string")
+    return value
+
+
+def parameter_value(parsed: Any, text: str) -> Any:
+    """A ParameterValue of the YAML-parsed ``parsed``; ``text`` is what the user typed.
+
+    ros2cli's rules: bool, int, float and lists of one of them (or of strings) keep their
+    type; anything else (a mapping, a date, null, a mixed list) is sent as the string
+    ``text``, for the node to accept (a string parameter) or refuse with its reason.
+    Integers beyond 64 bits are a GraphCliError, not a silent overflow.
+    """
+    from rcl_interfaces.msg import ParameterType, ParameterValue
+
+    value = ParameterValue()
+    if isinstance(parsed, bool):
+        value.type, value.bool_value = ParameterType.PARAMETER_BOOL, parsed
+    elif isinstance(parsed, int):
+        value.type = ParameterType.PARAMETER_INTEGER
+        value.integer_value = _check_int64(parsed, text)
+    elif isinstance(parsed, float):
+        value.type, value.double_value = ParameterType.PARAMETER_DOUBLE, parsed
+    elif isinstance(parsed, str):
+        value.type, value.string_value = ParameterType.PARAMETER_STRING, parsed
+    elif isinstance(parsed, list) and all(isinstance(v, bool) for v in parsed):
+        value.type, value.bool_array_value = ParameterType.PARAMETER_BOOL_ARRAY, parsed
+    elif isinstance(parsed, list) and all(
+            isinstance(v, int) and not isinstance(v, bool) for v in parsed):
+        value.type = ParameterType.PARAMETER_INTEGER_ARRAY
+        value.integer_array_value = [_check_int64(v, text) for v in parsed]
+    elif isinstance(parsed, list) and all(isinstance(v, float) for v in parsed):
+        value.type, value.double_array_value = ParameterType.PARAMETER_DOUBLE_ARRAY, parsed
+    elif isinstance(parsed, list) and all(isinstance(v, str) for v in parsed):
+        value.type, value.string_array_value = ParameterType.PARAMETER_STRING_ARRAY, parsed
+    else:
+        value.type, value.string_value = ParameterType.PARAMETER_STRING, text
+    return value
+
+
+def parameter_value_from_text(text: str) -> Any:
+    """``param set``'s VALUE as ros2cli types it; text that is not YAML stays a string."""
+    import yaml
+
+    try:
+        parsed = yaml.safe_load(text)
+    except yaml.YAMLError:
+        parsed = text
+    return parameter_value(parsed, text)
 
 
 def _python(value: Any) -> Any:
@@ -119,9 +199,11 @@ def run_list(args: argparse.Namespace, node: Any) -> None:
 def run_get(args: argparse.Namespace, node: Any) -> None:
     """`param get`."""
     client = _Client(node, args.node_name, args.timeout)
-    value = client.values([args.parameter_name])[0]
-    if value.type == 0:
-        raise GraphCliError(f"parameter {args.parameter_name!r} of {client.remote} is not set")
+    values = client.values([args.parameter_name])  # empty for an undeclared name
+    if not values or values[0].type == 0:
+        raise GraphCliError(f"Parameter not set: {client.remote} has no parameter "
+                            f"{args.parameter_name!r}; see `speech-hand param list`")
+    value = values[0]
     shown = _python(value)
     print(shown if args.hide_type else f"{_GET_LABELS[value.type]}: {shown}")
 
@@ -129,15 +211,99 @@ def run_get(args: argparse.Namespace, node: Any) -> None:
 def run_set(args: argparse.Namespace, node: Any) -> int:
     """`param set`; status 1 with the node's reason when it refuses the value."""
     from rcl_interfaces.msg import Parameter as ParameterMsg
-    from rclpy.parameter import get_parameter_value
 
+    value = parameter_value_from_text(args.value)  # a bad value fails before any waiting
     client = _Client(node, args.node_name, args.timeout)
-    msg = ParameterMsg(name=args.parameter_name, value=get_parameter_value(args.value))
+    msg = ParameterMsg(name=args.parameter_name, value=value)
     result = client.call(client.client.set_parameters([msg])).results[0]
     if result.successful:
         print("Set parameter successful")
         return 0
     print(f"Setting parameter failed: {result.reason}")
+    return 1
+
+
+def _flatten(tree: dict[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
+    """``{a: {b: 1}}`` -> ``[("a.b", 1)]``, as a --params-file nests dotted names."""
+    out: list[tuple[str, Any]] = []
+    for key, value in tree.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            out += _flatten(value, name + ".")
+        else:
+            out.append((name, value))
+    return out
+
+
+def parameters_from_file(path: Path, node_name: str, use_wildcard: bool) -> list[Any]:
+    """The Parameter messages a --params-file gives ``node_name`` (ros2cli's `param load`).
+
+    The node's section may be spelled with or without the leading slash; ``/**`` applies
+    to every node and comes first, so the node's own section wins.
+    """
+    import yaml
+    from rcl_interfaces.msg import Parameter as ParameterMsg
+
+    try:
+        data = yaml.safe_load(Path(path).read_text())
+    except OSError as err:
+        raise GraphCliError(f"cannot read parameter file {path}: {err.strerror}") from None
+    except yaml.YAMLError as err:
+        raise GraphCliError(f"{path} is not YAML: {yaml_error_line(err)}") from None
+    if not isinstance(data, dict):
+        raise GraphCliError(f"{path} is not in the form 'node_name: {{ros__parameters: ...}}'")
+    keys = (["/**"] if use_wildcard and "/**" in data else []) + [
+        k for k in (node_name, node_name.lstrip("/")) if k in data]
+    if not keys:
+        raise GraphCliError(f"{path} has no parameters for {node_name}, only for "
+                            f"{', '.join(map(str, data)) or 'no node'}")
+    merged: dict[str, Any] = {}
+    for key in keys:
+        section = data[key]
+        if not isinstance(section, dict) or not isinstance(
+                section.get("ros__parameters"), dict):
+            raise GraphCliError(f"{path}: section {key!r} is not {{ros__parameters: {{...}}}} "
+                                "(the form `speech-hand param dump` writes)")
+        merged.update(section["ros__parameters"])
+    return [ParameterMsg(name=name, value=parameter_value(value, str(value)))
+            for name, value in _flatten(merged)]
+
+
+def run_load(args: argparse.Namespace, node: Any) -> int:
+    """`param load`: one line per parameter; status 1 when the node refused any."""
+    import sys
+
+    client_name = args.node_name if args.node_name.startswith("/") else "/" + args.node_name
+    params = parameters_from_file(args.parameter_file, client_name, not args.no_use_wildcard)
+    if not params:
+        raise GraphCliError(f"{args.parameter_file} gives {client_name} no parameters")
+    client = _Client(node, args.node_name, args.timeout)
+    results = client.call(client.client.set_parameters(params)).results
+    refused = 0
+    for param, result in zip(params, results, strict=True):
+        if result.successful:
+            print(f"Set parameter {param.name} successful"
+                  + (f": {result.reason}" if result.reason else ""))
+        else:
+            refused += 1
+            print(f"Set parameter {param.name} failed"
+                  + (f": {result.reason}" if result.reason else ""), file=sys.stderr)
+    return 1 if refused else 0
+
+
+def run_delete(args: argparse.Namespace, node: Any) -> int:
+    """`param delete`: set the parameter to NOT_SET, which a node takes as undeclare."""
+    from rcl_interfaces.msg import Parameter as ParameterMsg
+    from rcl_interfaces.msg import ParameterType, ParameterValue
+
+    client = _Client(node, args.node_name, args.timeout)
+    msg = ParameterMsg(name=args.parameter_name,
+                       value=ParameterValue(type=ParameterType.PARAMETER_NOT_SET))
+    result = client.call(client.client.set_parameters([msg])).results[0]
+    if result.successful:
+        print("Deleted parameter successfully")
+        return 0
+    print(f"Deleting parameter failed: {result.reason}")
     return 1
 
 
@@ -190,7 +356,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         with cli_node("param") as node:
             handler = {"list": run_list, "get": run_get, "set": run_set,
-                       "describe": run_describe, "dump": run_dump}[args.verb]
+                       "describe": run_describe, "dump": run_dump, "load": run_load,
+                       "delete": run_delete}[args.verb]
             return int(handler(args, node) or 0)
     except GraphCliError as err:
         return fail(f"param {args.verb}", err)
