@@ -30,7 +30,11 @@ def message_class(type_name: str) -> type:
 
 
 def to_plain(value: Any) -> Any:
-    """Recursively convert a message (or field value) to dicts, lists and scalars."""
+    """Recursively convert a message (or field value) to dicts, lists and scalars.
+
+    ``byte`` fields (Python ``bytes``) become text of one character per byte, as
+    rosidl_runtime_py shows them (``level: "\\0"``), not a list.
+    """
     if hasattr(value, "get_fields_and_field_types"):
         fields = value.get_fields_and_field_types()
         return {field: to_plain(getattr(value, field)) for field in fields}
@@ -39,21 +43,81 @@ def to_plain(value: Any) -> Any:
     if isinstance(value, (list, tuple)):
         return [to_plain(v) for v in value]
     if isinstance(value, bytes):
-        return list(value)
+        return "".join(chr(c) for c in value)
     return value
 
 
-def to_yaml(message: Any) -> str:
+def dump_yaml(data: Any, flow_style: bool = False) -> str:
+    """``data`` as `ros2 topic echo` prints it: block style, no line wrapping, field order.
+
+    rosidl_runtime_py's message_to_yaml is ``yaml.dump(..., default_flow_style=False,
+    width=sys.maxsize, allow_unicode=True)``; ``flow_style`` is echo's --flow-style.
+    """
+    if not isinstance(data, (dict, list)):  # a --field scalar: its YAML text, no "..."
+        text = yaml.safe_dump(data, allow_unicode=True, width=2**31 - 1)
+        return text[:-len("...\n")].rstrip("\n") + "\n" if text.endswith("...\n") else text
+    return yaml.safe_dump(data, sort_keys=False, default_flow_style=flow_style,
+                          width=2**31 - 1, allow_unicode=True)
+
+
+def to_yaml(message: Any, flow_style: bool = False) -> str:
     """YAML text of ``message`` in field order, like `ros2 topic echo` prints it."""
-    return yaml.safe_dump(to_plain(message), sort_keys=False, default_flow_style=None, width=100)
+    return dump_yaml(to_plain(message), flow_style)
 
 
-_FLOAT_TYPES = ("float", "double", "float32", "float64", "long double")
+_FLOAT32_MAX = 3.4028234663852886e38
+# Ranges of the integer types by rosidl typename (the .msg "char" is uint8, "byte" octet).
+_INT_RANGES = {
+    "int8": (-(2**7), 2**7 - 1), "uint8": (0, 2**8 - 1), "char": (0, 2**8 - 1),
+    "octet": (0, 2**8 - 1), "int16": (-(2**15), 2**15 - 1), "short": (-(2**15), 2**15 - 1),
+    "uint16": (0, 2**16 - 1), "unsigned short": (0, 2**16 - 1), "wchar": (0, 2**16 - 1),
+    "int32": (-(2**31), 2**31 - 1), "long": (-(2**31), 2**31 - 1),
+    "uint32": (0, 2**32 - 1), "unsigned long": (0, 2**32 - 1),
+    "int64": (-(2**63), 2**63 - 1), "long long": (-(2**63), 2**63 - 1),
+    "uint64": (0, 2**64 - 1), "unsigned long long": (0, 2**64 - 1),
+}
+
+
+def _basic(typename: str, value: Any, where: str) -> Any:
+    """A checked scalar of rosidl type ``typename``: the type and range a publish needs.
+
+    The generated setters check nothing unless ROS_PYTHON_CHECK_FIELDS is set, so a bad
+    value otherwise fails at publish (TypeError) or wraps silently (300 as a uint8 is 44).
+    """
+    if typename in ("float", "double", "long double"):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"{where}: expected a number ({typename}), got {value!r}")
+        value = float(value)
+        if typename == "float" and abs(value) > _FLOAT32_MAX and abs(value) != float("inf"):
+            raise ValueError(f"{where}: {value!r} is out of range for a float32")
+        return value
+    if typename == "boolean":
+        if not isinstance(value, bool):
+            raise ValueError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if typename in _INT_RANGES:
+        low, high = _INT_RANGES[typename]
+        if typename == "octet" and isinstance(value, bytes) and len(value) == 1:
+            return value
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError(f"{where}: expected an integer ({typename}), got {value!r}")
+        if not low <= value <= high:
+            raise ValueError(f"{where}: {value} is out of range for {typename} "
+                             f"({low} .. {high})")
+        return bytes([value]) if typename == "octet" else value
+    return value
 
 
 def _coerce(slot: Any, value: Any, where: str) -> Any:
     """``value`` (from YAML) as the Python type the generated setter for ``slot`` wants."""
-    from rosidl_parser.definition import AbstractNestedType, BasicType, NamespacedType
+    from rosidl_parser.definition import (
+        AbstractGenericString,
+        AbstractNestedType,
+        AbstractSequence,
+        Array,
+        BasicType,
+        NamespacedType,
+    )
 
     if isinstance(slot, NamespacedType):
         cls = message_class("/".join(slot.namespaced_name()))
@@ -63,13 +127,22 @@ def _coerce(slot: Any, value: Any, where: str) -> Any:
     if isinstance(slot, AbstractNestedType):
         if not isinstance(value, list):
             raise ValueError(f"{where}: expected a list, got {value!r}")
+        if isinstance(slot, Array) and len(value) != slot.size:
+            raise ValueError(f"{where}: expected exactly {slot.size} elements, got {len(value)}")
+        if (isinstance(slot, AbstractSequence) and slot.has_maximum_size()
+                and len(value) > slot.maximum_size):
+            raise ValueError(f"{where}: at most {slot.maximum_size} elements, got {len(value)}")
         return [_coerce(slot.value_type, v, f"{where}[{i}]") for i, v in enumerate(value)]
-    if isinstance(slot, BasicType) and slot.typename in _FLOAT_TYPES:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ValueError(f"{where}: expected a number, got {value!r}")
-        return float(value)
-    if isinstance(slot, BasicType) and slot.typename == "boolean":
-        return bool(value)
+    if isinstance(slot, AbstractGenericString):
+        if not isinstance(value, str):
+            raise ValueError(f"{where}: expected a string, got {value!r} (quote it: "
+                             f"'{value}')")
+        if slot.has_maximum_size() and len(value) > slot.maximum_size:
+            raise ValueError(f"{where}: at most {slot.maximum_size} characters, "
+                             f"got {len(value)}")
+        return value
+    if isinstance(slot, BasicType):
+        return _basic(slot.typename, value, where)
     return value
 
 
@@ -86,8 +159,9 @@ def from_plain(cls: type, data: dict[str, Any] | None, where: str = "") -> Any:
         if key not in fields:
             raise ValueError(f"{cls.__name__} has no field {path!r}; fields: {', '.join(fields)}")
         slot = cls.SLOT_TYPES[fields.index(key)]
+        coerced = _coerce(slot, value, path)
         try:
-            setattr(msg, key, _coerce(slot, value, path))
+            setattr(msg, key, coerced)
         except (AssertionError, TypeError, OverflowError) as err:
             raise ValueError(f"field {path!r} cannot be {value!r}: {err}") from None
     return msg

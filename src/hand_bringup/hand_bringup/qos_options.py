@@ -1,4 +1,9 @@
-"""The `--qos-*` options of `ros2 topic pub`/`echo`, and a QoS profile printed the ros2 way."""
+"""The `--qos-*` options of `ros2 topic pub`/`echo`, and a QoS profile printed the ros2 way.
+
+A subscription (`echo`) adapts what the options leave unset to the topic's publishers,
+as ros2cli does: reliable only when every publisher is, transient local only when
+every publisher is, so it hears them all and still gets a latched message.
+"""
 
 from __future__ import annotations
 
@@ -9,10 +14,12 @@ PRESETS = ("system_default", "sensor_data", "services_default", "parameters",
            "parameter_events", "best_available")
 
 
-def add_qos_arguments(parser: argparse.ArgumentParser) -> None:
+def add_qos_arguments(parser: argparse.ArgumentParser, subscription: bool = False) -> None:
     """The same option names and choices as ros2cli's ``add_qos_arguments``."""
+    default = ("depth 100; reliability and durability as the publishers offer"
+               if subscription else "reliable, volatile, depth 1")
     parser.add_argument("--qos-profile", choices=PRESETS,
-                        help="start from this preset (default: reliable, volatile, depth 1)")
+                        help=f"start from this preset (default: {default})")
     parser.add_argument("--qos-depth", type=int, help="queue size of the history")
     parser.add_argument("--qos-history", choices=("keep_last", "keep_all", "system_default"))
     parser.add_argument("--qos-reliability",
@@ -27,7 +34,7 @@ def add_qos_arguments(parser: argparse.ArgumentParser) -> None:
                         help="liveliness lease duration (s)")
 
 
-def qos_from_args(args: argparse.Namespace) -> Any:
+def qos_from_args(args: argparse.Namespace, depth: int = 1) -> Any:
     """The profile the options describe (ros2 topic pub's default is reliable, depth 1)."""
     from rclpy.duration import Duration
     from rclpy.qos import (
@@ -46,7 +53,7 @@ def qos_from_args(args: argparse.Namespace) -> Any:
                              liveliness=base.liveliness,
                              liveliness_lease_duration=base.liveliness_lease_duration)
     else:
-        profile = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+        profile = QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.VOLATILE)
     if args.qos_history:
         profile.history = HistoryPolicy.get_from_short_key(args.qos_history)
@@ -66,6 +73,38 @@ def qos_from_args(args: argparse.Namespace) -> Any:
         profile.liveliness_lease_duration = Duration(
             seconds=args.qos_liveliness_lease_duration_seconds)
     return profile
+
+
+def subscription_qos(args: argparse.Namespace, publishers: list[Any]) -> tuple[Any, list[str]]:
+    """(profile, notes): the options' profile, reliability and durability adapted.
+
+    ``publishers`` are the topic's TopicEndpointInfo. A policy the options set is kept;
+    the others follow ros2cli's adaptation. ``notes`` say when publishers disagree.
+    """
+    from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
+
+    profile = qos_from_args(args, depth=100)
+    notes: list[str] = []
+    if not publishers:
+        return profile, notes
+    reliable = sum(p.qos_profile.reliability == ReliabilityPolicy.RELIABLE for p in publishers)
+    latched = sum(p.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
+                  for p in publishers)
+    if not args.qos_reliability:
+        everyone = reliable == len(publishers)
+        profile.reliability = (ReliabilityPolicy.RELIABLE if everyone
+                               else ReliabilityPolicy.BEST_EFFORT)
+        if reliable and not everyone:
+            notes.append("some, but not all, publishers offer RELIABLE; subscribing "
+                         "BEST_EFFORT, which matches them all")
+    if not args.qos_durability:
+        everyone = latched == len(publishers)
+        profile.durability = (DurabilityPolicy.TRANSIENT_LOCAL if everyone
+                              else DurabilityPolicy.VOLATILE)
+        if latched and not everyone:
+            notes.append("some, but not all, publishers offer TRANSIENT_LOCAL; subscribing "
+                         "VOLATILE, which matches them all (no latched messages)")
+    return profile, notes
 
 
 def _duration_text(duration: Any) -> str:

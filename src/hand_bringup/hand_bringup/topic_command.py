@@ -17,7 +17,17 @@ import math
 import sys
 import time
 
-from hand_bringup.graph_cli import GraphCliError, absolute_topic, cli_node, fail, settle
+from hand_bringup.graph_cli import (
+    GraphCliError,
+    absolute_topic,
+    cli_node,
+    fail,
+    non_negative_float,
+    non_negative_int,
+    positive_int,
+    settle,
+    yaml_error_line,
+)
 from hand_bringup.qos_options import add_qos_arguments, describe_qos, qos_from_args
 
 
@@ -37,11 +47,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     p = verbs.add_parser("hz", help="the rate a topic is published at")
     p.add_argument("topic_name")
-    p.add_argument("-w", "--window", type=int, default=10000,
+    p.add_argument("-w", "--window", type=positive_int, default=10000,
                    help="number of intervals the statistics use (default 10000)")
-    p.add_argument("--reports", type=int, default=0,
+    p.add_argument("--reports", type=non_negative_int, default=0,
                    help="exit after N once-a-second reports (0 = until Ctrl-C)")
-    p.add_argument("--timeout-s", type=float, default=0.0,
+    p.add_argument("--timeout-s", type=non_negative_float, default=0.0,
                    help="status 1 when no message arrived after this long (0 = wait)")
 
     p = verbs.add_parser("echo", help="print messages as YAML (same as `speech-hand echo`)")
@@ -56,22 +66,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="the message as YAML, e.g. \"{data: [1, 1, 1, 1, 1]}\"")
     p.add_argument("-r", "--rate", type=float, default=1.0, help="publishing rate (Hz)")
     p.add_argument("-1", "--once", action="store_true", help="publish one message and exit")
-    p.add_argument("-t", "--times", type=int, default=0,
+    p.add_argument("-t", "--times", type=non_negative_int, default=0,
                    help="publish this many messages and exit (0 = until Ctrl-C)")
-    p.add_argument("-w", "--wait-matching-subscriptions", type=int, default=None,
+    p.add_argument("-w", "--wait-matching-subscriptions", type=non_negative_int, default=None,
                    help="wait for this many matching subscriptions first "
                         "(default 1 with --once/--times, else 0)")
-    p.add_argument("--max-wait-time-s", type=float, default=10.0,
+    p.add_argument("--max-wait-time-s", type=non_negative_float, default=10.0,
                    help="give up waiting for subscriptions after this long")
-    p.add_argument("--keep-alive", type=float, default=0.5,
+    p.add_argument("--keep-alive", type=non_negative_float, default=0.5,
                    help="seconds to keep the publisher after the last message")
-    p.add_argument("-p", "--print", dest="print_nth", type=int, default=1,
+    p.add_argument("-p", "--print", dest="print_nth", type=non_negative_int, default=1,
                    help="print every Nth message published (0 = none)")
     add_qos_arguments(p)
 
 
 def _spin_time(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--spin-time", type=float, default=3.0,
+    p.add_argument("--spin-time", type=non_negative_float, default=3.0,
                    help="longest wait for DDS discovery (s)")
 
 
@@ -168,7 +178,7 @@ def run_hz(args: argparse.Namespace) -> int:
     import rclpy
     from rclpy.qos import qos_profile_sensor_data
 
-    from hand_bringup.echo_command import _discover_type
+    from hand_bringup.echo_command import discover_type
     from hand_bringup.message_yaml import message_class
 
     topic = absolute_topic(args.topic_name)
@@ -176,8 +186,8 @@ def run_hz(args: argparse.Namespace) -> int:
     window = RateWindow(args.window)
     with cli_node("topic") as node:
         try:
-            cls = message_class(_discover_type(node, topic, deadline))
-        except TimeoutError as err:
+            cls = message_class(discover_type(node, topic, deadline, "topic hz"))
+        except ValueError as err:
             raise GraphCliError(str(err)) from None
         # Best effort matches reliable and best-effort publishers alike; raw skips decoding.
         node.create_subscription(cls, topic, lambda _: window.add(time.monotonic()),
@@ -210,12 +220,12 @@ def run_pub(args: argparse.Namespace) -> int:
     from hand_bringup.message_yaml import from_plain, message_class, to_plain
 
     topic = absolute_topic(args.topic_name)
-    if args.rate <= 0:
-        raise GraphCliError("--rate must be > 0")
+    if not 0 < args.rate < float("inf"):
+        raise GraphCliError("--rate must be a number > 0")
     try:
         values = yaml.safe_load(args.values)
     except yaml.YAMLError as err:
-        raise GraphCliError(f"the message is not valid YAML: {err}") from None
+        raise GraphCliError(f"the message is not valid YAML: {yaml_error_line(err)}") from None
     if values is not None and not isinstance(values, dict):
         raise GraphCliError(f"the message must be a YAML mapping of fields, got {values!r}")
     try:
