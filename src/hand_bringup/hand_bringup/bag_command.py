@@ -15,6 +15,7 @@ recorded pace.
 from __future__ import annotations
 
 import argparse
+import datetime as dt
 import re
 import sys
 import time
@@ -42,7 +43,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("-a", "--all", action="store_true", help="every topic, as they appear")
     p.add_argument("-x", "--exclude-regex", default="",
                    help="with -a: leave out topics matching this regular expression")
-    p.add_argument("-o", "--output", type=Path, required=True, help="new bag folder")
+    p.add_argument("-o", "--output", type=Path,
+                   help="new bag folder (default: rosbag2_YYYY_MM_DD-HH_MM_SS, as ros2 bag)")
     p.add_argument("--duration-s", type=float, default=0.0,
                    help="stop after this long (0 = until Ctrl-C)")
     p.add_argument("--max-messages", type=int, default=0,
@@ -64,6 +66,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("bag", type=Path)
 
 
+def default_bag_name(now: dt.datetime | None = None) -> Path:
+    """``rosbag2_2026_12_22-14_56_00``: the folder `ros2 bag record` writes without -o."""
+    return Path(f"rosbag2_{(now or dt.datetime.now()):%Y_%m_%d-%H_%M_%S}")
+
+
+def _compile_exclude(pattern: str) -> re.Pattern[str] | None:
+    """-x as a regex, checked before the bag folder exists (a typo must leave nothing)."""
+    if not pattern:
+        return None
+    try:
+        return re.compile(pattern)
+    except re.error as err:
+        raise GraphCliError(f"-x/--exclude-regex {pattern!r} is not a regular expression: "
+                            f"{err}") from None
+
+
 def _subscription_qos(infos: list[Any]) -> Any:
     """Reliable unless a publisher is best effort; transient local only if all are."""
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -82,11 +100,11 @@ class Recorder:
     """Subscribes (raw) to topics as they are discovered and writes every message."""
 
     def __init__(self, node: Any, writer: BagWriter, topics: list[str], record_all: bool,
-                 exclude: str, quiet: bool = False) -> None:
+                 exclude: re.Pattern[str] | None, quiet: bool = False) -> None:
         self.node, self.writer, self.quiet = node, writer, quiet
         self.wanted = [absolute_topic(t) for t in topics]
         self.record_all = record_all
-        self.exclude = re.compile(exclude) if exclude else None
+        self.exclude = exclude
         self.subscriptions: dict[str, Any] = {}
         self.total = 0
 
@@ -135,14 +153,17 @@ class Recorder:
 def run_record(args: argparse.Namespace) -> int:
     """`bag record`: until Ctrl-C, --duration-s or --max-messages."""
     import rclpy
-    from rclpy.executors import ExternalShutdownException
 
     if not args.all and not args.topics:
         raise GraphCliError("name the topics to record, or -a for all of them")
+    if not 0 <= args.duration_s < float("inf") or args.max_messages < 0:
+        raise GraphCliError("--duration-s and --max-messages must be >= 0 (0 = no limit)")
+    exclude = _compile_exclude(args.exclude_regex)
+    args.output = args.output or default_bag_name()
     writer = BagWriter(args.output)
     try:
         with cli_node("bag") as node:
-            rec = Recorder(node, writer, args.topics, args.all, args.exclude_regex, args.quiet)
+            rec = Recorder(node, writer, args.topics, args.all, exclude, args.quiet)
             start = time.monotonic()
             next_discovery = next_progress = start
             try:
@@ -163,7 +184,7 @@ def run_record(args: argparse.Namespace) -> int:
                     if args.max_messages > 0 and rec.total >= args.max_messages:
                         break
                     rclpy.spin_once(node, timeout_sec=0.05)
-            except (KeyboardInterrupt, ExternalShutdownException):
+            except KeyboardInterrupt:
                 pass
     finally:
         writer.close()
@@ -200,14 +221,15 @@ def _publisher_qos(offered: list[Any]) -> Any:
 def run_play(args: argparse.Namespace) -> int:
     """`bag play`: republish at the recorded pace (times ``1 / --rate``)."""
     import rclpy
-    from rclpy.executors import ExternalShutdownException
 
     from hand_bringup.message_yaml import message_class
 
-    if args.rate <= 0:
+    if not 0 < args.rate < float("inf"):
         raise GraphCliError("--rate must be > 0")
-    if args.min_subscribers < 0 or not args.wait_for_subscribers_s >= 0:
+    if args.min_subscribers < 0 or not 0 <= args.wait_for_subscribers_s < float("inf"):
         raise GraphCliError("--min-subscribers and --wait-for-subscribers-s must be >= 0")
+    if not 0 <= args.delay < float("inf"):
+        raise GraphCliError("--delay must be >= 0")
     summary = summarize(args.bag)
     topics = [absolute_topic(t) for t in args.topics]
     chosen = [t for t in summary.topics if not topics or t.topic in topics]
@@ -233,15 +255,16 @@ def run_play(args: argparse.Namespace) -> int:
             print(f"[bag] playing although {', '.join(short)} has fewer than "
                   f"{args.min_subscribers} subscribers after {args.wait_for_subscribers_s:g} s",
                   file=sys.stderr, flush=True)
-        if args.delay > 0:
-            time.sleep(args.delay)
-        if not args.quiet:
-            print(f"[bag] playing {total} messages of {len(pubs)} topics from {args.bag} "
-                  f"({summary.duration_s / args.rate:.1f} s)", file=sys.stderr, flush=True)
         sent = 0
-        first_ns: int | None = None
-        start = next_progress = time.monotonic()
         try:
+            end_delay = time.monotonic() + args.delay
+            while time.monotonic() < end_delay:  # spinning, not sleeping: Ctrl-C is prompt
+                rclpy.spin_once(node, timeout_sec=0.05)
+            if not args.quiet:
+                print(f"[bag] playing {total} messages of {len(pubs)} topics from {args.bag} "
+                      f"({summary.duration_s / args.rate:.1f} s)", file=sys.stderr, flush=True)
+            first_ns: int | None = None
+            start = next_progress = time.monotonic()
             for msg in read_messages(args.bag, [t.topic for t in chosen]):
                 if first_ns is None:
                     first_ns = msg.stamp_ns
@@ -256,7 +279,7 @@ def run_play(args: argparse.Namespace) -> int:
             end = time.monotonic() + 0.5
             while time.monotonic() < end:  # reliable delivery of the last messages
                 rclpy.spin_once(node, timeout_sec=0.05)
-        except (KeyboardInterrupt, ExternalShutdownException):
+        except KeyboardInterrupt:  # SIGINT or SIGTERM: stop playing, report, status 0
             pass
     if not args.quiet:
         print(f"[bag] played {sent} messages", file=sys.stderr)

@@ -12,6 +12,7 @@ from hand_bringup.graph_cli import (
     GraphCliError,
     cli_node,
     fail,
+    non_negative_float,
     settle,
     split_node_name,
     visible_nodes,
@@ -24,12 +25,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p = verbs.add_parser("list", help="the running nodes")
     p.add_argument("-a", "--all", action="store_true", help="include hidden nodes")
     p.add_argument("-c", "--count-nodes", action="store_true", help="print only the count")
-    p.add_argument("--spin-time", type=float, default=3.0, help="longest discovery wait (s)")
+    p.add_argument("--spin-time", type=non_negative_float, default=3.0,
+                   help="longest discovery wait (s)")
     p = verbs.add_parser("info", help="a node's publishers, subscribers and services")
     p.add_argument("node_name", help="e.g. /hand_sim")
     p.add_argument("--include-hidden", action="store_true",
                    help="include hidden topics and services")
-    p.add_argument("--spin-time", type=float, default=3.0, help="longest discovery wait (s)")
+    p.add_argument("--spin-time", type=non_negative_float, default=3.0,
+                   help="longest discovery wait (s)")
 
 
 def _endpoints(node, name: str, ns: str, hidden: bool) -> dict[str, list[tuple[str, str]]]:
@@ -56,7 +59,10 @@ def run(args: argparse.Namespace) -> int:
         with cli_node("node") as node:
             if args.verb == "list":
                 names = settle(node, lambda: visible_nodes(node, args.all), args.spin_time)
-                print(len(names) if args.count_nodes else "\n".join(names))
+                if args.count_nodes:
+                    print(len(names))
+                for name in [] if args.count_nodes else names:  # no nodes: no output at all
+                    print(name)
                 return 0
             name, ns = split_node_name(args.node_name)
             full = (ns.rstrip("/") + "/" + name)
