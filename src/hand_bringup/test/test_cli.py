@@ -92,3 +92,195 @@ def test_bag_play_refuses_a_bad_pacing_option_before_reading_the_bag(option, tmp
                             capture_output=True, text=True, timeout=60)
     assert result.returncode == 1, result.stderr
     assert "must be" in result.stderr and "Traceback" not in result.stderr
+
+
+def _cli(*argv: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
+    import os
+
+    return subprocess.run([sys.executable, "-m", "hand_bringup.cli", *argv],
+                          capture_output=True, text=True, timeout=120,
+                          env={**os.environ, **(env or {})})
+
+
+def _one_clear_line(result: subprocess.CompletedProcess) -> str:
+    """The command failed with exactly one line on stderr, and no traceback."""
+    assert result.returncode != 0, result
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in result.stderr, result.stderr
+    return lines[0]
+
+
+def test_param_values_are_typed_as_ros2cli_types_them():
+    """Issue 41, item 2: a mapping or a date was a TypeError, a huge int a SystemError."""
+    from hand_bringup.graph_cli import GraphCliError
+    from hand_bringup.param_command import parameter_value_from_text
+    from rcl_interfaces.msg import ParameterType as T
+
+    def typed(text: str) -> tuple[int, object]:
+        v = parameter_value_from_text(text)
+        field = {T.PARAMETER_BOOL: "bool_value", T.PARAMETER_INTEGER: "integer_value",
+                 T.PARAMETER_DOUBLE: "double_value", T.PARAMETER_STRING: "string_value",
+                 T.PARAMETER_INTEGER_ARRAY: "integer_array_value",
+                 T.PARAMETER_DOUBLE_ARRAY: "double_array_value"}[v.type]
+        value = getattr(v, field)
+        return v.type, list(value) if field.endswith("array_value") else value
+
+    assert typed("0.35") == (T.PARAMETER_DOUBLE, 0.35)
+    assert typed("true") == (T.PARAMETER_BOOL, True)
+    assert typed("7") == (T.PARAMETER_INTEGER, 7)
+    assert typed("[1, 2]") == (T.PARAMETER_INTEGER_ARRAY, [1, 2])
+    assert typed("[0.5, 1.5]") == (T.PARAMETER_DOUBLE_ARRAY, [0.5, 1.5])
+    # What is no parameter type is sent as the text typed, for the node to judge.
+    for text in ("{a: 1}", "2020-01-01", "[1, a]", "[", "sim"):
+        assert typed(text) == (T.PARAMETER_STRING, text)
+    for text in ("99999999999999999999", "[1, -99999999999999999999]"):
+        with pytest.raises(GraphCliError, match="out of range: an integer parameter is 64-bit"):
+            parameter_value_from_text(text)
+
+
+def test_param_load_reads_the_nodes_section_the_wildcard_and_nested_names(tmp_path):
+    from hand_bringup.graph_cli import GraphCliError
+    from hand_bringup.param_command import parameters_from_file
+
+    path = tmp_path / "p.yaml"
+    path.write_text("/**:\n  ros__parameters: {shared: 1, gain: 0.5}\n"
+                    "hand_sim:\n  ros__parameters: {gain: 2.0, gains: {p: 3}}\n")
+    params = parameters_from_file(path, "/hand_sim", use_wildcard=True)
+    got = {p.name: (p.value.integer_value, p.value.double_value) for p in params}
+    assert got == {"shared": (1, 0.0), "gain": (0, 2.0), "gains.p": (3, 0.0)}
+    assert [p.name for p in parameters_from_file(path, "/hand_sim", False)] == ["gain",
+                                                                               "gains.p"]
+    with pytest.raises(GraphCliError, match="has no parameters for /other"):
+        parameters_from_file(path, "/other", use_wildcard=False)
+    path.write_text("hand_sim: {gain: 1}\n")
+    with pytest.raises(GraphCliError, match="is not {ros__parameters"):
+        parameters_from_file(path, "/hand_sim", True)
+    path.write_text("a: [\n")
+    with pytest.raises(GraphCliError, match=r"is not YAML: .* at line 2") as err:
+        parameters_from_file(path, "/hand_sim", True)
+    assert "\n" not in str(err.value)
+
+
+def test_a_launch_override_that_is_not_yaml_is_one_clear_line():
+    from hand_bringup.graph_params import ParamsError, parse_override
+
+    with pytest.raises(ParamsError, match="is not a YAML value"):
+        parse_override("traj_cnn.mode:=[")
+    assert parse_override("traj_cnn.mode:='['") == ("traj_cnn", "mode", "[")
+    line = _one_clear_line(_cli("launch", "-p", "traj_cnn.mode:=["))
+    assert "override 'traj_cnn.mode:=['" in line and "quote a string" in line
+
+
+@pytest.mark.parametrize(("message_type", "values", "says"), [
+    ("std_msgs/msg/Int32", "{data: abc}", "data: expected an integer (int32), got 'abc'"),
+    ("std_msgs/msg/String", "{data: 5}", "data: expected a string, got 5"),
+    ("sensor_msgs/msg/JointState", "{header: {stamp: {sec: 1.5}}}",
+     "header.stamp.sec: expected an integer (int32), got 1.5"),
+    ("std_msgs/msg/UInt8", "{data: 300}", "data: 300 is out of range for uint8 (0 .. 255)"),
+    ("std_msgs/msg/String", "{data: [", "the message is not valid YAML"),
+])
+def test_topic_pub_checks_every_field_before_publishing(message_type, values, says):
+    """Issue 41, item 2: these crashed at publish; 300 as a uint8 was published as 44."""
+    line = _one_clear_line(_cli("topic", "pub", "/unchecked", message_type, values, "--once"))
+    assert line.startswith("speech-hand topic pub: ") and says in line, line
+
+
+def test_message_fields_are_checked_against_type_size_and_range():
+    from diagnostic_msgs.msg import DiagnosticStatus
+    from hand_bringup.message_yaml import from_plain
+    from std_msgs.msg import Bool, ByteMultiArray, Float32, Int8
+
+    assert from_plain(DiagnosticStatus, {"level": 2}).level == b"\x02"
+    assert list(from_plain(ByteMultiArray, {"data": [1, 255]}).data) == [b"\x01", b"\xff"]
+    assert from_plain(Float32, {"data": 1}).data == 1.0
+    for cls, data, says in [(Int8, {"data": -129}, "out of range for int8"),
+                            (Bool, {"data": "yes"}, "expected true or false"),
+                            (Float32, {"data": 1e39}, "out of range for a float32"),
+                            (DiagnosticStatus, {"level": 256}, "out of range for octet"),
+                            (ByteMultiArray, {"data": [1, -1]}, r"data\[1\]: -1 is out")]:
+        with pytest.raises(ValueError, match=says):
+            from_plain(cls, data)
+
+
+def test_echo_prints_the_block_yaml_ros2cli_prints():
+    """Issue 41, item 7: nested mappings were flow style and a scalar byte printed [0]."""
+    from diagnostic_msgs.msg import DiagnosticStatus
+    from hand_bringup.echo_command import field_path, format_message
+    from hand_bringup.graph_cli import GraphCliError
+    from sensor_msgs.msg import JointState
+
+    msg = JointState(name=["thumb", "index"], position=[0.5, 1.0])
+    msg.header.stamp.sec = 3
+    text = format_message(msg, [])
+    assert text.startswith("header:\n  stamp:\n    sec: 3\n    nanosec: 0\n  frame_id: ''\n"
+                           "name:\n- thumb\n- index\nposition:\n- 0.5\n- 1.0\n"), text
+    assert format_message(msg, [], flow_style=True).startswith(  # all of it, as ros2cli's
+        "{header: {stamp: {sec: 3, nanosec: 0}, frame_id: ''}, name: [thumb, index], ")
+    assert "position: <array of length 2>" in format_message(msg, [], no_arr=True)
+    assert 'level: "\\0"\n' in format_message(DiagnosticStatus(), [])  # as rosidl_runtime_py
+    assert format_message(msg, field_path(JointState, "position")) == "- 0.5\n- 1.0\n"
+    assert format_message(msg, field_path(JointState, "header.stamp.sec")) == "3\n"
+    assert format_message(msg, field_path(JointState, "header.stamp")) == "sec: 3\nnanosec: 0\n"
+    with pytest.raises(GraphCliError, match="header has no field 'nope'; fields: stamp, frame"):
+        field_path(JointState, "header.nope")
+
+
+@pytest.mark.parametrize("argv", [
+    ["topic", "echo", "/x", "--bogus"],
+    ["topic", "echo", "/x", "a/msg/B", "extra"],
+    ["param", "get", "/n", "p", "--frob"],
+])
+def test_an_unknown_argument_is_reported_with_the_verbs_usage(argv, capsys):
+    """Issue 41, item 7: the usage shown was the parent's, without the verb's options."""
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"usage: speech-hand {argv[0]} {argv[1]} ") and "unrecognized" in err
+
+
+@pytest.mark.parametrize("argv", [
+    ["topic", "hz", "/x", "--reports", "-1"],
+    ["topic", "hz", "/x", "--timeout-s", "-1"],
+    ["topic", "echo", "/x", "--count", "-1"],
+    ["topic", "echo", "/x", "--timeout-s", "-0.5"],
+    ["topic", "pub", "/x", "std_msgs/msg/String", "--times=-1"],  # -1 is also --once
+    ["param", "get", "/n", "p", "--timeout", "-1"],
+])
+def test_negative_counts_and_durations_are_refused(argv, capsys):
+    """Issue 41, item 7: -1 was accepted and meant forever."""
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2 and "must be" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("option", [["--duration-s", "-1"], ["--max-messages", "-1"],
+                                    ["-x", "["]])
+def test_bag_record_refuses_bad_options_before_creating_the_bag(option, tmp_path, capsys):
+    """Issue 41, item 2: `-x "["` was a re.error after the folder existed."""
+    bag = tmp_path / "bag"
+    assert main(["bag", "record", "-a", *option, "-o", str(bag)]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and ("must be >= 0" in err or "not a regular expression" in err)
+    assert not bag.exists()
+
+
+def test_bag_record_names_the_bag_as_ros2_bag_does_without_o():
+    import datetime as dt
+    from pathlib import Path
+
+    from hand_bringup.bag_command import default_bag_name
+
+    assert default_bag_name(dt.datetime(2026, 12, 22, 9, 5, 7)) == Path(
+        "rosbag2_2026_12_22-09_05_07")
+
+
+def test_node_list_with_no_nodes_prints_nothing():
+    """Issue 41, item 7: it printed one blank line."""
+    import random
+
+    # A domain of its own, so no other test's nodes are seen.
+    env = {"ROS_DOMAIN_ID": str(random.randint(1, 100)),
+           "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
+    result = _cli("node", "list", "--spin-time", "1", env=env)
+    assert result.returncode == 0 and result.stdout == "", result
