@@ -7,6 +7,21 @@ that move the hand), the false-activation rate (unknown words and silence with a
 finger above 0.5), the paper-weighted RMSE (comparable with the paper's 0.119), the
 clip count, and every figure for the all-zero output as baseline_*.
 
+How a clip is judged, twice. By its trajectory: right (gesture accuracy) when every
+finger of the raw output is within 0.25 of the target word's trajectory. By the node's
+decision, as the hand would act on it: the output goes through the node's safety rule
+(the same ``decide`` the traj_cnn node calls, with the node's defaults): it is a command
+for the nearest vocabulary word when within --max-distance (default 0.4) of that word's
+trajectory, else the relaxed hand is published (--on-uncertain relax, the default) or
+nothing (ignore). A clip of a word that moves the hand is right when the decided word's
+gesture is the target's (decision accuracy, also per word); a clip of a relaxed-hand word
+("five", "off": any word whose trajectory is all zero) is right when the relaxed hand is
+published; publishing nothing is wrong for both. A clip of an unknown word or silence is a
+decision false activation when the published trajectory has a finger above 0.5. The
+JSON adds these as decision_* (and baseline_decision_*) beside the old keys, and
+--per-clip adds each clip's decided word (or relaxed/ignored), published trajectory,
+nearest word and distance after the old columns.
+
 The split defaults to `testing`, using the split percentages the model was trained
 with; use `--split all` for a folder of speakers the model never saw. Without --model
 the shipped default model is used.
@@ -16,8 +31,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import pathlib
 import sys
+
+from traj_cnn.runtime.trajectory_decision import (
+    DEFAULT_MAX_DISTANCE,
+    DEFAULT_ON_UNCERTAIN,
+    ON_UNCERTAIN,
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -38,6 +60,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--per-clip", type=pathlib.Path, metavar="CSV",
                         help="also write every clip's targets and predictions")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    parser.add_argument("--max-distance", type=float, default=DEFAULT_MAX_DISTANCE, metavar="D",
+                        help="the node's safety rule: an output within D of its nearest "
+                             "vocabulary trajectory commands that word, else it is uncertain "
+                             "(default %(default)s, the node's)")
+    parser.add_argument("--on-uncertain", choices=ON_UNCERTAIN, default=DEFAULT_ON_UNCERTAIN,
+                        help="what the node publishes for an uncertain output: 'relax' the "
+                             "all-zero hand, 'ignore' nothing (default %(default)s, the node's)")
+
+
+def check_max_distance(value: float) -> None:
+    """Refuse a rule that would treat every output as uncertain (or none as comparable)."""
+    from traj_cnn.errors import TrajCnnError
+
+    if not (math.isfinite(value) and value > 0):
+        raise TrajCnnError(f"--max-distance must be a finite number > 0, not {value!r}; "
+                           f"the node's default is {DEFAULT_MAX_DISTANCE}")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -48,10 +86,12 @@ def run(args: argparse.Namespace) -> int:
     from traj_cnn.training.evaluation import evaluate, format_report, write_per_clip_csv
 
     try:
+        check_max_distance(args.max_distance)  # before loading anything: a typo costs nothing
         predictor = TrajectoryPredictor.from_checkpoint(args.model, num_threads=args.threads)
         vocabulary = load_vocabulary(args.vocabulary) if args.vocabulary else None
         evaluation = evaluate(predictor, args.data, args.split, vocabulary,
-                              args.validation_percent, args.testing_percent)
+                              args.validation_percent, args.testing_percent,
+                              max_distance=args.max_distance, on_uncertain=args.on_uncertain)
     except TrajCnnError as error:
         print(f"speech-hand eval: {error}", file=sys.stderr)
         return 2

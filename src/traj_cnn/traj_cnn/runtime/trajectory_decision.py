@@ -27,6 +27,9 @@ from traj_cnn.runtime.vocabulary import Vocabulary
 
 RELAXED = np.zeros(5, dtype=np.float32)
 ON_UNCERTAIN = ("relax", "ignore")
+# The rule's defaults, in one place so `speech-hand eval` judges clips as the node does.
+DEFAULT_MAX_DISTANCE = 0.4
+DEFAULT_ON_UNCERTAIN = "relax"
 
 
 @dataclass
@@ -43,8 +46,8 @@ class Decision:
 def decide(
     output: np.ndarray,
     vocabulary: Vocabulary,
-    max_distance: float = 0.4,
-    on_uncertain: str = "relax",
+    max_distance: float = DEFAULT_MAX_DISTANCE,
+    on_uncertain: str = DEFAULT_ON_UNCERTAIN,
     snap_to_vocabulary: bool = False,
 ) -> Decision:
     """Apply the safety rule to a raw model output."""
