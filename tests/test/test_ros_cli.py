@@ -7,6 +7,7 @@ a user types it, and is checked against what the nodes really do.
 from __future__ import annotations
 
 import re
+import signal
 import subprocess
 import sys
 import time
@@ -101,7 +102,23 @@ def test_topic_hz_is_within_20_percent_of_the_simulators_rate(hand):
 def test_topic_echo_prints_the_joint_states(hand):
     result = cli("topic", "echo", "/hand/joint_states", "--once", "--timeout-s", "30")
     assert result.returncode == 0, result.stderr
-    assert "name: [thumb, index, middle, ring, pinky]" in result.stdout
+    # ros2cli's block layout: rosidl_runtime_py dumps with default_flow_style=False.
+    assert "name:\n- thumb\n- index\n- middle\n- ring\n- pinky\n" in result.stdout
+    assert result.stdout.startswith("header:\n  stamp:\n    sec: ")
+
+
+def test_topic_echo_takes_a_positional_type_a_field_and_qos_options(hand):
+    """Issue 41, item 7: --field, the positional type and --qos-* were unrecognized."""
+    result = cli("topic", "echo", "/hand/joint_states", "sensor_msgs/msg/JointState",
+                 "--field", "position", "--once", "--qos-reliability", "reliable",
+                 "--qos-depth", "5", "--timeout-s", "30")
+    assert result.returncode == 0, result.stderr
+    lines = result.stdout.splitlines()
+    assert len(lines) == 6 and lines[-1] == "---", result.stdout
+    assert all(0.0 <= float(line[2:]) <= 1.0 for line in lines[:5] if line.startswith("- "))
+    bad = cli("topic", "echo", "/hand/joint_states", "--field", "header.nope", "--once",
+              "--timeout-s", "30")
+    assert bad.returncode == 1 and "header has no field 'nope'" in bad.stderr
 
 
 def test_topic_pub_moves_the_simulated_hand(hand, tmp_path):
@@ -190,3 +207,117 @@ def test_param_commands_name_a_missing_node(hand):
     assert result.returncode == 1
     assert "'/no_such_node' offers no parameter services" in result.stderr
     assert "running: " in result.stderr
+
+
+def _log(proc: ManagedProcess) -> str:
+    """All a process printed, also after stop() closed its log."""
+    return proc.log_path.read_text(errors="replace")
+
+
+def _background(tmp_path, name: str, *argv: str) -> ManagedProcess:
+    return ManagedProcess([sys.executable, "-u", "-m", "hand_bringup.cli", *argv], tmp_path,
+                          name)
+
+
+def test_topic_echo_waits_for_a_topic_that_does_not_exist_yet(hand, tmp_path):
+    """Issue 41, item 5: it hung silently; ros2cli says the topic is not published yet."""
+    echo = _background(tmp_path, "echo", "topic", "echo", "/late/topic", "--once")
+    pub = None
+    try:
+        assert wait_for(lambda: "does not appear to be published yet" in echo.output(), 60), (
+            echo.output())
+        pub = _background(tmp_path, "pub", "topic", "pub", "/late/topic",
+                          "std_msgs/msg/String", "{data: late}", "--rate", "2")
+        assert wait_for(lambda: not echo.alive(), 60), echo.output() + pub.output()
+        assert echo.stop() == 0 and "data: late\n---\n" in _log(echo), _log(echo)
+    finally:
+        echo.stop()
+        if pub is not None:
+            pub.stop()
+    gone = cli("topic", "echo", "/never/there", "--once", "--timeout-s", "3")
+    assert gone.returncode == 1 and "could not determine the type of /never/there" in (
+        gone.stderr)
+
+
+def test_topic_echo_hears_a_latched_message(hand, tmp_path):
+    """Issue 41, item 6: echo's subscription was volatile, so it missed what was latched."""
+    pub = _background(tmp_path, "latched", "topic", "pub", "/latched/words",
+                      "std_msgs/msg/String", "{data: latched}", "--qos-durability",
+                      "transient_local", "-w", "0", "--times", "1", "--keep-alive", "600")
+    try:
+        assert wait_for(lambda: "publishing #1" in pub.output(), 60), pub.output()
+        result = cli("topic", "echo", "/latched/words", "--once", "--timeout-s", "30")
+        assert result.returncode == 0, result.stderr + pub.output()
+        assert result.stdout == "data: latched\n---\n"
+        # Asked for volatile explicitly, it gets nothing: the adaptation is what helped.
+        volatile = cli("topic", "echo", "/latched/words", "--once", "--timeout-s", "4",
+                       "--qos-durability", "volatile")
+        assert volatile.returncode == 1 and "no message on /latched/words" in volatile.stderr
+    finally:
+        pub.stop()
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+@pytest.mark.parametrize(("argv", "running"), [
+    (["topic", "hz", "/hand/joint_states"], "average rate: "),
+    (["topic", "echo", "/hand/joint_states"], "---"),
+    (["topic", "pub", "/signals/pub", "std_msgs/msg/String", "{data: x}", "-r", "20"],
+     "publishing #3:"),
+], ids=["hz", "echo", "pub"])
+def test_a_signal_ends_the_command_with_status_0_and_no_traceback(hand, tmp_path, argv,
+                                                                   running, sig):
+    """Issue 41, item 3: SIGTERM raised ExternalShutdownException or RCLError."""
+    proc = _background(tmp_path, argv[1], *argv)
+    try:
+        assert wait_for(lambda: running in proc.output(), 60), proc.output()
+    finally:
+        status = proc.stop(sig, timeout_s=30)
+    assert status == 0, _log(proc)[-3000:]
+    assert "Traceback" not in _log(proc) and "Error" not in _log(proc), _log(proc)
+
+
+def test_param_get_of_an_unknown_name_says_parameter_not_set(hand):
+    """Issue 41, item 2: it was an IndexError."""
+    result = cli("param", "get", "/hand_sim", "nope")
+    assert result.returncode == 1 and "Traceback" not in result.stderr
+    assert result.stderr.startswith("speech-hand param get: Parameter not set: ")
+
+
+def test_param_set_types_values_as_ros2cli_and_the_node_judges_them(hand):
+    """Issue 41, item 2: a mapping or a date was a TypeError, a huge int a SystemError."""
+    for text in ("{a: 1}", "2020-01-01"):  # sent as strings, refused by a double parameter
+        result = cli("param", "set", "/hand_sim", "command_timeout_s", text)
+        assert result.returncode == 1 and "Traceback" not in result.stderr, result
+        assert result.stdout.startswith("Setting parameter failed: Wrong parameter type") and (
+            "STRING" in result.stdout), result.stdout
+    huge = cli("param", "set", "/hand_sim", "command_timeout_s", "99999999999999999999")
+    assert huge.returncode == 1 and "out of range: an integer parameter is 64-bit" in (
+        huge.stderr) and huge.stderr.count("\n") == 1
+
+
+def test_param_load_sets_a_dump_and_delete_keeps_the_nodes_refusal(hand, tmp_path):
+    """`param load` applies a --params-file; read-only parameters keep the node's reason."""
+    import yaml
+
+    dump = cli("param", "dump", "/hand_sim")
+    assert dump.returncode == 0, dump.stderr
+    data = yaml.safe_load(dump.stdout)
+    before = data["/hand_sim"]["ros__parameters"]["command_timeout_s"]
+    data["/hand_sim"]["ros__parameters"]["command_timeout_s"] = round(before + 0.05, 4)
+    path = tmp_path / "hand_sim.yaml"
+    path.write_text(yaml.safe_dump(data))
+    try:
+        result = cli("param", "load", "/hand_sim", str(path))
+        assert "Set parameter command_timeout_s successful" in result.stdout, result
+        # rate_hz is read-only: refused with the node's own reason, so the status is 1.
+        assert "Set parameter rate_hz failed: Trying to set a read-only parameter" in (
+            result.stderr) and result.returncode == 1, result
+        got = cli("param", "get", "/hand_sim", "command_timeout_s", "--hide-type").stdout
+        assert float(got) == round(before + 0.05, 4)
+    finally:
+        cli("param", "set", "/hand_sim", "command_timeout_s", str(before))
+    deleted = cli("param", "delete", "/hand_sim", "rate_hz")
+    assert deleted.returncode == 1, deleted
+    assert deleted.stdout.startswith("Deleting parameter failed: Trying to set a read-only")
+    assert cli("param", "get", "/hand_sim", "rate_hz", "--hide-type").stdout.strip() == str(
+        SIM_RATE_HZ)
