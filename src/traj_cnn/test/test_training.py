@@ -1,6 +1,9 @@
 import argparse
 import csv
+import inspect
 import json
+import pathlib
+import types
 
 import numpy as np
 import pytest
@@ -22,7 +25,10 @@ from traj_cnn.datasets.speech_commands import SpeechCommandsFolder, load_wavefor
 from traj_cnn.errors import TrajCnnError
 from traj_cnn.runtime.checkpoint import load_checkpoint
 from traj_cnn.runtime.features import FeatureConfig
+from traj_cnn.runtime.inference import TrajectoryPredictor
+from traj_cnn.runtime.trajectory_decision import DEFAULT_MAX_DISTANCE, DEFAULT_ON_UNCERTAIN, decide
 from traj_cnn.runtime.vocabulary import load_vocabulary
+from traj_cnn.training.evaluation import PER_CLIP_COLUMNS, evaluate
 from traj_cnn.training.table1_training import epoch_plan, learning_rate_at
 
 torch.set_num_threads(1)
@@ -91,8 +97,144 @@ def test_eval_command_writes_the_report_for_the_test_split(trained, corpus, tmp_
     assert report["n_clips"] == 12  # six words x two clips of the testing speaker
     assert set(report["per_word_rmse"]) == {"zero", "one", "on", "off", "other"}
     assert report["rmse"] < report["baseline_rmse"]
-    assert "paper_weighted_rmse" in capsys.readouterr().out
-    assert len((tmp_path / "c.csv").read_text().splitlines()) == 13
+    printed = capsys.readouterr().out
+    assert "paper_weighted_rmse" in printed
+    assert "node decision (max_distance 0.4, on_uncertain relax)" in printed
+    assert report["decision_rule"] == {"max_distance": 0.4, "on_uncertain": "relax"}
+    assert sum(report["decision_counts"].values()) == 12
+    with (tmp_path / "c.csv").open() as stream:
+        rows = list(csv.reader(stream))
+    assert len(rows) == 13
+    assert tuple(rows[0]) == PER_CLIP_COLUMNS
+
+
+OLD_PER_CLIP_COLUMNS = ["file", "word", "group", "target_thumb", "target_index", "target_middle",
+                        "target_ring", "target_pinky", "predicted_thumb", "predicted_index",
+                        "predicted_middle", "predicted_ring", "predicted_pinky"]
+# Hand-made outputs, given to the clips in turn: near "zero", beyond every gesture,
+# exactly "one", near the relaxed hand, a half-closed hand, and NaN.
+FIXED_OUTPUTS = np.array([
+    [1.0, 1.0, 1.0, 1.0, 0.7], [1.0, 0.45, 1.0, 1.0, 1.0], [1.0, 0.0, 1.0, 1.0, 1.0],
+    [0.1, 0.1, 0.1, 0.0, 0.0], [0.3, 0.3, 0.3, 0.0, 0.3], [np.nan, 0.0, 0.0, 0.0, 0.0],
+], dtype=np.float32)
+
+
+class FixedOutputPredictor:
+    """Answers clip n with ``FIXED_OUTPUTS[n % 6]``: eval's decisions on known outputs."""
+
+    def __init__(self) -> None:
+        self.checkpoint = types.SimpleNamespace(path=pathlib.Path("fixed.pt"), metrics={},
+                                                vocabulary=load_vocabulary())
+        self.vocabulary = self.checkpoint.vocabulary
+        self.calls = 0
+
+    def predict_waveforms(self, waveforms: np.ndarray) -> np.ndarray:
+        """One fixed output per waveform, continuing the cycle across batches."""
+        rows = [FIXED_OUTPUTS[(self.calls + i) % len(FIXED_OUTPUTS)]
+                for i in range(len(waveforms))]
+        self.calls += len(waveforms)
+        return np.stack(rows)
+
+
+@pytest.fixture
+def fixed_predictor(monkeypatch):
+    predictor = FixedOutputPredictor()
+    monkeypatch.setattr(TrajectoryPredictor, "from_checkpoint",
+                        classmethod(lambda cls, path=None, num_threads=1: predictor))
+    return predictor
+
+
+def test_evals_decision_for_each_clip_is_the_nodes_decide(fixed_predictor, corpus):
+    evaluation = evaluate(fixed_predictor, [corpus], "testing")
+    assert len(evaluation.decisions) == len(evaluation.clips) == 12
+    for output, ours in zip(evaluation.predictions, evaluation.decisions, strict=True):
+        node = decide(output, fixed_predictor.vocabulary)  # the node's call, its defaults
+        assert (ours.decision, ours.nearest_word, ours.distance) == (
+            node.decision, node.nearest_word, node.distance)
+        np.testing.assert_array_equal(ours.published, node.published)
+    assert {d.decision for d in evaluation.decisions} == {"command", "uncertain_relaxed"}
+
+
+def test_the_per_clip_csv_keeps_the_old_columns_first_and_adds_the_decision(
+        fixed_predictor, corpus, tmp_path):
+    csv_path = tmp_path / "clips.csv"
+    args = _parse(eval_command, ["--data", str(corpus), "--per-clip", str(csv_path)])
+    assert eval_command.run(args) == 0
+    with csv_path.open() as stream:
+        header, *rows = list(csv.reader(stream))
+    assert header[:13] == OLD_PER_CLIP_COLUMNS
+    assert header[13:] == ["decided_word", "published_thumb", "published_index",
+                           "published_middle", "published_ring", "published_pinky",
+                           "nearest_word", "nearest_distance", "decision"]
+    vocabulary = fixed_predictor.vocabulary
+    for row in rows:
+        record = dict(zip(header, row, strict=True))
+        output = np.array([float(record[f"predicted_{f}"]) for f in
+                           ("thumb", "index", "middle", "ring", "pinky")], dtype=np.float32)
+        node = decide(output, vocabulary)
+        assert record["decision"] == node.decision
+        assert record["decided_word"] == (node.nearest_word if node.decision == "command"
+                                          else "relaxed")
+        assert [float(v) for v in row[14:19]] == pytest.approx(node.published.tolist(), abs=1e-4)
+        assert record["nearest_word"] == node.nearest_word
+        assert float(record["nearest_distance"]) == pytest.approx(node.distance, abs=1e-4)
+    decided = {row[13] for row in rows}
+    assert {"zero", "one", "five", "relaxed"} <= decided
+
+
+def test_ignore_leaves_the_published_columns_empty(fixed_predictor, corpus, tmp_path, capsys):
+    csv_path, json_path = tmp_path / "clips.csv", tmp_path / "eval.json"
+    args = _parse(eval_command, ["--data", str(corpus), "--per-clip", str(csv_path),
+                                 "--json", str(json_path), "--on-uncertain", "ignore",
+                                 "--max-distance", "0.5"])
+    assert eval_command.run(args) == 0
+    report = json.loads(json_path.read_text())
+    assert report["decision_rule"] == {"max_distance": 0.5, "on_uncertain": "ignore"}
+    assert "node decision (max_distance 0.5, on_uncertain ignore)" in capsys.readouterr().out
+    with csv_path.open() as stream:
+        rows = list(csv.DictReader(stream))
+    ignored = [row for row in rows if row["decision"] == "uncertain_ignored"]
+    assert ignored and all(row["decided_word"] == "ignored" and row["published_thumb"] == ""
+                           for row in ignored)
+
+
+@pytest.mark.parametrize("value", ["0", "-0.1", "nan", "inf"])
+def test_eval_refuses_a_max_distance_that_is_not_a_positive_number(value, monkeypatch, capsys):
+    def never_loaded(*_args, **_kwargs):
+        raise AssertionError("the model must not load for a refused option")
+
+    monkeypatch.setattr(TrajectoryPredictor, "from_checkpoint", never_loaded)
+    args = _parse(eval_command, ["--data", "nowhere", "--max-distance", value])
+    assert eval_command.run(args) == 2
+    error = capsys.readouterr().err
+    assert "--max-distance must be a finite number > 0" in error
+    assert "the node's default is 0.4" in error
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--on-uncertain", "hold"], "invalid choice: 'hold'"),
+    (["--max-distance", "near"], "invalid float value: 'near'"),
+])
+def test_eval_refuses_an_unknown_on_uncertain_or_a_word_for_a_distance(argv, message, capsys):
+    with pytest.raises(SystemExit) as stop:
+        _parse(eval_command, ["--data", "nowhere", *argv])
+    assert stop.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_evals_rule_defaults_are_the_nodes():
+    from traj_cnn.traj_cnn_node import PARAMETERS
+
+    args = _parse(eval_command, ["--data", "d"])
+    defaults = inspect.signature(decide).parameters
+    assert args.max_distance == DEFAULT_MAX_DISTANCE == defaults["max_distance"].default
+    assert args.on_uncertain == DEFAULT_ON_UNCERTAIN == defaults["on_uncertain"].default
+    # the node's table must keep the same values, or eval would judge another rule
+    assert PARAMETERS["max_distance"].default == DEFAULT_MAX_DISTANCE
+    assert PARAMETERS["on_uncertain"].default == DEFAULT_ON_UNCERTAIN
+    parser = argparse.ArgumentParser()
+    eval_command.add_arguments(parser)
+    assert "(default 0.4, the node's)" in " ".join(parser.format_help().split())
 
 
 def test_training_is_deterministic_given_a_seed(corpus, tmp_path):

@@ -10,7 +10,7 @@ clip count, and every figure for the all-zero output as baseline_*.
 How a clip is judged, twice. By its trajectory: right (gesture accuracy) when every
 finger of the raw output is within 0.25 of the target word's trajectory. By the node's
 decision, as the hand would act on it: the output goes through the node's safety rule
-(the same ``decide`` the traj_cnn node calls, with the node's defaults): it is a command
+(the same decide() the traj_cnn node calls, with the node's defaults): it is a command
 for the nearest vocabulary word when within --max-distance (default 0.4) of that word's
 trajectory, else the relaxed hand is published (--on-uncertain relax, the default) or
 nothing (ignore). A clip of a word that moves the hand is right when the decided word's
@@ -58,7 +58,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--testing-percent", type=float,
                         help="speaker-hash split share (default: the model's training value)")
     parser.add_argument("--per-clip", type=pathlib.Path, metavar="CSV",
-                        help="also write every clip's targets and predictions")
+                        help="also write every clip's targets, predictions and the node's "
+                             "decision")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     parser.add_argument("--max-distance", type=float, default=DEFAULT_MAX_DISTANCE, metavar="D",
                         help="the node's safety rule: an output within D of its nearest "

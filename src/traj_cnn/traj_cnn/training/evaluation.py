@@ -140,7 +140,7 @@ def _format_decisions(report: dict[str, Any], show: Callable[[Any], str]) -> lis
              f"{'metric':<24}{'model':>10}{'all-zero':>10}"]
     for key, label in (("decision_accuracy", "decision_accuracy"),
                        ("decision_relaxed_accuracy", "relaxed_words_accuracy"),
-                       ("decision_false_activation_rate", "false_activations")):
+                       ("decision_false_activation_rate", "false_activation_rate")):
         lines.append(f"{label:<24}{show(report[key]):>10}{show(report['baseline_' + key]):>10}")
     for key, title in (("decision_per_word_accuracy", "moving words"),
                        ("decision_relaxed_per_word_accuracy", "relaxed-hand words")):
