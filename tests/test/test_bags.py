@@ -8,6 +8,8 @@ and compares what it decodes with what rclpy deserializes.
 from __future__ import annotations
 
 import math
+import re
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -214,3 +216,47 @@ def test_replaying_recorded_audio_through_traj_cnn_reproduces_its_decisions(tmp_
         for proc in reversed(procs):
             proc.stop()
         listener.close()
+
+
+def _string_bag(path: Path, count: int, period_s: float) -> Path:
+    """A bag of ``count`` std_msgs/String messages ``period_s`` apart, made without nodes."""
+    from hand_bringup.bag_io import BagWriter
+    from rclpy.serialization import serialize_message
+    from std_msgs.msg import String
+
+    writer = BagWriter(path)
+    writer.add_topic("/bag_signals/words", "std_msgs/msg/String")
+    for i in range(count):
+        writer.write("/bag_signals/words", 1_000_000_000 + int(i * period_s * 1e9),
+                     serialize_message(String(data=f"word {i}")))
+    writer.close()
+    return path
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_signal_ends_bag_play_with_status_0_and_no_traceback(tmp_path, sig):
+    """Issue 41, item 3: SIGINT during play gave RCLError (context is invalid) and status 1."""
+    bag = _string_bag(tmp_path / "words", 200, 0.5)  # 100 s of playing: the signal comes first
+    play = cli_process(tmp_path, "play", "bag", "play", str(bag),
+                       "--wait-for-subscribers-s", "0")
+    try:
+        assert wait_for(lambda: "[bag] playing 200 messages" in play.output(), 60), (
+            play.output())
+        # A progress line ("[bag] N/200 messages"): publishing is under way.
+        assert wait_for(lambda: "/200 messages" in play.output(), 60), play.output()
+    finally:
+        status = play.stop(sig, timeout_s=30)
+    log = play.log_path.read_text()
+    assert status == 0 and "Traceback" not in log and "Error" not in log, log
+    assert "[bag] played " in log
+
+
+def test_bag_record_without_o_writes_rosbag2_and_a_timestamp(tmp_path):
+    """Issue 41, item 7: -o was required; ros2 bag names the folder rosbag2_<time>."""
+    result = subprocess.run([sys.executable, "-m", "hand_bringup.cli", "bag", "record",
+                             "/bag_default/none", "--duration-s", "1", "--quiet"],
+                            capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    (bag,) = tmp_path.iterdir()
+    assert re.fullmatch(r"rosbag2_\d{4}_\d\d_\d\d-\d\d_\d\d_\d\d", bag.name), bag.name
+    assert (bag / "metadata.yaml").is_file()
