@@ -17,6 +17,7 @@ Values are typed as ros2cli types them (YAML; what is no parameter type stays a 
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -271,8 +272,6 @@ def parameters_from_file(path: Path, node_name: str, use_wildcard: bool) -> list
 
 def run_load(args: argparse.Namespace, node: Any) -> int:
     """`param load`: one line per parameter; status 1 when the node refused any."""
-    import sys
-
     client_name = args.node_name if args.node_name.startswith("/") else "/" + args.node_name
     params = parameters_from_file(args.parameter_file, client_name, not args.no_use_wildcard)
     if not params:
