@@ -148,3 +148,96 @@ def test_embedding_cache_serves_augmented_maps_only_to_the_same_noise_bank(tones
     np.testing.assert_array_equal(served, fresh.maps(clips, 1, "t"))
     assert not np.array_equal(first.maps(clips, 1, "t"), served)
     assert len(list(tmp_path.glob("emb-*.npy"))) == 3
+
+
+@pytest.mark.parametrize("word_network", [False, True])
+def test_a_posterior_head_learns_the_tones_and_round_trips(tones, tmp_path, word_network):
+    """Issue 35: the trajectory through a word posterior (the relaxed hand a class),
+    trained on the trajectory error, alone or with the word network's embedding."""
+    pytest.importorskip("eff_word_net") if word_network else None
+    from traj_cnn.runtime.checkpoint import load_checkpoint
+    from traj_cnn.runtime.heads import RELAXED_CLASS, PosteriorHead
+
+    config = _config(tones, tmp_path / "run", head="posterior", word_network=word_network)
+    data = load_data(config, log=lambda _: None)
+    assert (data.real.word_vectors is not None) == word_network
+    train_final(config, data, log=lambda _: None)
+    checkpoint = load_checkpoint(tmp_path / "run" / "model.pt")
+    head = checkpoint.model
+    assert isinstance(head, PosteriorHead) and head.uses_word_network == word_network
+    assert head.classes == [*checkpoint.vocabulary.words, RELAXED_CLASS]
+    assert (checkpoint.word_network_sha256 is not None) == word_network
+    predictor = TrajectoryPredictor(checkpoint)
+    assert predictor.needs_audio == word_network
+    report = evaluate(predictor, [tones], "training").report
+    assert report["gesture_accuracy"] >= 0.75, report
+    # every output is a convex mix of the table's gestures, so inside [0, 1]
+    outputs = predictor.predict_waveforms(np.zeros((2, 16000)))
+    assert np.all((outputs >= 0) & (outputs <= 1))
+
+
+def test_a_posterior_checkpoint_for_another_vocabulary_is_refused(tones, tmp_path):
+    from traj_cnn.runtime.checkpoint import load_checkpoint, save_checkpoint
+    from traj_cnn.runtime.vocabulary import Vocabulary
+
+    config = _config(tones, tmp_path / "run", head="posterior", epochs=1)
+    data = load_data(config, log=lambda _: None)
+    train_final(config, data, log=lambda _: None)
+    good = load_checkpoint(tmp_path / "run" / "model.pt")
+    words = {w: [float(v) for v in good.vocabulary.trajectory(w)] for w in good.vocabulary.words}
+    moved = dict(words, **{good.vocabulary.words[0]: [0.5] * 5})
+    renamed = {("x" + w if i == 0 else w): t for i, (w, t) in enumerate(words.items())}
+    for vocabulary, message in ((Vocabulary(moved), "table"), (Vocabulary(renamed), "classes")):
+        with pytest.raises(TrajCnnError, match=message):
+            save_checkpoint(tmp_path / "bad.pt", good.model, good.feature_config,
+                            good.normaliser, vocabulary, front_end=good.front_end)
+    # a file edited behind the writer's back is refused at load, with the file named
+    payload = torch.load(tmp_path / "run" / "model.pt", weights_only=True)
+    payload["vocabulary"] = Vocabulary(moved).to_dict()
+    torch.save(payload, tmp_path / "edited.pt")
+    with pytest.raises(TrajCnnError, match=r"edited\.pt.*table"):
+        load_checkpoint(tmp_path / "edited.pt")
+
+
+def test_a_word_network_head_without_its_network_digest_is_refused(tones, tmp_path):
+    pytest.importorskip("eff_word_net")
+    from traj_cnn.runtime.checkpoint import load_checkpoint
+
+    config = _config(tones, tmp_path / "run", head="posterior", word_network=True, epochs=1)
+    data = load_data(config, log=lambda _: None)
+    train_final(config, data, log=lambda _: None)
+    payload = torch.load(tmp_path / "run" / "model.pt", weights_only=True)
+    payload["word_network"] = {"sha256": None}
+    torch.save(payload, tmp_path / "no_sha.pt")
+    with pytest.raises(TrajCnnError, match="SHA-256"):
+        load_checkpoint(tmp_path / "no_sha.pt")
+    payload["word_network"] = {"sha256": "0" * 64}
+    torch.save(payload, tmp_path / "other_sha.pt")
+    with pytest.raises(TrajCnnError, match="another word network"):
+        TrajectoryPredictor(load_checkpoint(tmp_path / "other_sha.pt"))
+
+
+def test_posterior_options_are_refused_where_they_mean_nothing(tmp_path):
+    with pytest.raises(TrajCnnError, match="word-network needs --head posterior"):
+        EmbeddingTrainConfig(data_dirs=[tmp_path], out_dir=tmp_path,
+                             word_network=True).validate()
+    with pytest.raises(TrajCnnError, match="ce-weight"):
+        EmbeddingTrainConfig(data_dirs=[tmp_path], out_dir=tmp_path, head="posterior",
+                             ce_weight=-1).validate()
+
+
+def test_one_voice_is_capped_per_word_by_file_hash(tmp_path):
+    from traj_cnn.training.embedding_training import cap_per_speaker_word
+
+    clips = [Clip(tmp_path / f"felix_nohash_{i}.wav", w, "felix", "training")
+             for i in range(12) for w in ("one", "two")]
+    clips += [Clip(tmp_path / "a_nohash_0.wav", "one", "a", "training")]
+    kept = cap_per_speaker_word(clips, 3)
+    assert sum(1 for c in kept if c.speaker == "felix" and c.word == "one") == 3
+    assert sum(1 for c in kept if c.speaker == "felix" and c.word == "two") == 3
+    assert clips[-1] in kept and cap_per_speaker_word(clips, 0) == clips
+    # adding files never swaps out a kept one for an unrelated reason: the choice is a hash
+    assert {c.path for c in kept} <= {c.path for c in cap_per_speaker_word(clips, 4)}
+    with pytest.raises(TrajCnnError, match="max-clips-per-speaker-word"):
+        EmbeddingTrainConfig(data_dirs=[tmp_path], out_dir=tmp_path,
+                             max_clips_per_speaker_word=-1).validate()

@@ -203,6 +203,19 @@ def test_placement_is_deterministic_and_ends_where_the_detector_fires():
     assert all(a[0].shape == first.shape for a in augmented)
 
 
+def test_a_grid_offset_moves_the_span_by_that_many_samples():
+    """Issue 35: decisions scored with the 80 ms grid at several phases."""
+    clip = _speechlike(1.0).astype(np.float64)
+    detector = DetectorConfig()
+    default, _ = place_clip(clip, 16, detector)
+    assert np.array_equal(place_clip(clip, 16, detector, grid_offset=640)[0], default)
+    earlier, _ = place_clip(clip, 16, detector, grid_offset=960)
+    np.testing.assert_array_equal(earlier[320:], default[:-320])  # 20 ms more grid offset
+    for bad in (-1, 1280):
+        with pytest.raises(TrajCnnError, match="grid_offset"):
+            place_clip(clip, 16, detector, grid_offset=bad)
+
+
 def test_checkpoint_with_the_front_end_round_trips_and_predicts_the_same(
         tmp_path, runtime_front_end):
     torch.manual_seed(0)

@@ -77,7 +77,13 @@ from std_msgs.msg import Float32MultiArray, MultiArrayDimension
 
 from traj_cnn.errors import TrajCnnError
 from traj_cnn.runtime.audio_ring import AudioRingBuffer
-from traj_cnn.runtime.trajectory_decision import LatencyStats, TrajectorySmoother, decide
+from traj_cnn.runtime.trajectory_decision import (
+    DEFAULT_MAX_DISTANCE,
+    DEFAULT_ON_UNCERTAIN,
+    LatencyStats,
+    TrajectorySmoother,
+    decide,
+)
 from traj_cnn.runtime.utterance_detector import DetectorConfig, UtteranceDetector, centred_window
 from traj_cnn.runtime.vocabulary import FINGER_NAMES
 
@@ -108,10 +114,12 @@ PARAMETERS: dict[str, Param] = {
     "smoothing_window": Param(5, "continuous mode: median over this many outputs", (1, 100)),
     "smoothing_alpha": Param(0.3, "continuous mode: exponential smoothing weight",
                              (0.01, 1.0)),
-    "max_distance": Param(0.4, "safety rule: largest distance to the nearest vocabulary "
-                          "trajectory that still counts as that gesture", (0.0, 3.0), live=True),
-    "on_uncertain": Param("relax", "not confidently a gesture: 'relax' publishes all-zero, "
-                          "'ignore' publishes nothing", choices=("relax", "ignore"), live=True),
+    "max_distance": Param(DEFAULT_MAX_DISTANCE, "safety rule: largest distance to the "
+                          "nearest vocabulary trajectory that still counts as that gesture",
+                          (0.0, 3.0), live=True),
+    "on_uncertain": Param(DEFAULT_ON_UNCERTAIN, "not confidently a gesture: 'relax' "
+                          "publishes all-zero, 'ignore' publishes nothing",
+                          choices=("relax", "ignore"), live=True),
     "snap_to_vocabulary": Param(False, "publish the nearest vocabulary trajectory instead of "
                                 "the output", live=True),
     "on_wrong_rate": Param("resample", "chunks not at 16 kHz: 'resample' or 'reject'",
@@ -270,8 +278,11 @@ class TrajCnnNode(Node):
         self.get_logger().info(
             f"model {self.model_path} ({self.mode} mode, words: "
             f"{', '.join(self.vocabulary.words)})"
-            + (f"; word gates for {', '.join(g.word for g in self.predictor.word_gates)} "
-               "(the word network runs on each decision)" if self.predictor.word_gates else ""))
+            + (f"; word gates for {', '.join(g.word for g in self.predictor.word_gates)}"
+               if self.predictor.word_gates else "")
+            + ("; the head reads the word network" if self.predictor.head_reads_words else "")
+            + (" (the word network runs on each decision)" if self.predictor.needs_audio
+               else ""))
 
     def _apply_params(self, cfg: dict, changed: set[str]) -> None:
         """Use an accepted run-time set (validated by ``detector_config`` and the ranges)."""
@@ -445,7 +456,7 @@ class TrajCnnNode(Node):
         frames = self.predictor.feature_config.embedding_frames
         embedding_map = self.embedder.window_ending(instant, frames)
         audio = None
-        if embedding_map is None or self.predictor.word_gates:
+        if embedding_map is None or self.predictor.needs_audio:
             # the audio those embeddings read (a word gate reads it too)
             from traj_cnn.runtime.embedding_feature import clip_floor_rms, eval_bed
             from traj_cnn.runtime.speech_embedding import samples_for_embeddings
@@ -458,7 +469,7 @@ class TrajCnnNode(Node):
         if embedding_map is None:
             embedding_map = self.predictor.front_end.embed_numpy(audio[None])[0]
         output = self.predictor.predict_features(
-            embedding_map[None], audio[None] if self.predictor.word_gates else None)[0]
+            embedding_map[None], audio[None] if self.predictor.needs_audio else None)[0]
         fired = self.predictor.last_gate_words[0]
         if fired is not None:
             self.counters["word_gate_fired"] += 1

@@ -118,9 +118,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        help="stop after the epoch that passes this many minutes")
 
     embedding = parser.add_argument_group("pretrained front end (--feature speech_embedding)")
-    embedding.add_argument("--head", choices=("temporal_conv", "table1"),
-                           default="temporal_conv", help="the trajectory head (default "
-                           "temporal_conv; table1 = the paper's CNN on the map)")
+    embedding.add_argument("--head", choices=("temporal_conv", "table1", "posterior"),
+                           default="temporal_conv", help="the trajectory head: "
+                           "temporal_conv (default, a regressor), table1 (the paper's CNN "
+                           "on the map) or posterior (the word posterior times the "
+                           "vocabulary's trajectories, trained on their error)")
+    embedding.add_argument("--word-network", action="store_true",
+                           help="posterior head: also read EfficientWord-Net's word "
+                                "embedding of the same audio (about 40 ms per decision)")
+    embedding.add_argument("--ce-weight", type=float, default=1.0,
+                           help="posterior head: weight of the word cross-entropy beside "
+                                "the trajectory error (default 1)")
     embedding.add_argument("--embedding-frames", type=int, default=16,
                            help="embeddings read, 80 ms apart (default 16: 1.98 s)")
     embedding.add_argument("--channels", type=int, default=128,
@@ -138,6 +146,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                 "epoch; vocabulary words share the rest equally")
     embedding.add_argument("--real-weight", type=float, default=3.0,
                            help="a real clip is drawn this many times as often as a TTS one")
+    embedding.add_argument("--max-clips-per-speaker-word", type=int, default=0,
+                           help="at most N real clips of one speaker saying one word, "
+                                "chosen by file-name hash (default 0: all)")
     embedding.add_argument("--no-synth-commands", action="store_true",
                            help="train the vocabulary words on real clips only")
     embedding.add_argument("--real-splits", default="training,validation",
@@ -181,6 +192,8 @@ def embedding_config_from_args(args: argparse.Namespace):
         vocabulary_path=args.vocabulary, embedding_frames=args.embedding_frames,
         head=args.head, channels=args.channels,
         dropout=0.2 if args.dropout is None else args.dropout, aux_weight=args.aux_weight,
+        ce_weight=args.ce_weight, word_network=args.word_network,
+        max_clips_per_speaker_word=args.max_clips_per_speaker_word,
         real_variants=0 if args.no_augment else args.real_variants,
         synth_variants=0 if args.no_augment else args.synth_variants,
         epochs=args.epochs or 20, clips_per_epoch=args.clips_per_epoch,

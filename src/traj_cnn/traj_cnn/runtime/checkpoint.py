@@ -94,6 +94,7 @@ def save_checkpoint(
     if (feature_config.name == "speech_embedding") != (front_end is not None):
         raise TrajCnnError("a speech_embedding model is saved with its front end, and only it")
     _check_gates(word_gates, vocabulary, word_network_sha256, front_end)
+    _check_posterior(model, vocabulary, word_network_sha256, front_end)
     target = pathlib.Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
     payload = {
@@ -115,7 +116,31 @@ def save_checkpoint(
     if word_gates:
         payload["word_gates"] = {"network_sha256": word_network_sha256,
                                  "gates": [_plain(g.to_dict()) for g in word_gates]}
+    if getattr(model, "uses_word_network", False):
+        payload["word_network"] = {"sha256": word_network_sha256}
     return atomic_torch_save(payload, target)
+
+
+def _check_posterior(model: torch.nn.Module, vocabulary: Vocabulary, sha256: str | None,
+                     front_end: Any) -> None:
+    """A posterior head's classes and table are the vocabulary's words and trajectories
+    (then the relaxed class), and a head that reads the word network names it."""
+    from traj_cnn.runtime.heads import RELAXED_CLASS, PosteriorHead
+
+    if not isinstance(model, PosteriorHead):
+        return
+    if front_end is None:
+        raise TrajCnnError("the posterior head sits on a speech_embedding model only")
+    if model.classes != [*vocabulary.words, RELAXED_CLASS]:
+        raise TrajCnnError(f"the head's classes {model.classes[:-1]} are not the "
+                           f"vocabulary's words {list(vocabulary.words)}")
+    table = model.table.numpy()
+    expected = np.stack([vocabulary.trajectory(w) for w in vocabulary.words])
+    if not np.allclose(table[:-1], expected, atol=1e-6) or np.any(table[-1] != 0):
+        raise TrajCnnError("the head's trajectory table does not match the vocabulary")
+    if model.uses_word_network and (not isinstance(sha256, str) or len(sha256) != 64):
+        raise TrajCnnError("a head that reads the word network needs the SHA-256 of the "
+                           "network file it was trained on")
 
 
 def _check_gates(gates: Sequence[Any], vocabulary: Vocabulary, sha256: str | None,
@@ -225,6 +250,12 @@ def load_checkpoint(path: str | os.PathLike[str]) -> Checkpoint:
             if not gates:
                 raise TrajCnnError("a version-3 checkpoint without word gates")
             _check_gates(gates, vocabulary, sha256, front_end)
+        if getattr(model, "uses_word_network", False):
+            network_sha = payload.get("word_network", {}).get("sha256")
+            if sha256 is not None and network_sha != sha256:
+                raise TrajCnnError("its head and its word gates name different word networks")
+            sha256 = network_sha
+        _check_posterior(model, vocabulary, sha256, front_end)
     except TrajCnnError as error:
         raise TrajCnnError(f"{source}: {error}") from None
     except (KeyError, TypeError, ValueError, RuntimeError) as error:

@@ -158,10 +158,12 @@ def training_bed(length: int, floor_rms: float, bank: Sequence[np.ndarray],
 def place_clip(clip: np.ndarray, embedding_frames: int, detector: DetectorConfig,
                rng: np.random.Generator | None = None,
                augment: WaveAugment | None = None,
-               bank: Sequence[np.ndarray] = ()) -> tuple[np.ndarray, bool]:
+               bank: Sequence[np.ndarray] = (),
+               grid_offset: int | None = None) -> tuple[np.ndarray, bool]:
     """The audio span (int16 scale, float32) the model reads for a 1 s ``clip``, and
     whether the detector fired on it. ``rng`` None = the deterministic evaluation
-    placement."""
+    placement; ``grid_offset`` (0..1279 samples) fixes where the 80 ms grid falls (drawn
+    when training, half a step for evaluation when None)."""
     clip = np.asarray(clip, dtype=np.float64)
     if clip.ndim != 1:
         raise TrajCnnError(f"a clip is 1D, got shape {clip.shape}")
@@ -191,7 +193,12 @@ def place_clip(clip: np.ndarray, embedding_frames: int, detector: DetectorConfig
         base = pre + int(0.5 * SAMPLE_RATE_HZ)
         instant = base + (int(rng.integers(0, SAMPLE_RATE_HZ)) if rng is not None
                           else SAMPLE_RATE_HZ // 2)
-    offset = int(rng.integers(0, STEP_SAMPLES)) if rng is not None else STEP_SAMPLES // 2
+    if grid_offset is not None and not 0 <= grid_offset < STEP_SAMPLES:
+        raise TrajCnnError(f"grid_offset must be in 0..{STEP_SAMPLES - 1}, not {grid_offset}")
+    if grid_offset is not None:
+        offset = int(grid_offset)
+    else:
+        offset = int(rng.integers(0, STEP_SAMPLES)) if rng is not None else STEP_SAMPLES // 2
     begin, end = span_ending_at(min(instant, length), embedding_frames, offset)
     if begin < 0:
         stream = np.concatenate([np.zeros(-begin), stream])

@@ -8,15 +8,22 @@ positions, trained on the trajectory error. An optional auxiliary word classifie
 the same pooled features (``aux_classes``) may add a cross-entropy term while training;
 it never runs in the node, which only reads the trajectory.
 
-``build_model`` rebuilds either this head or the paper's Table I network
+``PosteriorHead``: the same trunk gives logits over the vocabulary's words plus the
+relaxed class, and the trajectory is the posterior times the table of the words'
+trajectories, so it is trained on the trajectory error as the paper's model is, yet it
+keeps the words apart as a classifier does; optionally it also reads a second pretrained
+network's word embedding of the same audio (``word_dim`` > 0).
+
+``build_model`` rebuilds any of these or the paper's Table I network
 (:class:`traj_cnn.runtime.model.TrajCNN`) from a checkpoint's ``model_config``.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional
@@ -24,7 +31,8 @@ from torch.nn import functional
 from traj_cnn.errors import TrajCnnError
 from traj_cnn.runtime.model import N_OUTPUTS, TrajCNN
 
-ARCHITECTURES = ("table1", "temporal_conv")
+ARCHITECTURES = ("table1", "temporal_conv", "posterior")
+RELAXED_CLASS = "<relaxed>"  # the posterior head's class for every word outside the vocabulary
 
 
 class TemporalConvHead(nn.Module):
@@ -81,11 +89,100 @@ class TemporalConvHead(nn.Module):
         return cls(**arguments)
 
 
+class PosteriorHead(nn.Module):
+    """(batch, 96, frames) [and (batch, word_dim)] -> (batch, 5): posterior @ table.
+
+    ``classes`` are the vocabulary's words then :data:`RELAXED_CLASS`; ``table`` holds
+    their trajectories (the relaxed class all zeros). The word embedding, when used, is
+    standardised by the stored ``word_mean``/``word_std`` (part of the weights).
+    """
+
+    def __init__(self, in_shape: tuple[int, int], classes: Sequence[str],
+                 table: Sequence[Sequence[float]], channels: int = 128, dropout: float = 0.2,
+                 word_dim: int = 0, word_hidden: int = 128) -> None:
+        super().__init__()
+        table_array = np.asarray(table, dtype=np.float32)
+        if (channels < 1 or not 0.0 <= dropout < 1.0 or word_dim < 0 or word_hidden < 1
+                or len(classes) < 2 or table_array.shape != (len(classes), N_OUTPUTS)
+                or classes[-1] != RELAXED_CLASS or len(set(classes)) != len(classes)
+                or not np.all(np.isfinite(table_array)) or table_array.min() < 0
+                or table_array.max() > 1):
+            raise TrajCnnError("posterior head: channels >= 1, dropout in [0, 1), distinct "
+                               f"classes ending in {RELAXED_CLASS!r}, one trajectory in "
+                               "[0, 1] per class")
+        self.in_shape = (int(in_shape[0]), int(in_shape[1]))
+        self.classes = [str(c) for c in classes]
+        self.channels = channels
+        self.dropout_rate = dropout
+        self.word_dim = word_dim
+        self.word_hidden = word_hidden
+        self.conv1 = nn.Conv1d(self.in_shape[0], channels, 3, padding=1)
+        self.conv2 = nn.Conv1d(channels, channels, 3, padding=1)
+        self.dropout = nn.Dropout(dropout)
+        width = channels
+        if word_dim:
+            self.word = nn.Linear(word_dim, word_hidden)
+            self.register_buffer("word_mean", torch.zeros(word_dim))
+            self.register_buffer("word_std", torch.ones(word_dim))
+            width += word_hidden
+        self.logits_layer = nn.Linear(width, len(self.classes))
+        self.register_buffer("table", torch.from_numpy(table_array))
+
+    @property
+    def uses_word_network(self) -> bool:
+        """Whether a decision needs the word network's embedding of the audio too."""
+        return self.word_dim > 0
+
+    def set_word_statistics(self, mean: np.ndarray, std: np.ndarray) -> None:
+        """Store the word embedding's standardisation (fit on the training rows)."""
+        self.word_mean.copy_(torch.as_tensor(np.asarray(mean, np.float32)))
+        self.word_std.copy_(torch.as_tensor(np.maximum(np.asarray(std, np.float32), 1e-4)))
+
+    def logits(self, features: torch.Tensor, word: torch.Tensor | None = None) -> torch.Tensor:
+        """Class logits (batch, classes)."""
+        x = functional.relu(self.conv1(features))
+        x = functional.relu(self.conv2(self.dropout(x)))
+        parts = [x.amax(dim=2)]
+        if self.word_dim:
+            if word is None or word.shape != (features.shape[0], self.word_dim):
+                raise TrajCnnError(f"this head also reads a {self.word_dim}-value word "
+                                   "embedding per map")
+            parts.append(functional.relu(self.word((word - self.word_mean) / self.word_std)))
+        return self.logits_layer(self.dropout(torch.cat(parts, dim=1)))
+
+    def forward_with_logits(self, features: torch.Tensor, word: torch.Tensor | None = None
+                            ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Trajectories and logits."""
+        logits = self.logits(features, word)
+        return torch.softmax(logits, dim=1) @ self.table, logits
+
+    def forward(self, features: torch.Tensor, word: torch.Tensor | None = None
+                ) -> torch.Tensor:
+        """Trajectories (batch, 5) in [0, 1]: a convex mix of the table's rows."""
+        return self.forward_with_logits(features, word)[0]
+
+    def config(self) -> dict[str, Any]:
+        """Constructor arguments plus the architecture name, for checkpoints."""
+        return {"architecture": "posterior", "in_shape": list(self.in_shape),
+                "classes": list(self.classes), "table": self.table.tolist(),
+                "channels": self.channels, "dropout": self.dropout_rate,
+                "word_dim": self.word_dim, "word_hidden": self.word_hidden}
+
+    @classmethod
+    def from_config(cls, config: Mapping[str, Any]) -> PosteriorHead:
+        """Inverse of ``config``."""
+        arguments = {k: v for k, v in config.items() if k != "architecture"}
+        arguments["in_shape"] = tuple(arguments["in_shape"])
+        return cls(**arguments)
+
+
 def build_model(config: Mapping[str, Any]) -> nn.Module:
     """The network a checkpoint's ``model_config`` describes (Table I when unnamed)."""
     architecture = config.get("architecture", "table1")
     if architecture == "temporal_conv":
         return TemporalConvHead.from_config(config)
+    if architecture == "posterior":
+        return PosteriorHead.from_config(config)
     if architecture == "table1":
         return TrajCNN.from_config({k: v for k, v in config.items() if k != "architecture"})
     raise TrajCnnError(f"unknown architecture {architecture!r}; this code knows "

@@ -52,15 +52,16 @@ class TrajectoryPredictor:
         self.word_gates = list(checkpoint.word_gates)
         self.word_network = None
         self.last_gate_words: list[str | None] = []  # per row of the last prediction
-        if self.word_gates:
+        self.head_reads_words = bool(getattr(self.model, "uses_word_network", False))
+        if self.word_gates or self.head_reads_words:
             from traj_cnn.runtime.word_gate import WordNetwork, file_sha256, find_word_network
 
             path = find_word_network()  # TrajCnnError naming the install when missing
             if file_sha256(path) != checkpoint.word_network_sha256:
                 raise TrajCnnError(
-                    f"{checkpoint.path}: its word gates were fitted on another word network "
-                    f"file than {path}; reinstall EfficientWord-Net==1.0.5 or personalise "
-                    "again")
+                    f"{checkpoint.path}: it was fitted on another word network file than "
+                    f"{path}; reinstall EfficientWord-Net==1.0.5, or train (or personalise) "
+                    "it again")
             self.word_network = WordNetwork(path)
 
     @classmethod
@@ -69,6 +70,12 @@ class TrajectoryPredictor:
         """Load ``path`` (None = the packaged default model)."""
         source = default_model_path() if path is None else pathlib.Path(path)
         return cls(load_checkpoint(source), num_threads=num_threads)
+
+    @property
+    def needs_audio(self) -> bool:
+        """Whether a decision needs the audio span besides the embedding map (the word
+        network reads it, for word gates or for the head itself)."""
+        return self.word_network is not None
 
     @property
     def vocabulary(self) -> Vocabulary:
@@ -112,7 +119,7 @@ class TrajectoryPredictor:
         if self.front_end is not None:
             spans = self.placed_spans(waveforms)
             return self.predict_features(self.front_end.embed_numpy(spans),
-                                         spans if self.word_gates else None)
+                                         spans if self.needs_audio else None)
         return self.predict_features(compute_features_batch(waveforms, self.feature_config))
 
     def predict_features(self, features: np.ndarray,
@@ -120,12 +127,19 @@ class TrajectoryPredictor:
         """Un-normalised features (clips x rows x frames) -> trajectories (clips x 5);
         a model with word gates also needs each map's audio ``spans`` (int16 scale), and
         ``last_gate_words`` then says which gate fired on each row."""
-        if self.word_gates and (spans is None or len(spans) != len(features)):
-            raise TrajCnnError("this model has word gates: each embedding map needs its "
-                               "audio span too")
+        if self.needs_audio and (spans is None or len(spans) != len(features)):
+            raise TrajCnnError("this model reads the word network: each embedding map "
+                               "needs its audio span too")
         normalised = self.checkpoint.normaliser.apply(features)
+        arguments = [torch.from_numpy(normalised)]
+        if self.head_reads_words:
+            vectors = self.word_network.embed(list(spans))
+            if not np.all(np.isfinite(vectors)):
+                raise TrajCnnError("the word network's embedding is not finite "
+                                   "(non-finite audio?)")
+            arguments.append(torch.from_numpy(vectors.astype(np.float32)))
         with torch.inference_mode():
-            output = self.model(torch.from_numpy(normalised)).clamp_(0.0, 1.0).numpy()
+            output = self.model(*arguments).clamp_(0.0, 1.0).numpy()
         if not np.all(np.isfinite(output)):
             raise TrajCnnError(
                 "the model produced a non-finite trajectory; the checkpoint is corrupt, "

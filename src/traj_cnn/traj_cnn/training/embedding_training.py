@@ -50,7 +50,7 @@ from traj_cnn.errors import TrajCnnError
 from traj_cnn.runtime.checkpoint import save_checkpoint
 from traj_cnn.runtime.embedding_feature import DEFAULT_AUGMENT, WaveAugment, place_clip
 from traj_cnn.runtime.features import FeatureConfig
-from traj_cnn.runtime.heads import TemporalConvHead
+from traj_cnn.runtime.heads import RELAXED_CLASS, PosteriorHead, TemporalConvHead
 from traj_cnn.runtime.model import TrajCNN
 from traj_cnn.runtime.normalisation import FeatureNormaliser
 from traj_cnn.runtime.speech_embedding import SpeechEmbedding, load_wheel_front_end
@@ -60,7 +60,7 @@ from traj_cnn.training.metrics import OTHER, trajectory_metrics
 
 CACHE_FRAMES = 16  # embeddings cached per placement; a model reads the newest K <= 16
 PLACEMENT_VERSION = 2  # bump when embedding_feature's placement changes
-HEADS = ("temporal_conv", "table1")
+HEADS = ("temporal_conv", "table1", "posterior")
 
 
 def is_synthetic(folder: pathlib.Path) -> bool:
@@ -85,6 +85,8 @@ class EmbeddingTrainConfig:
     # (each vocabulary word, then "other") or "words" (every word of the training clips its
     # own class: the first layer then has to tell the unknown words apart too)
     objective: str = "trajectory"  # or "classifier": softmax + table (bench peer only)
+    ce_weight: float = 1.0  # posterior head: cross-entropy beside the trajectory MSE
+    word_network: bool = False  # posterior head: also read EfficientWord-Net's embedding
     real_variants: int = 2
     synth_variants: int = 0
     augment: WaveAugment = DEFAULT_AUGMENT
@@ -96,6 +98,9 @@ class EmbeddingTrainConfig:
     other_share: float = 0.45
     real_weight: float = 3.0
     use_synth_commands: bool = True
+    # at most this many real clips of one speaker saying one word (0 = all): one voice
+    # with hundreds of takes must not outweigh the other speakers
+    max_clips_per_speaker_word: int = 0
     cv_folds: int = 0
     real_splits: tuple[str, ...] = ("training", "validation")
     validation_percent: float = 10.0
@@ -129,6 +134,12 @@ class EmbeddingTrainConfig:
             raise TrajCnnError("objective is 'trajectory' or 'classifier'")
         if self.objective == "classifier" and self.head != "temporal_conv":
             raise TrajCnnError("the classifier peer uses the temporal_conv trunk")
+        if self.max_clips_per_speaker_word < 0:
+            raise TrajCnnError("--max-clips-per-speaker-word is 0 (no cap) or positive")
+        if self.ce_weight < 0:
+            raise TrajCnnError("--ce-weight cannot be negative")
+        if self.word_network and self.head != "posterior":
+            raise TrajCnnError("--word-network needs --head posterior")
 
 
 # --------------------------------------------------------------------------------------
@@ -197,34 +208,67 @@ class EmbeddingCache:
             atomic_save_npy(path, maps)
         return maps
 
-    def _compute(self, clips: Sequence[Clip], variant: int, what: str) -> np.ndarray:
+    def spans(self, clips: Sequence[Clip], variant: int) -> list[np.ndarray]:
+        """The audio spans of ``clips`` under placement ``variant`` (seeded per clip)."""
+        waves = load_waveforms(list(clips)).astype(np.float64)
+        spans = []
+        for clip, wave in zip(clips, waves, strict=True):
+            if variant == 0:
+                span, _ = place_clip(wave, CACHE_FRAMES, self.detector)
+            else:
+                key = hashlib.sha256(f"{clip.path.name}|{clip.word}".encode()).digest()
+                rng = np.random.default_rng([self.seed, variant,
+                                             int.from_bytes(key[:8], "big")])
+                span, _ = place_clip(wave, CACHE_FRAMES, self.detector, rng,
+                                     DEFAULT_AUGMENT, self.bank)
+            spans.append(span)
+        return spans
+
+    def _compute(self, clips: Sequence[Clip], variant: int, what: str,
+                 embed: Callable[[np.ndarray], np.ndarray] | None = None,
+                 width: int = 96) -> np.ndarray:
         from tqdm import tqdm
 
-        maps = np.zeros((len(clips), 96, CACHE_FRAMES), dtype=np.float16)
+        shape = (len(clips), 96, CACHE_FRAMES) if embed is None else (len(clips), width)
+        out = np.zeros(shape, dtype=np.float16)
+        embed = embed or self.front_end.embed_numpy
         block = 64
         started = time.monotonic()
-        bar = tqdm(total=len(clips), desc=f"embeddings {what} v{variant}", unit="clip",
+        kind = "embedding maps" if len(shape) == 3 else "word embeddings"
+        bar = tqdm(total=len(clips), desc=f"{kind} {what} v{variant}", unit="clip",
                    disable=not self.progress, leave=False, file=sys.stderr)
         for start in range(0, len(clips), block):
             chunk = list(clips[start:start + block])
-            waves = load_waveforms(chunk).astype(np.float64)
-            spans = []
-            for clip, wave in zip(chunk, waves, strict=True):
-                if variant == 0:
-                    span, _ = place_clip(wave, CACHE_FRAMES, self.detector)
-                else:
-                    key = hashlib.sha256(f"{clip.path.name}|{clip.word}".encode()).digest()
-                    rng = np.random.default_rng([self.seed, variant,
-                                                 int.from_bytes(key[:8], "big")])
-                    span, _ = place_clip(wave, CACHE_FRAMES, self.detector, rng,
-                                         DEFAULT_AUGMENT, self.bank)
-                spans.append(span)
-            maps[start:start + len(chunk)] = self.front_end.embed_numpy(np.stack(spans))
+            out[start:start + len(chunk)] = embed(np.stack(self.spans(chunk, variant)))
             bar.update(len(chunk))
         bar.close()
-        self.log(f"computed {len(clips)} embedding maps ({what}, variant {variant}) in "
+        self.log(f"computed {len(clips)} {kind} ({what}, variant {variant}) in "
                  f"{time.monotonic() - started:.0f} s")
-        return maps
+        return out
+
+    def word_vectors(self, clips: Sequence[Clip], variant: int, what: str,
+                     network: Any) -> np.ndarray:
+        """The word network's embeddings (clips, 2048) of the same spans, float16, cached."""
+        from traj_cnn.runtime.word_gate import WORD_NETWORK_DIM, file_sha256
+
+        path = None
+        if self.cache_dir is not None and clips:
+            network_digest = getattr(network, "_sha256", None)
+            if network_digest is None:
+                network_digest = network._sha256 = file_sha256(network.path)[:16]
+            path = pathlib.Path(self.cache_dir) / (
+                f"word-{self._key(clips, variant)}-{network_digest}.npy")
+            if path.is_file():
+                try:
+                    cached = np.load(path)
+                    if cached.shape == (len(clips), WORD_NETWORK_DIM):
+                        return cached
+                except (OSError, ValueError):
+                    pass
+        vectors = self._compute(clips, variant, what, network.embed, WORD_NETWORK_DIM)
+        if path is not None:
+            atomic_save_npy(path, vectors)
+        return vectors
 
 
 # --------------------------------------------------------------------------------------
@@ -238,6 +282,8 @@ class ClipSet:
     clips: list[Clip]
     maps: np.ndarray
     synthetic: np.ndarray  # bool per clip
+    # the word network's embeddings of the same spans (variants, clips, 2048), or None
+    word_vectors: np.ndarray | None = None
 
     @property
     def words(self) -> list[str]:
@@ -247,7 +293,8 @@ class ClipSet:
     def subset(self, index: np.ndarray) -> ClipSet:
         """The clips at ``index``."""
         return ClipSet([self.clips[i] for i in index], self.maps[:, index],
-                       self.synthetic[index])
+                       self.synthetic[index],
+                       None if self.word_vectors is None else self.word_vectors[:, index])
 
     @staticmethod
     def join(sets: Sequence[ClipSet]) -> ClipSet:
@@ -259,18 +306,40 @@ class ClipSet:
         # Sets with fewer cached placements repeat their evaluation placement up to the
         # largest count; train_head draws each clip only among its own set's variants.
         variants = max(s.maps.shape[0] for s in sets)
-        padded = [s.maps if s.maps.shape[0] == variants else np.concatenate(
-            [s.maps, np.repeat(s.maps[:1], variants - s.maps.shape[0], axis=0)])
-            for s in sets]
-        return ClipSet([c for s in sets for c in s.clips], np.concatenate(padded, axis=1),
-                       np.concatenate([s.synthetic for s in sets]))
+
+        def pad(arrays: list[np.ndarray]) -> np.ndarray:
+            return np.concatenate([a if a.shape[0] == variants else np.concatenate(
+                [a, np.repeat(a[:1], variants - a.shape[0], axis=0)]) for a in arrays], axis=1)
+
+        with_words = all(s.word_vectors is not None for s in sets)
+        return ClipSet([c for s in sets for c in s.clips], pad([s.maps for s in sets]),
+                       np.concatenate([s.synthetic for s in sets]),
+                       pad([s.word_vectors for s in sets]) if with_words else None)
 
 
 def load_set(cache: EmbeddingCache, clips: list[Clip], variants: int, synthetic: bool,
-             what: str) -> ClipSet:
-    """Clips with ``variants`` augmented placements besides the evaluation one."""
+             what: str, word_network: Any = None) -> ClipSet:
+    """Clips with ``variants`` augmented placements besides the evaluation one (and the
+    word network's embeddings of the same spans when ``word_network`` is given)."""
     maps = np.stack([cache.maps(clips, v, what) for v in range(variants + 1)])
-    return ClipSet(clips, maps, np.full(len(clips), synthetic))
+    vectors = None if word_network is None else np.stack(
+        [cache.word_vectors(clips, v, what, word_network) for v in range(variants + 1)])
+    return ClipSet(clips, maps, np.full(len(clips), synthetic), vectors)
+
+
+def cap_per_speaker_word(clips: Sequence[Clip], cap: int) -> list[Clip]:
+    """At most ``cap`` clips per (speaker, word), chosen by a hash of the file name
+    (stable when files are added); ``cap`` 0 keeps every clip. Order is kept."""
+    if cap <= 0:
+        return list(clips)
+    groups: dict[tuple[str, str], list[Clip]] = {}
+    for clip in clips:
+        groups.setdefault((clip.speaker, clip.word), []).append(clip)
+    kept: set[pathlib.Path] = set()
+    for members in groups.values():
+        members = sorted(members, key=lambda c: hashlib.sha256(c.path.name.encode()).hexdigest())
+        kept.update(c.path for c in members[:cap])
+    return [c for c in clips if c.path in kept]
 
 
 def speaker_folds(clips: Sequence[Clip], folds: int, seed: int) -> np.ndarray:
@@ -311,9 +380,26 @@ class ClassifierTable(torch.nn.Module):
         return self.table[logits.argmax(dim=1)]
 
 
-def build_head(config: EmbeddingTrainConfig, classes: int) -> torch.nn.Module:
+def posterior_table(vocabulary: Vocabulary) -> tuple[list[str], np.ndarray]:
+    """The posterior head's classes (the words, then the relaxed class) and trajectories."""
+    classes = [*vocabulary.words, RELAXED_CLASS]
+    table = np.stack([vocabulary.trajectory(w) for w in vocabulary.words]
+                     + [np.zeros(5, np.float32)]).astype(np.float32)
+    return classes, table
+
+
+def build_head(config: EmbeddingTrainConfig, classes: int,
+               vocabulary: Vocabulary | None = None) -> torch.nn.Module:
     """The head the configuration names, for a (96, K) map."""
     shape = (96, config.embedding_frames)
+    if config.head == "posterior":
+        if vocabulary is None:
+            raise TrajCnnError("the posterior head is built for a vocabulary")
+        from traj_cnn.runtime.word_gate import WORD_NETWORK_DIM
+
+        names, table = posterior_table(vocabulary)
+        return PosteriorHead(shape, names, table, config.channels, config.dropout,
+                             WORD_NETWORK_DIM if config.word_network else 0)
     if config.objective == "classifier":
         return TemporalConvHead(shape, config.channels, config.dropout, classes)
     if config.head == "temporal_conv":
@@ -352,15 +438,31 @@ def class_index(words: Sequence[str], vocabulary: Vocabulary) -> np.ndarray:
 
 
 def predict_maps(model: torch.nn.Module, normaliser: FeatureNormaliser, maps: np.ndarray,
-                 batch_size: int = 512) -> np.ndarray:
-    """Eval-mode, clamped trajectories of un-normalised maps (clips, 96, K)."""
+                 batch_size: int = 512, word_vectors: np.ndarray | None = None) -> np.ndarray:
+    """Eval-mode, clamped trajectories of un-normalised maps (clips, 96, K); a head that
+    reads the word network also gets each map's ``word_vectors`` (clips, 2048)."""
     model.eval()
+    uses_words = bool(getattr(model, "uses_word_network", False))
+    if uses_words and (word_vectors is None or len(word_vectors) != len(maps)):
+        raise TrajCnnError("this head reads the word network: give each map's word vector")
     outputs = []
     with torch.inference_mode():
         for start in range(0, len(maps), batch_size):
             block = normaliser.apply(np.asarray(maps[start:start + batch_size], np.float32))
-            outputs.append(model(torch.from_numpy(block)).clamp_(0.0, 1.0).numpy())
+            arguments = [torch.from_numpy(block)]
+            if uses_words:
+                arguments.append(torch.from_numpy(np.asarray(
+                    word_vectors[start:start + batch_size], np.float32)))
+            outputs.append(model(*arguments).clamp_(0.0, 1.0).numpy())
     return np.concatenate(outputs) if outputs else np.zeros((0, 5), np.float32)
+
+
+def predict_set(model: torch.nn.Module, normaliser: FeatureNormaliser, clip_set: ClipSet,
+                frames: int) -> np.ndarray:
+    """Trajectories of a set's evaluation placements (variant 0)."""
+    vectors = None if clip_set.word_vectors is None else clip_set.word_vectors[0]
+    return predict_maps(model, normaliser, crop(clip_set.maps[0], frames),
+                        word_vectors=vectors)
 
 
 def train_head(train: ClipSet, vocabulary: Vocabulary, config: EmbeddingTrainConfig,
@@ -379,7 +481,13 @@ def train_head(train: ClipSet, vocabulary: Vocabulary, config: EmbeddingTrainCon
         model = build_head(config, len(lookup))
     else:
         classes = class_index(train.words, vocabulary)
-        model = build_head(config, len(vocabulary) + 1)
+        model = build_head(config, len(vocabulary) + 1, vocabulary)
+    uses_words = isinstance(model, PosteriorHead) and model.uses_word_network
+    if uses_words:
+        if train.word_vectors is None:
+            raise TrajCnnError("--word-network: the training set has no word vectors")
+        rows = np.asarray(train.word_vectors[0], np.float32)
+        model.set_word_statistics(rows.mean(axis=0), rows.std(axis=0))
     optimiser = torch.optim.AdamW(model.parameters(), lr=config.learning_rate,
                                   weight_decay=config.weight_decay)
     probability = sampling_weights(train, vocabulary, config)
@@ -407,13 +515,21 @@ def train_head(train: ClipSet, vocabulary: Vocabulary, config: EmbeddingTrainCon
             for group in optimiser.param_groups:
                 group["lr"] = lr
             target = torch.from_numpy(targets[index])
-            if isinstance(model, TemporalConvHead):
+            if isinstance(model, PosteriorHead):
+                word = (torch.from_numpy(np.asarray(train.word_vectors[variant, index],
+                                                    np.float32)) if uses_words else None)
+                output, logits = model.forward_with_logits(torch.from_numpy(inputs), word)
+            elif isinstance(model, TemporalConvHead):
                 output, logits = model.forward_with_aux(torch.from_numpy(inputs))
             else:
                 output, logits = model(torch.from_numpy(inputs)), None
             loss = functional.mse_loss(output, target)
             total = loss
-            if config.objective == "classifier":
+            if isinstance(model, PosteriorHead):
+                if config.ce_weight:
+                    total = loss + config.ce_weight * functional.cross_entropy(
+                        logits, torch.from_numpy(classes[index]))
+            elif config.objective == "classifier":
                 total = functional.cross_entropy(logits, torch.from_numpy(classes[index]))
             elif logits is not None:
                 total = loss + config.aux_weight * functional.cross_entropy(
@@ -537,14 +653,20 @@ def load_data(config: EmbeddingTrainConfig, log: Callable[[str], None]) -> Loade
     front_end = load_wheel_front_end()
     cache = EmbeddingCache(front_end, config.cache_dir, bank, config.seed, config.progress,
                            log)
-    real_clips = [c for f in real_folders for c in f.split("all")]
+    real_clips = cap_per_speaker_word([c for f in real_folders for c in f.split("all")],
+                                      config.max_clips_per_speaker_word)
     synth_clips = [c for f in synth_folders for c in f.split("all")
                    if config.use_synth_commands or c.word not in vocabulary]
     heldout_clips = [c for d in config.heldout_dirs
                      for c in SpeechCommandsFolder(d).split("all")]
-    real = load_set(cache, real_clips, config.real_variants, False, "real")
-    synth = load_set(cache, synth_clips, config.synth_variants, True, "synthetic")
-    heldout = load_set(cache, heldout_clips, 0, True, "held-out synthetic")
+    network = None
+    if config.word_network:
+        from traj_cnn.runtime.word_gate import WordNetwork
+
+        network = WordNetwork()
+    real = load_set(cache, real_clips, config.real_variants, False, "real", network)
+    synth = load_set(cache, synth_clips, config.synth_variants, True, "synthetic", network)
+    heldout = load_set(cache, heldout_clips, 0, True, "held-out synthetic", network)
     return LoadedData(real, real_folders, synth, heldout, vocabulary, front_end,
                       f"{len(bank)} _background_noise_ recordings")
 
@@ -565,12 +687,11 @@ def cross_validate(config: EmbeddingTrainConfig, data: LoadedData,
         test_set = data.real.subset(np.flatnonzero(folds == fold))
         model, normaliser, _ = train_head(train_set, data.vocabulary, config,
                                           config.seed + fold, log)
-        predictions = predict_maps(model, normaliser, crop(test_set.maps[0],
-                                                           config.embedding_frames))
+        predictions = predict_set(model, normaliser, test_set, config.embedding_frames)
         real_reports.append(report_for(predictions, test_set, data.vocabulary))
         if data.heldout.clips:
-            heldout_predictions = predict_maps(model, normaliser, crop(
-                data.heldout.maps[0], config.embedding_frames))
+            heldout_predictions = predict_set(model, normaliser, data.heldout,
+                                              config.embedding_frames)
             heldout_reports.append(report_for(heldout_predictions, data.heldout,
                                               data.vocabulary))
         r = real_reports[-1]
@@ -604,13 +725,12 @@ def train_final(config: EmbeddingTrainConfig, data: LoadedData,
     reports: dict[str, Any] = {}
     if "testing" not in config.real_splits and test_index.size:
         test_set = data.real.subset(test_index)
-        reports["real_testing"] = report_for(predict_maps(
-            model, normaliser, crop(test_set.maps[0], config.embedding_frames)), test_set,
-            data.vocabulary)
+        reports["real_testing"] = report_for(predict_set(
+            model, normaliser, test_set, config.embedding_frames), test_set, data.vocabulary)
     if data.heldout.clips:
-        reports["heldout_synthetic"] = report_for(predict_maps(
-            model, normaliser, crop(data.heldout.maps[0], config.embedding_frames)),
-            data.heldout, data.vocabulary)
+        reports["heldout_synthetic"] = report_for(predict_set(
+            model, normaliser, data.heldout, config.embedding_frames), data.heldout,
+            data.vocabulary)
     options = {k: (str(v) if isinstance(v, pathlib.Path) else v)
                for k, v in dataclasses.asdict(config).items()}
     options["data_dirs"] = [str(d) for d in config.data_dirs]
@@ -641,8 +761,14 @@ def train_final(config: EmbeddingTrainConfig, data: LoadedData,
     feature = FeatureConfig(name="speech_embedding", embedding_frames=config.embedding_frames)
     out_dir = pathlib.Path(config.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    network_sha256 = None
+    if isinstance(model, PosteriorHead) and model.uses_word_network:
+        from traj_cnn.runtime.word_gate import file_sha256, find_word_network
+
+        network_sha256 = file_sha256(find_word_network())
     path = save_checkpoint(out_dir / "model.pt", model, feature, normaliser, data.vocabulary,
-                           metrics, front_end=data.front_end)
+                           metrics, front_end=data.front_end,
+                           word_network_sha256=network_sha256)
     summary = {"checkpoint": str(path), **metrics}
     (out_dir / "train_summary.json").write_text(json.dumps(summary, indent=2, default=str)
                                                 + "\n")
