@@ -88,8 +88,7 @@ def test_echo_prints_a_published_trajectory(tmp_path):
     finally:
         talker.stop()
     assert result.returncode == 0, result.stderr
-    assert "data:" in result.stdout
-    assert "[1.0, 0.0, 1.0, 1.0, 0.25]" in result.stdout
+    assert "data:\n- 1.0\n- 0.0\n- 1.0\n- 1.0\n- 0.25\n" in result.stdout  # ros2cli's block layout
     assert result.stdout.rstrip().endswith("---")
 
 
@@ -99,7 +98,8 @@ def test_echo_reports_a_missing_topic_clearly():
         capture_output=True, text=True, timeout=60,
     )
     assert result.returncode == 1
-    assert "did not appear" in result.stderr
+    assert "could not determine the type of /no/such/topic" in result.stderr
+    assert "Traceback" not in result.stderr
 
 
 @pytest.mark.parametrize("type_name", ["std_msgs/msg/Nope", "bad"])
