@@ -20,10 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import pathlib
-import platform
-import subprocess
 import sys
 from typing import Any
 
@@ -36,6 +33,7 @@ TABLE1_MODEL = REPO / "src" / "traj_cnn" / "results" / "table1_logmel_model.pt"
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from machine_info import basic_notes  # noqa: E402
 from traj_cnn.datasets.augmentation import NO_AUGMENTATION, AugmentConfig  # noqa: E402
 from traj_cnn.datasets.speech_commands import Clip, SpeechCommandsFolder, load_waveforms  # noqa: E402
 from traj_cnn.runtime.checkpoint import load_checkpoint  # noqa: E402
@@ -235,23 +233,7 @@ def real_validation_set(recipe: Recipe, real_dir: pathlib.Path = REAL_DIR) -> He
 
 def machine_notes() -> dict[str, Any]:
     """CPU, cores, load, library versions: what a reader needs to compare timings."""
-    cpu = platform.processor() or ""
-    try:
-        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    try:
-        commit = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"],
-                                capture_output=True, text=True, check=False).stdout.strip()
-    except OSError:
-        commit = ""
-    return {"cpu": cpu, "logical_cores": os.cpu_count(), "load_average_1_5_15":
-            list(os.getloadavg()), "python": platform.python_version(),
-            "torch": torch.__version__, "numpy": np.__version__, "git_commit": commit,
-            "platform": platform.platform()}
+    return {**basic_notes(), "torch": torch.__version__, "numpy": np.__version__}
 
 
 def write_json(path: pathlib.Path, data: Any) -> pathlib.Path:

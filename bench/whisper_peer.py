@@ -21,10 +21,8 @@ import hashlib
 import json
 import os
 import pathlib
-import platform
 import re
 import resource
-import subprocess
 import sys
 import time
 from collections import Counter
@@ -36,6 +34,7 @@ import numpy as np
 REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "src" / "traj_cnn"))
 
+from machine_info import basic_notes  # noqa: E402
 from traj_cnn.datasets.speech_commands import BACKGROUND_NOISE_FOLDER, load_clip  # noqa: E402
 from traj_cnn.datasets.synth import SILENCE_FOLDER, SPEECH_COMMANDS_OTHER_WORDS  # noqa: E402
 from traj_cnn.datasets.word_lists import resembles_command  # noqa: E402
@@ -189,20 +188,10 @@ def summarise(clips: list[BenchClip], decisions: list[str | None]) -> dict[str, 
 
 def machine(load_before: list[float]) -> dict[str, Any]:
     """CPU, cores, load before and after, Python and git commit."""
-    cpu = platform.processor() or ""
-    try:
-        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    commit = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"],
-                            capture_output=True, text=True, check=False).stdout.strip()
-    return {"cpu": cpu, "logical_cores": os.cpu_count(), "load_average_before": load_before,
-            "load_average_after": list(os.getloadavg()), "niceness": os.nice(0),
-            "python": platform.python_version(), "platform": platform.platform(),
-            "git_commit": commit}
+    notes = basic_notes()
+    notes.pop("load_average_1_5_15")
+    return {**notes, "load_average_before": load_before,
+            "load_average_after": list(os.getloadavg()), "niceness": os.nice(0)}
 
 
 def main(argv: list[str] | None = None) -> int:

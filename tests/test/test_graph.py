@@ -247,14 +247,28 @@ def test_i2c_backend_on_emulated_boards_with_nacks(spoken_file, tmp_path):
         assert all_values_in_range(rec)
 
 
+def _start_launch(tmp_path, wav, *extra: str):
+    """`speech-hand launch` replaying ``wav`` (speaker gate off), its output in a log."""
+    import subprocess
+    import sys
+
+    argv = [sys.executable, "-m", "hand_bringup.cli", "launch", "--source", "file",
+            "--file", str(wav), *extra, "-p", "traj_cnn.speaker_gate:=disabled"]
+    if MODEL:
+        argv += ["--model", MODEL]
+    log = tmp_path / "launch.log"
+    with open(log, "w") as out:
+        proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT,
+                                start_new_session=True)
+    return proc, log
+
+
 def test_launch_with_a_file_source_starts_the_audio_when_the_graph_is_ready(tmp_path):
     """Finding 5: `speech-hand launch --source file` lost the first word to model loading.
 
     The file starts with 2.5 s of room noise, so the first word has the model's whole
     context before it (what this checks is readiness: a lost first word would make the
     first trajectory the next word's, the relaxed "banana")."""
-    import subprocess
-    import sys
 
     from hand_bringup.graph_monitor import GraphMonitor
 
@@ -265,14 +279,7 @@ def test_launch_with_a_file_source_starts_the_audio_when_the_graph_is_ready(tmp_
     duration_s = samples.size / 16000
     vocab = load_vocabulary()
     mon = GraphMonitor("launch_test_monitor")  # also listens to /audio/chunks: not "ready"
-    argv = [sys.executable, "-m", "hand_bringup.cli", "launch", "--source", "file",
-            "--file", str(wav), "-p", "traj_cnn.speaker_gate:=disabled"]
-    if MODEL:
-        argv += ["--model", MODEL]
-    log = tmp_path / "launch.log"
-    with open(log, "w") as out:
-        proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT,
-                                start_new_session=True)
+    proc, log = _start_launch(tmp_path, wav)
     try:
         assert mon.wait_until(lambda r: r.trajectories, duration_s + 120), log.read_text()
         first = np.array(mon.rec.trajectories[0][1])
@@ -317,18 +324,9 @@ def test_a_terminated_launcher_leaves_no_node_running(spoken_file, tmp_path, sig
     orphaned, with the looping audio still driving the hand, and its params file behind.
     SIGTERM: the nodes are stopped within the grace period and the file removed; SIGKILL
     (nothing can be cleaned up by the launcher): the nodes get the kernel's death signal."""
-    import subprocess
-    import sys
 
     wav, _spoken, _duration_s = spoken_file
-    argv = [sys.executable, "-m", "hand_bringup.cli", "launch", "--source", "file",
-            "--file", str(wav), "--loop", "-p", "traj_cnn.speaker_gate:=disabled"]
-    if MODEL:
-        argv += ["--model", MODEL]
-    log = tmp_path / "launch.log"
-    with open(log, "w") as out:
-        proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT,
-                                start_new_session=True)
+    proc, log = _start_launch(tmp_path, wav, "--loop")
     pids: list[int] = []
     try:
         deadline = time.monotonic() + 120

@@ -35,7 +35,25 @@ ARCHITECTURES = ("table1", "temporal_conv", "posterior")
 RELAXED_CLASS = "<relaxed>"  # the posterior head's class for every word outside the vocabulary
 
 
-class TemporalConvHead(nn.Module):
+class _TemporalTrunk(nn.Module):
+    """The heads' shared trunk: two 3-wide convolutions over time, then max over time."""
+
+    def _build_trunk(self, in_shape: tuple[int, int], channels: int, dropout: float) -> None:
+        self.in_shape = (int(in_shape[0]), int(in_shape[1]))
+        self.channels = channels
+        self.dropout_rate = dropout
+        self.conv1 = nn.Conv1d(self.in_shape[0], channels, 3, padding=1)
+        self.conv2 = nn.Conv1d(channels, channels, 3, padding=1)
+        self.dropout = nn.Dropout(dropout)
+
+    def temporal_code(self, features: torch.Tensor) -> torch.Tensor:
+        """(batch, channels): the trunk's code, max over time (before the last dropout)."""
+        x = functional.relu(self.conv1(features))
+        x = functional.relu(self.conv2(self.dropout(x)))
+        return x.amax(dim=2)
+
+
+class TemporalConvHead(_TemporalTrunk):
     """(batch, 96, frames) -> (batch, 5) in [0, 1]; see the module docstring."""
 
     def __init__(self, in_shape: tuple[int, int], channels: int = 128, dropout: float = 0.2,
@@ -44,21 +62,14 @@ class TemporalConvHead(nn.Module):
         if channels < 1 or not 0.0 <= dropout < 1.0 or aux_classes < 0:
             raise TrajCnnError("temporal_conv needs channels >= 1, dropout in [0, 1) and "
                                "aux_classes >= 0")
-        self.in_shape = (int(in_shape[0]), int(in_shape[1]))
-        self.channels = channels
-        self.dropout_rate = dropout
+        self._build_trunk(in_shape, channels, dropout)
         self.aux_classes = aux_classes
-        self.conv1 = nn.Conv1d(self.in_shape[0], channels, 3, padding=1)
-        self.conv2 = nn.Conv1d(channels, channels, 3, padding=1)
-        self.dropout = nn.Dropout(dropout)
         self.output = nn.Linear(channels, N_OUTPUTS)
         self.aux = nn.Linear(channels, aux_classes) if aux_classes else None
 
     def pooled(self, features: torch.Tensor) -> torch.Tensor:
         """The time-pooled hidden code (batch, channels)."""
-        x = functional.relu(self.conv1(features))
-        x = functional.relu(self.conv2(self.dropout(x)))
-        return self.dropout(x.amax(dim=2))
+        return self.dropout(self.temporal_code(features))
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         """Trajectories (batch, 5), sigmoid outputs."""
@@ -89,7 +100,7 @@ class TemporalConvHead(nn.Module):
         return cls(**arguments)
 
 
-class PosteriorHead(nn.Module):
+class PosteriorHead(_TemporalTrunk):
     """(batch, 96, frames) [and (batch, word_dim)] -> (batch, 5): posterior @ table.
 
     ``classes`` are the vocabulary's words then :data:`RELAXED_CLASS`; ``table`` holds
@@ -110,15 +121,10 @@ class PosteriorHead(nn.Module):
             raise TrajCnnError("posterior head: channels >= 1, dropout in [0, 1), distinct "
                                f"classes ending in {RELAXED_CLASS!r}, one trajectory in "
                                "[0, 1] per class")
-        self.in_shape = (int(in_shape[0]), int(in_shape[1]))
+        self._build_trunk(in_shape, channels, dropout)
         self.classes = [str(c) for c in classes]
-        self.channels = channels
-        self.dropout_rate = dropout
         self.word_dim = word_dim
         self.word_hidden = word_hidden
-        self.conv1 = nn.Conv1d(self.in_shape[0], channels, 3, padding=1)
-        self.conv2 = nn.Conv1d(channels, channels, 3, padding=1)
-        self.dropout = nn.Dropout(dropout)
         width = channels
         if word_dim:
             self.word = nn.Linear(word_dim, word_hidden)
@@ -140,9 +146,7 @@ class PosteriorHead(nn.Module):
 
     def logits(self, features: torch.Tensor, word: torch.Tensor | None = None) -> torch.Tensor:
         """Class logits (batch, classes)."""
-        x = functional.relu(self.conv1(features))
-        x = functional.relu(self.conv2(self.dropout(x)))
-        parts = [x.amax(dim=2)]
+        parts = [self.temporal_code(features)]
         if self.word_dim:
             if word is None or word.shape != (features.shape[0], self.word_dim):
                 raise TrajCnnError(f"this head also reads a {self.word_dim}-value word "
