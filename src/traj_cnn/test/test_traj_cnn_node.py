@@ -587,3 +587,45 @@ def test_a_word_gate_that_fires_gives_its_trajectory_and_is_counted(words, tmp_p
         feeder.close()
         output = stop_node(proc)
     assert "word gates for stop" in output and "word gate 'stop' fired" in output, output
+
+
+def test_a_head_that_reads_the_word_network_gets_the_audio_span_each_decision(words, tmp_path):
+    """Issue 35: a posterior head on the map and the word network's embedding. Its
+    logits here always name "one", so each word gives "one"'s gesture: what is tested is
+    that the node hands the word network each decision's audio (without it the
+    predictor refuses, and nothing would be published)."""
+    import torch
+    from traj_cnn.runtime.checkpoint import load_checkpoint, save_checkpoint
+    from traj_cnn.runtime.heads import RELAXED_CLASS, PosteriorHead
+    from traj_cnn.runtime.word_gate import WORD_NETWORK_DIM, file_sha256, find_word_network
+
+    ck = load_checkpoint(MODEL or default_model_path())
+    words_ = list(ck.vocabulary.words)
+    table = [ck.vocabulary.trajectory(w) for w in words_] + [np.zeros(5)]
+    head = PosteriorHead(ck.model.in_shape, [*words_, RELAXED_CLASS], table, channels=8,
+                         word_dim=WORD_NETWORK_DIM, word_hidden=4)
+    with torch.no_grad():
+        for parameter in head.parameters():
+            parameter.zero_()
+        head.logits_layer.bias[words_.index("one")] = 20.0
+    model = save_checkpoint(tmp_path / "posterior.pt", head, ck.feature_config, ck.normaliser,
+                            ck.vocabulary, {}, front_end=ck.front_end,
+                            word_network_sha256=file_sha256(find_word_network()))
+    proc = start_process("traj_cnn.traj_cnn_node", f"model_path:={model}",
+                         "speaker_gate:=disabled", "diagnostics_period_s:=0.3")
+    feeder = Feeder()
+    try:
+        assert feeder.spin_until(lambda: feeder.node.count_subscribers("/audio/chunks") >= 1,
+                                 90), "traj_cnn never subscribed"
+        rng = np.random.default_rng(12)
+        feeder.stream(np.concatenate([quiet(1.0, rng), with_noise(words["zero"], rng),
+                                      quiet(1.5, rng)]))
+        assert feeder.spin_until(lambda: len(feeder.trajs) >= 1, 30), "no trajectory"
+        data = np.array(feeder.trajs[0][1].data)
+        assert np.allclose(data, ck.vocabulary.trajectory("one"), atol=1e-4), data
+        assert feeder.events[-1].nearest_word == "one"
+    finally:
+        feeder.close()
+        output = stop_node(proc)
+    assert "the head reads the word network" in output, output
+    assert "Traceback" not in output
