@@ -18,6 +18,7 @@ the one furthest above its threshold wins. Plain numpy and onnxruntime; no ROS h
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import importlib.util
 import pathlib
@@ -76,6 +77,11 @@ class WordNetwork:
                                                      providers=["CPUExecutionProvider"])
         self._input = self._session.get_inputs()[0].name
         self._logfbank = logfbank
+
+    @functools.cached_property
+    def sha256(self) -> str:
+        """The network file's SHA-256 (caches of its embeddings are keyed by it)."""
+        return file_sha256(self.path)
 
     def embed(self, spans: Sequence[np.ndarray]) -> np.ndarray:
         """(spans, 2048) unit vectors, each of its span's central 1.5 s (int16 scale;

@@ -249,15 +249,12 @@ class EmbeddingCache:
     def word_vectors(self, clips: Sequence[Clip], variant: int, what: str,
                      network: Any) -> np.ndarray:
         """The word network's embeddings (clips, 2048) of the same spans, float16, cached."""
-        from traj_cnn.runtime.word_gate import WORD_NETWORK_DIM, file_sha256
+        from traj_cnn.runtime.word_gate import WORD_NETWORK_DIM
 
         path = None
         if self.cache_dir is not None and clips:
-            network_digest = getattr(network, "_sha256", None)
-            if network_digest is None:
-                network_digest = network._sha256 = file_sha256(network.path)[:16]
             path = pathlib.Path(self.cache_dir) / (
-                f"word-{self._key(clips, variant)}-{network_digest}.npy")
+                f"word-{self._key(clips, variant)}-{network.sha256[:16]}.npy")
             if path.is_file():
                 try:
                     cached = np.load(path)
