@@ -564,28 +564,36 @@ def _gated_model(tmp_path, fires: bool) -> Path:
                            word_network_sha256=file_sha256(find_word_network()))
 
 
-def test_a_word_gate_that_fires_gives_its_trajectory_and_is_counted(words, tmp_path):
-    """Where a model's word gate fires the node publishes the gate's trajectory (here
-    for "zero", which the head alone closes fully), counts it on /diagnostics and names
-    the gate at start."""
-    model = _gated_model(tmp_path, fires=True)
+def _say_zero_to(model: Path, words, seed: int, check) -> str:
+    """Start a node on ``model``, say "zero" once, run ``check(feeder, first trajectory)``
+    and return the node's output."""
     proc = start_process("traj_cnn.traj_cnn_node", f"model_path:={model}",
                          "speaker_gate:=disabled", "diagnostics_period_s:=0.3")
     feeder = Feeder()
     try:
         assert feeder.spin_until(lambda: feeder.node.count_subscribers("/audio/chunks") >= 1,
                                  90), "traj_cnn never subscribed"
-        rng = np.random.default_rng(11)
+        rng = np.random.default_rng(seed)
         feeder.stream(np.concatenate([quiet(1.0, rng), with_noise(words["zero"], rng),
                                       quiet(1.5, rng)]))
         assert feeder.spin_until(lambda: len(feeder.trajs) >= 1, 30), "no trajectory"
-        data = np.array(feeder.trajs[0][1].data)
-        assert np.allclose(data, [0, 1, 1, 1, 1]), data
-        assert feeder.spin_until(lambda: feeder.diag.get("word_gate_fired", "0") != "0", 30)
-        assert feeder.events[-1].nearest_word == "stop"
+        check(feeder, np.array(feeder.trajs[0][1].data))
     finally:
         feeder.close()
         output = stop_node(proc)
+    return output
+
+
+def test_a_word_gate_that_fires_gives_its_trajectory_and_is_counted(words, tmp_path):
+    """Where a model's word gate fires the node publishes the gate's trajectory (here
+    for "zero", which the head alone closes fully), counts it on /diagnostics and names
+    the gate at start."""
+    def check(feeder: Feeder, data: np.ndarray) -> None:
+        assert np.allclose(data, [0, 1, 1, 1, 1]), data
+        assert feeder.spin_until(lambda: feeder.diag.get("word_gate_fired", "0") != "0", 30)
+        assert feeder.events[-1].nearest_word == "stop"
+
+    output = _say_zero_to(_gated_model(tmp_path, fires=True), words, 11, check)
     assert "word gates for stop" in output and "word gate 'stop' fired" in output, output
 
 
@@ -611,21 +619,10 @@ def test_a_head_that_reads_the_word_network_gets_the_audio_span_each_decision(wo
     model = save_checkpoint(tmp_path / "posterior.pt", head, ck.feature_config, ck.normaliser,
                             ck.vocabulary, {}, front_end=ck.front_end,
                             word_network_sha256=file_sha256(find_word_network()))
-    proc = start_process("traj_cnn.traj_cnn_node", f"model_path:={model}",
-                         "speaker_gate:=disabled", "diagnostics_period_s:=0.3")
-    feeder = Feeder()
-    try:
-        assert feeder.spin_until(lambda: feeder.node.count_subscribers("/audio/chunks") >= 1,
-                                 90), "traj_cnn never subscribed"
-        rng = np.random.default_rng(12)
-        feeder.stream(np.concatenate([quiet(1.0, rng), with_noise(words["zero"], rng),
-                                      quiet(1.5, rng)]))
-        assert feeder.spin_until(lambda: len(feeder.trajs) >= 1, 30), "no trajectory"
-        data = np.array(feeder.trajs[0][1].data)
+    def check(feeder: Feeder, data: np.ndarray) -> None:
         assert np.allclose(data, ck.vocabulary.trajectory("one"), atol=1e-4), data
         assert feeder.events[-1].nearest_word == "one"
-    finally:
-        feeder.close()
-        output = stop_node(proc)
+
+    output = _say_zero_to(model, words, 12, check)
     assert "the head reads the word network" in output, output
     assert "Traceback" not in output
