@@ -214,13 +214,18 @@ def run_set(args: argparse.Namespace, node: Any) -> int:
     from rcl_interfaces.msg import Parameter as ParameterMsg
 
     value = parameter_value_from_text(args.value)  # a bad value fails before any waiting
+    return _set_one(args, node, ParameterMsg(name=args.parameter_name, value=value),
+                    "Set parameter successful", "Setting parameter failed")
+
+
+def _set_one(args: argparse.Namespace, node: Any, msg: Any, done: str, failed: str) -> int:
+    """Send one parameter to the node; print ros2cli's line; 1 with its reason if refused."""
     client = _Client(node, args.node_name, args.timeout)
-    msg = ParameterMsg(name=args.parameter_name, value=value)
     result = client.call(client.client.set_parameters([msg])).results[0]
     if result.successful:
-        print("Set parameter successful")
+        print(done)
         return 0
-    print(f"Setting parameter failed: {result.reason}")
+    print(f"{failed}: {result.reason}")
     return 1
 
 
@@ -295,15 +300,10 @@ def run_delete(args: argparse.Namespace, node: Any) -> int:
     from rcl_interfaces.msg import Parameter as ParameterMsg
     from rcl_interfaces.msg import ParameterType, ParameterValue
 
-    client = _Client(node, args.node_name, args.timeout)
     msg = ParameterMsg(name=args.parameter_name,
                        value=ParameterValue(type=ParameterType.PARAMETER_NOT_SET))
-    result = client.call(client.client.set_parameters([msg])).results[0]
-    if result.successful:
-        print("Deleted parameter successfully")
-        return 0
-    print(f"Deleting parameter failed: {result.reason}")
-    return 1
+    return _set_one(args, node, msg, "Deleted parameter successfully",
+                    "Deleting parameter failed")
 
 
 def run_describe(args: argparse.Namespace, node: Any) -> None:

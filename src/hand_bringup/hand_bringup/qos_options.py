@@ -87,23 +87,23 @@ def subscription_qos(args: argparse.Namespace, publishers: list[Any]) -> tuple[A
     notes: list[str] = []
     if not publishers:
         return profile, notes
-    reliable = sum(p.qos_profile.reliability == ReliabilityPolicy.RELIABLE for p in publishers)
-    latched = sum(p.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
-                  for p in publishers)
-    if not args.qos_reliability:
-        everyone = reliable == len(publishers)
-        profile.reliability = (ReliabilityPolicy.RELIABLE if everyone
-                               else ReliabilityPolicy.BEST_EFFORT)
-        if reliable and not everyone:
-            notes.append("some, but not all, publishers offer RELIABLE; subscribing "
-                         "BEST_EFFORT, which matches them all")
-    if not args.qos_durability:
-        everyone = latched == len(publishers)
-        profile.durability = (DurabilityPolicy.TRANSIENT_LOCAL if everyone
-                              else DurabilityPolicy.VOLATILE)
-        if latched and not everyone:
-            notes.append("some, but not all, publishers offer TRANSIENT_LOCAL; subscribing "
-                         "VOLATILE, which matches them all (no latched messages)")
+    # (policy, what the options set, strict value, loose value, note when they disagree)
+    policies = (
+        ("reliability", args.qos_reliability, ReliabilityPolicy.RELIABLE,
+         ReliabilityPolicy.BEST_EFFORT, "RELIABLE; subscribing BEST_EFFORT, which matches "
+         "them all"),
+        ("durability", args.qos_durability, DurabilityPolicy.TRANSIENT_LOCAL,
+         DurabilityPolicy.VOLATILE, "TRANSIENT_LOCAL; subscribing VOLATILE, which matches "
+         "them all (no latched messages)"),
+    )
+    for name, given, strict, loose, note in policies:
+        if given:
+            continue
+        offering = sum(getattr(p.qos_profile, name) == strict for p in publishers)
+        everyone = offering == len(publishers)
+        setattr(profile, name, strict if everyone else loose)
+        if offering and not everyone:
+            notes.append(f"some, but not all, publishers offer {note}")
     return profile, notes
 
 
