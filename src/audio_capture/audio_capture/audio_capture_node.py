@@ -45,9 +45,9 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from hand_msgs.msg import AudioChunk
 from node_common.parameters import FATAL_EXIT_CODE, Param, undeclared_overrides
+from node_common.spinning import spin_until_shutdown
 from rclpy.duration import Duration
 from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
@@ -432,13 +432,11 @@ def main(args: list[str] | None = None) -> int:
     try:
         node = AudioCaptureNode()
         node.start()
-        rclpy.spin_until_future_complete(node, node.finished)
+        spin_until_shutdown(node, node.finished)
         code = node.exit_code
     except AudioCaptureError as err:  # a bad parameter or file: nothing was started
         rclpy.logging.get_logger("audio_capture").fatal(str(err))
         code = FATAL_EXIT_CODE
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
     finally:
         if node is not None:
             node.stop()

@@ -64,9 +64,9 @@ from node_common.parameters import (
     ParameterError,
     declare_all,
 )
+from node_common.spinning import spin_until_shutdown
 from rclpy.duration import Duration
 from rclpy.event_handler import SubscriptionEventCallbacks
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import LivelinessPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
@@ -608,9 +608,7 @@ def main(args: list[str] | None = None) -> None:
     try:
         node = HandDriverNode()
         node.start()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        spin_until_shutdown(node)
     except (HandDriverError, ParameterError) as err:
         rclpy.logging.get_logger("hand_driver").fatal(str(err))
         raise SystemExit(FATAL_EXIT_CODE) from None

@@ -37,7 +37,7 @@ from node_common.parameters import (
     ParameterError,
     declare_all,
 )
-from rclpy.executors import ExternalShutdownException
+from node_common.spinning import spin_until_shutdown
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
@@ -189,9 +189,7 @@ def main(args: list[str] | None = None) -> None:
     node = None
     try:
         node = HandSimNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        spin_until_shutdown(node)
     except (HandSimError, ParameterError) as err:
         rclpy.logging.get_logger("hand_sim").fatal(str(err))
         raise SystemExit(FATAL_EXIT_CODE) from None

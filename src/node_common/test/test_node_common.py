@@ -125,3 +125,36 @@ def test_a_parameter_request_without_an_answer_is_sent_again_until_answered(ros,
             testing._call_until_answered(node, lambda: Future(), "get y", 0.2)
     finally:
         node.destroy_node()
+
+
+def test_a_shutdown_racing_the_wait_set_ends_the_spin_quietly():
+    """rclpy's signal thread can shut the context down between the executor's check and
+    its wait set: the RCLError then is the shutdown (CI saw a traceback from it)."""
+    from node_common.spinning import RCLError, spin_until_shutdown
+
+    rclpy.init()
+    node = rclpy.create_node("spin_race")
+
+    def shut_down_then_fail(spun):
+        spun.context.shutdown()
+        raise RCLError("failed to initialize wait set: the given context is not valid")
+
+    try:
+        assert spin_until_shutdown(node, spin=shut_down_then_fail) is True
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+def test_an_rcl_error_while_the_context_is_alive_propagates(ros):
+    from node_common.spinning import RCLError, spin_until_shutdown
+
+    node = rclpy.create_node("spin_error")
+
+    def fail(_spun):
+        raise RCLError("a real failure")
+
+    with pytest.raises(RCLError, match="a real failure"):
+        spin_until_shutdown(node, spin=fail)
+    assert spin_until_shutdown(node, spin=lambda _n: None) is False
+    node.destroy_node()

@@ -68,8 +68,8 @@ from node_common.parameters import (
     ParameterError,
     declare_all,
 )
+from node_common.spinning import spin_until_shutdown
 from rclpy.duration import Duration
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import LivelinessPolicy, QoSProfile, ReliabilityPolicy
 from scipy.signal import resample_poly
@@ -584,9 +584,7 @@ def main(args: list[str] | None = None) -> None:
     node = None
     try:
         node = TrajCnnNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        spin_until_shutdown(node)
     except (TrajCnnError, ParameterError) as err:
         rclpy.logging.get_logger("traj_cnn").fatal(str(err))
         raise SystemExit(FATAL_EXIT_CODE) from None
