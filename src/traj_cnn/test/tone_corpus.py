@@ -67,9 +67,10 @@ def write_clips(folder: pathlib.Path, word: str, clips, stem: str = "user0001") 
                                np.asarray(clip, np.int16))
 
 
-def tiny_tone_model(root: pathlib.Path) -> tuple[pathlib.Path, pathlib.Path]:
+def tiny_tone_model(root: pathlib.Path, head: str = "temporal_conv"
+                    ) -> tuple[pathlib.Path, pathlib.Path]:
     """A tone corpus under ``root`` (6 speakers, 2 clips each) and a tiny speech_embedding
-    model trained on it (default vocabulary, 32 channels): (corpus, model path)."""
+    model trained on it (default vocabulary, 32 channels, ``head``): (corpus, model path)."""
     from traj_cnn.training.embedding_training import (
         EmbeddingTrainConfig,
         load_data,
@@ -80,6 +81,6 @@ def tiny_tone_model(root: pathlib.Path) -> tuple[pathlib.Path, pathlib.Path]:
     config = EmbeddingTrainConfig(
         data_dirs=[tones], out_dir=root / "run", real_variants=1, synth_variants=0,
         epochs=12, clips_per_epoch=512, batch_size=64, learning_rate=3e-3, channels=32,
-        cache_dir=None, progress=False, num_threads=1)
+        cache_dir=None, progress=False, num_threads=1, head=head)
     train_final(config, load_data(config, log=lambda _: None), log=lambda _: None)
     return tones, root / "run" / "model.pt"

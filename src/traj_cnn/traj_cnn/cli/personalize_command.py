@@ -10,9 +10,16 @@ Speech Commands-layout folder, ``DIR/<word>/*.wav`` (what `speech-hand record` w
 takes of words already known are used too (the model then fits your voice). A change of
 trajectories only needs no takes.
 
+A model with the posterior head (the default since round two) is personalised by
+:mod:`traj_cnn.cli.personalize_posterior`: a new trajectory is an edit of the head's
+table, a removed word keeps its class as a relaxed alias, and a new word is a new class
+trained on the takes against a replay of stored codes (``MODEL.replay.npz``); the
+widening settings below belong to the temporal_conv head and are refused there.
+
 Each take is checked first (empty, too quiet, clipped, no word found by the utterance
 detector, unlike the word's other takes); a bad take is refused with its reason and
-left out, and a word left with fewer than 3 good takes stops the run. The front end
+left out, and a word left with fewer than 3 good takes stops the run. For a temporal_conv
+model, the front end
 stays frozen; with takes the head is widened (``--train expand``: every old weight kept,
 ``--expand-channels`` new channels that only new output weights read) and the new
 channels are trained on the takes (each under ``--variants`` augmented placements) mixed
@@ -490,6 +497,12 @@ def _run(args: argparse.Namespace) -> int:
     if checkpoint.front_end is None:
         raise TrajCnnError(f"{model_path} is not a speech_embedding model; personalisation "
                            "needs the pretrained front end (train one with embedding_training)")
+    from traj_cnn.runtime.heads import PosteriorHead
+
+    if isinstance(checkpoint.model, PosteriorHead):
+        from traj_cnn.cli.personalize_posterior import run_posterior
+
+        return run_posterior(args, checkpoint, model_path, variants, started)
     frames = checkpoint.model.in_shape[1]
     if args.write_replay is not None or args.write_gate_negatives is not None:
         if not args.data:

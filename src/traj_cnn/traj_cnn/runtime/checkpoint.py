@@ -123,20 +123,25 @@ def save_checkpoint(
 
 def _check_posterior(model: torch.nn.Module, vocabulary: Vocabulary, sha256: str | None,
                      front_end: Any) -> None:
-    """A posterior head's classes and table are the vocabulary's words and trajectories
-    (then the relaxed class), and a head that reads the word network names it."""
+    """A posterior head's classes and table are the vocabulary's words and trajectories,
+    then relaxed aliases of removed words and the relaxed class (rows all zero), and a head
+    that reads the word network names it."""
     from traj_cnn.runtime.heads import RELAXED_CLASS, PosteriorHead
 
     if not isinstance(model, PosteriorHead):
         return
     if front_end is None:
         raise TrajCnnError("the posterior head sits on a speech_embedding model only")
-    if model.classes != [*vocabulary.words, RELAXED_CLASS]:
+    words = list(vocabulary.words)
+    rest = model.classes[len(words):]
+    if (model.classes[:len(words)] != words or not rest or rest[-1] != RELAXED_CLASS
+            or not all(c.startswith("<relaxed:") and c.endswith(">") for c in rest[:-1])):
         raise TrajCnnError(f"the head's classes {model.classes[:-1]} are not the "
-                           f"vocabulary's words {list(vocabulary.words)}")
+                           f"vocabulary's words {words} (then relaxed aliases)")
     table = model.table.numpy()
-    expected = np.stack([vocabulary.trajectory(w) for w in vocabulary.words])
-    if not np.allclose(table[:-1], expected, atol=1e-6) or np.any(table[-1] != 0):
+    expected = np.stack([vocabulary.trajectory(w) for w in words])
+    if not np.allclose(table[:len(words)], expected, atol=1e-6) \
+            or np.any(table[len(words):] != 0):
         raise TrajCnnError("the head's trajectory table does not match the vocabulary")
     if model.uses_word_network and (not isinstance(sha256, str) or len(sha256) != 64):
         raise TrajCnnError("a head that reads the word network needs the SHA-256 of the "

@@ -1,0 +1,180 @@
+"""`speech-hand personalize` on a posterior-head tone model: a new word is a new class,
+a new trajectory a table edit, a removed word a relaxed alias; the old rows never move.
+
+Tones are not speech, but the frozen front end separates them (see test_personalization).
+"""
+
+import argparse
+
+import numpy as np
+import pytest
+import torch
+from tone_corpus import WORD_TONES_HZ, tiny_tone_model, tone_clip, write_clips
+from traj_cnn.cli import personalize_command
+from traj_cnn.datasets.speech_commands import load_clip
+from traj_cnn.errors import TrajCnnError
+from traj_cnn.runtime.checkpoint import load_checkpoint, save_checkpoint
+from traj_cnn.runtime.heads import RELAXED_CLASS
+from traj_cnn.runtime.inference import TrajectoryPredictor
+from traj_cnn.runtime.vocabulary import Vocabulary
+from traj_cnn.training.personalization import replay_path_for
+from traj_cnn.training.posterior_personalization import (
+    CodeReplay,
+    class_targets,
+    posterior_classes,
+    relaxed_alias,
+    trunk_fingerprint,
+)
+
+torch.set_num_threads(1)
+NEW_HZ = 1200.0  # between "one" (900) and "on" (1600); the front end separates it
+
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory):
+    """A tone corpus, a tiny posterior model trained on it and its code replay."""
+    root = tmp_path_factory.mktemp("posterior")
+    tones, model = tiny_tone_model(root, head="posterior")
+    return root, tones, model
+
+
+def _personalize(monkeypatch, tmp_path, **options):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    argv = ["--no-progress", "--threads", "1"]
+    argv += ["--variants", "3"] if "takes" in options else []
+    for key, value in options.items():
+        flag = f"--{key.replace('_', '-')}"
+        argv += [flag] if value is True else [flag, str(value)]
+    parser = argparse.ArgumentParser()
+    personalize_command.add_arguments(parser)
+    return personalize_command.run(parser.parse_args(argv))
+
+
+def _decisions(model, folder, word):
+    """Trajectories of ``folder/word`` clips."""
+    predictor = TrajectoryPredictor.from_checkpoint(model)
+    waves = np.stack([load_clip(p) for p in sorted((folder / word).glob("*.wav"))])
+    return predictor.predict_waveforms(waves)
+
+
+def _right(model, folder, word):
+    """Share of clips within 0.25 of the word's trajectory (relaxed when unknown)."""
+    vocabulary = TrajectoryPredictor.from_checkpoint(model).vocabulary
+    target = vocabulary.trajectory(word) if word in vocabulary else np.zeros(5)
+    error = np.abs(_decisions(model, folder, word) - target)
+    return float(np.mean(np.all(error <= 0.25, axis=1)))
+
+
+def test_a_new_word_is_a_new_class_and_the_old_rows_stay_bit_for_bit(base, tmp_path,
+                                                                        monkeypatch):
+    root, tones, model = base
+    rng = np.random.default_rng(42)
+    write_clips(tmp_path / "takes", "yes", [tone_clip(NEW_HZ * rng.uniform(0.99, 1.01), rng)
+                                       for _ in range(6)])
+    (tmp_path / "new.yaml").write_text('words:\n  "yes": [0, 1, 1, 1, 1]\n')
+    out = tmp_path / "personal.pt"
+    assert _personalize(monkeypatch, tmp_path, model=model, vocabulary=tmp_path / "new.yaml",
+                        takes=tmp_path / "takes", data=tones, out=out) == 0
+    before, after = load_checkpoint(model).model, load_checkpoint(out).model
+    assert after.classes == [*before.classes[:-1], "yes", RELAXED_CLASS]
+    old = len(before.classes) - 1
+    assert torch.equal(after.logits_layer.weight[:old], before.logits_layer.weight[:old])
+    assert torch.equal(after.logits_layer.weight[-1], before.logits_layer.weight[-1])
+    assert torch.equal(after.conv1.weight, before.conv1.weight)
+    assert after.table[-2].tolist() == [0, 1, 1, 1, 1]
+    fresh = tmp_path / "fresh"
+    write_clips(fresh, "yes", [tone_clip(NEW_HZ, rng) for _ in range(6)], "spk99zz")
+    write_clips(fresh, "zero", [tone_clip(400.0, rng) for _ in range(6)], "spk99zz")
+    write_clips(fresh, "one", [tone_clip(900.0, rng) for _ in range(6)], "spk99zz")
+    assert _right(model, fresh, "zero") >= 5 / 6 and _right(model, fresh, "one") >= 5 / 6
+    assert _right(model, fresh, "yes") == 0.0  # the base relaxed or said another word
+    assert _right(out, fresh, "yes") >= 5 / 6
+    assert _right(out, fresh, "zero") >= 5 / 6 and _right(out, fresh, "one") >= 5 / 6
+    replay = CodeReplay.load(replay_path_for(out))
+    assert "yes" in replay.words and replay.trunk == trunk_fingerprint(after)
+
+
+def test_a_new_trajectory_is_a_table_edit_and_a_removed_word_an_alias(base, tmp_path,
+                                                                        monkeypatch):
+    root, tones, model = base
+    (tmp_path / "hand.yaml").write_text(
+        'words:\n  "zero": [1, 1, 1, 1, 1]\n  "off": [1, 0, 0, 0, 0]\n'
+        '  "on": [1, 1, 0, 0, 0]\n')
+    out = tmp_path / "hand.pt"
+    assert _personalize(monkeypatch, tmp_path, model=model, vocabulary=tmp_path / "hand.yaml",
+                        replace_vocabulary=True, data=tones, out=out) == 0
+    before, after = load_checkpoint(model).model, load_checkpoint(out).model
+    removed = [c for c in before.classes[:-1] if c not in ("zero", "off", "on")]
+    assert after.classes == ["zero", "off", "on", *map(relaxed_alias, removed), RELAXED_CLASS]
+    for name in before.classes:  # every row the same, only reordered and renamed
+        row = after.classes.index(name if name in after.classes else relaxed_alias(name))
+        assert torch.equal(after.logits_layer.weight[row],
+                           before.logits_layer.weight[before.classes.index(name)])
+    assert load_checkpoint(out).metrics["personalization"]["steps"] == 0
+    rng = np.random.default_rng(7)
+    fresh = tmp_path / "fresh"
+    for word in ("off", "one", "zero"):
+        write_clips(fresh, word, [tone_clip(WORD_TONES_HZ[word], rng) for _ in range(6)],
+                    "spk98zz")
+    assert _right(model, fresh, "off") >= 5 / 6 and _right(model, fresh, "one") >= 5 / 6
+    assert _right(out, fresh, "off") >= 5 / 6  # [1, 0, 0, 0, 0] now, by the table alone
+    assert _right(out, fresh, "zero") >= 5 / 6
+    # "one" was removed: the model still hears it and relaxes, not "zero" or "on"
+    assert np.all(_decisions(out, fresh, "one").max(axis=1) < 0.5)
+    # and a later run brings the alias back as a word, without takes
+    (tmp_path / "back.yaml").write_text('words:\n  "one": [0, 1, 1, 0, 0]\n')
+    back = tmp_path / "back.pt"
+    assert _personalize(monkeypatch, tmp_path, model=out, vocabulary=tmp_path / "back.yaml",
+                        out=back) == 0
+    assert _right(back, fresh, "one") >= 5 / 6
+
+
+def test_temporal_conv_settings_are_refused_for_a_posterior_model(base, tmp_path,
+                                                                  monkeypatch, capsys):
+    root, tones, model = base
+    (tmp_path / "hand.yaml").write_text('words:\n  "on": [1, 1, 0, 0, 0]\n')
+    for flags in ({"train": "head"}, {"distill": 1.0}, {"expand_channels": 16},
+                  {"word_gate": "off"}):
+        code = _personalize(monkeypatch, tmp_path, model=model, data=tones,
+                            vocabulary=tmp_path / "hand.yaml", out=tmp_path / "x.pt", **flags)
+        assert code == 2
+        assert "posterior head" in capsys.readouterr().err
+    assert not (tmp_path / "x.pt").exists()
+
+
+def test_a_replay_of_another_trunk_is_refused(base, tmp_path, monkeypatch, capsys):
+    root, tones, model = base
+    target = tmp_path / "model.replay.npz"
+    assert _personalize(monkeypatch, tmp_path, model=model, data=tones,
+                        write_replay=target) == 0
+    replay = CodeReplay.load(target)
+    assert {"zero", "on", "cat"} <= set(replay.words)
+    CodeReplay(replay.codes, replay.words, "0" * 64).save(target)
+    (tmp_path / "hand.yaml").write_text('words:\n  "on": [1, 1, 0, 0, 0]\n')
+    assert _personalize(monkeypatch, tmp_path, model=model, replay=target,
+                        vocabulary=tmp_path / "hand.yaml", out=tmp_path / "x.pt") == 2
+    assert "computed by another model's head" in capsys.readouterr().err
+
+
+def test_classes_and_targets_follow_the_vocabulary():
+    vocabulary = Vocabulary({"zero": [1, 1, 1, 1, 1], "yes": [0, 1, 1, 1, 1]})
+    classes = posterior_classes(["zero", "one", relaxed_alias("two"), RELAXED_CLASS],
+                                vocabulary)
+    assert classes == ["zero", "yes", relaxed_alias("one"), relaxed_alias("two"),
+                       RELAXED_CLASS]
+    assert class_targets(["zero", "yes", "one", "two", "cat"], classes).tolist() == [
+        0, 1, 2, 3, 4]
+
+
+def test_a_checkpoint_whose_aliases_are_not_relaxed_is_refused(base, tmp_path):
+    root, tones, model = base
+    checkpoint = load_checkpoint(model)
+    head = checkpoint.model
+    head.classes = [*head.classes[:-1], relaxed_alias("yes"), RELAXED_CLASS]
+    table = torch.cat([head.table[:-1], torch.ones(1, 5), head.table[-1:]])
+    head.table = table
+    head.logits_layer = torch.nn.Linear(head.logits_layer.in_features, len(head.classes))
+    with pytest.raises(TrajCnnError, match="trajectory table does not match"):
+        save_checkpoint(tmp_path / "bad.pt", head, checkpoint.feature_config,
+                        checkpoint.normaliser, checkpoint.vocabulary, {},
+                        front_end=checkpoint.front_end)

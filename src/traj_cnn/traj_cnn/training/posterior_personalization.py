@@ -1,0 +1,334 @@
+"""Personalise a posterior-head model: new words as new classes, new gestures as table edits.
+
+A :class:`~traj_cnn.runtime.heads.PosteriorHead` turns its code (the speech_embedding
+trunk's and, optionally, the word network's) into class logits and the trajectory is the
+posterior times a table of the classes' trajectories. So:
+
+- a new trajectory for a known word is an edit of its table row: no takes, no training,
+  every decision the same as before but for where that word's gesture goes;
+- a removed word keeps its class under an alias (``<relaxed:WORD>``) whose row is the
+  relaxed hand, so the model still *recognises* it and leaves the hand alone, where
+  dropping the class would hand its probability to the nearest remaining word;
+- a new word is a new class: its logit row (weights and bias) is trained on the takes'
+  codes mixed with a replay of stored codes of the words the model knows and of relaxed
+  words, while every old row, the trunk and the word branch stay frozen. The old words'
+  logits are then bit-for-bit what they were; only the new class can take probability
+  from them, and the replay teaches it where not to. Takes of a known word train that
+  word's row too, anchored to its old weights (fitting the user's voice).
+
+Because only the last layer learns, the replay holds codes (a few hundred floats per map)
+rather than embedding maps and word-network vectors (2,144 per map); a code depends on the
+frozen part of the head, so a replay names it by :func:`trunk_fingerprint` and is refused
+by a head it was not computed with.
+
+No ROS here; :mod:`traj_cnn.cli.personalize_command` is the command line.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import hashlib
+import math
+import pathlib
+import time
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from torch.nn import functional
+
+from traj_cnn.errors import TrajCnnError
+from traj_cnn.runtime.checkpoint import atomic_savez
+from traj_cnn.runtime.heads import RELAXED_CLASS, PosteriorHead
+from traj_cnn.runtime.normalisation import FeatureNormaliser
+from traj_cnn.runtime.vocabulary import Vocabulary
+
+ALIAS_PREFIX = "<relaxed:"
+MIN_REPLAY_CLIPS = 5  # a new word may come from the replay alone when it holds this many
+
+
+def relaxed_alias(word: str) -> str:
+    """The class name a removed word keeps (its row is the relaxed hand)."""
+    return f"{ALIAS_PREFIX}{word}>"
+
+
+def alias_word(name: str) -> str | None:
+    """The word behind a relaxed alias, None for any other class."""
+    if name.startswith(ALIAS_PREFIX) and name.endswith(">"):
+        return name[len(ALIAS_PREFIX):-1]
+    return None
+
+
+def trunk_fingerprint(model: PosteriorHead) -> str:
+    """SHA-256 of everything before the logits (what a code depends on)."""
+    digest = hashlib.sha256()
+    for name, value in sorted(model.state_dict().items()):
+        if name.startswith("logits_layer.") or name == "table":
+            continue
+        digest.update(name.encode())
+        digest.update(value.detach().cpu().contiguous().numpy().tobytes())
+    return digest.hexdigest()
+
+
+def head_codes(model: PosteriorHead, normaliser: FeatureNormaliser, maps: np.ndarray,
+               word_vectors: np.ndarray | None = None, batch: int = 512) -> np.ndarray:
+    """Eval-mode codes (clips, width) of raw maps (clips, 96, frames): the logits' input."""
+    frames = model.in_shape[1]
+    if model.uses_word_network and (word_vectors is None or len(word_vectors) != len(maps)):
+        raise TrajCnnError("this head also reads the word network: give one word vector "
+                           "per map")
+    was_training = model.training
+    model.eval()
+    out = []
+    with torch.inference_mode():
+        for start in range(0, len(maps), batch):
+            chunk = normaliser.apply(np.asarray(maps[start:start + batch][..., -frames:],
+                                                np.float32))
+            parts = [model.temporal_code(torch.from_numpy(chunk))]
+            if model.uses_word_network:
+                word = torch.from_numpy(np.asarray(word_vectors[start:start + batch],
+                                                   np.float32))
+                parts.append(functional.relu(model.word((word - model.word_mean)
+                                                        / model.word_std)))
+            out.append(torch.cat(parts, dim=1).numpy())
+    model.train(was_training)
+    width = model.logits_layer.in_features
+    return np.concatenate(out).astype(np.float32) if out else np.zeros((0, width), np.float32)
+
+
+@dataclasses.dataclass
+class CodeReplay:
+    """Stored codes (clips, width) float16 with each code's word, for one trunk."""
+
+    codes: np.ndarray
+    words: list[str]
+    trunk: str
+
+    def __post_init__(self) -> None:
+        if self.codes.ndim != 2 or len(self.words) != self.codes.shape[0]:
+            raise TrajCnnError("a code replay is (clips, width) codes with one word each")
+
+    @property
+    def size_bytes(self) -> int:
+        """Bytes of the codes."""
+        return int(self.codes.astype(np.float16).nbytes)
+
+    def save(self, path: str | pathlib.Path) -> pathlib.Path:
+        """Write as a compressed ``.npz`` (float16 codes, words, trunk fingerprint)."""
+        return atomic_savez(path, codes=self.codes.astype(np.float16),
+                            words=np.array(self.words, dtype=str), trunk=np.array(self.trunk))
+
+    @classmethod
+    def load(cls, path: str | pathlib.Path) -> CodeReplay:
+        """Read a replay written by ``save``; TrajCnnError when missing or not a code replay."""
+        source = pathlib.Path(path)
+        if not source.is_file():
+            raise TrajCnnError(
+                f"replay set {source} does not exist; pass --replay FILE, or --data DIR (a "
+                "Speech Commands-layout folder of the old words) to build one")
+        try:
+            with np.load(source, allow_pickle=False) as data:
+                return cls(np.asarray(data["codes"], np.float16),
+                           [str(w) for w in data["words"]], str(data["trunk"]))
+        except (OSError, KeyError, ValueError) as error:
+            raise TrajCnnError(f"{source} is not a posterior head's code replay ({error}); "
+                               "rebuild it with --data DIR") from None
+
+    def check(self, model: PosteriorHead) -> None:
+        """Refuse codes another trunk computed (they would mean something else)."""
+        width = model.logits_layer.in_features
+        if self.codes.shape[1] != width or self.trunk != trunk_fingerprint(model):
+            raise TrajCnnError("the replay's codes were computed by another model's head "
+                               f"({self.codes.shape[1]} values, trunk {self.trunk[:12]}; this "
+                               f"head reads {width}, trunk {trunk_fingerprint(model)[:12]}); "
+                               "rebuild it with --data DIR")
+
+    @staticmethod
+    def join(sets: Sequence[CodeReplay]) -> CodeReplay:
+        """Concatenate replays of one trunk."""
+        sets = [s for s in sets if s.words]
+        if not sets:
+            raise TrajCnnError("nothing to replay")
+        if len({s.trunk for s in sets}) != 1:
+            raise TrajCnnError("code replays of different trunks cannot be joined")
+        return CodeReplay(np.concatenate([s.codes for s in sets]).astype(np.float16),
+                          [w for s in sets for w in s.words], sets[0].trunk)
+
+
+def posterior_classes(old_classes: Sequence[str], vocabulary: Vocabulary) -> list[str]:
+    """The new head's classes: the vocabulary's words, the aliases of every word the model
+    knew and the vocabulary leaves out (earlier removals included), then the relaxed class."""
+    known = [alias_word(c) or c for c in old_classes if c != RELAXED_CLASS]
+    aliases = [relaxed_alias(w) for w in dict.fromkeys(known) if w not in vocabulary]
+    return [*vocabulary.words, *aliases, RELAXED_CLASS]
+
+
+def _source_row(name: str, old_index: Mapping[str, int]) -> int | None:
+    """The old row a new class starts from: itself, or the same word aliased or restored."""
+    if name in old_index:
+        return old_index[name]
+    word = alias_word(name)
+    if word is not None:
+        return old_index.get(word)
+    return old_index.get(relaxed_alias(name))
+
+
+def class_targets(words: Sequence[str], classes: Sequence[str]) -> np.ndarray:
+    """Each word's class index: its own, its alias, else the relaxed class."""
+    index = {c: i for i, c in enumerate(classes)}
+    relaxed = index[RELAXED_CLASS]
+    return np.array([index.get(w, index.get(relaxed_alias(w), relaxed)) for w in words],
+                    dtype=np.int64)
+
+
+@dataclasses.dataclass
+class PosteriorPersonalizeConfig:
+    """How a posterior head learns new classes."""
+
+    steps: int = 300
+    batch_size: int = 256
+    learning_rate: float = 1e-2
+    take_share: float = 0.2  # of each batch, drawn from the takes
+    ce_weight: float = 1.0  # cross-entropy beside the trajectory MSE, as in training
+    anchor_weight: float = 1e-2  # keeps a known word's row near its old one (voice fitting)
+    seed: int = 0
+
+    def validate(self) -> None:
+        """TrajCnnError naming the first setting out of range."""
+        if self.steps < 1 or self.batch_size < 2:
+            raise TrajCnnError("--steps must be >= 1 (and the batch >= 2)")
+        if not 0.0 < self.learning_rate <= 1.0:
+            raise TrajCnnError("--learning-rate must be in (0, 1]")
+        if not 0.0 < self.take_share < 1.0:
+            raise TrajCnnError("--take-share must be in (0, 1)")
+        if self.ce_weight < 0 or self.anchor_weight < 0:
+            raise TrajCnnError("the cross-entropy and anchor weights must be >= 0")
+
+
+def personalize_posterior(model: PosteriorHead, old_vocabulary: Vocabulary,
+                          vocabulary: Vocabulary, take_codes: Mapping[str, np.ndarray],
+                          replay: CodeReplay, config: PosteriorPersonalizeConfig | None = None,
+                          progress: Callable[[int], None] | None = None
+                          ) -> tuple[PosteriorHead, dict[str, Any]]:
+    """A copy of ``model`` for ``vocabulary``; ``take_codes`` maps a word to its takes'
+    codes (rows, width), every placement of every take. See the module docstring."""
+    from traj_cnn.training.personalization import vocabulary_change
+
+    config = config or PosteriorPersonalizeConfig()
+    config.validate()
+    replay.check(model)
+    change = vocabulary_change(old_vocabulary, vocabulary)
+    classes = posterior_classes(model.classes, vocabulary)
+    old_index = {c: i for i, c in enumerate(model.classes)}
+    sources = [_source_row(c, old_index) for c in classes]
+    take_words = [w for w, c in take_codes.items() if len(c) and w in vocabulary]
+    replay_counts = {w: sum(1 for r in replay.words if r == w) for w in vocabulary.words}
+    missing = [c for c, s in zip(classes, sources, strict=True) if s is None
+               and c not in take_words and replay_counts.get(c, 0) < MIN_REPLAY_CLIPS]
+    if missing:
+        raise TrajCnnError(
+            f"new word(s) {', '.join(missing)} have no takes; record some with `speech-hand "
+            f"record --words {','.join(missing)} --takes 10 --out DIR` and pass --takes DIR")
+    table = np.zeros((len(classes), 5), np.float32)
+    for i, name in enumerate(classes):
+        if name in vocabulary:
+            table[i] = vocabulary.trajectory(name)
+    new = copy.deepcopy(model).eval()
+    new.classes = list(classes)
+    new.table = torch.from_numpy(table)
+    old_weight = model.logits_layer.weight.detach()
+    old_bias = model.logits_layer.bias.detach()
+    layer = torch.nn.Linear(old_weight.shape[1], len(classes))
+    trained_rows = np.array([s is None or c in take_words for c, s in
+                             zip(classes, sources, strict=True)])
+    with torch.no_grad():
+        torch.manual_seed(config.seed)
+        layer.weight.normal_(0.0, 0.01)
+        layer.bias.fill_(float(old_bias.median()))
+        for i, source in enumerate(sources):
+            if source is not None:
+                layer.weight[i] = old_weight[source]
+                layer.bias[i] = old_bias[source]
+    new.logits_layer = layer
+    summary: dict[str, Any] = {
+        "added": change.added, "changed": change.changed, "removed": change.removed,
+        "classes": {"before": list(model.classes), "after": list(classes)},
+        "takes": {w: int(len(take_codes[w])) for w in take_words},
+        "replay_clips": len(replay.words)}
+    if not trained_rows.any():
+        summary.update(trained="table (no class learns)", steps=0, fine_tune_seconds=0.0)
+        return new, summary
+    started = time.monotonic()
+    rng = np.random.default_rng([config.seed, 41])
+    replay_codes = np.asarray(replay.codes, np.float32)
+    replay_labels = class_targets(replay.words, classes)
+    table_t = new.table
+    frozen = torch.from_numpy(~trained_rows)
+    start_weight = layer.weight.detach().clone()
+    start_bias = layer.bias.detach().clone()
+    anchored = torch.from_numpy(np.array([s is not None for s in sources]) & trained_rows)
+    optimiser = torch.optim.Adam(layer.parameters(), lr=config.learning_rate)
+    n_takes = int(round(config.batch_size * config.take_share)) if take_words else 0
+    take_labels = {w: class_targets([w], classes)[0] for w in take_words}
+    losses = []
+    for step in range(config.steps):
+        index = rng.choice(len(replay.words), size=config.batch_size - n_takes)
+        inputs, labels = [replay_codes[index]], [replay_labels[index]]
+        if n_takes:
+            pick = rng.integers(0, len(take_words), size=n_takes)
+            for k, word in enumerate(take_words):
+                count = int(np.sum(pick == k))
+                if count:
+                    rows = rng.integers(0, len(take_codes[word]), size=count)
+                    inputs.append(np.asarray(take_codes[word][rows], np.float32))
+                    labels.append(np.full(count, take_labels[word], np.int64))
+        codes = functional.dropout(torch.from_numpy(np.concatenate(inputs)),
+                                   p=model.dropout_rate, training=True)
+        label_t = torch.from_numpy(np.concatenate(labels))
+        logits = layer(codes)
+        output = torch.softmax(logits, dim=1) @ table_t
+        loss = functional.mse_loss(output, table_t[label_t])
+        total = loss + config.ce_weight * functional.cross_entropy(logits, label_t)
+        if config.anchor_weight and bool(anchored.any()):
+            total = total + config.anchor_weight * (
+                torch.sum((layer.weight[anchored] - start_weight[anchored]) ** 2)
+                + torch.sum((layer.bias[anchored] - start_bias[anchored]) ** 2))
+        lr = config.learning_rate * 0.5 * (1 + math.cos(math.pi * step / config.steps))
+        for group in optimiser.param_groups:
+            group["lr"] = lr
+        optimiser.zero_grad(set_to_none=True)
+        total.backward()
+        optimiser.step()
+        with torch.no_grad():  # the old rows are the model's; only the learning rows move
+            layer.weight[frozen] = start_weight[frozen]
+            layer.bias[frozen] = start_bias[frozen]
+        losses.append(float(loss.item()))
+        if progress:
+            progress(1)
+    new.eval()
+    learnt = [c for c, t in zip(classes, trained_rows, strict=True) if t]
+    summary.update(
+        trained=f"class rows ({', '.join(learnt)})",
+        steps=config.steps, learning_rate=config.learning_rate,
+        final_train_rmse=math.sqrt(float(np.mean(losses[-20:]))),
+        fine_tune_seconds=time.monotonic() - started, config=dataclasses.asdict(config))
+    return new, summary
+
+
+def select_code_replay(codes: np.ndarray, words: Sequence[str], trunk: str,
+                       vocabulary: Vocabulary, per_word: int = 256, relaxed: int | None = None,
+                       seed: int = 0) -> CodeReplay:
+    """Up to ``per_word`` codes of each vocabulary word and ``relaxed`` of the rest
+    (None: every one), a seeded draw; codes are small, so the default keeps many."""
+    rng = np.random.default_rng([seed, 43])
+    words = list(words)
+    chosen: list[int] = []
+    for word in vocabulary.words:
+        index = np.flatnonzero([w == word for w in words])
+        chosen += list(rng.permutation(index)[:per_word])
+    others = np.flatnonzero([w not in vocabulary for w in words])
+    chosen += list(rng.permutation(others)[:relaxed] if relaxed is not None else others)
+    rows = np.array(sorted(chosen), dtype=np.int64)
+    return CodeReplay(np.asarray(codes[rows], np.float16), [words[i] for i in rows], trunk)
