@@ -29,10 +29,10 @@ pytestmark = pytest.mark.graph
 
 VOICE = "flite:rms:t0"  # held out of training (traj_cnn/data/MODEL_CARD.md)
 EVERY_WORD = ["one", "two", "three", "four", "five", "zero", "on", "off", "banana"]
-# Words the default model gets wrong for VOICE (its card's demo-voice check: this voice's
-# "off" comes out with the thumb closed, as "four"). Spoken and checked for a decision in
-# range that the hand follows, but not for the gesture.
-VOICE_MISSES = {"off"}
+# Words the default model gets wrong for VOICE (its card's demo-voice check: none since
+# round two). Spoken and checked for a decision in range that the hand follows, but not
+# for the gesture.
+VOICE_MISSES: set[str] = set()
 WORDS = ["zero", "banana", "zero", "five"]  # fault tests, two hosts: a closed hand first
 GAP_S = 3.0
 REACH_S = 2.5

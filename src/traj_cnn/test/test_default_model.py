@@ -24,18 +24,30 @@ CARD_REPORT = REPO / "src" / "traj_cnn" / "results" / "default_model_real_testin
 needs_real = pytest.mark.skipif(not REAL_DATA.is_dir(),
                                 reason=f"real Speech Commands subset not found at {REAL_DATA}")
 # Testing-split clips of speakers the model never heard, one or more per command word it
-# gets right there (the card's per-clip figures: it gets 16 of the 21 command clips).
+# gets right there (the card's per-clip figures: 17 of the 21 command clips within 0.25,
+# 18 by the node's decision; "two" is the word it misses).
 NAMED_COMMANDS = ("zero/ce49cb60_nohash_0.wav", "one/1f3bece8_nohash_1.wav",
                   "three/0a196374_nohash_0.wav", "three/e4a2cf79_nohash_0.wav",
-                  "on/67961766_nohash_0.wav", "on/e49428d9_nohash_2.wav")
+                  "three/e9901cf0_nohash_1.wav", "on/67961766_nohash_0.wav",
+                  "on/e49428d9_nohash_2.wav", "on/1f3bece8_nohash_0.wav")
 
 
-def test_default_model_is_the_pretrained_front_end_regressor_with_a_card():
+def test_default_model_is_the_word_posterior_on_both_networks_with_a_card():
+    from traj_cnn.runtime.heads import RELAXED_CLASS, PosteriorHead
+    from traj_cnn.runtime.word_gate import file_sha256, find_word_network
+    from traj_cnn.training.personalization import replay_path_for
+    from traj_cnn.training.posterior_personalization import CodeReplay
+
     path = default_model_path()
-    assert path.stat().st_size < 3_000_000  # front end 1.3 MB + its STFT basis 1 MB + head
+    # front end 1.3 MB + its STFT basis 1 MB + the head with its word branch 1.5 MB
+    assert path.stat().st_size < 4_000_000
     checkpoint = load_checkpoint(path)
     assert checkpoint.feature_config.name == "speech_embedding"
     assert checkpoint.front_end is not None
+    assert isinstance(checkpoint.model, PosteriorHead) and checkpoint.model.uses_word_network
+    assert checkpoint.model.classes == [*checkpoint.vocabulary.words, RELAXED_CLASS]
+    assert checkpoint.word_network_sha256 == file_sha256(find_word_network())
+    CodeReplay.load(replay_path_for(path)).check(checkpoint.model)  # personalize reads it
     assert checkpoint.vocabulary.words == ("zero", "one", "two", "three", "four", "five",
                                            "on", "off")
     assert (path.parent / "MODEL_CARD.md").is_file()

@@ -446,7 +446,8 @@ def test_a_checkpoint_with_nan_weights_is_refused_at_load(tmp_path):
     with torch.no_grad():
         next(ck.model.parameters()).view(-1)[0] = float("nan")
     bad = save_checkpoint(tmp_path / "nan.pt", ck.model, ck.feature_config, ck.normaliser,
-                          ck.vocabulary, ck.metrics, front_end=ck.front_end)
+                          ck.vocabulary, ck.metrics, front_end=ck.front_end,
+                          word_network_sha256=ck.word_network_sha256)
     result = subprocess.run([sys.executable, "-m", "traj_cnn.traj_cnn_node", "--ros-args",
                              "-p", f"model_path:={bad}", "-p", "speaker_gate:=disabled"],
                             capture_output=True, text=True, timeout=90)
@@ -543,10 +544,10 @@ def test_parameter_fuzz_at_run_time_refused_or_applied_and_alive(words):
 
 
 def _gated_model(tmp_path, fires: bool) -> Path:
-    """The shipped model with a word gate for "stop" that fires on everything (or on
-    nothing): it tests the node's wiring of the gate, not a gate's accuracy."""
+    """The shipped model with a word gate for "two" that fires on everything (or on
+    nothing): it tests the node's wiring of the gate, not a gate's accuracy. (A gate
+    for a known word keeps the posterior head's classes those of the vocabulary.)"""
     from traj_cnn.runtime.checkpoint import load_checkpoint, save_checkpoint
-    from traj_cnn.runtime.vocabulary import Vocabulary
     from traj_cnn.runtime.word_gate import (
         GATE_FEATURE_DIM,
         WordGate,
@@ -555,12 +556,12 @@ def _gated_model(tmp_path, fires: bool) -> Path:
     )
 
     ck = load_checkpoint(MODEL or default_model_path())
-    vocabulary = Vocabulary({**ck.vocabulary.to_dict(), "stop": [0, 1, 1, 1, 1]})
-    gate = WordGate("stop", [0, 1, 1, 1, 1], np.zeros(GATE_FEATURE_DIM),
-                    np.ones(GATE_FEATURE_DIM), np.zeros(GATE_FEATURE_DIM),
-                    1.0 if fires else -1.0, 0.0)
+    gate = WordGate("two", ck.vocabulary.trajectory("two").tolist(),
+                    np.zeros(GATE_FEATURE_DIM), np.ones(GATE_FEATURE_DIM),
+                    np.zeros(GATE_FEATURE_DIM), 1.0 if fires else -1.0, 0.0)
     return save_checkpoint(tmp_path / "gated.pt", ck.model, ck.feature_config, ck.normaliser,
-                           vocabulary, ck.metrics, front_end=ck.front_end, word_gates=[gate],
+                           ck.vocabulary, ck.metrics, front_end=ck.front_end,
+                           word_gates=[gate],
                            word_network_sha256=file_sha256(find_word_network()))
 
 
@@ -586,15 +587,19 @@ def _say_zero_to(model: Path, words, seed: int, check) -> str:
 
 def test_a_word_gate_that_fires_gives_its_trajectory_and_is_counted(words, tmp_path):
     """Where a model's word gate fires the node publishes the gate's trajectory (here
-    for "zero", which the head alone closes fully), counts it on /diagnostics and names
-    the gate at start."""
+    "two"'s for "zero", which the head alone closes fully), counts it on /diagnostics and
+    names the gate at start."""
+    from traj_cnn.runtime.vocabulary import load_vocabulary
+
+    two = load_vocabulary().trajectory("two")
+
     def check(feeder: Feeder, data: np.ndarray) -> None:
-        assert np.allclose(data, [0, 1, 1, 1, 1]), data
+        assert np.allclose(data, two), data
         assert feeder.spin_until(lambda: feeder.diag.get("word_gate_fired", "0") != "0", 30)
-        assert feeder.events[-1].nearest_word == "stop"
+        assert feeder.events[-1].nearest_word == "two"
 
     output = _say_zero_to(_gated_model(tmp_path, fires=True), words, 11, check)
-    assert "word gates for stop" in output and "word gate 'stop' fired" in output, output
+    assert "word gates for two" in output and "word gate 'two' fired" in output, output
 
 
 def test_a_head_that_reads_the_word_network_gets_the_audio_span_each_decision(words, tmp_path):

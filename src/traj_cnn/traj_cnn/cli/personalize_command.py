@@ -44,8 +44,7 @@ stages 14 and 15): a linear gate on a second pretrained network, EfficientWord-N
 embedding (installed by `make setup`; read from its wheel, never copied), beside the
 pooled speech_embedding, fitted on the takes against the gate features of the clips the
 model learnt from and of noise and silence (``MODEL.gate.npz`` beside the model,
-``--gate-negatives``; the
-default model ships its own, and ``--write-gate-negatives NPZ --data DIR`` makes one).
+``--gate-negatives``; ``--write-gate-negatives NPZ --data DIR`` makes one).
 Its threshold passes 0.25 % of those clips' speaker-grouped cross-fitted scores. Each
 take is then left out in turn and the gate refitted: if the refitted gates pass at least
 90 % of the left-out takes, the new model is the old head *as it was* (not widened) plus
