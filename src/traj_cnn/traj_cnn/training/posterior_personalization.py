@@ -193,6 +193,11 @@ class PosteriorPersonalizeConfig:
     take_share: float = 0.2  # of each batch, drawn from the takes
     ce_weight: float = 1.0  # cross-entropy beside the trajectory MSE, as in training
     anchor_weight: float = 1e-2  # keeps a known word's row near its old one (voice fitting)
+    # share of take rows given a replay code's deviation from its own word's mean (times
+    # take_shift_scale): how another voice departs, standing in for voices ten takes lack
+    take_shift: float = 0.0
+    take_shift_scale: float = 0.5
+    relaxed_weight: float = 1.0  # loss weight of the replay's relaxed rows against the rest
     seed: int = 0
 
     def validate(self) -> None:
@@ -205,6 +210,10 @@ class PosteriorPersonalizeConfig:
             raise TrajCnnError("--take-share must be in (0, 1)")
         if self.ce_weight < 0 or self.anchor_weight < 0:
             raise TrajCnnError("the cross-entropy and anchor weights must be >= 0")
+        if not 0.0 <= self.take_shift <= 1.0 or not 0.0 < self.take_shift_scale <= 2.0:
+            raise TrajCnnError("--take-shift must be in [0, 1] and --take-shift-scale in (0, 2]")
+        if not 0.0 < self.relaxed_weight <= 10.0:
+            raise TrajCnnError("--relaxed-weight must be in (0, 10]")
 
 
 def personalize_posterior(model: PosteriorHead, old_vocabulary: Vocabulary,
@@ -214,7 +223,7 @@ def personalize_posterior(model: PosteriorHead, old_vocabulary: Vocabulary,
                           ) -> tuple[PosteriorHead, dict[str, Any]]:
     """A copy of ``model`` for ``vocabulary``; ``take_codes`` maps a word to its takes'
     codes (rows, width), every placement of every take. See the module docstring."""
-    from traj_cnn.training.personalization import vocabulary_change
+    from traj_cnn.training.personalization import shift_takes, vocabulary_change, word_deviations
 
     config = config or PosteriorPersonalizeConfig()
     config.validate()
@@ -272,25 +281,39 @@ def personalize_posterior(model: PosteriorHead, old_vocabulary: Vocabulary,
     optimiser = torch.optim.Adam(layer.parameters(), lr=config.learning_rate)
     n_takes = int(round(config.batch_size * config.take_share)) if take_words else 0
     take_labels = {w: class_targets([w], classes)[0] for w in take_words}
+    relaxed_index = classes.index(RELAXED_CLASS)
+    row_weight = np.where(replay_labels == relaxed_index, config.relaxed_weight,
+                          1.0).astype(np.float32)
+    deviations = (config.take_shift_scale * word_deviations(replay_codes, replay.words)
+                  if config.take_shift > 0 else np.zeros((0, replay_codes.shape[1])))
     losses = []
     for step in range(config.steps):
         index = rng.choice(len(replay.words), size=config.batch_size - n_takes)
         inputs, labels = [replay_codes[index]], [replay_labels[index]]
+        weights = [row_weight[index]]
         if n_takes:
             pick = rng.integers(0, len(take_words), size=n_takes)
             for k, word in enumerate(take_words):
                 count = int(np.sum(pick == k))
                 if count:
                     rows = rng.integers(0, len(take_codes[word]), size=count)
-                    inputs.append(np.asarray(take_codes[word][rows], np.float32))
+                    drawn = np.asarray(take_codes[word][rows], np.float32)
+                    if config.take_shift > 0:  # codes are ReLU outputs: keep them >= 0
+                        drawn = np.maximum(shift_takes(drawn, deviations, config.take_shift,
+                                                       rng), 0.0)
+                    inputs.append(drawn)
                     labels.append(np.full(count, take_labels[word], np.int64))
+                    weights.append(np.ones(count, np.float32))
         codes = functional.dropout(torch.from_numpy(np.concatenate(inputs)),
                                    p=model.dropout_rate, training=True)
         label_t = torch.from_numpy(np.concatenate(labels))
+        weight_t = torch.from_numpy(np.concatenate(weights))
         logits = layer(codes)
         output = torch.softmax(logits, dim=1) @ table_t
-        loss = functional.mse_loss(output, table_t[label_t])
-        total = loss + config.ce_weight * functional.cross_entropy(logits, label_t)
+        row_mse = torch.mean((output - table_t[label_t]) ** 2, dim=1)
+        row_ce = functional.cross_entropy(logits, label_t, reduction="none")
+        loss = torch.sum(weight_t * row_mse) / torch.sum(weight_t)
+        total = loss + config.ce_weight * torch.sum(weight_t * row_ce) / torch.sum(weight_t)
         if config.anchor_weight and bool(anchored.any()):
             total = total + config.anchor_weight * (
                 torch.sum((layer.weight[anchored] - start_weight[anchored]) ** 2)
