@@ -301,7 +301,7 @@ def personalise_fold(data: LoadedData, folds: np.ndarray, fold: int, word: str,
             trained = time.monotonic()
             new_model, summary = personalize_posterior(model, base_vocabulary, vocabulary,
                                                        codes, replay,
-                                                       PosteriorPersonalizeConfig())
+                                                       personalize_config(args))
             training_seconds = time.monotonic() - trained
             after = {"real": score(predict_set(new_model, normaliser, test, frames),
                                    test.words, vocabulary, word),
@@ -398,8 +398,9 @@ def write_markdown(path: pathlib.Path, record: dict[str, Any]) -> None:
         "bench's docstring. Per fold: a round-two base (`--head posterior --word-network`) "
         "that never heard the word, its code replay (`real`: the real training clips under 3 "
         "placements; `real+tts`: and the TTS training clips under 1), k takes of k "
-        "training-fold speakers, the word added at [0, 1, 1, 1, 1] with the default "
-        "`PosteriorPersonalizeConfig`; scored on the held-out fold's speakers with the node's "
+        "training-fold speakers, the word added at [0, 1, 1, 1, 1] with "
+        f"{changed_settings(record['personalize'])}; scored on the held-out fold's speakers "
+        "with the node's "
         "decision (max_distance 0.4, on_uncertain relax). Fold mean ± std (population) over "
         "folds; "
         f"folds run: {', '.join(str(f) for f in record['folds_run'])}.",
@@ -447,6 +448,30 @@ def write_markdown(path: pathlib.Path, record: dict[str, Any]) -> None:
     path.write_text("\n".join(lines).rstrip() + "\n")
 
 
+def changed_settings(config: dict) -> str:
+    """"the default `PosteriorPersonalizeConfig`", or the fields a run changed."""
+    default = dataclasses.asdict(PosteriorPersonalizeConfig())
+    changed = [f"{k}={v}" for k, v in config.items() if default.get(k) != v]
+    if not changed:
+        return "the default `PosteriorPersonalizeConfig`"
+    return f"`PosteriorPersonalizeConfig` changed by {', '.join(changed)}"
+
+
+def personalize_config(args: argparse.Namespace) -> PosteriorPersonalizeConfig:
+    """The default config with ``--set FIELD=VALUE`` applied (floats), validated."""
+    fields = {f.name for f in dataclasses.fields(PosteriorPersonalizeConfig)}
+    changes = {}
+    for item in args.set or []:
+        name, _, value = item.partition("=")
+        if name not in fields or not value:
+            raise TrajCnnError(f"--set {item}: give FIELD=VALUE, FIELD one of "
+                               f"{', '.join(sorted(fields))}")
+        changes[name] = int(value) if name in ("steps", "batch_size", "seed") else float(value)
+    config = dataclasses.replace(PosteriorPersonalizeConfig(), **changes)
+    config.validate()
+    return config
+
+
 def main() -> int:
     """Run the measurement; 0 on success, 2 for a bad argument or missing data."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -465,6 +490,9 @@ def main() -> int:
                         default=["real", "real+tts"],
                         help="what the code replay is drawn from: the real training clips "
                              "(3 placements), and also the TTS training clips (1 placement)")
+    parser.add_argument("--set", action="append", metavar="FIELD=VALUE",
+                        help="a PosteriorPersonalizeConfig field for every personalisation "
+                             "(e.g. take_shift=1.0); repeatable")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--out", type=pathlib.Path,
                         default=RESULTS / "personalize_posterior.json")
@@ -477,6 +505,11 @@ def main() -> int:
     if missing:
         print(f"missing data: {', '.join(map(str, missing))} (scripts/"
               "make_training_corpora.sh writes the TTS corpora)", file=sys.stderr)
+        return 2
+    try:
+        personalize_config(args)
+    except TrajCnnError as error:
+        print(error, file=sys.stderr)
         return 2
     started = time.monotonic()
     at_start = basic_notes()  # the commit whose product code the run imports
@@ -517,7 +550,7 @@ def main() -> int:
         "replay": {"per_word_and_placement": REPLAY_PER_WORD, "relaxed": REPLAY_RELAXED,
                    "placements": {"real": REAL_VARIANTS + 1, "tts": 1},
                    "variants": args.replays},
-        "personalize": dataclasses.asdict(PosteriorPersonalizeConfig()),
+        "personalize": dataclasses.asdict(personalize_config(args)),
         "decision": {"max_distance": MAX_DISTANCE, "on_uncertain": ON_UNCERTAIN},
         "summary": summary, "folds": rows}
     args.out.parent.mkdir(parents=True, exist_ok=True)

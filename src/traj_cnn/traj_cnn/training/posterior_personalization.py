@@ -46,7 +46,7 @@ from traj_cnn.runtime.normalisation import FeatureNormaliser
 from traj_cnn.runtime.vocabulary import Vocabulary
 
 ALIAS_PREFIX = "<relaxed:"
-MIN_REPLAY_CLIPS = 5  # a new word may come from the replay alone when it holds this many
+MIN_REPLAY_CODES = 5  # a new word may come from the replay alone with this many codes
 
 
 def relaxed_alias(word: str) -> str:
@@ -235,7 +235,7 @@ def personalize_posterior(model: PosteriorHead, old_vocabulary: Vocabulary,
     take_words = [w for w, c in take_codes.items() if len(c) and w in vocabulary]
     replay_counts = {w: sum(1 for r in replay.words if r == w) for w in vocabulary.words}
     missing = [c for c, s in zip(classes, sources, strict=True) if s is None
-               and c not in take_words and replay_counts.get(c, 0) < MIN_REPLAY_CLIPS]
+               and c not in take_words and replay_counts.get(c, 0) < MIN_REPLAY_CODES]
     if missing:
         raise TrajCnnError(
             f"new word(s) {', '.join(missing)} have no takes; record some with `speech-hand "
