@@ -32,9 +32,10 @@ ALLOWED = {
 }
 
 # What the node must never pull in: workstation code and the libraries only it uses
-# (tqdm is not here: ``import torch`` loads it, through torch.hub).
+# (tqdm is not here: ``import torch`` loads it, through torch.hub; onnxruntime is not
+# either: the default model's word network runs through it on the hand).
 NOT_ON_THE_HAND = ("traj_cnn.datasets", "traj_cnn.training", "traj_cnn.cli",
-                   "traj_cnn.peers", "matplotlib", "pocketsphinx", "onnx", "onnxruntime",
+                   "traj_cnn.peers", "matplotlib", "pocketsphinx", "onnx",
                    "resemblyzer", "openwakeword", "sklearn")
 
 
@@ -111,6 +112,7 @@ def test_the_constructed_node_has_loaded_only_the_runtime_path(tmp_path):
     assert done.returncode == 0, done.stderr[-3000:]
     modules = json.loads(done.stdout.strip().splitlines()[-1])
     assert "traj_cnn.runtime.inference" in modules and "torch" in modules
+    assert "onnxruntime" in modules  # the default model reads the word network
     loaded = [m for m in modules if any(m == bad or m.startswith(bad + ".")
                                         for bad in NOT_ON_THE_HAND)]
     assert not loaded, f"the node imported workstation code: {loaded}"
