@@ -178,3 +178,13 @@ def test_a_checkpoint_whose_aliases_are_not_relaxed_is_refused(base, tmp_path):
         save_checkpoint(tmp_path / "bad.pt", head, checkpoint.feature_config,
                         checkpoint.normaliser, checkpoint.vocabulary, {},
                         front_end=checkpoint.front_end)
+
+
+@pytest.mark.parametrize("field,value", [("take_shift", 1.5), ("take_shift_scale", 0.0),
+                                         ("relaxed_weight", 0.0), ("learning_rate", 0.0),
+                                         ("take_share", 1.0), ("steps", 0)])
+def test_bad_posterior_settings_are_refused(field, value):
+    from traj_cnn.training.posterior_personalization import PosteriorPersonalizeConfig
+
+    with pytest.raises(TrajCnnError, match="must"):
+        PosteriorPersonalizeConfig(**{field: value}).validate()

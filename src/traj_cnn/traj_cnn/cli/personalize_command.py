@@ -425,6 +425,27 @@ def _chain_gate_negatives(loaded, source: pathlib.Path, rows: dict, takes_maps: 
     return GateNegatives.join([loaded, *extra]).save(gate_path_for(model_out))
 
 
+def new_vocabulary(args: argparse.Namespace, checkpoint, model_path: pathlib.Path):
+    """(vocabulary, change) the run asks for, printed; TrajCnnError when it changes nothing
+    (both heads' runs read it the same way)."""
+    from traj_cnn.errors import TrajCnnError
+    from traj_cnn.runtime.vocabulary import Vocabulary, load_vocabulary
+    from traj_cnn.training.personalization import vocabulary_change
+
+    if args.vocabulary is None or args.out is None:
+        raise TrajCnnError("give --vocabulary YAML and --out CKPT (or --write-replay NPZ)")
+    given = load_vocabulary(args.vocabulary)
+    vocabulary = given if args.replace_vocabulary else Vocabulary(
+        {**checkpoint.vocabulary.to_dict(), **given.to_dict()})
+    change = vocabulary_change(checkpoint.vocabulary, vocabulary)
+    if change.empty:
+        raise TrajCnnError(f"{args.vocabulary} changes nothing in the model's vocabulary "
+                           f"({', '.join(checkpoint.vocabulary.words)}); give new words or new "
+                           "trajectories")
+    print(f"model {model_path}; vocabulary changes:\n{change.describe(vocabulary)}")
+    return vocabulary, change
+
+
 def run(args: argparse.Namespace) -> int:
     """Personalise and write the checkpoint; 0 on success, 1 when takes are refused,
     2 for a user error."""
@@ -444,7 +465,7 @@ def _run(args: argparse.Namespace) -> int:
 
     from traj_cnn.errors import TrajCnnError
     from traj_cnn.runtime.checkpoint import default_model_path, load_checkpoint, save_checkpoint
-    from traj_cnn.runtime.vocabulary import Vocabulary, load_vocabulary
+    from traj_cnn.runtime.vocabulary import Vocabulary
     from traj_cnn.runtime.word_gate import apply_word_gates
     from traj_cnn.training.embedding_training import predict_maps
     from traj_cnn.training.personalization import (
@@ -454,7 +475,6 @@ def _run(args: argparse.Namespace) -> int:
         personalize_head,
         replay_path_for,
         takes_replay,
-        vocabulary_change,
     )
     from traj_cnn.training.word_gate_fit import gate_path_for
 
@@ -518,17 +538,7 @@ def _run(args: argparse.Namespace) -> int:
             print(f"wrote {args.write_gate_negatives}: {len(gate_negatives.words)} clips' gate "
                   f"features ({args.write_gate_negatives.stat().st_size / 1024:.0f} KiB)")
         return 0
-    if args.vocabulary is None or args.out is None:
-        raise TrajCnnError("give --vocabulary YAML and --out CKPT (or --write-replay NPZ)")
-    given = load_vocabulary(args.vocabulary)
-    vocabulary = given if args.replace_vocabulary else Vocabulary(
-        {**checkpoint.vocabulary.to_dict(), **given.to_dict()})
-    change = vocabulary_change(checkpoint.vocabulary, vocabulary)
-    if change.empty:
-        raise TrajCnnError(f"{args.vocabulary} changes nothing in the model's vocabulary "
-                           f"({', '.join(checkpoint.vocabulary.words)}); give new words or new "
-                           "trajectories")
-    print(f"model {model_path}; vocabulary changes:\n{change.describe(vocabulary)}")
+    vocabulary, change = new_vocabulary(args, checkpoint, model_path)
     if change.added and not args.negatives:
         # a new word: hard negatives and masked takes (stage 6b), shifted takes and
         # relaxed clips weighted twice (stage 8), as the model card measured them; a

@@ -96,12 +96,17 @@ def run_posterior(args: argparse.Namespace, checkpoint: Any, model_path: pathlib
     import torch
     from tqdm import tqdm
 
-    from traj_cnn.cli.personalize_command import MIN_GOOD_TAKES, _noise_bank, _read_takes
+    from traj_cnn.cli.personalize_command import (
+        MIN_GOOD_TAKES,
+        _noise_bank,
+        _read_takes,
+        new_vocabulary,
+    )
     from traj_cnn.errors import TrajCnnError
     from traj_cnn.runtime.checkpoint import save_checkpoint
-    from traj_cnn.runtime.vocabulary import Vocabulary, load_vocabulary
+    from traj_cnn.runtime.vocabulary import Vocabulary
     from traj_cnn.runtime.word_gate import WordNetwork
-    from traj_cnn.training.personalization import embed_takes, replay_path_for, vocabulary_change
+    from traj_cnn.training.personalization import embed_takes, replay_path_for
     from traj_cnn.training.posterior_personalization import (
         CodeReplay,
         PosteriorPersonalizeConfig,
@@ -137,17 +142,7 @@ def run_posterior(args: argparse.Namespace, checkpoint: Any, model_path: pathlib
         print(f"wrote {args.write_replay}: {len(replay.words)} codes "
               f"({args.write_replay.stat().st_size / 1024:.0f} KiB on disk)")
         return 0
-    if args.vocabulary is None or args.out is None:
-        raise TrajCnnError("give --vocabulary YAML and --out CKPT (or --write-replay NPZ)")
-    given = load_vocabulary(args.vocabulary)
-    vocabulary = given if args.replace_vocabulary else Vocabulary(
-        {**checkpoint.vocabulary.to_dict(), **given.to_dict()})
-    change = vocabulary_change(checkpoint.vocabulary, vocabulary)
-    if change.empty:
-        raise TrajCnnError(f"{args.vocabulary} changes nothing in the model's vocabulary "
-                           f"({', '.join(checkpoint.vocabulary.words)}); give new words or new "
-                           "trajectories")
-    print(f"model {model_path}; vocabulary changes:\n{change.describe(vocabulary)}")
+    vocabulary, change = new_vocabulary(args, checkpoint, model_path)
     replay = (code_replay_from(checkpoint, args, network) if args.data
               else CodeReplay.load(args.replay or replay_path_for(model_path)))
     replay.check(model)
