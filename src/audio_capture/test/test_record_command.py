@@ -1,19 +1,27 @@
-"""`speech-hand record`: finding the word, the Speech Commands layout, atomic resumable takes."""
+"""`speech-hand record`: finding the word, the Speech Commands layout, atomic resumable takes,
+the model's vocabulary, everyday words apart, the level meter and the re-take key."""
 
 from __future__ import annotations
 
 import argparse
+import io
 import os
 import subprocess
 import sys
 import wave
+from pathlib import Path
 
 import numpy as np
 import pytest
 from audio_capture.record_command import (
     DEFAULT_WORDS,
+    LevelMeter,
     RecordingSession,
     add_arguments,
+    everyday_words,
+    level_warning,
+    others_folder,
+    run,
     speaker_token,
 )
 from audio_capture.utterance_trim import centred_clip, find_speech
@@ -180,8 +188,197 @@ def test_record_command_reports_a_missing_device_and_exits_1(tmp_path, fifo_micr
     assert "device 'usb-mic' not found; available: 0 'filemic'" in result.stderr
 
 
-def test_arguments_have_usable_defaults():
+def parse(*argv: str) -> argparse.Namespace:
     parser = argparse.ArgumentParser()
     add_arguments(parser)
-    args = parser.parse_args([])
+    return parser.parse_args(list(argv))
+
+
+def test_arguments_have_usable_defaults():
+    args = parse()
     assert args.words.split(",") == list(DEFAULT_WORDS) and args.takes == 5
+    assert args.others == 0 and args.others_out is None and args.model is None
+
+
+def test_everyday_words_go_beside_out_unless_others_out_is_given():
+    assert others_folder(Path("my_takes"), None) == Path("my_takes_others")
+    assert others_folder(Path("data/my_takes/"), None) == Path("data/my_takes_others")
+    assert others_folder(Path("my_takes"), Path("negatives")) == Path("negatives")
+
+
+class TtyStream(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def fake_microphone_opener(mic: FakeMicrophone, opened: list | None = None):
+    """An ``open_capture`` for ``run``: the fake's takes, fed to the meter in 20 ms blocks."""
+
+    def open_capture(device, input_rate, channels, channel_select, on_block=None):
+        if opened is not None:
+            opened.append(device)
+
+        def capture(seconds: float) -> np.ndarray:
+            audio = mic(seconds)
+            for start in range(0, audio.size, 320):
+                if on_block is not None:
+                    on_block(audio[start : start + 320])
+            return audio
+
+        return capture, lambda: True, "0 'fake' at 16000 Hz"
+
+    return open_capture
+
+
+def checkpoint_words(path) -> list[str]:
+    """The vocabulary stored in a checkpoint, read without traj_cnn's loader."""
+    import torch
+
+    return list(torch.load(path, map_location="cpu", weights_only=True)["vocabulary"])
+
+
+def test_words_all_records_the_models_vocabulary_and_others_apart(tmp_path, capsys):
+    from traj_cnn.datasets.word_lists import resembles_command
+    from traj_cnn.runtime.checkpoint import default_model_path
+
+    out = tmp_path / "my_takes"
+    args = parse("--out", str(out), "--speaker", "alice", "--words", "all", "--takes", "1",
+                 "--others", "3", "--others-takes", "2", "--no-prompt", "--pause-s", "0")
+    assert run(args, open_capture=fake_microphone_opener(FakeMicrophone())) == 0
+    vocabulary = checkpoint_words(default_model_path())
+    token = speaker_token("alice")
+    assert sorted(p.name for p in out.iterdir()) == sorted(vocabulary)
+    for word in vocabulary:
+        assert [p.name for p in (out / word).iterdir()] == [f"{token}_nohash_0.wav"]
+    others = tmp_path / "my_takes_others"
+    assert len(list(others.iterdir())) == 3
+    for folder in others.iterdir():
+        assert folder.name not in vocabulary and not resembles_command(folder.name, vocabulary)
+        assert sorted(p.name for p in folder.iterdir()) == [
+            f"{token}_nohash_0.wav", f"{token}_nohash_1.wav"]
+    stdout = capsys.readouterr().out
+    assert f"6 everyday-word takes written under {others}/<word>/" in stdout
+
+
+def test_everyday_words_are_the_same_for_a_seed_and_never_commands():
+    from traj_cnn.datasets.word_lists import resembles_command
+
+    commands = ["on", "off", "peace", "grip"]
+    drawn = everyday_words(40, 7, commands)
+    assert len(drawn) == 40 and drawn == everyday_words(40, 7, commands)  # a rerun continues
+    assert not [w for w in drawn if w in commands or resembles_command(w, commands)
+                or resembles_command(w)]
+
+
+def test_r_records_the_take_again_and_the_rejected_one_is_never_written(tmp_path):
+    mic = FakeMicrophone()
+    # Enter to record, r (record again), Enter to record, Enter (keep it).
+    answers = iter(["", "r", "", ""])
+    args = parse("--out", str(tmp_path), "--speaker", "alice", "--words", "on", "--takes", "1")
+    assert run(args, open_capture=fake_microphone_opener(mic), ask=lambda _: next(answers)) == 0
+    assert mic.calls == 2
+    files = list(tmp_path.rglob("*"))
+    assert [p.relative_to(tmp_path).as_posix() for p in files if p.is_file()] == [
+        f"on/{speaker_token('alice')}_nohash_0.wav"]
+    second = take_with_word(2.0, 0.3 + 0.2 * 2, seed=2)  # what the fake gave on its call 2
+    clip, _ = read_wav(tmp_path / "on" / f"{speaker_token('alice')}_nohash_0.wav")
+    assert np.array_equal(clip, centred_clip(second, find_speech(second, RATE), RATE))
+
+
+def test_q_stops_the_session_and_keeps_the_takes_so_far(tmp_path, capsys):
+    mic = FakeMicrophone()
+    said: list[str] = []
+    answers = iter(["", "q"])  # keep the first take, stop after the second
+    recording = RecordingSession(tmp_path, "alice", ["on", "off"], 2, mic, 2.0,
+                                 prompt=said.append, say=said.append,
+                                 ask=lambda _: next(answers))
+    written = recording.run()
+    assert recording.stopped and mic.calls == 2 and not recording.skipped
+    assert [p.relative_to(tmp_path).as_posix() for p in written] == [
+        f"on/{speaker_token('alice')}_nohash_0.wav"]
+    assert [p.name for p in tmp_path.rglob("*.wav")] == [written[0].name]
+
+
+def test_the_meter_runs_only_on_a_terminal_and_each_take_reports_its_peak(tmp_path):
+    for stream, live in ((TtyStream(), True), (io.StringIO(), False)):
+        said: list[str] = []
+        meter = LevelMeter(stream)
+        capture, _, _ = fake_microphone_opener(FakeMicrophone())("", 0, 1, -1, meter.update)
+        RecordingSession(tmp_path / str(live), "alice", ["on"], 1, capture, 2.0,
+                         prompt=said.append, say=said.append, meter=meter).run()
+        drawn = stream.getvalue()
+        if live:
+            assert drawn.count("\r") > 50 and "dBFS" in drawn and "level |" in drawn
+            assert "\n" not in drawn and drawn.endswith("\r")  # one line, cleared at the end
+        else:
+            assert drawn == ""
+        peaks = [float(s.split()[1]) for s in said if s.startswith("  peak ")]
+        assert len(peaks) == 1 and -10.0 < peaks[0] < -8.0  # the -12 dBFS RMS tone's peak
+
+
+def test_quiet_and_clipped_takes_are_warned_at_personalizes_levels(tmp_path):
+    t = np.arange(RATE) / RATE
+    tone = np.sin(2 * np.pi * 440 * t)
+    assert level_warning(np.round(tone * 32768 * 10 ** (-12 / 20)).astype(np.int16)) is None
+    quiet = level_warning(np.round(tone * 32768 * 10 ** (-35 / 20)).astype(np.int16))
+    assert quiet is not None and quiet.startswith("too quiet: peak -35 dBFS")
+    clipped = np.clip(np.round(tone * 40000), -32768, 32767).astype(np.int16)
+    assert (level_warning(clipped) or "").startswith("clipped:")
+    said: list[str] = []
+
+    def loud(seconds: float) -> np.ndarray:
+        return np.clip(take_with_word(seconds, 0.7).astype(np.int32) * 8, -32768, 32767
+                       ).astype(np.int16)
+
+    RecordingSession(tmp_path, "alice", ["on"], 1, loud, 2.0, prompt=said.append,
+                     say=said.append).run()
+    assert [s for s in said if s.startswith("  warning: clipped:")]
+
+
+def test_the_level_thresholds_are_personalizes():
+    from traj_cnn.training import personalization
+
+    from audio_capture import record_command
+
+    for name in ("QUIET_PEAK_DBFS", "CLIPPED_LEVEL", "CLIPPED_FRACTION"):
+        assert getattr(record_command, name) == getattr(personalization, name), name
+
+
+def test_record_imports_neither_torch_nor_traj_cnn():
+    code = ("import sys, audio_capture.record_command\n"
+            "sys.exit(' '.join(m for m in ('torch', 'traj_cnn') if m in sys.modules) or None)")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                            timeout=60)
+    assert result.returncode == 0, result.stderr
+
+
+@pytest.mark.parametrize("argv", [
+    ("--others", "-1"),
+    ("--others", "2", "--others-takes", "0"),
+    ("--words", "all", "--model", "missing.pt"),
+    ("--model", "other.pt"),
+    ("--others", "2", "--others-out", "OUT/_others"),
+    ("--words", "on,Off!"),
+])
+def test_a_bad_value_is_one_line_and_exit_2(tmp_path, capsys, argv):
+    opened: list = []
+    argv = tuple(a.replace("OUT", str(tmp_path)).replace("missing.pt", str(tmp_path / "m.pt"))
+                 for a in argv)
+    args = parse("--out", str(tmp_path), "--speaker", "alice", *argv)
+    assert run(args, open_capture=fake_microphone_opener(FakeMicrophone(), opened)) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("speech-hand record: ") and err.count("\n") == 1, err
+    assert not opened  # refused before the microphone is opened
+    if "--model" in argv and "all" in argv:
+        assert "m.pt does not exist" in err
+
+
+def test_words_all_without_traj_cnn_is_one_line_and_exit_2(tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "traj_cnn.errors", None)  # import fails, as when absent
+    monkeypatch.setitem(sys.modules, "traj_cnn.datasets.word_lists", None)
+    for option, named in ((("--words", "all"), "--words all"), (("--others", "2"), "--others")):
+        args = parse("--out", str(tmp_path), "--speaker", "alice", *option)
+        assert run(args, open_capture=fake_microphone_opener(FakeMicrophone())) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"speech-hand record: {named} needs traj_cnn"), err
+        assert err.count("\n") == 1
