@@ -24,6 +24,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "record": ("audio_capture.record_command", "record your own training words"),
     "personalize": ("traj_cnn.cli.personalize_command",
                     "add a word from takes, or new trajectories"),
+    "adapt": ("traj_cnn.cli.adapt_command", "fit the model's words to your voice from takes"),
     "enroll": ("traj_cnn.cli.enroll_command", "enroll your voice for the speaker gate"),
     "bench": ("hand_bringup.bench_command", "run a benchmark of bench/ (accuracy, latency, ...)"),
     "plot": ("hand_sim.plot_command", "plot a recorded run: setpoints vs positions, the hand"),
@@ -32,7 +33,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "node": ("hand_bringup.node_command", "node list|info, like `ros2 node`"),
     "param": ("hand_bringup.param_command",
               "param list|get|set|describe|dump|load|delete, like `ros2 param`"),
-    "bag": ("hand_bringup.bag_command", "bag record|play|info (rosbag2, MCAP), like `ros2 bag`"),
+    "bag": ("hand_bringup.bag_command",
+            "bag record|play|info|reindex (rosbag2, MCAP), like `ros2 bag`"),
     "view": ("hand_bringup.view_command", "live view in Foxglove: topics, URDF, TF (WebSocket)"),
 }
 

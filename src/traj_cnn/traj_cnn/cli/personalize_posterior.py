@@ -89,6 +89,22 @@ def take_codes(checkpoint: Any, takes: Any, network: Any) -> dict:
     return out
 
 
+def share_right(head: Any, rows: Any, words: list, vocabulary: Any) -> float:
+    """Share of code rows whose trajectory is within 0.25 of their word's on every finger
+    (a word outside ``vocabulary`` is right when relaxed)."""
+    import numpy as np
+    import torch
+
+    if not words:
+        return float("nan")
+    with torch.inference_mode():
+        logits = head.logits_layer(torch.from_numpy(np.asarray(rows, np.float32)))
+        out = (torch.softmax(logits, dim=1) @ head.table).numpy()
+    target = np.stack([vocabulary.trajectory(w) if w in vocabulary else np.zeros(5)
+                       for w in words])
+    return float(np.mean(np.all(np.abs(out - target) <= 0.25, axis=1)))
+
+
 def run_posterior(args: argparse.Namespace, checkpoint: Any, model_path: pathlib.Path,
                   variants: int, started: float) -> int:
     """The posterior branch of ``personalize_command._run`` (same exit codes)."""
@@ -104,7 +120,6 @@ def run_posterior(args: argparse.Namespace, checkpoint: Any, model_path: pathlib
     )
     from traj_cnn.errors import TrajCnnError
     from traj_cnn.runtime.checkpoint import save_checkpoint
-    from traj_cnn.runtime.vocabulary import Vocabulary
     from traj_cnn.runtime.word_gate import WordNetwork
     from traj_cnn.training.personalization import embed_takes, replay_path_for
     from traj_cnn.training.posterior_personalization import (
@@ -189,29 +204,19 @@ def run_posterior(args: argparse.Namespace, checkpoint: Any, model_path: pathlib
                                                config, bar.update)
     bar.close()
 
-    def right(head: Any, rows: np.ndarray, words: list, vocab: Vocabulary) -> float:
-        """Share of rows whose trajectory is within 0.25 of the word's on every finger."""
-        if not words:
-            return float("nan")
-        with torch.inference_mode():
-            logits = head.logits_layer(torch.from_numpy(np.asarray(rows, np.float32)))
-            out = (torch.softmax(logits, dim=1) @ head.table).numpy()
-        target = np.stack([vocab.trajectory(w) if w in vocab else np.zeros(5) for w in words])
-        return float(np.mean(np.all(np.abs(out - target) <= 0.25, axis=1)))
-
     lines = []
     for word, rows in codes.items():
         clean = rows[:len(rows) // (variants + 1)]  # the evaluation placements come first
         said = [word] * len(clean)
         lines.append(f"  takes of {word!r}: {len(clean)} used, right "
-                     f"{right(model, clean, said, vocabulary):.0%} before, "
-                     f"{right(new_model, clean, said, vocabulary):.0%} after")
+                     f"{share_right(model, clean, said, vocabulary):.0%} before, "
+                     f"{share_right(new_model, clean, said, vocabulary):.0%} after")
     kept = [i for i, w in enumerate(replay.words) if w not in change.changed + change.added]
     kept_words = [replay.words[i] for i in kept]
     kept_codes = np.asarray(replay.codes[kept], np.float32)
     lines.append(f"  replay of unchanged words: right "
-                 f"{right(model, kept_codes, kept_words, vocabulary):.0%} before, "
-                 f"{right(new_model, kept_codes, kept_words, vocabulary):.0%} after")
+                 f"{share_right(model, kept_codes, kept_words, vocabulary):.0%} before, "
+                 f"{share_right(new_model, kept_codes, kept_words, vocabulary):.0%} after")
     print("\n".join(lines))
     metrics = dict(checkpoint.metrics)
     metrics["personalization"] = {**summary, "from_model": str(model_path),

@@ -281,3 +281,14 @@ def load_checkpoint(path: str | os.PathLike[str]) -> Checkpoint:
     model.eval()
     return Checkpoint(model, feature_config, normaliser, vocabulary,
                       dict(payload.get("metrics") or {}), source, front_end, gates, sha256)
+
+
+def describe_adaptations(metrics: dict[str, Any]) -> list[str]:
+    """One line per adaptation a checkpoint's metrics record (oldest first)."""
+    lines = []
+    for entry in metrics.get("adaptations") or []:
+        takes = entry.get("takes") or {}
+        lines.append(f"adapted to {entry.get('user', '?')} on {entry.get('when', '?')}: "
+                     f"{sum(takes.values())} takes of {', '.join(takes) or 'no word'}, "
+                     f"{entry.get('others', 0)} of other words")
+    return lines
