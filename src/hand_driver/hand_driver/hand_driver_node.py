@@ -24,23 +24,46 @@ Safety (the watchdog rules):
   ``source_lost_hold_s`` (default 2 s) and then relax, until a new trajectory arrives;
 - every command is checked finite and clamped to [-1, 1] before it is written.
 
+Who may move the hand (DDS here is unauthenticated: any process on the domain can
+publish ``/hand/trajectory``):
+- every publisher on ``/hand/trajectory`` is logged once when it appears (node name and
+  namespace from the graph, and whether ``accept_from`` accepts it) and when it goes;
+  ``/diagnostics`` carries how many there are now and their nodes
+  (``trajectory_publishers``, ``trajectory_publisher_nodes``) and the counters
+  ``trajectory_publishers_appeared`` / ``_gone``. The graph is read every 0.5 s;
+- ``accept_from`` (default ``['*']``: anyone, so a manual ``topic pub`` works) names the
+  nodes whose trajectories are used, e.g. ``[traj_cnn]``. Each message's publisher GID
+  (taken with :class:`~hand_driver.sender_subscription.SenderSubscription`, as rclpy
+  drops it) is mapped to its node by the graph, read again when the GID is new; a
+  trajectory from any other node, or from one not in the graph yet, is refused: the
+  target, the source's liveness and the hand stay as they were, ``trajectories_refused``
+  counts it and a warning (at most one a second) names the sender. Node names are
+  self-declared, so this prevents accidents on a shared domain, not attacks (SROS2 is
+  for those; see the README);
+- with names, the source of the lost-source rule is the accepted publishers only: it
+  has left the graph when none of them is in it, and since a liveliness event does not
+  say whose lease it is, a missed lease of any trajectory publisher counts as the
+  source lost (the safe side) and only a regain with no lease missing ends that; a
+  foreign publisher, alive or talking, never keeps the hand from relaxing.
+
 Also publishes ``/hand/controller_state`` (hand_msgs/FingerControllerState: trajectory,
 setpoint, measurement, error, output per finger) for tuning, and status on
 ``/diagnostics``.
 
 Parameters: every one is declared with its range or choices (``ros2 param describe``);
 a bad start value is one FATAL line and exit status 2. Gains, limits, the setpoint
-profile, the timeouts and the emulated faults are live: a run-time set is validated
-as a whole configuration (the same ``control_settings`` as at start) and then applied
-bumplessly, or refused with the reason; everything else is read-only.
+profile, the timeouts, ``accept_from`` and the emulated faults are live: a run-time set
+is validated as a whole configuration (the same ``validate_settings`` as at start) and
+then applied bumplessly, or refused with the reason; everything else is read-only.
 
 Threads: the control loop runs in its own thread on absolute deadlines; the executor
 serves the inputs, parameters and diagnostics, so neither delays the other.
 
 QoS: trajectory data comes from a RELIABLE KEEP_LAST 10 subscription that every
-publisher matches (``ros2 topic pub`` included); a second, best-effort subscription
-requests a 1 s liveliness lease only to watch the publishers that offer one (traj_cnn),
-so a SIGKILLed traj_cnn is still noticed within about a second. A lease-less publisher
+publisher matches (``ros2 topic pub`` included), the one that reports each message's
+publisher; a second, best-effort subscription requests a 1 s liveliness lease only to
+watch the publishers that offer one (traj_cnn), so a SIGKILLed traj_cnn is still
+noticed within about a second. A lease-less publisher
 logs once that this watcher requests an incompatible QoS: its data still arrives.
 Motor command and joint states RELIABLE with small depth (only the newest sample
 matters to a control loop; standard tools subscribe reliable).
@@ -49,6 +72,7 @@ matters to a control loop; standard tools subscribe reliable).
 from __future__ import annotations
 
 import math
+import re
 import threading
 import time
 from typing import Any
@@ -75,6 +99,7 @@ from std_msgs.msg import Float32MultiArray
 from hand_driver.errors import HandDriverError
 from hand_driver.fingers import FINGER_NAMES
 from hand_driver.pid import DEFAULT_GAINS, HandPid, PidGains, gains_from_mapping
+from hand_driver.sender_subscription import SenderSubscription
 from hand_driver.setpoint_profile import HandSetpointProfile, ProfileLimits
 
 # Data comes from a subscription every publisher matches (the default QoS of
@@ -94,6 +119,12 @@ GAIN_RANGES = {"p": (0.0, 1000.0), "i": (0.0, 1000.0), "d": (0.0, 100.0),
 ANTIWINDUP = ("back_calculation", "clamping", "none")
 RELAX = [0.0] * 5
 NO_MEASUREMENT_WARN_S = 3.0
+TRAJECTORY_TOPIC = "/hand/trajectory"
+ANYONE = "*"
+# A ROS node name, optionally behind namespaces: /traj_cnn, traj_cnn, /left/traj_cnn.
+NODE_NAME = re.compile(r"/?([A-Za-z_][A-Za-z0-9_]*/)*[A-Za-z_][A-Za-z0-9_]*")
+# What the graph says of an endpoint whose node's discovery data has not arrived yet.
+UNKNOWN_NODE = ("_NODE_NAME_UNKNOWN_", "_NODE_NAMESPACE_UNKNOWN_")
 
 
 def _parameters() -> dict[str, Param]:
@@ -119,6 +150,12 @@ def _parameters() -> dict[str, Param]:
             8.0, "setpoint acceleration limit (0 = rate limiter only)", (0.0, 100000.0),
             live=True),
         "diagnostics_period_s": Param(1.0, "diagnostics period", (0.05, 3600.0)),
+        "accept_from": Param(
+            [ANYONE], "nodes whose trajectories may move the hand: ['*'] = any publisher, or "
+            "node names (/traj_cnn, or traj_cnn relative to the driver's namespace); a "
+            "trajectory from any other node is refused, logged and counted "
+            "(trajectories_refused). Names are self-declared: this stops an accident on a "
+            "shared domain, not an attacker", live=True),
         "board_file": Param("", "i2c: board description YAML; '' = the installed example "
                                 "config/board_example.yaml"),
         "i2c_bus": Param("real", "i2c: 'real' (/dev/i2c-N via smbus2) or 'emulated' "
@@ -161,6 +198,40 @@ def valid_trajectory(values: list[float]) -> str | None:
     return None
 
 
+def accept_from_problem(names: list[str] | None) -> str | None:
+    """Why ``names`` is not an ``accept_from`` value (None when it is one)."""
+    example = "e.g. -p accept_from:=[traj_cnn], or ['*'] for anyone"
+    if not names:
+        return f"accept_from is empty, so no node could move the hand ({example})"
+    if ANYONE in names and len(names) > 1:
+        return (f"accept_from {names}: '*' (anyone) cannot be mixed with node names; "
+                "give either ['*'] or only names")
+    for name in names:
+        if name != ANYONE and not NODE_NAME.fullmatch(name):
+            return (f"accept_from: {name!r} is not a node name (letters, digits and _, not "
+                    f"starting with a digit, optionally /namespace/ before it; {example})")
+    return None
+
+
+def accepted_nodes(names: list[str], namespace: str) -> frozenset[str] | None:
+    """The fully qualified node names of a valid ``accept_from`` (None = anyone).
+
+    A plain name is relative to ``namespace`` (the driver's), as ROS resolves names.
+    """
+    if names == [ANYONE]:
+        return None
+    prefix = namespace.rstrip("/") + "/"
+    return frozenset(n if n.startswith("/") else prefix + n for n in names)
+
+
+def validate_settings(cfg: dict[str, Any]) -> None:
+    """HandDriverError for a configuration the node cannot run with, at start or live."""
+    control_settings(cfg)
+    problem = accept_from_problem(cfg["accept_from"])
+    if problem:
+        raise HandDriverError(problem)
+
+
 def control_settings(cfg: dict[str, Any]) -> tuple[list[tuple[float, float]],
                                                     dict[str, PidGains], ProfileLimits]:
     """Limits, per-finger gains and profile limits of a configuration (or HandDriverError).
@@ -193,6 +264,7 @@ class HandDriverNode(Node):
     def __init__(self, **kwargs: Any) -> None:
         super().__init__("hand_driver", **kwargs)
         cfg = declare_all(self, PARAMETERS)
+        validate_settings(cfg)
         self.cfg = cfg
         self.backend = cfg["backend"]
         self.rate_hz = cfg["rate_hz"]
@@ -213,10 +285,17 @@ class HandDriverNode(Node):
         self.source_lost_since: float | None = None
         self.source_seen = False
         self.source_relaxed = False
+        self.source_lost_by = ""  # "graph" or "liveliness": what may end the loss
         self.last_output = list(RELAX)
         self.counters = {k: 0 for k in (
-            "trajectories", "rejected_trajectories", "safe_state_entries", "cycles",
-            "i2c_failed_cycles", "source_lost_events", "late_cycles", "callback_errors")}
+            "trajectories", "rejected_trajectories", "trajectories_refused",
+            "trajectory_publishers_appeared", "trajectory_publishers_gone",
+            "safe_state_entries", "cycles", "i2c_failed_cycles", "source_lost_events",
+            "late_cycles", "callback_errors")}
+        # who may move the hand: None = anyone, else fully qualified node names
+        self.accepted = accepted_nodes(cfg["accept_from"], self.get_namespace())
+        # every publisher on /hand/trajectory by GID: its node ('' while undiscovered)
+        self.trajectory_publishers: dict[bytes, str] = {}
         self._entered_safe = True
         self._deferred = False
         self._log = Throttle(1.0)
@@ -239,21 +318,23 @@ class HandDriverNode(Node):
         self.state_pub = self.create_publisher(
             FingerControllerState, "/hand/controller_state", 10)
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.create_subscription(Float32MultiArray, "/hand/trajectory",
-                                 self._guard(self.on_trajectory), TRAJECTORY_QOS)
+        # rclpy's own subscription does not say who sent a message; this one does
+        self.trajectory_sub = SenderSubscription(
+            self, Float32MultiArray, TRAJECTORY_TOPIC, TRAJECTORY_QOS,
+            self._guard(self.on_trajectory), wrap=self._guard)
         self.create_subscription(
-            Float32MultiArray, "/hand/trajectory", lambda _msg: None, LIVELINESS_WATCH_QOS,
+            Float32MultiArray, TRAJECTORY_TOPIC, lambda _msg: None, LIVELINESS_WATCH_QOS,
             event_callbacks=SubscriptionEventCallbacks(
                 liveliness=self._guard(self.on_liveliness),
                 incompatible_qos=lambda _info: None))  # a lease-less publisher: data only
-        self.live = LiveParameters(self, PARAMETERS, cfg, control_settings, self._apply_params,
+        self.live = LiveParameters(self, PARAMETERS, cfg, validate_settings, self._apply_params,
                                    (HandDriverError,))
         self._last_cycle = time.monotonic()
         self._start = self._last_cycle
         self.create_timer(cfg["diagnostics_period_s"], self._guard(self.publish_diagnostics))
         # Graph queries can be slow during discovery (a peer was just killed): they run
         # here in the executor, never in the control thread.
-        self.create_timer(0.5, self._guard(self.check_source_in_graph))
+        self.create_timer(0.5, self._guard(self.watch_trajectory_publishers))
         self._stop = threading.Event()
         self._loop = threading.Thread(target=self._control_loop, name="control", daemon=True)
         self.get_logger().info(f"backend {self.backend}, {self.rate_hz:.0f} Hz control loop "
@@ -264,8 +345,12 @@ class HandDriverNode(Node):
         return guarded(self, callback, self.counters)
 
     def _apply_params(self, cfg: dict[str, Any], changed: set[str]) -> None:
-        """Use an accepted run-time configuration (validated by ``control_settings``)."""
+        """Use an accepted run-time configuration (validated by ``validate_settings``)."""
         limits, gains, profile_limits = control_settings(cfg)
+        if "accept_from" in changed:
+            self.accepted = accepted_nodes(cfg["accept_from"], self.get_namespace())
+            for node in filter(None, self.trajectory_publishers.values()):
+                self.get_logger().info(f"trajectory publisher {self._describe(node)}")
         with self.lock:
             self.limits = limits
             self.measurement_timeout_s = cfg["measurement_timeout_s"]
@@ -302,8 +387,20 @@ class HandDriverNode(Node):
         self.get_logger().info(f"I2C boards from {board_file} on bus {board.bus} ({bus_kind})")
 
     # --- inputs (executor thread) -----------------------------------------------------
-    def on_trajectory(self, msg: Float32MultiArray) -> None:
-        """Accept a valid trajectory as the new target."""
+    def on_trajectory(self, msg: Float32MultiArray, publisher_gid: bytes | None) -> None:
+        """Accept a valid trajectory from an accepted publisher as the new target.
+
+        A refused one changes nothing: not the target, not the source's liveness.
+        """
+        refusal = self._refusal(publisher_gid)
+        if refusal:
+            self.counters["trajectories_refused"] += 1
+            if self._log.ready("refused"):
+                self.get_logger().warn(
+                    f"refused trajectory from {refusal}: accept_from is "
+                    f"{sorted(self.accepted or [])} ({self.counters['trajectories_refused']}"
+                    " refused so far)")
+            return
         values = [float(v) for v in msg.data]
         problem = valid_trajectory(values)
         if problem:
@@ -319,25 +416,98 @@ class HandDriverNode(Node):
             self.source_lost_since = None
             self.source_relaxed = False
 
+    def _refusal(self, gid: bytes | None) -> str:
+        """Who sent a trajectory that accept_from refuses ('' when it is accepted).
+
+        A GID not in the map is a publisher that has just appeared: the graph is read
+        again before deciding, and a sender still unknown then is refused.
+        """
+        if self.accepted is None:
+            return ""
+        if gid is None:
+            return "a publisher this rmw does not identify"
+        if not self.trajectory_publishers.get(gid):
+            self.refresh_trajectory_publishers()
+        node = self.trajectory_publishers.get(gid)
+        if not node:
+            return "a publisher not (yet) in the graph"
+        return "" if node in self.accepted else node
+
     def on_liveliness(self, info) -> None:
-        """A trajectory publisher that offers a liveliness lease lost (or regained) it."""
+        """A trajectory publisher that offers a liveliness lease lost (or regained) it.
+
+        The event does not say which publisher. With ``accept_from`` ['*'] every
+        publisher is the source: none alive is the loss, any alive ends it. With names, a
+        foreign publisher must not keep the hand from relaxing, so any lease missed counts
+        as the source lost (the safe side), and only a regain that leaves none missing
+        ends a loss that liveliness started.
+        """
         with self.lock:
-            if info.alive_count == 0 and self.source_seen and self.source_lost_since is None:
-                self._source_lost("lost liveliness")
-            elif info.alive_count > 0:
+            if self.accepted is None:
+                if info.alive_count == 0 and self.source_seen and \
+                        self.source_lost_since is None:
+                    self._source_lost("lost liveliness", "liveliness")
+                elif info.alive_count > 0:
+                    self.source_lost_since = None
+                return
+            if info.alive_count == 0 or info.not_alive_count > 0:
+                if self.source_seen and self.source_lost_since is None:
+                    self._source_lost("lost liveliness" if info.alive_count == 0 else
+                                      "may have lost liveliness (a trajectory publisher "
+                                      "missed its lease; the event does not say which)",
+                                      "liveliness")
+            elif info.not_alive_count_change < 0 < info.alive_count_change and \
+                    self.source_lost_by == "liveliness":
                 self.source_lost_since = None
 
-    def check_source_in_graph(self) -> None:
-        """The trajectory source left the graph (closed, or its participant expired)."""
+    def watch_trajectory_publishers(self) -> None:
+        """Follow the trajectory publishers; the source left the graph (closed, or its
+        participant expired): with accept_from names, the source is an accepted one."""
+        self.refresh_trajectory_publishers()
         if not self.source_seen or self.source_lost_since is not None:
             return
-        if self.count_publishers("/hand/trajectory") == 0:
+        nodes = self.trajectory_publishers.values()
+        present = len(self.trajectory_publishers) if self.accepted is None else \
+            sum(1 for node in nodes if node in self.accepted)
+        if present == 0:
             with self.lock:
                 if self.source_lost_since is None:
-                    self._source_lost("left the graph")
+                    self._source_lost("left the graph", "graph")
 
-    def _source_lost(self, why: str) -> None:
+    def refresh_trajectory_publishers(self) -> None:
+        """Read the trajectory publishers from the graph; log each one that comes or goes.
+
+        An endpoint can show up before its node's name does (discovery): it is counted at
+        once and logged as appeared when its node is known.
+        """
+        now: dict[bytes, str] = {}
+        for info in self.get_publishers_info_by_topic(TRAJECTORY_TOPIC):
+            known = (info.node_name, info.node_namespace) != UNKNOWN_NODE
+            namespace = info.node_namespace.rstrip("/")
+            now[bytes(info.endpoint_gid)] = f"{namespace}/{info.node_name}" if known else ""
+        before = self.trajectory_publishers
+        self.trajectory_publishers = now
+        for gid, node in now.items():
+            if gid not in before:
+                self.counters["trajectory_publishers_appeared"] += 1
+            if node and not before.get(gid):
+                self.get_logger().info(f"trajectory publisher appeared: "
+                                       f"{self._describe(node)}; {len(now)} now")
+        for gid, node in before.items():
+            if gid not in now:
+                self.counters["trajectory_publishers_gone"] += 1
+                who = node or f"{_short(gid)} (its node never discovered)"
+                self.get_logger().info(f"trajectory publisher gone: {who}; {len(now)} now")
+
+    def _describe(self, node: str) -> str:
+        if self.accepted is None:
+            return f"{node} (accepted: accept_from is ['*'])"
+        verdict = "accepted" if node in self.accepted else "REFUSED: not in accept_from"
+        return f"{node} ({verdict})"
+
+    def _source_lost(self, why: str, by: str) -> None:
         self.source_lost_since = time.monotonic()
+        self.source_lost_by = by
         self.counters["source_lost_events"] += 1
         self.get_logger().warn(
             f"trajectory source {why}: holding for {self.source_lost_hold_s} s, then relaxing")
@@ -580,6 +750,10 @@ class HandDriverNode(Node):
             status.message = "control active"
         values = {k: str(v) for k, v in self.counters.items()}
         values["safe_state"] = str(self._entered_safe)
+        values["trajectory_publishers"] = str(len(self.trajectory_publishers))
+        values["trajectory_publisher_nodes"] = ", ".join(
+            sorted(node or _short(gid) for gid, node in self.trajectory_publishers.items()))
+        values["accept_from"] = ", ".join(sorted(self.accepted)) if self.accepted else ANYONE
         if self.boards is not None:
             with self.lock:
                 health = self.boards.health()
@@ -593,12 +767,23 @@ class HandDriverNode(Node):
         array.status = [status]
         self.diag_pub.publish(array)
 
+    def destroy_node(self) -> None:
+        """Destroy the trajectory subscription (not one of rclpy's), then the node."""
+        if getattr(self, "trajectory_sub", None) is not None:
+            self.trajectory_sub.destroy()
+            self.trajectory_sub = None
+        super().destroy_node()
+
     def relax_now(self) -> None:
         """Best effort on shutdown: leave the actuators at the relax command."""
         try:
             self._apply(list(RELAX))
         except Exception:  # noqa: BLE001 - shutting down; nothing better to do
             pass
+
+
+def _short(gid: bytes) -> str:
+    return "publisher " + gid.hex()[:12]
 
 
 def main(args: list[str] | None = None) -> None:

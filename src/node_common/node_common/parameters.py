@@ -127,6 +127,9 @@ def declare_all(node: Node, specs: Mapping[str, Param]) -> dict[str, Any]:
                 f"parameter {name}: {why}; allowed: "
                 f"{spec.constraint() or type(default).__name__} (e.g. -p {name}:="
                 f"{_example(default)})") from None
+        if value is None:  # `-p name:=[]`: rcl reads an empty list as no value at all
+            raise ParameterError(f"parameter {name}: no value (an empty list reads as none);"
+                                 f" e.g. -p {name}:={_example(default)}")
         problem = spec.problem(value)
         if problem:
             raise ParameterError(f"parameter {name}: {problem} (e.g. -p {name}:="
