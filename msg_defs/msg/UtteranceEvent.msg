@@ -20,7 +20,8 @@ float32[] published
 string nearest_word
 float32 nearest_distance
 # "command" | "uncertain_relaxed" | "uncertain_ignored" | "speaker_rejected_relaxed" |
-# "speaker_rejected_ignored"
+# "speaker_rejected_ignored" | "stale_dropped" (later than max_decision_age_s after the
+# speech ended: nothing published)
 string decision
 # Speaker gate: cosine similarity to the enrolled profile (raw), and the AS-norm score
 # against the shipped cohort (cohort standard deviations) that the threshold is compared

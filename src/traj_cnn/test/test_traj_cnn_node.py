@@ -95,11 +95,12 @@ class Feeder:
                 self.diag = {kv.key: kv.value for kv in s.values}
                 self.level = s.level
 
-    def chunk(self, samples, rate=RATE, channels=1, seq=None) -> AudioChunk:
+    def chunk(self, samples, rate=RATE, channels=1, seq=None, age_s=0.0) -> AudioChunk:
         msg = AudioChunk()
-        # like a microphone: the chunk's first sample was captured one chunk ago
+        # like a microphone: the chunk's first sample was captured one chunk ago (and
+        # ``age_s`` earlier: a chunk that waited in a stalled subscriber's queue)
         duration_ns = int(1e9 * (len(samples) // max(1, channels)) / max(1, rate))
-        now_ns = self.node.get_clock().now().nanoseconds - duration_ns
+        now_ns = self.node.get_clock().now().nanoseconds - duration_ns - int(age_s * 1e9)
         msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(now_ns, 1_000_000_000)
         msg.seq = self.seq if seq is None else seq
         msg.sample_rate = rate
@@ -107,12 +108,12 @@ class Feeder:
         msg.samples = np.asarray(samples, dtype=np.int16)
         return msg
 
-    def stream(self, samples: np.ndarray, rate=RATE, realtime=True):
+    def stream(self, samples: np.ndarray, rate=RATE, realtime=True, age_s=0.0):
         """Publish ``samples`` as 100 ms chunks, paced like a microphone."""
         n = rate // 10
         start = time.monotonic()
         for k, i in enumerate(range(0, samples.size, n)):
-            self.pub.publish(self.chunk(samples[i:i + n], rate))
+            self.pub.publish(self.chunk(samples[i:i + n], rate, age_s=age_s))
             self.seq += 1
             if realtime:
                 while time.monotonic() < start + (k + 1) * 0.1:
@@ -425,7 +426,8 @@ def test_each_kind_of_rejection_is_logged_and_the_warning_clears(words):
 
 @pytest.mark.parametrize("setting", ["on_uncertain:=explode", "on_wrong_rate:=rejct",
                                      "max_distance:=-1.0", "diagnostics_period_s:=0.0",
-                                     "mode:=bogus", "vad_end_db:=30.0"])
+                                     "mode:=bogus", "vad_end_db:=30.0",
+                                     "max_decision_age_s:=0.2"])
 def test_a_bad_start_value_is_one_fatal_line_and_exit_2(setting):
     proc = start_node(setting)
     try:
@@ -631,3 +633,61 @@ def test_a_head_that_reads_the_word_network_gets_the_audio_span_each_decision(wo
     output = _say_zero_to(model, words, 12, check)
     assert "the head reads the word network" in output, output
     assert "Traceback" not in output
+
+
+# --- issue 40: a stalled node must not act on old words ----------------------------------
+
+def test_audio_older_than_max_decision_age_is_skipped_not_replayed(words):
+    """A word that waited 3 s in the queue (the node was stopped) never moves the hand;
+    the next word said in real time does."""
+    proc, feeder = started()
+    try:
+        rng = np.random.default_rng(9)
+        feeder.stream(quiet(0.5, rng))
+        stale = np.concatenate([with_noise(words["zero"], rng), quiet(1.5, rng)])
+        feeder.stream(stale, realtime=False, age_s=3.0)
+        n_stale = -(-stale.size // (RATE // 10))
+        assert feeder.spin_until(
+            lambda: int(feeder.diag.get("stale_chunks_skipped", "0")) >= n_stale, 30), \
+            feeder.diag
+        feeder.stream(np.concatenate([quiet(0.5, rng), with_noise(words["one"], rng),
+                                      quiet(1.5, rng)]))
+        assert feeder.spin_until(lambda: len(feeder.trajs) >= 1, 30), "no trajectory"
+        # chunks are handled in order: a replayed "zero" would have come first
+        assert feeder.events[0].nearest_word == "one", [e.nearest_word for e in feeder.events]
+        assert len(feeder.trajs) == 1 and feeder.trajs[0][1].data[1] < 0.5  # index open
+        assert feeder.diag["seq_gaps"] == "0"
+    finally:
+        log = finish(proc, feeder)
+    assert "skipping it, not replaying it" in log and "skipped " in log, log
+
+
+def test_a_decision_later_than_max_decision_age_is_dropped_and_the_limit_is_live(words):
+    """Every decision waits the hangover after speech ends, so a limit 1 ms above it
+    drops each one (published nothing, said on the event and counted); raised at run
+    time, the same word moves the hand again."""
+    from node_common.testing import set_remote
+    from rclpy.parameter_client import AsyncParameterClient
+
+    proc, feeder = started("vad_hangover_ms:=250.0", "max_decision_age_s:=0.251")
+    try:
+        rng = np.random.default_rng(10)
+        said = np.concatenate([quiet(0.5, rng), with_noise(words["zero"], rng),
+                               quiet(1.5, rng)])
+        feeder.stream(said)
+        assert feeder.spin_until(lambda: len(feeder.events) >= 1, 30), "no decision"
+        assert feeder.events[0].decision == "stale_dropped", feeder.events[0].decision
+        assert list(feeder.events[0].published) == []
+        assert feeder.spin_until(lambda: feeder.diag.get("stale_decisions") == "1", 15)
+        client = AsyncParameterClient(feeder.node, "traj_cnn")
+        assert client.wait_for_services(30)
+        refused = set_remote(feeder.node, client, "max_decision_age_s", 0.2)
+        assert not refused.successful and "vad_hangover_ms" in refused.reason
+        assert set_remote(feeder.node, client, "max_decision_age_s", 5.0).successful
+        feeder.stream(said)
+        assert feeder.spin_until(lambda: len(feeder.trajs) >= 1, 30), "no trajectory"
+        assert feeder.trajs[0][1].data[1] > 0.5  # "zero" closes the index finger
+        assert feeder.events[0].decision == "stale_dropped"  # not re-published later
+    finally:
+        log = finish(proc, feeder)
+    assert "dropped a stale decision" in log, log

@@ -27,6 +27,12 @@ tells, per decision, when speech started and ended, its level, inference time, l
 the raw output and the nearest word. ``/diagnostics`` carries counters of every rejected
 input and the latency percentiles.
 
+Stale audio never moves the hand: a chunk captured longer ago than
+``max_decision_age_s`` (a backlog after this node stalled, or clocks out of step) is
+skipped, counted and logged, and the stream restarts at the first fresh chunk; a decision
+that would be published later than that after the speech ended is dropped (event
+decision ``stale_dropped``, counted as ``stale_decisions``).
+
 Latency is measured per decision from the capture time of the last audio sample in the
 window (the chunk's header stamp plus its duration) to just after publishing. In
 utterance mode the window is centred on the word, so for a word longer than about half
@@ -103,6 +109,9 @@ FINGER_LABEL = "finger:" + ",".join(FINGER_NAMES)
 MIN_RATE_HZ, MAX_RATE_HZ = 8000, 192000
 MAX_RESAMPLE_FACTOR = 1000  # 44.1 kHz is 160/441; 96,001 Hz would be 16000/96001: slow
 LOG_THROTTLE_S = 2.0  # per kind of rejection
+# Speech end -> publish is the 250 ms hangover plus the word network (p95 0.65 s on the
+# slowest machine measured, quiet); a word older than this is not what the user expects.
+DEFAULT_MAX_DECISION_AGE_S = 1.0
 
 PARAMETERS: dict[str, Param] = {
     "model_path": Param("", "checkpoint file; '' = the shipped default model"),
@@ -143,6 +152,11 @@ PARAMETERS: dict[str, Param] = {
     "on_speaker_reject": Param("ignore", "another voice: 'ignore' (publish nothing) or "
                                "'relax' (publish all-zero)", choices=("ignore", "relax"),
                                live=True),
+    "max_decision_age_s": Param(DEFAULT_MAX_DECISION_AGE_S, "a decision published later than "
+                                "this after the speech ended is dropped, and audio captured "
+                                "longer ago than this is skipped, not replayed (a stalled "
+                                "node must not move the hand on an old word)", (0.05, 10.0),
+                                live=True),
     "num_threads": Param(1, "torch threads for the CNN", (1, 64)),
     "diagnostics_period_s": Param(1.0, "diagnostics period", (0.05, 3600.0)),
     "diagnostics_warn_hold_s": Param(10.0, "/diagnostics says WARN this long after the last "
@@ -177,6 +191,10 @@ def resample_factors(sample_rate: int) -> tuple[int, int] | None:
 def validate_config(cfg: dict) -> None:
     """Refuse a configuration that cannot run (raises TrajCnnError with the reason)."""
     detector_config(cfg)
+    if cfg["max_decision_age_s"] * 1000.0 <= cfg["vad_hangover_ms"]:
+        raise TrajCnnError(
+            f"max_decision_age_s {cfg['max_decision_age_s']:g} s would drop every decision: "
+            f"each waits the {cfg['vad_hangover_ms']:g} ms vad_hangover_ms after speech ends")
     threshold = cfg["speaker_threshold"]
     if 0.0 < threshold < 1.0:
         raise TrajCnnError(
@@ -259,11 +277,15 @@ class TrajCnnNode(Node):
             "chunks", "rejected_empty", "rejected_malformed", "rejected_oversized",
             "rejected_rate", "resampled", "seq_gaps", "decisions", "commands",
             "uncertain", "trajectories_published", "speaker_accepted", "speaker_rejected",
-            "word_gate_fired", "callback_errors")}
+            "word_gate_fired", "stale_decisions", "stale_chunks_skipped",
+            "callback_errors")}
         self._throttle = Throttle(LOG_THROTTLE_S)
         self._last_fault = -math.inf
         self._reported_errors = 0
         self._rejected_seqs: set[int] = set()
+        self.max_decision_age_s = cfg["max_decision_age_s"]
+        self._skipped = 0  # stale chunks skipped since the last fresh one
+        self._skipped_s = 0.0
 
         self.traj_pub = self.create_publisher(
             Float32MultiArray, "/hand/trajectory", TRAJECTORY_QOS)
@@ -284,6 +306,11 @@ class TrajCnnNode(Node):
             + (" (the word network runs on each decision)" if self.predictor.needs_audio
                else ""))
 
+        from traj_cnn.runtime.checkpoint import describe_adaptations
+
+        for line in describe_adaptations(self.predictor.checkpoint.metrics):
+            self.get_logger().info(f"model {line}")
+
     def _apply_params(self, cfg: dict, changed: set[str]) -> None:
         """Use an accepted run-time set (validated by ``detector_config`` and the ranges)."""
         self.max_distance = cfg["max_distance"]
@@ -292,6 +319,7 @@ class TrajCnnNode(Node):
         self.on_wrong_rate = cfg["on_wrong_rate"]
         self.max_chunk_ms = cfg["max_chunk_ms"]
         self.on_speaker_reject = cfg["on_speaker_reject"]
+        self.max_decision_age_s = cfg["max_decision_age_s"]
         self.detector.config = detector_config(cfg)
         self.speaker_threshold = cfg["speaker_threshold"]
         if self.gate is not None and "speaker_threshold" in changed:
@@ -390,6 +418,22 @@ class TrajCnnNode(Node):
         self.expected_seq = (seq + 1) & 0xFFFFFFFF
         self._rejected_seqs.clear()
 
+        stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        chunk_ns = int(frames * 1e9 / msg.sample_rate)
+        if stamp_ns == 0:
+            stamp_ns = time.time_ns() - chunk_ns
+        behind_s = (time.time_ns() - stamp_ns - chunk_ns) / 1e9
+        if behind_s > self.max_decision_age_s:
+            self._skip_stale(behind_s, frames / msg.sample_rate)
+            return
+        if self._skipped:
+            self.get_logger().warn(
+                f"skipped {self._skipped} audio chunks ({self._skipped_s:.1f} s of audio) "
+                f"captured more than max_decision_age_s {self.max_decision_age_s:g} s ago: "
+                "a backlog (this node stalled) or clocks out of step (NTP)")
+            self._skipped, self._skipped_s = 0, 0.0
+            self._reset_stream()  # the audio is discontinuous
+
         x = np.asarray(msg.samples, dtype=np.int16)
         if msg.channels > 1:
             x = x.reshape(frames, msg.channels).mean(axis=1)
@@ -398,16 +442,13 @@ class TrajCnnNode(Node):
             x = resample_poly(x.astype(np.float64), *factors)
         x = np.clip(np.round(x), -32768, 32767).astype(np.int16)
 
-        stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-        if stamp_ns == 0:
-            stamp_ns = time.time_ns() - int(frames * 1e9 / msg.sample_rate)
         self.ring.append(x)
         if self.embedder is not None:
             t0 = time.perf_counter()
             if self.embedder.push(x):
                 self.frontend_time.add((time.perf_counter() - t0) * 1000.0)
         self.last_end_index = self.ring.end
-        self.last_end_ns = stamp_ns + int(frames * 1e9 / msg.sample_rate)
+        self.last_end_ns = stamp_ns + chunk_ns
 
         if self.mode == "utterance":
             for utt in self.detector.push(x):
@@ -417,6 +458,18 @@ class TrajCnnNode(Node):
             if self.samples_since_hop >= self.hop and self.ring.end - self.ring.start >= WINDOW:
                 self.samples_since_hop = 0
                 self.on_window()
+
+    def _skip_stale(self, behind_s: float, duration_s: float) -> None:
+        """Drop a chunk too old to act on: working off a backlog would move the hand on
+        words said while this node was stalled."""
+        self.counters["stale_chunks_skipped"] += 1
+        self._last_fault = time.monotonic()
+        self._skipped += 1
+        self._skipped_s += duration_s
+        if self._throttle.ready("stale_chunks_skipped"):
+            self.get_logger().warn(
+                f"audio is {behind_s:.2f} s old (max_decision_age_s "
+                f"{self.max_decision_age_s:g} s): skipping it, not replaying it")
 
     def _time_of(self, index: int) -> int:
         """Wall-clock capture time (ns) of absolute sample ``index``."""
@@ -512,6 +565,16 @@ class TrajCnnNode(Node):
                 decision.published = np.zeros(5, np.float32) if relax else None
         self.counters["decisions"] += 1
         self.counters["commands" if decision.decision == "command" else "uncertain"] += 1
+        age_s = (time.time_ns() - self._time_of(end)) / 1e9
+        if decision.published is not None and age_s > self.max_decision_age_s:
+            self.counters["stale_decisions"] += 1
+            self._last_fault = time.monotonic()
+            self.get_logger().warn(
+                f"dropped a stale decision: '{decision.nearest_word}' "
+                f"({decision.decision}) would be published {age_s:.2f} s after the speech "
+                f"ended (max_decision_age_s {self.max_decision_age_s:g} s)")
+            decision.decision = "stale_dropped"
+            decision.published = None
         if decision.published is not None:
             msg = Float32MultiArray()
             msg.layout.dim = [MultiArrayDimension(label=FINGER_LABEL, size=5, stride=5)]
@@ -546,7 +609,8 @@ class TrajCnnNode(Node):
                 f"utterance {event.duration_s:.2f} s -> {decision.decision} "
                 f"(nearest '{decision.nearest_word}' at {decision.distance:.2f}), "
                 f"output {np.round(decision.output, 2).tolist()}, "
-                f"{inference_ms:.1f} ms model, {latency_ms:.1f} ms latency")
+                f"{inference_ms:.1f} ms model, {latency_ms:.1f} ms latency, "
+                f"{age_s * 1000:.0f} ms after the speech ended")
 
     def publish_diagnostics(self) -> None:
         """Counters and latency percentiles on /diagnostics."""
