@@ -691,3 +691,34 @@ def test_a_decision_later_than_max_decision_age_is_dropped_and_the_limit_is_live
     finally:
         log = finish(proc, feeder)
     assert "dropped a stale decision" in log, log
+
+
+# --- issue 38: heard right after a start or a gap -----------------------------------------
+
+def test_a_word_right_after_the_start_or_a_gap_is_judged_as_mid_stream(words):
+    """0.3 s after the first chunk the node has, or after a seq gap resets it, a word
+    gets the decision it gets mid-stream: the missing context is the stream's floor."""
+    proc, feeder = started()
+    try:
+        rng = np.random.default_rng(11)
+        heard = {}
+        for word in ("three", "zero"):
+            for case in ("start", "mid-stream", "after a gap"):
+                if case == "start" and word != "three":
+                    continue  # only the first word can follow the node's first chunk
+                if case == "after a gap":
+                    feeder.seq += 7  # seven chunks lost on the way
+                lead = 2.0 if case == "mid-stream" else 0.3
+                before = len(feeder.events)
+                feeder.stream(np.concatenate([quiet(lead, rng), with_noise(words[word], rng),
+                                              quiet(1.5, rng)]))
+                assert feeder.spin_until(lambda: len(feeder.events) > before, 30), \
+                    (word, case)  # noqa: B023
+                event = feeder.events[before]
+                heard[word, case] = (event.decision, event.nearest_word)
+        for word in ("three", "zero"):
+            cases = {c: v for (w, c), v in heard.items() if w == word}
+            assert set(cases.values()) == {("command", word)}, (word, cases)
+        assert feeder.spin_until(lambda: feeder.diag.get("seq_gaps") == "2", 15), feeder.diag
+    finally:
+        finish(proc, feeder)
