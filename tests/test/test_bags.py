@@ -12,6 +12,7 @@ import re
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -260,3 +261,154 @@ def test_bag_record_without_o_writes_rosbag2_and_a_timestamp(tmp_path):
     (bag,) = tmp_path.iterdir()
     assert re.fullmatch(r"rosbag2_\d{4}_\d\d_\d\d-\d\d_\d\d_\d\d", bag.name), bag.name
     assert (bag / "metadata.yaml").is_file()
+
+
+class NumberedStream:
+    """This test's publisher: std_msgs/String "0", "1", ... at ``rate_hz``, each padded to
+    ``pad_bytes``, with the monotonic time each one left (``sent_s``)."""
+
+    def __init__(self, topic: str, rate_hz: float = 20.0, pad_bytes: int = 0) -> None:
+        from std_msgs.msg import String
+
+        rclpy.init()
+        self.node = rclpy.create_node("test_bag_stream", start_parameter_services=False)
+        self.topic, self.period_s, self.pad = topic, 1.0 / rate_hz, "x" * pad_bytes
+        self.pub = self.node.create_publisher(String, topic, RELIABLE)
+        self.sent_s: list[float] = []
+        self.got: list[bytes] = []
+
+    def run_until(self, predicate, timeout_s: float, check_every_s: float = 0.25) -> bool:
+        """Keep publishing until ``predicate()`` (asked every ``check_every_s``) is true."""
+        from std_msgs.msg import String
+
+        start = due = next_check = time.monotonic()
+        while (now := time.monotonic()) < start + timeout_s:
+            if now >= due:
+                self.pub.publish(String(data=f"{len(self.sent_s)} {self.pad}"))
+                self.sent_s.append(time.monotonic())
+                due = max(due + self.period_s, now)
+            rclpy.spin_once(self.node, timeout_sec=0.005)
+            if now >= next_check:
+                if predicate():
+                    return True
+                next_check = now + check_every_s
+        return bool(predicate())
+
+    def listen(self) -> None:
+        """Keep the raw messages arriving on the topic (a replay) in ``got``."""
+        from std_msgs.msg import String
+
+        self.node.create_subscription(String, self.topic, self.got.append, RELIABLE, raw=True)
+
+    def spin_until(self, predicate, timeout_s: float) -> bool:
+        def step() -> bool:
+            rclpy.spin_once(self.node, timeout_sec=0.05)
+            return predicate()
+        return wait_for(step, timeout_s, interval_s=0.0)
+
+    def close(self) -> None:
+        self.node.destroy_node()
+        rclpy.try_shutdown()
+
+
+def _numbers(raw: list[bytes]) -> list[int]:
+    from std_msgs.msg import String
+
+    return [int(deserialize_message(d, String).data.split()[0]) for d in raw]
+
+
+def _recorded(bag: Path, topic: str) -> list[int]:
+    """The numbers in the bag so far (the recorder may still be writing it)."""
+    from hand_bringup.bag_io import BagError
+
+    try:
+        return _numbers(bag_messages(bag, topic))
+    except BagError:  # no bag folder, file or topic yet
+        return []
+
+
+def test_a_sigkilled_recorder_loses_under_a_second_and_reindex_completes_its_bag(tmp_path):
+    """Issue 40: chunks reach the disk every 0.5 s; info, play and reindex read what did."""
+    from mcap.reader import make_reader
+
+    topic, bag = "/bag_crash/count", tmp_path / "killed"
+    stream = NumberedStream(topic)
+    recorder = cli_process(tmp_path, "record", "bag", "record", topic, "-o", str(bag))
+    try:
+        assert stream.spin_until(lambda: stream.node.count_subscribers(topic) >= 1, 120), (
+            recorder.output())
+        # 2 s of the stream are on disk, the recorder still running: it flushes by itself.
+        assert stream.run_until(lambda: len(_recorded(bag, topic)) >= 40, 120), (
+            recorder.output())
+        stream.run_until(lambda: False, 1.3)  # then kill at no particular point of a chunk
+        killed_at = time.monotonic()
+        recorder.stop(signal.SIGKILL)
+        got = _recorded(bag, topic)
+        assert got == list(range(got[0], got[0] + len(got))), got  # in order, none missing
+        old_enough = [i for i, t in enumerate(stream.sent_s) if t <= killed_at - 1.0]
+        assert got[-1] >= old_enough[-1], (got[-1], old_enough[-1])
+        lost_s = killed_at - stream.sent_s[got[-1] + 1] if got[-1] + 1 < len(stream.sent_s) else 0
+        print(f"SIGKILL lost the messages of the last {lost_s:.2f} s")
+
+        info = cli("bag", "info", str(bag))
+        assert info.returncode == 0, info.stderr
+        assert "Indexed:           no, the file has no summary" in info.stdout, info.stdout
+        assert f"`speech-hand bag reindex {bag}`" in info.stdout
+        assert f"Topic: {topic} | Type: std_msgs/msg/String | Count: {len(got)}" in info.stdout
+
+        stream.listen()
+        play = cli("bag", "play", str(bag), "-r", "4", "--wait-for-subscribers-s", "60")
+        assert play.returncode == 0, play.stderr
+        assert "is not a complete bag" in play.stderr, play.stderr
+        assert stream.spin_until(lambda: _numbers(stream.got) == got, 30), (
+            _numbers(stream.got), got)
+
+        result = cli("bag", "reindex", str(bag))
+        assert result.returncode == 0, result.stderr
+        assert f"[bag] reindexed {bag} (the file has no summary" in result.stderr, result.stderr
+        assert sorted(p.name for p in bag.iterdir()) == ["killed.mcap", "metadata.yaml"]
+        meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+        assert meta["message_count"] == len(got)
+        assert meta["topics_with_message_count"][0]["topic_metadata"][
+            "type_description_hash"].startswith("RIHS01_")
+        info = cli("bag", "info", str(bag))
+        assert "Indexed" not in info.stdout and f"Count: {len(got)}" in info.stdout, info.stdout
+        assert _recorded(bag, topic) == got
+        with (bag / "killed.mcap").open("rb") as f:  # a complete MCAP file to a second reader
+            assert make_reader(f).get_summary().statistics.message_count == len(got)
+    finally:
+        recorder.stop()
+        stream.close()
+
+
+# `speech-hand bag record ARGS` with its file size limited, as `ulimit -f` would.
+_SIZE_LIMITED = ("import os, resource, sys; resource.setrlimit(resource.RLIMIT_FSIZE, ({0}, {0}));"
+                 " os.execv(sys.executable, [sys.executable, '-m', 'hand_bringup.cli', "
+                 "*sys.argv[1:]])")
+
+
+def test_a_full_disk_stops_the_recorder_with_one_error_line_and_a_readable_bag(tmp_path):
+    """Issue 40: EFBIG (RLIMIT_FSIZE, as ENOSPC would) ends `record` with status 1."""
+    from hand_bringup.bag_io import summarize
+
+    topic, bag, limit = "/bag_full/count", tmp_path / "full", 1 << 20
+    stream = NumberedStream(topic, pad_bytes=16 << 10)  # 1 MiB in about 3 s
+    recorder = ManagedProcess([sys.executable, "-c", _SIZE_LIMITED.format(limit), "bag",
+                               "record", topic, "-o", str(bag)], tmp_path, "record")
+    try:
+        assert stream.run_until(lambda: not recorder.alive(), 120), recorder.output()
+    finally:
+        status = recorder.stop()
+        stream.close()
+    log = recorder.log_path.read_text()
+    errors = [line for line in log.splitlines() if line.startswith("speech-hand bag record:")]
+    assert status == 1 and "Traceback" not in log, log
+    assert len(errors) == 1 and "File too large" in errors[0], log
+    assert f"`speech-hand bag reindex {bag}`" in errors[0]
+    assert (bag / "full.mcap").stat().st_size <= limit
+    summary = summarize(bag)
+    assert not summary.complete and summary.messages > 0, summary
+    got = _recorded(bag, topic)
+    assert got == list(range(got[0], got[0] + len(got))) and len(got) == summary.messages
+    info = cli("bag", "info", str(bag))
+    assert info.returncode == 0 and "Indexed:           no" in info.stdout, info.stdout

@@ -1,15 +1,24 @@
-"""Record, replay and describe runs: `speech-hand bag record|play|info`, like `ros2 bag`.
+"""Record, replay and describe runs: `speech-hand bag record|play|info|reindex`, like `ros2 bag`.
 
   speech-hand bag record -a -o runs/today           # every topic, until Ctrl-C
   speech-hand bag record /audio/chunks /traj_cnn/utterance -o runs/words
   speech-hand bag info runs/words
   speech-hand bag play runs/words --topics /audio/chunks
+  speech-hand bag reindex runs/today                # after a crash: make it complete
 
 Bags are rosbag2 folders with MCAP storage (metadata.yaml + one .mcap file), readable by
 `ros2 bag`, Foxglove and PlotJuggler. Recording stores the CDR bytes as delivered, with
 the receive time and the publishers' offered QoS; playing republishes them with that QoS
 (so a replayed /hand/trajectory still offers the liveliness hand_driver asks for) at the
 recorded pace.
+
+A recording survives its recorder: messages are written in MCAP chunks closed and handed
+to the OS every 0.5 s (or at 1 MiB), so a recorder killed with SIGKILL loses at most the
+last ~0.5 s. A full disk (ENOSPC, or EFBIG under `ulimit -f`) stops `record` with one
+error line and status 1. Either way the bag has no summary and no metadata.yaml: `info`
+and `play` read every complete chunk of it (`info` says it is unindexed), and `reindex`
+rewrites it into a complete bag in place (new .mcap and metadata.yaml, renamed over the
+old ones only when whole).
 """
 
 from __future__ import annotations
@@ -17,6 +26,7 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import re
+import signal
 import sys
 import time
 from pathlib import Path
@@ -28,6 +38,7 @@ from hand_bringup.bag_io import (
     BagWriter,
     format_summary,
     read_messages,
+    reindex,
     summarize,
 )
 from hand_bringup.graph_cli import GraphCliError, absolute_topic, cli_node, fail
@@ -63,6 +74,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "must hear the bag from its first message is counted")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p = verbs.add_parser("info", help="a bag's topics, counts and time span")
+    p.add_argument("bag", type=Path)
+    p = verbs.add_parser("reindex", help="rewrite a bag whose recorder did not finish (killed, "
+                         "disk full) into a complete one: summary and metadata.yaml")
     p.add_argument("bag", type=Path)
 
 
@@ -160,6 +174,9 @@ def run_record(args: argparse.Namespace) -> int:
         raise GraphCliError("--duration-s and --max-messages must be >= 0 (0 = no limit)")
     exclude = _compile_exclude(args.exclude_regex)
     args.output = args.output or default_bag_name()
+    # Over a file size limit (`ulimit -f`) a write then fails with EFBIG, which ends the
+    # recording cleanly, instead of SIGXFSZ killing the recorder mid-chunk.
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     writer = BagWriter(args.output)
     try:
         with cli_node("bag") as node:
@@ -184,10 +201,11 @@ def run_record(args: argparse.Namespace) -> int:
                     if args.max_messages > 0 and rec.total >= args.max_messages:
                         break
                     rclpy.spin_once(node, timeout_sec=0.05)
+                    writer.poll()  # a chunk is on disk 0.5 s after its first message
             except KeyboardInterrupt:
                 pass
     finally:
-        writer.close()
+        writer.close()  # nothing more after a failed write: the bag keeps what is on disk
     counts = ", ".join(f"{t} {n}" for t, n in sorted(writer.counts.items()))
     if not args.quiet:
         print(f"[bag] wrote {sum(writer.counts.values())} messages to {args.output} "
@@ -231,6 +249,9 @@ def run_play(args: argparse.Namespace) -> int:
     if not 0 <= args.delay < float("inf"):
         raise GraphCliError("--delay must be >= 0")
     summary = summarize(args.bag)
+    if not summary.complete and not args.quiet:
+        print(f"[bag] {args.bag} is not a complete bag: {'; '.join(summary.problems)}; "
+              "playing what it holds", file=sys.stderr, flush=True)
     topics = [absolute_topic(t) for t in args.topics]
     chosen = [t for t in summary.topics if not topics or t.topic in topics]
     known = {t.topic for t in summary.topics}
@@ -286,12 +307,23 @@ def run_play(args: argparse.Namespace) -> int:
     return 0
 
 
+def run_reindex(args: argparse.Namespace) -> int:
+    """`bag reindex`: what was wrong, and the complete bag's message count."""
+    problems, summary = reindex(args.bag)
+    why = "; ".join(problems) if problems else "it was complete already"
+    print(f"[bag] reindexed {args.bag} ({why}): {summary.messages} messages on "
+          f"{len(summary.topics)} topics", file=sys.stderr)
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     """Dispatch to the verb; a user mistake is one line on stderr and status 1."""
     try:
         if args.verb == "info":
             print(format_summary(summarize(args.bag)))
             return 0
+        if args.verb == "reindex":
+            return run_reindex(args)
         return run_record(args) if args.verb == "record" else run_play(args)
     except (GraphCliError, BagError) as err:
         return fail(f"bag {args.verb}", err)

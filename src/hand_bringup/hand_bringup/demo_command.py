@@ -205,9 +205,15 @@ def start_bag_recorder(bag_dir: Path):
 
 
 def stop_bag_recorder(recorder, bag_dir: Path) -> Path | None:
-    """Stop the recorder as Ctrl-C would (it closes the bag); the bag, if it was written."""
+    """Stop the recorder as Ctrl-C would (it closes the bag); the bag, if it was written.
+
+    A recorder that did not finish its bag (killed after 30 s, or out of disk space) left
+    every chunk it wrote: the bag is reindexed into a complete one.
+    """
     import signal
     import subprocess
+
+    from hand_bringup.bag_io import BagError, reindex
 
     if recorder is None:
         return None
@@ -218,6 +224,14 @@ def stop_bag_recorder(recorder, bag_dir: Path) -> Path | None:
         except subprocess.TimeoutExpired:
             recorder.kill()
             recorder.wait()
+    if not (bag_dir / "metadata.yaml").is_file() and any(bag_dir.glob("*.mcap")):
+        try:
+            problems, _ = reindex(bag_dir)
+            print(f"[demo] reindexed {bag_dir}, which its recorder did not finish: "
+                  f"{'; '.join(problems)}", file=sys.stderr)
+        except BagError as err:
+            print(f"[demo] the bag recorder did not finish and {bag_dir} cannot be "
+                  f"reindexed: {err}", file=sys.stderr)
     return bag_dir if (bag_dir / "metadata.yaml").is_file() else None
 
 
