@@ -662,6 +662,23 @@ def test_audio_older_than_max_decision_age_is_skipped_not_replayed(words):
     assert "skipping it, not replaying it" in log and "skipped " in log, log
 
 
+def test_a_recording_replayed_with_its_old_stamps_is_heard_like_live_audio(words):
+    """A bag played back keeps the stamps of its capture, 30 s ago here: every chunk is
+    as late as the next, so that is the stream's usual delay, not a backlog."""
+    proc, feeder = started()
+    try:
+        rng = np.random.default_rng(12)
+        feeder.stream(np.concatenate([quiet(0.5, rng), with_noise(words["zero"], rng),
+                                      quiet(1.5, rng)]), age_s=30.0)
+        assert feeder.spin_until(lambda: len(feeder.trajs) >= 1, 30), [
+            e.decision for e in feeder.events]
+        assert feeder.events[0].decision == "command"
+        assert feeder.events[0].nearest_word == "zero"
+        assert feeder.diag.get("stale_chunks_skipped", "0") == "0"
+    finally:
+        finish(proc, feeder)
+
+
 def test_a_decision_later_than_max_decision_age_is_dropped_and_the_limit_is_live(words):
     """Every decision waits the hangover after speech ends, so a limit 1 ms above it
     drops each one (published nothing, said on the event and counted); raised at run

@@ -27,11 +27,13 @@ tells, per decision, when speech started and ended, its level, inference time, l
 the raw output and the nearest word. ``/diagnostics`` carries counters of every rejected
 input and the latency percentiles.
 
-Stale audio never moves the hand: a chunk captured longer ago than
-``max_decision_age_s`` (a backlog after this node stalled, or clocks out of step) is
-skipped, counted and logged, and the stream restarts at the first fresh chunk; a decision
-that would be published later than that after the speech ended is dropped (event
-decision ``stale_dropped``, counted as ``stale_decisions``).
+Stale audio never moves the hand: a chunk that arrives more than ``max_decision_age_s``
+later than the stream's usual delay (:mod:`traj_cnn.runtime.stream_lateness`: a backlog
+after this node or the link stalled) is skipped, counted and logged, and the stream
+restarts at the first fresh chunk; a decision that would be published later than that
+after the speech ended is dropped (event decision ``stale_dropped``, counted as
+``stale_decisions``). Both are judged against the usual delay, so a bag replayed with
+its original stamps is heard like live audio.
 
 Latency is measured per decision from the capture time of the last audio sample in the
 window (the chunk's header stamp plus its duration) to just after publishing. In
@@ -83,6 +85,7 @@ from std_msgs.msg import Float32MultiArray, MultiArrayDimension
 
 from traj_cnn.errors import TrajCnnError
 from traj_cnn.runtime.audio_ring import AudioRingBuffer
+from traj_cnn.runtime.stream_lateness import StreamLateness
 from traj_cnn.runtime.trajectory_decision import (
     DEFAULT_MAX_DISTANCE,
     DEFAULT_ON_UNCERTAIN,
@@ -109,9 +112,9 @@ FINGER_LABEL = "finger:" + ",".join(FINGER_NAMES)
 MIN_RATE_HZ, MAX_RATE_HZ = 8000, 192000
 MAX_RESAMPLE_FACTOR = 1000  # 44.1 kHz is 160/441; 96,001 Hz would be 16000/96001: slow
 LOG_THROTTLE_S = 2.0  # per kind of rejection
-# Speech end -> publish is the 250 ms hangover plus the word network (p95 0.65 s on the
-# slowest machine measured, quiet); a word older than this is not what the user expects.
-DEFAULT_MAX_DECISION_AGE_S = 1.0
+# Speech end -> publish is the 250 ms hangover plus the word network: up to 1.06 s on the
+# slowest machine measured at load 9; a stalled node's backlog was 2.2 s late.
+DEFAULT_MAX_DECISION_AGE_S = 1.5
 
 PARAMETERS: dict[str, Param] = {
     "model_path": Param("", "checkpoint file; '' = the shipped default model"),
@@ -153,10 +156,10 @@ PARAMETERS: dict[str, Param] = {
                                "'relax' (publish all-zero)", choices=("ignore", "relax"),
                                live=True),
     "max_decision_age_s": Param(DEFAULT_MAX_DECISION_AGE_S, "a decision published later than "
-                                "this after the speech ended is dropped, and audio captured "
-                                "longer ago than this is skipped, not replayed (a stalled "
-                                "node must not move the hand on an old word)", (0.05, 10.0),
-                                live=True),
+                                "this after the speech ended is dropped, and audio arriving "
+                                "this much later than the stream's usual delay is skipped, "
+                                "not worked off (a stalled node must not move the hand on "
+                                "an old word)", (0.05, 10.0), live=True),
     "num_threads": Param(1, "torch threads for the CNN", (1, 64)),
     "diagnostics_period_s": Param(1.0, "diagnostics period", (0.05, 3600.0)),
     "diagnostics_warn_hold_s": Param(10.0, "/diagnostics says WARN this long after the last "
@@ -284,6 +287,7 @@ class TrajCnnNode(Node):
         self._reported_errors = 0
         self._rejected_seqs: set[int] = set()
         self.max_decision_age_s = cfg["max_decision_age_s"]
+        self.lateness = StreamLateness()
         self._skipped = 0  # stale chunks skipped since the last fresh one
         self._skipped_s = 0.0
 
@@ -422,15 +426,16 @@ class TrajCnnNode(Node):
         chunk_ns = int(frames * 1e9 / msg.sample_rate)
         if stamp_ns == 0:
             stamp_ns = time.time_ns() - chunk_ns
-        behind_s = (time.time_ns() - stamp_ns - chunk_ns) / 1e9
+        behind_s = self.lateness.update(time.time_ns(), stamp_ns + chunk_ns)
         if behind_s > self.max_decision_age_s:
             self._skip_stale(behind_s, frames / msg.sample_rate)
             return
         if self._skipped:
             self.get_logger().warn(
                 f"skipped {self._skipped} audio chunks ({self._skipped_s:.1f} s of audio) "
-                f"captured more than max_decision_age_s {self.max_decision_age_s:g} s ago: "
-                "a backlog (this node stalled) or clocks out of step (NTP)")
+                f"that arrived more than max_decision_age_s {self.max_decision_age_s:g} s "
+                "later than this stream's usual delay: a backlog (this node or the link "
+                "stalled)")
             self._skipped, self._skipped_s = 0, 0.0
             self._reset_stream()  # the audio is discontinuous
 
@@ -468,7 +473,7 @@ class TrajCnnNode(Node):
         self._skipped_s += duration_s
         if self._throttle.ready("stale_chunks_skipped"):
             self.get_logger().warn(
-                f"audio is {behind_s:.2f} s old (max_decision_age_s "
+                f"audio arrives {behind_s:.2f} s later than usual (max_decision_age_s "
                 f"{self.max_decision_age_s:g} s): skipping it, not replaying it")
 
     def _time_of(self, index: int) -> int:
@@ -565,7 +570,8 @@ class TrajCnnNode(Node):
                 decision.published = np.zeros(5, np.float32) if relax else None
         self.counters["decisions"] += 1
         self.counters["commands" if decision.decision == "command" else "uncertain"] += 1
-        age_s = (time.time_ns() - self._time_of(end)) / 1e9
+        # judged against the stream's usual delay: a replayed bag keeps its old stamps
+        age_s = (time.time_ns() - self._time_of(end)) / 1e9 - self.lateness.usual_s
         if decision.published is not None and age_s > self.max_decision_age_s:
             self.counters["stale_decisions"] += 1
             self._last_fault = time.monotonic()
