@@ -5,8 +5,9 @@ installed executables with one shared parameter file (default: the installed
 config/speech_hand.yaml), their output prefixed by node name. Ctrl-C, SIGTERM and SIGHUP
 stop all of them (SIGINT, then SIGTERM, then SIGKILL after bounded grace periods); a node
 that dies stops the others (``--on-exit stop_all``) or is restarted (``--on-exit
-restart``). The exit status is 0, 1 when a node failed, 2 for a bad argument, or 128 +
-the signal when the launcher was terminated.
+restart``, at most ``--max-restarts`` times per node, default 3). The exit status is 0,
+1 when a node failed, 2 for a bad argument, or 128 + the signal when the launcher was
+terminated.
 """
 
 from __future__ import annotations
@@ -51,6 +52,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--on-exit", choices=ON_EXIT_POLICIES, default="stop_all",
                         help="when a node dies: stop the graph, restart that node, or "
                              "leave the others running")
+    parser.add_argument("--max-restarts", type=int, default=3, metavar="N",
+                        help="with --on-exit restart: restarts per node before the graph "
+                             "stops (default 3; a soak that kills nodes on purpose sets more)")
     parser.add_argument("-p", "--param", action="append", default=[], metavar="NODE.P:=V",
                         help="override one parameter, e.g. traj_cnn.mode:=continuous")
 
@@ -106,7 +110,11 @@ def build_launcher(args: argparse.Namespace, out=None) -> Launcher:
     overrides = overrides_from_args(args)
     backend = backend_of(base, overrides)
     params = merged_params_file(base, overrides) if overrides else base
-    return Launcher(graph_nodes(backend), params_file=params, on_exit=args.on_exit, out=out)
+    max_restarts = getattr(args, "max_restarts", 3)
+    if max_restarts < 0:
+        raise LaunchError(f"--max-restarts must be >= 0, not {max_restarts}")
+    return Launcher(graph_nodes(backend), params_file=params, on_exit=args.on_exit,
+                    max_restarts=max_restarts, out=out)
 
 
 class GraphReadiness:

@@ -72,6 +72,30 @@ def test_restart_policy_restarts_a_dying_node_a_bounded_number_of_times(fake_nod
     assert out.getvalue().count("restarting bad") == 2
 
 
+def test_max_restarts_option_reaches_the_launcher_and_is_checked():
+    """`--on-exit restart --max-restarts N`: a chaos soak kills each node many times."""
+    import argparse
+
+    from hand_bringup.launch_command import add_arguments, build_launcher
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    la = build_launcher(parser.parse_args(["--on-exit", "restart", "--max-restarts", "500"]))
+    assert (la.on_exit, la.max_restarts) == ("restart", 500)
+    assert build_launcher(parser.parse_args([])).max_restarts == 3  # the default stays
+    with pytest.raises(LaunchError, match="max-restarts"):
+        build_launcher(parser.parse_args(["--max-restarts", "-1"]))
+
+
+def test_restart_policy_with_a_large_bound_keeps_restarting(fake_nodes):
+    out = io.StringIO()
+    la = Launcher([NodeSpec("bad", "p", "crasher")], on_exit="restart", max_restarts=5, out=out)
+    la.start()
+    assert la.supervise() == 1
+    assert out.getvalue().count("restarting bad") == 5
+    assert "restarting bad (5/5)" in out.getvalue()
+
+
 def test_missing_params_file_and_bad_policy_are_clear_errors(tmp_path):
     with pytest.raises(LaunchError, match="not found"):
         Launcher([], params_file=tmp_path / "nope.yaml")
