@@ -182,9 +182,36 @@ def test_a_checkpoint_whose_aliases_are_not_relaxed_is_refused(base, tmp_path):
 
 @pytest.mark.parametrize("field,value", [("take_shift", 1.5), ("take_shift_scale", 0.0),
                                          ("relaxed_weight", 0.0), ("learning_rate", 0.0),
-                                         ("take_share", 1.0), ("steps", 0)])
+                                         ("take_share", 1.0), ("steps", 0),
+                                         ("rows", "some")])
 def test_bad_posterior_settings_are_refused(field, value):
     from traj_cnn.training.posterior_personalization import PosteriorPersonalizeConfig
 
     with pytest.raises(TrajCnnError, match="must"):
         PosteriorPersonalizeConfig(**{field: value}).validate()
+
+
+def test_rows_all_lets_every_row_learn_anchored_and_given_only_the_takes_word(base):
+    """A known word's takes: "given" moves only that word's row, "all" every row."""
+    from traj_cnn.training.posterior_personalization import (
+        PosteriorPersonalizeConfig,
+        personalize_posterior,
+    )
+
+    _, _, model = base
+    checkpoint = load_checkpoint(model)
+    head = checkpoint.model
+    rng = np.random.default_rng(3)
+    width = head.logits_layer.in_features
+    replay = CodeReplay(rng.random((64, width)).astype(np.float16),
+                        ["zero", "one", "on", "cat"] * 16, trunk_fingerprint(head))
+    takes = {"one": rng.random((12, width)).astype(np.float32)}
+    moved = {}
+    for rows in ("given", "all"):
+        config = PosteriorPersonalizeConfig(steps=20, rows=rows)
+        new, _ = personalize_posterior(head, checkpoint.vocabulary, checkpoint.vocabulary,
+                                       takes, replay, config)
+        moved[rows] = [c for i, c in enumerate(head.classes) if not torch.equal(
+            new.logits_layer.weight[i], head.logits_layer.weight[i])]
+    assert moved["given"] == ["one"]
+    assert moved["all"] == head.classes

@@ -198,6 +198,9 @@ class PosteriorPersonalizeConfig:
     take_shift: float = 0.0
     take_shift_scale: float = 0.5
     relaxed_weight: float = 1.0  # loss weight of the replay's relaxed rows against the rest
+    # "given": only new words' and the takes' words' rows learn; "all": every row learns,
+    # each anchored to its old one (a voice whose word the base hears as another word)
+    rows: str = "given"
     seed: int = 0
 
     def validate(self) -> None:
@@ -214,6 +217,8 @@ class PosteriorPersonalizeConfig:
             raise TrajCnnError("--take-shift must be in [0, 1] and --take-shift-scale in (0, 2]")
         if not 0.0 < self.relaxed_weight <= 10.0:
             raise TrajCnnError("--relaxed-weight must be in (0, 10]")
+        if self.rows not in ("given", "all"):
+            raise TrajCnnError(f"rows must be 'given' or 'all', not {self.rows!r}")
 
 
 def personalize_posterior(model: PosteriorHead, old_vocabulary: Vocabulary,
@@ -252,6 +257,8 @@ def personalize_posterior(model: PosteriorHead, old_vocabulary: Vocabulary,
     layer = torch.nn.Linear(old_weight.shape[1], len(classes))
     trained_rows = np.array([s is None or c in take_words for c, s in
                              zip(classes, sources, strict=True)])
+    if config.rows == "all" and take_words:
+        trained_rows[:] = True
     with torch.no_grad():
         torch.manual_seed(config.seed)
         layer.weight.normal_(0.0, 0.01)
