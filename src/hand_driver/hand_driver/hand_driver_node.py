@@ -699,7 +699,7 @@ class HandDriverNode(Node):
         if self.boards is not None:
             limited = [f.calibration.limit(t) for f, t in zip(self.boards.board.fingers,
                                                               limited, strict=True)]
-        setpoints = self.profile.update(limited, dt)
+        setpoints = self.profile.update(limited, dt, self.limits)
         try:
             outputs = self.pid.update(setpoints, self.positions, dt)
         except HandDriverError as err:

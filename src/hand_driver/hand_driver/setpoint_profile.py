@@ -79,8 +79,11 @@ class SetpointProfile:
         self.position = float(position)
         self.velocity_per_s = float(velocity_per_s)
 
-    def update(self, target: float, dt_s: float) -> float:
-        """Advance by ``dt_s`` towards ``target``; return the smoothed setpoint."""
+    def update(self, target: float, dt_s: float, lower: float = 0.0,
+               upper: float = 1.0) -> float:
+        """Advance by ``dt_s`` towards ``target``; return the smoothed setpoint, which
+        never leaves [``lower``, ``upper``] further than it already was (a target that
+        reverses while the finger moves near a bound would carry it past)."""
         if not math.isfinite(target):
             raise HandDriverError(f"profile target must be finite, got {target}")
         if not (math.isfinite(dt_s) and dt_s > 0.0):
@@ -91,8 +94,9 @@ class SetpointProfile:
         if accel is None:
             step = min(abs(error), v_max * dt_s)
             self.velocity_per_s = math.copysign(step / dt_s, error) if step else 0.0
+            old_position = self.position
             self.position += math.copysign(step, error)
-            return self.position
+            return self._bounded(lower, upper, old_position)
         # Fastest speed that can still brake to rest at the target in whole steps of
         # ``accel * dt_s`` (the discrete form of sqrt(2 a |e|), which would brake late).
         step_dv = accel * dt_s
@@ -102,7 +106,17 @@ class SetpointProfile:
         new_position = self.position + v * dt_s
         if (new_position - target) * (self.position - target) < 0.0 or new_position == target:
             new_position, v = target, 0.0
+        old_position = self.position
         self.position, self.velocity_per_s = new_position, v
+        return self._bounded(lower, upper, old_position)
+
+    def _bounded(self, lower: float, upper: float, old_position: float) -> float:
+        """Keep the new position within the bounds widened to where it was; at a bound
+        the finger's setpoint stops there (velocity 0)."""
+        low, high = min(lower, old_position), max(upper, old_position)
+        if not low <= self.position <= high:
+            self.position = min(high, max(low, self.position))
+            self.velocity_per_s = 0.0
         return self.position
 
 
@@ -127,8 +141,12 @@ class HandSetpointProfile:
         for profile, x in zip(self.profiles, positions, strict=True):
             profile.reset(x)
 
-    def update(self, targets: Sequence[float], dt_s: float) -> list[float]:
-        """Smoothed setpoints for this iteration."""
+    def update(self, targets: Sequence[float], dt_s: float,
+               bounds: Sequence[tuple[float, float]] | None = None) -> list[float]:
+        """Smoothed setpoints for this iteration, each within its (lower, upper) bound
+        (default [0, 1])."""
         if len(targets) != len(self.profiles):
             raise HandDriverError(f"need 5 targets (thumb..pinky), got {len(targets)}")
-        return [p.update(t, dt_s) for p, t in zip(self.profiles, targets, strict=True)]
+        bounds = [(0.0, 1.0)] * len(self.profiles) if bounds is None else list(bounds)
+        return [p.update(t, dt_s, lo, hi)
+                for p, t, (lo, hi) in zip(self.profiles, targets, bounds, strict=True)]

@@ -73,3 +73,25 @@ def test_hand_profile_smooths_five_fingers():
     assert 0.0 < out[0] < 0.1 and 0.9 < out[1] < 1.0 and out[2:] == [0.5, 0.5, 0.0]
     with pytest.raises(HandDriverError, match="5 targets"):
         hand.update([1.0] * 4, 0.01)
+
+
+def test_a_target_that_reverses_near_a_bound_never_carries_the_setpoint_past_it():
+    """Found by the chaos soak (-0.0035 in a loaded run): moving fast towards 0 with late
+    control cycles (50 ms), the target jumps to 1; braking at the acceleration limit
+    would carry the setpoint below 0."""
+    steps = [0.0] * 17 + [1.0] * 60 + [0.0] * 60
+    for limits in (ProfileLimits(1.25, 8.0), ProfileLimits(1.25, None)):
+        profile = SetpointProfile(limits, position=1.0)
+        seen = [profile.update(target, 0.05) for target in steps]
+        assert 0.0 <= min(seen) and max(seen) <= 1.0, (limits, min(seen), max(seen))
+        assert seen[-1] == 0.0
+    unbounded = SetpointProfile(ProfileLimits(1.25, 8.0), position=1.0)
+    free = [unbounded.update(t, 0.05, -1.0, 2.0) for t in steps]
+    assert min(free) < -0.001  # without the bound the same run does go below 0
+
+
+def test_a_start_outside_the_bounds_moves_in_without_a_jump():
+    """A bumpless reset may start outside the limits (limits.max 0.8, finger at 0.9)."""
+    profile = SetpointProfile(ProfileLimits(1.25, 8.0), position=0.9)
+    first = profile.update(0.8, 0.01, 0.0, 0.8)
+    assert 0.8 < first < 0.9
