@@ -46,6 +46,8 @@ def guarded(node: Node, callback: Callable[..., Any], counters: dict[str, int],
         try:
             return callback(*args)
         except Exception as err:  # noqa: BLE001 - the point: no exception ends the node
+            if not node.context.ok():  # shutting down (SIGTERM mid-callback): not a fault
+                return None
             counters["callback_errors"] = counters.get("callback_errors", 0) + 1
             if limiter.ready(name):
                 node.get_logger().error(

@@ -96,6 +96,25 @@ def test_a_guarded_callback_logs_counts_and_runs_the_safe_action(ros):
     node.destroy_node()
 
 
+def test_an_error_after_shutdown_is_not_counted_as_a_callback_error():
+    """SIGTERM during a callback makes its next publish fail: the node is stopping,
+    which is no fault to log (found by the chaos soak)."""
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node("s", context=context)
+    counters: dict[str, int] = {}
+    safe = []
+
+    def publish_after_shutdown(_msg):
+        raise RuntimeError("publisher's context is invalid")
+
+    wrapped = guarded(node, publish_after_shutdown, counters, on_error=lambda: safe.append(1))
+    rclpy.shutdown(context=context)
+    assert wrapped(None) is None
+    assert counters.get("callback_errors", 0) == 0 and safe == []
+    node.destroy_node()
+
+
 def test_throttles_are_separate_per_key():
     t = Throttle(60.0)
     assert t.ready("a") and t.ready("b") and not t.ready("a")
