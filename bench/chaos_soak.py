@@ -83,22 +83,10 @@ MEMORY_LIMIT = 0.10
 # Foreign gestures: valid (five values in [0, 1]) and unlike any vocabulary gesture.
 FOREIGN_GESTURES = ([0.35, 0.65, 0.35, 0.65, 0.35], [0.6, 0.3, 0.6, 0.3, 0.6],
                     [0.45, 0.55, 0.45, 0.55, 0.45])
-KNOWN_DEFECTS: dict[str, str] = {
-    "clean_sigterm": "SIGTERM while a node runs a guarded callback: rclpy's signal "
-                     "handler shuts the context down under the running callback, whose next "
-                     "publish raises RCLError 'publisher's context is invalid'; "
-                     "node_common.guards.guarded logs it as '<callback> failed ... input "
-                     "dropped, node keeps running (1 callback errors so far)' (ERROR) while "
-                     "the node exits. Seen for traj_cnn on_chunk and hand_sim on_step; the "
-                     "hand is unaffected (the node is going down), the log is wrong",
-    "values_in_range": "hand_driver's setpoint profile (setpoint_profile.py) leaves [0, 1] "
-                       "by a few thousandths when the target reverses while a finger moves "
-                       "near an end of the range (acceleration-limited, it cannot turn at "
-                       "once, and its snap only guards the new target): seen -0.0035 when "
-                       "the foreign burst (gestures 0.3 s apart) and a word crossed; the "
-                       "profile alone reaches -0.0067 in a random-target simulation. "
-                       "Actuator commands and joint states stay in range",
-}
+# Node defects a check may show, by the check's failure signature (none known: the two the
+# soak found, a false callback error on SIGTERM and a setpoint past its limit on a
+# reversing target, are fixed in node_common.guards and hand_driver.setpoint_profile).
+KNOWN_DEFECTS: dict[str, str] = {}
 """check name -> the defect it shows (a real node defect, reported, not fixed here); it
 applies only when the failed check shows the defect's ``signature``."""
 
@@ -121,18 +109,15 @@ def make_schedule(minutes: float, seed: int, short: bool = False) -> list[Fault]
     def others() -> list[Fault]:
         return [Fault("sigstop", "traj_cnn", round(rng.uniform(1.0, 5.0), 2)),
                 Fault("bad_audio", "traj_cnn", count=rng.randint(3, 8)),
-                Fault("foreign_traj", "hand_driver", 1.5 if short else 0.3,
-                      count=rng.randint(3, 6)),
+                Fault("foreign_traj", "hand_driver", 0.3, count=rng.randint(3, 6)),
                 Fault("cpu_burn", "", round(rng.uniform(10.0, 15.0) if short else
                                             rng.uniform(20.0, 40.0), 1),
                       count=rng.choice((1, 2)))]
 
     if short:
-        # SIGTERM goes to audio_capture only: a SIGTERM of a node inside a guarded
-        # callback logs a spurious callback error (KNOWN_DEFECTS["clean_sigterm"]), and
-        # the test asserts a clean run; hand_sim's death is covered by its SIGKILL.
         faults = [Fault("sigkill", "traj_cnn"), Fault("sigkill", "hand_sim"),
-                  Fault("sigterm", "audio_capture"), *others()]
+                  Fault("sigterm", "audio_capture"), Fault("sigterm", "traj_cnn"),
+                  *others()]
         rng.shuffle(faults)
         for f in faults:
             f.gap_s = round(rng.uniform(2.0, 4.0), 1)
