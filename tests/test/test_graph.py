@@ -35,7 +35,11 @@ EVERY_WORD = ["one", "two", "three", "four", "five", "zero", "on", "off", "banan
 VOICE_MISSES: set[str] = set()
 WORDS = ["zero", "banana", "zero", "five"]  # fault tests, two hosts: a closed hand first
 GAP_S = 3.0
-REACH_S = 2.5
+# Onset -> fingers at the gesture: the word, the decision (0.5-0.8 s after the speech
+# under load, the word network's compute) and the 0.83 s step; with two busy-loop
+# burners beside the graph the fingers were at 0.84 of 1 after 2.5 s. The next word's
+# trajectory comes at least 3.5 s after this onset.
+REACH_S = 3.2
 TOLERANCE = 0.05  # fingers vs the published trajectory (the control loop's job)
 GESTURE = 0.25  # published trajectory vs the vocabulary gesture (gesture accuracy)
 WATCHDOG_S = 1.0  # sensor and command watchdogs in the every-word test (defaults 0.2 s)
