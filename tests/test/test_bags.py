@@ -12,6 +12,7 @@ import re
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -38,7 +39,44 @@ def cli_process(tmp_path: Path, name: str, *argv: str) -> ManagedProcess:
     return ManagedProcess([sys.executable, "-m", "hand_bringup.cli", *argv], tmp_path, name)
 
 
-class Listener:
+class SpinningNode:
+    """A test-side node; ``self.node`` is made by the subclass."""
+
+    node: rclpy.node.Node
+
+    def spin_until(self, predicate, timeout_s: float) -> bool:
+        def step() -> bool:
+            rclpy.spin_once(self.node, timeout_sec=0.05)
+            return predicate()
+        return wait_for(step, timeout_s, interval_s=0.0)
+
+    def spin_during(self, *argv: str, timeout_s: float = 120.0) -> subprocess.CompletedProcess:
+        """Run ``speech-hand ARGV`` while taking messages.
+
+        A reader left unspun through a slow start-up at 50 Hz would overflow its queue and
+        lose the very messages the command sees.
+        """
+        proc = subprocess.Popen([sys.executable, "-m", "hand_bringup.cli", *argv],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        output: dict[str, str] = {}
+
+        def collect() -> None:
+            output["stdout"], output["stderr"] = proc.communicate()
+
+        reader = threading.Thread(target=collect, daemon=True)
+        reader.start()
+        if not self.spin_until(lambda: not reader.is_alive(), timeout_s):
+            proc.kill()
+            reader.join()
+        return subprocess.CompletedProcess(proc.args, proc.returncode, output["stdout"],
+                                           output["stderr"])
+
+    def close(self) -> None:
+        self.node.destroy_node()
+        rclpy.try_shutdown()
+
+
+class Listener(SpinningNode):
     """A test-side node keeping the raw CDR of every message on some topics."""
 
     def __init__(self, topics: dict[str, type]) -> None:
@@ -49,16 +87,6 @@ class Listener:
             self.node.create_subscription(
                 cls, topic, lambda data, t=topic: self.got[t].append(data), RELIABLE,
                 raw=True)
-
-    def spin_until(self, predicate, timeout_s: float) -> bool:
-        def step() -> bool:
-            rclpy.spin_once(self.node, timeout_sec=0.05)
-            return predicate()
-        return wait_for(step, timeout_s, interval_s=0.0)
-
-    def close(self) -> None:
-        self.node.destroy_node()
-        rclpy.try_shutdown()
 
 
 def bag_messages(bag: Path, topic: str) -> list[bytes]:
@@ -77,8 +105,8 @@ def test_record_info_play_gives_back_the_same_messages(tmp_path):
     try:
         assert listener.spin_until(lambda: len(listener.got["/hand/joint_states"]) > 5, 60), (
             sim.output())
-        result = cli("bag", "record", "/hand/joint_states", "-o", str(bag),
-                     "--max-messages", "100")
+        result = listener.spin_during("bag", "record", "/hand/joint_states", "-o", str(bag),
+                                      "--max-messages", "100")
         assert result.returncode == 0, result.stderr
         assert "recording /hand/joint_states [sensor_msgs/msg/JointState]" in result.stderr
         listener.spin_until(lambda: False, 0.5)
@@ -96,11 +124,11 @@ def test_record_info_play_gives_back_the_same_messages(tmp_path):
         start = live.index(recorded[0])  # what the bag holds is what the node published
         assert live[start:start + 100] == recorded
         listener.got["/hand/joint_states"].clear()  # hand_sim is gone: only the replay now
-        result = cli("bag", "play", str(bag))
+        result = listener.spin_during("bag", "play", str(bag))
         assert result.returncode == 0, result.stderr
         got = listener.got["/hand/joint_states"]
         # Samples hand_sim sent before it stopped can still be waiting in this reader's
-        # queue (it was not spun since): they come first, and are live ones.
+        # queue: they come first, and are live ones.
         assert listener.spin_until(lambda: got[-100:] == recorded, 30), (len(got), result.stderr)
         assert all(message in live for message in got[:-100])
     finally:
@@ -263,7 +291,7 @@ def test_bag_record_without_o_writes_rosbag2_and_a_timestamp(tmp_path):
     assert (bag / "metadata.yaml").is_file()
 
 
-class NumberedStream:
+class NumberedStream(SpinningNode):
     """This test's publisher: std_msgs/String "0", "1", ... at ``rate_hz``, each padded to
     ``pad_bytes``, with the monotonic time each one left (``sent_s``)."""
 
@@ -299,16 +327,6 @@ class NumberedStream:
         from std_msgs.msg import String
 
         self.node.create_subscription(String, self.topic, self.got.append, RELIABLE, raw=True)
-
-    def spin_until(self, predicate, timeout_s: float) -> bool:
-        def step() -> bool:
-            rclpy.spin_once(self.node, timeout_sec=0.05)
-            return predicate()
-        return wait_for(step, timeout_s, interval_s=0.0)
-
-    def close(self) -> None:
-        self.node.destroy_node()
-        rclpy.try_shutdown()
 
 
 def _numbers(raw: list[bytes]) -> list[int]:
