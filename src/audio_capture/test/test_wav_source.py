@@ -11,7 +11,8 @@ import pytest
 import scipy.io.wavfile
 from audio_capture.capture_error import AudioCaptureError
 from audio_capture.pcm_conversion import to_unit_float, unit_float_to_int16
-from audio_capture.wav_source import WavFileSource, WavReader, resolve_wav_paths
+from audio_capture.wav_source import WavFileSource, resolve_wav_paths
+from node_common.wav_file import WavFileError, WavReader
 
 RNG = np.random.default_rng(11)
 
@@ -105,12 +106,12 @@ def test_compressed_and_non_wav_files_are_refused_with_the_fix(tmp_path):
     body = b"WAVE" + b"fmt " + struct.pack("<I", 16) + fmt
     body += b"data" + struct.pack("<I", 4) + b"abcd"
     alaw.write_bytes(b"RIFF" + struct.pack("<I", len(body)) + body)
-    with pytest.raises(AudioCaptureError, match="not linear PCM.*sox"):
+    with pytest.raises(WavFileError, match="not linear PCM.*sox"):
         WavReader(alaw)
     text = tmp_path / "notes.wav"
     text.write_text("hello")
     with pytest.raises(AudioCaptureError, match="not a RIFF/WAVE file"):
-        WavReader(text)
+        WavFileSource(str(text))
 
 
 def test_a_folder_or_a_comma_list_names_the_files(tmp_path):

@@ -1,1 +1,1 @@
-"""Parameters and callback guards every speech-hand node uses the same way."""
+"""Parameters, callback guards and the WAV reader every speech-hand node uses the same way."""

@@ -144,13 +144,16 @@ def test_refused_takes_are_named_and_too_few_good_ones_write_nothing(base, tmp_p
     clipped = np.clip(tone_clip(USER_ZERO_HZ, rng).astype(np.int32) * 40, -32768, 32767)
     write_clips(takes, "one", [*good, silent, clipped], "user7777")
     (takes / "one" / "user7777_nohash_9.wav").write_bytes(b"not a wave file")
+    header_cut = (takes / "one" / "user7777_nohash_0.wav").read_bytes()[:30]
+    (takes / "one" / "user7777_nohash_8.wav").write_bytes(header_cut)
     out = tmp_path / "adapted.pt"
     assert _cli(adapt_command, monkeypatch, tmp_path, takes=takes, model=model, out=out) == 0
     err = capsys.readouterr().err
     assert "user7777_nohash_3.wav: empty" in err and "user7777_nohash_4.wav: clipped" in err
     assert "user7777_nohash_9.wav: unreadable" in err
+    assert "user7777_nohash_8.wav: unreadable" in err and "truncated fmt chunk" in err
     assert load_checkpoint(out).metrics["adaptations"][0]["takes"] == {"one": 3}
-    assert load_checkpoint(out).metrics["adaptations"][0]["refused_takes"] == 3
+    assert load_checkpoint(out).metrics["adaptations"][0]["refused_takes"] == 4
 
     few = tmp_path / "few"
     write_clips(few, "one", [good[0], silent], "user7777")

@@ -683,3 +683,13 @@ def test_enroll_add_to_a_format_1_profile_says_to_start_anew(voices, tmp_path, c
     assert enroll_command.run(_enroll_args(from_folder=voices, speaker="espeak", out=out,
                                            add=True)) == 2
     assert "--overwrite instead of --add" in capsys.readouterr().err
+
+
+def test_enroll_help_says_its_spread_limits_in_numbers():
+    """Issue 37: the help printed constant names a user cannot look up."""
+    from traj_cnn.speaker import speaker_gate
+
+    text = enroll_command.__doc__
+    assert "SPREAD_" not in text
+    assert f"below a mean of {speaker_gate.SPREAD_WARN_MUTUAL}" in text
+    assert f"below {speaker_gate.SPREAD_REFUSE_MUTUAL} it writes" in text

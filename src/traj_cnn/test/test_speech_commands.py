@@ -89,5 +89,5 @@ def test_bad_folders_name_the_fix(tmp_path):
     with pytest.raises(TrajCnnError, match="unknown split"):
         SpeechCommandsFolder(root).split("dev")
     (root / "yes" / "broken.wav").write_bytes(b"not a wav")
-    with pytest.raises(TrajCnnError, match="cannot read WAV"):
+    with pytest.raises(TrajCnnError, match="not a RIFF/WAVE file"):
         load_clip(root / "yes" / "broken.wav")

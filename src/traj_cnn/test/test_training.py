@@ -385,3 +385,17 @@ def test_spec_augment_masks_bands_with_the_mean():
     assert np.any(masked == 0)
     zero_rows = (masked == 0).all(axis=2).sum(axis=1)
     assert np.all(zero_rows <= 10)
+
+
+def test_eval_of_a_folder_with_a_truncated_wav_header_is_one_line_and_exit_2(
+        fixed_predictor, corpus, tmp_path, capsys):
+    """Issue 37: scipy raised struct.error here, a traceback and exit 1."""
+    import shutil
+
+    data = tmp_path / "data"
+    shutil.copytree(corpus, data)
+    broken = SpeechCommandsFolder(data).split("testing")[0].path
+    broken.write_bytes(broken.read_bytes()[:30])
+    assert eval_command.run(_parse(eval_command, ["--data", str(data)])) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "truncated fmt chunk" in err and str(broken) in err

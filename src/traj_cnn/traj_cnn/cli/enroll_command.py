@@ -9,8 +9,8 @@ by default ~/.config/speech_hand/voice_profile.json next to your configuration.
 
 Quality check: the mean of the clips' mutual scores (cosines) says how alike they are.
 Profiles whose clips are spread reject their own user far more often
-(bench/results/speaker_gate.json, "enrollment_quality"): below SPREAD_WARN_MUTUAL the
-command warns, below SPREAD_REFUSE_MUTUAL it writes nothing unless --accept-spread.
+(docs/speaker_gate.md): below a mean of 0.75 the command warns, below 0.65 it writes
+nothing unless --accept-spread.
 A clip far below the others is named so you can re-record it. More clips help: the
 command prints the evaluated error rates for 3, 5 and 10 clips, and --add appends new
 clips (--record N or --from-folder) to the profile already at --out.

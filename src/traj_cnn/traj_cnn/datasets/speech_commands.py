@@ -26,13 +26,18 @@ import dataclasses
 import hashlib
 import pathlib
 import re
-import warnings
 
 import numpy as np
-import scipy.io.wavfile
+from node_common.wav_file import WavFileError
+from node_common.wav_file import read_wav as read_wav_frames
 
 from traj_cnn.errors import TrajCnnError
-from traj_cnn.runtime.features import CLIP_SAMPLES, prepare_waveform, to_mono_16k
+from traj_cnn.runtime.features import (
+    CLIP_SAMPLES,
+    SAMPLE_RATE_HZ,
+    prepare_waveform,
+    to_mono_16k,
+)
 
 SPLITS = ("training", "validation", "testing")
 BACKGROUND_NOISE_FOLDER = "_background_noise_"
@@ -76,22 +81,23 @@ def which_split(file_name: str, validation_percent: float = 10.0,
     return "training"
 
 
-def read_wav(path: str | pathlib.Path) -> tuple[np.ndarray, int]:
+def read_wav(path: str | pathlib.Path,
+             max_seconds: float | None = None) -> tuple[np.ndarray, int]:
     """(samples, sample rate) of a WAV file; samples are 1D or frames x channels."""
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", scipy.io.wavfile.WavFileWarning)
-            sample_rate, samples = scipy.io.wavfile.read(path)
-    except (OSError, ValueError) as error:
-        raise TrajCnnError(
-            f"cannot read WAV file {path} ({error}); re-record or remove it"
-        ) from None
-    return samples, int(sample_rate)
+        samples, sample_rate = read_wav_frames(path, max_seconds)
+    except WavFileError as error:
+        raise TrajCnnError(str(error)) from None
+    return (samples[:, 0] if samples.shape[1] == 1 else samples), sample_rate
+
+
+# Past one second, plus room for the resampler's filter to see what follows it.
+_CLIP_READ_S = CLIP_SAMPLES / SAMPLE_RATE_HZ + 0.5
 
 
 def load_clip(path: str | pathlib.Path) -> np.ndarray:
     """A WAV file as the model's input waveform (16000 samples, 16 kHz, int16 scale)."""
-    samples, sample_rate = read_wav(path)
+    samples, sample_rate = read_wav(path, _CLIP_READ_S)
     return prepare_waveform(samples, sample_rate)
 
 

@@ -55,6 +55,8 @@ from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
+from node_common.wav_file import WavFileError
+from node_common.wav_file import read_wav as read_wav_frames
 from scipy import signal
 
 from traj_cnn.errors import TrajCnnError
@@ -528,16 +530,14 @@ def draw_tts_request(spec: ClipSpec, rng: np.random.Generator, variation: Variat
 
 def read_wav(path: Path) -> tuple[np.ndarray, int]:
     """Mono 16-bit PCM WAV as float64 in [-1, 1] and its sample rate."""
-    with wave.open(str(path), "rb") as wav:
-        if wav.getsampwidth() != 2:
-            raise SynthError(f"{path} is not 16-bit PCM; convert it with sox first")
-        frames = wav.readframes(wav.getnframes())
-        channels = wav.getnchannels()
-        rate = wav.getframerate()
-    samples = np.frombuffer(frames, dtype="<i2").astype(np.float64) / 32768.0
-    if channels > 1:
-        samples = samples.reshape(-1, channels).mean(axis=1)
-    return samples, rate
+    try:
+        frames, rate = read_wav_frames(path)
+    except WavFileError as error:
+        raise SynthError(str(error)) from None
+    if frames.dtype != np.int16:
+        raise SynthError(f"{path} is not 16-bit PCM; convert it with sox first")
+    samples = frames.astype(np.float64) / 32768.0
+    return (samples[:, 0] if samples.shape[1] == 1 else samples.mean(axis=1)), rate
 
 
 def write_wav(path: Path, samples: np.ndarray) -> None:
