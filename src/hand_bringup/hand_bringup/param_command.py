@@ -88,13 +88,17 @@ def _full(name: str) -> str:
     return name if name.startswith("/") else "/" + name
 
 
-class _Client:
-    """AsyncParameterClient with blocking calls that give up after ``timeout`` seconds."""
+class ParameterClient:
+    """AsyncParameterClient with blocking calls that give up after ``timeout`` seconds.
 
-    def __init__(self, node: Any, remote: str, timeout: float) -> None:
+    ``spin=False`` is for a thread other than the one spinning ``node`` (the live view's
+    server threads): the call waits for the spinning thread to complete the future.
+    """
+
+    def __init__(self, node: Any, remote: str, timeout: float, spin: bool = True) -> None:
         from rclpy.parameter_client import AsyncParameterClient
 
-        self.node, self.remote, self.timeout = node, _full(remote), timeout
+        self.node, self.remote, self.timeout, self.spin = node, _full(remote), timeout, spin
         self.client = AsyncParameterClient(node, self.remote)
         if not self.client.wait_for_services(timeout_sec=timeout):
             running = ", ".join(visible_nodes(node)) or "none"
@@ -103,22 +107,29 @@ class _Client:
                 f"(running: {running})")
 
     def call(self, future: Any) -> Any:
+        """The future's result, or GraphCliError after ``timeout`` seconds."""
         import rclpy
 
         deadline = time.monotonic() + self.timeout
         while not future.done() and time.monotonic() < deadline:  # short spins: Ctrl-C works
-            rclpy.spin_once(self.node, timeout_sec=0.1)
+            if self.spin:
+                rclpy.spin_once(self.node, timeout_sec=0.1)
+            else:
+                time.sleep(0.01)
         if not future.done() or future.result() is None:
             raise GraphCliError(f"{self.remote} did not answer in {self.timeout} s")
         return future.result()
 
     def names(self, prefixes: list[str] | None = None) -> list[str]:
+        """The node's parameter names (those with one of ``prefixes``), sorted."""
         return sorted(self.call(self.client.list_parameters(prefixes or None)).result.names)
 
     def values(self, names: list[str]) -> list[Any]:
+        """ParameterValues of ``names`` (type 0 for an undeclared one)."""
         return list(self.call(self.client.get_parameters(names)).values)
 
     def describe(self, names: list[str]) -> list[Any]:
+        """ParameterDescriptors of ``names``."""
         return list(self.call(self.client.describe_parameters(names)).descriptors)
 
 
@@ -175,7 +186,8 @@ def parameter_value_from_text(text: str) -> Any:
     return parameter_value(parsed, text)
 
 
-def _python(value: Any) -> Any:
+def python_value(value: Any) -> Any:
+    """A ParameterValue as a plain Python value (arrays as lists)."""
     from rclpy.parameter import parameter_value_to_python
 
     out = parameter_value_to_python(value)
@@ -187,7 +199,7 @@ def run_list(args: argparse.Namespace, node: Any) -> None:
     targets = [_full(args.node_name)] if args.node_name else settle(
         node, lambda: visible_nodes(node), 3.0)
     for target in targets:
-        client = _Client(node, target, args.timeout)
+        client = ParameterClient(node, target, args.timeout)
         names = client.names(args.param_prefixes)
         if not args.node_name:
             print(f"{target}:")
@@ -199,13 +211,13 @@ def run_list(args: argparse.Namespace, node: Any) -> None:
 
 def run_get(args: argparse.Namespace, node: Any) -> None:
     """`param get`."""
-    client = _Client(node, args.node_name, args.timeout)
+    client = ParameterClient(node, args.node_name, args.timeout)
     values = client.values([args.parameter_name])  # empty for an undeclared name
     if not values or values[0].type == 0:
         raise GraphCliError(f"Parameter not set: {client.remote} has no parameter "
                             f"{args.parameter_name!r}; see `speech-hand param list`")
     value = values[0]
-    shown = _python(value)
+    shown = python_value(value)
     print(shown if args.hide_type else f"{_GET_LABELS[value.type]}: {shown}")
 
 
@@ -220,7 +232,7 @@ def run_set(args: argparse.Namespace, node: Any) -> int:
 
 def _set_one(args: argparse.Namespace, node: Any, msg: Any, done: str, failed: str) -> int:
     """Send one parameter to the node; print ros2cli's line; 1 with its reason if refused."""
-    client = _Client(node, args.node_name, args.timeout)
+    client = ParameterClient(node, args.node_name, args.timeout)
     result = client.call(client.client.set_parameters([msg])).results[0]
     if result.successful:
         print(done)
@@ -281,7 +293,7 @@ def run_load(args: argparse.Namespace, node: Any) -> int:
     params = parameters_from_file(args.parameter_file, client_name, not args.no_use_wildcard)
     if not params:
         raise GraphCliError(f"{args.parameter_file} gives {client_name} no parameters")
-    client = _Client(node, args.node_name, args.timeout)
+    client = ParameterClient(node, args.node_name, args.timeout)
     results = client.call(client.client.set_parameters(params)).results
     refused = 0
     for param, result in zip(params, results, strict=True):
@@ -308,7 +320,7 @@ def run_delete(args: argparse.Namespace, node: Any) -> int:
 
 def run_describe(args: argparse.Namespace, node: Any) -> None:
     """`param describe`: type, description, read-only and ranges."""
-    client = _Client(node, args.node_name, args.timeout)
+    client = ParameterClient(node, args.node_name, args.timeout)
     known = set(client.names())
     for name in args.parameter_names:
         if name not in known:
@@ -335,7 +347,7 @@ def run_dump(args: argparse.Namespace, node: Any) -> None:
     """`param dump`: ``/node: {ros__parameters: {...}}`` with dotted names nested."""
     import yaml
 
-    client = _Client(node, args.node_name, args.timeout)
+    client = ParameterClient(node, args.node_name, args.timeout)
     names = client.names()
     tree: dict[str, Any] = {}
     for name, value in zip(names, client.values(names), strict=True):
@@ -345,7 +357,7 @@ def run_dump(args: argparse.Namespace, node: Any) -> None:
         branch = tree
         for part in parents:
             branch = branch.setdefault(part, {})
-        branch[leaf] = _python(value)
+        branch[leaf] = python_value(value)
     print(yaml.safe_dump({client.remote: {"ros__parameters": tree}}, sort_keys=True,
                          default_flow_style=None), end="")
 

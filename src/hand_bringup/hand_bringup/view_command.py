@@ -1,18 +1,16 @@
-"""A live view of the graph in Foxglove: `speech-hand view [--port 8765]`.
+"""A live view of the graph: `speech-hand view [--port 8765] [--http-port 8080]`.
 
 Starts a Foxglove WebSocket server (the ``foxglove-sdk`` package) and streams:
 
 - every topic of the graph as it appears, as the CDR bytes the middleware delivered,
-  with the type's ``ros2msg`` schema (the installed .msg definitions), so Foxglove's
-  panels decode them like a rosbag2 MCAP file;
-- ``/robot_description`` (std_msgs/msg/String): the hand's URDF, resent every 2 s so a
-  late client has it (Foxglove's 3D panel draws it);
-- ``/tf`` (tf2_msgs/msg/TFMessage): the transforms /hand/joint_states implies through the
-  URDF's joints (what robot_state_publisher would publish), so the hand moves in 3D.
+  with the type's ``ros2msg`` schema, so Foxglove's panels decode them like a bag;
+- ``/robot_description`` (the URDF, resent every 2 s so a late client has it) and
+  ``/tf`` (the transforms /hand/joint_states implies through the URDF's joints).
 
-Open the Foxglove app, "Open connection" -> Foxglove WebSocket -> ws://localhost:8765,
-then a 3D panel (fixed frame ``palm``), a Plot of /hand/joint_states.position[:] and a
-Raw Messages panel on /traj_cnn/utterance. Ctrl-C stops it.
+It advertises ``parameters`` and ``clientPublish`` (view_capabilities.py: the fitting
+parameters, a test gesture) and serves a page for a browser beside it (view_web.py).
+Open http://localhost:8080/, or in the Foxglove app Open connection -> Foxglove
+WebSocket -> ws://localhost:8765. Ctrl-C stops it.
 """
 
 from __future__ import annotations
@@ -32,6 +30,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", default="127.0.0.1",
                         help="address to listen on (0.0.0.0: other machines too)")
     parser.add_argument("--port", type=int, default=8765, help="WebSocket port (0 = any free)")
+    parser.add_argument("--http-port", type=int, default=8080,
+                        help="port of the page for a browser (0 = any free)")
+    parser.add_argument("--read-only", action="store_true",
+                        help="no parameter sets and no test gestures, from any client")
     parser.add_argument("--urdf", help="URDF file (default: the installed speech_hand.urdf)")
     parser.add_argument("--duration-s", type=float, default=0.0,
                         help="stop after this long (0 = until Ctrl-C)")
@@ -145,28 +147,56 @@ class LiveView:
 
 def run(args: argparse.Namespace) -> int:
     """Serve until Ctrl-C (or --duration-s)."""
+    import secrets
     from pathlib import Path
 
     import foxglove
     import rclpy
+    from foxglove.websocket import Capability
     from rclpy.executors import ExternalShutdownException
 
     from hand_bringup.hand_model import shipped_urdf_path
+    from hand_bringup.view_capabilities import TOKEN_PARAMETER, ViewCapabilities
+    from hand_bringup.view_web import PageServer, is_loopback, page_host, web_root
 
     urdf_path = Path(args.urdf) if args.urdf else shipped_urdf_path()
     try:
         urdf = urdf_path.read_text()
     except OSError as err:
         return fail("view", f"cannot read the URDF {urdf_path}: {err}")
-    try:
-        server = foxglove.start_server(name="speech-hand", host=args.host, port=args.port)
-    except RuntimeError as err:
-        return fail("view", f"cannot listen on {args.host}:{args.port} ({err}); "
-                            "choose another --port")
-    print(f"[view] Foxglove WebSocket server on ws://{args.host}:{server.port} "
-          "(Foxglove app: Open connection -> Foxglove WebSocket)", flush=True)
-    try:
-        with cli_node("view") as node:
+    token = None if args.read_only or is_loopback(args.host) else secrets.token_urlsafe(16)
+    with cli_node("view") as node:
+        listener = ViewCapabilities(node, token, args.read_only)
+        caps = [Capability.Parameters] + ([] if args.read_only else [Capability.ClientPublish])
+        try:
+            server = foxglove.start_server(
+                name="speech-hand", host=args.host, port=args.port, capabilities=caps,
+                server_listener=listener, supported_encodings=["json"])
+        except RuntimeError as err:
+            return fail("view", f"cannot listen on {args.host}:{args.port} ({err}); "
+                                "choose another --port")
+        listener.server = server
+        try:
+            page = PageServer(args.host, args.http_port, web_root(), {
+                "wsPort": server.port, "tokenRequired": token is not None,
+                "readOnly": args.read_only})
+        except OSError as err:
+            server.stop()
+            return fail("view", f"cannot serve the page on {args.host}:{args.http_port} "
+                                f"({err}); choose another --http-port")
+        page.start()
+        shown = page_host(args.host)
+        query = f"?token={token}" if token else ""
+        print(f"[view] Foxglove WebSocket server on ws://{args.host}:{server.port} "
+              "(Foxglove app: Open connection -> Foxglove WebSocket)", flush=True)
+        print(f"[view] page on http://{shown}:{page.port}/{query}", flush=True)
+        if token:
+            print(f"[view] setting parameters and publishing need the token {token} "
+                  f"(the page's link carries it; Foxglove app: set {TOKEN_PARAMETER})",
+                  flush=True)
+        elif args.read_only:
+            print("[view] read-only: parameter sets and gestures are refused", flush=True)
+        try:
             view = LiveView(node, urdf)
             start = time.monotonic()
             next_discovery = next_description = start
@@ -182,6 +212,7 @@ def run(args: argparse.Namespace) -> int:
                     rclpy.spin_once(node, timeout_sec=0.05)
             except (KeyboardInterrupt, ExternalShutdownException):
                 pass
-    finally:
-        server.stop()
+        finally:
+            page.stop()
+            server.stop()
     return 0

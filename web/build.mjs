@@ -1,0 +1,18 @@
+// Builds the page into src/hand_bringup/web/ (committed; installed with hand_bringup).
+// `npm ci && npm run build` from web/ rebuilds it; nothing is fetched at run time.
+import { copyFileSync, mkdirSync } from "node:fs";
+import { build } from "esbuild";
+
+const out = new URL("../src/hand_bringup/web/", import.meta.url).pathname;
+mkdirSync(out, { recursive: true });
+await build({
+  entryPoints: ["src/main.js"],
+  bundle: true,
+  minify: true,
+  format: "iife",
+  target: ["es2020"],
+  outfile: `${out}app.js`,
+  legalComments: "eof",
+  logLevel: "info",
+});
+copyFileSync("src/index.html", `${out}index.html`);
