@@ -1,5 +1,5 @@
 # The README's two commands: `make demo` and `make test`. Both set everything up first.
-.PHONY: setup build test demo lint clean
+.PHONY: setup build test demo lint clean web
 
 setup:
 	@bash scripts/setup.sh
@@ -11,6 +11,10 @@ test:
 
 demo:
 	@bash scripts/demo.sh $(ARGS)
+
+# Rebuild the page `speech-hand view` serves (web/ -> src/hand_bringup/web/, committed).
+web:
+	@cd web && npm ci --no-audit --no-fund && npm run build
 
 lint: setup
 	@bash -c 'source env.sh && ruff check .'

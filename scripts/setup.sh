@@ -13,12 +13,14 @@ say() { printf '[setup] %s\n' "$*"; }
 # libportaudio2: sounddevice (PortAudio); alsa-utils + libasound2-plugins: the ALSA `file`
 # PCM used as a real capture device in tests; espeak-ng, flite, festival (+ a voice), sox:
 # offline speech synthesis; wamerican: the everyday words the relaxed class is trained
-# and tested on (traj_cnn/datasets/word_lists.py); cmake, g++, make: the hand_msgs interface build.
+# and tested on (traj_cnn/datasets/word_lists.py); cmake, g++, make: the hand_msgs interface build;
+# chromium: the headless browser that tests the page `speech-hand view` serves.
 APT_PACKAGES=(
     libportaudio2 libasound2-data alsa-utils libasound2-plugins gcc
     espeak-ng flite festival festvox-kallpc16k festvox-kdlpc16k festvox-us-slt-hts sox
     wamerican
     cmake g++ make git
+    chromium
 )
 PY_BIN="${PYTHON:-python3}"
 if ! "$PY_BIN" -c 'import ensurepip' >/dev/null 2>&1; then
