@@ -124,7 +124,7 @@ function makePlot() {
     width, height: 260,
     scales: { x: { time: false }, y: { range: [-0.05, 1.05] } },
     axes: [{ label: "s ago", values: (u, ticks) => ticks.map((t) => fmt(-t, 0)) }, { label: "0 open .. 1 closed" }],
-    legend: { show: true },
+    legend: { show: true, live: false },
     series: [
       { label: "s" },
       ...FINGERS.map((f, i) => ({ label: `${f} target`, stroke: COLORS[i], dash: [8, 6], width: 2, points: { show: false } })),
