@@ -259,8 +259,8 @@ def test_link_faults_hold_then_relax_and_the_next_command_acts(hosts, tmp_path, 
     """The rules across a failing link: lost source noticed within about a second, the
     gesture held, relaxed after source_lost_hold_s, nothing stale replayed when the link
     returns, the next command acting without restarting a node, every value in range."""
+    from node_common.graph_qos import TRAJECTORY_QOS
     from speech_hand_tests.trajectory_source import trajectory_qos
-    from traj_cnn.traj_cnn_node import TRAJECTORY_QOS
 
     assert trajectory_qos() == TRAJECTORY_QOS, "the stand-in no longer offers traj_cnn's QoS"
     overrides = {"hand_driver": {"source_lost_hold_s": HOLD_S,

@@ -40,16 +40,16 @@ import sys
 import threading
 from typing import Any
 
-import rclpy
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from hand_msgs.msg import AudioChunk
-from node_common.parameters import FATAL_EXIT_CODE, Param, undeclared_overrides
-from node_common.spinning import spin_until_shutdown
+from node_common.graph_qos import AUDIO_QOS, EVENT_QOS
+from node_common.hand_graph import AUDIO_TOPIC, DIAGNOSTICS_TOPIC
+from node_common.parameters import Param, undeclared_overrides
+from node_common.spinning import run_node
 from rclpy.duration import Duration
 from rclpy.exceptions import ParameterException
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
 
 from audio_capture.capture_error import AudioCaptureError
@@ -58,12 +58,6 @@ from audio_capture.chunker import NS_PER_S, Chunk
 from audio_capture.mic_source import SAMPLE_FORMATS, MicSource, rescan_devices
 from audio_capture.wav_source import WavFileSource
 
-AUDIO_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST,
-    depth=50,
-    reliability=ReliabilityPolicy.RELIABLE,
-    durability=DurabilityPolicy.VOLATILE,
-)
 LOG_THROTTLE_S = 5.0
 
 PARAMETERS: dict[str, tuple[Any, str]] = {
@@ -173,8 +167,8 @@ class AudioCaptureNode(Node):
                 cfg["device"], cfg["input_rate"], cfg["channels"], cfg["block_ms"],
                 cfg["sample_format"], cfg["queue_ms"], cfg["stall_timeout_s"],
             )
-        self.chunk_pub = self.create_publisher(AudioChunk, "audio/chunks", AUDIO_QOS)
-        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.chunk_pub = self.create_publisher(AudioChunk, AUDIO_TOPIC, AUDIO_QOS)
+        self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, EVENT_QOS)
         self.create_timer(cfg["diagnostics_period_s"], self.publish_diagnostics)
         self.finished = Future()
         self.exit_code = 0
@@ -426,24 +420,14 @@ class AudioCaptureNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run the node until the source ends, a fatal error, or Ctrl-C; return the status."""
-    rclpy.init(args=args)
-    node: AudioCaptureNode | None = None
-    code = 0
-    try:
-        node = AudioCaptureNode()
-        node.start()
-        spin_until_shutdown(node, node.finished)
-        code = node.exit_code
-    except AudioCaptureError as err:  # a bad parameter or file: nothing was started
-        rclpy.logging.get_logger("audio_capture").fatal(str(err))
-        code = FATAL_EXIT_CODE
-    finally:
-        if node is not None:
-            node.stop()
-            if node.finished.done():
-                code = node.exit_code
-            node.destroy_node()
-        rclpy.try_shutdown()
+    built: list[AudioCaptureNode] = []
+
+    def make_node() -> AudioCaptureNode:
+        built.append(AudioCaptureNode())
+        return built[-1]
+
+    code = run_node(make_node, "audio_capture", (AudioCaptureError,), args=args)
+    node = built[0] if built else None
     if node is not None and node.mic is not None and node.mic.hung:
         # PortAudio's exit handler would wait forever for the stuck stream.
         sys.stdout.flush()

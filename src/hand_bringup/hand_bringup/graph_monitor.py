@@ -14,6 +14,14 @@ from dataclasses import dataclass, field
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from hand_msgs.msg import AudioChunk, UtteranceEvent
+from node_common.hand_graph import (
+    AUDIO_TOPIC,
+    DIAGNOSTICS_TOPIC,
+    JOINT_STATES_TOPIC,
+    MOTOR_COMMAND_TOPIC,
+    TRAJECTORY_TOPIC,
+    UTTERANCE_TOPIC,
+)
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
@@ -53,14 +61,14 @@ class GraphMonitor:
         self.rec = Recording()
         self.lock = threading.Lock()
         n = self.node
-        n.create_subscription(Float32MultiArray, "/hand/trajectory", self._on_traj, RELIABLE)
+        n.create_subscription(Float32MultiArray, TRAJECTORY_TOPIC, self._on_traj, RELIABLE)
         n.create_subscription(
-            Float32MultiArray, "/hand/motor_command", self._on_motor, RELIABLE)
-        n.create_subscription(JointState, "/hand/joint_states", self._on_joints, RELIABLE)
-        n.create_subscription(UtteranceEvent, "/traj_cnn/utterance", self._on_event, RELIABLE)
-        n.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, RELIABLE)
+            Float32MultiArray, MOTOR_COMMAND_TOPIC, self._on_motor, RELIABLE)
+        n.create_subscription(JointState, JOINT_STATES_TOPIC, self._on_joints, RELIABLE)
+        n.create_subscription(UtteranceEvent, UTTERANCE_TOPIC, self._on_event, RELIABLE)
+        n.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diag, RELIABLE)
         if audio:
-            n.create_subscription(AudioChunk, "/audio/chunks", self._on_audio, RELIABLE)
+            n.create_subscription(AudioChunk, AUDIO_TOPIC, self._on_audio, RELIABLE)
         self._executor = SingleThreadedExecutor()
         self._executor.add_node(self.node)
         self._stop = threading.Event()
@@ -118,9 +126,8 @@ class GraphMonitor:
 
     def subscribers(self, topic: str) -> int:
         """How many subscriptions the graph has on ``topic`` (this monitor's excluded)."""
-        mine = 1 if topic in ("/audio/chunks", "/hand/trajectory", "/hand/joint_states",
-                              "/traj_cnn/utterance", "/diagnostics",
-                              "/hand/motor_command") else 0
+        mine = 1 if topic in (AUDIO_TOPIC, TRAJECTORY_TOPIC, JOINT_STATES_TOPIC,
+                              UTTERANCE_TOPIC, DIAGNOSTICS_TOPIC, MOTOR_COMMAND_TOPIC) else 0
         return self.node.count_subscribers(topic) - mine
 
     def wait_until(self, predicate, timeout_s: float, interval_s: float = 0.05) -> bool:

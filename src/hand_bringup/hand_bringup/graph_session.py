@@ -12,6 +12,8 @@ import time
 from pathlib import Path
 from typing import Any, TextIO
 
+from node_common.hand_graph import AUDIO_TOPIC
+
 from hand_bringup.graph_monitor import GraphMonitor
 from hand_bringup.graph_params import default_params_file, merged_params_file
 from hand_bringup.launch_command import graph_nodes
@@ -57,7 +59,7 @@ class GraphSession:
         ready = self.monitor.wait_until(lambda r: len(r.joint_states) > 10, timeout_s)
         if "traj_cnn" in first:
             ready = ready and self.monitor.wait_until(
-                lambda r: self.monitor.subscribers("/audio/chunks") >= 1, timeout_s)
+                lambda r: self.monitor.subscribers(AUDIO_TOPIC) >= 1, timeout_s)
         if not ready or not self.alive:
             return False
         if self.audio:

@@ -21,7 +21,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-FINGERS = ("thumb", "index", "middle", "ring", "pinky")
+from node_common.hand_graph import FINGER_NAMES as FINGERS
+
 ROOT_LINK = "palm"
 
 # Per finger: knuckle position on the palm (x towards the thumb, z towards the

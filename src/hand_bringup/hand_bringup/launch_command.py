@@ -17,6 +17,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from node_common.hand_graph import AUDIO_TOPIC, TRAJECTORY_TOPIC
+
 from hand_bringup.graph_params import (
     ParamsError,
     default_params_file,
@@ -141,8 +143,8 @@ class GraphReadiness:
 
     def __call__(self) -> bool:
         """True once the graph can hear and act (other listeners do not count)."""
-        return self._subscribed("traj_cnn", "/audio/chunks") and (
-            not self.needs_driver or self._subscribed("hand_driver", "/hand/trajectory"))
+        return self._subscribed("traj_cnn", AUDIO_TOPIC) and (
+            not self.needs_driver or self._subscribed("hand_driver", TRAJECTORY_TOPIC))
 
     def close(self) -> None:
         """Leave the graph (idempotent)."""

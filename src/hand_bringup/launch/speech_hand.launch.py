@@ -19,6 +19,7 @@ from ament_index_python.packages import PackageNotFoundError, get_package_share_
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument, OpaqueFunction
 from launch_ros.actions import Node
+from node_common.hand_graph import JOINT_STATES_TOPIC
 
 CHOICES = {
     "source": "audio source: mic or file ('' = the parameter file's)",
@@ -62,7 +63,7 @@ def _nodes(context):
     actions.append(Node(package="robot_state_publisher", executable="robot_state_publisher",
                         name="robot_state_publisher",
                         parameters=[{"robot_description": description}],
-                        remappings=[("joint_states", "/hand/joint_states")], output="screen"))
+                        remappings=[("joint_states", JOINT_STATES_TOPIC)], output="screen"))
     return actions
 
 

@@ -15,7 +15,7 @@ from hand_bringup.hand_model import (
     transforms,
     urdf_xml,
 )
-from hand_sim.plant import FINGER_NAMES
+from node_common.hand_graph import FINGER_NAMES
 
 PACKAGE = Path(__file__).resolve().parents[1]
 EXAMPLE_BOARD = PACKAGE.parent / "hand_driver" / "config" / "board_example.yaml"

@@ -52,10 +52,11 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
+from node_common.hand_graph import FINGER_NAMES
+
 from hand_driver import ad5696r, ads1115
 from hand_driver.calibration import FingerCalibration
-from hand_driver.errors import HandDriverError
-from hand_driver.fingers import FINGER_NAMES
+from hand_driver.errors import HandDriverError, read_yaml_mapping
 from hand_driver.i2c_bus import SMBusLike, open_smbus
 
 T = TypeVar("T")
@@ -304,18 +305,7 @@ def board_from_mapping(
 
 def load_board(path: str) -> BoardDescription:
     """Read and validate a board file."""
-    import yaml
-
-    try:
-        with open(path, encoding="utf-8") as stream:
-            document = yaml.safe_load(stream)
-    except OSError as exc:
-        raise HandDriverError(f"cannot read board file {path}: {exc.strerror}") from None
-    except yaml.YAMLError as exc:
-        raise HandDriverError(f"board file {path} is not valid YAML: {exc}") from None
-    if not isinstance(document, Mapping):
-        raise HandDriverError(f"board file {path} must hold a mapping")
-    return board_from_mapping(document, source=str(path))
+    return board_from_mapping(read_yaml_mapping(path, "board"), source=str(path))
 
 
 @dataclass

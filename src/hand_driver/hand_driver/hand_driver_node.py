@@ -73,22 +73,25 @@ from __future__ import annotations
 
 import math
 import re
+import sys
 import threading
 import time
 from typing import Any
 
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from hand_msgs.msg import FingerControllerState
+from node_common.graph_qos import COMMAND_QOS, EVENT_QOS, STATE_QOS
 from node_common.guards import Throttle, guarded
-from node_common.parameters import (
-    FATAL_EXIT_CODE,
-    LiveParameters,
-    Param,
-    ParameterError,
-    declare_all,
+from node_common.hand_graph import (
+    CONTROLLER_STATE_TOPIC,
+    DIAGNOSTICS_TOPIC,
+    FINGER_NAMES,
+    JOINT_STATES_TOPIC,
+    MOTOR_COMMAND_TOPIC,
+    TRAJECTORY_TOPIC,
 )
-from node_common.spinning import spin_until_shutdown
+from node_common.parameters import LiveParameters, Param, declare_all
+from node_common.spinning import run_node
 from rclpy.duration import Duration
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
@@ -97,7 +100,6 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray
 
 from hand_driver.errors import HandDriverError
-from hand_driver.fingers import FINGER_NAMES
 from hand_driver.pid import DEFAULT_GAINS, HandPid, PidGains, gains_from_mapping
 from hand_driver.sender_subscription import SenderSubscription
 from hand_driver.setpoint_profile import HandSetpointProfile, ProfileLimits
@@ -106,12 +108,10 @@ from hand_driver.setpoint_profile import HandSetpointProfile, ProfileLimits
 # `ros2 topic pub` and of rclpy offers an infinite liveliness lease). A second,
 # best-effort subscription requests the 1 s lease only to watch liveliness: it matches
 # the publishers that offer one (traj_cnn) and reports when they die, even by SIGKILL.
-TRAJECTORY_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+TRAJECTORY_SUB_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 LIVELINESS_WATCH_QOS = QoSProfile(
     depth=1, reliability=ReliabilityPolicy.BEST_EFFORT,
     liveliness=LivelinessPolicy.AUTOMATIC, liveliness_lease_duration=Duration(seconds=1.0))
-COMMAND_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
-STATE_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 GAIN_KEYS = ("p", "i", "d", "d_filter_tau_s", "ff", "output_min", "output_max")
 GAIN_RANGES = {"p": (0.0, 1000.0), "i": (0.0, 1000.0), "d": (0.0, 100.0),
                "d_filter_tau_s": (0.0, 10.0), "ff": (-10.0, 10.0),
@@ -119,7 +119,6 @@ GAIN_RANGES = {"p": (0.0, 1000.0), "i": (0.0, 1000.0), "d": (0.0, 100.0),
 ANTIWINDUP = ("back_calculation", "clamping", "none")
 RELAX = [0.0] * 5
 NO_MEASUREMENT_WARN_S = 3.0
-TRAJECTORY_TOPIC = "/hand/trajectory"
 ANYONE = "*"
 # A ROS node name, optionally behind namespaces: /traj_cnn, traj_cnn, /left/traj_cnn.
 NODE_NAME = re.compile(r"/?([A-Za-z_][A-Za-z0-9_]*/)*[A-Za-z_][A-Za-z0-9_]*")
@@ -309,18 +308,18 @@ class HandDriverNode(Node):
         if self.backend == "i2c":
             self._open_boards()
         else:
-            self.create_subscription(JointState, "/hand/joint_states",
+            self.create_subscription(JointState, JOINT_STATES_TOPIC,
                                      self._guard(self.on_joint_states), STATE_QOS)
             self.motor_pub = self.create_publisher(
-                Float32MultiArray, "/hand/motor_command", COMMAND_QOS)
-        self.joint_pub = (self.create_publisher(JointState, "/hand/joint_states", STATE_QOS)
+                Float32MultiArray, MOTOR_COMMAND_TOPIC, COMMAND_QOS)
+        self.joint_pub = (self.create_publisher(JointState, JOINT_STATES_TOPIC, STATE_QOS)
                           if self.backend == "i2c" else None)
         self.state_pub = self.create_publisher(
-            FingerControllerState, "/hand/controller_state", 10)
-        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+            FingerControllerState, CONTROLLER_STATE_TOPIC, EVENT_QOS)
+        self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, EVENT_QOS)
         # rclpy's own subscription does not say who sent a message; this one does
         self.trajectory_sub = SenderSubscription(
-            self, Float32MultiArray, TRAJECTORY_TOPIC, TRAJECTORY_QOS,
+            self, Float32MultiArray, TRAJECTORY_TOPIC, TRAJECTORY_SUB_QOS,
             self._guard(self.on_trajectory), wrap=self._guard)
         self.create_subscription(
             Float32MultiArray, TRAJECTORY_TOPIC, lambda _msg: None, LIVELINESS_WATCH_QOS,
@@ -786,24 +785,16 @@ def _short(gid: bytes) -> str:
     return "publisher " + gid.hex()[:12]
 
 
-def main(args: list[str] | None = None) -> None:
+def _stop_relaxed(node: HandDriverNode) -> None:
+    node.stop()
+    node.relax_now()  # the last command any actuator gets is "relax"
+
+
+def main(args: list[str] | None = None) -> int:
     """Spin the controller until Ctrl-C; bad configuration exits with status 2."""
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = HandDriverNode()
-        node.start()
-        spin_until_shutdown(node)
-    except (HandDriverError, ParameterError) as err:
-        rclpy.logging.get_logger("hand_driver").fatal(str(err))
-        raise SystemExit(FATAL_EXIT_CODE) from None
-    finally:
-        if node is not None:
-            node.stop()
-            node.relax_now()
-            node.destroy_node()
-        rclpy.try_shutdown()
+    return run_node(HandDriverNode, "hand_driver", (HandDriverError,), args=args,
+                    stop=_stop_relaxed)
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -55,8 +55,9 @@ from dataclasses import dataclass, fields, replace
 from enum import StrEnum
 from typing import Any
 
-from hand_driver.errors import HandDriverError
-from hand_driver.fingers import FINGER_NAMES
+from node_common.hand_graph import FINGER_NAMES
+
+from hand_driver.errors import HandDriverError, read_yaml_mapping
 
 ACTUATOR_MIN = -1.0
 ACTUATOR_MAX = 1.0
@@ -371,17 +372,7 @@ def load_gains(path: str) -> PidGains | dict[str, PidGains]:
     A ROS parameter file (``hand_driver_node: {ros__parameters: {gains: ...}}``) is
     accepted so the same file serves the node and offline tuning.
     """
-    import yaml
-
-    try:
-        with open(path, encoding="utf-8") as stream:
-            document = yaml.safe_load(stream)
-    except OSError as exc:
-        raise HandDriverError(f"cannot read gains file {path}: {exc.strerror}") from None
-    except yaml.YAMLError as exc:
-        raise HandDriverError(f"gains file {path} is not valid YAML: {exc}") from None
-    if not isinstance(document, dict):
-        raise HandDriverError(f"gains file {path} must hold a mapping")
+    document = read_yaml_mapping(path, "gains")
     for node_params in document.values():
         if isinstance(node_params, dict) and "ros__parameters" in node_params:
             document = node_params["ros__parameters"]

@@ -29,8 +29,9 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from node_common.hand_graph import FINGER_NAMES
+
 from hand_driver.errors import HandDriverError
-from hand_driver.fingers import FINGER_NAMES
 
 
 @dataclass(frozen=True)

@@ -4,16 +4,10 @@ import errno
 import pytest
 from hand_driver.board import AmplifierMap, HandBoards, board_from_mapping, load_board
 from hand_driver.errors import HandDriverError
-from hand_driver.fingers import FINGER_NAMES
 from hand_sim.emulated_i2c import DEFAULT_WIRING, EmulatedHandRig
-from hand_sim.plant import FINGER_NAMES as SIM_FINGER_NAMES
 from hand_sim.plant import FirstOrderHand
 
 CHANNEL_INDEX = {"A": 0, "B": 1, "C": 2, "D": 3}
-
-
-def test_finger_order_is_the_same_in_driver_and_simulator():
-    assert FINGER_NAMES == SIM_FINGER_NAMES
 
 
 def test_example_board_is_wired_like_the_emulated_rig(board):

@@ -49,8 +49,10 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
+from node_common.hand_graph import FINGER_NAMES
+
 from hand_sim.errors import HandSimError
-from hand_sim.plant import FINGER_NAMES, FirstOrderHand
+from hand_sim.plant import FirstOrderHand
 
 SMBUS_BLOCK_MAX = 32
 

@@ -25,29 +25,26 @@ history would only add latency.
 from __future__ import annotations
 
 import math
+import sys
 import time
 
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from node_common.graph_qos import COMMAND_QOS, EVENT_QOS, STATE_QOS
 from node_common.guards import Throttle, guarded
-from node_common.parameters import (
-    FATAL_EXIT_CODE,
-    LiveParameters,
-    Param,
-    ParameterError,
-    declare_all,
+from node_common.hand_graph import (
+    DIAGNOSTICS_TOPIC,
+    FINGER_NAMES,
+    JOINT_STATES_TOPIC,
+    MOTOR_COMMAND_TOPIC,
 )
-from node_common.spinning import spin_until_shutdown
+from node_common.parameters import LiveParameters, Param, declare_all
+from node_common.spinning import run_node
 from rclpy.node import Node
-from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray
 
 from hand_sim.errors import HandSimError
-from hand_sim.plant import FINGER_NAMES, FingerPlantParams, FirstOrderHand, tau_for_full_close
-
-COMMAND_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
-STATE_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+from hand_sim.plant import FingerPlantParams, FirstOrderHand, tau_for_full_close
 
 PARAMETERS: dict[str, Param] = {
     "rate_hz": Param(200.0, "integration and publish rate", (1.0, 2000.0)),
@@ -95,9 +92,9 @@ class HandSimNode(Node):
                          "callback_errors": 0}
         self._throttle = Throttle(1.0)
 
-        self.state_pub = self.create_publisher(JointState, "/hand/joint_states", STATE_QOS)
-        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.create_subscription(Float32MultiArray, "/hand/motor_command",
+        self.state_pub = self.create_publisher(JointState, JOINT_STATES_TOPIC, STATE_QOS)
+        self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, EVENT_QOS)
+        self.create_subscription(Float32MultiArray, MOTOR_COMMAND_TOPIC,
                                  guarded(self, self.on_command, self.counters), COMMAND_QOS)
         self._last_step = time.monotonic()
         self.create_timer(1.0 / self.rate_hz, guarded(self, self.on_step, self.counters,
@@ -183,21 +180,10 @@ class HandSimNode(Node):
         self.diag_pub.publish(array)
 
 
-def main(args: list[str] | None = None) -> None:
-    """Spin the simulator until Ctrl-C."""
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = HandSimNode()
-        spin_until_shutdown(node)
-    except (HandSimError, ParameterError) as err:
-        rclpy.logging.get_logger("hand_sim").fatal(str(err))
-        raise SystemExit(FATAL_EXIT_CODE) from None
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+def main(args: list[str] | None = None) -> int:
+    """Spin the simulator until Ctrl-C; a bad parameter exits with status 2."""
+    return run_node(HandSimNode, "hand_sim", (HandSimError,), args=args)
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

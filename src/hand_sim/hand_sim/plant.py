@@ -35,11 +35,9 @@ from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
+from node_common.hand_graph import FINGER_NAMES
 
 from hand_sim.errors import HandSimError
-
-FINGER_NAMES: tuple[str, ...] = ("thumb", "index", "middle", "ring", "pinky")
-"""Finger order used by every array in the project (trajectory, commands, positions)."""
 
 DEFAULT_FULL_CLOSE_S = 0.8
 """Open-to-closed time at full command (i-limb Quantum, Vincent Evolution 2; see above)."""

@@ -24,9 +24,9 @@ from pathlib import Path
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from node_common.hand_graph import FINGER_NAMES
 
 from hand_sim.errors import HandSimError
-from hand_sim.plant import FINGER_NAMES
 from hand_sim.run_csv import RunRecord
 
 # Per finger: phalanx lengths (arbitrary units) and joint flexion limits (degrees).

@@ -24,9 +24,9 @@ from pathlib import Path
 from typing import TextIO
 
 import numpy as np
+from node_common.hand_graph import FINGER_NAMES
 
 from hand_sim.errors import HandSimError
-from hand_sim.plant import FINGER_NAMES
 
 TIME_COLUMN = "time_s"
 SETPOINT_COLUMNS = tuple(f"setpoint_{name}" for name in FINGER_NAMES)

@@ -61,25 +61,25 @@ a 1 s lifespan, so a command held back by a network outage is dropped, not repla
 from __future__ import annotations
 
 import math
+import sys
 import time
 
 import numpy as np
-import rclpy
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from hand_msgs.msg import AudioChunk, UtteranceEvent
+from node_common.graph_qos import AUDIO_QOS, EVENT_QOS, TRAJECTORY_QOS
 from node_common.guards import Throttle, guarded
-from node_common.parameters import (
-    FATAL_EXIT_CODE,
-    LiveParameters,
-    Param,
-    ParameterError,
-    declare_all,
+from node_common.hand_graph import (
+    AUDIO_TOPIC,
+    DIAGNOSTICS_TOPIC,
+    FINGER_NAMES,
+    TRAJECTORY_TOPIC,
+    UTTERANCE_TOPIC,
 )
-from node_common.spinning import spin_until_shutdown
-from rclpy.duration import Duration
+from node_common.parameters import LiveParameters, Param, declare_all
+from node_common.spinning import run_node
 from rclpy.node import Node
-from rclpy.qos import LivelinessPolicy, QoSProfile, ReliabilityPolicy
 from scipy.signal import resample_poly
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension
 
@@ -94,20 +94,9 @@ from traj_cnn.runtime.trajectory_decision import (
     decide,
 )
 from traj_cnn.runtime.utterance_detector import DetectorConfig, UtteranceDetector, centred_window
-from traj_cnn.runtime.vocabulary import FINGER_NAMES
 
 MODEL_RATE_HZ = 16000
 WINDOW = MODEL_RATE_HZ  # the model sees one second
-# A command older than this is stale: a RELIABLE writer would otherwise keep one said
-# while a network link was down and deliver it when the link returns, after the driver
-# has relaxed for the lost source (tests/test/test_two_hosts.py). Lifespan is measured
-# against the writer's clock: hosts need synchronised clocks (NTP), see the README.
-TRAJECTORY_LIFESPAN_S = 1.0
-AUDIO_QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
-TRAJECTORY_QOS = QoSProfile(
-    depth=10, reliability=ReliabilityPolicy.RELIABLE,
-    liveliness=LivelinessPolicy.AUTOMATIC, liveliness_lease_duration=Duration(seconds=1.0),
-    lifespan=Duration(seconds=TRAJECTORY_LIFESPAN_S))
 FINGER_LABEL = "finger:" + ",".join(FINGER_NAMES)
 MIN_RATE_HZ, MAX_RATE_HZ = 8000, 192000
 MAX_RESAMPLE_FACTOR = 1000  # 44.1 kHz is 160/441; 96,001 Hz would be 16000/96001: slow
@@ -292,10 +281,10 @@ class TrajCnnNode(Node):
         self._skipped_s = 0.0
 
         self.traj_pub = self.create_publisher(
-            Float32MultiArray, "/hand/trajectory", TRAJECTORY_QOS)
-        self.event_pub = self.create_publisher(UtteranceEvent, "/traj_cnn/utterance", 10)
-        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.create_subscription(AudioChunk, "/audio/chunks",
+            Float32MultiArray, TRAJECTORY_TOPIC, TRAJECTORY_QOS)
+        self.event_pub = self.create_publisher(UtteranceEvent, UTTERANCE_TOPIC, EVENT_QOS)
+        self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, EVENT_QOS)
+        self.create_subscription(AudioChunk, AUDIO_TOPIC,
                                  guarded(self, self.on_chunk, self.counters), AUDIO_QOS)
         self.create_timer(cfg["diagnostics_period_s"],
                           guarded(self, self.publish_diagnostics, self.counters))
@@ -648,21 +637,10 @@ class TrajCnnNode(Node):
         self.diag_pub.publish(array)
 
 
-def main(args: list[str] | None = None) -> None:
+def main(args: list[str] | None = None) -> int:
     """Spin until Ctrl-C; a bad model or parameter exits with status 2."""
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = TrajCnnNode()
-        spin_until_shutdown(node)
-    except (TrajCnnError, ParameterError) as err:
-        rclpy.logging.get_logger("traj_cnn").fatal(str(err))
-        raise SystemExit(FATAL_EXIT_CODE) from None
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    return run_node(TrajCnnNode, "traj_cnn", (TrajCnnError,), args=args)
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

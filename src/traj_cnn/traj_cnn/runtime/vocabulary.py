@@ -14,10 +14,10 @@ from collections.abc import Iterator, Mapping
 
 import numpy as np
 import yaml
+from node_common.hand_graph import FINGER_NAMES
 
 from traj_cnn.errors import TrajCnnError
 
-FINGER_NAMES: tuple[str, ...] = ("thumb", "index", "middle", "ring", "pinky")
 RELAXED: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
 
 

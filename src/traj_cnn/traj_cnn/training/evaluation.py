@@ -19,6 +19,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
+from node_common.hand_graph import FINGER_NAMES
 
 from traj_cnn.datasets.speech_commands import Clip, SpeechCommandsFolder, load_waveforms
 from traj_cnn.runtime.inference import TrajectoryPredictor
@@ -27,7 +28,7 @@ from traj_cnn.runtime.trajectory_decision import (
     DEFAULT_ON_UNCERTAIN,
     Decision,
 )
-from traj_cnn.runtime.vocabulary import FINGER_NAMES, Vocabulary
+from traj_cnn.runtime.vocabulary import Vocabulary
 from traj_cnn.training.metrics import (
     decided_word,
     evaluation_report,
