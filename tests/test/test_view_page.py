@@ -184,3 +184,55 @@ def test_the_page_shows_the_hand_words_and_sets_parameters(tmp_path):
             browser.close()
         for p in (view, words, source, driver, sim):
             p.stop()
+
+
+def lan_address() -> str | None:
+    """This machine's address on its outbound interface (no packet is sent), if any."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.connect(("192.0.2.1", 9))
+        except OSError:
+            return None
+        address = s.getsockname()[0]
+    return None if address.startswith("127.") else address
+
+
+def test_from_another_host_the_page_needs_the_printed_token(tmp_path):
+    address = lan_address()
+    if address is None:
+        pytest.skip("no non-loopback IPv4 address to serve the page on")
+    driver = node_process("hand_driver", "hand_driver_node", tmp_path, "hand_driver")
+    sim = node_process("hand_sim", "hand_sim_node", tmp_path, "hand_sim")
+    ws_port, http_port = free_port(), free_port()
+    view = ManagedProcess([sys.executable, "-m", "hand_bringup.cli", "view", "--host",
+                           "0.0.0.0", "--port", str(ws_port), "--http-port", str(http_port)],
+                          tmp_path, "view")
+    browser = None
+    name = "/hand_driver.limits.min"
+    try:
+        assert wait_for(lambda: "?token=" in view.output(), 60), view.output()
+        token = re.search(r"\?token=(\S+)", view.output()).group(1)
+        browser = Browser(tmp_path / "chromium")
+        # without the token: the page loads and streams, but a set is refused with the reason
+        browser.navigate(f"http://{address}:{http_port}/")
+        assert wait_for(lambda: param_row(browser, name) is not None, 60), view.output()
+        assert browser.evaluate("location.hostname") == address
+        set_from_page(browser, name, "0.1, 0, 0, 0, 0")
+        assert wait_for(lambda: (param_row(browser, name) or {}).get("error"), 30), (
+            param_row(browser, name), view.output())
+        assert "wrong or missing token" in param_row(browser, name)["message"]
+        assert param_get(tmp_path, "/hand_driver", "limits.min") == "[0.0, 0.0, 0.0, 0.0, 0.0]"
+        # with the link `view` printed: the same set reaches the node
+        browser.navigate(f"http://{address}:{http_port}/?token={token}")
+        assert wait_for(lambda: "gave the token" in view.output(), 60), view.output()
+        assert wait_for(lambda: param_row(browser, name) is not None, 60)
+        set_from_page(browser, name, "0.1, 0, 0, 0, 0")
+        assert wait_for(lambda: (param_row(browser, name) or {}).get("message", "").startswith(
+            "set to"), 30), (param_row(browser, name), view.output())
+        assert param_get(tmp_path, "/hand_driver", "limits.min") == "[0.1, 0.0, 0.0, 0.0, 0.0]"
+        assert "wrong or missing token" in view.output()
+    finally:
+        if browser is not None:
+            browser.close()
+        for p in (view, driver, sim):
+            p.stop()
