@@ -35,12 +35,12 @@ from benchmark_inputs import (
     real_validation_set,
     write_json,
 )
-from traj_cnn.peers.keyword_classifier import (
+from peers.keyword_classifier import (
     KeywordClassifier,
     load_classifier,
     trajectories_from_probabilities,
 )
-from traj_cnn.peers.sphinx_recognizer import SphinxWordRecognizer
+from peers.sphinx_recognizer import SphinxWordRecognizer
 from traj_cnn.runtime.inference import TrajectoryPredictor
 from traj_cnn.runtime.trajectory_decision import decide
 from traj_cnn.training.metrics import PAPER_RMSE, trajectory_metrics

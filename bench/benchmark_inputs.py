@@ -1,7 +1,7 @@
 """What every benchmark here measures on: data folders, held-out sets, recipe, models.
 
 Everything follows the Table I log-mel model (``results/table1_logmel_model.pt``,
-card ``results/TABLE1_LOGMEL_MODEL_CARD.md``): its checkpoint stores its run's training
+card ``docs/cards/table1_logmel.md``): its checkpoint stores its run's training
 options and, through
 ``--init``, those of the run it fine-tuned, so every peer is trained on the same data,
 features and splits, in the same stages, the same way, and scored on the same held-out
@@ -27,7 +27,7 @@ from typing import Any
 REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "src" / "traj_cnn"))
 # The Table I log-mel regressor, the project's default until the pretrained front end
-# (its card: src/traj_cnn/results/TABLE1_LOGMEL_MODEL_CARD.md); these benchmarks compare
+# (its card: docs/cards/table1_logmel.md); these benchmarks compare
 # its recipe with the keyword-classifier peers.
 TABLE1_MODEL = REPO / "src" / "traj_cnn" / "results" / "table1_logmel_model.pt"
 

@@ -1,7 +1,8 @@
 """The new front end's regressor beside its peers, and the latency of the new path.
 
 Accuracy, real and synthetic apart:
-- on the 5 CV folds of bench/frontend_levers.py (speaker-grouped over all real clips):
+- on the 5 CV folds of experiments/frontend/frontend_levers.py (speaker-grouped, all real
+  clips):
   the regressor (the shipped recipe, lever ``tconv_all_aug``) and the classifier peer
   (softmax on the same trunk + table, ``classifier_table``) from frontend_levers.json,
   and CMU PocketSphinx free dictation -> table (no training, so its fold figures are
@@ -44,6 +45,7 @@ from traj_cnn.training.embedding_training import (  # noqa: E402
 REAL = REPO.parent / "shared" / "data" / "speech_commands_real"
 HELDOUT = REPO.parent / "synth_heldout_words"
 RESULTS = REPO / "bench" / "results"
+LEVERS = REPO / "experiments" / "frontend" / "results" / "frontend_levers.json"  # the CV runs
 
 
 def clip_set(clips, synthetic: bool) -> ClipSet:
@@ -107,11 +109,11 @@ def main() -> int:
     out["shipped_model"] = {"real_testing": model_report(testing, False)}
     if heldout:
         out["shipped_model"]["heldout_synthetic"] = model_report(heldout, True)
-    levers = json.loads((RESULTS / "frontend_levers.json").read_text())["levers"]
+    levers = json.loads(LEVERS.read_text())["levers"]
     out["cv"] = {name: levers[name]["real_cv"] for name in ("tconv_all_aug", "classifier_table")
                  if name in levers}
     if not args.skip_sphinx:
-        from traj_cnn.peers.sphinx_recognizer import SphinxWordRecognizer
+        from peers.sphinx_recognizer import SphinxWordRecognizer
 
         sphinx = SphinxWordRecognizer(vocabulary, "dictation")
         started = time.monotonic()

@@ -6,7 +6,7 @@ Per one-second window (real held-out clips, cycled): feature extraction
 (``prepare_waveform`` + spectrogram + the recipe's feature, what the node runs before the
 network), then the network forward pass alone (normalised input, batch of one, eval
 mode) with 1 torch thread and with all cores, as p50/p95/p99 over ``--windows`` windows
-after a warm-up; parameter and multiply-accumulate counts (``traj_cnn.training.mac_count``,
+after a warm-up; parameter and multiply-accumulate counts (``peers.mac_count``,
 analytic per layer). The regressor is also timed as TorchScript (traced, frozen) after
 checking it gives the eager outputs. PocketSphinx is timed per utterance decode (it
 does its own feature extraction). Forward timings do not depend on the weights, so the
@@ -33,8 +33,9 @@ from benchmark_inputs import (
     machine_notes,
     write_json,
 )
-from traj_cnn.peers.keyword_classifier import DSCNN, KeywordCNN, class_names
-from traj_cnn.peers.sphinx_recognizer import SphinxWordRecognizer
+from peers.keyword_classifier import DSCNN, KeywordCNN, class_names
+from peers.mac_count import total_macs
+from peers.sphinx_recognizer import SphinxWordRecognizer
 from traj_cnn.runtime.checkpoint import Checkpoint
 from traj_cnn.runtime.features import FeatureConfig, features_from_power, power_spectrogram
 from traj_cnn.runtime.features import prepare_waveform as prepare
@@ -42,7 +43,6 @@ from traj_cnn.runtime.inference import TrajectoryPredictor
 from traj_cnn.runtime.model import TrajCNN
 from traj_cnn.runtime.normalisation import FeatureNormaliser
 from traj_cnn.runtime.vocabulary import load_vocabulary
-from traj_cnn.training.mac_count import total_macs
 
 WARMUP = 30
 

@@ -4,10 +4,11 @@ base never heard becomes a new class, learnt from k takes of k different speaker
 The posterior head (round two's default, ``--head posterior --word-network``) scores the
 vocabulary's words as classes; the product adds a new word as a new logit row trained on
 the takes' codes against a replay of stored codes, every old row frozen
-(``posterior_personalization.personalize_posterior``). bench/personalize_new_word.py asks
-the same question of the older temporal_conv head; this bench keeps its protocol (folds,
-takes, the new word's trajectory) on round two's data and scores with the node's decision
-as experiments/round2/levers.py does, so the figures sit beside round two's table.
+(``posterior_personalization.personalize_posterior``).
+experiments/personalize/personalize_new_word.py asks the same question of the older
+temporal_conv head; this bench keeps its protocol (folds, takes, the new word's
+trajectory) on round two's data and scores with the node's decision as
+experiments/round2/levers.py does, so the figures sit beside round two's table.
 
 Per speaker-grouped fold of the four real folders (``speaker_folds`` seed 0 over the
 clips capped at 8 per speaker and word, as experiments/round2 does) and per new word:

@@ -6,7 +6,7 @@ Every run goes through the stages of ``benchmark_inputs.default_recipe`` (the sh
 default model's: synthetic + real, then fine-tuning on real) with one torch thread and,
 if given, ``--epochs`` for every stage; the regressors through
 ``traj_cnn.training.table1_training.train`` and the classifiers through
-``traj_cnn.peers.keyword_training.train_classifier`` (same data, plan, augmentation,
+``peers.keyword_training.train_classifier`` (same data, plan, augmentation,
 normalisation, optimiser and epoch selection). Runs land in out/bench/<name>/stage<k>/
 and a summary in bench/results/train_peers.json. Not part of the test suite.
 """
@@ -27,8 +27,8 @@ from benchmark_inputs import (
     machine_notes,
     write_json,
 )
+from peers.keyword_training import train_classifier
 from traj_cnn.datasets.feature_cache import default_cache_dir
-from traj_cnn.peers.keyword_training import train_classifier
 from traj_cnn.training.table1_training import train
 
 RUN_NAMES = (*(f"regressor-c{width}" for width in REGRESSOR_WIDTHS),

@@ -3,7 +3,7 @@
     .venv/bin/python bench/word_network_latency.py --out bench/results/word_network_latency.json
 
 Why: stages 12-14 of the personalisation card put a word gate on EfficientWord-Net's
-ResNet-50 (``personalize_wordnet_probe.WordNetwork``). The node does not run it today;
+ResNet-50 (``bench/word_network.py``). The node does not run it today;
 before it could, its cost per utterance has to be known. What is timed is
 ``WordNetwork.embed`` on one span, as a decision would call it: the central 1.5 s of the
 utterance, the log filterbank, the ONNX network on onnxruntime's CPU provider, the
@@ -26,11 +26,11 @@ import sys
 import time
 
 import numpy as np
-from personalize_wordnet_probe import WordNetwork, find_network
 from traj_cnn.datasets.speech_commands import SpeechCommandsFolder, load_waveforms
 from traj_cnn.runtime.embedding_feature import place_clip
 from traj_cnn.runtime.utterance_detector import DetectorConfig
 from traj_cnn.training.embedding_training import EmbeddingTrainConfig
+from word_network import WordNetwork, find_network
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 

@@ -1,9 +1,11 @@
 """The package layout is the architecture: what runs on the hand imports nothing else.
 
-Two checks. The static one reads every module's imports (AST, no execution) and holds
+Three checks. The static one reads every module's imports (AST, no execution) and holds
 each subpackage to the rule its ``__init__`` docstring and the package README state.
-The dynamic one constructs the node in a fresh interpreter and looks at ``sys.modules``:
-a lazy import in a function body, which the static check cannot see, shows up there.
+The second holds every package in ``src/`` apart from ``bench/`` and ``experiments/``,
+which are not installed: nothing there may be imported by the product. The dynamic one
+constructs the node in a fresh interpreter and looks at ``sys.modules``: a lazy import in
+a function body, which the static check cannot see, shows up there.
 """
 
 from __future__ import annotations
@@ -26,7 +28,6 @@ ALLOWED = {
     "datasets": {"errors", "runtime"},
     "training": {"errors", "runtime", "datasets"},
     "cli": {"errors", "runtime", "speaker", "datasets", "training"},
-    "peers": {"errors", "runtime", "datasets", "training"},
     "traj_cnn_node": {"errors", "runtime", "speaker"},
     "errors": set(),
 }
@@ -34,9 +35,14 @@ ALLOWED = {
 # What the node must never pull in: workstation code and the libraries only it uses
 # (tqdm is not here: ``import torch`` loads it, through torch.hub; onnxruntime is not
 # either: the default model's word network runs through it on the hand).
-NOT_ON_THE_HAND = ("traj_cnn.datasets", "traj_cnn.training", "traj_cnn.cli",
-                   "traj_cnn.peers", "matplotlib", "pocketsphinx", "onnx",
-                   "resemblyzer", "openwakeword", "sklearn")
+NOT_ON_THE_HAND = ("traj_cnn.datasets", "traj_cnn.training", "traj_cnn.cli", "peers",
+                   "matplotlib", "pocketsphinx", "onnx", "resemblyzer", "openwakeword",
+                   "sklearn")
+
+REPO = PACKAGE.parents[2]
+SRC = REPO / "src"
+# Not installed: benchmarks and method-selection experiments, run from a checkout.
+OUTSIDE_THE_PRODUCT = ("bench", "experiments")
 
 
 def traj_cnn_imports(path: Path) -> set[str]:
@@ -86,8 +92,67 @@ def test_the_static_check_sees_a_forbidden_import(tmp_path):
     """The checker itself can fail: a runtime module importing training is caught."""
     module = tmp_path / "bad.py"
     module.write_text("def f():\n    from traj_cnn.training import metrics\n"
-                      "    import traj_cnn.peers.sphinx_recognizer\n")
-    assert traj_cnn_imports(module) - ALLOWED["runtime"] == {"training", "peers"}
+                      "    import traj_cnn.cli.eval_command\n")
+    assert traj_cnn_imports(module) - ALLOWED["runtime"] == {"training", "cli"}
+
+
+def top_level_imports(path: Path) -> set[str]:
+    """The first name of every absolute import in a file, anywhere in it."""
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            found.add(node.module.split(".")[0])
+        elif isinstance(node, ast.Import):
+            found.update(a.name.split(".")[0] for a in node.names)
+    return found
+
+
+def path_edits_naming(path: Path, folders: tuple[str, ...]) -> list[int]:
+    """Lines where a ``sys.path`` insert/append/extend names one of ``folders``."""
+    lines = []
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)
+                and node.func.attr in ("insert", "append", "extend")
+                and ast.unparse(node.func.value) == "sys.path"
+                and any(f in ast.unparse(node) for f in folders)):
+            lines.append(node.lineno)
+    return lines
+
+
+def outside_module_names() -> set[str]:
+    """What a script in bench/ or experiments/ can be imported as: the folders themselves
+    and every module or package in them (scripts import their neighbours by bare name)."""
+    names = set(OUTSIDE_THE_PRODUCT)
+    for folder in OUTSIDE_THE_PRODUCT:
+        for path in (REPO / folder).rglob("*.py"):
+            if "test" in path.parts or path.stem == "conftest":
+                continue
+            names.add(path.parent.name if path.stem == "__init__" else path.stem)
+    return names - {p.name for p in SRC.iterdir()}
+
+
+def test_nothing_in_src_imports_bench_or_experiments():
+    """Every package in src/, tests included: bench/ and experiments/ are not installed,
+    so a product module that reached them would work in a checkout and fail on the hand."""
+    outside = outside_module_names()
+    assert "peers" in outside and "benchmark_inputs" in outside  # the scan sees them
+    broken = []
+    for path in sorted(SRC.rglob("*.py")):
+        reached = top_level_imports(path) & outside
+        edits = path_edits_naming(path, OUTSIDE_THE_PRODUCT)
+        if reached or edits:
+            broken.append(f"{path.relative_to(REPO)}: imports {sorted(reached)}, "
+                          f"sys.path edits on lines {edits}")
+    assert not broken, "src/ reaches outside the product:\n" + "\n".join(broken)
+
+
+def test_the_outside_check_sees_a_bench_import(tmp_path):
+    """The checker itself can fail: a lazy import of a peer and a sys.path edit are caught."""
+    module = tmp_path / "bad.py"
+    module.write_text("import sys\nsys.path.insert(0, 'bench')\n"
+                      "def f():\n    from peers.mac_count import total_macs\n")
+    assert top_level_imports(module) & outside_module_names() == {"peers"}
+    assert path_edits_naming(module, OUTSIDE_THE_PRODUCT) == [2]
 
 
 PROBE = """

@@ -6,13 +6,7 @@ few tone "words" must learn one more tone from six takes and keep the old ones r
 """
 
 import argparse
-import collections
-import importlib.util
-import json
 import pathlib
-import subprocess
-import sys
-import types
 
 import numpy as np
 import pytest
@@ -39,7 +33,6 @@ from traj_cnn.training.personalization import (
     expand_head,
     level_problem,
     mask_maps,
-    merge_expansions,
     mix_takes,
     outlier_takes,
     personalize_head,
@@ -51,7 +44,6 @@ from traj_cnn.training.personalization import (
 )
 
 torch.set_num_threads(1)
-BENCH = pathlib.Path(__file__).resolve().parents[3] / "bench"  # the benches a test runs
 NEW_HZ = 1200.0  # between "one" (900) and "on" (1600); the front end separates it
 
 
@@ -168,8 +160,6 @@ def test_hard_negatives_put_their_share_on_the_relaxed_clips_answered_most():
 
 @pytest.mark.parametrize("field, value", [("relaxed_weight", 0.0), ("relaxed_weight", -1.0),
                                           ("hard_negatives", 1.0), ("hard_negatives", -0.1),
-                                          ("ensemble", 0), ("ensemble", 9),
-                                          ("bag_takes", 0.0), ("bag_takes", 1.5),
                                           ("synthetic_share", 1.0),
                                           ("synthetic_share", -0.1),
                                           ("take_masking", -0.1), ("take_masking", 1.5),
@@ -400,33 +390,6 @@ def test_a_replay_can_leave_the_testing_speakers_out(base, tmp_path, monkeypatch
     assert "pass --data DIR too" in capsys.readouterr().err
 
 
-def test_merged_widenings_answer_the_mean_of_their_logits():
-    torch.manual_seed(0)
-    base_head = TemporalConvHead((96, 16), channels=8).eval()
-    members = []
-    for seed in range(3):
-        wide, _ = expand_head(base_head, 4, seed=seed)
-        with torch.no_grad():  # stand in for training: new columns and new channels move
-            wide.output.weight[:, 8:] = torch.randn(5, 4)
-            wide.conv2.weight[8:, 8:] += 0.1
-        members.append(wide.eval())
-    merged = merge_expansions(base_head, members)
-    maps = torch.randn(16, 96, 16)
-
-    def logits(head):
-        with torch.inference_mode():
-            return head.output(head.pooled(maps))
-
-    expected = logits(base_head) + sum(logits(m) - logits(base_head) for m in members) / 3
-    assert merged.channels == 8 + 3 * 4
-    assert torch.allclose(logits(merged), expected, atol=1e-5)
-    # the old channels still read only old channels, a block reads no other block
-    assert not merged.conv2.weight[:8, 8:].any()
-    assert not merged.conv2.weight[8:12, 12:].any() and not merged.conv2.weight[12:16, 8:12].any()
-    with pytest.raises(TrajCnnError, match="widened copies"):
-        merge_expansions(base_head, [base_head])
-
-
 def _noise_base():
     """A random 8-channel head that knows "one", its replay (20 clips of "one", 20
     unknown) and 6 takes of "yes" that lie apart from them (+2 in every value): the
@@ -444,19 +407,6 @@ def _noise_base():
     replay = ReplaySet(replay_maps, ["one"] * 20 + ["_unknown_"] * 20)
     takes = {"yes": (rng.standard_normal((3, 6, 96, 16)) + 2.0).astype(np.float16)}
     return head, checkpoint, new, takes, replay, rng
-
-
-def test_an_ensemble_of_additive_widenings_keeps_its_new_columns_non_negative():
-    head, checkpoint, new, takes, replay, _ = _noise_base()
-    model, summary = personalize_head(
-        checkpoint, new, takes, replay,
-        PersonalizeConfig(steps=20, batch_size=16, ensemble=2, additive=True,
-                          bag_takes=0.5))
-    assert model.channels == 8 + 2 * 32 and summary["ensemble"] == 2
-    assert summary["takes"] == {"yes": 6}
-    assert bool((model.output.weight[:, 8:] >= 0).all())
-    assert torch.equal(model.output.weight[:, :8], head.output.weight)
-    assert torch.equal(model.conv1.weight[:8], head.conv1.weight)
 
 
 @pytest.mark.parametrize("loss, mixup, shift, extrapolate",
@@ -678,162 +628,6 @@ def test_the_takes_augmentation_can_be_chosen_and_leaves_the_clean_placement(bas
                         voices=given, voice_share=share)
 
 
-@pytest.mark.parametrize("bench, flags, message", [
-    ("personalize_new_word", ["--take-vtlp", "1.2", "1.1"], "--take-vtlp LOW HIGH needs"),
-    ("personalize_new_word", ["--take-vtlp", "0.4", "1.1"], "--take-vtlp LOW HIGH needs"),
-    ("personalize_new_word", ["--take-speed", "0", "1.1"], "--take-speed MIN MAX needs"),
-    ("personalize_new_word", ["--take-eq", "-1"], "the EQ range must be in [0, 20] dB"),
-    ("personalize_new_word", ["--take-voices", "1.5"], "--take-voices must be in [0, 1]"),
-    ("personalize_new_word", ["--take-voice-neighbours", "0"], "--take-voice-neighbours"),
-    ("personalize_new_word", ["--take-reverb", "1.5"], "the reverb probability must be in"),
-    ("personalize_new_word", ["--take-shift-scale", "0.5"], "need --take-shift > 0"),
-    ("personalize_new_word", ["--take-mixup", "1.5"], "--take-mixup must be in [0, 1]"),
-    ("personalize_new_word", ["--take-extrapolate", "-0.5"],
-     "--take-extrapolate must be in [0, 1]"),
-    ("personalize_new_word", ["--take-shift", "1", "--take-shift-nearest", "-1"],
-     "--take-shift-nearest must be >= 0"),
-    ("personalize_new_word", ["--take-shift", "0", "--take-shift-nearest", "4"],
-     "need --take-shift > 0"),
-    ("personalize_one_user", ["--takes", "2"], "--takes must be >= 3"),
-    ("personalize_one_user", ["--nested"], "--nested is not offered"),
-    ("personalize_one_user", ["--word", "on"], "is already in the vocabulary"),
-    ("personalize_one_user", ["--data", "{tmp}/nowhere"], "no data at"),
-    ("personalize_one_user", ["--word", "banana"], "no speaker in"),
-    ("personalize_one_user", ["--trajectory", "0,1"], "give one per finger"),
-    ("personalize_new_word", ["--trajectory", "0,1,1,1,2"], "outside [0, 1]"),
-    ("personalize_new_word", ["--trajectory", "open"], "give five comma-separated"),
-    ("personalize_new_word", ["--word", "on"], "is already in the vocabulary"),
-    ("personalize_layer_probe", ["--layers", "20"], "--layers needs distinct"),
-    ("personalize_layer_probe", ["--layers", "6", "6"], "--layers needs distinct"),
-    ("personalize_layer_probe", ["--fa", "0"], "--fa rates"),
-    ("personalize_layer_probe", ["--C", "0"], "--C must be"),
-    ("personalize_layer_probe", ["--k", "0"], "--k and --draws"),
-    ("personalize_layer_probe", ["--folds", "5"], "--folds must lie"),
-    ("personalize_layer_probe", ["--data", "{tmp}/nowhere"], "no data at"),
-    ("personalize_layer_probe", ["--word", "on"], "is already in the vocabulary"),
-    ("personalize_layer_probe", ["--word", "banana"], "0 speakers of 'banana'"),
-    ("personalize_frontend_top_probe", ["--first", "0"], "--first must lie"),
-    ("personalize_frontend_top_probe", ["--fa", "1"], "--fa rates"),
-    ("personalize_frontend_top_probe", ["--lr", "0"], "--C and --lr must be"),
-    ("personalize_frontend_top_probe", ["--epochs", "0"], "--k, --draws, --epochs"),
-    ("personalize_frontend_top_probe", ["--folds", "7"], "--folds must lie"),
-    ("personalize_frontend_top_probe", ["--data", "{tmp}/nowhere"], "no data at"),
-    ("personalize_frontend_top_probe", ["--word", "on"], "is already in the vocabulary"),
-    ("personalize_frontend_top_probe", ["--word", "banana"], "no clips of 'banana'"),
-    ("personalize_wordnet_probe", ["--fa", "0"], "--fa rates"),
-    ("personalize_wordnet_probe", ["--C", "0"], "--C must be"),
-    ("personalize_wordnet_probe", ["--draws", "0"], "--k and --draws"),
-    ("personalize_wordnet_probe", ["--threads", "0"], "--threads must be"),
-    ("personalize_wordnet_probe", ["--folds", "5"], "--folds must lie"),
-    ("personalize_wordnet_probe", ["--data", "{tmp}/nowhere"], "no data at"),
-    ("personalize_wordnet_probe", ["--word", "on"], "is already in the vocabulary"),
-    ("personalize_new_word", ["--word-gate", "both", "--word-gate-pass-rate", "1"],
-     "--word-gate-pass-rate must lie"),
-    ("personalize_new_word", ["--word-gate", "all"], "invalid choice"),
-    ("personalize_new_word", ["--word-gate-choice"], "--word-gate-choice needs --word-gate"),
-    ("personalize_new_word", ["--word-gate-noise"], "--word-gate-noise needs --word-gate"),
-    ("personalize_product_check", ["--words", "on"], "already in the shipped vocabulary"),
-    ("personalize_product_check", ["--k", "2"], "--k must be >= 3"),
-    ("personalize_product_check", ["--trajectory", "1,2"], "--trajectory must be"),
-    ("personalize_product_check", ["--trajectory", "0,1,1,1,x"], "--trajectory must be"),
-    ("personalize_product_check", ["--data", "{tmp}/nowhere"], "no data at"),
-    ("personalize_word_gate", ["--pass-rate", "0"], "--pass-rate must lie"),
-    ("personalize_word_gate", ["--C", "-1"], "--C must be"),
-    ("personalize_word_gate", ["--k", "0"], "--k and --draws"),
-    ("personalize_word_gate", ["--splits", "1"], "--splits must be"),
-    ("personalize_word_gate", ["--protocol", "peek"], "invalid choice"),
-    ("personalize_word_gate", ["--folds", "5"], "--folds must lie"),
-    ("personalize_word_gate", ["--data", "{tmp}/nowhere"], "no data at"),
-    ("personalize_word_gate", ["--word", "on"], "is already in the vocabulary"),
-    ("word_network_latency", ["--utterances", "0"], "--utterances and --threads"),
-    ("word_network_latency", ["--threads", "0"], "--utterances and --threads"),
-    ("word_network_latency", ["--data", "{tmp}/nowhere"], "no data at")])
-def test_a_personalisation_bench_refuses_bad_arguments_before_any_work(
-        tmp_path, monkeypatch, capsys, bench, flags, message):
-    """Run in this process (its main() with the arguments), not as a subprocess: ~3 s of
-    interpreter and torch start-up saved per row. The benches' entry lines are the
-    same ``sys.exit(main())`` that other tests here run as subprocesses."""
-    out = tmp_path / "result.json"
-    write_clips(tmp_path, "dog", [np.zeros(16000)])  # a data folder without the word
-    flags = [flag.format(tmp=tmp_path) for flag in flags]
-    data = [] if "--data" in flags else ["--data", str(tmp_path)]
-    module = _bench_module(bench, monkeypatch)
-    monkeypatch.setattr(sys, "argv", [f"{bench}.py", *flags, *data, "--out", str(out)])
-    threads = torch.get_num_threads()
-    try:
-        code = module.main()
-    except SystemExit as exit_:  # argparse's own refusals
-        code = exit_.code
-    finally:
-        torch.set_num_threads(threads)  # a bench sets its own; the other tests keep theirs
-    assert code == 2 and message in capsys.readouterr().err
-    assert not out.exists()
-
-
-@pytest.mark.parametrize(("bench", "flags"), [
-    ("personalize_wordnet_probe", []), ("personalize_word_gate", []),
-    ("personalize_new_word", ["--word-gate", "both"]), ("word_network_latency", [])])
-def test_the_word_network_benches_say_how_to_install_a_missing_network(
-        tmp_path, monkeypatch, capsys, bench, flags):
-    write_clips(tmp_path, "stop", [np.zeros(16000)])
-    module = _bench_module(bench, monkeypatch)
-    monkeypatch.setattr(importlib.util, "find_spec", lambda name: None)
-    monkeypatch.setattr(sys, "argv", [f"{bench}.py", *flags, "--data", str(tmp_path),
-                                      "--out", str(tmp_path / "result.json")])
-    threads = torch.get_num_threads()
-    try:
-        assert module.main() == 2
-    finally:
-        torch.set_num_threads(threads)
-    assert "pip install --no-deps EfficientWord-Net==1.0.5" in capsys.readouterr().err
-    assert not (tmp_path / "result.json").exists()
-
-
-def test_the_word_gate_bench_fits_and_scores_with_the_products_code(monkeypatch):
-    """The benches' gate is `speech-hand personalize`'s (test_word_gate.py tests it):
-    the same threshold and take recall from the same rows."""
-    from traj_cnn.training import word_gate_fit
-
-    gate_bench = _bench_module("personalize_word_gate", monkeypatch)
-    rng = np.random.default_rng(1)
-    negative, groups = rng.normal(size=(200, 12)), np.arange(200) % 5
-    takes = rng.normal(size=(20, 12)) + 3.0
-    bench_gate, _ = gate_bench.fitted_gate(takes, negative, groups, 0.5, 0.02, 5)
-    product_gate, _ = word_gate_fit.fit_word_gate(takes, negative, groups, c=0.5,
-                                                  pass_rate=0.02, splits=5)
-    assert bench_gate.threshold == product_gate.threshold
-    assert gate_bench.take_recall(takes, 10, negative, groups, 0.5, 0.02, 5) == \
-        word_gate_fit.take_recall(takes, 10, negative, groups, c=0.5, pass_rate=0.02)
-
-
-def test_word_gate_features_are_cached_for_the_same_clips_only(tmp_path, monkeypatch):
-    gate_bench = _bench_module("personalize_word_gate", monkeypatch)
-    clips = [types.SimpleNamespace(path=pathlib.Path(f"w/{i}.wav")) for i in range(3)]
-    features = {"speech_embedding": np.ones((3, 2)), "word network": np.zeros((3, 4))}
-    calls = []
-
-    def compute():
-        calls.append(1)
-        return features | {"both": np.concatenate(list(features.values()), 1)}
-
-    cache = tmp_path / "features.npz"
-    first = gate_bench.cached_features(cache, clips, compute)
-    again = gate_bench.cached_features(cache, clips, compute)
-    assert len(calls) == 1 and again["both"].shape == (3, 6)
-    np.testing.assert_array_equal(again["both"], first["both"])
-    gate_bench.cached_features(cache, clips[:2] + clips[:1], compute)  # other clips
-    assert len(calls) == 2
-
-
-def _bench_module(name: str, monkeypatch):
-    """A bench script loaded as a module (bench/ on the path for its own imports)."""
-    monkeypatch.syspath_prepend(str(BENCH))
-    spec = importlib.util.spec_from_file_location(f"{name}_bench", BENCH / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_a_takes_placements_are_keyed_by_its_file_name_and_word():
     first = take_rng(0, 1, pathlib.Path("a/take_03.wav"), "yes").random(4)
     np.testing.assert_array_equal(take_rng(0, 1, pathlib.Path("b/take_03.wav"), "yes")
@@ -843,139 +637,6 @@ def test_a_takes_placements_are_keyed_by_its_file_name_and_word():
                   take_rng(0, 1, pathlib.Path("take_04.wav"), "yes"),
                   take_rng(0, 1, pathlib.Path("take_03.wav"), "stop")):
         assert not np.array_equal(other.random(4), first)
-
-
-@pytest.mark.parametrize("unmeasured", [None, float("nan")])
-def test_the_selection_table_writes_an_unmeasured_inner_figure_as_null(tmp_path, unmeasured):
-    """A nested run whose replay holds every relaxed clip has no inner relaxed clips; its
-    inner false-activation change (null, or NaN from runs before the fix) stays null."""
-    entry = {"new_word_right": 30, "commands_right": 40, "false_activations": 4}
-    fold = {"fold": 0, "scored_fold": 1, "test_new_word_clips": 38, "test_command_clips": 57,
-            "test_relaxed_clips": 323, "base": {"false_activation_rate": 0.01},
-            "k": {"10": [entry]}}
-    summary = {"pooled_base_command_accuracy": 0.7, "pooled_base_false_activation_rate": 0.01,
-               "pooled_new_word_accuracy": 0.79, "pooled_command_accuracy_change": -0.01,
-               "worst_fold_command_accuracy_change": -0.02,
-               "pooled_false_activation_change": 0.004, "inner_new_word_accuracy": 0.8,
-               "inner_false_activation_change": unmeasured, "relaxed_clips_per_draw": 323.0,
-               "personalisations": 1, "mean_seconds_total": 9.0}
-    run = tmp_path / "run.json"
-    run.write_text(json.dumps({"command": "python bench/personalize_new_word.py --nested "
-                                          "--steps 150", "word": "stop", "nested": True,
-                               "folds": [fold], "summary": {"10": summary}}))
-    bench = BENCH / "personalize_selection_table.py"
-    out = tmp_path / "table.json"
-    done = subprocess.run([sys.executable, str(bench), f"steps={run}",
-                           "--what", "test", "--chosen", "none", "--out", str(out)],
-                          capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr
-    text = out.read_text()
-    assert "NaN" not in text
-    (row,) = json.loads(text)["rows"]
-    assert row["inner_false_activation_change_pts"] is None
-    assert row["inner_new_word_accuracy"] == 0.8 and row["flags"] == "--steps 150"
-
-
-def _scored_run(path, right, commands_change, false_change, seconds=9.0, reference=None):
-    entry = {"new_word_right": right}
-    fold = {"fold": 0, "test_new_word_clips": 40, "k": {"10": [entry, entry]}}
-    summary = {"10": {"pooled_new_word_accuracy": right / 40,
-                      "pooled_command_accuracy_change": commands_change,
-                      "worst_fold_command_accuracy_change": commands_change,
-                      "pooled_false_activation_change": false_change,
-                      "mean_seconds_total": seconds, "max_seconds_total": seconds}}
-    if reference is not None:
-        summary["reference"] = {"pooled_new_word_accuracy": reference}
-    path.write_text(json.dumps({"folds": [fold], "summary": summary}))
-    return path
-
-
-def test_the_words_table_says_per_word_whether_the_targets_hold(tmp_path):
-    """One row per word: right (per fold), changes in points, reference, and the verdict
-    on #19's targets, which fails on any one of them; a bad argument exits 2."""
-    bench = BENCH / "personalize_words_table.py"
-    good = _scored_run(tmp_path / "good.json", 36, -0.005, 0.004)
-    missed = _scored_run(tmp_path / "missed.json", 31, 0.0, 0.001, reference=0.87)
-    noisy = _scored_run(tmp_path / "noisy.json", 38, 0.0, 0.006)
-    slow = _scored_run(tmp_path / "slow.json", 38, 0.0, 0.0, seconds=200.0)
-    reference = _scored_run(tmp_path / "ref.json", 0, 0.0, 0.0, reference=0.94)
-    done = subprocess.run([sys.executable, str(bench), "--reference", f"good={reference}",
-                           f"good={good}", f"missed={missed}", f"noisy={noisy}",
-                           f"slow={slow}"], capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr
-    rows = {line.split("|")[1].strip(): line for line in done.stdout.splitlines()[2:]}
-    assert rows["good"].startswith("| good | 90.0 % (90) | -0.50 (worst fold -0.5) | +0.40 "
-                                   "| 94.0 % |")
-    assert rows["good"].endswith("| yes |")
-    assert "| 87.0 % |" in rows["missed"]
-    for word in ("missed", "noisy", "slow"):
-        assert rows[word].endswith("| no |"), rows[word]
-    for bad in (["nothing"], [f"x={tmp_path / 'absent.json'}"], ["--k", "5", f"good={good}"]):
-        done = subprocess.run([sys.executable, str(bench), *bad], capture_output=True,
-                              text=True, timeout=300)
-        assert done.returncode == 2 and "personalize_words_table:" in done.stderr
-
-
-def test_the_bench_reads_no_clips_as_unmeasured_not_nan(tmp_path, monkeypatch):
-    bench = _bench_module("personalize_new_word", monkeypatch)
-    assert bench._share(np.zeros(0, dtype=bool)) is None
-    assert bench._share(np.array([True, False, False, False])) == 0.25
-    assert bench._mean_known([None, None]) is None
-    assert bench._mean_known([0.1, None, 0.3]) == pytest.approx(0.2)
-    bench.write_result(tmp_path / "deep" / "run.json", {"summary": {"right": None}})
-    assert json.loads((tmp_path / "deep" / "run.json").read_text()) == {
-        "summary": {"right": None}}
-    with pytest.raises(ValueError):  # strict JSON: a NaN is a bug to fix, not a figure
-        bench.write_result(tmp_path / "nan.json", {"summary": {"right": float("nan")}})
-
-
-def test_the_one_user_bench_takes_a_speakers_first_clips_and_pools_by_clips(monkeypatch):
-    bench = _bench_module("personalize_one_user", monkeypatch)
-    clip = collections.namedtuple("clip", "path speaker")
-    clips = [clip(pathlib.Path(f"stop/{s}_nohash_{n}.wav"), s)
-             for s, n in (("b", 2), ("a", 1), ("b", 0), ("a", 0), ("b", 1), ("b", 3),
-                          ("c", 0), ("a", 2))]
-    users = bench.users_of(clips, np.arange(len(clips)), 2)
-    assert users == {"a": [3, 1, 7], "b": [2, 4, 0, 5]}  # c has too few; by file name
-    assert bench.users_of(clips, np.array([0, 2, 4]), 3) == {}
-    first = {"user_clips": 1, "user_right": 1, "commands_right": 40,
-             "base_commands_right": 41, "command_clips": 50, "false_activations": 3,
-             "base_false_activations": 2, "relaxed_clips": 300, "user_relaxed_clips": 10,
-             "user_false_activations": 1, "base_user_false_activations": 0,
-             "user_again_relaxed_clips": 2, "user_again_false_activations": 1,
-             "base_user_again_false_activations": 1,
-             "user_heldout_relaxed_clips": 5, "user_heldout_false_activations": 1,
-             "base_user_heldout_false_activations": 0, "seconds": 9.0}
-    entries = [first, {**first, "user_clips": 3, "commands_right": 41, "false_activations": 2,
-                       "user_relaxed_clips": 12, "user_false_activations": 0,
-                       "user_again_relaxed_clips": 0, "user_again_false_activations": 0,
-                       "base_user_again_false_activations": 0,
-                       "user_heldout_relaxed_clips": 6, "user_heldout_false_activations": 0,
-                       "seconds": 11.0}]
-    summary = bench.pooled(entries)
-    assert summary["user_accuracy"] == 0.5  # 2 of 4 clips
-    assert summary["user_accuracy_mean_of_users"] == pytest.approx((1 + 1 / 3) / 2)
-    assert summary["users_all_right"] == 1
-    assert summary["command_accuracy_change"] == pytest.approx(-1 / 100)
-    assert summary["false_activation_change"] == pytest.approx(1 / 600)
-    assert (summary["user_relaxed_clips"], summary["user_false_activations_before"],
-            summary["user_false_activations_after"]) == (22, 0, 1)
-    assert (summary["user_heldout_relaxed_clips"], summary["user_heldout_false_activations_after"]
-            ) == (11, 1)
-    assert (summary["user_again_relaxed_clips"], summary["user_again_false_activations_before"]
-            ) == (2, 1)
-    assert bench.pooled([]) == {"users": 0}
-    own = [clip(pathlib.Path(f"{w}/a_nohash_{n}.wav"), "a")
-           for w, n in (("dog", 1), ("bed", 0), ("up", 0), ("dog", 0), ("cat", 0), ("go", 0),
-                        ("up", 1), ("cat", 1))]
-    recorded, again, never = bench.split_own_clips(own, [c.path.parent.name for c in own],
-                                                   np.arange(len(own)))
-    # words bed, cat, dog, go, up: bed, dog, up recorded once (their first clip by name)
-    assert recorded.tolist() == [1, 2, 3] and again.tolist() == [0, 6]
-    assert never.tolist() == [4, 5, 7]  # cat and go, every clip
-    shipped = bench.SETTINGS["shipped"]
-    assert shipped.take_shift > 0 and bench.SETTINGS["no-shift"].take_shift == 0
-    assert bench.SETTINGS["no-shift"].hard_negatives == shipped.hard_negatives
 
 
 def test_the_take_shift_scale_nearest_and_replay_shift_change_what_is_learnt():
@@ -1007,50 +668,3 @@ def test_take_settings_without_takes_are_refused(base, tmp_path, monkeypatch, ca
     assert not (tmp_path / "x.pt").exists()
 
 
-def test_stage_14_pools_each_personalisation_with_the_arm_its_take_recall_chose(monkeypatch):
-    """Two personalisations of 10 new-word clips, 20 command and 100 relaxed clips each:
-    the first's takes all passed the gate (it takes the gate's counts), the second's did
-    not (it keeps the head's). Changes are against the base's pooled counts."""
-    bench = _bench_module("personalize_new_word", monkeypatch)
-    head = [{"new_word_right": 6, "commands_right": 15, "false_activations": 2},
-            {"new_word_right": 7, "commands_right": 14, "false_activations": 3}]
-    gate = {"new_word_right": 9, "commands_right": 16, "false_activations": 1,
-            "take_recall": 1.0}
-    pooled = bench._pooled_choice([gate, head[1]], 20, 40, 200, base_right=30.0,
-                                  base_false=2.0)
-    assert pooled["personalisations_gated"] == 1
-    assert pooled["new_word_accuracy"] == pytest.approx(16 / 20)
-    assert pooled["command_change_points"] == pytest.approx(0.0)
-    assert pooled["false_activation_change_points"] == pytest.approx(100 * 2 / 200)
-
-
-def test_the_words_table_recomputes_stage_14_s_choice_from_the_entries(tmp_path):
-    """Two personalisations of one fold (40 new-word, 50 command, 200 relaxed clips each):
-    take recalls 1.0 and 0.8, so at R = 0.9 the first takes the gate on the base and the
-    second the head; at R = 0 both take the gate. A run without the gate's arm exits 2."""
-    bench = BENCH / "personalize_words_table.py"
-
-    def arm(right, commands, false, change, recall=None):
-        counts = {"new_word_right": right, "commands_right": commands,
-                  "false_activations": false, "command_accuracy_change": change}
-        return counts if recall is None else counts | {"take_recall": recall}
-
-    entries = [arm(30, 35, 3, -0.02) | {"word_gate_on_base": arm(38, 36, 2, 0.0, 1.0)},
-               arm(32, 35, 3, -0.02) | {"word_gate_on_base": arm(20, 36, 2, 0.0, 0.8)}]
-    fold = {"fold": 0, "test_new_word_clips": 40, "test_command_clips": 50,
-            "test_relaxed_clips": 200,
-            "base": {"command_accuracy": 0.72, "false_activation_rate": 0.01},
-            "k": {"10": entries}}
-    summary = {"10": {"mean_seconds_total": 20.0, "max_seconds_total": 25.0}}
-    run = tmp_path / "run.json"
-    run.write_text(json.dumps({"folds": [fold], "summary": summary}))
-    for recall, expected in (("0.9", "| stop | 87.5 % (88) | -1.00 (worst fold -1.0) | +0.25 "),
-                             ("0", "| stop | 72.5 % (72) | +0.00 (worst fold +0.0) | +0.00 ")):
-        done = subprocess.run([sys.executable, str(bench), "--take-recall", recall,
-                               f"stop={run}"], capture_output=True, text=True, timeout=300)
-        assert done.returncode == 0, done.stderr
-        assert done.stdout.splitlines()[2].startswith(expected), done.stdout
-    plain = _scored_run(tmp_path / "plain.json", 36, -0.005, 0.004)
-    done = subprocess.run([sys.executable, str(bench), "--take-recall", "0.9",
-                           f"stop={plain}"], capture_output=True, text=True, timeout=300)
-    assert done.returncode == 2 and "--word-gate-choice" in done.stderr

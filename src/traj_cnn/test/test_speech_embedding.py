@@ -23,7 +23,6 @@ from traj_cnn.runtime.heads import TemporalConvHead
 from traj_cnn.runtime.inference import TrajectoryPredictor
 from traj_cnn.runtime.normalisation import FeatureNormaliser
 from traj_cnn.runtime.speech_embedding import (
-    LAST_CONV,
     ONNX_MEL,
     STEP_SAMPLES,
     MelConfig,
@@ -121,32 +120,6 @@ def test_fully_convolutional_pass_equals_the_windowed_network(runtime_front_end)
         each = runtime_front_end.embedding(windows)
     assert whole.shape == (96, n_embeddings(audio.shape[1]))
     torch.testing.assert_close(whole.T, each, atol=1e-4, rtol=0)
-
-
-def test_layer_outputs_end_in_the_embedding_and_refuse_bad_layers(runtime_front_end):
-    audio = torch.from_numpy(_speechlike(2.5).astype(np.float32)[None])
-    with torch.inference_mode():
-        mel = runtime_front_end.mel(audio)
-        early, last = runtime_front_end.embedding.layer_outputs(mel, [10, LAST_CONV])
-        whole = runtime_front_end.embedding.sequence(mel)
-    assert early.shape[:2] == (1, 72) and last.shape[1] == 96
-    torch.testing.assert_close(last[:, :, :whole.shape[2], 0], whole, atol=0, rtol=0)
-    for bad in ([], [LAST_CONV + 1], [-1], [5, 5]):
-        with pytest.raises(TrajCnnError, match="distinct indices"):
-            runtime_front_end.embedding.layer_outputs(mel, bad)
-
-
-def test_layers_from_a_cached_layer_give_the_embedding_and_refuse_bad_starts(
-        runtime_front_end):
-    audio = torch.from_numpy(_speechlike(2.0).astype(np.float32)[None])
-    with torch.inference_mode():
-        mel = runtime_front_end.mel(audio)
-        lower, last = runtime_front_end.embedding.layer_outputs(mel, [14, LAST_CONV])
-        top = runtime_front_end.embedding.layers_from(lower, 15)
-    torch.testing.assert_close(top, last, atol=0, rtol=0)
-    for bad in (0, LAST_CONV + 1, -3):
-        with pytest.raises(TrajCnnError, match="first must lie"):
-            runtime_front_end.embedding.layers_from(lower, bad)
 
 
 def test_streaming_gives_the_offline_embeddings_for_any_chunk_size(runtime_front_end):

@@ -1,5 +1,5 @@
 """The ``speech-hand`` subcommands that live in traj_cnn (train, eval, synth, enroll,
 personalize): argument parsing and progress output over the other subpackages.
 
-May import: every subpackage except ``traj_cnn.peers``.
+May import: every subpackage.
 """

@@ -4,62 +4,13 @@
     speech-hand personalize --vocabulary my_words.yaml --takes my_takes --out my_model.pt
 
 The vocabulary YAML (``words: {"yes": [0, 1, 1, 1, 1]}``) lists the words to add or
-change; the model's other words stay (``--replace-vocabulary``: the file is the whole
-new vocabulary, so a word it leaves out becomes relaxed). A new word needs takes: a
-Speech Commands-layout folder, ``DIR/<word>/*.wav`` (what `speech-hand record` writes);
-takes of words already known are used too (the model then fits your voice). A change of
-trajectories only needs no takes.
-
-A model with the posterior head (the default since round two) is personalised by
-:mod:`traj_cnn.cli.personalize_posterior`: a new trajectory is an edit of the head's
-table, a removed word keeps its class as a relaxed alias, and a new word is a new class
-trained on the takes against a replay of stored codes (``MODEL.replay.npz``); the
-widening settings below belong to the temporal_conv head and are refused there.
-
-Each take is checked first (empty, too quiet, clipped, no word found by the utterance
-detector, unlike the word's other takes); a bad take is refused with its reason and
-left out, and a word left with fewer than 3 good takes stops the run. For a temporal_conv
-model, the front end
-stays frozen; with takes the head is widened (``--train expand``: every old weight kept,
-``--expand-channels`` new channels that only new output weights read) and the new
-channels are trained on the takes (each under ``--variants`` augmented placements) mixed
-with the model's replay set (``--replay``, default ``MODEL.replay.npz`` beside the model;
-or built from the old words' clips with ``--data DIR``); a trajectory-only change widens
-the head the same way and trains the new channels on the relabelled replay, no takes.
-A new word's training draws the relaxed replay clips the head answers most strongly on
-more often (``--hard-negatives``) and masks parts of each take's embedding map
-(``--take-masking``), over a replay of every relaxed clip; chosen on the nested protocol
-(model card, stage 6b), it cut the new false activations on the scored folds by a third
-for "yes" (more of it right, too) and by half for "stop" (4 points less of it right).
-Each take row is also shifted by half of one replay map's deviation from its own word's
-mean, a stand-in for the voices ten takes lack (``--take-shift``, ``--take-shift-scale``),
-and the relaxed replay clips weigh 2 (``--relaxed-weight``); chosen the same way (stage
-8), it got 6 points more of "stop" right at the same false activations.
-The new checkpoint carries its vocabulary (so `speech-hand eval --model` and the node
-use it), and its replay set is written beside it
-(``OUT.replay.npz``) so personalisations chain (each widening adds its channels).
-
-A new word also gets a *word gate* (``--word-gate auto``, the default; model card,
-stages 14 and 15): a linear gate on a second pretrained network, EfficientWord-Net's word
-embedding (installed by `make setup`; read from its wheel, never copied), beside the
-pooled speech_embedding, fitted on the takes against the gate features of the clips the
-model learnt from and of noise and silence (``MODEL.gate.npz`` beside the model,
-``--gate-negatives``; ``--write-gate-negatives NPZ --data DIR`` makes one).
-Its threshold passes 0.25 % of those clips' speaker-grouped cross-fitted scores. Each
-take is then left out in turn and the gate refitted: if the refitted gates pass at least
-90 % of the left-out takes, the new model is the old head *as it was* (not widened) plus
-the gate, whose word's trajectory wins wherever it fires; otherwise the widened head
-alone, as above. On the scored folds this took "stop" from 78 % to 93 % of unseen
-speakers' clips within every target (stage 15). The gate is only tried when the run
-adds words from their own takes and changes nothing else; a gated model runs the word
-network on every decision (a median 40 ms on one core). A trajectory-only change keeps
-the gates (with the new trajectory); removing a word drops its gate.
-
-``--negatives DIR`` (opt-in) adds clips of words that must leave the hand relaxed to this
-run's replay only, with the replay targets of unchanged words set to the model's own
-answers (``--distill 1``): the new channels then learn to add nothing on those words,
-not to correct what the base itself does there, which would lower the old commands too
-(the model card's stages 3 and 5 measured both).
+change; the others stay (``--replace-vocabulary``: the file is the whole vocabulary). A
+new word needs takes (``DIR/<word>/*.wav``, as `speech-hand record` writes them), each
+checked first and a bad one refused with its reason; new trajectories alone need none. A
+posterior head (the default model) is handled by :mod:`traj_cnn.cli.personalize_posterior`;
+a temporal_conv head is widened (every old weight kept) and trained on the takes against
+the model's replay set, or given a word gate. How each step works and what chose each
+default: docs/cards/personalization.md#how-the-command-trains.
 """
 
 from __future__ import annotations
@@ -73,13 +24,14 @@ import sys
 import time
 
 MIN_GOOD_TAKES = 3
-# a new word's training, as the model card's stage 6b chose it (nested, 5 folds): the
-# hardest relaxed replay clips drawn more often, every take row masked in feature space,
-# over a replay that holds every relaxed clip of the model's training data (--replay-relaxed)
+# A new word's training: the hardest relaxed replay clips drawn more often and every take
+# row masked in feature space, over a replay of every relaxed clip, for fewer false
+# activations (docs/cards/personalization.md#hard-negatives-and-masked-takes)
 NEW_WORD_HARD_NEGATIVES = 0.5
 NEW_WORD_TAKE_MASKING = 1.0
-# and, as its stage 8 chose: every take row given half of how another voice departs from
-# its word's average (replay deviations), with relaxed replay clips weighted twice
+# and every take row given half of how another voice departs from its word's average,
+# relaxed clips weighted twice, for more of a hard word found
+# (docs/cards/personalization.md#shifted-takes)
 NEW_WORD_TAKE_SHIFT = 1.0
 NEW_WORD_TAKE_SHIFT_SCALE = 0.5
 NEW_WORD_RELAXED_WEIGHT = 2.0
@@ -157,8 +109,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "recordings of such words): they join the replay for this run only, "
                              "as relaxed clips whose targets are the model's own answers, so "
                              "the new channels learn to add nothing on them. Measured with "
-                             "the TTS words: no better than the default since stage 6b "
-                             "(model card); no hard negatives or masked takes with it")
+                             "the TTS words: no better than the default "
+                             "(docs/cards/personalization.md#negatives); no hard negatives or "
+                             "masked takes with it")
     parser.add_argument("--negatives-clips", type=int, default=1200, metavar="N",
                         help="at most N clips of --negatives, a seeded draw (default 1200)")
     parser.add_argument("--take-share", type=float, default=None,
@@ -186,7 +139,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--replay-relaxed", type=int, default=None, metavar="N",
                         help="relaxed clips (unknown words, silence) when building a replay "
                              "set from --data: up to N, a seeded draw (default: every one, "
-                             "as the model card measured it; it used to be 400)")
+                             "as it was measured)")
     parser.add_argument("--seed", type=int, default=0, help="random seed")
     parser.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -479,7 +432,7 @@ def _run(args: argparse.Namespace) -> int:
     from traj_cnn.training.word_gate_fit import gate_path_for
 
     started = time.monotonic()
-    # unset, each setting as the model card measured it (stages 5 and 5b)
+    # unset: what each setting was measured with (docs/cards/personalization.md#placements-per-take)
     variants = args.variants if args.variants is not None else (8 if args.negatives else 16)
     if variants < 0 or args.threads < 1 or args.replay_placements < 1 \
             or (args.replay_relaxed is not None and args.replay_relaxed < 0):
@@ -540,9 +493,8 @@ def _run(args: argparse.Namespace) -> int:
         return 0
     vocabulary, change = new_vocabulary(args, checkpoint, model_path)
     if change.added and not args.negatives:
-        # a new word: hard negatives and masked takes (stage 6b), shifted takes and
-        # relaxed clips weighted twice (stage 8), as the model card measured them; a
-        # trajectory-only change and --negatives keep what they were measured with
+        # a new word gets the NEW_WORD_* defaults above; a trajectory-only change and
+        # --negatives keep what they were measured with
         config = dataclasses.replace(
             config, hard_negatives=tuning.get("hard_negatives", NEW_WORD_HARD_NEGATIVES),
             take_masking=tuning.get("take_masking", NEW_WORD_TAKE_MASKING),
@@ -599,8 +551,8 @@ def _run(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 1
 
-    # the word gate (stage 14): fitted for each added word, used where its take recall
-    # reaches CHOICE_TAKE_RECALL, on the head as it was
+    # the word gate: fitted for each added word, used where its take recall reaches
+    # CHOICE_TAKE_RECALL, on the head as it was (docs/cards/personalization.md#gate-or-head)
     gate_negatives_path = args.gate_negatives or gate_path_for(model_path)
     why_not = _why_no_gate(args, change, takes_maps, negatives)
     gates = gate_negatives = None

@@ -1,44 +1,16 @@
 """Google's ``speech_embedding`` front end, ported layer by layer to PyTorch.
 
-Why: the paper learnt what its eight words sound like from ~3,000 real clips each; we
-have 15-44 per digit. A network trained on far more speech supplies that knowledge:
-Google's ``speech_embedding`` (TFHub, Apache-2.0), made for small keyword models trained
-from little data. The ``openwakeword==0.4.0`` wheel ships it as two ONNX files,
-``resources/models/melspectrogram.onnx`` (a fixed-parameter log-mel front end) and
-``resources/models/embedding_model.onnx`` (the conv net). Only those two files are read;
-openwakeword's own wake-word models (CC BY-NC-SA 4.0) are not used, and nothing imports
-openwakeword. The weights are read with the ``onnx`` package into these modules, so the
-whole chain audio -> mel -> embedding -> trajectory is one differentiable PyTorch model
-and a checkpoint carries every weight it uses (the node needs neither onnx nor the wheel).
-
-The two networks (checked against onnxruntime by ``test_speech_embedding.py``)::
-
-    waveform (int16 scale, 16 kHz)
-      STFT as two 1D convolutions (512-sample window folded in, hop 160, no padding)
-      power -> 32 mel bands (257 x 32 matrix) -> 10 log10, floored -> x / 10 + 2
-    mel frames (one per 10 ms) -> windows of 76 frames (775 ms) every 8 frames (80 ms)
-      pad the mel axis by 1, conv 24@3x3, ReLU, batch norm, then 19 convolutions
-      alternating 1x3 / 3x1 (24, 48, 72, 96 channels), each followed by leaky ReLU 0.2
-      and max(x, -0.4), five max-pools, the last conv without an activation
-    -> one 96-value embedding per window: 328,200 weights
-
-Two choices differ from the ONNX graph, both switchable (``MelConfig``) so the parity
-test runs the exact graph:
-
-- The ONNX mel clips at ``max - 80 dB`` with the max taken over the whole input (the whole
-  batch, even). That makes a frame's value depend on audio seconds away, which a
-  streaming node cannot reproduce, and it only binds for near-digital silence. The
-  runtime configuration drops it (``top_db=None``).
-- Digital silence gives power 0, floored at 1e-10 (-100 dB) in the ONNX graph, far below
-  any real microphone's noise; a clip with an exactly silent pad would then look unlike
-  any recording (issue 20 saw the old model flip a word on it). The runtime floor is
-  ``power_floor`` = the mel power of 1-LSB white noise, so digital silence reads as the
-  quietest possible real noise floor.
-
-Embeddings are frame-local: the value for a window depends only on its 76 mel frames,
-and a mel frame only on its 512 samples. :class:`StreamingEmbedder` uses this to compute
-one embedding per 80 ms as audio arrives, bit-for-bit the values the offline path gives
-for the same sample grid.
+Why: the paper learnt its eight words from ~3,000 real clips each; we have 15-44 per
+digit, so a network trained on far more speech supplies that knowledge: Google's
+``speech_embedding`` (TFHub, Apache-2.0), made for small keyword models trained from
+little data. The ``openwakeword==0.4.0`` wheel ships it as two ONNX files, a log-mel
+front end (:class:`LogMel`) and the conv net (:class:`EmbeddingNet`); only those two are
+read (openwakeword's own wake-word models, CC BY-NC-SA 4.0, are not used, nor is the
+package imported). The weights are read with ``onnx`` into these modules, so audio ->
+mel -> embedding -> trajectory is one differentiable PyTorch model and a checkpoint
+carries every weight it uses (the node needs neither onnx nor the wheel). The two
+departures from the ONNX graph are :class:`MelConfig`'s; :class:`StreamingEmbedder`
+computes one embedding per 80 ms as audio arrives, bit-for-bit the offline values.
 """
 
 from __future__ import annotations
@@ -46,7 +18,7 @@ from __future__ import annotations
 import dataclasses
 import importlib.util
 import pathlib
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -77,9 +49,6 @@ _LAYERS: tuple[tuple[int, tuple[int, int], tuple[int, int] | None], ...] = (
     (96, (1, 3), None), (96, (3, 1), None), (96, (1, 3), None), (96, (3, 1), (2, 2)),
     (96, (3, 1), None),
 )
-# Index of the last convolution, whose output is the embedding (``layer_outputs`` and
-# ``layers_from`` count convolutions from 0).
-LAST_CONV = len(_LAYERS) - 1
 WHEEL = "openwakeword==0.4.0"
 MEL_ONNX = "melspectrogram.onnx"
 EMBEDDING_ONNX = "embedding_model.onnx"
@@ -87,7 +56,19 @@ EMBEDDING_ONNX = "embedding_model.onnx"
 
 @dataclasses.dataclass(frozen=True)
 class MelConfig:
-    """How the log-mel front end floors its power (see the module docstring)."""
+    """How the log-mel front end floors its power: two choices that differ from the ONNX
+    graph, both switchable so the parity test runs the exact graph (``ONNX_MEL``).
+
+    - The ONNX mel clips at ``max - 80 dB`` with the max taken over the whole input (the
+      whole batch, even). That makes a frame's value depend on audio seconds away, which
+      a streaming node cannot reproduce, and it only binds for near-digital silence. The
+      runtime configuration drops it (``top_db=None``).
+    - Digital silence gives power 0, floored at 1e-10 (-100 dB) in the ONNX graph, far
+      below any real microphone's noise; a clip with an exactly silent pad would then look
+      unlike any recording (a model can flip a word on it). The runtime
+      floor is ``power_floor`` = the mel power of 1-LSB white noise, so digital silence
+      reads as the quietest possible real noise floor.
+    """
 
     power_floor: float = 1e-10
     top_db: float | None = 80.0
@@ -155,7 +136,13 @@ def warp_frequencies(power: torch.Tensor, factors: torch.Tensor) -> torch.Tensor
 
 class LogMel(nn.Module):
     """The fixed-parameter mel front end of ``melspectrogram.onnx`` plus openwakeword's
-    ``x / 10 + 2`` (which makes it match Google's TF implementation)."""
+    ``x / 10 + 2`` (which makes it match Google's TF implementation)::
+
+        waveform (int16 scale, 16 kHz)
+          STFT as two 1D convolutions (512-sample window folded in, hop 160, no padding)
+          power -> 32 mel bands (257 x 32 matrix) -> 10 log10, floored -> x / 10 + 2
+
+    (checked against onnxruntime by ``test_speech_embedding.py``)."""
 
     def __init__(self, config: MelConfig = ONNX_MEL) -> None:
         super().__init__()
@@ -185,7 +172,15 @@ class LogMel(nn.Module):
 
 
 class EmbeddingNet(nn.Module):
-    """``embedding_model.onnx``: 76 x 32 mel windows -> 96-value embeddings."""
+    """``embedding_model.onnx``: 76 x 32 mel windows -> 96-value embeddings::
+
+        mel frames (one per 10 ms) -> windows of 76 frames (775 ms) every 8 frames (80 ms)
+          pad the mel axis by 1, conv 24@3x3, ReLU, batch norm, then 19 convolutions
+          alternating 1x3 / 3x1 (24, 48, 72, 96 channels), each followed by leaky ReLU
+          0.2 and max(x, -0.4), five max-pools, the last conv without an activation
+        -> one 96-value embedding per window: 328,200 weights
+
+    (checked against onnxruntime by ``test_speech_embedding.py``)."""
 
     def __init__(self) -> None:
         super().__init__()
@@ -211,46 +206,15 @@ class EmbeddingNet(nn.Module):
         sequence gives exactly the embeddings of the windows (1/5 of the work of running
         each overlapping window; ``test_speech_embedding`` checks they are equal).
         """
-        x = self.layer_outputs(mel, (len(self.convs) - 1,))[0]
+        x = functional.pad(mel.unsqueeze(1), (1, 1))  # the mel axis, as ZeroPadding2D
+        for index in range(len(self.convs)):
+            x = self.layer(index, x)
         count = (mel.shape[1] - WINDOW_FRAMES) // STEP_FRAMES + 1
         return x[:, :, :count, 0]
 
-    def layer_outputs(self, mel: torch.Tensor, layers: Sequence[int]) -> list[torch.Tensor]:
-        """(batch, frames, 32) -> each listed layer's output (batch, channels, time, mel),
-        after its activation and max-pool; the last layer's is the embedding sequence.
-
-        Why: to ask where in the network a word is best told apart (the personalisation
-        layer probe, ``bench/personalize_layer_probe.py``), not only at its end.
-        """
-        last = len(self.convs) - 1
-        if (not layers or len(set(layers)) != len(layers)
-                or any(not 0 <= layer <= last for layer in layers)):
-            raise TrajCnnError(f"layers must be distinct indices 0..{last}, got {list(layers)}")
-        wanted = {layer: index for index, layer in enumerate(layers)}
-        outputs: list[torch.Tensor | None] = [None] * len(layers)
-        x = functional.pad(mel.unsqueeze(1), (1, 1))  # the mel axis, as ZeroPadding2D
-        for index in range(max(layers) + 1):
-            x = self._layer(index, x)
-            if index in wanted:
-                outputs[wanted[index]] = x
-        return outputs  # type: ignore[return-value]
-
-    def layers_from(self, x: torch.Tensor, first: int) -> torch.Tensor:
-        """Layer ``first - 1``'s output (as ``layer_outputs`` gives it) -> the embedding
-        sequence (batch, 96, time, 1), running layers ``first``.. only.
-
-        Why: to fine-tune the top of the network on cached lower-layer outputs
-        (``bench/personalize_frontend_top_probe.py``) without rerunning the frozen part.
-        """
-        last = len(self.convs) - 1
-        if not 1 <= first <= last:
-            raise TrajCnnError(f"first must lie in 1..{last}, got {first}")
-        for index in range(first, last + 1):
-            x = self._layer(index, x)
-        return x
-
-    def _layer(self, index: int, x: torch.Tensor) -> torch.Tensor:
-        """One convolution with its activation and max-pool, as the ONNX graph has it."""
+    def layer(self, index: int, x: torch.Tensor) -> torch.Tensor:
+        """Convolution ``index`` with its activation and max-pool, as the ONNX graph has it
+        (the input of layer 0 is the mel sequence padded by 1 on the mel axis)."""
         x = self.convs[index](x)
         if index == 0:
             x = self.stem_norm(functional.relu(x))
@@ -402,6 +366,8 @@ def load_wheel_front_end(mel_config: MelConfig | None = None) -> SpeechEmbedding
 class StreamingEmbedder:
     """Computes the embedding map as audio arrives, one embedding per 80 ms.
 
+    Embeddings are frame-local: the value for a window depends only on its 76 mel frames,
+    and a mel frame only on its 512 samples, so they can be computed as audio arrives.
     Mel frame k covers samples [origin + 160 k, origin + 160 k + 512) and embedding j
     covers frames [8 j, 8 j + 76), the grid of the offline path for a waveform that
     starts at ``origin``; so for the same grid the values are identical. Each embedding

@@ -5,8 +5,8 @@ others badly ("stop" lies close to "up", "dog" and "down" there: 77 % of it righ
 unseen speakers). EfficientWord-Net's ``resnet_50_arc`` (Apache-2.0, shipped in the
 ``EfficientWord-Net==1.0.5`` wheel, read here through onnxruntime; never copied into a
 checkpoint) was trained with an ArcFace loss to give one word in any voice one direction.
-A linear gate on its 2048-d embedding, beside the speech_embedding embedding pooled over
-time (max and mean, 192 values), told "stop" apart far better (model card, stages 12-14).
+A linear gate on its 2048-d embedding beside the pooled speech_embedding (192 values)
+told "stop" apart far better (docs/cards/personalization.md#word-gate).
 
 A gate is a standardisation (mean, scale), a logistic's weights and intercept, a
 threshold chosen on cross-fitted negatives (``traj_cnn.training.word_gate_fit``) and the

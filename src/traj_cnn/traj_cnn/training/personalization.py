@@ -1,26 +1,16 @@
 """Personalise a trained embedding model: a new word from a few takes, or new trajectories.
 
 Why this is cheap: the front end (Google's speech_embedding) is frozen, so a take costs
-its embedding maps once (the evaluation placement plus ``variants`` augmented ones, as in
-training: :func:`traj_cnn.runtime.embedding_feature.place_clip`), and training touches only
-the small trajectory head. Ten takes are few, so every batch mixes them with a *replay* set:
-stored embedding maps of the words the model already knows (and of relaxed words and
-silence), labelled with the *new* vocabulary. A trajectory-only change needs nothing
-else: relabel and widen the head the same way, no takes.
-
-Why the head is widened, not fine-tuned, for a new word: fine-tuning every head weight
-on takes + replay kept the replay right but moved the old words' answers for voices the
-replay does not hold (-6.1 points of command accuracy on unseen speakers, 5 folds, 10
-takes; ``src/traj_cnn/results/PERSONALIZATION_CARD.md``). :func:`expand_head` keeps
-every old weight and adds new channels that only the new output columns read, so the
-old words can change only where the new channels fire, and the replay teaches them not
-to fire there (-0.5 points).
-
-A replay set (:class:`ReplaySet`) is float16 maps plus their words in one ``.npz``, kept
-beside the checkpoint (``model.replay.npz`` for ``model.pt``); ``personalize`` writes the
-new model's replay beside it (the old replay plus the takes), so personalisations chain.
-
-No ROS here; :mod:`traj_cnn.cli.personalize_command` is the command line.
+its embedding maps once (the evaluation placement plus ``variants`` augmented ones:
+:func:`traj_cnn.runtime.embedding_feature.place_clip`), and training touches only the
+small trajectory head. Ten takes are few, so every batch mixes them with a *replay* set
+(:class:`ReplaySet`: stored embedding maps of the words the model knows, of relaxed words
+and silence, labelled with the *new* vocabulary; ``model.replay.npz`` beside
+``model.pt``, rewritten with the takes so personalisations chain). A new word widens the
+head (:func:`expand_head`: every old weight kept, new channels only new output columns
+read), because fine-tuning every weight moved the old words' answers for voices the
+replay lacks (docs/cards/personalization.md#how-the-command-trains). No ROS here;
+:mod:`traj_cnn.cli.personalize_command` is the command line.
 """
 
 from __future__ import annotations
@@ -427,7 +417,7 @@ class PersonalizeConfig:
     # beside it (:func:`expand_head`); "head" (all head layers), "upper" (conv2 + output,
     # conv1 frozen), "output" (last layer); auto: expand, with takes or without (a
     # trajectory-only change; cross-validated, it kept the other words better than
-    # retraining the output layer: PERSONALIZATION_CARD.md)
+    # retraining the output layer: docs/cards/personalization.md)
     expand_channels: int = 32
     silence_weight: float = 0.0  # expand only: penalty on what the new channels add to
     # the output logits on replay maps of unchanged words (they should add nothing there)
@@ -440,7 +430,6 @@ class PersonalizeConfig:
     # new channels can only raise the fingers (they cannot learn to lower an old word)
     synthetic_share: float = 0.5  # share of a word's take draws given to its synthetic
     # (TTS) takes, when there are any
-    bag_takes: float = 1.0  # with ensemble > 1: share of the takes each member sees
     take_masking: float = 0.0  # share of the take rows in a batch given SpecAugment-style
     # masks in feature space: one time mask (1-2 frames) and up to MASK_DIMS of the 96
     # embedding dimensions set to the training mean (0 after normalisation); 0: none
@@ -462,8 +451,6 @@ class PersonalizeConfig:
     loss: str = "mse"  # "mse" on the sigmoid outputs (the base's loss), or "bce": binary
     # cross-entropy on the logits with the same (soft) targets, whose gradient does not
     # fade on a take the head answers near 0 (a missed word)
-    ensemble: int = 1  # expand only: widenings trained apart (their own seeds) and merged
-    # into one head whose new logits are their mean (:func:`merge_expansions`)
     seed: int = 0
 
     def validate(self) -> None:
@@ -487,10 +474,8 @@ class PersonalizeConfig:
             raise TrajCnnError("--hard-negatives must be in [0, 1)")
         if not 0.0 <= self.take_masking <= 1.0:
             raise TrajCnnError("--take-masking must be in [0, 1]")
-        if not 1 <= self.ensemble <= 8:
-            raise TrajCnnError("--ensemble must be 1 to 8 widenings")
-        if not 0.0 < self.bag_takes <= 1.0 or not 0.0 <= self.synthetic_share < 1.0:
-            raise TrajCnnError("--bag-takes must be in (0, 1] and --synthetic-share in [0, 1)")
+        if not 0.0 <= self.synthetic_share < 1.0:
+            raise TrajCnnError("--synthetic-share must be in [0, 1)")
         if not 0.0 <= self.take_mixup <= 1.0:
             raise TrajCnnError("--take-mixup must be in [0, 1]")
         if not 0.0 <= self.take_shift <= 1.0:
@@ -625,13 +610,15 @@ def expand_head(model: TemporalConvHead, extra: int, seed: int = 0
     new channels in both convolutions that only the new output weights read.
 
     Why: fine-tuning the old weights moves the old words' answers for voices the replay
-    does not cover; here the old channels, their weights and the output's old columns
-    stay as they were (a residual adapter inside the same architecture, so the
-    checkpoint is an ordinary, wider temporal_conv head). The new channels read the
-    old first-layer code and the input; the old channels never read them. The new
-    output columns start at zero, so before training the wider head answers exactly as
-    the base. Returns the head and, per parameter name, a mask of the entries that must
-    stay fixed (restore them after every optimiser step)."""
+    does not cover (-6.1 points of command accuracy on unseen speakers, 5 folds, 10
+    takes, against -0.5 widened: docs/cards/personalization.md); here the old channels,
+    their weights and the output's old columns stay as they were (a residual adapter
+    inside the same architecture, so the checkpoint is an ordinary, wider temporal_conv
+    head). The new channels read the old first-layer code and the input; the old
+    channels never read them. The new output columns start at zero, so before training
+    the wider head answers exactly as the base. Returns the head and, per parameter
+    name, a mask of the entries that must stay fixed (restore them after every optimiser
+    step)."""
     old_c = model.channels
     torch.manual_seed(seed)
     wide = TemporalConvHead(model.in_shape, old_c + extra, model.dropout_rate,
@@ -660,54 +647,6 @@ def expand_head(model: TemporalConvHead, extra: int, seed: int = 0
             mask[:] = True
         fixed[name] = mask
     return wide, fixed
-
-
-def merge_expansions(base: TemporalConvHead, members: Sequence[TemporalConvHead]
-                     ) -> TemporalConvHead:
-    """One head whose logits are the base's plus the *mean* of what each member's new
-    channels add: every member is :func:`expand_head` of ``base`` trained apart, so its
-    logits are ``base + delta_m``; the merged head holds all members' new channels side
-    by side (each block reads only the input, the old code and itself) with its output
-    columns divided by the member count.
-
-    Why it was tried: if one widening fired on some unknown words of unseen voices by
-    chance (which ones depending on its seed), the mean of independently trained
-    widenings would keep what they agree on (the new word) and damp what one alone does.
-    Measured (card, stage 4): it does not lower the false activations, because every
-    member fires on the same clips; so it is an option, off by default. The result is an
-    ordinary, wider temporal_conv head (one forward pass)."""
-    old_c = base.channels
-    extras = [m.channels - old_c for m in members]
-    if not members or min(extras) < 1:
-        raise TrajCnnError("merging needs widened copies of the base head")
-    merged = TemporalConvHead(base.in_shape, old_c + sum(extras), base.dropout_rate,
-                              base.aux_classes)
-    share = 1.0 / len(members)
-    with torch.no_grad():
-        for parameter in merged.parameters():
-            parameter.zero_()
-        merged.conv1.weight[:old_c] = base.conv1.weight
-        merged.conv1.bias[:old_c] = base.conv1.bias
-        merged.conv2.weight[:old_c, :old_c] = base.conv2.weight
-        merged.conv2.bias[:old_c] = base.conv2.bias
-        merged.output.weight[:, :old_c] = base.output.weight
-        merged.output.bias[:] = base.output.bias
-        if base.aux is not None and merged.aux is not None:
-            merged.aux.weight[:, :old_c] = base.aux.weight
-            merged.aux.bias[:] = base.aux.bias
-        start = old_c
-        for member, extra in zip(members, extras, strict=True):
-            new = slice(start, start + extra)
-            own = slice(old_c, old_c + extra)
-            merged.conv1.weight[new] = member.conv1.weight[own]
-            merged.conv1.bias[new] = member.conv1.bias[own]
-            merged.conv2.weight[new, :old_c] = member.conv2.weight[own, :old_c]
-            merged.conv2.weight[new, new] = member.conv2.weight[own, own]
-            merged.conv2.bias[new] = member.conv2.bias[own]
-            merged.output.weight[:, new] = share * member.output.weight[:, own]
-            start += extra
-    merged.eval()
-    return merged
 
 
 def _eval_outputs(model: torch.nn.Module, maps: np.ndarray, batch: int = 512) -> np.ndarray:
@@ -754,9 +693,6 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
     mode = config.train
     if mode == "auto":
         mode = "expand"
-    if mode == "expand" and config.ensemble > 1:
-        return _personalize_ensemble(checkpoint, vocabulary, takes, replay, config, progress,
-                                     synthetic)
     peak_lr = config.learning_rate or (3e-3 if mode in ("expand", "output") else 1e-3)
     fixed: dict[str, torch.Tensor] = {}
     if mode == "expand":
@@ -914,40 +850,6 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
         "config": dataclasses.asdict(config),
     }
     return model, summary
-
-
-def _personalize_ensemble(checkpoint: Checkpoint, vocabulary: Vocabulary,
-                          takes: Mapping[str, np.ndarray], replay: ReplaySet,
-                          config: PersonalizeConfig,
-                          progress: Callable[[int], None] | None,
-                          synthetic: Mapping[str, np.ndarray] | None
-                          ) -> tuple[torch.nn.Module, dict[str, Any]]:
-    """``config.ensemble`` widenings, each with its own seed, merged (their mean)."""
-    members, summaries = [], []
-    rng = np.random.default_rng([config.seed, 31])
-    for member in range(config.ensemble):
-        one = dataclasses.replace(config, train="expand", ensemble=1,
-                                  seed=config.seed + 1000 * member)
-        own = dict(takes)
-        if config.bag_takes < 1.0:  # each member learns from its own share of the takes
-            own = {w: m[:, np.sort(rng.permutation(m.shape[1])[
-                :max(1, int(round(config.bag_takes * m.shape[1])))])]
-                for w, m in takes.items()}
-        model, summary = personalize_head(checkpoint, vocabulary, own, replay, one, progress,
-                                          synthetic)
-        members.append(model)
-        summaries.append(summary)
-    merged = merge_expansions(checkpoint.model, members)
-    for parameter in merged.parameters():
-        parameter.requires_grad = True
-    summary = {**summaries[0],
-               "channels": {"before": checkpoint.model.channels, "after": merged.channels},
-               "final_train_rmse": float(np.mean([s["final_train_rmse"] for s in summaries])),
-               "fine_tune_seconds": sum(s["fine_tune_seconds"] for s in summaries),
-               "takes": {w: int(m.shape[1]) for w, m in takes.items() if m.shape[1]},
-               "takes_per_member": summaries[0]["takes"],
-               "ensemble": config.ensemble, "config": dataclasses.asdict(config)}
-    return merged, summary
 
 
 def takes_replay(takes: Mapping[str, np.ndarray], per_word: int = 24) -> ReplaySet | None:

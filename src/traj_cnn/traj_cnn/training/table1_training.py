@@ -1,27 +1,10 @@
 """Train the TrajCNN regressor: Adam on the MSE of eq. 3, best-validation checkpointing.
 
-Data: the training splits of one or more Speech Commands-layout folders (e.g. a
-synthetic corpus plus real recordings), validated on their validation splits, or on
-those of ``validation_dirs`` instead (e.g. only the real recordings, so that the epoch
-kept is the best on real speech rather than on a synthetic validation split ten times
-its size; a folder named there need not be trained on). Each epoch is drawn afresh
-from a seeded generator:
-
-- every clip of folder i appears ``repeats[i]`` times (a fraction is drawn at random),
-  so a small real set can be oversampled beside a large synthetic one;
-- ``word_balance`` a in [0, 1] resamples the vocabulary clips with weights
-  n_word^-a (0: as they come, 1: every word equally often);
-- ``unknown_ratio`` fixes the share of unknown-word clips among the words (None: as they
-  come); ``silence_ratio`` adds generated "nothing said" clips as that share of the
-  epoch. The epoch's composition is printed and stored with the model.
-
-With waveform augmentation on, features are computed per batch from the augmented
-clips; otherwise the cached clean features are used directly. Given a seed, the same
-data and the same torch thread count, a CPU run is deterministic.
-
-Outputs in ``out_dir``: ``model.pt`` (the epoch with the lowest validation figure named
-by ``select_by``), ``history.csv`` (per-epoch train/validation RMSE and validation
-metrics), ``history.png`` (the paper's Fig. 4 kind of plot) and ``train_summary.json``.
+Why it is kept: it is how the paper's Table I model (the reproduction) and the keyword
+peers of ``bench/`` are trained. :func:`train` draws each epoch afresh from a seeded
+generator over one or more Speech Commands-layout folders and keeps the epoch with the
+best validation figure. Given a seed, the same data and the same torch thread count, a
+CPU run is deterministic.
 """
 
 from __future__ import annotations
@@ -429,7 +412,7 @@ def start_epoch(epoch: int, config: TrainConfig, optimiser: torch.optim.Optimize
                 ) -> tuple[float, np.random.Generator, list[np.ndarray]]:
     """Set the epoch's learning rate and draw its clip plan and batches.
 
-    Shared with the keyword-classifier peer (``peers/keyword_training.py``), so both
+    Shared with the keyword-classifier peer (``bench/peers/keyword_training.py``), so both
     see the same clips in the same order for a seed: the comparison is of models only.
     """
     learning_rate = learning_rate_at(epoch, config)
@@ -464,7 +447,31 @@ def _log(message: str) -> None:
 
 def train(config: TrainConfig, log: Callable[[str], None] = _log,
           extra_metadata: dict[str, Any] | None = None) -> TrainResult:
-    """Run one training; see the module docstring for what it does and writes."""
+    """Run one training, as follows.
+
+    Data: the training splits of one or more Speech Commands-layout folders (e.g. a
+    synthetic corpus plus real recordings), validated on their validation splits, or on
+    those of ``validation_dirs`` instead (e.g. only the real recordings, so that the epoch
+    kept is the best on real speech rather than on a synthetic validation split ten times
+    its size; a folder named there need not be trained on). Each epoch is drawn afresh
+    from a seeded generator:
+
+    - every clip of folder i appears ``repeats[i]`` times (a fraction is drawn at random),
+      so a small real set can be oversampled beside a large synthetic one;
+    - ``word_balance`` a in [0, 1] resamples the vocabulary clips with weights
+      n_word^-a (0: as they come, 1: every word equally often);
+    - ``unknown_ratio`` fixes the share of unknown-word clips among the words (None: as they
+      come); ``silence_ratio`` adds generated "nothing said" clips as that share of the
+      epoch. The epoch's composition is printed and stored with the model.
+
+    With waveform augmentation on, features are computed per batch from the augmented
+    clips; otherwise the cached clean features are used directly. Given a seed, the same
+    data and the same torch thread count, a CPU run is deterministic.
+
+    Outputs in ``out_dir``: ``model.pt`` (the epoch with the lowest validation figure named
+    by ``select_by``), ``history.csv`` (per-epoch train/validation RMSE and validation
+    metrics), ``history.png`` (the paper's Fig. 4 kind of plot) and ``train_summary.json``.
+    """
     config.validate()
     started = time.monotonic()
     if config.num_threads:

@@ -1,7 +1,7 @@
 """Nearest-neighbour voice conversion of log-mel frames: a take said in another voice.
 
 Why: ten takes of a new word are ten voices, and the words a user's hand must hear come
-from a voice the head has not heard in them (PERSONALIZATION_CARD.md: "stop" needs
+from a voice the head has not heard in them (docs/cards/personalization.md: "stop" needs
 about 40 voices to reach 85 %). The replay holds many more speakers' clips of *other*
 words. kNN-VC (Baas, van Niekerk and Kamper 2023) says a clip in speaker B's voice is
 its frames each replaced by the mean of the k frames of B's own speech nearest to it:

@@ -1,24 +1,15 @@
 """Fit a word gate from a user's takes, and decide from the takes alone whether to use it.
 
-The method is the model card's stage 14, as it was chosen on the nested protocol and
-then scored (5 folds x 3 draws): "stop" 93.7 % right on unseen speakers (the head alone:
-77.2 %), the old commands -0.12 points, false activations +0.39 points.
-
-- ``fit_word_gate``: a class-balanced logistic regression (``C`` 0.01) on the takes'
-  gate rows (their evaluation placement and augmented placements) against every
-  negative row: the gate features of the clips the model learnt from, other than the
-  new word (``GateNegatives``, shipped beside the model as ``MODEL.gate.npz``). Its
-  threshold lets through ``pass_rate`` (0.25 %) of the negatives' *cross-fitted* scores:
-  the negatives dealt into ``splits`` speaker groups, each scored by a fit without it,
-  so the threshold is not set on rows the gate has learnt.
-- ``take_recall``: each take left out in turn (its evaluation and augmented rows), the
-  gate refitted on the rest and the left-out take's evaluation placement scored. A
-  user's takes are all a product has of the new word; this is its one estimate of how
-  well the gate knows the word in a voice it has not heard.
-- At a take recall of at least ``CHOICE_TAKE_RECALL`` (0.9) the gate is used on the base
-  head, not widened; below it the widened head alone (the stage-8 method).
-
-No ROS here; scikit-learn does the fitting.
+Why this method: of the gates tried it found most of a hard word ("stop") on unseen
+speakers at no cost to the old commands (docs/cards/personalization.md#gate-or-head).
+:func:`fit_word_gate` fits a class-balanced logistic regression on the takes' gate rows
+against the gate features of the clips the model learnt from (:class:`GateNegatives`,
+shipped beside the model as ``MODEL.gate.npz``), its threshold set on cross-fitted scores
+so it is not set on rows the gate has learnt. :func:`take_recall` leaves each take out in
+turn: a user's takes are all a product has of the new word, so this is its one estimate of
+how well the gate knows the word in a voice it has not heard. At a take recall of at
+least ``CHOICE_TAKE_RECALL`` the gate is used on the base head, not widened; below it the
+widened head alone. No ROS here; scikit-learn does the fitting.
 """
 
 from __future__ import annotations
@@ -164,7 +155,12 @@ def fit_word_gate(positive: np.ndarray, negative: np.ndarray, groups: np.ndarray
                   splits: int = GATE_SPLITS) -> tuple[WordGate, float]:
     """A gate fitted on every row, its threshold at ``pass_rate`` of the negatives'
     cross-fitted scores (each speaker group scored by a fit without it); also the pass
-    rate that threshold gives the negatives it was fitted on (how optimistic those are)."""
+    rate that threshold gives the negatives it was fitted on (how optimistic those are).
+
+    ``positive``: the takes' gate rows (their evaluation placement and augmented
+    placements); ``negative``: every negative row (the gate features of the clips the
+    model learnt from, other than the new word); ``c`` (0.01) the logistic's inverse
+    regularisation, ``pass_rate`` 0.25 %, ``groups`` the speaker groups (``splits``)."""
     positive = np.asarray(positive, np.float64)
     negative = np.asarray(negative, np.float64)
     if not 0 < pass_rate < 1 or c <= 0 or splits < 2:
