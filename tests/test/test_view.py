@@ -209,3 +209,36 @@ def test_view_sets_parameters_through_the_node_and_needs_the_token_off_loopback(
             v.stop()
         driver.stop()
         sim.stop()
+
+
+def test_foxglove_ws_protocol_client_needs_the_sdk_subprotocol(tmp_path):
+    """Foxglove's own npm client (web/probe.mjs): foxglove.sdk.v1 streams, v1 gets 400."""
+    import shutil
+    from pathlib import Path
+
+    web = Path(__file__).resolve().parents[2] / "web"
+    if shutil.which("node") is None or not (web / "node_modules" / "@foxglove").is_dir():
+        pytest.skip("node or web/node_modules missing (make web installs them): "
+                    "the @foxglove/ws-protocol client check is skipped")
+    import subprocess
+
+    sim = node_process("hand_sim", "hand_sim_node", tmp_path, "hand_sim",
+                       ros_args=["-p", "rate_hz:=50.0"])
+    driver = node_process("hand_driver", "hand_driver_node", tmp_path, "hand_driver")
+    view, port = _view(tmp_path, "view")
+    try:
+        assert wait_for(lambda: "streaming /hand/joint_states" in view.output(), 60)
+        out = subprocess.run(["node", "probe.mjs", f"ws://127.0.0.1:{port}", "60"], cwd=web,
+                             capture_output=True, text=True, timeout=200, check=True).stdout
+        legacy, sdk = (json.loads(line) for line in out.splitlines()[-2:])
+        assert legacy["subprotocol"] == "foxglove.websocket.v1"
+        assert legacy["handshake"] == "HTTP 400", legacy
+        assert sdk["handshake"].startswith("101"), sdk
+        assert {"parameters", "clientPublish"} <= set(sdk["capabilities"]), sdk
+        assert sdk["messages"]["/tf"] >= 10 and sdk["messages"]["/hand/joint_states"] >= 10
+        assert sdk["decoded"]["/hand/joint_states"] == "names thumb,index,middle,ring,pinky"
+        assert "is not each in [0, 1]" in sdk["refusal"], sdk
+    finally:
+        view.stop()
+        driver.stop()
+        sim.stop()
