@@ -1,26 +1,11 @@
 """Where a word sits in the embedding map, the same in training and in the node (no ROS).
 
-The node decides when its utterance detector ends an utterance: ``hangover_ms`` after
-the speech, with the audio up to that instant in hand. Waiting for context after the word
-would cost latency (the old 1 s window centred on the word had to), so the model reads
-the ``embedding_frames`` newest embeddings whose 775 ms windows end at or before that
-instant: for 16, the 1.98 s that end there. Everything before the word is context.
-
-A training clip is 1 s. To show the model what the node will show it, the clip is put
-into a stream: ``PRE_S`` of background before it, ``POST_S`` after, the same detector
-(default thresholds) is run over that stream, and the map is taken ending at the
-instant it fires. The 80 ms embedding grid falls anywhere relative to that instant in a
-live stream; ``grid_offset`` (0..1279 samples, drawn per clip) places it. A clip in
-which the detector finds nothing (silence, a whisper) is cut at a drawn instant in the
-second after the clip starts.
-
-The background matters because the detector's floor follows it: a bed far quieter than
-the clip's own noise makes the whole clip look like speech (the detector then runs to
-its 1 s limit). For evaluation it is seeded white noise at the clip's own noise floor
-(the 20th percentile of its 50 ms levels) and the grid offset is half a step, so
-``speech-hand eval`` is deterministic; for training (``augment``) a drawn bed (rarely
-digital silence, else generated or real background noise near the clip's own floor),
-plus gain, noise mixed into the whole stream and speed perturbation.
+Why: a model shown words placed unlike the node places them learns the wrong thing. The
+node decides when its utterance detector ends an utterance, ``hangover_ms`` after the
+speech, with the audio up to that instant in hand; waiting for context after the word
+would cost latency, so the model reads the ``embedding_frames`` newest embeddings whose
+775 ms windows end at or before that instant (for 16, the 1.98 s that end there).
+:func:`place_clip` shows a 1 s training or evaluation clip to the model that way.
 """
 
 from __future__ import annotations
@@ -163,7 +148,24 @@ def place_clip(clip: np.ndarray, embedding_frames: int, detector: DetectorConfig
     """The audio span (int16 scale, float32) the model reads for a 1 s ``clip``, and
     whether the detector fired on it. ``rng`` None = the deterministic evaluation
     placement; ``grid_offset`` (0..1279 samples) fixes where the 80 ms grid falls (drawn
-    when training, half a step for evaluation when None)."""
+    when training, half a step for evaluation when None).
+
+    A training clip is 1 s. To show the model what the node will show it, the clip is put
+    into a stream: ``PRE_S`` of background before it, ``POST_S`` after, the same detector
+    (default thresholds) is run over that stream, and the map is taken ending at the
+    instant it fires. The 80 ms embedding grid falls anywhere relative to that instant in a
+    live stream; ``grid_offset`` (0..1279 samples, drawn per clip) places it. A clip in
+    which the detector finds nothing (silence, a whisper) is cut at a drawn instant in the
+    second after the clip starts.
+
+    The background matters because the detector's floor follows it: a bed far quieter than
+    the clip's own noise makes the whole clip look like speech (the detector then runs to
+    its 1 s limit). For evaluation it is seeded white noise at the clip's own noise floor
+    (the 20th percentile of its 50 ms levels) and the grid offset is half a step, so
+    ``speech-hand eval`` is deterministic; for training (``augment``) a drawn bed (rarely
+    digital silence, else generated or real background noise near the clip's own floor),
+    plus gain, noise mixed into the whole stream and speed perturbation.
+    """
     clip = np.asarray(clip, dtype=np.float64)
     if clip.ndim != 1:
         raise TrajCnnError(f"a clip is 1D, got shape {clip.shape}")

@@ -1,20 +1,10 @@
 """Trajectory heads on the embedding map, and the one place models are built from config.
 
-``TemporalConvHead``: the embedding's 96 values have no spatial order (they are a
-learned code, not a frequency axis), so the head convolves over time only: two 3-wide
-1D convolutions of ``channels``, ReLU, dropout, max over time, then five sigmoid outputs
-(0 open .. 1 closed). The paper's idea stays: speech feature straight to the five finger
-positions, trained on the trajectory error. An optional auxiliary word classifier on
-the same pooled features (``aux_classes``) may add a cross-entropy term while training;
-it never runs in the node, which only reads the trajectory.
-
-``PosteriorHead``: the same trunk gives logits over the vocabulary's words plus the
-relaxed class, and the trajectory is the posterior times the table of the words'
-trajectories, so it is trained on the trajectory error as the paper's model is, yet it
-keeps the words apart as a classifier does; optionally it also reads a second pretrained
-network's word embedding of the same audio (``word_dim`` > 0).
-
-``build_model`` rebuilds any of these or the paper's Table I network
+The paper's idea stays in both heads: speech feature straight to the five finger
+positions, trained on the trajectory error. :class:`TemporalConvHead` regresses them;
+:class:`PosteriorHead` (the default model's) gives the posterior over the vocabulary's
+words times their trajectories, so it keeps the words apart as a classifier does.
+:func:`build_model` rebuilds any of these or the paper's Table I network
 (:class:`traj_cnn.runtime.model.TrajCNN`) from a checkpoint's ``model_config``.
 """
 
@@ -54,7 +44,16 @@ class _TemporalTrunk(nn.Module):
 
 
 class TemporalConvHead(_TemporalTrunk):
-    """(batch, 96, frames) -> (batch, 5) in [0, 1]; see the module docstring."""
+    """(batch, 96, frames) -> (batch, 5) in [0, 1].
+
+    The embedding's 96 values have no spatial order (they are a
+    learned code, not a frequency axis), so the head convolves over time only: two 3-wide
+    1D convolutions of ``channels``, ReLU, dropout, max over time, then five sigmoid outputs
+    (0 open .. 1 closed). The paper's idea stays: speech feature straight to the five finger
+    positions, trained on the trajectory error. An optional auxiliary word classifier on
+    the same pooled features (``aux_classes``) may add a cross-entropy term while training;
+    it never runs in the node, which only reads the trajectory.
+    """
 
     def __init__(self, in_shape: tuple[int, int], channels: int = 128, dropout: float = 0.2,
                  aux_classes: int = 0) -> None:
@@ -106,6 +105,12 @@ class PosteriorHead(_TemporalTrunk):
     ``classes`` are the vocabulary's words then :data:`RELAXED_CLASS`; ``table`` holds
     their trajectories (the relaxed class all zeros). The word embedding, when used, is
     standardised by the stored ``word_mean``/``word_std`` (part of the weights).
+
+    The same trunk as :class:`TemporalConvHead` gives logits over the vocabulary's words plus the
+    relaxed class, and the trajectory is the posterior times the table of the words'
+    trajectories, so it is trained on the trajectory error as the paper's model is, yet it
+    keeps the words apart as a classifier does; optionally it also reads a second pretrained
+    network's word embedding of the same audio (``word_dim`` > 0).
     """
 
     def __init__(self, in_shape: tuple[int, int], classes: Sequence[str],

@@ -1,23 +1,11 @@
 """Audio -> trajectory with a trained checkpoint: what the node and `eval` both call.
 
-``predict`` runs exactly the training-time path for a clean clip: ``prepare_waveform``,
-the checkpoint's feature, its normalisation, the network in eval mode, then a clamp to
-[0, 1] (the last ReLU already keeps outputs >= 0; the clamp also bounds them above,
-since a finger cannot close more than fully).
-
-For a ``speech_embedding`` checkpoint a clip is first placed in a quiet stream the way
-the node sees it (:func:`traj_cnn.runtime.embedding_feature.place_clip`, deterministic), the
-checkpoint's front end computes the embedding map of that span, and the head reads it;
-the node computes the map itself, incrementally, and calls ``predict_features``.
-
-A checkpoint with word gates (``traj_cnn.runtime.word_gate``, added by `speech-hand
-personalize`) also runs the word network on the same audio span, and where a gate
-fires the hand takes its word's trajectory; that needs the span, so the node calls
-``predict_features`` with ``spans``.
-
-Non-finite audio, or a non-finite network output (only possible with corrupt weights),
-raises ``TrajCnnError`` rather than returning a guess: the caller decides what the hand
-does then, and the node's choice is the relaxed hand.
+Why one class for both: the figures `speech-hand eval` reports are then the node's.
+:class:`TrajectoryPredictor` runs exactly the training-time path for a clean clip, and
+for a ``speech_embedding`` checkpoint places it as the node sees it. Non-finite audio, or
+a non-finite network output (only possible with corrupt weights), raises
+``TrajCnnError`` rather than returning a guess: the caller decides what the hand does
+then, and the node's choice is the relaxed hand.
 """
 
 from __future__ import annotations
@@ -41,7 +29,23 @@ from traj_cnn.runtime.vocabulary import Vocabulary
 
 
 class TrajectoryPredictor:
-    """A checkpoint ready to turn clips into 5-finger trajectories."""
+    """A checkpoint ready to turn clips into 5-finger trajectories.
+
+    ``predict`` runs exactly the training-time path for a clean clip: ``prepare_waveform``,
+    the checkpoint's feature, its normalisation, the network in eval mode, then a clamp to
+    [0, 1] (the last ReLU already keeps outputs >= 0; the clamp also bounds them above,
+    since a finger cannot close more than fully).
+
+    For a ``speech_embedding`` checkpoint a clip is first placed in a quiet stream the way
+    the node sees it (:func:`traj_cnn.runtime.embedding_feature.place_clip`, deterministic), the
+    checkpoint's front end computes the embedding map of that span, and the head reads it;
+    the node computes the map itself, incrementally, and calls ``predict_features``.
+
+    A checkpoint with word gates (``traj_cnn.runtime.word_gate``, added by `speech-hand
+    personalize`) also runs the word network on the same audio span, and where a gate
+    fires the hand takes its word's trajectory; that needs the span, so the node calls
+    ``predict_features`` with ``spans``.
+    """
 
     def __init__(self, checkpoint: Checkpoint, num_threads: int | None = None) -> None:
         """Wrap a loaded checkpoint; ``num_threads`` sets torch's (process-wide) thread count."""

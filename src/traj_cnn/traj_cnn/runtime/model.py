@@ -1,31 +1,9 @@
 """The paper's CNN (Table I): a 2D speech feature in, five finger positions out.
 
-Layer by layer, for the 129 x 71 log spectrogram (Keras order and defaults: each
-convolution has its ReLU, then max-pooling, then batch normalisation)::
-
-    input                      1 x 129 x 71
-    conv 8 @ 10x7, ReLU        8 x 120 x 65        568
-    max-pool 7x5               8 x  17 x 13
-    batch norm                 8 x  17 x 13         16
-    conv 256 @ 7x5, ReLU     256 x  11 x  9     71,936
-    max-pool 5x3             256 x   2 x  3
-    batch norm               256 x   2 x  3        512
-    flatten                  1,536
-    dense 64, ReLU              64              98,368
-    dropout 0.5                 64
-    dense 5, ReLU                5                 325
-                                               -------
-                                               171,725 trainable
-
-(The table is the one of the authors' released Keras code for the paper, whose trainable
-count is the paper's 171,725; Keras lists the 528 batch-norm running statistics apart as
-non-trainable, as PyTorch keeps them as buffers.)
-
-Other inputs (log-mel, MFCC) have fewer rows. ``geometry_for`` scales the kernel and
-pool sizes of an axis shorter than Table I's by the length ratio and picks the last
-pool so the map before the dense layers is always Table I's 2 x 3; for 129 x 71 it
-gives Table I exactly. The geometry is stored with the model, so a checkpoint rebuilds
-the same layers.
+Why it is kept: it is the paper's network, the reproduction beside the default model,
+and its trunk is shared with the keyword-classifier peer. :class:`TrajCNN` has the layers
+as the authors' released Keras code has them (171,725 trainable weights);
+:func:`geometry_for` adapts them to inputs with fewer rows (log-mel, MFCC).
 """
 
 from __future__ import annotations
@@ -62,7 +40,14 @@ class LayerGeometry:
 
 
 def geometry_for(in_shape: tuple[int, int]) -> LayerGeometry:
-    """Table I's layer sizes adapted to an input of ``in_shape`` (see module docstring)."""
+    """Table I's layer sizes adapted to an input of ``in_shape``.
+
+    Other inputs (log-mel, MFCC) have fewer rows. ``geometry_for`` scales the kernel and
+    pool sizes of an axis shorter than Table I's by the length ratio and picks the last
+    pool so the map before the dense layers is always Table I's 2 x 3; for 129 x 71 it
+    gives Table I exactly. The geometry is stored with the model, so a checkpoint rebuilds
+    the same layers.
+    """
     sizes: dict[str, list[int]] = {"conv1_kernel": [], "pool1": [], "conv2_kernel": [],
                                    "pool2": []}
     for axis, length in enumerate(in_shape):
@@ -115,7 +100,28 @@ def glorot_uniform(layers: Sequence[nn.Module]) -> None:
 
 
 class TrajCNN(nn.Module):
-    """Table I regressor; see the module docstring for the layers.
+    """Table I regressor.
+
+    Layer by layer, for the 129 x 71 log spectrogram (Keras order and defaults: each
+    convolution has its ReLU, then max-pooling, then batch normalisation)::
+
+        input                      1 x 129 x 71
+        conv 8 @ 10x7, ReLU        8 x 120 x 65        568
+        max-pool 7x5               8 x  17 x 13
+        batch norm                 8 x  17 x 13         16
+        conv 256 @ 7x5, ReLU     256 x  11 x  9     71,936
+        max-pool 5x3             256 x   2 x  3
+        batch norm               256 x   2 x  3        512
+        flatten                  1,536
+        dense 64, ReLU              64              98,368
+        dropout 0.5                 64
+        dense 5, ReLU                5                 325
+                                                   -------
+                                                   171,725 trainable
+
+    (The table is the one of the authors' released Keras code for the paper, whose trainable
+    count is the paper's 171,725; Keras lists the 528 batch-norm running statistics apart as
+    non-trainable, as PyTorch keeps them as buffers.)
 
     ``final_leak_slope`` > 0 makes the last activation a leaky ReLU while training only,
     so a unit pushed negative still gets a gradient (a dead final ReLU outputs the

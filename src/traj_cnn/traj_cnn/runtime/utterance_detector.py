@@ -3,20 +3,7 @@
 Why energy and not a learned VAD: a spoken command to the hand is short, close to the
 microphone and much louder than the background; an adaptive noise floor with
 hysteresis finds it in microseconds per frame, and every decision is explainable in
-the debug topic (frame level, floor, thresholds).
-
-The rule, per 10 ms frame of RMS level L (dBFS):
-- the noise floor F starts at the first frame's level and follows L while no speech is
-  active: at once when L is lower, at ``floor_rise_per_s_db`` when higher;
-- speech starts after ``start_frames`` consecutive frames with L > max(F + start_db,
-  min_level_dbfs);
-- it ends after ``hangover_ms`` of frames with L < F + end_db, or when it reaches
-  ``max_utterance_ms`` (the model sees 1 s);
-- utterances shorter than ``min_utterance_ms`` are discarded as clicks;
-- a sound that reaches ``max_utterance_ms`` with its frame levels within
-  ``steady_spread_db`` of each other is steady noise (a fan, a hum, full-scale hiss), not
-  a word: it is discarded and becomes the new floor at once, so it triggers nothing
-  afterwards either. Speech moves by far more than a few dB from frame to frame.
+the debug topic (frame level, floor, thresholds). The rule is :class:`UtteranceDetector`'s.
 """
 
 from __future__ import annotations
@@ -69,7 +56,21 @@ def frame_level_dbfs(frame: np.ndarray) -> float:
 
 
 class UtteranceDetector:
-    """Feed samples with :meth:`push`; it returns the utterances that ended."""
+    """Feed samples with :meth:`push`; it returns the utterances that ended.
+
+    The rule, per 10 ms frame of RMS level L (dBFS):
+    - the noise floor F starts at the first frame's level and follows L while no speech is
+      active: at once when L is lower, at ``floor_rise_per_s_db`` when higher;
+    - speech starts after ``start_frames`` consecutive frames with L > max(F + start_db,
+      min_level_dbfs);
+    - it ends after ``hangover_ms`` of frames with L < F + end_db, or when it reaches
+      ``max_utterance_ms`` (the model sees 1 s);
+    - utterances shorter than ``min_utterance_ms`` are discarded as clicks;
+    - a sound that reaches ``max_utterance_ms`` with its frame levels within
+      ``steady_spread_db`` of each other is steady noise (a fan, a hum, full-scale hiss), not
+      a word: it is discarded and becomes the new floor at once, so it triggers nothing
+      afterwards either. Speech moves by far more than a few dB from frame to frame.
+    """
 
     def __init__(self, config: DetectorConfig | None = None) -> None:
         self.config = config or DetectorConfig()

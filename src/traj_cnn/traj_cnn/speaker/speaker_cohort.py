@@ -4,28 +4,11 @@ Why: the cosine between a one-second word and a five-word profile depends on the
 speaker as much as on who is talking. Some profiles sit close to many voices (every
 impostor scores high against them), some utterances sit close to every profile. One raw
 threshold is then too loose for the first kind and too strict for the second. Adaptive
-symmetric normalisation (AS-norm; Matejka et al., Interspeech 2017) measures both sides
-against a fixed set of other people's embeddings, the *cohort*:
-
-    mu_e, sd_e = mean, std of the top_k cohort scores of the profile's centroid
-    mu_t, sd_t = mean, std of the top_k cohort scores of the utterance's embedding
-    normalised = 0.5 * ((raw - mu_e) / sd_e + (raw - mu_t) / sd_t)
-
-so the normalised score is in units of "standard deviations above the voices most like
-this one", the same for every profile; taking only the top_k closest cohort voices
-(adaptive) keeps the scale set by the impostors that matter, the similar-sounding ones.
-With top_k >= the cohort size it is plain s-norm.
-
-The cohort is built by ``bench/speaker_cohort.py`` from Speech Commands speakers that the
-evaluation (bench/speaker_gate_eval.py) never enrolls or tunes on, and ships in the
-package as ``data/speaker_cohort_<window scheme>.npz``: unit embeddings (float16) and the
-encoder that made them. Each cohort clip is in it twice, as recorded and once through a
-simulated room, microphone and noise: crowd-sourced clips each come from their own
-device, and a cohort of those alone made every voice heard through one room look unlike
-the cohort, so impostors in the user's room scored high (21 % false accepts in the
-evaluation's simulated room, 4.4 % with the room copies; bench/results/speaker_gate.json,
-"cohort_variants"). Cost per utterance: one (cohort x 256) matrix-vector product and a
-partial sort, ~0.1 ms for 800 embeddings.
+symmetric normalisation (AS-norm; Matejka et al., Interspeech 2017, :class:`ScoreNormaliser`)
+measures both sides against a fixed set of other people's embeddings, the *cohort*
+(:class:`Cohort`), shipped in the package and built by ``bench/speaker_cohort.py``. Cost
+per utterance: one (cohort x 256) matrix-vector product and a partial sort, ~0.1 ms for
+800 embeddings.
 """
 
 from __future__ import annotations
@@ -58,7 +41,18 @@ class CohortStats:
 
 @dataclasses.dataclass
 class Cohort:
-    """Other people's unit embeddings, and the encoder that made them."""
+    """Other people's unit embeddings, and the encoder that made them.
+
+    The cohort is built by ``bench/speaker_cohort.py`` from Speech Commands speakers that the
+    evaluation (bench/speaker_gate_eval.py) never enrolls or tunes on, and ships in the
+    package as ``data/speaker_cohort_<window scheme>.npz``: unit embeddings (float16) and the
+    encoder that made them. Each cohort clip is in it twice, as recorded and once through a
+    simulated room, microphone and noise: crowd-sourced clips each come from their own
+    device, and a cohort of those alone made every voice heard through one room look unlike
+    the cohort, so impostors in the user's room scored high (21 % false accepts in the
+    evaluation's simulated room, 4.4 % with the room copies; bench/results/speaker_gate.json,
+    "cohort_variants").
+    """
 
     embeddings: np.ndarray  # n x EMBEDDING_SIZE, float32, unit rows
     window_scheme: str
@@ -143,7 +137,17 @@ def as_norm(raw: np.ndarray | float, enrol_mean: np.ndarray | float,
 
 
 class ScoreNormaliser:
-    """AS-norm of a raw cosine against one cohort (the profile side computed once)."""
+    """AS-norm of a raw cosine against one cohort (the profile side computed once)::
+
+        mu_e, sd_e = mean, std of the top_k cohort scores of the profile's centroid
+        mu_t, sd_t = mean, std of the top_k cohort scores of the utterance's embedding
+        normalised = 0.5 * ((raw - mu_e) / sd_e + (raw - mu_t) / sd_t)
+
+    so the normalised score is in units of "standard deviations above the voices most like
+    this one", the same for every profile; taking only the top_k closest cohort voices
+    (adaptive) keeps the scale set by the impostors that matter, the similar-sounding ones.
+    With top_k >= the cohort size it is plain s-norm.
+    """
 
     def __init__(self, cohort: Cohort, top_k: int = DEFAULT_TOP_K) -> None:
         if top_k < 2:

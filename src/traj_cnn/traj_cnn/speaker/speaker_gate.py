@@ -2,49 +2,13 @@
 
 The paper's open problem: anyone in the room who says "five" opens the hand. The gate
 compares each detected utterance with a voice profile made at enrollment and lets the
-trajectory through only when the two are close enough.
-
-Encoder: the GE2E speaker encoder of the PyPI package ``resemblyzer`` (a 3-layer LSTM
-over 40-band mel frames, 256-d embedding), whose weights ``pretrained.pt`` ship inside
-the wheel, so nothing is fetched at run time. Its own code is used: the volume
-normalisation of ``preprocess_wav`` (without resampling, our audio is 16 kHz already),
-``compute_partial_slices`` and the ``VoiceEncoder`` network; the eight lines of
-``embed_utterance`` that join them are repeated in ``SpeakerEncoder`` so that the network
-can run in bfloat16 (the float32 result is identical to resemblyzer's). Its WebRTC-VAD
-silence trimming and mel spectrogram are repeated here too, bit for bit, without the
-per-call set-up that made them 1.7 ms of a 5 ms utterance (see ``_mel_spectrogram``).
-
-Window schemes (bench/speaker_gate_eval.py, bench/results/speaker_gate.json; latency
-bench/speaker_gate_latency.py, bench/results/speaker_gate_latency.json): ``utterance``
-(default) runs the LSTM once over the utterance's own VAD-trimmed frames (~70 for a
-one-second word); ``partials`` is resemblyzer's own, 1.6 s windows, so a one-second word
-is zero-padded to 160 frames and the LSTM, which is most of the time, takes ~1.5-2
-times as long. With AS-norm and 5 clips both meet FA <= 3 % at FR <= 10 % on speakers the
-gate never met; ``utterance`` is the one that keeps the 10 ms p95 budget with margin on
-this 2-core machine with the other core busy (~4-5 ms p50, ~7 ms p95 in bfloat16 when
-the gate has its core). Longer utterances go through partials in both. bfloat16 halves
-the LSTM's time on a CPU with native bfloat16 and moves embeddings by a cosine of
-0.996-0.999, hence ``precision="auto"``; without it float32 ``utterance`` is the fastest
-setting. The normalisation adds ~0.1 ms.
-
-Score: the cosine similarity of the utterance's embedding and the profile's (the
-normalised mean of the enrollment embeddings; GE2E embeddings pass a ReLU, so cosines
-lie in [0, 1]) is the *raw* score. The gate decides on the *normalised* score: AS-norm
-of the raw score against the cohort of other voices shipped in the package
-(traj_cnn.speaker.speaker_cohort), in units of cohort standard deviations, so one
-threshold means the same for every profile. Audio with nothing to embed (under 0.1 s,
-digital silence) scores raw 0.0, normalised -inf, which every threshold rejects.
-
-Enrollment quality: the mean of the enrollment clips' mutual cosines says how alike the
-clips are; profiles whose clips are spread (a noisy room, several voices, a cough)
-reject their own user far more often (bench/results/speaker_gate.json,
-"enrollment_quality"), so `speech-hand enroll` warns below SPREAD_WARN_MUTUAL and refuses
-below SPREAD_REFUSE_MUTUAL.
-
-A profile records the encoder (name with window scheme and precision, package version,
-weights hash): scores from another encoder mean nothing against it, so a mismatch is an
-error that says to re-enroll, like a missing or corrupt profile file. The gate never
-passes silently for want of a profile.
+trajectory through only when the two are close enough. The encoder is resemblyzer's GE2E
+network, its weights shipped in the wheel (:class:`SpeakerEncoder`); the score is AS-norm
+against a shipped cohort of other voices, so one threshold means the same for every
+profile (:class:`SpeakerGate`); an enrollment whose clips are spread is warned about or
+refused (:class:`EnrollmentQuality`); a profile names its encoder, and a mismatch, a
+missing or a corrupt profile is an error, never a silent pass (:class:`VoiceProfile`).
+Figures: docs/speaker_gate.md.
 """
 
 from __future__ import annotations
@@ -188,6 +152,29 @@ def native_bfloat16() -> bool:
 
 class SpeakerEncoder:
     """Utterance -> 256-d unit speaker embedding, with resemblyzer's GE2E network.
+
+    Encoder: the GE2E speaker encoder of the PyPI package ``resemblyzer`` (a 3-layer LSTM
+    over 40-band mel frames, 256-d embedding), whose weights ``pretrained.pt`` ship inside
+    the wheel, so nothing is fetched at run time. Its own code is used: the volume
+    normalisation of ``preprocess_wav`` (without resampling, our audio is 16 kHz already),
+    ``compute_partial_slices`` and the ``VoiceEncoder`` network; the eight lines of
+    ``embed_utterance`` that join them are repeated in ``SpeakerEncoder`` so that the network
+    can run in bfloat16 (the float32 result is identical to resemblyzer's). Its WebRTC-VAD
+    silence trimming and mel spectrogram are repeated here too, bit for bit, without the
+    per-call set-up that made them 1.7 ms of a 5 ms utterance (see ``_mel_spectrogram``).
+
+    Window schemes (bench/speaker_gate_eval.py, bench/results/speaker_gate.json; latency
+    bench/speaker_gate_latency.py, bench/results/speaker_gate_latency.json): ``utterance``
+    (default) runs the LSTM once over the utterance's own VAD-trimmed frames (~70 for a
+    one-second word); ``partials`` is resemblyzer's own, 1.6 s windows, so a one-second word
+    is zero-padded to 160 frames and the LSTM, which is most of the time, takes ~1.5-2
+    times as long. With AS-norm and 5 clips both meet FA <= 3 % at FR <= 10 % on speakers the
+    gate never met; ``utterance`` is the one that keeps the 10 ms p95 budget with margin on
+    this 2-core machine with the other core busy (~4-5 ms p50, ~7 ms p95 in bfloat16 when
+    the gate has its core). Longer utterances go through partials in both. bfloat16 halves
+    the LSTM's time on a CPU with native bfloat16 and moves embeddings by a cosine of
+    0.996-0.999, hence ``precision="auto"``; without it float32 ``utterance`` is the fastest
+    setting. The normalisation adds ~0.1 ms.
 
     The network (17 MB, plus librosa's import and first-call set-up, ~1 s in all) loads
     on the first ``embed`` or ``load`` call, so building a node or parsing a command costs
@@ -446,7 +433,14 @@ def mutual_scores(embeddings: list[np.ndarray] | np.ndarray) -> np.ndarray:
 
 @dataclasses.dataclass(frozen=True)
 class EnrollmentQuality:
-    """How alike the enrollment clips are, and what that means for the profile."""
+    """How alike the enrollment clips are, and what that means for the profile.
+
+    Enrollment quality: the mean of the enrollment clips' mutual cosines says how alike the
+    clips are; profiles whose clips are spread (a noisy room, several voices, a cough)
+    reject their own user far more often (bench/results/speaker_gate.json,
+    "enrollment_quality"), so `speech-hand enroll` warns below SPREAD_WARN_MUTUAL and refuses
+    below SPREAD_REFUSE_MUTUAL.
+    """
 
     n_utterances: int
     mutual_mean: float
@@ -528,6 +522,11 @@ class VoiceProfile:
     cosine threshold only) still loads: its centroid is all the normalisation needs, its
     cosine threshold means nothing on the normalised scale, so it is replaced by the
     default and ``notes`` says so (the node logs it).
+
+    A profile records the encoder (name with window scheme and precision, package version,
+    weights hash): scores from another encoder mean nothing against it, so a mismatch is an
+    error that says to re-enroll, like a missing or corrupt profile file. The gate never
+    passes silently for want of a profile.
     """
 
     embedding: np.ndarray
@@ -725,6 +724,14 @@ class GateDecision:
 
 class SpeakerGate:
     """Accept an utterance when its normalised score against the profile reaches the threshold.
+
+    Score: the cosine similarity of the utterance's embedding and the profile's (the
+    normalised mean of the enrollment embeddings; GE2E embeddings pass a ReLU, so cosines
+    lie in [0, 1]) is the *raw* score. The gate decides on the *normalised* score: AS-norm
+    of the raw score against the cohort of other voices shipped in the package
+    (traj_cnn.speaker.speaker_cohort), in units of cohort standard deviations, so one
+    threshold means the same for every profile. Audio with nothing to embed (under 0.1 s,
+    digital silence) scores raw 0.0, normalised -inf, which every threshold rejects.
 
     ``cohort`` defaults to the one shipped for the profile's window scheme; it must come
     from the same encoder (window scheme and weights; its precision may differ, which

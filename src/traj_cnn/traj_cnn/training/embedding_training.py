@@ -1,28 +1,12 @@
 """Train and cross-validate trajectory heads on the pretrained speech_embedding map.
 
-The front end is frozen here, so each clip's embedding map is computed once per
-placement and cached (``EmbeddingCache``): variant 0 is the deterministic evaluation
-placement, variants 1.. are augmented training placements (background, gain, noise,
-speed, grid offset; :mod:`traj_cnn.runtime.embedding_feature`). An epoch draws, per sampled
-clip, one of its cached variants. Training a head then takes seconds per epoch.
-
-Data: Speech Commands-layout folders. A folder with ``synth_info.json`` is a TTS corpus
-(always trained on, every split); the others are real recordings. Real clips are split
-by speaker: for ``cv_folds`` > 1 into that many speaker-grouped folds (no speaker in two
-folds), each fold scored once by a model trained on the rest; otherwise the loader's
-salted speaker-hash split, training on ``real_splits`` (training + validation for the
-shipped model) and scoring the testing split. ``heldout_dirs`` (held-out TTS voices and
-words) are only ever scored.
-
-Sampling: vocabulary words are balanced (each word the same share), the relaxed class
-("other": unknown words, silence) gets ``other_share`` of the epoch, and within a group a
-real clip is drawn ``real_weight`` times as often as a synthetic one. The loss is the MSE
-of the five positions (eq. 3), plus ``aux_weight`` x the cross-entropy of an auxiliary
-word classifier on the head's pooled code while training only (temporal_conv).
-
-Reports (``fold_metrics``) keep real and synthetic figures apart, and split the relaxed
-class into Speech Commands' 27 unknown words, the broad dictionary words, the words that
-resemble a command (``word_lists.resembles_command``) and silence.
+Why it is fast: the front end is frozen here, so each clip's embedding map is computed
+once per placement and cached (:class:`EmbeddingCache`): variant 0 is the deterministic
+evaluation placement, variants 1.. are augmented training placements
+(:mod:`traj_cnn.runtime.embedding_feature`). An epoch draws, per sampled clip, one of its
+cached variants, so training a head takes seconds per epoch. :func:`load_data` reads the
+folders and splits (speaker-grouped folds for cross-validation), :func:`train_head`
+trains one head, and :func:`report_for` keeps real and synthetic figures apart.
 """
 
 from __future__ import annotations
@@ -466,7 +450,14 @@ def train_head(train: ClipSet, vocabulary: Vocabulary, config: EmbeddingTrainCon
                seed: int, log: Callable[[str], None]) -> tuple[torch.nn.Module,
                                                                 FeatureNormaliser,
                                                                 list[dict[str, float]]]:
-    """Train one head on ``train``; returns it, its normaliser and the per-epoch history."""
+    """Train one head on ``train``; returns it, its normaliser and the per-epoch history.
+
+    Sampling: vocabulary words are balanced (each word the same share), the relaxed class
+    ("other": unknown words, silence) gets ``other_share`` of the epoch, and within a group a
+    real clip is drawn ``real_weight`` times as often as a synthetic one. The loss is the MSE
+    of the five positions (eq. 3), plus ``aux_weight`` x the cross-entropy of an auxiliary
+    word classifier on the head's pooled code while training only (temporal_conv).
+    """
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     frames = config.embedding_frames
@@ -576,7 +567,12 @@ def relaxed_breakdown(predictions: np.ndarray, words: Sequence[str], synthetic: 
 
 def report_for(predictions: np.ndarray, clip_set: ClipSet, vocabulary: Vocabulary
                ) -> dict[str, Any]:
-    """Trajectory metrics plus the relaxed-class breakdown and per-word accuracy."""
+    """Trajectory metrics plus the relaxed-class breakdown and per-word accuracy.
+
+    Reports (``fold_metrics``) keep real and synthetic figures apart, and split the relaxed
+    class into Speech Commands' 27 unknown words, the broad dictionary words, the words that
+    resemble a command (``word_lists.resembles_command``) and silence.
+    """
     words = clip_set.words
     targets = np.stack([vocabulary.trajectory(w) for w in words]) if words else np.zeros(
         (0, 5), np.float32)
@@ -635,7 +631,16 @@ class LoadedData:
 
 
 def load_data(config: EmbeddingTrainConfig, log: Callable[[str], None]) -> LoadedData:
-    """Read the folders, build the front end and every cached map the run needs."""
+    """Read the folders, build the front end and every cached map the run needs.
+
+    Data: Speech Commands-layout folders. A folder with ``synth_info.json`` is a TTS corpus
+    (always trained on, every split); the others are real recordings. Real clips are split
+    by speaker: for ``cv_folds`` > 1 into that many speaker-grouped folds (no speaker in two
+    folds), each fold scored once by a model trained on the rest; otherwise the loader's
+    salted speaker-hash split, training on ``real_splits`` (training + validation for the
+    shipped model) and scoring the testing split. ``heldout_dirs`` (held-out TTS voices and
+    words) are only ever scored.
+    """
     if config.num_threads:
         torch.set_num_threads(config.num_threads)
     vocabulary = load_vocabulary(config.vocabulary_path)

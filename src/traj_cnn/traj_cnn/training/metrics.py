@@ -1,43 +1,13 @@
 """The project's accuracy metrics for predicted 5-finger trajectories.
 
-All errors are over every finger of every clip. ``other`` groups every word the
-vocabulary does not list (and silence): their target is the relaxed hand.
-
-- ``rmse``: eq. 4 of the paper, sqrt of the mean squared error; ``mae``; ``max_abs_error``
-  (the paper argues the worst finger error matters for a hand).
-- ``per_word_rmse``: word -> RMSE over that word's clips, ``other`` included.
-- ``gesture_accuracy``: share of clips with all five fingers within 0.25 of the target.
-- ``command_accuracy``: gesture accuracy over the clips of vocabulary words whose target
-  is not the relaxed hand (the commands that should move it).
-- ``false_activation_rate``: share of ``other`` clips (unknown words, silence) for which
-  any finger exceeds 0.5.
-- ``paper_weighted_rmse``: sqrt of the per-word MSEs averaged with the word counts of the
-  paper's validation set, so a figure on any test set compares with the paper's 0.119.
-  A vocabulary word the paper did not have weighs as its average command word; groups
-  absent from the set drop out and the remaining weights are renormalised
-  (``missing_paper_groups`` tells which).
-
-The same clips judged as the node judges them: every output goes through the node's
-safety rule (:func:`traj_cnn.runtime.trajectory_decision.decide`, nearest vocabulary
-gesture within ``max_distance``, else the relaxed hand or nothing), because that, not
-the raw output, is what moves the hand.
-
-- ``decision_accuracy``: share of clips of words that move the hand for which the node
-  commands the target's gesture: the decided word's trajectory equals the target word's
-  (trajectories, not names, since "five" and "off" are both the relaxed hand).
-- ``decision_per_word_accuracy``: the same per moving word.
-- ``decision_relaxed_accuracy`` / ``decision_relaxed_per_word_accuracy``: the same over
-  the vocabulary words whose trajectory is all zero ("five", "off"): right when the
-  node publishes the relaxed hand, by a confident "five"/"off" or by the rule relaxing
-  an uncertain output. Publishing nothing (``on_uncertain="ignore"``) is wrong for every
-  vocabulary word: the hand keeps the previous command instead of the asked one.
-- ``decision_false_activation_rate``: share of ``other`` clips for which the published
-  trajectory has a finger above 0.5 (publishing nothing moves no finger).
-- ``decision_counts``: clips per node decision ("command", "uncertain_relaxed",
-  "uncertain_ignored"); ``decision_rule``: the ``max_distance`` and ``on_uncertain`` used.
-
-A figure with no clips to measure it on (e.g. command accuracy on a set of unknown
-words only) is ``None``.
+Two views of the same clips. By trajectory (:func:`trajectory_metrics`): the errors over
+every finger of every clip, the paper's eq. 4 among them. By the node's decision
+(:func:`decision_metrics`): every output goes through the node's safety rule
+(:func:`traj_cnn.runtime.trajectory_decision.decide`, nearest vocabulary gesture within
+``max_distance``, else the relaxed hand or nothing), because that, not the raw output, is
+what moves the hand. ``other`` groups every word the vocabulary does not list (and
+silence): their target is the relaxed hand. A figure with no clips to measure it on (e.g.
+command accuracy on a set of unknown words only) is ``None``.
 """
 
 from __future__ import annotations
@@ -96,7 +66,23 @@ def _share(flags: np.ndarray) -> float | None:
 
 def trajectory_metrics(predictions: np.ndarray, targets: np.ndarray, words: Sequence[str],
                        vocabulary: Vocabulary) -> dict[str, Any]:
-    """The metrics above for predictions and targets (clips x 5) of clips saying ``words``."""
+    """The trajectory metrics for predictions and targets (clips x 5) of clips saying
+    ``words``:
+
+    - ``rmse``: eq. 4 of the paper, sqrt of the mean squared error; ``mae``; ``max_abs_error``
+      (the paper argues the worst finger error matters for a hand).
+    - ``per_word_rmse``: word -> RMSE over that word's clips, ``other`` included.
+    - ``gesture_accuracy``: share of clips with all five fingers within 0.25 of the target.
+    - ``command_accuracy``: gesture accuracy over the clips of vocabulary words whose target
+      is not the relaxed hand (the commands that should move it).
+    - ``false_activation_rate``: share of ``other`` clips (unknown words, silence) for which
+      any finger exceeds 0.5.
+    - ``paper_weighted_rmse``: sqrt of the per-word MSEs averaged with the word counts of the
+      paper's validation set, so a figure on any test set compares with the paper's 0.119.
+      A vocabulary word the paper did not have weighs as its average command word; groups
+      absent from the set drop out and the remaining weights are renormalised
+      (``missing_paper_groups`` tells which).
+    """
     predictions = np.asarray(predictions, dtype=np.float64)
     targets = np.asarray(targets, dtype=np.float64)
     if predictions.shape != targets.shape or predictions.ndim != 2 or len(words) != len(targets):
@@ -160,7 +146,21 @@ def commanded_gesture(decision: Decision, vocabulary: Vocabulary) -> np.ndarray 
 def decision_metrics(decisions: Sequence[Decision], targets: np.ndarray, words: Sequence[str],
                      vocabulary: Vocabulary,
                      decision_vocabulary: Vocabulary | None = None) -> dict[str, Any]:
-    """The ``decision_*`` metrics above for the node's decisions on clips saying ``words``.
+    """The ``decision_*`` metrics for the node's decisions on clips saying ``words``:
+
+    - ``decision_accuracy``: share of clips of words that move the hand for which the node
+      commands the target's gesture: the decided word's trajectory equals the target word's
+      (trajectories, not names, since "five" and "off" are both the relaxed hand).
+    - ``decision_per_word_accuracy``: the same per moving word.
+    - ``decision_relaxed_accuracy`` / ``decision_relaxed_per_word_accuracy``: the same over
+      the vocabulary words whose trajectory is all zero ("five", "off"): right when the
+      node publishes the relaxed hand, by a confident "five"/"off" or by the rule relaxing
+      an uncertain output. Publishing nothing (``on_uncertain="ignore"``) is wrong for every
+      vocabulary word: the hand keeps the previous command instead of the asked one.
+    - ``decision_false_activation_rate``: share of ``other`` clips for which the published
+      trajectory has a finger above 0.5 (publishing nothing moves no finger).
+    - ``decision_counts``: clips per node decision ("command", "uncertain_relaxed",
+      "uncertain_ignored"); ``decision_rule``: the ``max_distance`` and ``on_uncertain`` used.
 
     ``vocabulary`` groups the words and gave ``targets``; ``decision_vocabulary`` (default
     the same) is the one the node decided with, whose trajectories the decided words mean.

@@ -1,27 +1,13 @@
 """Personalise a posterior-head model: new words as new classes, new gestures as table edits.
 
-A :class:`~traj_cnn.runtime.heads.PosteriorHead` turns its code (the speech_embedding
-trunk's and, optionally, the word network's) into class logits and the trajectory is the
-posterior times a table of the classes' trajectories. So:
-
-- a new trajectory for a known word is an edit of its table row: no takes, no training,
-  every decision the same as before but for where that word's gesture goes;
-- a removed word keeps its class under an alias (``<relaxed:WORD>``) whose row is the
-  relaxed hand, so the model still *recognises* it and leaves the hand alone, where
-  dropping the class would hand its probability to the nearest remaining word;
-- a new word is a new class: its logit row (weights and bias) is trained on the takes'
-  codes mixed with a replay of stored codes of the words the model knows and of relaxed
-  words, while every old row, the trunk and the word branch stay frozen. The old words'
-  logits are then bit-for-bit what they were; only the new class can take probability
-  from them, and the replay teaches it where not to. Takes of a known word train that
-  word's row too, anchored to its old weights (fitting the user's voice).
-
-Because only the last layer learns, the replay holds codes (a few hundred floats per map)
-rather than embedding maps and word-network vectors (2,144 per map); a code depends on the
-frozen part of the head, so a replay names it by :func:`trunk_fingerprint` and is refused
-by a head it was not computed with.
-
-No ROS here; :mod:`traj_cnn.cli.personalize_command` is the command line.
+Why it keeps the old words: a :class:`~traj_cnn.runtime.heads.PosteriorHead` turns its
+code (the speech_embedding trunk's and, optionally, the word network's) into class
+logits, and the trajectory is the posterior times a table of the classes' trajectories.
+So a new trajectory is a table edit, a removed word a relaxed alias, and a new word a new
+logit row trained while every old row stays frozen (:func:`personalize_posterior`): the
+old words' logits are bit-for-bit what they were. Because only the last layer learns,
+the replay holds codes (:class:`CodeReplay`). No ROS here;
+:mod:`traj_cnn.cli.personalize_command` is the command line.
 """
 
 from __future__ import annotations
@@ -100,7 +86,13 @@ def head_codes(model: PosteriorHead, normaliser: FeatureNormaliser, maps: np.nda
 
 @dataclasses.dataclass
 class CodeReplay:
-    """Stored codes (clips, width) float16 with each code's word, for one trunk."""
+    """Stored codes (clips, width) float16 with each code's word, for one trunk.
+
+    Because only the last layer learns, the replay holds codes (a few hundred floats per map)
+    rather than embedding maps and word-network vectors (2,144 per map); a code depends on the
+    frozen part of the head, so a replay names it by :func:`trunk_fingerprint` and is refused
+    by a head it was not computed with.
+    """
 
     codes: np.ndarray
     words: list[str]
@@ -227,7 +219,20 @@ def personalize_posterior(model: PosteriorHead, old_vocabulary: Vocabulary,
                           progress: Callable[[int], None] | None = None
                           ) -> tuple[PosteriorHead, dict[str, Any]]:
     """A copy of ``model`` for ``vocabulary``; ``take_codes`` maps a word to its takes'
-    codes (rows, width), every placement of every take. See the module docstring."""
+    codes (rows, width), every placement of every take:
+
+    - a new trajectory for a known word is an edit of its table row: no takes, no training,
+      every decision the same as before but for where that word's gesture goes;
+    - a removed word keeps its class under an alias (``<relaxed:WORD>``) whose row is the
+      relaxed hand, so the model still *recognises* it and leaves the hand alone, where
+      dropping the class would hand its probability to the nearest remaining word;
+    - a new word is a new class: its logit row (weights and bias) is trained on the takes'
+      codes mixed with a replay of stored codes of the words the model knows and of relaxed
+      words, while every old row, the trunk and the word branch stay frozen. The old words'
+      logits are then bit-for-bit what they were; only the new class can take probability
+      from them, and the replay teaches it where not to. Takes of a known word train that
+      word's row too, anchored to its old weights (fitting the user's voice).
+    """
     from traj_cnn.training.personalization import shift_takes, vocabulary_change, word_deviations
 
     config = config or PosteriorPersonalizeConfig()
