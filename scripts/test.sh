@@ -22,7 +22,7 @@ rm -rf build/*/pytest.xml build/*/test_results
 colcon test --base-paths msg_defs src tests --executor sequential \
     --event-handlers console_direct+ --pytest-args -p no:cacheprovider -ra "$@"
 # bench/ and experiments/ are not colcon packages: their tests (the peers, the scripts'
-# refusals and tables, ~2 min) run here; the JUnit file joins colcon's in the gate below.
+# refusals and tables, 2-3 min) run here; the JUnit file joins colcon's in the gate below.
 python -m pytest bench experiments -p no:cacheprovider -ra \
     --junitxml=build/bench_experiments/pytest.xml || true
 echo "[test] colcon test-result --verbose"
