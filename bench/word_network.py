@@ -2,7 +2,7 @@
 
 Why: the word-network latency benchmark and the personalisation experiments time or probe
 the network the default model ships with, read from the installed ``eff_word_net``
-package instead of a checkpoint. A helper, not a benchmark (no ``__main__``).
+package instead of a checkpoint. A helper, not a benchmark: it has no main block.
 """
 
 from __future__ import annotations
