@@ -367,34 +367,50 @@ class TrajCnnNode(Node):
     def on_chunk(self, msg: AudioChunk) -> None:
         """Validate, convert and buffer one chunk, then detect and decide."""
         self.counters["chunks"] += 1
-        n_values = len(msg.samples)
-        seq = msg.seq
+        refusal = self._refusal(msg)
+        if refusal is not None:
+            self._reject(*refusal, msg.seq)
+            return
+        self._follow_seq(msg.seq)
+        frames = len(msg.samples) // msg.channels
+        stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        chunk_ns = int(frames * 1e9 / msg.sample_rate)
+        if stamp_ns == 0:
+            stamp_ns = time.time_ns() - chunk_ns
+        behind_s = self.lateness.update(time.time_ns(), stamp_ns + chunk_ns)
+        if behind_s > self.max_decision_age_s:
+            self._skip_stale(behind_s, frames / msg.sample_rate)
+            return
+        if self._skipped:
+            self._end_skipping()
+        self._take_audio(self._at_model_rate(msg, frames), stamp_ns + chunk_ns)
+
+    def _refusal(self, msg: AudioChunk) -> tuple[str, str] | None:
+        """(counter, reason) for a chunk this node cannot use, else None."""
+        n_values, seq = len(msg.samples), msg.seq
         if n_values == 0 or msg.sample_rate == 0 or msg.channels == 0:
-            self._reject("rejected_empty", f"seq {seq} has no samples, rate or channels", seq)
-            return
+            return "rejected_empty", f"seq {seq} has no samples, rate or channels"
         if n_values % msg.channels:
-            self._reject("rejected_malformed",
-                         f"seq {seq}: {n_values} values is not a multiple of "
-                         f"{msg.channels} channels", seq)
-            return
-        factors = resample_factors(msg.sample_rate)
-        if factors is None:
-            self._reject("rejected_rate",
-                         f"seq {seq}: {msg.sample_rate} Hz is not supported (rates "
-                         f"{MIN_RATE_HZ}-{MAX_RATE_HZ} Hz whose ratio to {MODEL_RATE_HZ} Hz "
-                         f"reduces to at most {MAX_RESAMPLE_FACTOR})", seq)
-            return
+            return ("rejected_malformed",
+                    f"seq {seq}: {n_values} values is not a multiple of {msg.channels} channels")
+        if resample_factors(msg.sample_rate) is None:
+            return ("rejected_rate",
+                    f"seq {seq}: {msg.sample_rate} Hz is not supported (rates "
+                    f"{MIN_RATE_HZ}-{MAX_RATE_HZ} Hz whose ratio to {MODEL_RATE_HZ} Hz "
+                    f"reduces to at most {MAX_RESAMPLE_FACTOR})")
         frames = n_values // msg.channels
         if frames * 1000.0 / msg.sample_rate > self.max_chunk_ms:
-            self._reject("rejected_oversized",
-                         f"seq {seq}: {frames / msg.sample_rate * 1000:.0f} ms > "
-                         f"max_chunk_ms {self.max_chunk_ms:.0f}", seq)
-            return
+            return ("rejected_oversized",
+                    f"seq {seq}: {frames / msg.sample_rate * 1000:.0f} ms > "
+                    f"max_chunk_ms {self.max_chunk_ms:.0f}")
         if msg.sample_rate != MODEL_RATE_HZ and self.on_wrong_rate == "reject":
-            self._reject("rejected_rate",
-                         f"{msg.sample_rate} Hz, the model needs {MODEL_RATE_HZ} Hz "
-                         "(set on_wrong_rate:=resample to convert)", seq)
-            return
+            return ("rejected_rate",
+                    f"{msg.sample_rate} Hz, the model needs {MODEL_RATE_HZ} Hz "
+                    "(set on_wrong_rate:=resample to convert)")
+        return None
+
+    def _follow_seq(self, seq: int) -> None:
+        """Count and log lost chunks; the buffered audio restarts at any jump."""
         if self.expected_seq is not None and seq != self.expected_seq:
             missing = (seq - self.expected_seq) & 0xFFFFFFFF
             explained = missing <= len(self._rejected_seqs) and all(
@@ -411,38 +427,35 @@ class TrajCnnNode(Node):
         self.expected_seq = (seq + 1) & 0xFFFFFFFF
         self._rejected_seqs.clear()
 
-        stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-        chunk_ns = int(frames * 1e9 / msg.sample_rate)
-        if stamp_ns == 0:
-            stamp_ns = time.time_ns() - chunk_ns
-        behind_s = self.lateness.update(time.time_ns(), stamp_ns + chunk_ns)
-        if behind_s > self.max_decision_age_s:
-            self._skip_stale(behind_s, frames / msg.sample_rate)
-            return
-        if self._skipped:
-            self.get_logger().warn(
-                f"skipped {self._skipped} audio chunks ({self._skipped_s:.1f} s of audio) "
-                f"that arrived more than max_decision_age_s {self.max_decision_age_s:g} s "
-                "later than this stream's usual delay: a backlog (this node or the link "
-                "stalled)")
-            self._skipped, self._skipped_s = 0, 0.0
-            self._reset_stream()  # the audio is discontinuous
+    def _end_skipping(self) -> None:
+        """The first fresh chunk after stale ones: say what was skipped, start afresh."""
+        self.get_logger().warn(
+            f"skipped {self._skipped} audio chunks ({self._skipped_s:.1f} s of audio) "
+            f"that arrived more than max_decision_age_s {self.max_decision_age_s:g} s "
+            "later than this stream's usual delay: a backlog (this node or the link "
+            "stalled)")
+        self._skipped, self._skipped_s = 0, 0.0
+        self._reset_stream()  # the audio is discontinuous
 
+    def _at_model_rate(self, msg: AudioChunk, frames: int) -> np.ndarray:
+        """The chunk as mono int16 at the model's rate."""
         x = np.asarray(msg.samples, dtype=np.int16)
         if msg.channels > 1:
             x = x.reshape(frames, msg.channels).mean(axis=1)
         if msg.sample_rate != MODEL_RATE_HZ:
             self.counters["resampled"] += 1
-            x = resample_poly(x.astype(np.float64), *factors)
-        x = np.clip(np.round(x), -32768, 32767).astype(np.int16)
+            x = resample_poly(x.astype(np.float64), *resample_factors(msg.sample_rate))
+        return np.clip(np.round(x), -32768, 32767).astype(np.int16)
 
+    def _take_audio(self, x: np.ndarray, end_ns: int) -> None:
+        """Buffer and embed the samples, then detect words (or slide the window)."""
         self.ring.append(x)
         if self.embedder is not None:
             t0 = time.perf_counter()
             if self.embedder.push(x):
                 self.frontend_time.add((time.perf_counter() - t0) * 1000.0)
         self.last_end_index = self.ring.end
-        self.last_end_ns = stamp_ns + chunk_ns
+        self.last_end_ns = end_ns
 
         if self.mode == "utterance":
             for utt in self.detector.push(x):
