@@ -238,7 +238,35 @@ def board_from_mapping(
     amp = _section(document, "amplifier", where, {"zero_code", "span_code"})
     io = _section(document, "io", where, {"attempts_per_transfer", "retry_budget_per_cycle",
                                           "retry_backoff_s", "conversion_poll_limit"})
-    fingers_doc = document["fingers"]
+    fingers = _finger_channels(document["fingers"], where)
+    try:
+        return BoardDescription(
+            bus=int(document["bus"]),
+            dac_addresses={str(k): _address(v, f"{where}: dac.chips.{k}")
+                           for k, v in dict(dac.get("chips", {})).items()},
+            adc_addresses={str(k): _address(v, f"{where}: adc.chips.{k}")
+                           for k, v in dict(adc.get("chips", {})).items()},
+            fingers=fingers,
+            dac_vref_v=float(dac.get("vref_v", ad5696r.INTERNAL_REFERENCE_V)),
+            dac_gain=int(dac.get("gain", 1)),
+            dac_internal_reference=bool(dac.get("internal_reference", True)),
+            adc_full_scale_v=float(adc.get("full_scale_v", 4.096)),
+            adc_data_rate_sps=int(adc.get("data_rate_sps", 860)),
+            amplifier=AmplifierMap(**amp),
+            relax_command=float(document.get("relax_command", 0.0)),
+            io=IoPolicy(**io),
+            source=source,
+        )
+    except HandDriverError as exc:
+        if str(exc).startswith(where):
+            raise
+        raise HandDriverError(f"{where}: {exc}") from None
+    except (TypeError, ValueError) as exc:
+        raise HandDriverError(f"{where}: {exc}") from None
+
+
+def _finger_channels(fingers_doc: Any, where: str) -> tuple[FingerChannels, ...]:
+    """The ``fingers`` section: exactly the five fingers, each fully wired and calibrated."""
     if not isinstance(fingers_doc, Mapping):
         raise HandDriverError(f"{where}: 'fingers' must map finger names to their channels")
     missing = [n for n in FINGER_NAMES if n not in fingers_doc]
@@ -277,30 +305,7 @@ def board_from_mapping(
             raise HandDriverError(f"{where}: {exc}") from None
         except (TypeError, ValueError) as exc:
             raise HandDriverError(f"{where}: fingers.{name}: {exc}") from None
-    try:
-        return BoardDescription(
-            bus=int(document["bus"]),
-            dac_addresses={str(k): _address(v, f"{where}: dac.chips.{k}")
-                           for k, v in dict(dac.get("chips", {})).items()},
-            adc_addresses={str(k): _address(v, f"{where}: adc.chips.{k}")
-                           for k, v in dict(adc.get("chips", {})).items()},
-            fingers=tuple(fingers),
-            dac_vref_v=float(dac.get("vref_v", ad5696r.INTERNAL_REFERENCE_V)),
-            dac_gain=int(dac.get("gain", 1)),
-            dac_internal_reference=bool(dac.get("internal_reference", True)),
-            adc_full_scale_v=float(adc.get("full_scale_v", 4.096)),
-            adc_data_rate_sps=int(adc.get("data_rate_sps", 860)),
-            amplifier=AmplifierMap(**amp),
-            relax_command=float(document.get("relax_command", 0.0)),
-            io=IoPolicy(**io),
-            source=source,
-        )
-    except HandDriverError as exc:
-        if str(exc).startswith(where):
-            raise
-        raise HandDriverError(f"{where}: {exc}") from None
-    except (TypeError, ValueError) as exc:
-        raise HandDriverError(f"{where}: {exc}") from None
+    return tuple(fingers)
 
 
 def load_board(path: str) -> BoardDescription:
