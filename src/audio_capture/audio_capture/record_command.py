@@ -488,6 +488,50 @@ def _plan(args: argparse.Namespace) -> tuple[list[str], str, list[str], Path, in
     return words, speaker, others, others_dir, others_takes
 
 
+def _record_all(sessions: list[RecordingSession], others_dir: Path | None) -> int:
+    """Run the sessions in turn (a q stops them all); the exit status so far."""
+    code = 0
+    try:
+        for part in sessions:
+            if part is not sessions[0]:
+                print(f"everyday words for `speech-hand adapt --others {others_dir}`",
+                      flush=True)
+            part.run()
+            if part.stopped:
+                break
+    except KeyboardInterrupt:
+        print("\ninterrupted; every finished take is kept, run again to continue",
+              file=sys.stderr)
+        code = 130
+    except EOFError:
+        print("\nspeech-hand record: standard input closed; use --no-prompt to record "
+              "without a keyboard", file=sys.stderr)
+        code = 1
+    except AudioCaptureError as err:
+        print(f"speech-hand record: {err}", file=sys.stderr)
+        code = 1
+    return code
+
+
+def _summarise(sessions: list[RecordingSession], out: Path, others_dir: Path | None,
+               code: int) -> int:
+    """Say what was written and what is missing; 1 when a word got no take."""
+    session = sessions[0]
+    print(f"{len(session.written)} takes written under {out}/<word>/"
+          f"{session.token}_nohash_<n>.wav", flush=True)
+    if len(sessions) > 1:
+        print(f"{len(sessions[1].written)} everyday-word takes written under {others_dir}/"
+              f"<word>/{session.token}_nohash_<n>.wav", flush=True)
+    if any(part.stopped for part in sessions):
+        print("stopped with q; run the same command again to record the takes still missing",
+              flush=True)
+    skipped = [word for part in sessions for word in part.skipped]
+    if skipped and code == 0:
+        print(f"no take recorded for: {', '.join(skipped)}", file=sys.stderr)
+        code = 1
+    return code
+
+
 def run(args: argparse.Namespace,
         open_capture: Callable[..., tuple[Callable[[float], np.ndarray | None],
                                           Callable[[], bool], str]] = microphone_capture,
@@ -536,39 +580,9 @@ def run(args: argparse.Namespace,
                                          args.seconds, prompt, say, ask=verdict, meter=meter))
         print(f"then {others_takes} takes of {len(others)} everyday words (not commands) "
               f"into {others_dir}/: {' '.join(others)}", flush=True)
-    code = 0
-    try:
-        for part in sessions:
-            if part is not session:
-                print(f"everyday words for `speech-hand adapt --others {others_dir}`",
-                      flush=True)
-            part.run()
-            if part.stopped:
-                break
-    except KeyboardInterrupt:
-        print("\ninterrupted; every finished take is kept, run again to continue",
-              file=sys.stderr)
-        code = 130
-    except EOFError:
-        print("\nspeech-hand record: standard input closed; use --no-prompt to record "
-              "without a keyboard", file=sys.stderr)
-        code = 1
-    except AudioCaptureError as err:
-        print(f"speech-hand record: {err}", file=sys.stderr)
-        code = 1
+    code = _record_all(sessions, others_dir)
     closed = close()
-    print(f"{len(session.written)} takes written under {args.out}/<word>/"
-          f"{session.token}_nohash_<n>.wav", flush=True)
-    if others:
-        print(f"{len(sessions[1].written)} everyday-word takes written under {others_dir}/"
-              f"<word>/{session.token}_nohash_<n>.wav", flush=True)
-    if any(part.stopped for part in sessions):
-        print("stopped with q; run the same command again to record the takes still missing",
-              flush=True)
-    skipped = [word for part in sessions for word in part.skipped]
-    if skipped and code == 0:
-        print(f"no take recorded for: {', '.join(skipped)}", file=sys.stderr)
-        code = 1
+    code = _summarise(sessions, args.out, others_dir, code)
     if not closed:
         print("speech-hand record: the input device did not close (its driver is stuck); "
               "exiting without waiting for it", file=sys.stderr, flush=True)
