@@ -16,6 +16,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 DEFAULT_WORDS = "one,five,two,off,banana,three,zero,on,four"
 SETTLE_TOLERANCE = 0.05
@@ -235,16 +236,8 @@ def stop_bag_recorder(recorder, bag_dir: Path) -> Path | None:
     return bag_dir if (bag_dir / "metadata.yaml").is_file() else None
 
 
-def run(args: argparse.Namespace) -> int:
-    """Run the demo; 0 when the graph ran (whatever it heard), 1 when a node failed."""
-    from traj_cnn.runtime.vocabulary import load_vocabulary
-
-    from hand_bringup.graph_params import ParamsError
-    from hand_bringup.launcher import LaunchError
-
-    out_dir: Path = args.out
-    out_dir.mkdir(parents=True, exist_ok=True)
-    vocabulary = load_vocabulary()
+def _plan(args: argparse.Namespace, out_dir: Path) -> tuple[dict[str, dict], list, float]:
+    """The nodes' overrides, the words to be played (file source) and how long to listen."""
     overrides: dict[str, dict] = {"hand_driver": {"backend": "sim"}}
     spoken = []
     if args.source == "file":
@@ -267,6 +260,58 @@ def run(args: argparse.Namespace) -> int:
         duration_s = float("inf")
     if args.model:
         overrides.setdefault("traj_cnn", {})["model_path"] = str(Path(args.model).resolve())
+    return overrides, spoken, duration_s
+
+
+def _report(rec: Any, out_dir: Path, spoken: list, vocabulary: Any, stopped_at: float,
+            bag: Path | None, status: int) -> int:
+    """Print what was heard, write the CSV and the pictures; the demo's exit status."""
+    t0 = rec.first_audio_stamp_s or (rec.joint_states[0][0] if rec.joint_states else time.time())
+    if rec.first_audio_stamp_s is None and stopped_at < float("inf"):
+        t0 = stopped_at  # stopped before any audio played: no word was played
+    reports: list[UtteranceReport] = []
+    if spoken:
+        reports = analyse(rec, spoken, t0, vocabulary, stopped_at)
+        print_reports(reports)
+    else:
+        for _, e in rec.events:
+            print(f"heard: {e.decision} nearest '{e.nearest_word}' "
+                  f"published {_fmt(list(e.published) or None)} latency {e.latency_ms:.0f} ms")
+    if not rec.joint_states:
+        print("[demo] no joint states were recorded; nothing to plot", file=sys.stderr)
+        return 1
+    from hand_sim.run_csv import read_run_csv
+
+    csv_path = write_run_csv(rec, out_dir / "run.csv", t0)
+    png, sheet = draw_pictures(read_run_csv(csv_path), out_dir, spoken, reports, rec, t0)
+    values = [v for _, d in rec.trajectories for v in d] + [
+        v for _, p in rec.joint_states for v in p]
+    if values and (min(values) < 0.0 or max(values) > 1.0):
+        print("[demo] ERROR: a value outside [0, 1] was published", file=sys.stderr)
+        return 1
+    print(f"\n[demo] run recorded in {csv_path}\n[demo] plot of setpoints vs positions: {png}")
+    if bag is not None:
+        from hand_bringup.bag_io import summarize
+
+        summary = summarize(bag)
+        print(f"[demo] every topic recorded as a rosbag2 (MCAP) bag: {bag} ({summary.messages} "
+              f"messages, {len(summary.topics)} topics; `speech-hand bag info {bag}`)")
+    if sheet is not None:
+        print(f"[demo] the hand after each word, side by side: {sheet}")
+    return status
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the demo; 0 when the graph ran (whatever it heard), 1 when a node failed."""
+    from traj_cnn.runtime.vocabulary import load_vocabulary
+
+    from hand_bringup.graph_params import ParamsError
+    from hand_bringup.launcher import LaunchError
+
+    out_dir: Path = args.out
+    out_dir.mkdir(parents=True, exist_ok=True)
+    vocabulary = load_vocabulary()
+    overrides, spoken, duration_s = _plan(args, out_dir)
     from hand_bringup.graph_session import GraphSession
 
     recorder = start_bag_recorder(out_dir / "bag")
@@ -306,39 +351,6 @@ def run(args: argparse.Namespace) -> int:
               "without --source mic replays synthesized speech instead", file=sys.stderr)
     if monitor is None:
         return 1 if stopped_at == float("inf") else 0
-    rec = monitor.rec
-    t0 = rec.first_audio_stamp_s or (rec.joint_states[0][0] if rec.joint_states else time.time())
-    if rec.first_audio_stamp_s is None and stopped_at < float("inf"):
-        t0 = stopped_at  # stopped before any audio played: no word was played
-    reports: list[UtteranceReport] = []
-    if spoken:
-        reports = analyse(rec, spoken, t0, vocabulary, stopped_at)
-        print_reports(reports)
-    else:
-        for _, e in rec.events:
-            print(f"heard: {e.decision} nearest '{e.nearest_word}' "
-                  f"published {_fmt(list(e.published) or None)} latency {e.latency_ms:.0f} ms")
-    if not rec.joint_states:
-        print("[demo] no joint states were recorded; nothing to plot", file=sys.stderr)
-        return 1
-    from hand_sim.run_csv import read_run_csv
-
-    csv_path = write_run_csv(rec, out_dir / "run.csv", t0)
-    png, sheet = draw_pictures(read_run_csv(csv_path), out_dir, spoken, reports, rec, t0)
-    values = [v for _, d in rec.trajectories for v in d] + [
-        v for _, p in rec.joint_states for v in p]
-    if values and (min(values) < 0.0 or max(values) > 1.0):
-        print("[demo] ERROR: a value outside [0, 1] was published", file=sys.stderr)
-        return 1
-    print(f"\n[demo] run recorded in {csv_path}\n[demo] plot of setpoints vs positions: {png}")
-    if bag is not None:
-        from hand_bringup.bag_io import summarize
-
-        summary = summarize(bag)
-        print(f"[demo] every topic recorded as a rosbag2 (MCAP) bag: {bag} ({summary.messages} "
-              f"messages, {len(summary.topics)} topics; `speech-hand bag info {bag}`)")
-    if sheet is not None:
-        print(f"[demo] the hand after each word, side by side: {sheet}")
-    return status
+    return _report(monitor.rec, out_dir, spoken, vocabulary, stopped_at, bag, status)
 
 
