@@ -160,55 +160,65 @@ def run(args: argparse.Namespace) -> int:
         return 2
 
 
+def _checked_model_path(args: argparse.Namespace) -> pathlib.Path:
+    """The model to adapt, once the options make sense (TrajCnnError otherwise)."""
+    from traj_cnn.errors import TrajCnnError
+    from traj_cnn.runtime.checkpoint import default_model_path
+
+    if args.steps < 1 or args.variants < 0 or args.threads < 1:
+        raise TrajCnnError("--steps and --threads must be >= 1, --variants >= 0")
+    if not args.out.parent.is_dir():
+        raise TrajCnnError(f"--out: folder {args.out.parent} does not exist")
+    model_path = pathlib.Path(args.model or default_model_path())
+    if args.out.resolve() == model_path.resolve():
+        raise TrajCnnError("--out is the model being adapted; write a new file")
+    return model_path
+
+
+def _posterior_checkpoint(model_path: pathlib.Path) -> Any:
+    """The checkpoint, refused unless its head is the posterior head adapt fits."""
+    from traj_cnn.errors import TrajCnnError
+    from traj_cnn.runtime.checkpoint import load_checkpoint
+    from traj_cnn.runtime.heads import PosteriorHead
+
+    checkpoint = load_checkpoint(model_path)
+    if not isinstance(checkpoint.model, PosteriorHead):
+        raise TrajCnnError(f"{model_path} has a {type(checkpoint.model).__name__}; adapt fits "
+                           "the posterior head's class rows (the default model's); "
+                           "personalize it with `speech-hand personalize` instead")
+    return checkpoint
+
+
 def _run(args: argparse.Namespace) -> int:
     import numpy as np
     import torch
 
-    from traj_cnn.cli.personalize_posterior import share_right
-    from traj_cnn.errors import TrajCnnError
-    from traj_cnn.runtime.checkpoint import (
-        default_model_path,
-        describe_adaptations,
-        load_checkpoint,
-        save_checkpoint,
+    from traj_cnn.cli.personalize_posterior import (
+        before_after,
+        matching_word_network,
+        save_with_replay,
     )
-    from traj_cnn.runtime.heads import PosteriorHead
-    from traj_cnn.runtime.word_gate import WordNetwork
+    from traj_cnn.runtime.checkpoint import (
+        describe_adaptations,
+    )
     from traj_cnn.training.personalization import replay_path_for
     from traj_cnn.training.posterior_personalization import (
         CodeReplay,
         PosteriorPersonalizeConfig,
         personalize_posterior,
-        trunk_fingerprint,
     )
 
     started = time.monotonic()
-    if args.steps < 1 or args.variants < 0 or args.threads < 1:
-        raise TrajCnnError("--steps and --threads must be >= 1, --variants >= 0")
-    if not args.out.parent.is_dir():
-        raise TrajCnnError(f"--out: folder {args.out.parent} does not exist")
-    model_path = args.model or default_model_path()
-    if args.out.resolve() == pathlib.Path(model_path).resolve():
-        raise TrajCnnError("--out is the model being adapted; write a new file")
+    model_path = _checked_model_path(args)
     take_files = word_folders(args.takes, "--takes")
     other_files = word_folders(args.others, "--others") if args.others else {}
-    checkpoint = load_checkpoint(model_path)
+    checkpoint = _posterior_checkpoint(model_path)
     model = checkpoint.model
-    if not isinstance(model, PosteriorHead):
-        raise TrajCnnError(f"{model_path} has a {type(model).__name__}; adapt fits the "
-                           "posterior head's class rows (the default model's); personalize "
-                           "it with `speech-hand personalize` instead")
     vocabulary = checkpoint.vocabulary
     check_folders(take_files, other_files, vocabulary, args.takes)
     config = PosteriorPersonalizeConfig(steps=args.steps, seed=args.seed)
     config.validate()
-    network = None
-    if model.uses_word_network:
-        network = WordNetwork()
-        if network.sha256 != checkpoint.word_network_sha256:
-            raise TrajCnnError(f"the installed word network ({network.path}) is not the file "
-                               f"{model_path} was trained on (SHA-256 differs); reinstall it "
-                               "with `make setup`")
+    network = matching_word_network(checkpoint, model_path)
     replay = CodeReplay.load(replay_path_for(model_path))
     replay.check(model)
     torch.set_num_threads(args.threads)
@@ -238,18 +248,10 @@ def _run(args: argparse.Namespace) -> int:
               for w, rows in negatives.items() if len(rows)]
     new_model, summary = personalize_posterior(model, vocabulary, vocabulary, codes,
                                                CodeReplay.join([replay, *others]), config)
-    for word, rows in codes.items():
-        clean = rows[:len(rows) // (args.variants + 1)]  # evaluation placements first
-        said = [word] * len(clean)
-        print(f"  takes of {word!r}: {len(clean)} used, right "
-              f"{share_right(model, clean, said, vocabulary):.0%} before, "
-              f"{share_right(new_model, clean, said, vocabulary):.0%} after")
-    for word, rows in negatives.items():
-        clean = rows[:len(rows) // (args.variants + 1)]
-        said = [word] * len(clean)
-        print(f"  takes of other word {word!r}: {len(clean)}, left relaxed "
-              f"{share_right(model, clean, said, vocabulary):.0%} before, "
-              f"{share_right(new_model, clean, said, vocabulary):.0%} after")
+    print("\n".join(
+        before_after(model, new_model, codes, args.variants, vocabulary)
+        + before_after(model, new_model, negatives, args.variants, vocabulary,
+                       "takes of other word", ", left relaxed")))
     seconds = time.monotonic() - started
     user = args.user or getpass.getuser()
     metrics = dict(checkpoint.metrics)
@@ -258,13 +260,8 @@ def _run(args: argparse.Namespace) -> int:
                                len(problems), pathlib.Path(model_path), seconds)
     record["trained"] = summary["trained"]
     metrics["adaptations"] = [*(metrics.get("adaptations") or []), record]
-    path = save_checkpoint(args.out, new_model, checkpoint.feature_config,
-                           checkpoint.normaliser, vocabulary, metrics,
-                           front_end=checkpoint.front_end, word_gates=checkpoint.word_gates,
-                           word_network_sha256=checkpoint.word_network_sha256)
-    extra = [CodeReplay(rows.astype(np.float16), [w] * len(rows), trunk_fingerprint(model))
-             for w, rows in {**codes, **negatives}.items() if len(rows)]
-    replay_out = CodeReplay.join([replay, *extra]).save(replay_path_for(path))
+    path, replay_out = save_with_replay(args.out, new_model, checkpoint, vocabulary, metrics,
+                                        replay, {**codes, **negatives})
     print(f"{describe_adaptations(metrics)[-1]}; {summary['steps']} steps, {seconds:.0f} s; "
           f"wrote {path} and {replay_out}")
     print(json.dumps({"adapted": sorted(good), "others": sorted(negatives),

@@ -230,6 +230,54 @@ def run(args: argparse.Namespace) -> int:
         return 2
 
 
+def _utterances(args: argparse.Namespace, previous: Any) -> tuple[list, list[str], str]:
+    """(the new clips, a label for each, where they came from): a folder or the mic."""
+    minimum = 1 if previous is not None else MIN_ENROLL_UTTERANCES
+    if args.from_folder is not None:
+        utterances, paths = folder_utterances(args.from_folder, args.speaker)
+        labels = [str(path.relative_to(args.from_folder)) for path in paths]
+        source = f"folder {args.from_folder.resolve()}" + (
+            f", speaker {args.speaker}" if args.speaker else "")
+    else:
+        if args.record < minimum:
+            raise TrajCnnError(f"--record needs at least {minimum} utterances")
+        if args.seconds < 1.0:
+            raise TrajCnnError("--seconds must be at least 1.0 (the gate sees 1 s windows)")
+        utterances, words = record_utterances(args.record, args.device, args.seconds)
+        labels = [f"#{n + 1} '{word}'" for n, word in enumerate(words)]
+        source = f"microphone {args.device or 'default'}"
+        if args.save_recordings is not None:
+            save_recordings(args.save_recordings, utterances, words)
+            print(f"saved the recordings under {args.save_recordings}")
+    return utterances, labels, source
+
+
+def _check_spread(embeddings: list, labels: list[str], accept_spread: bool) -> None:
+    """Print the clips' agreement and name the outliers; TrajCnnError when too spread."""
+    quality = enrollment_quality(embeddings, speaker_gate.SPREAD_WARN_MUTUAL,
+                                 speaker_gate.SPREAD_REFUSE_MUTUAL)
+    print(f"enrollment: {quality.summary()}")
+    median = float(np.median(quality.leave_one_out))
+    for label, score in zip(labels, quality.leave_one_out, strict=True):
+        if score < median - 0.1:
+            print(f"  clip {label} scores {score:.3f} against the others (median {median:.3f});"
+                  " if it is not your voice or is noisy, remove or re-record it")
+    if quality.verdict == "too_spread":
+        message = (f"the clips are too spread to describe one voice (mutual mean "
+                   f"{quality.mutual_mean:.3f} < {speaker_gate.SPREAD_REFUSE_MUTUAL}; such "
+                   "profiles rejected about half of their own user's words in the "
+                   "evaluation); re-record in a quiet room, one speaker, close to the "
+                   "microphone")
+        if not accept_spread:
+            raise TrajCnnError(message + ", or pass --accept-spread to keep them anyway")
+        print(f"  warning: {message}; kept because of --accept-spread")
+    elif quality.verdict == "spread":
+        print(f"  warning: the clips are spread (mutual mean {quality.mutual_mean:.3f} < "
+              f"{speaker_gate.SPREAD_WARN_MUTUAL}): such profiles rejected 12-28 % of their "
+              "own user's words in the evaluation, against <= 9 % above it; consider "
+              "re-recording in a quieter place or adding clips (--add)")
+
+
 def _enroll(args: argparse.Namespace) -> int:
     out = args.out.expanduser()
     previous = None
@@ -254,23 +302,7 @@ def _enroll(args: argparse.Namespace) -> int:
                            f"{previous.encoder_version}, these options give {encoder.name} "
                            f"{encoder.version}; use the same --window-scheme/--precision or "
                            "--overwrite")
-    minimum = 1 if previous is not None else MIN_ENROLL_UTTERANCES
-    if args.from_folder is not None:
-        utterances, paths = folder_utterances(args.from_folder, args.speaker)
-        labels = [str(path.relative_to(args.from_folder)) for path in paths]
-        source = f"folder {args.from_folder.resolve()}" + (
-            f", speaker {args.speaker}" if args.speaker else "")
-    else:
-        if args.record < minimum:
-            raise TrajCnnError(f"--record needs at least {minimum} utterances")
-        if args.seconds < 1.0:
-            raise TrajCnnError("--seconds must be at least 1.0 (the gate sees 1 s windows)")
-        utterances, words = record_utterances(args.record, args.device, args.seconds)
-        labels = [f"#{n + 1} '{word}'" for n, word in enumerate(words)]
-        source = f"microphone {args.device or 'default'}"
-        if args.save_recordings is not None:
-            save_recordings(args.save_recordings, utterances, words)
-            print(f"saved the recordings under {args.save_recordings}")
+    utterances, labels, source = _utterances(args, previous)
     embeddings = []
     for label, samples in zip(labels, utterances, strict=True):
         try:
@@ -285,28 +317,7 @@ def _enroll(args: argparse.Namespace) -> int:
     if len(embeddings) < MIN_ENROLL_UTTERANCES:
         raise TrajCnnError(f"enrollment needs at least {MIN_ENROLL_UTTERANCES} utterances, got "
                            f"{len(embeddings)}; record or pass more")
-    quality = enrollment_quality(embeddings, speaker_gate.SPREAD_WARN_MUTUAL,
-                                 speaker_gate.SPREAD_REFUSE_MUTUAL)
-    print(f"enrollment: {quality.summary()}")
-    median = float(np.median(quality.leave_one_out))
-    for label, score in zip(labels, quality.leave_one_out, strict=True):
-        if score < median - 0.1:
-            print(f"  clip {label} scores {score:.3f} against the others (median {median:.3f});"
-                  " if it is not your voice or is noisy, remove or re-record it")
-    if quality.verdict == "too_spread":
-        message = (f"the clips are too spread to describe one voice (mutual mean "
-                   f"{quality.mutual_mean:.3f} < {speaker_gate.SPREAD_REFUSE_MUTUAL}; such "
-                   "profiles rejected about half of their own user's words in the "
-                   "evaluation); re-record in a quiet room, one speaker, close to the "
-                   "microphone")
-        if not args.accept_spread:
-            raise TrajCnnError(message + ", or pass --accept-spread to keep them anyway")
-        print(f"  warning: {message}; kept because of --accept-spread")
-    elif quality.verdict == "spread":
-        print(f"  warning: the clips are spread (mutual mean {quality.mutual_mean:.3f} < "
-              f"{speaker_gate.SPREAD_WARN_MUTUAL}): such profiles rejected 12-28 % of their "
-              "own user's words in the evaluation, against <= 9 % above it; consider "
-              "re-recording in a quieter place or adding clips (--add)")
+    _check_spread(embeddings, labels, args.accept_spread)
     profile = VoiceProfile.from_embeddings(encoder, embeddings, args.threshold, source)
     written = profile.save(out)
     print(f"wrote voice profile {written}: {profile.n_utterances} utterances, encoder "

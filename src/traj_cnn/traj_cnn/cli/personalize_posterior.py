@@ -105,6 +105,56 @@ def share_right(head: Any, rows: Any, words: list, vocabulary: Any) -> float:
     return float(np.mean(np.all(np.abs(out - target) <= 0.25, axis=1)))
 
 
+def matching_word_network(checkpoint: Any, model_path: Any) -> Any:
+    """The installed word network when the model reads one (None otherwise); refused
+    when it is not the file the model was trained on."""
+    from traj_cnn.errors import TrajCnnError
+    from traj_cnn.runtime.word_gate import WordNetwork
+
+    if not checkpoint.model.uses_word_network:
+        return None
+    network = WordNetwork()
+    if network.sha256 != checkpoint.word_network_sha256:
+        raise TrajCnnError(f"the installed word network ({network.path}) is not the file "
+                           f"{model_path} was trained on (SHA-256 differs); reinstall it "
+                           "with `make setup`")
+    return network
+
+
+def before_after(old: Any, new: Any, codes: dict, variants: int, vocabulary: Any,
+                 what: str = "takes of", judged: str = " used, right") -> list[str]:
+    """One line per word: how many of its takes each head gets right (or relaxed)."""
+    lines = []
+    for word, rows in codes.items():
+        clean = rows[:len(rows) // (variants + 1)]  # the evaluation placements come first
+        said = [word] * len(clean)
+        lines.append(f"  {what} {word!r}: {len(clean)}{judged} "
+                     f"{share_right(old, clean, said, vocabulary):.0%} before, "
+                     f"{share_right(new, clean, said, vocabulary):.0%} after")
+    return lines
+
+
+def save_with_replay(out: Any, new_model: Any, checkpoint: Any, vocabulary: Any,
+                     metrics: dict, replay: Any, codes: dict, gates: Any = None) -> tuple:
+    """Write the new checkpoint and, beside it, the replay grown by this run's codes;
+    (checkpoint path, replay path)."""
+    import numpy as np
+
+    from traj_cnn.runtime.checkpoint import save_checkpoint
+    from traj_cnn.training.personalization import replay_path_for
+    from traj_cnn.training.posterior_personalization import CodeReplay, trunk_fingerprint
+
+    path = save_checkpoint(out, new_model, checkpoint.feature_config,
+                           checkpoint.normaliser, vocabulary, metrics,
+                           front_end=checkpoint.front_end,
+                           word_gates=checkpoint.word_gates if gates is None else gates,
+                           word_network_sha256=checkpoint.word_network_sha256)
+    trunk = trunk_fingerprint(checkpoint.model)
+    extra = [CodeReplay(rows.astype(np.float16), [w] * len(rows), trunk)
+             for w, rows in codes.items() if len(rows)]
+    return path, CodeReplay.join([replay, *extra]).save(replay_path_for(path))
+
+
 def run_posterior(args: argparse.Namespace, checkpoint: Any, model_path: pathlib.Path,
                   variants: int, started: float) -> int:
     """The posterior branch of ``personalize_command._run`` (same exit codes)."""
@@ -119,15 +169,12 @@ def run_posterior(args: argparse.Namespace, checkpoint: Any, model_path: pathlib
         new_vocabulary,
     )
     from traj_cnn.errors import TrajCnnError
-    from traj_cnn.runtime.checkpoint import save_checkpoint
-    from traj_cnn.runtime.word_gate import WordNetwork
     from traj_cnn.training.personalization import embed_takes, replay_path_for
     from traj_cnn.training.posterior_personalization import (
         CodeReplay,
         PosteriorPersonalizeConfig,
         alias_word,
         personalize_posterior,
-        trunk_fingerprint,
     )
 
     refused = refused_flags(args)
@@ -142,13 +189,7 @@ def run_posterior(args: argparse.Namespace, checkpoint: Any, model_path: pathlib
         seed=args.seed)
     config.validate()
     model = checkpoint.model
-    network = None
-    if model.uses_word_network:
-        network = WordNetwork()
-        if network.sha256 != checkpoint.word_network_sha256:
-            raise TrajCnnError(f"the installed word network ({network.path}) is not the file "
-                               f"{model_path} was trained on (SHA-256 differs); reinstall it "
-                               "with `make setup`")
+    network = matching_word_network(checkpoint, model_path)
     if args.write_replay is not None:
         if not args.data:
             raise TrajCnnError("--write-replay builds from --data DIR; give it")
@@ -204,13 +245,7 @@ def run_posterior(args: argparse.Namespace, checkpoint: Any, model_path: pathlib
                                                config, bar.update)
     bar.close()
 
-    lines = []
-    for word, rows in codes.items():
-        clean = rows[:len(rows) // (variants + 1)]  # the evaluation placements come first
-        said = [word] * len(clean)
-        lines.append(f"  takes of {word!r}: {len(clean)} used, right "
-                     f"{share_right(model, clean, said, vocabulary):.0%} before, "
-                     f"{share_right(new_model, clean, said, vocabulary):.0%} after")
+    lines = before_after(model, new_model, codes, variants, vocabulary)
     kept = [i for i, w in enumerate(replay.words) if w not in change.changed + change.added]
     kept_words = [replay.words[i] for i in kept]
     kept_codes = np.asarray(replay.codes[kept], np.float32)
@@ -223,13 +258,8 @@ def run_posterior(args: argparse.Namespace, checkpoint: Any, model_path: pathlib
                                   "refused_takes": [[str(p.path), p.reason] for p in problems],
                                   "seconds": time.monotonic() - started}
     gates = [g for g in checkpoint.word_gates if g.word in vocabulary]
-    path = save_checkpoint(args.out, new_model, checkpoint.feature_config,
-                           checkpoint.normaliser, vocabulary, metrics,
-                           front_end=checkpoint.front_end, word_gates=gates,
-                           word_network_sha256=checkpoint.word_network_sha256)
-    extra = [CodeReplay(rows.astype(np.float16), [w] * len(rows), trunk_fingerprint(model))
-             for w, rows in codes.items()]
-    replay_out = CodeReplay.join([replay, *extra]).save(replay_path_for(path))
+    path, replay_out = save_with_replay(args.out, new_model, checkpoint, vocabulary, metrics,
+                                        replay, codes, gates)
     print(f"{summary['trained']}: {summary['steps']} steps in "
           f"{time.monotonic() - started:.0f} s; wrote {path} and {replay_out}")
     print(json.dumps({"added": change.added, "changed": change.changed,
