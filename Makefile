@@ -1,5 +1,5 @@
 # The README's two commands: `make demo` and `make test`. Both set everything up first.
-.PHONY: setup build test demo lint clean web
+.PHONY: setup build test test-fast demo lint clean web
 
 setup:
 	@bash scripts/setup.sh
@@ -8,6 +8,10 @@ build: setup
 
 test:
 	@bash scripts/test.sh
+
+# Unit tests only, for the edit loop; `make test` is the gate.
+test-fast:
+	@bash scripts/test_fast.sh
 
 demo:
 	@bash scripts/demo.sh $(ARGS)
