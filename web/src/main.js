@@ -123,7 +123,7 @@ function makePlot() {
   const opts = {
     width, height: 260,
     scales: { x: { time: false }, y: { range: [-0.05, 1.05] } },
-    axes: [{ label: "s ago", values: (u, ticks) => ticks.map((t) => fmt(-t, 0)) }, { label: "0 open .. 1 closed" }],
+    axes: [{ label: "s ago", incrs: [1, 2, 5, 10], values: (u, ticks) => ticks.map((t) => fmt(-t, 0)) }, { label: "0 open .. 1 closed" }],
     legend: { show: true, live: false },
     series: [
       { label: "s" },
