@@ -4,32 +4,14 @@ The paper's first block. Source ``mic`` captures a PortAudio device; source ``fi
 replays WAV files, paced like a microphone or as fast as possible. Either way every
 block goes through :class:`~audio_capture.capture_pipeline.CapturePipeline` (linear map
 to int16, mono, anti-aliased resampling to ``output_rate``, fixed ``chunk_ms`` chunks)
-and is published on ``audio/chunks`` (``/audio/chunks`` without a namespace):
-``seq`` one more per chunk, a jump where audio was lost, ``header.stamp`` the wall-clock
-capture time of the chunk's first sample (system time, also under ``use_sim_time``:
-it is a hardware time).
-
-QoS of ``audio/chunks``: RELIABLE, KEEP_LAST, depth 50 (5 s of 100 ms chunks), VOLATILE.
-The consumer (traj_cnn) turns a missing chunk into a seq gap and resets its window, so
-losing one costs a second of recognition: on localhost reliable delivery costs nothing
-and repairs the rare lost packet, where best effort drops silently under load. KEEP_LAST
-rather than KEEP_ALL so a stalled subscriber can never make ``publish`` block the capture
-thread: after 5 s of stall the oldest chunks are overwritten and the subscriber sees a
-gap. VOLATILE because audio from before a subscriber joined is stale for a real-time
-hand. Best-effort subscribers are compatible with this publisher.
+and is published on ``/audio/chunks``: ``seq`` one more per chunk, a jump where audio
+was lost, ``header.stamp`` the wall-clock capture time of the chunk's first sample.
 
 Threads: the PortAudio callback only queues blocks (see mic_source); one capture thread
-converts and publishes; the executor thread runs the ``/diagnostics`` timer
-(diagnostic_msgs/DiagnosticArray, every ``diagnostics_period_s``) with the counters:
-chunks published, dropped chunks (seq numbers skipped), input overflows, dropped blocks,
-clipped samples. Problems are logged at most every few seconds.
+converts and publishes; the executor thread runs the ``/diagnostics`` timer.
 
-A device that is missing or disappears gives one error naming the available devices,
-then either retries every ``retry_interval_s`` (``on_device_error:=retry``, quieter
-reminders) or exits with status 1 (``on_device_error:=exit``). A bad parameter or file
-exits with status 2 and one FATAL line saying what to change; every parameter is
-read-only (a set at run time is refused) and has its range or choices in its
-descriptor. A file source that is not looping exits 0 when the replay is over.
+See docs/parameters.md#audio_capture for the QoS and why, the diagnostics counters,
+device errors and exit statuses.
 """
 
 from __future__ import annotations

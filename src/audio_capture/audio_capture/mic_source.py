@@ -7,15 +7,10 @@ then dropped). It never waits, logs, converts or touches ROS. The consumer threa
 blocks from the queue with :meth:`MicSource.blocks`; a block that follows lost audio is
 flagged ``discontinuity`` so the chunker marks the gap with a seq jump.
 
-Capture time of a block's first sample: the callback's wall-clock time minus PortAudio's
-``currentTime - inputBufferAdcTime`` (how long ago the first frame was sampled), or minus
-the block duration when the host API does not report a usable ADC time (ALSA plugins
-report none). It carries the callback's scheduling jitter, a few milliseconds.
-
 Devices are named by index or by name: an exact name first, else a case-insensitive
-substring that matches exactly one input device. PortAudio scans devices only when it is
-initialised, so a retry after a missing or vanished device re-initialises it
-(:func:`rescan_devices`) to see a device plugged in since.
+substring that matches exactly one input device; a retry re-initialises PortAudio
+(:func:`rescan_devices`) to see a device plugged in since. How a block's capture time
+is estimated: see :class:`MicSource`.
 """
 
 from __future__ import annotations
@@ -144,7 +139,15 @@ def rescan_devices(backend: Any = None) -> None:
 
 
 class MicSource:
-    """One capture device opened as a callback stream; see the module docstring."""
+    """One capture device opened as a callback stream; see the module docstring.
+
+    Capture time of a block's first sample: the callback's wall-clock time minus
+    PortAudio's ``currentTime - inputBufferAdcTime`` (how long ago the first frame was
+    sampled), or minus the block duration when the host API does not report a usable ADC
+    time (ALSA plugins report none). It carries the callback's scheduling jitter, a few
+    milliseconds. PortAudio scans devices only when it is initialised, hence the
+    re-initialisation on a retry after a missing or vanished device.
+    """
 
     def __init__(
         self,

@@ -7,15 +7,10 @@ mapping and nothing else (no ROS, no devices), so it is tested on its own:
 - :func:`to_unit_float`: any integer or float dtype to float64 on the [-1, 1) full-scale
   range (signed ``x / 2**(bits-1)``, unsigned offset-binary ``(x - 2**(bits-1)) / ...``).
 - :func:`to_mono`: mix all channels down (their mean) or pick one.
-- :class:`StreamingResampler`: the exact output of :func:`scipy.signal.resample_poly` on
-  the whole signal, computed block by block: the same Kaiser-windowed anti-aliasing FIR,
-  applied as a polyphase filter that keeps the input it still needs between blocks, so
-  block edges leave no artefacts.
+- :class:`StreamingResampler`: the exact output of :func:`scipy.signal.resample_poly`
+  on the whole signal, computed block by block, so block edges leave no artefacts.
 - :func:`unit_float_to_int16`: back to int16 by ``floor(x * 32768)``, saturating, with a
-  count of the samples that had to be saturated (the "clipped" counter). Flooring is what
-  an arithmetic right shift does, so 8/16/24/32-bit integer input maps exactly (24-bit
-  drops its low byte, 8-bit is shifted up) and int16 passes through unchanged; +1.0 in a
-  float source is one step above int16's largest value and counts as clipped.
+  count of the saturated samples (the "clipped" counter).
 - :class:`PcmConverter`: the three in a row for one stream.
 """
 
@@ -50,7 +45,10 @@ def to_unit_float(samples: np.ndarray) -> np.ndarray:
 def unit_float_to_int16(samples: np.ndarray) -> tuple[np.ndarray, int]:
     """Map full-scale floats to int16 by floor(x * 32768); return it and the clipped count.
 
-    Non-finite values (NaN, inf) become 0 and count as clipped.
+    Non-finite values (NaN, inf) become 0 and count as clipped. Flooring is what an
+    arithmetic right shift does, so 8/16/24/32-bit integer input maps exactly (24-bit
+    drops its low byte, 8-bit is shifted up) and int16 passes through unchanged; +1.0 in
+    a float source is one step above int16's largest value and counts as clipped.
     """
     scaled = np.floor(samples * INT16_SCALE)
     finite = np.isfinite(scaled)
@@ -78,6 +76,9 @@ def to_mono(samples: np.ndarray, channel_select: int) -> np.ndarray:
 
 class StreamingResampler:
     """Rational-rate resampling identical to ``resample_poly`` but fed in blocks.
+
+    The same Kaiser-windowed anti-aliasing FIR, applied as a polyphase filter that keeps
+    the input it still needs between blocks.
 
     Output sample ``n`` is the input at time ``n / output_rate``: the filter is centred
     (zero phase), so a chunk's first output sample and the input sample at the same

@@ -4,37 +4,15 @@ For each word (default: zero one two three four five on off; --words all: every 
 of the model's vocabulary, read from --model, default the shipped model) it prompts,
 records a take of --seconds from the microphone, finds the word by its energy, and
 writes the one second of audio centred on it, 16 kHz 16-bit mono, as
+OUT/<word>/<speaker-token>_nohash_<n>.wav, what `speech-hand adapt --takes OUT` reads.
 
-    OUT/<word>/<speaker-token>_nohash_<n>.wav
-
-which is what `speech-hand adapt --takes OUT` and traj_cnn read (the paper personalises
-the network by fine-tuning it on the user's own voice). <speaker-token> is a stable
-8-hex-digit hash of --speaker, so the same name always lands in the same speaker group
-and is never split between training and test. Each take is written to a temporary file
-in the same folder and renamed into place, so a take is either complete or absent;
-Ctrl-C keeps every take finished so far, and running the command again records only the
-takes still missing for each word (--takes is the number wanted per word), numbering on
-from the last.
-
---others N also records N everyday words, for `speech-hand adapt --others DIR`: words
-of the project's dictionary list (traj_cnn.datasets.word_lists, its training share),
-never a vocabulary word nor one that sounds like a command, drawn by --others-seed (the
-same seed draws the same words, so a rerun continues them). They go, in the same
-layout, to --others-out (default: OUT_others beside OUT, e.g. my_takes ->
-my_takes_others), --others-takes takes each (default: --takes).
-
-While a take records, a one-line peak/RMS meter in dBFS runs on stderr when it is a
-terminal. After each take its peak is printed, with a warning when it is too quiet
-(peak below -30 dBFS) or clipped, the levels `speech-hand personalize` refuses. Then,
-at the keyboard: Enter keeps the take, r + Enter records it again (the rejected take is
-never written), q + Enter stops (the takes kept so far stay; run again to continue).
-
-A take with no word in it (too quiet, nothing above the noise) or with audio lost on
-the way is recorded again. Without a person at the keyboard, --no-prompt records each
-take right after printing the word and keeps it.
+At the keyboard: Enter keeps a take, r + Enter records it again, q + Enter stops;
+--no-prompt keeps every take. A rerun records only the takes still missing. --others N
+also records N everyday words for `speech-hand adapt --others DIR`, to --others-out
+(default: OUT_others).
 
 Exit status: 0 when every wanted take exists (or after q), 1 on a device or recording
-error, 2 on a bad argument (one line on stderr), 130 on Ctrl-C.
+error, 2 on a bad argument (one line on stderr), 130 on Ctrl-C. See docs/toolbox.md.
 """
 
 from __future__ import annotations
