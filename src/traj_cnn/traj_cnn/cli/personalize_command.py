@@ -22,6 +22,7 @@ import json
 import pathlib
 import sys
 import time
+from typing import Any
 
 MIN_GOOD_TAKES = 3
 # A new word's training: the hardest relaxed replay clips drawn more often and every take
@@ -187,20 +188,12 @@ def _noise_bank(data: list[pathlib.Path] | None) -> list:
     return [white * 300.0, brown / max(np.std(brown), 1e-9) * 300.0]
 
 
-def _replay_from(checkpoint, args: argparse.Namespace, frames: int):
-    """A compact replay set of the model's words from the --data folders (the maps come
-    from the shared embedding cache when computed before)."""
-    import numpy as np
-
+def load_replay_clips(checkpoint: Any, args: argparse.Namespace, network: Any = None) -> Any:
+    """The --data folders' clips of --data-splits under --replay-placements placements
+    (maps, and word vectors with ``network``, from the shared embedding cache)."""
     from traj_cnn.datasets.speech_commands import SpeechCommandsFolder
     from traj_cnn.errors import TrajCnnError
-    from traj_cnn.training.embedding_training import (
-        EmbeddingCache,
-        crop,
-        default_cache_dir,
-        load_set,
-    )
-    from traj_cnn.training.personalization import select_replay
+    from traj_cnn.training.embedding_training import EmbeddingCache, default_cache_dir, load_set
 
     cache = EmbeddingCache(checkpoint.front_end, default_cache_dir(), _noise_bank(args.data),
                            0, not args.no_progress)
@@ -209,7 +202,18 @@ def _replay_from(checkpoint, args: argparse.Namespace, frames: int):
     if not clips:
         raise TrajCnnError(f"no clips in the {args.data_splits} split(s) of "
                            f"{', '.join(str(d) for d in args.data)} to build a replay from")
-    loaded = load_set(cache, clips, max(0, args.replay_placements - 1), False, "replay")
+    return load_set(cache, clips, max(0, args.replay_placements - 1), False, "replay",
+                    network)
+
+
+def _replay_from(checkpoint, args: argparse.Namespace, frames: int):
+    """A compact replay set of the model's words from the --data folders."""
+    import numpy as np
+
+    from traj_cnn.training.embedding_training import crop
+    from traj_cnn.training.personalization import select_replay
+
+    loaded = load_replay_clips(checkpoint, args)
     return select_replay(crop(loaded.maps, frames).astype(np.float16), loaded.words,
                          checkpoint.vocabulary, seed=args.seed,
                          relaxed=len(loaded.words) if args.replay_relaxed is None

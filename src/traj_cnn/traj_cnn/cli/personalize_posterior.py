@@ -45,25 +45,14 @@ def code_replay_from(checkpoint: Any, args: argparse.Namespace, network: Any) ->
     clip under --replay-placements placements (maps and word vectors from the cache)."""
     import numpy as np
 
-    from traj_cnn.cli.personalize_command import _noise_bank
-    from traj_cnn.datasets.speech_commands import SpeechCommandsFolder
-    from traj_cnn.errors import TrajCnnError
-    from traj_cnn.training.embedding_training import EmbeddingCache, default_cache_dir, load_set
+    from traj_cnn.cli.personalize_command import load_replay_clips
     from traj_cnn.training.posterior_personalization import (
         head_codes,
         select_code_replay,
         trunk_fingerprint,
     )
 
-    cache = EmbeddingCache(checkpoint.front_end, default_cache_dir(), _noise_bank(args.data),
-                           0, not args.no_progress)
-    splits = [s.strip() for s in args.data_splits.split(",") if s.strip()] or ["all"]
-    clips = [c for d in args.data for name in splits for c in SpeechCommandsFolder(d).split(name)]
-    if not clips:
-        raise TrajCnnError(f"no clips in the {args.data_splits} split(s) of "
-                           f"{', '.join(str(d) for d in args.data)} to build a replay from")
-    loaded = load_set(cache, clips, max(0, args.replay_placements - 1), False, "replay",
-                      network)
+    loaded = load_replay_clips(checkpoint, args, network)
     model = checkpoint.model
     codes = np.concatenate([head_codes(model, checkpoint.normaliser, loaded.maps[v],
                                        None if loaded.word_vectors is None
