@@ -23,9 +23,9 @@ import threading
 from typing import Any
 
 from foxglove.websocket import ServerListener
+from node_common.hand_graph import TRAJECTORY_TOPIC
 
 TOKEN_PARAMETER = "view.token"
-TRAJECTORY_TOPIC = "/hand/trajectory"
 # The parameters a fitting touches (fnmatch patterns): the word decision and the
 # speaker gate, the PID gains (default and per finger; NaN = use the default), the limits.
 FITTING_PARAMETERS = {
