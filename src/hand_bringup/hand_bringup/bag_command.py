@@ -7,18 +7,10 @@
   speech-hand bag reindex runs/today                # after a crash: make it complete
 
 Bags are rosbag2 folders with MCAP storage (metadata.yaml + one .mcap file), readable by
-`ros2 bag`, Foxglove and PlotJuggler. Recording stores the CDR bytes as delivered, with
-the receive time and the publishers' offered QoS; playing republishes them with that QoS
-(so a replayed /hand/trajectory still offers the liveliness hand_driver asks for) at the
-recorded pace.
-
-A recording survives its recorder: messages are written in MCAP chunks closed and handed
-to the OS every 0.5 s (or at 1 MiB), so a recorder killed with SIGKILL loses at most the
-last ~0.5 s. A full disk (ENOSPC, or EFBIG under `ulimit -f`) stops `record` with one
-error line and status 1. Either way the bag has no summary and no metadata.yaml: `info`
-and `play` read every complete chunk of it (`info` says it is unindexed), and `reindex`
-rewrites it into a complete bag in place (new .mcap and metadata.yaml, renamed over the
-old ones only when whole).
+`ros2 bag`, Foxglove and PlotJuggler. Recording stores the CDR bytes as delivered with
+the publishers' QoS; playing republishes them with that QoS at the recorded pace. A
+killed recorder loses at most the last ~0.5 s; a full disk stops `record` with status 1;
+`reindex` makes such a bag complete. See docs/toolbox.md (Bags).
 """
 
 from __future__ import annotations

@@ -4,17 +4,14 @@ A bag is what `ros2 bag record -s mcap` makes: a folder with ``metadata.yaml`` a
 ``.mcap`` file whose channels carry CDR messages and ``ros2msg`` schemas, so it opens in
 `ros2 bag` on a full install, in Foxglove and in PlotJuggler. Messages stay the exact
 CDR bytes the middleware delivered: recording never decodes, playing never re-encodes.
-
-Message definitions come from the installed ``share/<pkg>/msg/<Type>.msg`` files (the
-ones the running nodes were built from, this project's hand_msgs included) and type
-hashes from the ``.json`` type descriptions next to them, so the bag's schemas and
-RIHS01 hashes are the ones ROS itself computes.
+Schemas and RIHS01 type hashes come from the installed ``share/<pkg>/msg/`` definitions
+(``<Type>.msg`` and the ``.json`` type descriptions), so they are the ones ROS computes.
 
 Bags survive their recorder. The writer closes a chunk at 1 MiB or 0.5 s after its first
 message and hands it to the OS, so the file is always a row of complete chunks; only
 ``close`` adds the summary and metadata.yaml. A bag without them (a killed recorder, a
 full disk) is read front to back with ``mcap``'s stream reader, complete chunks only,
-and `reindex` rewrites it into a complete one.
+and `reindex` rewrites it into a complete one. See docs/toolbox.md (Bags).
 """
 
 from __future__ import annotations
