@@ -2,34 +2,14 @@
 
 Datasheet: Analog Devices "AD5696R/AD5695R/AD5694R Quad 16-/14-/12-Bit nanoDAC+ with
 2 ppm/C Reference, I2C Interface", Rev. B ("Serial Interface", "Write Operation",
-"Read Operation", "Power-Down Operation", "LDAC Mask Register" sections). What this
-driver implements:
-
-Address: ``0b00011 A1 A0``, i.e. 0x0C..0x0F set by the A1/A0 pins.
-
-Every write is 3 bytes after the address: a command byte, then a 16-bit data word MSB
-first (``write_i2c_block_data(addr, command_byte, [msb, lsb])``). Command byte =
-``C3..C0 << 4 | DAC D, C, B, A address bits`` (DAC A = 0b0001, B = 0b0010, C = 0b0100,
-D = 0b1000; several bits address several channels at once). Commands (Table 7):
-
-- 0x0 no operation; 0x1 write input register n (output follows only with LDAC);
-  0x2 update DAC register n from input register n;
-  0x3 write to and update DAC channel n (independent of LDAC) - what ``write_code`` uses;
-- 0x4 power down/up: data bits DB7..DB0 hold two PD bits per channel (DB1:0 DAC A ..
-  DB7:6 DAC D; 00 normal, 01 1 kOhm to GND, 10 100 kOhm to GND, 11 three-state);
-- 0x5 LDAC mask register (DB3..DB0); 0x6 software reset (power-on reset);
-- 0x7 internal reference setup: DB0 = 0 reference on (the power-on default), 1 off.
-
-Readback: ``read_i2c_block_data(addr, command_byte, 2 * n)``: the command byte selects
-the first channel (the datasheet asks for the no-operation command; if several address
-bits are set, channel A is read), then the chip returns input register n, n + 1, ...
-as 16-bit words, MSB first.
+"Read Operation", "Power-Down Operation", "LDAC Mask Register" sections). The address,
+frames and commands this driver implements are listed in :class:`Ad5696r`.
 
 Output: ``Vout = Vref * gain * code / 65536`` with the internal 2.5 V reference and the
 GAIN pin giving x1 or x2. Hand boards must tie RSTSEL high so the outputs power up at
 mid-scale, which a bipolar amplifier centred there maps to "no drive". Never use the
 power-down command on such a board: a powered-down output sits at 0 V, which that
-amplifier turns into full reverse drive.
+amplifier turns into full reverse drive. See docs/hand.md#wiring-the-boards.
 """
 
 from __future__ import annotations
@@ -63,7 +43,28 @@ def command_byte(command: int, channel: str) -> int:
 
 
 class Ad5696r:
-    """One AD5696R on a bus. Methods raise ``OSError`` from the bus unchanged."""
+    """One AD5696R on a bus. Methods raise ``OSError`` from the bus unchanged.
+
+    Address: ``0b00011 A1 A0``, i.e. 0x0C..0x0F set by the A1/A0 pins.
+
+    Every write is 3 bytes after the address: a command byte, then a 16-bit data word MSB
+    first (``write_i2c_block_data(addr, command_byte, [msb, lsb])``). Command byte =
+    ``C3..C0 << 4 | DAC D, C, B, A address bits`` (DAC A = 0b0001, B = 0b0010, C = 0b0100,
+    D = 0b1000; several bits address several channels at once). Commands (Table 7):
+
+    - 0x0 no operation; 0x1 write input register n (output follows only with LDAC);
+      0x2 update DAC register n from input register n;
+      0x3 write to and update DAC channel n (independent of LDAC) - what ``write_code`` uses;
+    - 0x4 power down/up: data bits DB7..DB0 hold two PD bits per channel (DB1:0 DAC A ..
+      DB7:6 DAC D; 00 normal, 01 1 kOhm to GND, 10 100 kOhm to GND, 11 three-state);
+    - 0x5 LDAC mask register (DB3..DB0); 0x6 software reset (power-on reset);
+    - 0x7 internal reference setup: DB0 = 0 reference on (the power-on default), 1 off.
+
+    Readback: ``read_i2c_block_data(addr, command_byte, 2 * n)``: the command byte selects
+    the first channel (the datasheet asks for the no-operation command; if several address
+    bits are set, channel A is read), then the chip returns input register n, n + 1, ...
+    as 16-bit words, MSB first.
+    """
 
     def __init__(
         self, bus: SMBusLike, address: int, vref_v: float = INTERNAL_REFERENCE_V, gain: int = 1

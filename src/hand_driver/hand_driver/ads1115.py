@@ -1,30 +1,11 @@
 """Register-level driver of the TI ADS1115 16-bit delta-sigma ADC (4 inputs, I2C).
 
 Datasheet: TI SBAS444 "ADS111x Ultra-Small, Low-Power, I2C-Compatible, 860-SPS, 16-Bit
-ADCs", section 8.6 Register Map. What this driver implements:
+ADCs", section 8.6 Register Map. The addresses, registers and the single-shot read this
+driver implements are listed in :class:`Ads1115`.
 
-Addresses (ADDR pin): 0x48 GND, 0x49 VDD, 0x4A SDA, 0x4B SCL.
-
-Address pointer register selects one of four 16-bit registers, all big-endian
-(most significant byte first on the wire):
-
-- 0x00 Conversion (read only): two's complement result, ``code = V / FSR * 32768``,
-  clipped to 0x8000..0x7FFF.
-- 0x01 Config (read/write, reset 0x8583):
-  bit 15 OS (write 1: start a single-shot conversion; read 0: converting, 1: idle),
-  bits 14:12 MUX (100..111 = AINx against GND, single-ended; 000..011 differential),
-  bits 11:9 PGA full-scale range (000 6.144 V, 001 4.096 V, 010 2.048 V, 011 1.024 V,
-  100 0.512 V, 101..111 0.256 V), bit 8 MODE (1 single-shot / power-down),
-  bits 7:5 DR (8, 16, 32, 64, 128, 250, 475, 860 SPS), bits 4:0 comparator
-  (COMP_MODE, COMP_POL, COMP_LAT, COMP_QUE; QUE = 11 disables it; ALERT/RDY unused).
-- 0x02 Lo_thresh, 0x03 Hi_thresh: comparator thresholds (not used here).
-
-A single-ended read is: write Config with OS=1, MUX=1xx, MODE=1 (one
-``write_i2c_block_data(addr, 0x01, [msb, lsb])``); wait one conversion time (1 / DR);
-poll Config until OS reads 1 (``read_i2c_block_data(addr, 0x01, 2)``); read
-Conversion (``read_i2c_block_data(addr, 0x00, 2)``). Note that the analog inputs must
-stay within GND - 0.3 V .. VDD + 0.3 V whatever the PGA range: FSR 6.144 V does not let
-a 3.3 V-supplied chip measure 6 V.
+The analog inputs must stay within GND - 0.3 V .. VDD + 0.3 V whatever the PGA range:
+FSR 6.144 V does not let a 3.3 V-supplied chip measure 6 V (docs/hand.md#wiring-the-boards).
 
 A conversion that never completes (OS stuck at 0 after ``poll_limit`` polls) is raised
 as ``OSError(errno.ETIMEDOUT)``, the same as a stuck bus, so the board layer retries it
@@ -100,7 +81,29 @@ def code_to_volts(code: int, full_scale_v: float) -> float:
 
 
 class Ads1115:
-    """One ADS1115 on a bus. Methods raise ``OSError`` from the bus unchanged."""
+    """One ADS1115 on a bus. Methods raise ``OSError`` from the bus unchanged.
+
+    Addresses (ADDR pin): 0x48 GND, 0x49 VDD, 0x4A SDA, 0x4B SCL.
+
+    Address pointer register selects one of four 16-bit registers, all big-endian
+    (most significant byte first on the wire):
+
+    - 0x00 Conversion (read only): two's complement result, ``code = V / FSR * 32768``,
+      clipped to 0x8000..0x7FFF.
+    - 0x01 Config (read/write, reset 0x8583):
+      bit 15 OS (write 1: start a single-shot conversion; read 0: converting, 1: idle),
+      bits 14:12 MUX (100..111 = AINx against GND, single-ended; 000..011 differential),
+      bits 11:9 PGA full-scale range (000 6.144 V, 001 4.096 V, 010 2.048 V, 011 1.024 V,
+      100 0.512 V, 101..111 0.256 V), bit 8 MODE (1 single-shot / power-down),
+      bits 7:5 DR (8, 16, 32, 64, 128, 250, 475, 860 SPS), bits 4:0 comparator
+      (COMP_MODE, COMP_POL, COMP_LAT, COMP_QUE; QUE = 11 disables it; ALERT/RDY unused).
+    - 0x02 Lo_thresh, 0x03 Hi_thresh: comparator thresholds (not used here).
+
+    A single-ended read is: write Config with OS=1, MUX=1xx, MODE=1 (one
+    ``write_i2c_block_data(addr, 0x01, [msb, lsb])``); wait one conversion time (1 / DR);
+    poll Config until OS reads 1 (``read_i2c_block_data(addr, 0x01, 2)``); read
+    Conversion (``read_i2c_block_data(addr, 0x00, 2)``).
+    """
 
     def __init__(
         self,

@@ -5,43 +5,12 @@ power amplifiers, one channel per finger motor, and a measurement board with ADS
 16-bit delta-sigma ADCs reading each finger's position sensor through unity-gain
 buffers. Five fingers need two chips of each kind (4 + 1 channels).
 
-Board file (see ``config/board_example.yaml`` for a complete, commented one)::
-
-    bus: 1                                   # /dev/i2c-1
-    dac: {vref_v: 2.5, gain: 1, internal_reference: true, chips: {dac0: 0x0C, dac1: 0x0D}}
-    adc: {full_scale_v: 4.096, data_rate_sps: 860, chips: {adc0: 0x48, adc1: 0x49}}
-    amplifier: {zero_code: 32768, span_code: 32767}
-    relax_command: 0.0
-    io: {attempts_per_transfer: 3, retry_budget_per_cycle: 6, retry_backoff_s: 0.0005,
-         conversion_poll_limit: 20}
-    fingers:
-      thumb: {dac: dac0, dac_channel: A, adc: adc0, adc_channel: 0, polarity: 1,
-              calibration: {open_v: 0.45, closed_v: 2.85}}
-      ...                                    # index, middle, ring, pinky
-
-Amplifier mapping: the amplifiers are bipolar around the DAC's mid-scale, so a
-normalised command ``u`` in [-1, 1] becomes
-``code = zero_code + polarity * u * span_code`` (rounded), and ``u = 0`` is mid-scale:
-no drive. ``relax_command`` is the safe state's command (0: motors off, the fingers
-relax open). A code outside ``zero_code +- span_code`` is never written: commands are
-clipped to [-1, 1] and the code is clamped again after rounding.
-
-I2C errors: every transfer that raises ``OSError`` (NACK, timeout, a conversion that
-never ends) or returns an implausible sensor voltage is retried up to
-``attempts_per_transfer`` times, drawing on a budget of ``retry_budget_per_cycle``
-retries shared by one ``write_commands`` / ``read_positions`` / ``relax`` call, so a dead
-chip cannot stall the 100 Hz loop for long. When either runs out the call raises
-``HandDriverError``; the caller (the node) then relaxes the hand and keeps calling,
-which is how it recovers when the bus does. ``health()`` counts all of it for
-``/diagnostics``.
-
-Timing at 100 Hz: an ADS1115 converts one input at a time (1.16 ms at 860 SPS), so
-``read_positions`` works in rounds: it starts one conversion on every ADC, waits one
-conversion time, then collects each (OS poll + Conversion read). With the example's
-4 + 1 layout that is 4 rounds; each also needs about four short transfers (~0.1 ms each
-at 400 kHz, plus the host's overhead), so an estimated 6-7 ms of the 10 ms period, and
-about 0.5 ms to write five DAC channels. These are estimates from the datasheet timing,
-not measured on hardware; a 3 + 2 layout needs only 3 rounds.
+The board file (``config/board_example.yaml`` is a complete, commented one) names the
+bus, the chips, which channel is which finger, the amplifier mapping
+(:class:`AmplifierMap`), the I/O retry policy (:class:`IoPolicy`) and the calibration.
+How I2C errors are retried and reported, and why a dead chip cannot stall the 100 Hz
+loop: see :class:`HandBoards`. The file's format and the timing budget at 100 Hz:
+see docs/hand.md#wiring-the-boards.
 """
 
 from __future__ import annotations
@@ -69,7 +38,15 @@ _ERRNO_HINTS = {
 
 @dataclass(frozen=True)
 class AmplifierMap:
-    """Normalised command in [-1, 1] <-> DAC code, bipolar around ``zero_code``."""
+    """Normalised command in [-1, 1] <-> DAC code, bipolar around ``zero_code``.
+
+    The amplifiers are bipolar around the DAC's mid-scale, so a normalised command ``u``
+    in [-1, 1] becomes ``code = zero_code + polarity * u * span_code`` (rounded), and
+    ``u = 0`` is mid-scale: no drive. The board file's ``relax_command`` is the safe
+    state's command (0: motors off, the fingers relax open). A code outside
+    ``zero_code +- span_code`` is never written: commands are clipped to [-1, 1] and the
+    code is clamped again after rounding.
+    """
 
     zero_code: int = 32768
     span_code: int = 32767
@@ -371,6 +348,19 @@ class HandBoards:
     ``bus`` is an ``smbus2.SMBus`` (``HandBoards.open`` makes one) or
     ``hand_sim.emulated_i2c.EmulatedSMBus``; ``sleep`` is injectable so tests run
     without waiting. Call ``initialise()`` once before the loop.
+
+    I2C errors: every transfer that raises ``OSError`` (NACK, timeout, a conversion that
+    never ends) or returns an implausible sensor voltage is retried up to
+    ``attempts_per_transfer`` times, drawing on a budget of ``retry_budget_per_cycle``
+    retries shared by one ``write_commands`` / ``read_positions`` / ``relax`` call, so a
+    dead chip cannot stall the 100 Hz loop for long. When either runs out the call raises
+    ``HandDriverError``; the caller (the node) then relaxes the hand and keeps calling,
+    which is how it recovers when the bus does. ``health()`` counts all of it for
+    ``/diagnostics``.
+
+    ``read_positions`` works in rounds, as an ADS1115 converts one input at a time: it
+    starts one conversion on every ADC, waits one conversion time, then collects each
+    (OS poll + Conversion read).
     """
 
     def __init__(

@@ -3,70 +3,16 @@
 Every cycle (``rate_hz``, default 100 Hz, with the measured period as the PID's sample
 time) it takes the newest accepted trajectory on ``/hand/trajectory``, limits it per
 finger, smooths the stair through the setpoint profile, runs the five PIDs against the
-measured positions and applies the commands:
-
-- backend ``sim``: publishes ``/hand/motor_command`` (std_msgs/Float32MultiArray, five
-  commands in [-1, 1]) and reads ``/hand/joint_states`` from hand_sim;
-- backend ``i2c``: writes the AD5696R DACs and reads the ADS1115 ADCs of the board file
-  (``board_file``) over ``/dev/i2c-N`` with smbus2, or over hand_sim's emulated boards
-  (``i2c_bus: emulated``, for running without hardware), and itself publishes
-  ``/hand/joint_states``.
-
-Safety (the watchdog rules):
-- a trajectory that is not five finite values in [0, 1] is rejected with a log line
-  and counted; the previous command stays;
-- no fresh position measurement for ``measurement_timeout_s`` (default 0.2 s), or a
-  failing I2C bus after its bounded retries -> the actuators get the relax command
-  (0: motors off, the hand opens), the PIDs are reset, and ``/diagnostics`` says why;
-  I2C keeps being retried every cycle and control resumes bumplessly when it answers;
-- the trajectory source (traj_cnn) disappearing — its publisher leaves the graph or
-  misses its 1 s liveliness lease, e.g. killed — makes the hand hold its gesture for
-  ``source_lost_hold_s`` (default 2 s) and then relax, until a new trajectory arrives;
-- every command is checked finite and clamped to [-1, 1] before it is written.
-
-Who may move the hand (DDS here is unauthenticated: any process on the domain can
-publish ``/hand/trajectory``):
-- every publisher on ``/hand/trajectory`` is logged once when it appears (node name and
-  namespace from the graph, and whether ``accept_from`` accepts it) and when it goes;
-  ``/diagnostics`` carries how many there are now and their nodes
-  (``trajectory_publishers``, ``trajectory_publisher_nodes``) and the counters
-  ``trajectory_publishers_appeared`` / ``_gone``. The graph is read every 0.5 s;
-- ``accept_from`` (default ``['*']``: anyone, so a manual ``topic pub`` works) names the
-  nodes whose trajectories are used, e.g. ``[traj_cnn]``. Each message's publisher GID
-  (taken with :class:`~hand_driver.sender_subscription.SenderSubscription`, as rclpy
-  drops it) is mapped to its node by the graph, read again when the GID is new; a
-  trajectory from any other node, or from one not in the graph yet, is refused: the
-  target, the source's liveness and the hand stay as they were, ``trajectories_refused``
-  counts it and a warning (at most one a second) names the sender. Node names are
-  self-declared, so this prevents accidents on a shared domain, not attacks (SROS2 is
-  for those; see the README);
-- with names, the source of the lost-source rule is the accepted publishers only: it
-  has left the graph when none of them is in it, and since a liveliness event does not
-  say whose lease it is, a missed lease of any trajectory publisher counts as the
-  source lost (the safe side) and only a regain with no lease missing ends that; a
-  foreign publisher, alive or talking, never keeps the hand from relaxing.
-
-Also publishes ``/hand/controller_state`` (hand_msgs/FingerControllerState: trajectory,
-setpoint, measurement, error, output per finger) for tuning, and status on
-``/diagnostics``.
-
-Parameters: every one is declared with its range or choices (``ros2 param describe``);
-a bad start value is one FATAL line and exit status 2. Gains, limits, the setpoint
-profile, the timeouts, ``accept_from`` and the emulated faults are live: a run-time set
-is validated as a whole configuration (the same ``validate_settings`` as at start) and
-then applied bumplessly, or refused with the reason; everything else is read-only.
+measured positions and applies the commands: backend ``sim`` publishes
+``/hand/motor_command`` and reads hand_sim's ``/hand/joint_states``; backend ``i2c``
+writes the DACs and reads the ADCs of ``board_file`` (or hand_sim's emulated boards,
+``i2c_bus: emulated``) and itself publishes ``/hand/joint_states``. It also publishes
+``/hand/controller_state`` for tuning and status on ``/diagnostics``.
 
 Threads: the control loop runs in its own thread on absolute deadlines; the executor
 serves the inputs, parameters and diagnostics, so neither delays the other.
-
-QoS: trajectory data comes from a RELIABLE KEEP_LAST 10 subscription that every
-publisher matches (``ros2 topic pub`` included), the one that reports each message's
-publisher; a second, best-effort subscription requests a 1 s liveliness lease only to
-watch the publishers that offer one (traj_cnn), so a SIGKILLed traj_cnn is still
-noticed within about a second. A lease-less publisher
-logs once that this watcher requests an incompatible QoS: its data still arrives.
-Motor command and joint states RELIABLE with small depth (only the newest sample
-matters to a control loop; standard tools subscribe reliable).
+The safety rules are in :class:`HandDriverNode` and docs/safety.md; parameters and QoS
+in docs/parameters.md#hand_driver.
 """
 
 from __future__ import annotations
@@ -258,7 +204,58 @@ def control_settings(cfg: dict[str, Any]) -> tuple[list[tuple[float, float]],
 
 
 class HandDriverNode(Node):
-    """Five PIDs between the trajectory and the hand's actuators."""
+    """Five PIDs between the trajectory and the hand's actuators.
+
+    Backends: ``sim`` publishes ``/hand/motor_command`` (std_msgs/Float32MultiArray, five
+    commands in [-1, 1]) and reads ``/hand/joint_states`` from hand_sim; ``i2c`` writes
+    the AD5696R DACs and reads the ADS1115 ADCs of the board file over ``/dev/i2c-N``
+    with smbus2, or over hand_sim's emulated boards. ``/hand/controller_state``
+    (hand_msgs/FingerControllerState) carries trajectory, setpoint, measurement, error
+    and output per finger.
+
+    Safety (the watchdog rules):
+
+    - a trajectory that is not five finite values in [0, 1] is rejected with a log line
+      and counted; the previous command stays;
+    - no fresh position measurement for ``measurement_timeout_s`` (default 0.2 s), or a
+      failing I2C bus after its bounded retries -> the actuators get the relax command
+      (0: motors off, the hand opens), the PIDs are reset, and ``/diagnostics`` says why;
+      I2C keeps being retried every cycle and control resumes bumplessly when it answers;
+    - the trajectory source (traj_cnn) disappearing (its publisher leaves the graph or
+      misses its 1 s liveliness lease, e.g. killed) makes the hand hold its gesture for
+      ``source_lost_hold_s`` (default 2 s) and then relax, until a new trajectory arrives;
+    - every command is checked finite and clamped to [-1, 1] before it is written.
+
+    Who may move the hand (DDS here is unauthenticated: any process on the domain can
+    publish ``/hand/trajectory``):
+
+    - every publisher on ``/hand/trajectory`` is logged once when it appears (node name
+      and namespace from the graph, and whether ``accept_from`` accepts it) and when it
+      goes; ``/diagnostics`` carries how many there are now and their nodes
+      (``trajectory_publishers``, ``trajectory_publisher_nodes``) and the counters
+      ``trajectory_publishers_appeared`` / ``_gone``. The graph is read every 0.5 s;
+    - ``accept_from`` (default ``['*']``: anyone, so a manual ``topic pub`` works) names
+      the nodes whose trajectories are used, e.g. ``[traj_cnn]``. Each message's
+      publisher GID (taken with
+      :class:`~hand_driver.sender_subscription.SenderSubscription`, as rclpy drops it) is
+      mapped to its node by the graph, read again when the GID is new; a trajectory from
+      any other node, or from one not in the graph yet, is refused: the target, the
+      source's liveness and the hand stay as they were, ``trajectories_refused`` counts
+      it and a warning (at most one a second) names the sender. Node names are
+      self-declared, so this prevents accidents on a shared domain, not attacks (SROS2
+      is for those; see docs/safety.md);
+    - with names, the source of the lost-source rule is the accepted publishers only: it
+      has left the graph when none of them is in it, and since a liveliness event does
+      not say whose lease it is, a missed lease of any trajectory publisher counts as the
+      source lost (the safe side) and only a regain with no lease missing ends that; a
+      foreign publisher, alive or talking, never keeps the hand from relaxing.
+
+    Parameters: every one is declared with its range or choices; a bad start value is one
+    FATAL line and exit status 2. Gains, limits, the setpoint profile, the timeouts,
+    ``accept_from`` and the emulated faults are live: a run-time set is validated as a
+    whole configuration (the same ``validate_settings`` as at start) and then applied
+    bumplessly, or refused with the reason; everything else is read-only.
+    """
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__("hand_driver", **kwargs)

@@ -1,50 +1,17 @@
 """Discrete PID per finger: the low-level controller of the paper's Fig. 3.
 
-The control law, evaluated once per loop iteration with that iteration's measured period
-``dt_s`` (a real loop jitters, so a fixed nominal period would mis-scale I and D)::
-
-    e  = r - y
-    P  = p * e
-    D  = filtered  -d * dy/dt          (derivative on measurement: no kick on setpoint steps)
-    FF = ff * r + feedforward          (static setpoint feed-forward plus a per-call term)
-    v  = P + I + D + FF                (unsaturated output)
-    u  = clip(v, output_min, output_max)
-
-and then the integrator is advanced with the current error (forward Euler):
-``I += i * e * dt_s``, subject to the chosen anti-windup:
-
-- ``clamping`` (conditional integration): no integration while the output is saturated
-  and the error would push it further into saturation.
-- ``back_calculation``: ``I += dt_s * i * e + min(dt_s / tracking_tau_s, 1) * (u - v)``;
-  the integrator is pulled back at rate ``1 / tracking_tau_s`` while saturated (Astrom & Hagglund's
-  tracking anti-windup; the default ``tracking_tau_s`` is ``sqrt(Ti * Td)``, or ``Ti`` for
-  a PI controller, with ``Ti = p / i`` and ``Td = d / p``).
-- ``none``: plain integration, kept for comparison (the tests show why not to use it).
-
-The derivative filter is first order with time constant ``d_filter_tau_s``, discretised
-with the backward difference, which is stable for any ``dt_s``::
-
-    D_k = tau_f / (tau_f + dt) * D_{k-1} - d / (tau_f + dt) * (y_k - y_{k-1})
+Evaluated once per loop iteration with that iteration's measured period ``dt_s`` (a real
+loop jitters, so a fixed nominal period would mis-scale I and D): derivative on
+measurement through a first-order filter, forward-Euler integration with a choice of
+anti-windup (``back_calculation``, ``clamping``, ``none``), output saturation. The law
+and its discretisation are in :class:`Pid`.
 
 Units: positions and setpoints are normalised to [0, 1], outputs to the actuator range
 [-1, 1], so ``p`` is dimensionless, ``i`` is 1/s and ``d`` is s.
 
-Default gains (``DEFAULT_GAINS``) and what they are tuned for: the default finger of
-``hand_sim.plant`` (``tau = 0.497 s``, gain 1.25) sampled at 100 Hz. PI with the integral
-time ``Ti = p / i`` equal to the plant time constant cancels the plant pole, leaving a
-first-order closed loop with time constant ``tau / (p * gain) = 0.13 s`` for steps small
-enough not to saturate: they settle within 2 % in about ``4 * 0.13 = 0.53`` s, without
-overshoot. Large steps saturate the actuator; back-calculation (the default) then keeps
-the integrator tracking, so every step inside [0, 1], full range included, settles
-within 2 % of its size in under 1.0 s with overshoot under 5 %
-(``test/test_closed_loop.py`` pins both, through the emulated I2C boards too;
-``python src/hand_driver/test/test_closed_loop.py`` prints these figures and the two
-below: 0.83 s for 0 -> 1, 0.49 s for 0.4 -> 0.5, no overshoot). Clamping limits
-overshoot as well but, with the cancelled plant pole, leaves a slow tail (1.6 s to
-settle after 0 -> 1), so it is not the default. ``d = 0``: a first-order plant gains
-nothing from derivative action, and the sensor noise would go straight to the motor.
-``ff = 0``: on top of an integrator tuned this way a static feed-forward of
-``1 / gain`` counts the plant gain twice and overshoots (10.7 % on the 0.4 -> 0.5 step).
+``DEFAULT_GAINS`` is a PI whose integral time ``Ti = p / i`` equals the time constant of
+``hand_sim.plant``'s default finger, sampled at 100 Hz, with back-calculation
+anti-windup; why, and what it settles in: docs/hand.md#the-default-gains.
 """
 
 from __future__ import annotations
@@ -83,7 +50,7 @@ def _finite(name: str, value: float) -> float:
 
 @dataclass(frozen=True)
 class PidGains:
-    """Gains and limits of one finger's PID (see the module docstring for the law)."""
+    """Gains and limits of one finger's PID (see :class:`Pid` for the law)."""
 
     p: float
     i: float = 0.0
@@ -143,7 +110,7 @@ class PidGains:
 
 
 DEFAULT_GAINS = PidGains(p=3.0, i=3.0 / 0.497, d=0.0, antiwindup=AntiWindup.BACK_CALCULATION)
-"""PI tuned for ``hand_sim.plant``'s default finger (see the module docstring)."""
+"""PI tuned for ``hand_sim.plant``'s default finger (see docs/hand.md#the-default-gains)."""
 
 
 @dataclass(frozen=True)
@@ -162,7 +129,34 @@ class PidState:
 
 
 class Pid:
-    """One finger's controller. Call ``update`` once per loop iteration."""
+    """One finger's controller. Call ``update`` once per loop iteration.
+
+    The control law, evaluated with the iteration's measured period ``dt_s``::
+
+        e  = r - y
+        P  = p * e
+        D  = filtered  -d * dy/dt          (derivative on measurement: no kick on setpoint steps)
+        FF = ff * r + feedforward          (static setpoint feed-forward plus a per-call term)
+        v  = P + I + D + FF                (unsaturated output)
+        u  = clip(v, output_min, output_max)
+
+    and then the integrator is advanced with the current error (forward Euler):
+    ``I += i * e * dt_s``, subject to the chosen anti-windup:
+
+    - ``clamping`` (conditional integration): no integration while the output is
+      saturated and the error would push it further into saturation.
+    - ``back_calculation``: ``I += dt_s * i * e + min(dt_s / tracking_tau_s, 1) * (u - v)``;
+      the integrator is pulled back at rate ``1 / tracking_tau_s`` while saturated (Astrom
+      & Hagglund's tracking anti-windup; the default ``tracking_tau_s`` is
+      ``sqrt(Ti * Td)``, or ``Ti`` for a PI controller, with ``Ti = p / i`` and
+      ``Td = d / p``).
+    - ``none``: plain integration, kept for comparison (the tests show why not to use it).
+
+    The derivative filter is first order with time constant ``d_filter_tau_s``,
+    discretised with the backward difference, which is stable for any ``dt_s``::
+
+        D_k = tau_f / (tau_f + dt) * D_{k-1} - d / (tau_f + dt) * (y_k - y_{k-1})
+    """
 
     def __init__(self, gains: PidGains) -> None:
         self.gains = gains

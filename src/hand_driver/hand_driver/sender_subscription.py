@@ -10,12 +10,8 @@ info. The CDR bytes become the message with ``rclpy.serialization``.
 
 The publisher GID is the same 16 bytes that ``Node.get_publishers_info_by_topic`` gives
 as ``endpoint_gid`` (Fast DDS, Cyclone DDS: the writer's GUID), so a caller maps a
-message to the node that published it by the graph.
-
-The ctypes structures are Jazzy's (``RMW_GID_STORAGE_SIZE`` 16). As a check of that
-layout every take compares the GID's ``implementation_identifier`` pointer with
-``rmw_get_implementation_identifier()``: on a mismatch the sender is reported unknown
-(``None``) instead of read from the wrong bytes.
+message to the node that published it by the graph. How the ctypes layout is checked:
+see :meth:`_Rcl.take`.
 """
 
 from __future__ import annotations
@@ -105,7 +101,13 @@ class _Rcl:
         return cls._instance
 
     def take(self, subscription_pointer: int) -> tuple[bytes, bytes | None] | None:
-        """One message as (CDR bytes, publisher GID or None), or None when none waits."""
+        """One message as (CDR bytes, publisher GID or None), or None when none waits.
+
+        The ctypes structures are Jazzy's (``RMW_GID_STORAGE_SIZE`` 16). As a check of
+        that layout every take compares the GID's ``implementation_identifier`` pointer
+        with ``rmw_get_implementation_identifier()``: on a mismatch the sender is reported
+        unknown (``None``) instead of read from the wrong bytes.
+        """
         allocator = self.rcutils.rcutils_get_default_allocator()
         message = _SerializedMessage()
         if self.rcutils.rcutils_uint8_array_init(ctypes.byref(message), 0,

@@ -3,18 +3,10 @@
 The speech model emits a new five-finger target whenever it recognises a word, so the
 setpoint is a staircase; the paper's low-level controller smooths it. Feeding a raw
 stair to the PID saturates the actuator and jerks the finger. ``SetpointProfile`` turns
-each jump into a motion limited in velocity and, optionally, acceleration:
-
-- ``max_acceleration_per_s2 = None``: a plain rate limiter (constant-speed ramps).
-- otherwise: a trapezoidal velocity profile computed online, so a target that changes
-  mid-motion is followed without restarting. Each update picks the velocity that could
-  still stop at the target under the acceleration limit (``sqrt(2 a |e|)`` in continuous
-  time; its exact discrete counterpart here), capped by ``v_max`` and by ``|e| / dt``,
-  and moves the current velocity towards it by at most ``a * dt``. The ``|e| / dt`` cap
-  lands exactly on the target instead of orbiting it. The profile never passes the
-  target: an update that would cross it stops on it. So the deceleration may exceed the
-  limit on the one step that arrives (by less than ``a`` on a plain approach; more when
-  the target jumps back towards a fast-moving setpoint) rather than overshoot.
+each jump into a motion limited in velocity and, optionally, acceleration: a plain rate
+limiter when ``max_acceleration_per_s2`` is None, else a trapezoidal velocity profile
+computed online, so a target that changes mid-motion is followed without restarting
+(how, and why it never passes the target: :class:`SetpointProfile`).
 
 Units are those of the trajectory: position in [0, 1], velocity in 1/s.
 Defaults (``DEFAULT_PROFILE_LIMITS``): 1.25 /s and 8 /s^2 move the whole range in
@@ -66,7 +58,17 @@ DEFAULT_PROFILE_LIMITS = ProfileLimits()
 
 
 class SetpointProfile:
-    """Online velocity/acceleration-limited follower of one finger's target."""
+    """Online velocity/acceleration-limited follower of one finger's target.
+
+    With an acceleration limit, each update picks the velocity that could still stop at
+    the target under the acceleration limit (``sqrt(2 a |e|)`` in continuous time; its
+    exact discrete counterpart here), capped by ``v_max`` and by ``|e| / dt``, and moves
+    the current velocity towards it by at most ``a * dt``. The ``|e| / dt`` cap lands
+    exactly on the target instead of orbiting it. The profile never passes the target:
+    an update that would cross it stops on it. So the deceleration may exceed the limit
+    on the one step that arrives (by less than ``a`` on a plain approach; more when the
+    target jumps back towards a fast-moving setpoint) rather than overshoot.
+    """
 
     def __init__(self, limits: ProfileLimits = DEFAULT_PROFILE_LIMITS, position: float = 0.0):
         self.limits = limits
