@@ -3,42 +3,16 @@ models of the chips hand_driver supports, wired to a ``FirstOrderHand``.
 
 So hand_driver's ``i2c`` backend runs end to end without hardware: its drivers write the
 same bytes they would write to the real boards, and read back what the real chips would
-answer for the simulated finger positions.
-
-Chips (register maps as in their datasheets; see ``hand_driver.ads1115`` and
-``hand_driver.ad5696r`` for the frames):
-
-- ``EmulatedAd5696r``: AD5696R quad 16-bit DAC. Input and DAC registers per channel,
-  commands 0x0..0x7 (write input, update, write-and-update, power-down, LDAC mask,
-  software reset, internal reference), readback of input registers with auto-increment
-  (wrapping from D to A), RSTSEL (power-on / reset code zero or mid-scale), the LDAC pin
-  held high (command 0x1 does not reach the output unless ``ldac_pin_low``). Reserved
-  commands 0x8..0xF are ignored. Output ``Vref * gain * code / 65536``; a powered-down
-  channel outputs 0 V, and with the internal reference off the output is built from
-  ``external_vref_v`` (0 V unless given).
-- ``EmulatedAds1115``: ADS1115 16-bit ADC. Pointer, Conversion, Config (reset 0x8583),
-  Lo/Hi thresholds; single-shot conversions that sample the input when started and
-  complete after ``busy_polls`` reads of Config with OS = 0 (deterministic, instead of a
-  wall-clock conversion time; OS = 1 written mid-conversion is ignored, as on the chip);
-  continuous mode samples on each Conversion read; all
-  MUX (single-ended and differential) and PGA settings. The comparator and ALERT/RDY
-  pin are not modelled. Reads of more than two bytes return 0xFF after the register
-  (the chip stops driving SDA; assumed).
-
-``EmulatedSMBus`` offers exactly the transfers the drivers use (``write_i2c_block_data``,
-``read_i2c_block_data``) plus ``close()`` and the context manager, and keeps a log of
-every transfer (``transfers``) so tests can compare the bytes with the datasheet frames.
+answer for the simulated finger positions. ``EmulatedAd5696r`` and ``EmulatedAds1115``
+model the chips (register maps as in their datasheets; see ``hand_driver.ads1115`` and
+``hand_driver.ad5696r`` for the frames; what each models is in its class docstring).
+``EmulatedSMBus`` offers the transfers the drivers use, logs them for the tests and
+injects bus faults; ``EmulatedHandRig`` wires the chips to the plant.
 
 Time: nothing here reads a clock. ``EmulatedHandRig.advance(dt_s)`` holds the DAC
 outputs for ``dt_s`` and steps the plant, so closed-loop tests are deterministic; a node
 that wants real time calls ``advance`` with the measured period of its timer.
-
-Faults: ``EmulatedSMBus.inject_nack(address)`` answers transfers to that address with
-``OSError(errno.EREMOTEIO)`` (121, what smbus2 raises on a NACK);
-``inject_timeout(address=None)`` raises ``OSError(errno.ETIMEDOUT)`` (110; the whole bus
-when ``address`` is None); both for ``transfers`` transfers or until ``clear_faults()``.
-``EmulatedAds1115.stick_conversion(code)`` freezes the Conversion register (a stuck
-converter) and ``stall_conversions()`` keeps OS at 0 (a conversion that never ends).
+See docs/hand.md.
 """
 
 from __future__ import annotations
@@ -98,7 +72,19 @@ class _Fault:
 
 
 class EmulatedSMBus:
-    """Stands in for ``smbus2.SMBus(bus_number)`` with emulated chips attached."""
+    """Stands in for ``smbus2.SMBus(bus_number)`` with emulated chips attached.
+
+    Offers exactly the transfers the drivers use (``write_i2c_block_data``,
+    ``read_i2c_block_data``) plus ``close()`` and the context manager, and keeps a log of
+    every transfer (``transfers``) so tests can compare the bytes with the datasheet
+    frames.
+
+    Faults: ``inject_nack(address)`` answers transfers to that address with
+    ``OSError(errno.EREMOTEIO)`` (121, what smbus2 raises on a NACK);
+    ``inject_timeout(address=None)`` raises ``OSError(errno.ETIMEDOUT)`` (110; the whole
+    bus when ``address`` is None); both for ``transfers`` transfers or until
+    ``clear_faults()``.
+    """
 
     def __init__(self, bus_number: int = 1) -> None:
         self.bus_number = bus_number
@@ -206,7 +192,17 @@ _AD5696R_INTERNAL_VREF_V = 2.5
 
 
 class EmulatedAd5696r:
-    """AD5696R quad 16-bit DAC (see the module docstring for what is modelled)."""
+    """AD5696R quad 16-bit DAC.
+
+    Input and DAC registers per channel, commands 0x0..0x7 (write input, update,
+    write-and-update, power-down, LDAC mask, software reset, internal reference),
+    readback of input registers with auto-increment (wrapping from D to A), RSTSEL
+    (power-on / reset code zero or mid-scale), the LDAC pin held high (command 0x1 does
+    not reach the output unless ``ldac_pin_low``). Reserved commands 0x8..0xF are
+    ignored. Output ``Vref * gain * code / 65536``; a powered-down channel outputs 0 V,
+    and with the internal reference off the output is built from ``external_vref_v``
+    (0 V unless given).
+    """
 
     def __init__(
         self,
@@ -299,7 +295,19 @@ _ADS1115_MUX = {0: (0, 1), 1: (0, 3), 2: (1, 3), 3: (2, 3), 4: (0, None), 5: (1,
 
 
 class EmulatedAds1115:
-    """ADS1115 16-bit ADC (see the module docstring for what is modelled)."""
+    """ADS1115 16-bit ADC.
+
+    Pointer, Conversion, Config (reset 0x8583), Lo/Hi thresholds; single-shot
+    conversions that sample the input when started and complete after ``busy_polls``
+    reads of Config with OS = 0 (deterministic, instead of a wall-clock conversion time;
+    OS = 1 written mid-conversion is ignored, as on the chip); continuous mode samples on
+    each Conversion read; all MUX (single-ended and differential) and PGA settings. The
+    comparator and ALERT/RDY pin are not modelled. Reads of more than two bytes return
+    0xFF after the register (the chip stops driving SDA; assumed).
+
+    Faults: ``stick_conversion(code)`` freezes the Conversion register (a stuck
+    converter) and ``stall_conversions()`` keeps OS at 0 (a conversion that never ends).
+    """
 
     def __init__(
         self,

@@ -10,16 +10,8 @@ Safety behaviour mirrors a real driver board: a command older than
 ``command_timeout_s`` (the driver died or its link broke) decays the actuators to zero
 with time constant ``stale_decay_s``, so the hand relaxes instead of holding the last
 voltage. Malformed commands (not five finite numbers) are rejected, logged at a rate
-limit and counted; out-of-range values are clamped to [-1, 1] and counted.
-
-Parameters: ranges in every descriptor, a bad start value is one FATAL line and exit
-status 2; the command timeout and the stale decay are live, the plant is read-only
-(a different plant is a restart). No exception in a callback ends the node.
-
-QoS: both topics are RELIABLE, KEEP_LAST with a small depth, VOLATILE. On one machine
-reliability costs nothing, standard tools (robot_state_publisher, rviz, echo) subscribe
-reliable by default, and a control loop only ever wants the newest sample, so a deep
-history would only add latency.
+limit and counted; out-of-range values are clamped to [-1, 1] and counted. No exception
+in a callback ends the node. Parameters and QoS: docs/parameters.md#hand_sim.
 """
 
 from __future__ import annotations

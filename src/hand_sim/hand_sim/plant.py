@@ -9,21 +9,9 @@ mechanical stops. A command held at ``u`` drives the finger towards ``gain * u``
 Why this discretisation is exact: the input is held constant between calls (zero-order
 hold), so over a step ``h`` the solution is ``x(h) = x_inf + (x0 - x_inf) exp(-h / tau)``.
 That approach is monotone, so clamping the end point at the stops gives the same result
-as clamping the continuous trajectory. Dead time and friction keep this property: the
-delayed command is piecewise constant (each piece is integrated exactly), and the
-friction band only moves the asymptote (see ``FingerPlantParams.friction_band``).
-
-Default time constant and gain
-------------------------------
-Published full-closing times of commercial multi-articulating hands: i-limb Quantum
-0.8 s, Michelangelo 0.37 s, bebionic v3 0.5-1 s, Vincent Evolution 2 0.8 s (Front. Syst.
-Neurosci. 9:162, 2015, doi:10.3389/fnsys.2015.00162, Table 1 "Characteristics of the
-examined prosthetic hands"). We take ``DEFAULT_FULL_CLOSE_S = 0.8`` s. With ``gain``
-above 1 the full command pushes the finger onto its stop (a real actuator at full
-voltage does), and the time from open to closed at ``u = 1`` is
-``tau_s * ln(gain / (gain - 1))``. We choose ``gain = 1.25`` (25 % of the command range
-left above the closed position, so the controller can hold a closed finger against
-disturbances with ``u`` about 0.8), which gives ``tau_s = 0.8 / ln 5 = 0.497`` s.
+as clamping the continuous trajectory. Dead time and friction keep this property (see
+:class:`FirstOrderFinger`). The default time constant and gain come from published
+full-closing times of commercial hands: see docs/hand.md#the-simulated-finger.
 """
 
 from __future__ import annotations
@@ -40,10 +28,18 @@ from node_common.hand_graph import FINGER_NAMES
 from hand_sim.errors import HandSimError
 
 DEFAULT_FULL_CLOSE_S = 0.8
-"""Open-to-closed time at full command (i-limb Quantum, Vincent Evolution 2; see above)."""
+"""Open-to-closed time at full command (i-limb Quantum, Vincent Evolution 2).
+
+See docs/hand.md#the-simulated-finger for the published figures it is taken from.
+"""
 
 DEFAULT_GAIN = 1.25
-"""Static gain: position the finger would reach under a held command of 1 without a stop."""
+"""Static gain: position the finger would reach under a held command of 1 without a stop.
+
+Above 1, so full command pushes the finger onto its stop (a real actuator at full
+voltage does); 1.25 leaves 25 % of the command range above the closed position, so the
+controller can hold a closed finger against disturbances with ``u`` about 0.8.
+"""
 
 
 def tau_for_full_close(full_close_s: float, gain: float) -> float:
@@ -132,7 +128,12 @@ class _CommandSegment:
 
 @dataclass
 class FirstOrderFinger:
-    """One finger: ``step()`` advances the true position, ``measure()`` reads the sensor."""
+    """One finger: ``step()`` advances the true position, ``measure()`` reads the sensor.
+
+    Dead time and friction keep the step exact: the delayed command is piecewise constant
+    (each piece is integrated exactly), and the friction band only moves the asymptote
+    (see ``FingerPlantParams.friction_band``).
+    """
 
     params: FingerPlantParams = field(default_factory=FingerPlantParams)
     position: float = 0.0
