@@ -124,7 +124,7 @@ def _publish(client: FoxgloveClient, values) -> None:
     client.send_json({"op": "advertise", "channels": [{
         "id": 7, "topic": "/hand/trajectory", "encoding": "json",
         "schemaName": "std_msgs/msg/Float32MultiArray"}]})
-    client._send(0x2, b"\x01" + struct.pack("<I", 7) + json.dumps({"data": values}).encode())
+    client.send_frame(0x2, b"\x01" + struct.pack("<I", 7) + json.dumps({"data": values}).encode())
 
 
 def _view(tmp_path, name: str, *args: str) -> tuple[ManagedProcess, int]:
