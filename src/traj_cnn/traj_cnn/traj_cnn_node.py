@@ -3,59 +3,15 @@
 Subscribes ``/audio/chunks`` (hand_msgs/AudioChunk), keeps the last seconds in a ring
 buffer at 16 kHz and publishes ``/hand/trajectory`` (std_msgs/Float32MultiArray, five
 values in [0, 1], thumb..pinky; the layout's one dimension is labelled with the finger
-names so `echo` shows which is which).
+names so `echo` shows which is which). In ``mode`` ``utterance`` (default) one trajectory
+is published per detected utterance, which the hand holds until the next command (the
+paper's stair trajectory); in ``continuous`` a smoothed one every ``hop_ms``.
 
-Modes (parameter ``mode``):
-- ``utterance`` (default): the energy detector (:mod:`traj_cnn.runtime.utterance_detector`)
-  finds an utterance and waits for its end (or 1 s); the model reads it once and one
-  trajectory is published, which the hand holds until the next command (the paper's
-  stair trajectory). Silence and steady noise publish nothing.
-- ``continuous``: every ``hop_ms`` the newest audio goes through the model and a
-  smoothed trajectory (median or exponential) is published.
-
-With a pretrained-front-end model (feature ``speech_embedding``, the default model) the
-node computes the embedding map as audio arrives, one embedding per 80 ms
-(:class:`traj_cnn.runtime.speech_embedding.StreamingEmbedder`), so at a decision only the head
-runs; it reads the newest embeddings that end where the detector ended the utterance,
-exactly as training placed them (:mod:`traj_cnn.runtime.embedding_feature`). Older models
-(log-spectrogram / log-mel) read the second of audio centred on the utterance.
-
-Every output passes the safety rule of :mod:`traj_cnn.runtime.trajectory_decision` (nearest
-vocabulary gesture within ``max_distance``, else relaxed or nothing per
-``on_uncertain``). The debug topic ``/traj_cnn/utterance`` (hand_msgs/UtteranceEvent)
-tells, per decision, when speech started and ended, its level, inference time, latency,
-the raw output and the nearest word. ``/diagnostics`` carries counters of every rejected
-input and the latency percentiles.
-
-Stale audio never moves the hand: a chunk that arrives more than ``max_decision_age_s``
-later than the stream's usual delay (:mod:`traj_cnn.runtime.stream_lateness`: a backlog
-after this node or the link stalled) is skipped, counted and logged, and the stream
-restarts at the first fresh chunk; a decision that would be published later than that
-after the speech ended is dropped (event decision ``stale_dropped``, counted as
-``stale_decisions``). Both are judged against the usual delay, so a bag replayed with
-its original stamps is heard like live audio.
-
-Latency is measured per decision from the capture time of the last audio sample in the
-window (the chunk's header stamp plus its duration) to just after publishing. In
-utterance mode the window is centred on the word, so for a word longer than about half
-a second the window closes before the detector's end-of-speech hangover ends, and that
-wait is part of the figure (bench/results/soak.json); the node's own work is
-``inference_ms``.
-
-Parameters: every one has a range or choices in its descriptor; a bad start value is
-one FATAL line and exit status 2; the decision rule, the detector thresholds, the
-speaker threshold and the chunk limits are live (validated, then applied), the rest
-read-only. Input: chunks outside 8-192 kHz, or at a rate whose ratio to 16 kHz does not
-reduce to small factors (slow to resample), are rejected and counted once each; no
-exception in a callback ends the node (logged, counted as ``callback_errors``).
-
-QoS: audio is subscribed RELIABLE, KEEP_LAST 50 (5 s of 100 ms chunks), matching
-audio_capture, so a short stall loses nothing and a real loss shows as a seq gap. The
-trajectory is RELIABLE, KEEP_LAST 10, VOLATILE: a command must not be dropped, and a
-driver that restarts starts relaxed until the next command instead of replaying an old
-one. It offers AUTOMATIC liveliness with a 1 s lease, so hand_driver learns within a
-second that this node died (even by SIGKILL) and can apply its hold-then-relax rule, and
-a 1 s lifespan, so a command held back by a network outage is dropped, not replayed.
+Every output passes the safety rule of :mod:`traj_cnn.runtime.trajectory_decision`, and
+stale audio never moves the hand (``max_decision_age_s``). ``/traj_cnn/utterance``
+(hand_msgs/UtteranceEvent) tells each decision; ``/diagnostics`` counts every rejected
+input. How the node streams, decides and measures latency: :class:`TrajCnnNode`;
+safety rules: docs/safety.md; parameters and QoS: docs/parameters.md#traj_cnn.
 """
 
 from __future__ import annotations
@@ -224,7 +180,53 @@ def load_predictor(model_path: str, num_threads: int):
 
 
 class TrajCnnNode(Node):
-    """Turns the audio stream into trajectories, one per utterance or per hop."""
+    """Turns the audio stream into trajectories, one per utterance or per hop.
+
+    Modes (parameter ``mode``):
+
+    - ``utterance`` (default): the energy detector
+      (:mod:`traj_cnn.runtime.utterance_detector`) finds an utterance and waits for its
+      end (or 1 s); the model reads it once and one trajectory is published, which the
+      hand holds until the next command. Silence and steady noise publish nothing.
+    - ``continuous``: every ``hop_ms`` the newest audio goes through the model and a
+      smoothed trajectory (median or exponential) is published.
+
+    With a pretrained-front-end model (feature ``speech_embedding``, the default model)
+    the node computes the embedding map as audio arrives, one embedding per 80 ms
+    (:class:`traj_cnn.runtime.speech_embedding.StreamingEmbedder`), so at a decision only
+    the head runs; it reads the newest embeddings that end where the detector ended the
+    utterance, exactly as training placed them (:mod:`traj_cnn.runtime.embedding_feature`).
+    Log-spectrogram / log-mel models read the second of audio centred on the utterance.
+
+    Every output passes the safety rule of :mod:`traj_cnn.runtime.trajectory_decision`
+    (nearest vocabulary gesture within ``max_distance``, else relaxed or nothing per
+    ``on_uncertain``). ``/traj_cnn/utterance`` tells, per decision, when speech started
+    and ended, its level, inference time, latency, the raw output and the nearest word.
+    ``/diagnostics`` carries counters of every rejected input and the latency percentiles.
+
+    Stale audio never moves the hand: a chunk that arrives more than
+    ``max_decision_age_s`` later than the stream's usual delay
+    (:mod:`traj_cnn.runtime.stream_lateness`: a backlog after this node or the link
+    stalled) is skipped, counted and logged, and the stream restarts at the first fresh
+    chunk; a decision that would be published later than that after the speech ended is
+    dropped (event decision ``stale_dropped``, counted as ``stale_decisions``). Both are
+    judged against the usual delay, so a bag replayed with its original stamps is heard
+    like live audio.
+
+    Latency is measured per decision from the capture time of the last audio sample in
+    the window (the chunk's header stamp plus its duration) to just after publishing. In
+    utterance mode the window is centred on the word, so for a word longer than about
+    half a second the window closes before the detector's end-of-speech hangover ends,
+    and that wait is part of the figure (bench/results/soak.json); the node's own work is
+    ``inference_ms``.
+
+    Parameters: every one has a range or choices in its descriptor; a bad start value is
+    one FATAL line and exit status 2; the decision rule, the detector thresholds, the
+    speaker threshold and the chunk limits are live (validated, then applied), the rest
+    read-only. Input: chunks outside 8-192 kHz, or at a rate whose ratio to 16 kHz does
+    not reduce to small factors (slow to resample), are rejected and counted once each;
+    no exception in a callback ends the node (logged, counted as ``callback_errors``).
+    """
 
     def __init__(self, **kwargs) -> None:
         super().__init__("traj_cnn", **kwargs)

@@ -4,19 +4,14 @@
 what ``speech-hand record --words all`` writes) of any of the model's vocabulary words,
 two or more per word given. Each word given gets its class row retrained on the takes'
 codes, anchored to its old row, against the model's code replay; the rows of the words
-not given stay exactly as they were, so those words keep their behaviour. The user's
-takes of other words (``--others DIR``, same layout) join the replay as relaxed rows:
-the adapted rows learn this voice without learning to fire on its other words.
+not given stay exactly as they were. The user's takes of other words (``--others DIR``,
+same layout) join the replay as relaxed rows, so the adapted rows do not fire on them.
 
-Every take is checked as ``personalize`` checks it (empty, too quiet, clipped, no word,
-unlike the other takes of its word) and a refused one is named with its reason. The
-output records the adaptation (who, when, takes per word) in its metrics under
-``adaptations`` and the node logs it at start; the takes' codes join the replay written
-beside the output, so a later ``personalize`` (a new word) keeps the fit, and an adapted
-model can be adapted again. Needs a posterior-head model (the default since round two).
+Every take is checked as ``personalize`` checks it and a refused one is named with its
+reason. Needs a posterior-head model (the default).
 
 Exit status: 0 written, 1 when a word has too few good takes after the checks, 2 for a
-bad folder, model or setting (one line, nothing written).
+bad folder, model or setting (one line, nothing written). See docs/personalise.md.
 """
 
 from __future__ import annotations

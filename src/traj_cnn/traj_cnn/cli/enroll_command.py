@@ -7,13 +7,12 @@ one speaker's files) or from the microphone (--record N, prompting for each word
 writes the voice profile (speaker embedding, encoder version, threshold) to --out,
 by default ~/.config/speech_hand/voice_profile.json next to your configuration.
 
-Quality check: the mean of the clips' mutual scores (cosines) says how alike they are.
-Profiles whose clips are spread reject their own user far more often
-(docs/speaker_gate.md): below a mean of 0.75 the command warns, below 0.65 it writes
-nothing unless --accept-spread.
-A clip far below the others is named so you can re-record it. More clips help: the
-command prints the evaluated error rates for 3, 5 and 10 clips, and --add appends new
-clips (--record N or --from-folder) to the profile already at --out.
+Quality check: the mean of the clips' mutual scores (cosines) says how alike they are,
+and spread clips reject their own user far more often: below a mean of 0.75 the command
+warns, below 0.65 it writes nothing unless --accept-spread. A clip far below the others
+is named so you can re-record it. More clips help: it prints the evaluated error rates
+for 3, 5 and 10 clips, and --add appends new clips (--record N or --from-folder) to the
+profile already at --out. See docs/speaker_gate.md.
 """
 
 from __future__ import annotations

@@ -5,26 +5,13 @@ absolute finger error, per-word RMSE (`other` = words not in the vocabulary), ge
 accuracy (all fingers within 0.25), command accuracy (the same over the clips of words
 that move the hand), the false-activation rate (unknown words and silence with any
 finger above 0.5), the paper-weighted RMSE (comparable with the paper's 0.119), the
-clip count, and every figure for the all-zero output as baseline_*.
-
-How a clip is judged, twice. By its trajectory: right (gesture accuracy) when every
-finger of the raw output is within 0.25 of the target word's trajectory. By the node's
-decision, as the hand would act on it: the output goes through the node's safety rule
-(the same decide() the traj_cnn node calls, with the node's defaults): it is a command
-for the nearest vocabulary word when within --max-distance (default 0.4) of that word's
-trajectory, else the relaxed hand is published (--on-uncertain relax, the default) or
-nothing (ignore). A clip of a word that moves the hand is right when the decided word's
-gesture is the target's (decision accuracy, also per word); a clip of a relaxed-hand word
-("five", "off": any word whose trajectory is all zero) is right when the relaxed hand is
-published; publishing nothing is wrong for both. A clip of an unknown word or silence is a
-decision false activation when the published trajectory has a finger above 0.5. The
-JSON adds these as decision_* (and baseline_decision_*) beside the old keys, and
---per-clip adds each clip's decided word (or relaxed/ignored), published trajectory,
-nearest word and distance after the old columns.
+clip count, and every figure for the all-zero output as baseline_*. Each clip is also
+judged by the node's own decision rule (--max-distance, --on-uncertain, as the node's
+parameters): the decision_* figures; --per-clip writes each clip's row.
 
 The split defaults to `testing`, using the split percentages the model was trained
 with; use `--split all` for a folder of speakers the model never saw. Without --model
-the shipped default model is used.
+the shipped default model is used. See docs/model.md#how-speech-hand-eval-judges-a-clip.
 """
 
 from __future__ import annotations

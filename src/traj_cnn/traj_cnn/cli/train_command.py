@@ -4,22 +4,15 @@ Adam on the MSE between predicted and vocabulary trajectories; the epoch with th
 lowest validation figure is kept. Writes OUT/model.pt, OUT/history.csv (per-epoch
 train/validation RMSE), OUT/history.png and OUT/train_summary.json.
 
-Combine folders with repeated --data (e.g. a synthetic corpus and real recordings) and
-oversample one with --repeat (one value per --data, in order); --validate-on DIR picks
-the kept epoch on that folder's validation split alone (e.g. the real recordings).
-Fine-tune an existing model with --init CKPT (its feature, normalisation and
-architecture are kept), optionally with --freeze-all-but-last and a new --vocabulary.
+Combine folders with repeated --data and oversample one with --repeat (one value per
+--data, in order); --validate-on DIR picks the kept epoch on that folder's validation
+split alone. Fine-tune with --init CKPT (feature, normalisation and architecture kept),
+optionally with --freeze-all-but-last and a new --vocabulary. --feature
+speech_embedding trains a head on the frozen pretrained front end.
 
 Example:
   speech-hand train --data ../shared/data/speech_commands_real --out runs/real --epochs 30
-
-With --feature speech_embedding the pretrained front end (Google speech_embedding from
-the openwakeword 0.4.0 wheel) is frozen, each clip's embedding map is cached, and a head
-(--head temporal_conv or table1) is trained on it (traj_cnn.training.embedding_training). Folders
-with synth_info.json are TTS corpora (always trained on); the others are real
-recordings, trained on their --real-splits, scored on their testing split, or split
-into --cv-folds speaker-grouped folds for cross-validation (OUT/cv_report.json);
---heldout DIR folders are only scored.
+See docs/model.md#training-your-own.
 """
 
 from __future__ import annotations

@@ -8,15 +8,9 @@ recordings in this layout read the same way.
 
 Splits: when the folder has a list file, the files it names are in that split and the
 rest are training (the full v0.01/v0.02 releases ship both lists). Otherwise a hash of
-the speaker part of the name picks the split (``which_split``), so it is deterministic,
-stable when files are added, and no speaker is ever in two splits. A file name without
-``_nohash_`` is its own speaker.
-
-The hash is the release's ``which_set`` rule with a salt added to the speaker id. The
-unsalted rule would reproduce the official split, but a subset drawn from one official
-split (as ``../shared/data/speech_commands_real`` is: 2,060 of its 2,307 clips fall in
-the official 10 % testing band) would then land almost wholly in one split; salting
-makes the percentages hold for any folder.
+the speaker part of the name picks the split (:func:`which_split`), so it is
+deterministic, stable when files are added, and no speaker is ever in two splits. A file
+name without ``_nohash_`` is its own speaker.
 """
 
 from __future__ import annotations
@@ -70,7 +64,14 @@ def speaker_of(file_name: str) -> str:
 
 def which_split(file_name: str, validation_percent: float = 10.0,
                 testing_percent: float = 10.0) -> str:
-    """The split of a file without list files, from a salted hash of its speaker."""
+    """The split of a file without list files, from a salted hash of its speaker.
+
+    The hash is the release's ``which_set`` rule with a salt added to the speaker id. The
+    unsalted rule would reproduce the official split, but a subset drawn from one official
+    split (as ``../shared/data/speech_commands_real`` is: 2,060 of its 2,307 clips fall in
+    the official 10 % testing band) would then land almost wholly in one split; salting
+    makes the percentages hold for any folder.
+    """
     digest = hashlib.sha1((_SPLIT_SALT + speaker_of(file_name)).encode("utf-8")).hexdigest()
     percentage = (int(digest, 16) % (_MAX_NUM_WAVS_PER_CLASS + 1)) * (
         100.0 / _MAX_NUM_WAVS_PER_CLASS)

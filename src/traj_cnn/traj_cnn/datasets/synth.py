@@ -9,29 +9,9 @@ moves formants and pitch together), onset inside the window, microphone band lim
 reverb from a synthetic impulse response, additive noise at a random SNR (white, pink, brown,
 or segments of real background recordings) and level.
 
-Layout (the Speech Commands one, so its speaker-disjoint split applies):
-``<out>/<word>/<speaker_id>_nohash_<n>.wav``, 16 kHz mono int16, exactly 16000 samples.
-A speaker is engine + voice + variant (``espeak-en-us-f3``, ``flite-slt-t2``); its id is the
-first 8 hex digits of the SHA-1 of that name, so it is stable across runs, seeds and machines.
-Noise-only clips live in ``<out>/_silence_/`` (speaker ``noise-<kind>-g<k>``: groups of five
-clips, so a split spreads them). The trainer must treat ``_silence_`` as a non-vocabulary
-folder (target: relaxed hand), not skip it as Speech Commands loaders skip
-``_background_noise_``.
-
-Beside the clips: ``synth_manifest.csv`` (one row per clip with every generation parameter),
-``synth_speakers.csv`` (speaker id -> name, engine, voice, variant, voice family) and
-``synth_info.json`` (the configuration, engine versions and counts).
-
-Determinism: each clip draws its parameters from its own generator, seeded from the run seed
-and the clip's path, and the TTS engines are deterministic, so the same seed gives
-byte-identical files whatever the number of worker processes.
-
-Honesty notes recorded per clip: a word longer than the 1 s window after warping is sped up
-by resampling (``fit=speedup``, factor recorded) and, past a 1.35x limit, cropped at the end
-with a short fade (``fit=speedup+crop``, cropped milliseconds recorded). Several synthetic
-"speakers" share one recorded human voice (flite's and festival's kal and slt, and the
-derived timbres ``t1..`` of every flite/festival voice): the ``voice_family`` column names the
-human behind each, for an evaluation that must hold out voices rather than speakers.
+The layout, the files beside the clips and why a run is deterministic:
+:func:`synthesize_corpus`. What each clip records of how it was made (a sped-up or cropped
+word, the human voice behind a synthetic speaker): docs/model.md#the-synthetic-corpus.
 """
 
 from __future__ import annotations
@@ -947,7 +927,25 @@ def _config_dict(config: SynthConfig) -> dict[str, object]:
 
 def synthesize_corpus(config: SynthConfig, jobs: int = 1, overwrite: bool = False,
                       progress: bool = False) -> CorpusSummary:
-    """Make the whole corpus under config.out_dir; see the module docstring for the layout."""
+    """Make the whole corpus under config.out_dir.
+
+    Layout (the Speech Commands one, so its speaker-disjoint split applies):
+    ``<out>/<word>/<speaker_id>_nohash_<n>.wav``, 16 kHz mono int16, exactly 16000
+    samples. A speaker is engine + voice + variant (``espeak-en-us-f3``, ``flite-slt-t2``);
+    its id is the first 8 hex digits of the SHA-1 of that name, so it is stable across
+    runs, seeds and machines. Noise-only clips live in ``<out>/_silence_/`` (speaker
+    ``noise-<kind>-g<k>``: groups of five clips, so a split spreads them). The trainer
+    must treat ``_silence_`` as a non-vocabulary folder (target: relaxed hand), not skip
+    it as Speech Commands loaders skip ``_background_noise_``.
+
+    Beside the clips: ``synth_manifest.csv`` (one row per clip with every generation
+    parameter), ``synth_speakers.csv`` (speaker id -> name, engine, voice, variant, voice
+    family) and ``synth_info.json`` (the configuration, engine versions and counts).
+
+    Determinism: each clip draws its parameters from its own generator, seeded from the
+    run seed and the clip's path, and the TTS engines are deterministic, so the same seed
+    gives byte-identical files whatever the number of worker processes.
+    """
     from tqdm import tqdm
 
     if jobs < 1:
