@@ -1,6 +1,6 @@
 """`speech-hand bag record|info|play` against live nodes, read back by a second library.
 
-The bag is written with ``rosbags`` (rosbag2 + MCAP); the independent check reads the
+The bag is written with ``mcap`` (rosbag2 + MCAP); the independent check reads the
 .mcap file with ``mcap_ros2`` (Foxglove's reader, its own CDR decoder and schema parser)
 and compares what it decodes with what rclpy deserializes.
 """
