@@ -136,7 +136,7 @@ def test_record_info_play_gives_back_the_same_messages(tmp_path):
 
 
 def test_a_recorded_bag_reads_back_with_mcap_ros2_and_its_metadata_is_rosbag2(tmp_path):
-    """The second, independent reader: mcap_ros2 decodes what rosbags wrote."""
+    """The second, independent reader: mcap_ros2 decodes what the recorder wrote."""
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
     from sensor_msgs.msg import JointState
