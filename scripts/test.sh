@@ -19,11 +19,12 @@ echo "[test] ROS_DOMAIN_ID=$ROS_DOMAIN_ID"
 
 rm -rf build/*/pytest.xml build/*/test_results
 # Sequential: the graph tests start several nodes and time real-time behaviour on 2 cores.
+# --durations: each package's slowest tests in the log, where the suite's time goes.
 colcon test --base-paths msg_defs src tests --executor sequential \
-    --event-handlers console_direct+ --pytest-args -p no:cacheprovider -ra "$@"
+    --event-handlers console_direct+ --pytest-args -p no:cacheprovider -ra --durations=15 "$@"
 # bench/ and experiments/ are not colcon packages: their tests (the peers, the scripts'
 # refusals and tables, 2-3 min) run here; the JUnit file joins colcon's in the gate below.
-python -m pytest bench experiments -p no:cacheprovider -ra \
+python -m pytest bench experiments -p no:cacheprovider -ra --durations=10 \
     --junitxml=build/bench_experiments/pytest.xml || true
 echo "[test] colcon test-result --verbose"
 colcon test-result --verbose --test-result-base build
