@@ -71,11 +71,12 @@ ROOT = pathlib.Path(__file__).resolve().parents[2]
 RESULTS = ROOT / "experiments" / "personalize" / "results"
 GATE_SPLITS = 5  # speaker groups for the word gate's cross-fitted threshold
 CHOICE_RECALLS = (0.9, 1.0)  # stage 14: the gate where its take recall reaches this
-# PersonalizeConfig fields a flag may set (None: the config's default)
-TUNED = ("relaxed_weight", "hard_negatives", "ensemble", "additive", "synthetic_share",
-         "bag_takes", "take_masking", "mask_replay", "take_mixup", "take_shift",
-         "take_shift_scale", "take_shift_nearest", "take_extrapolate",
-         "shift_replay", "loss")
+# PersonalizeConfig fields a flag may set (None: the config's default). The levers that
+# lost (--anchor-weight, --silence-weight, --additive, --synthetic-share, --mask-replay,
+# --take-mixup, --take-shift-nearest, --take-extrapolate, --shift-replay, --loss bce) left
+# the product's config in issue 37: run them from commit 84f16a5 (see ../README.md).
+TUNED = ("relaxed_weight", "hard_negatives", "ensemble", "bag_takes", "take_masking",
+         "take_shift", "take_shift_scale")
 
 
 def _counts(report: dict, vocabulary: Vocabulary) -> dict[str, int]:
@@ -294,18 +295,14 @@ def main() -> int:
     parser.add_argument("--train", default="auto")
     parser.add_argument("--learning-rate", type=float, default=None,
                         help="default: the shipped one for --train (PersonalizeConfig)")
-    parser.add_argument("--anchor-weight", type=float, default=0.0)
     parser.add_argument("--distill", type=float, default=0.0)
     parser.add_argument("--take-share", type=float, default=0.2)
     parser.add_argument("--other-share", type=float, default=0.45)
-    parser.add_argument("--silence-weight", type=float, default=0.0)
     parser.add_argument("--expand-channels", type=int, default=32)
     parser.add_argument("--relaxed-weight", type=float, default=None,
                         help="default: PersonalizeConfig's")
     parser.add_argument("--hard-negatives", type=float, default=None,
                         help="default: PersonalizeConfig's")
-    parser.add_argument("--additive", action="store_true", default=None,
-                        help="keep the new output columns >= 0")
     parser.add_argument("--take-speed", type=float, nargs=2, metavar=("MIN", "MAX"),
                         help="speed range of the takes' augmented placements (default: the "
                              "training placements' 0.9-1.1), e.g. 0.8 1.25 to stand in for "
@@ -331,27 +328,14 @@ def main() -> int:
                         help="a TTS corpus (speech-hand synth) with clips of the new word, "
                              "added as synthetic takes")
     parser.add_argument("--synth-takes-count", type=int, default=100)
-    parser.add_argument("--synthetic-share", type=float, default=None,
-                        help="default: PersonalizeConfig's")
-    parser.add_argument("--mask-replay", action="store_true", default=None,
-                        help="with --take-masking: mask the replay rows the same way")
-    parser.add_argument("--shift-replay", action="store_true", default=None,
-                        help="with --take-shift: shift the relaxed replay rows the same way")
     # feature-space changes of the take rows; unset: PersonalizeConfig's default
     for flag, kind, what in (
             ("--take-masking", float, "share of take rows given feature-space masks"),
-            ("--take-mixup", float, "share of take rows mixed with another take of the word"),
             ("--take-shift", float, "share of take rows given a replay row's deviation from "
                                     "its word's mean"),
-            ("--take-shift-scale", float, "with --take-shift: scale of the deviations"),
-            ("--take-shift-nearest", int, "with --take-shift: only the N replay words "
-                                          "nearest the takes (0: every word)"),
-            ("--take-extrapolate", float, "share of take rows moved away from another take "
-                                          "of the word")):
+            ("--take-shift-scale", float, "with --take-shift: scale of the deviations")):
         parser.add_argument(flag, type=kind, default=None,
                             help=f"{what} (default: PersonalizeConfig's)")
-    parser.add_argument("--loss", choices=("mse", "bce"), default=None,
-                        help="default: PersonalizeConfig's")
     parser.add_argument("--bag-takes", type=float, default=None,
                         help="with --ensemble: share of the takes each member sees")
     parser.add_argument("--ensemble", type=int, default=None,
@@ -411,17 +395,14 @@ def main() -> int:
     if args.take_speed is not None and not 0 < args.take_speed[0] <= args.take_speed[1]:
         print("--take-speed MIN MAX needs 0 < MIN <= MAX", file=sys.stderr)
         return 2
-    if (args.take_shift_scale is not None or args.take_shift_nearest is not None) \
-            and not (args.take_shift or 0) > 0:
-        print("--take-shift-scale and --take-shift-nearest need --take-shift > 0",
-              file=sys.stderr)
+    if args.take_shift_scale is not None and not (args.take_shift or 0) > 0:
+        print("--take-shift-scale needs --take-shift > 0", file=sys.stderr)
         return 2
     tuning = {name: getattr(args, name) for name in TUNED if getattr(args, name) is not None}
     recipe = EnsembleConfig(steps=args.steps, train=args.train,
                                learning_rate=args.learning_rate,
-                               anchor_weight=args.anchor_weight, distill=args.distill,
+                               distill=args.distill,
                                take_share=args.take_share, other_share=args.other_share,
-                               silence_weight=args.silence_weight,
                                expand_channels=args.expand_channels, **tuning)
     base_vocabulary = load_vocabulary()
     try:
@@ -726,11 +707,11 @@ def main() -> int:
                                 *sys.argv[1:]]),
            "word": args.word, "trajectory": args.trajectory, "variants": args.variants,
            "steps": args.steps, "learning_rate": args.learning_rate,
-           "anchor_weight": args.anchor_weight, "train": args.train,
+           "train": args.train,
            "distill": args.distill, "expand_channels": args.expand_channels,
            **{name: getattr(recipe, name) for name in TUNED},
            "take_share": args.take_share,
-           "other_share": args.other_share, "silence_weight": args.silence_weight,
+           "other_share": args.other_share,
            "draws": args.draws, "nested": args.nested,
            "replay_placements": args.replay_placements,
            "replay_per_word": args.replay_per_word, "replay_relaxed": args.replay_relaxed,

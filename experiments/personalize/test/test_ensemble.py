@@ -52,13 +52,12 @@ def test_merged_widenings_answer_the_mean_of_their_logits():
         merge_expansions(base_head, [base_head])
 
 
-def test_an_ensemble_of_additive_widenings_keeps_its_new_columns_non_negative():
+def test_an_ensemble_of_widenings_keeps_the_base_head_and_adds_each_member():
     head, checkpoint, new, takes, replay, _ = _noise_base()
     model, summary = personalize_ensemble(
         checkpoint, new, takes, replay,
-        EnsembleConfig(steps=20, batch_size=16, ensemble=2, additive=True, bag_takes=0.5))
+        EnsembleConfig(steps=20, batch_size=16, ensemble=2, bag_takes=0.5))
     assert model.channels == 8 + 2 * 32 and summary["ensemble"] == 2
     assert summary["takes"] == {"yes": 6}
-    assert bool((model.output.weight[:, 8:] >= 0).all())
     assert torch.equal(model.output.weight[:, :8], head.output.weight)
     assert torch.equal(model.conv1.weight[:8], head.conv1.weight)

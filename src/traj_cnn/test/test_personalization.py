@@ -22,7 +22,6 @@ from traj_cnn.runtime.inference import TrajectoryPredictor
 from traj_cnn.runtime.normalisation import FeatureNormaliser
 from traj_cnn.runtime.vocabulary import Vocabulary
 from traj_cnn.training.personalization import (
-    EXTRAPOLATE_MAX,
     HARD_FRACTION,
     MASK_DIMS,
     MASK_FRAMES,
@@ -33,7 +32,6 @@ from traj_cnn.training.personalization import (
     expand_head,
     level_problem,
     mask_maps,
-    mix_takes,
     outlier_takes,
     personalize_head,
     replay_path_for,
@@ -160,18 +158,11 @@ def test_hard_negatives_put_their_share_on_the_relaxed_clips_answered_most():
 
 @pytest.mark.parametrize("field, value", [("relaxed_weight", 0.0), ("relaxed_weight", -1.0),
                                           ("hard_negatives", 1.0), ("hard_negatives", -0.1),
-                                          ("synthetic_share", 1.0),
-                                          ("synthetic_share", -0.1),
                                           ("take_masking", -0.1), ("take_masking", 1.5),
-                                          ("take_mixup", -0.1), ("take_mixup", 1.5),
-                                          ("take_extrapolate", -0.1),
-                                          ("take_extrapolate", 1.5),
                                           ("take_shift", -0.1), ("take_shift", 1.5),
                                           ("take_shift_scale", 0.0),
                                           ("take_shift_scale", 2.5),
-                                          ("take_shift_nearest", -1),
-                                          ("shift_replay", True),
-                                          ("loss", "l1")])
+                                          ])
 def test_bad_relaxed_weights_are_refused(field, value):
     with pytest.raises(TrajCnnError):
         PersonalizeConfig(**{field: value}).validate()
@@ -197,52 +188,6 @@ def test_take_masking_masks_the_chosen_share_of_rows_within_its_bounds():
     assert np.array_equal(mask_maps(maps, 0.0, np.random.default_rng(1)), maps)
 
 
-def test_take_mixup_mixes_the_chosen_share_of_rows_between_takes_of_the_word():
-    rng = np.random.default_rng(0)
-    maps = rng.normal(size=(4, 5, 96, 16)).astype(np.float32)  # (variants, takes, ...)
-    drawn = maps[rng.integers(0, 4, 300), rng.integers(0, 5, 300)]
-    mixed = mix_takes(maps, drawn, 0.5, np.random.default_rng(1))
-    assert mixed.shape == drawn.shape and not np.shares_memory(mixed, drawn)
-    changed = np.any(mixed != drawn, axis=(1, 2))
-    assert 0.4 < changed.mean() < 0.6
-    pool = maps.reshape(-1, 96, 16)
-    for row in np.flatnonzero(changed)[:20]:
-        # w * row + (1 - w) * some take: one of the pool solves it with w in [0, 1]
-        fits = []
-        for other in pool:
-            d = drawn[row] - other
-            w = float(np.sum((mixed[row] - other) * d) / max(np.sum(d * d), 1e-9))
-            fits.append((np.abs(w * drawn[row] + (1 - w) * other - mixed[row]).max(), w))
-        error, w = min(fits)
-        assert error < 1e-4 and -1e-4 <= w <= 1 + 1e-4
-    assert np.array_equal(mixed[~changed], drawn[~changed])
-    assert np.array_equal(mix_takes(maps, drawn, 0.0, np.random.default_rng(1)), drawn)
-
-
-def test_take_extrapolation_moves_the_chosen_share_of_rows_away_from_another_take():
-    rng = np.random.default_rng(0)
-    maps = rng.normal(size=(4, 5, 96, 16)).astype(np.float32)
-    drawn = maps[rng.integers(0, 4, 300), rng.integers(0, 5, 300)]
-    moved = mix_takes(maps, drawn, 0.5, np.random.default_rng(1), 1.0, 1.0 + EXTRAPOLATE_MAX)
-    changed = np.any(moved != drawn, axis=(1, 2))
-    assert 0.4 < changed.mean() < 0.6
-    pool = maps.reshape(-1, 96, 16)
-    weights = []
-    for row in np.flatnonzero(changed)[:20]:
-        fits = []
-        for other in pool:
-            d = drawn[row] - other
-            if not np.any(d):
-                continue
-            w = float(np.sum((moved[row] - other) * d) / np.sum(d * d))
-            fits.append((np.abs(w * drawn[row] + (1 - w) * other - moved[row]).max(), w))
-        error, w = min(fits)
-        assert error < 1e-4 and 1 - 1e-4 <= w <= 1 + EXTRAPOLATE_MAX + 1e-4  # past the row
-        weights.append(w)
-    assert max(weights) > 1.1  # they do move
-    assert np.array_equal(moved[~changed], drawn[~changed])
-
-
 def test_take_shift_adds_other_words_deviations_from_their_own_mean():
     rng = np.random.default_rng(0)
     maps = rng.normal(size=(30, 96, 16)).astype(np.float32)
@@ -263,22 +208,6 @@ def test_take_shift_adds_other_words_deviations_from_their_own_mean():
     assert np.array_equal(shift_takes(drawn, deviations, 0.0, np.random.default_rng(1)), drawn)
     assert np.array_equal(shift_takes(drawn, deviations[:0], 1.0, np.random.default_rng(1)),
                           drawn)
-
-
-def test_take_shift_nearest_keeps_the_words_nearest_the_takes():
-    rng = np.random.default_rng(3)
-    centres = {"far": 9.0, "near": 1.0, "mid": 4.0}
-    maps = np.concatenate([rng.normal(c, 1.0, size=(10, 96, 16)) for c in centres.values()])
-    words = [w for w in centres for _ in range(10)]
-    near = np.zeros((96, 16), np.float32)  # the takes' mean
-    every = word_deviations(maps, words)
-    kept = word_deviations(maps, words, near=near, nearest=1)
-    assert every.shape[0] == 30 and kept.shape[0] == 10
-    np.testing.assert_allclose(kept, maps[10:20] - maps[10:20].mean(axis=0), atol=1e-5)
-    two = word_deviations(maps, words, near=near, nearest=2)
-    np.testing.assert_allclose(np.sort(two.ravel()), np.sort(np.concatenate(
-        [maps[10:20] - maps[10:20].mean(axis=0),
-         maps[20:30] - maps[20:30].mean(axis=0)]).ravel()), atol=1e-5)
 
 
 def test_a_bad_relaxed_weight_stops_the_command_before_any_work(tmp_path, monkeypatch,
@@ -409,20 +338,13 @@ def _noise_base():
     return head, checkpoint, new, takes, replay, rng
 
 
-@pytest.mark.parametrize("loss, mixup, shift, extrapolate",
-                         [("bce", 0.0, 0.0, 0.0), ("mse", 1.0, 0.0, 0.0),
-                          ("bce", 0.5, 0.0, 0.0), ("mse", 0.0, 0.5, 0.0),
-                          ("mse", 0.0, 0.0, 1.0)])
-def test_the_bce_loss_take_mixup_shift_and_extrapolation_learn_the_new_word(
-        loss, mixup, shift, extrapolate):
+@pytest.mark.parametrize("shift", [0.0, 0.5])
+def test_with_or_without_shifted_takes_the_new_word_is_learnt(shift):
     head, checkpoint, new, takes, replay, rng = _noise_base()
     model, summary = personalize_head(
         checkpoint, new, takes, replay,
-        PersonalizeConfig(steps=400, batch_size=32, loss=loss, take_mixup=mixup,
-                          take_shift=shift, take_extrapolate=extrapolate))
-    assert summary["config"]["loss"] == loss and summary["config"]["take_mixup"] == mixup
+        PersonalizeConfig(steps=400, batch_size=32, take_shift=shift))
     assert summary["config"]["take_shift"] == shift
-    assert summary["config"]["take_extrapolate"] == extrapolate
     assert np.isfinite(summary["final_train_rmse"])
     fresh = checkpoint.normaliser.apply((rng.standard_normal((6, 96, 16)) + 2.0)
                                         .astype(np.float32))
@@ -639,20 +561,16 @@ def test_a_takes_placements_are_keyed_by_its_file_name_and_word():
         assert not np.array_equal(other.random(4), first)
 
 
-def test_the_take_shift_scale_nearest_and_replay_shift_change_what_is_learnt():
+def test_the_take_shift_scale_changes_what_is_learnt_and_a_rerun_does_not():
     head, checkpoint, new, takes, replay, _ = _noise_base()  # 2 replay words of 20 rows
     weights = []
-    for scale, nearest, on_replay in ((1.0, 0, False), (0.5, 0, False), (0.5, 0, False),
-                                      (0.5, 1, False), (0.5, 0, True)):
+    for scale in (1.0, 0.5, 0.5):
         model, summary = personalize_head(
             checkpoint, new, takes, replay,
-            PersonalizeConfig(steps=20, batch_size=32, take_shift=1.0, take_shift_scale=scale,
-                              take_shift_nearest=nearest, shift_replay=on_replay))
+            PersonalizeConfig(steps=20, batch_size=32, take_shift=1.0, take_shift_scale=scale))
         assert summary["config"]["take_shift_scale"] == scale
-        assert summary["config"]["take_shift_nearest"] == nearest
         weights.append(model.output.weight.detach().clone())
     assert not torch.equal(weights[0], weights[1]) and torch.equal(weights[1], weights[2])
-    assert not torch.equal(weights[2], weights[3]) and not torch.equal(weights[2], weights[4])
 
 
 @pytest.mark.parametrize("flags", [["--take-masking", "0.5"], ["--variants", "4"],

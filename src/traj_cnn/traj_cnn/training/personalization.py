@@ -390,11 +390,9 @@ HARD_EVERY = 50  # steps between re-scoring the relaxed replay for hard negative
 HARD_FRACTION = 0.1  # the hardest tenth of the relaxed replay gets ``hard_negatives``
 MASK_DIMS = 12  # at most this many embedding dimensions masked per masked take row
 MASK_FRAMES = 2  # at most this many frames in a masked take row's time mask
-EXTRAPOLATE_MAX = 0.5  # an extrapolated take row moves at most half the way again past
-# itself, away from the other take (DeVries and Taylor 2017 used 0.5)
 SHIFT_MIN_ROWS = 8  # a replay word lends its deviations to the takes from this many rows
 TRAIN_MODES = ("auto", "head", "upper", "output", "expand")
-LOSSES = ("mse", "bce")
+SYNTHETIC_SHARE = 0.5  # of a word's take draws, when it has synthetic (TTS) takes too
 _TRAINED_PREFIXES = {"head": ("conv1.", "conv2.", "output."), "upper": ("conv2.", "output."),
                      "output": ("output.",)}
 
@@ -410,7 +408,6 @@ class PersonalizeConfig:
     learning_rate: float | None = None  # peak, cosine decay; None: 3e-3 for new weights
     # or the output layer ("expand", "output"), 1e-3 when old weights are fine-tuned
     weight_decay: float = 1e-4
-    anchor_weight: float = 0.0  # L2 pull of the head's weights towards the base model's
     distill: float = 0.0  # weight of the base model's own outputs in the replay targets
     # of unchanged words (learning without forgetting); 0: labels only, 1: outputs only
     train: str = "auto"  # "expand": the old head frozen, ``expand_channels`` new channels
@@ -419,38 +416,18 @@ class PersonalizeConfig:
     # trajectory-only change; cross-validated, it kept the other words better than
     # retraining the output layer: docs/cards/personalization.md)
     expand_channels: int = 32
-    silence_weight: float = 0.0  # expand only: penalty on what the new channels add to
-    # the output logits on replay maps of unchanged words (they should add nothing there)
     relaxed_weight: float = 1.0  # loss weight of replay rows of relaxed words (unknown
     # words, silence): >1 makes a false activation cost more than a missed gesture
     hard_negatives: float = 0.0  # share of the relaxed replay draws given to the relaxed
     # clips the head answers most strongly on (re-scored every HARD_EVERY steps from
     # the first third of training on); 0: relaxed clips drawn uniformly
-    additive: bool = False  # expand only: the new output columns are kept >= 0, so the
-    # new channels can only raise the fingers (they cannot learn to lower an old word)
-    synthetic_share: float = 0.5  # share of a word's take draws given to its synthetic
-    # (TTS) takes, when there are any
     take_masking: float = 0.0  # share of the take rows in a batch given SpecAugment-style
     # masks in feature space: one time mask (1-2 frames) and up to MASK_DIMS of the 96
     # embedding dimensions set to the training mean (0 after normalisation); 0: none
-    mask_replay: bool = False  # with take_masking: mask the replay rows the same way
-    take_mixup: float = 0.0  # share of the take rows replaced by a convex mix of two takes
-    # of the same word (feature space, weight drawn uniformly): voices in between the
-    # recorded ones; 0: none
     take_shift: float = 0.0  # share of the take rows given a replay row's deviation from
     # its own word's mean (feature space; words with >= SHIFT_MIN_ROWS replay rows): how
     # other voices vary a word, moved onto the takes; 0: none
     take_shift_scale: float = 1.0  # with take_shift: the deviations are scaled by this
-    take_shift_nearest: int = 0  # with take_shift: only the deviations of the replay words
-    # whose mean map lies nearest the new word's takes' mean, this many; 0: every word
-    take_extrapolate: float = 0.0  # share of the take rows moved away from another take of
-    # the same word (``row + w * (row - other)``, w uniform in [0, EXTRAPOLATE_MAX]): the
-    # spread of the takes themselves, pushed past the recorded voices; 0: none
-    shift_replay: bool = False  # with take_shift: the relaxed replay rows get the same
-    # shift (every word's deviations), so the unknown words are broadened as the takes are
-    loss: str = "mse"  # "mse" on the sigmoid outputs (the base's loss), or "bce": binary
-    # cross-entropy on the logits with the same (soft) targets, whose gradient does not
-    # fade on a take the head answers near 0 (a missed word)
     seed: int = 0
 
     def validate(self) -> None:
@@ -460,12 +437,8 @@ class PersonalizeConfig:
             raise TrajCnnError("need steps >= 1, batch size >= 2 and a positive learning rate")
         if not 0 < self.take_share < 1 or not 0 < self.other_share < 1:
             raise TrajCnnError("take and other shares must be in (0, 1)")
-        if self.anchor_weight < 0:
-            raise TrajCnnError("the anchor weight cannot be negative")
         if not 0.0 <= self.distill <= 1.0:
             raise TrajCnnError("--distill must be in [0, 1]")
-        if self.silence_weight < 0:
-            raise TrajCnnError("--silence-weight cannot be negative")
         if self.expand_channels < 1:
             raise TrajCnnError("--expand-channels must be >= 1")
         if not self.relaxed_weight > 0:
@@ -474,22 +447,10 @@ class PersonalizeConfig:
             raise TrajCnnError("--hard-negatives must be in [0, 1)")
         if not 0.0 <= self.take_masking <= 1.0:
             raise TrajCnnError("--take-masking must be in [0, 1]")
-        if not 0.0 <= self.synthetic_share < 1.0:
-            raise TrajCnnError("--synthetic-share must be in [0, 1)")
-        if not 0.0 <= self.take_mixup <= 1.0:
-            raise TrajCnnError("--take-mixup must be in [0, 1]")
         if not 0.0 <= self.take_shift <= 1.0:
             raise TrajCnnError("--take-shift must be in [0, 1]")
         if not 0.0 < self.take_shift_scale <= 2.0:
             raise TrajCnnError("--take-shift-scale must be in (0, 2]")
-        if self.take_shift_nearest < 0:
-            raise TrajCnnError("--take-shift-nearest must be >= 0 (0: every word)")
-        if not 0.0 <= self.take_extrapolate <= 1.0:
-            raise TrajCnnError("--take-extrapolate must be in [0, 1]")
-        if self.shift_replay and self.take_shift == 0:
-            raise TrajCnnError("--shift-replay needs --take-shift > 0")
-        if self.loss not in LOSSES:
-            raise TrajCnnError(f"--loss is one of {', '.join(LOSSES)}")
         if self.train not in TRAIN_MODES:
             raise TrajCnnError(f"--train is one of {', '.join(TRAIN_MODES)}")
 
@@ -543,48 +504,21 @@ def mask_maps(maps: np.ndarray, share: float, rng: np.random.Generator) -> np.nd
     return out
 
 
-def mix_takes(maps: np.ndarray, drawn: np.ndarray, share: float, rng: np.random.Generator,
-              low: float = 0.0, high: float = 1.0) -> np.ndarray:
-    """A copy of ``drawn`` (rows of one word's takes) in which about ``share`` of the rows
-    are replaced by ``w * row + (1 - w) * other``, ``other`` a random row of ``maps`` (any
-    placement of any take of that word), ``w`` uniform in [low, high].
-
-    Why: ten takes are ten voices; a mix of two of them (mixup within one label, in
-    feature space, w in [0, 1]) is a point between them that the head should also call
-    the word. With w > 1 the row moves past itself, away from the other take
-    (extrapolation, DeVries and Taylor 2017): a voice beyond the recorded ones, in a
-    direction the word's own takes vary in."""
-    out = np.array(drawn, np.float32, copy=True)
-    rows = np.flatnonzero(rng.random(len(out)) < share)
-    if rows.size:
-        pool = maps.reshape(-1, *maps.shape[2:])
-        other = pool[rng.integers(0, len(pool), size=rows.size)]
-        weight = rng.uniform(low, high, size=rows.size).astype(np.float32)[:, None, None]
-        out[rows] = weight * out[rows] + (1.0 - weight) * other
-    return out
-
-
 def word_deviations(maps: np.ndarray, words: Sequence[str],
-                    min_rows: int = SHIFT_MIN_ROWS, near: np.ndarray | None = None,
-                    nearest: int = 0) -> np.ndarray:
+                    min_rows: int = SHIFT_MIN_ROWS) -> np.ndarray:
     """Every row of ``maps`` minus the mean of its word's rows, for words with at least
     ``min_rows`` rows; (rows, ...) float32, empty when no word has that many.
 
     Why: the replay holds many voices of each old word; how one of them departs from its
     word's average is mostly how that voice (and its placement, level, room) differs.
     Added to a take (:func:`shift_takes`), it stands in for a voice the ten takes lack
-    (feature hallucination, Hariharan and Girshick 2017). ``nearest`` > 0 keeps only the
-    words whose mean map is nearest ``near`` (the new word's takes' mean), whose voices
-    vary the way the new word's would if any do."""
+    (feature hallucination, Hariharan and Girshick 2017)."""
     words_array = np.asarray(words)
     blocks = {}
     for word in sorted(set(words_array.tolist())):
         rows = np.flatnonzero(words_array == word)
         if rows.size >= min_rows:
             blocks[word] = np.asarray(maps[rows], np.float32)
-    if nearest > 0 and near is not None:
-        distance = {w: float(np.sum((b.mean(axis=0) - near) ** 2)) for w, b in blocks.items()}
-        blocks = {w: blocks[w] for w in sorted(blocks, key=distance.get)[:nearest]}
     out = [block - block.mean(axis=0, keepdims=True) for block in blocks.values()]
     if not out:
         return np.zeros((0, *maps.shape[1:]), np.float32)
@@ -669,7 +603,7 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
     """A copy of the checkpoint's head fine-tuned for ``vocabulary``: takes (word ->
     maps (variants, takes, 96, frames)) mixed with the replay relabelled by the new
     vocabulary; ``synthetic`` (same layout, e.g. TTS clips of a new word) gets a
-    ``synthetic_share`` of that word's take draws. The normaliser and front end stay as they are."""
+    ``SYNTHETIC_SHARE`` of that word's take draws. The normaliser and front end stay as they are."""
     config = config or PersonalizeConfig()
     config.validate()
     if not isinstance(checkpoint.model, TemporalConvHead):
@@ -725,25 +659,14 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
         replay_targets[kept] = ((1.0 - config.distill) * replay_targets[kept]
                                 + config.distill * base_out[kept])
     replay_p = _replay_weights(replay.words, vocabulary, config.other_share)
-    replay_kept = np.array([w not in change.added and w not in change.changed
-                            for w in replay.words])
     replay_relaxed = np.array([w not in vocabulary for w in replay.words])
     row_weight = np.where(replay_relaxed, config.relaxed_weight, 1.0).astype(np.float32)
     sample_p = replay_p
-    old_width = checkpoint.model.channels
     take_maps = {w: normaliser.apply(np.asarray(takes[w][..., -frames:], np.float32))
                  for w in take_words}
-    # the replay's deviations, computed once (a copy of the replay) and shared by every
-    # take word unless each keeps only its own nearest words
-    every_word = (config.take_shift_scale * word_deviations(replay_maps, replay.words)
-                  if config.take_shift > 0 and (config.shift_replay
-                                                or not config.take_shift_nearest) else None)
-    deviations = {w: every_word if not config.take_shift_nearest
-                  else config.take_shift_scale * word_deviations(
-                      replay_maps, replay.words, near=take_maps[w].mean(axis=(0, 1)),
-                      nearest=config.take_shift_nearest)
-                  for w in take_words} if config.take_shift > 0 else {}
-    replay_deviations = every_word if config.shift_replay else None
+    # the replay's deviations from each word's mean, shared by every take word
+    deviations = (config.take_shift_scale * word_deviations(replay_maps, replay.words)
+                  if config.take_shift > 0 else None)
     synthetic_maps = {w: normaliser.apply(np.asarray(m[..., -frames:], np.float32))
                       for w, m in (synthetic or {}).items() if w in take_maps and m.shape[1]}
     n_takes = int(round(config.batch_size * config.take_share)) if take_words else 0
@@ -759,14 +682,7 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
             sample_p = _hard_weights(model, replay_maps, replay_relaxed, replay_p,
                                      config.hard_negatives)
         index = rng.choice(len(replay.words), size=config.batch_size - n_takes, p=sample_p)
-        inputs = [replay_maps[index] if not (config.mask_replay and config.take_masking)
-                  else mask_maps(replay_maps[index], config.take_masking, rng)]
-        if replay_deviations is not None:
-            relaxed_rows = replay_relaxed[index]
-            shifted = np.array(inputs[0], np.float32, copy=True)
-            shifted[relaxed_rows] = shift_takes(shifted[relaxed_rows], replay_deviations,
-                                                config.take_shift, rng)
-            inputs[0] = shifted
+        inputs = [replay_maps[index]]
         targets = [replay_targets[index]]
         weights = [row_weight[index]]
         if n_takes:
@@ -777,20 +693,14 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
                     continue
                 pools = [(take_maps[word], count)]
                 if word in synthetic_maps:
-                    tts = int(rng.binomial(count, config.synthetic_share))
+                    tts = int(rng.binomial(count, SYNTHETIC_SHARE))
                     pools = [(take_maps[word], count - tts), (synthetic_maps[word], tts)]
                 for maps, drawn in pools:
                     variant = rng.integers(0, maps.shape[0], size=drawn)
                     take = rng.integers(0, maps.shape[1], size=drawn)
                     drawn_maps = maps[variant, take]
-                    if config.take_mixup > 0:
-                        drawn_maps = mix_takes(maps, drawn_maps, config.take_mixup, rng)
-                    if config.take_extrapolate > 0:
-                        drawn_maps = mix_takes(maps, drawn_maps, config.take_extrapolate, rng,
-                                               1.0, 1.0 + EXTRAPOLATE_MAX)
-                    if config.take_shift > 0:
-                        drawn_maps = shift_takes(drawn_maps, deviations[word],
-                                                 config.take_shift, rng)
+                    if deviations is not None:
+                        drawn_maps = shift_takes(drawn_maps, deviations, config.take_shift, rng)
                     if config.take_masking > 0:
                         drawn_maps = mask_maps(drawn_maps, config.take_masking, rng)
                     inputs.append(drawn_maps)
@@ -803,36 +713,20 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
         logits = model.output(hidden)
         output = torch.sigmoid(logits)
         target_t = torch.from_numpy(np.concatenate(targets))
-        if config.loss == "mse" and config.relaxed_weight == 1.0:
+        if config.relaxed_weight == 1.0:
             loss = functional.mse_loss(output, target_t)  # (bit-for-bit as before weights)
         else:
-            per_value = (functional.binary_cross_entropy_with_logits(
-                logits, target_t, reduction="none") if config.loss == "bce"
-                else (output - target_t) ** 2)
             batch_weight = torch.from_numpy(np.concatenate(weights))
-            row_loss = torch.mean(per_value, dim=1)
+            row_loss = torch.mean((output - target_t) ** 2, dim=1)
             loss = torch.sum(batch_weight * row_loss) / torch.sum(batch_weight)
-        total = loss
-        if fixed and config.silence_weight:
-            # the new channels' share of the logits on replay maps of unchanged words
-            quiet = torch.from_numpy(replay_kept[index])
-            added = hidden[:len(index), old_width:] @ model.output.weight[:, old_width:].T
-            if bool(quiet.any()):
-                total = total + config.silence_weight * torch.mean(added[quiet] ** 2)
-        if config.anchor_weight:
-            total = loss + config.anchor_weight * sum(
-                torch.sum((p - start) ** 2) for p, start in trained)
         optimiser.zero_grad(set_to_none=True)
-        total.backward()
+        loss.backward()
         optimiser.step()
         if restore:
             with torch.no_grad():
                 for parameter, mask, start in restore:
                     parameter[mask] = start[mask]
-                if config.additive:
-                    model.output.weight[:, old_width:].clamp_(min=0.0)
-        losses.append(float(loss.item()) if config.loss == "mse" else float(
-            functional.mse_loss(output.detach(), target_t).item()))  # an RMSE either way
+        losses.append(float(loss.item()))
         if progress:
             progress(1)
     model.eval()
