@@ -415,27 +415,12 @@ def run(args: argparse.Namespace) -> int:
         return 2
 
 
-def _run(args: argparse.Namespace) -> int:
-    import numpy as np
-    import torch
-    from tqdm import tqdm
-
+def _config_from(args: argparse.Namespace) -> tuple[Any, dict, int]:
+    """(the fine-tuning config, the settings given, placements per take) from the options;
+    TrajCnnError for a combination that cannot work, before anything is read."""
     from traj_cnn.errors import TrajCnnError
-    from traj_cnn.runtime.checkpoint import default_model_path, load_checkpoint, save_checkpoint
-    from traj_cnn.runtime.vocabulary import Vocabulary
-    from traj_cnn.runtime.word_gate import apply_word_gates
-    from traj_cnn.training.embedding_training import predict_maps
-    from traj_cnn.training.personalization import (
-        PersonalizeConfig,
-        ReplaySet,
-        embed_takes,
-        personalize_head,
-        replay_path_for,
-        takes_replay,
-    )
-    from traj_cnn.training.word_gate_fit import gate_path_for
+    from traj_cnn.training.personalization import PersonalizeConfig
 
-    started = time.monotonic()
     # unset: what each setting was measured with (docs/cards/personalization.md#placements-per-take)
     variants = args.variants if args.variants is not None else (8 if args.negatives else 16)
     if variants < 0 or args.threads < 1 or args.replay_placements < 1 \
@@ -467,64 +452,36 @@ def _run(args: argparse.Namespace) -> int:
                                learning_rate=args.learning_rate, distill=distill,
                                expand_channels=args.expand_channels, **tuning)
     config.validate()  # before reading the model and embedding the takes
-    torch.set_num_threads(args.threads)
-    model_path = args.model or default_model_path()
-    checkpoint = load_checkpoint(model_path)
-    if checkpoint.front_end is None:
-        raise TrajCnnError(f"{model_path} is not a speech_embedding model; personalisation "
-                           "needs the pretrained front end (train one with embedding_training)")
-    from traj_cnn.runtime.heads import PosteriorHead
+    return config, tuning, variants
 
-    if isinstance(checkpoint.model, PosteriorHead):
-        from traj_cnn.cli.personalize_posterior import run_posterior
 
-        return run_posterior(args, checkpoint, model_path, variants, started)
-    frames = checkpoint.model.in_shape[1]
-    if args.write_replay is not None or args.write_gate_negatives is not None:
-        if not args.data:
-            raise TrajCnnError("--write-replay and --write-gate-negatives build from --data "
-                               "DIR; give it")
-        if args.write_replay is not None:
-            replay = _replay_from(checkpoint, args, frames)
-            replay.save(args.write_replay)
-            print(f"wrote {args.write_replay}: {len(replay.words)} maps "
-                  f"({args.write_replay.stat().st_size / 1024:.0f} KiB on disk)")
-        if args.write_gate_negatives is not None:
-            gate_negatives = _gate_negatives_from(checkpoint, args, frames)
-            gate_negatives.save(args.write_gate_negatives)
-            print(f"wrote {args.write_gate_negatives}: {len(gate_negatives.words)} clips' gate "
-                  f"features ({args.write_gate_negatives.stat().st_size / 1024:.0f} KiB)")
-        return 0
-    vocabulary, change = new_vocabulary(args, checkpoint, model_path)
-    if change.added and not args.negatives:
-        # a new word gets the NEW_WORD_* defaults above; a trajectory-only change and
-        # --negatives keep what they were measured with
-        config = dataclasses.replace(
-            config, hard_negatives=tuning.get("hard_negatives", NEW_WORD_HARD_NEGATIVES),
-            take_masking=tuning.get("take_masking", NEW_WORD_TAKE_MASKING),
-            take_shift=tuning.get("take_shift", NEW_WORD_TAKE_SHIFT),
-            take_shift_scale=tuning.get("take_shift_scale", NEW_WORD_TAKE_SHIFT_SCALE),
-            relaxed_weight=tuning.get("relaxed_weight", NEW_WORD_RELAXED_WEIGHT))
-        config.validate()
-    if args.take_shift_scale is not None and config.take_shift == 0:
-        raise TrajCnnError("--take-shift-scale scales the shifted take rows and there are "
-                           "none (--take-shift is 0 here); give --take-shift too or leave "
-                           "it out")
+def _write_sets(checkpoint: Any, args: argparse.Namespace, frames: int) -> int:
+    """--write-replay / --write-gate-negatives: the files a model ships beside it."""
+    from traj_cnn.errors import TrajCnnError
 
-    # replay of the old words
-    if args.data:
+    if not args.data:
+        raise TrajCnnError("--write-replay and --write-gate-negatives build from --data "
+                           "DIR; give it")
+    if args.write_replay is not None:
         replay = _replay_from(checkpoint, args, frames)
-    else:
-        replay = ReplaySet.load(args.replay or replay_path_for(model_path))
-    print(f"replay: {len(replay.words)} embedding maps of the old words "
-          f"({replay.size_bytes / 1024:.0f} KiB)")
-    negatives = None
-    if args.negatives:
-        negatives = _negatives_from(checkpoint, args, frames, vocabulary)
-        print(f"negatives: {len(negatives.words)} embedding maps of "
-              f"{len(set(negatives.words))} words that must stay relaxed (this run only)")
+        replay.save(args.write_replay)
+        print(f"wrote {args.write_replay}: {len(replay.words)} maps "
+              f"({args.write_replay.stat().st_size / 1024:.0f} KiB on disk)")
+    if args.write_gate_negatives is not None:
+        gate_negatives = _gate_negatives_from(checkpoint, args, frames)
+        gate_negatives.save(args.write_gate_negatives)
+        print(f"wrote {args.write_gate_negatives}: {len(gate_negatives.words)} clips' gate "
+              f"features ({args.write_gate_negatives.stat().st_size / 1024:.0f} KiB)")
+    return 0
 
-    # takes
+
+def _user_takes(args: argparse.Namespace, checkpoint: Any, vocabulary: Any, frames: int,
+                variants: int) -> tuple[Any, dict, list]:
+    """(the embedded takes or None, word -> maps, refused takes) of --takes."""
+    from tqdm import tqdm
+
+    from traj_cnn.training.personalization import embed_takes
+
     takes_maps: dict = {}
     problems: list = []
     takes = None
@@ -545,64 +502,27 @@ def _run(args: argparse.Namespace) -> int:
         takes_maps = takes.maps
     for problem in problems:
         print(f"refused take {problem.path}: {problem.reason}", file=sys.stderr)
-    short = [w for w in change.added
-             if takes_maps.get(w) is None or takes_maps[w].shape[1] < MIN_GOOD_TAKES]
-    if short:
-        counts = {w: (0 if takes_maps.get(w) is None else takes_maps[w].shape[1]) for w in short}
-        print(f"speech-hand personalize: new word(s) need at least {MIN_GOOD_TAKES} good takes "
-              f"each, have {counts}; record more with `speech-hand record --words "
-              f"{','.join(short)} --takes 10 --out {args.takes or 'DIR'}` and run again",
-              file=sys.stderr)
-        return 1
+    return takes, takes_maps, problems
 
-    # the word gate: fitted for each added word, used where its take recall reaches
-    # CHOICE_TAKE_RECALL, on the head as it was (docs/cards/personalization.md#gate-or-head)
-    gate_negatives_path = args.gate_negatives or gate_path_for(model_path)
-    why_not = _why_no_gate(args, change, takes_maps, negatives)
-    gates = gate_negatives = None
-    gate_rows: dict = {}
-    gate_sha256 = checkpoint.word_network_sha256
-    if why_not is None:
-        gates, gate_negatives, new_sha256, gate_rows, why_not = _fit_gates(
-            checkpoint, args, vocabulary, takes, gate_negatives_path)
-    if gates is None and args.word_gate != "off" and change.added:
-        print(f"word gate not tried: {why_not}")
-    for gate in gates or []:
-        print(f"word gate {gate.word!r}: passes {gate.take_recall:.0%} of its takes left "
-              f"out in turn (uses it at {CHOICE_TAKE_RECALL:.0%} or more)")
-    use_gates = bool(gates) and all(g.take_recall >= CHOICE_TAKE_RECALL for g in gates)
-    if use_gates:
-        gate_sha256 = new_sha256
-        model = copy.deepcopy(checkpoint.model).eval()
-        summary = {"added": change.added, "changed": change.changed,
-                   "removed": change.removed, "trained": "word gate (the head as it was)",
-                   "steps": 0, "channels": {"before": checkpoint.model.channels,
-                                            "after": checkpoint.model.channels},
-                   "takes": {w: int(m.shape[1]) for w, m in takes_maps.items() if m.shape[1]},
-                   "replay_clips": len(replay.words)}
-    else:
-        bar = tqdm(total=config.steps, desc="training head", unit="step",
-                   disable=args.no_progress, file=sys.stderr, leave=False)
-        model, summary = personalize_head(
-            checkpoint, vocabulary, takes_maps,
-            ReplaySet.join([replay, negatives]) if negatives else replay, config, bar.update)
-        bar.close()
-    word_gates = [dataclasses.replace(g, trajectory=vocabulary.trajectory(g.word))
-                  for g in checkpoint.word_gates if g.word in vocabulary]
-    word_gates += list(gates) if use_gates else []
-    summary["word_gate"] = {
-        "tried": gates is not None, "why_not": why_not, "used": use_gates,
-        "take_recall": {g.word: g.take_recall for g in gates or []},
-        "choice_take_recall": CHOICE_TAKE_RECALL,
-        "gates": [g.word for g in word_gates]}
 
-    # what changed, on the takes and on the replay (training data: a sanity check)
+def _change_lines(checkpoint: Any, model: Any, vocabulary: Any, change: Any, replay: Any,
+                  negatives: Any, takes_maps: dict, gate_rows: dict,
+                  word_gates: list | None) -> list[str]:
+    """What changed, on the takes and on the replay (training data: a sanity check);
+    ``word_gates`` when the gates, not a new head, carry the new words."""
+    import numpy as np
+    import torch
+
+    from traj_cnn.runtime.vocabulary import Vocabulary
+    from traj_cnn.runtime.word_gate import apply_word_gates
+    from traj_cnn.training.embedding_training import predict_maps
+
     def accuracy(head: torch.nn.Module, maps: np.ndarray, words: list,
                  vocab: Vocabulary, rows: np.ndarray | None = None) -> float:
         if not words:
             return float("nan")
         out = predict_maps(head, checkpoint.normaliser, maps)
-        if rows is not None and use_gates:
+        if rows is not None and word_gates is not None:
             out = apply_word_gates(out, rows, word_gates)[0]
         target = np.stack([vocab.trajectory(w) for w in words])
         return float(np.mean(np.all(np.abs(out - target) <= 0.25, axis=1)))
@@ -631,6 +551,94 @@ def _run(args: argparse.Namespace) -> int:
         index = [i for i, w in enumerate(replay.words) if w == word]
         after = accuracy(model, replay.maps[index], [word] * len(index), vocabulary)
         lines.append(f"  replay of {word!r} (new trajectory): right {after:.0%} after")
+    return lines
+
+
+def _for_the_change(config: Any, tuning: dict, change: Any, args: argparse.Namespace) -> Any:
+    """A new word gets the NEW_WORD_* defaults above; a trajectory-only change and
+    --negatives keep what they were measured with."""
+    from traj_cnn.errors import TrajCnnError
+
+    if change.added and not args.negatives:
+        config = dataclasses.replace(
+            config, hard_negatives=tuning.get("hard_negatives", NEW_WORD_HARD_NEGATIVES),
+            take_masking=tuning.get("take_masking", NEW_WORD_TAKE_MASKING),
+            take_shift=tuning.get("take_shift", NEW_WORD_TAKE_SHIFT),
+            take_shift_scale=tuning.get("take_shift_scale", NEW_WORD_TAKE_SHIFT_SCALE),
+            relaxed_weight=tuning.get("relaxed_weight", NEW_WORD_RELAXED_WEIGHT))
+        config.validate()
+    if args.take_shift_scale is not None and config.take_shift == 0:
+        raise TrajCnnError("--take-shift-scale scales the shifted take rows and there are "
+                           "none (--take-shift is 0 here); give --take-shift too or leave "
+                           "it out")
+    return config
+
+
+def _replay_and_negatives(checkpoint: Any, args: argparse.Namespace, frames: int,
+                          vocabulary: Any, model_path: Any) -> tuple[Any, Any]:
+    """The replay of the old words (--data, --replay or the model's own), and the
+    --negatives maps (None without)."""
+    from traj_cnn.training.personalization import ReplaySet, replay_path_for
+
+    if args.data:
+        replay = _replay_from(checkpoint, args, frames)
+    else:
+        replay = ReplaySet.load(args.replay or replay_path_for(model_path))
+    print(f"replay: {len(replay.words)} embedding maps of the old words "
+          f"({replay.size_bytes / 1024:.0f} KiB)")
+    negatives = None
+    if args.negatives:
+        negatives = _negatives_from(checkpoint, args, frames, vocabulary)
+        print(f"negatives: {len(negatives.words)} embedding maps of "
+              f"{len(set(negatives.words))} words that must stay relaxed (this run only)")
+    return replay, negatives
+
+
+@dataclasses.dataclass
+class _GateChoice:
+    """The word gates fitted for the added words, and whether they carry them."""
+
+    gates: Any
+    negatives: Any
+    rows: dict
+    sha256: str | None
+    used: bool
+    why_not: str | None
+
+
+def _gate_choice(checkpoint: Any, args: argparse.Namespace, vocabulary: Any, change: Any,
+                 takes: Any, takes_maps: dict, negatives: Any,
+                 gate_negatives_path: Any) -> _GateChoice:
+    """A word gate fitted for each added word, used where its take recall reaches
+    CHOICE_TAKE_RECALL, on the head as it was (docs/cards/personalization.md#gate-or-head)."""
+    why_not = _why_no_gate(args, change, takes_maps, negatives)
+    gates = gate_negatives = None
+    rows: dict = {}
+    sha256 = new_sha256 = checkpoint.word_network_sha256
+    if why_not is None:
+        gates, gate_negatives, new_sha256, rows, why_not = _fit_gates(
+            checkpoint, args, vocabulary, takes, gate_negatives_path)
+    if gates is None and args.word_gate != "off" and change.added:
+        print(f"word gate not tried: {why_not}")
+    for gate in gates or []:
+        print(f"word gate {gate.word!r}: passes {gate.take_recall:.0%} of its takes left "
+              f"out in turn (uses it at {CHOICE_TAKE_RECALL:.0%} or more)")
+    used = bool(gates) and all(g.take_recall >= CHOICE_TAKE_RECALL for g in gates)
+    return _GateChoice(gates, gate_negatives, rows, new_sha256 if used else sha256, used,
+                       why_not)
+
+
+def _save_and_report(args: argparse.Namespace, checkpoint: Any, model: Any, summary: dict,
+                     vocabulary: Any, change: Any, replay: Any, negatives: Any,
+                     takes_maps: dict, problems: list, choice: _GateChoice, word_gates: list,
+                     gate_negatives_path: Any, model_path: Any, started: float) -> None:
+    """Write the personalised checkpoint and its replay (and gate negatives); say what
+    changed."""
+    from traj_cnn.runtime.checkpoint import save_checkpoint
+    from traj_cnn.training.personalization import ReplaySet, replay_path_for, takes_replay
+
+    lines = _change_lines(checkpoint, model, vocabulary, change, replay, negatives, takes_maps,
+                          choice.rows, word_gates if choice.used else None)
     metrics = dict(checkpoint.metrics)
     metrics["personalization"] = {**summary, "from_model": str(model_path),
                                   "refused_takes": [[str(p.path), p.reason] for p in problems],
@@ -640,25 +648,102 @@ def _run(args: argparse.Namespace) -> int:
     path = save_checkpoint(args.out, model, checkpoint.feature_config, checkpoint.normaliser,
                            vocabulary, metrics, front_end=checkpoint.front_end,
                            word_gates=word_gates,
-                           word_network_sha256=gate_sha256 if word_gates else None)
+                           word_network_sha256=choice.sha256 if word_gates else None)
     extra = takes_replay({w: m for w, m in takes_maps.items() if m.shape[1]})
     replay_out = ReplaySet.join([replay] + ([extra] if extra else [])).save(
         replay_path_for(path))
-    gate_out = _chain_gate_negatives(gate_negatives, gate_negatives_path, gate_rows,
+    gate_out = _chain_gate_negatives(choice.negatives, gate_negatives_path, choice.rows,
                                      takes_maps, path)
     if gate_out is not None:
         replay_out = f"{replay_out} and {gate_out}"
-    if use_gates:
+    if choice.used:
         lines.append("  the head is as it was; where the word gate fires the hand takes "
-                     f"the new word's trajectory ({', '.join(g.word for g in gates)})")
+                     f"the new word's trajectory ({', '.join(g.word for g in choice.gates)})")
     width = summary["channels"]
     if width["after"] != width["before"]:
         lines.append(f"  head widened from {width['before']} to {width['after']} channels; its "
                      f"old weights are unchanged")
     print("\n".join(lines))
-    done = ("fitted the word gate" if use_gates
+    done = ("fitted the word gate" if choice.used
             else f"trained {summary['trained']} for {summary['steps']} steps")
     print(f"{done} in {time.monotonic() - started:.0f} s; wrote {path} and {replay_out}")
     print(json.dumps({"added": change.added, "changed": change.changed,
                       "removed": change.removed, "refused_takes": len(problems)}))
+
+
+def _run(args: argparse.Namespace) -> int:
+    import torch
+    from tqdm import tqdm
+
+    from traj_cnn.errors import TrajCnnError
+    from traj_cnn.runtime.checkpoint import default_model_path, load_checkpoint
+    from traj_cnn.training.personalization import (
+        ReplaySet,
+        personalize_head,
+    )
+    from traj_cnn.training.word_gate_fit import gate_path_for
+
+    started = time.monotonic()
+    config, tuning, variants = _config_from(args)
+    torch.set_num_threads(args.threads)
+    model_path = args.model or default_model_path()
+    checkpoint = load_checkpoint(model_path)
+    if checkpoint.front_end is None:
+        raise TrajCnnError(f"{model_path} is not a speech_embedding model; personalisation "
+                           "needs the pretrained front end (train one with embedding_training)")
+    from traj_cnn.runtime.heads import PosteriorHead
+
+    if isinstance(checkpoint.model, PosteriorHead):
+        from traj_cnn.cli.personalize_posterior import run_posterior
+
+        return run_posterior(args, checkpoint, model_path, variants, started)
+    frames = checkpoint.model.in_shape[1]
+    if args.write_replay is not None or args.write_gate_negatives is not None:
+        return _write_sets(checkpoint, args, frames)
+    vocabulary, change = new_vocabulary(args, checkpoint, model_path)
+    config = _for_the_change(config, tuning, change, args)
+    replay, negatives = _replay_and_negatives(checkpoint, args, frames, vocabulary, model_path)
+
+    takes, takes_maps, problems = _user_takes(args, checkpoint, vocabulary, frames, variants)
+    short = [w for w in change.added
+             if takes_maps.get(w) is None or takes_maps[w].shape[1] < MIN_GOOD_TAKES]
+    if short:
+        counts = {w: (0 if takes_maps.get(w) is None else takes_maps[w].shape[1]) for w in short}
+        print(f"speech-hand personalize: new word(s) need at least {MIN_GOOD_TAKES} good takes "
+              f"each, have {counts}; record more with `speech-hand record --words "
+              f"{','.join(short)} --takes 10 --out {args.takes or 'DIR'}` and run again",
+              file=sys.stderr)
+        return 1
+
+    gate_negatives_path = args.gate_negatives or gate_path_for(model_path)
+    choice = _gate_choice(checkpoint, args, vocabulary, change, takes, takes_maps, negatives,
+                          gate_negatives_path)
+    gates, use_gates = choice.gates, choice.used
+    if use_gates:
+        model = copy.deepcopy(checkpoint.model).eval()
+        summary = {"added": change.added, "changed": change.changed,
+                   "removed": change.removed, "trained": "word gate (the head as it was)",
+                   "steps": 0, "channels": {"before": checkpoint.model.channels,
+                                            "after": checkpoint.model.channels},
+                   "takes": {w: int(m.shape[1]) for w, m in takes_maps.items() if m.shape[1]},
+                   "replay_clips": len(replay.words)}
+    else:
+        bar = tqdm(total=config.steps, desc="training head", unit="step",
+                   disable=args.no_progress, file=sys.stderr, leave=False)
+        model, summary = personalize_head(
+            checkpoint, vocabulary, takes_maps,
+            ReplaySet.join([replay, negatives]) if negatives else replay, config, bar.update)
+        bar.close()
+    word_gates = [dataclasses.replace(g, trajectory=vocabulary.trajectory(g.word))
+                  for g in checkpoint.word_gates if g.word in vocabulary]
+    word_gates += list(gates) if use_gates else []
+    summary["word_gate"] = {
+        "tried": gates is not None, "why_not": choice.why_not, "used": use_gates,
+        "take_recall": {g.word: g.take_recall for g in gates or []},
+        "choice_take_recall": CHOICE_TAKE_RECALL,
+        "gates": [g.word for g in word_gates]}
+
+    _save_and_report(args, checkpoint, model, summary, vocabulary, change, replay, negatives,
+                     takes_maps, problems, choice, word_gates, gate_negatives_path,
+                     model_path, started)
     return 0
