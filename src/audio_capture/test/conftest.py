@@ -13,6 +13,7 @@ import array
 import fcntl
 import os
 import random
+import shutil
 import signal
 import subprocess
 import sys
@@ -30,6 +31,7 @@ os.environ.setdefault("ROS_DOMAIN_ID", str(random.randint(1, 100)))
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
 ALSA_CONF = Path("/usr/share/alsa/alsa.conf")
+UNPLUG_SHIM_SOURCE = Path(__file__).with_name("unplug_shim.c")
 
 
 class FifoMicrophone:
@@ -79,6 +81,19 @@ class FifoMicrophone:
     def env(self) -> dict[str, str]:
         """What a process needs to see the device."""
         return {"ALSA_CONFIG_PATH": str(self.config)}
+
+    def unpluggable_env(self, shim: Path) -> dict[str, str]:
+        """:attr:`env` plus the unplug shim, so :meth:`unplug` and :meth:`replug` work."""
+        return {**self.env, "LD_PRELOAD": str(shim), "FAKEMIC_PATH": str(self.fifo),
+                "FAKEMIC_UNPLUGGED": str(self.fifo.with_name("unplugged"))}
+
+    def unplug(self) -> None:
+        """Pull the device out: reads fail (ENODEV) and it can no longer be opened."""
+        self.fifo.with_name("unplugged").touch()
+
+    def replug(self) -> None:
+        """Plug it back in."""
+        self.fifo.with_name("unplugged").unlink(missing_ok=True)
 
     def start(self) -> FifoMicrophone:
         """Start feeding."""
@@ -153,6 +168,18 @@ def fifo_microphone(tmp_path) -> Iterator[Callable[..., FifoMicrophone]]:
     yield make
     for mic in made:
         mic.stop()
+
+
+@pytest.fixture(scope="session")
+def unplug_shim(tmp_path_factory) -> Path:
+    """unplug_shim.c built for this run (an LD_PRELOAD library); skip without a compiler."""
+    compiler = shutil.which("cc") or shutil.which("gcc")
+    if compiler is None:
+        pytest.skip("no C compiler (cc) to build the unplug shim")
+    library = tmp_path_factory.mktemp("shim") / "unplug_shim.so"
+    subprocess.run([compiler, "-shared", "-fPIC", "-O2", "-o", str(library),
+                    str(UNPLUG_SHIM_SOURCE), "-ldl"], check=True, capture_output=True)
+    return library
 
 
 def node_executable() -> Path:

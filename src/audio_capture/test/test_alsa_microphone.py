@@ -123,3 +123,54 @@ def test_a_device_that_stops_delivering_is_reported_and_the_node_exits_1(
     out = node.output()
     assert "device 'filemic' delivered no audio for 0." in out
     assert "did not close" in out and "Traceback" not in out
+
+
+def _audio_capture_status(diagnostics: list):
+    """The newest audio_capture DiagnosticStatus received, or None."""
+    for array in reversed(diagnostics):
+        for status in array.status:
+            if status.name.startswith("audio_capture"):
+                return status
+    return None
+
+
+def test_a_microphone_that_vanishes_and_returns_is_reopened_and_said_on_diagnostics(
+        tmp_path, fifo_microphone, unplug_shim, start_node, listener):
+    from diagnostic_msgs.msg import DiagnosticStatus
+
+    chunks = listener.subscribe_chunks()
+    diagnostics = listener.subscribe_diagnostics()
+    mic = fifo_microphone(DEVICE_RATE, np.zeros(0, dtype=np.int16))
+    node = start_node({"device": "filemic", "input_rate": DEVICE_RATE, "retry_interval_s": 0.2,
+                       "diagnostics_period_s": 0.2}, env=mic.unpluggable_env(unplug_shim))
+    assert listener.spin_until(lambda: chunks or node.proc.poll() is not None, 30), node.output()
+    assert chunks, node.output()
+
+    mic.unplug()
+    def says_error() -> bool:
+        status = _audio_capture_status(diagnostics)
+        return status is not None and status.level == DiagnosticStatus.ERROR
+    assert listener.spin_until(lambda: says_error() or node.proc.poll() is not None, 30), \
+        node.output()
+    assert node.proc.poll() is None, "the node exited instead of retrying:\n" + node.output()
+    assert "filemic" in _audio_capture_status(diagnostics).message
+    # Gone from PortAudio's list too, as an unplugged USB device is, before it returns.
+    assert listener.spin_until(lambda: "still no audio device" in node.output(), 30), \
+        node.output()
+    assert "no audio input device found" in node.output().split("still no audio device")[1]
+    last_seq_before = chunks[-1][1].seq
+    before = len(chunks)
+
+    mic.replug()
+    def capturing_again() -> bool:
+        status = _audio_capture_status(diagnostics)
+        return (len(chunks) >= before + 10 and status is not None
+                and status.level != DiagnosticStatus.ERROR)
+    assert listener.spin_until(capturing_again, 30), node.output()
+    out = node.output()
+    assert out.count("capturing device") >= 2, out
+    # The audio lost while unplugged shows as a seq jump, so traj_cnn restarts its buffer.
+    resumed = [m.seq for _, m in chunks[before:]]
+    assert resumed[0] > last_seq_before + 1, (last_seq_before, resumed[:3])
+    assert "Traceback" not in out
+    assert node.stop() == 0, out
