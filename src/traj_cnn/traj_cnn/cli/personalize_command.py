@@ -48,8 +48,8 @@ def _take_row_share(parser: argparse.ArgumentParser, flag: str, given: str,
                              "--negatives)")
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Declare `personalize`'s arguments (import-light: torch loads in ``run``)."""
+def _add_input_arguments(parser: argparse.ArgumentParser) -> None:
+    """`personalize`'s arguments for what it reads and writes."""
     parser.add_argument("--model", type=pathlib.Path, metavar="CKPT",
                         help="checkpoint to start from (default: the packaged default model)")
     parser.add_argument("--vocabulary", type=pathlib.Path, metavar="YAML",
@@ -83,6 +83,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "comma list of training, validation, testing (default all; the "
                              "default model's replay uses training,validation, the clips it "
                              "learnt from, so its testing speakers stay unheard)")
+
+
+def _add_training_arguments(parser: argparse.ArgumentParser) -> None:
+    """`personalize`'s arguments for how the head learns the takes."""
     parser.add_argument("--variants", type=int, default=None,
                         help="augmented placements per take (default 16; 8 with "
                              "--negatives, the settings each was measured with)")
@@ -144,6 +148,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="random seed")
     parser.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Declare `personalize`'s arguments (import-light: torch loads in ``run``)."""
+    _add_input_arguments(parser)
+    _add_training_arguments(parser)
 
 
 def _read_takes(root: pathlib.Path) -> tuple[dict, dict, list]:

@@ -25,8 +25,8 @@ import sys
 FEATURE_OPTIONS = ("feature", "n_mels", "n_mfcc", "fmin_hz", "fmax_hz")
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Declare `train`'s arguments (kept import-light: torch loads in ``run``)."""
+def _add_data_arguments(parser: argparse.ArgumentParser) -> None:
+    """`train`'s arguments for the clips trained on and how they are split and drawn."""
     data = parser.add_argument_group("data")
     data.add_argument("--data", action="append", required=True, type=pathlib.Path,
                       metavar="DIR", help="folder in the Speech Commands layout (repeatable)")
@@ -54,6 +54,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="resample vocabulary words with weight count^-A (0 natural, "
                            "1 equal; default 0)")
 
+
+def _add_features_arguments(parser: argparse.ArgumentParser) -> None:
+    """`train`'s arguments for the log-spectrogram family of features."""
     features = parser.add_argument_group("features (default: the paper's log spectrogram)")
     features.add_argument("--feature",
                           choices=("log_spectrogram", "log_mel", "mfcc", "speech_embedding"))
@@ -65,6 +68,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                           help="per-clip normalisation before the training-set one "
                                "(default none)")
 
+
+def _add_augmentation_arguments(parser: argparse.ArgumentParser) -> None:
+    """`train`'s arguments for waveform and SpecAugment augmentation."""
     augment = parser.add_argument_group("augmentation")
     augment.add_argument("--no-augment", action="store_true",
                          help="switch off shift, gain and noise (uses cached features)")
@@ -82,6 +88,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     augment.add_argument("--time-masks", type=int, default=0, help="SpecAugment frame masks")
     augment.add_argument("--time-mask-frames", type=int, default=0, help="their maximum width")
 
+
+def _add_model_arguments(parser: argparse.ArgumentParser) -> None:
+    """`train`'s arguments for the network and the optimiser."""
     model = parser.add_argument_group("model and optimiser")
     model.add_argument("--conv2-channels", type=int, default=256,
                        help="width of the second convolution (paper: 32/128/256)")
@@ -110,6 +119,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     model.add_argument("--time-limit-min", type=float,
                        help="stop after the epoch that passes this many minutes")
 
+
+def _add_embedding_arguments(parser: argparse.ArgumentParser) -> None:
+    """`train`'s arguments for the pretrained front end and its heads."""
     embedding = parser.add_argument_group("pretrained front end (--feature speech_embedding)")
     embedding.add_argument("--head", choices=("temporal_conv", "table1", "posterior"),
                            default="temporal_conv", help="the trajectory head: "
@@ -154,6 +166,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                            metavar="DIR", help="folder only scored, never trained on "
                            "(held-out TTS voices and words; repeatable)")
 
+
+def _add_fine_tuning_arguments(parser: argparse.ArgumentParser) -> None:
+    """`train`'s arguments for fine-tuning from a checkpoint."""
     tune = parser.add_argument_group("fine-tuning")
     tune.add_argument("--init", type=pathlib.Path, metavar="CKPT",
                       help="start from this checkpoint (its feature and architecture are kept)")
@@ -162,12 +177,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     tune.add_argument("--renormalise", action="store_true",
                       help="refit the normalisation on the new data instead of keeping --init's")
 
+
+def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    """`train`'s arguments for caching, threads and progress."""
     run_group = parser.add_argument_group("run")
     run_group.add_argument("--cache-dir", type=pathlib.Path,
                            help="feature cache (default ~/.cache/speech-hand/features)")
     run_group.add_argument("--no-cache", action="store_true", help="do not cache features")
     run_group.add_argument("--threads", type=int, help="torch threads (default: torch's choice)")
     run_group.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Declare `train`'s arguments (kept import-light: torch loads in ``run``)."""
+    _add_data_arguments(parser)
+    _add_features_arguments(parser)
+    _add_augmentation_arguments(parser)
+    _add_model_arguments(parser)
+    _add_embedding_arguments(parser)
+    _add_fine_tuning_arguments(parser)
+    _add_run_arguments(parser)
 
 
 def embedding_config_from_args(args: argparse.Namespace):
