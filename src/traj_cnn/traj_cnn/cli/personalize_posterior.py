@@ -144,27 +144,10 @@ def save_with_replay(out: Any, new_model: Any, checkpoint: Any, vocabulary: Any,
     return path, CodeReplay.join([replay, *extra]).save(replay_path_for(path))
 
 
-def run_posterior(args: argparse.Namespace, checkpoint: Any, model_path: pathlib.Path,
-                  variants: int, started: float) -> int:
-    """The posterior branch of ``personalize_command._run`` (same exit codes)."""
-    import numpy as np
-    import torch
-    from tqdm import tqdm
-
-    from traj_cnn.cli.personalize_command import (
-        MIN_GOOD_TAKES,
-        _noise_bank,
-        _read_takes,
-        new_vocabulary,
-    )
+def _posterior_config(args: argparse.Namespace, model_path: pathlib.Path):
+    """The run's PosteriorPersonalizeConfig; the temporal_conv-only flags are refused."""
     from traj_cnn.errors import TrajCnnError
-    from traj_cnn.training.personalization import embed_takes, replay_path_for
-    from traj_cnn.training.posterior_personalization import (
-        CodeReplay,
-        PosteriorPersonalizeConfig,
-        alias_word,
-        personalize_posterior,
-    )
+    from traj_cnn.training.posterior_personalization import PosteriorPersonalizeConfig
 
     refused = refused_flags(args)
     if refused:
@@ -177,6 +160,78 @@ def run_posterior(args: argparse.Namespace, checkpoint: Any, model_path: pathlib
         take_share=DEFAULT_TAKE_SHARE if args.take_share is None else args.take_share,
         seed=args.seed)
     config.validate()
+    return config
+
+
+def _takes_as_codes(args: argparse.Namespace, checkpoint: Any, vocabulary, variants: int,
+                    network) -> tuple[dict, list]:
+    """The takes' head inputs per word, and the takes refused with their reasons."""
+    from tqdm import tqdm
+
+    from traj_cnn.cli.personalize_command import _noise_bank, _read_takes
+    from traj_cnn.training.personalization import embed_takes
+
+    if args.takes is None:
+        return {}, []
+    waves, paths, problems = _read_takes(args.takes)
+    unused = [w for w in waves if w not in vocabulary]
+    if unused:
+        print(f"note: takes of {', '.join(unused)} are not in the vocabulary; they teach "
+              "the relaxed hand")
+    total = sum(len(w) for w in waves.values()) * (variants + 1)
+    bar = tqdm(total=total, desc="embedding takes", unit="map", disable=args.no_progress,
+               file=sys.stderr, leave=False)
+    takes = embed_takes(checkpoint.front_end, waves, paths, checkpoint.model.in_shape[1],
+                        variants, checkpoint.normaliser, _noise_bank(args.data), args.seed,
+                        bar.update, keep_spans=network is not None)
+    bar.close()
+    return take_codes(checkpoint, takes, network), problems + takes.problems
+
+
+def _words_short_of_takes(args: argparse.Namespace, model: Any, change, codes: dict,
+                          variants: int) -> bool:
+    """Say so and return True when a new word has too few good takes."""
+    from traj_cnn.cli.personalize_command import MIN_GOOD_TAKES
+    from traj_cnn.training.posterior_personalization import alias_word
+
+    # a word an earlier run removed comes back from its alias's row, without takes
+    restorable = {alias_word(c) for c in model.classes}
+    counts = {w: len(codes[w]) // (variants + 1) if w in codes else 0 for w in change.added
+              if w not in restorable}
+    short = [w for w, n in counts.items() if n < MIN_GOOD_TAKES]
+    if short:
+        print(f"speech-hand personalize: new word(s) need at least {MIN_GOOD_TAKES} good takes "
+              f"each, have {({w: counts[w] for w in short})}; record more with `speech-hand "
+              f"record --words {','.join(short)} --takes 10 --out {args.takes or 'DIR'}` and "
+              "run again", file=sys.stderr)
+    return bool(short)
+
+
+def _replay_accuracy_line(model: Any, new_model: Any, replay, change, vocabulary) -> str:
+    """How often the unchanged words' replay is right before and after."""
+    import numpy as np
+
+    kept = [i for i, w in enumerate(replay.words) if w not in change.changed + change.added]
+    kept_words = [replay.words[i] for i in kept]
+    kept_codes = np.asarray(replay.codes[kept], np.float32)
+    return (f"  replay of unchanged words: right "
+            f"{share_right(model, kept_codes, kept_words, vocabulary):.0%} before, "
+            f"{share_right(new_model, kept_codes, kept_words, vocabulary):.0%} after")
+
+
+def run_posterior(args: argparse.Namespace, checkpoint: Any, model_path: pathlib.Path,
+                  variants: int, started: float) -> int:
+    """The posterior branch of ``personalize_command._run`` (same exit codes)."""
+    import numpy as np
+    import torch
+    from tqdm import tqdm
+
+    from traj_cnn.cli.personalize_command import new_vocabulary
+    from traj_cnn.errors import TrajCnnError
+    from traj_cnn.training.personalization import replay_path_for
+    from traj_cnn.training.posterior_personalization import CodeReplay, personalize_posterior
+
+    config = _posterior_config(args, model_path)
     model = checkpoint.model
     network = matching_word_network(checkpoint, model_path)
     if args.write_replay is not None:
@@ -193,35 +248,10 @@ def run_posterior(args: argparse.Namespace, checkpoint: Any, model_path: pathlib
     replay.check(model)
     print(f"replay: {len(replay.words)} codes of the old words "
           f"({replay.size_bytes / 1024:.0f} KiB)")
-    codes: dict = {}
-    problems: list = []
-    if args.takes is not None:
-        waves, paths, problems = _read_takes(args.takes)
-        unused = [w for w in waves if w not in vocabulary]
-        if unused:
-            print(f"note: takes of {', '.join(unused)} are not in the vocabulary; they teach "
-                  "the relaxed hand")
-        total = sum(len(w) for w in waves.values()) * (variants + 1)
-        bar = tqdm(total=total, desc="embedding takes", unit="map", disable=args.no_progress,
-                   file=sys.stderr, leave=False)
-        takes = embed_takes(checkpoint.front_end, waves, paths, model.in_shape[1], variants,
-                            checkpoint.normaliser, _noise_bank(args.data), args.seed,
-                            bar.update, keep_spans=network is not None)
-        bar.close()
-        problems += takes.problems
-        codes = take_codes(checkpoint, takes, network)
+    codes, problems = _takes_as_codes(args, checkpoint, vocabulary, variants, network)
     for problem in problems:
         print(f"refused take {problem.path}: {problem.reason}", file=sys.stderr)
-    # a word an earlier run removed comes back from its alias's row, without takes
-    restorable = {alias_word(c) for c in model.classes}
-    counts = {w: len(codes[w]) // (variants + 1) if w in codes else 0 for w in change.added
-              if w not in restorable}
-    short = [w for w, n in counts.items() if n < MIN_GOOD_TAKES]
-    if short:
-        print(f"speech-hand personalize: new word(s) need at least {MIN_GOOD_TAKES} good takes "
-              f"each, have {({w: counts[w] for w in short})}; record more with `speech-hand "
-              f"record --words {','.join(short)} --takes 10 --out {args.takes or 'DIR'}` and "
-              "run again", file=sys.stderr)
+    if _words_short_of_takes(args, model, change, codes, variants):
         return 1
     torch.set_num_threads(args.threads)
     bar = tqdm(total=config.steps, desc="training classes", unit="step",
@@ -235,12 +265,7 @@ def run_posterior(args: argparse.Namespace, checkpoint: Any, model_path: pathlib
     bar.close()
 
     lines = before_after(model, new_model, codes, variants, vocabulary)
-    kept = [i for i, w in enumerate(replay.words) if w not in change.changed + change.added]
-    kept_words = [replay.words[i] for i in kept]
-    kept_codes = np.asarray(replay.codes[kept], np.float32)
-    lines.append(f"  replay of unchanged words: right "
-                 f"{share_right(model, kept_codes, kept_words, vocabulary):.0%} before, "
-                 f"{share_right(new_model, kept_codes, kept_words, vocabulary):.0%} after")
+    lines.append(_replay_accuracy_line(model, new_model, replay, change, vocabulary))
     print("\n".join(lines))
     metrics = dict(checkpoint.metrics)
     metrics["personalization"] = {**summary, "from_model": str(model_path),
