@@ -946,21 +946,9 @@ def synthesize_corpus(config: SynthConfig, jobs: int = 1, overwrite: bool = Fals
     run seed and the clip's path, and the TTS engines are deterministic, so the same seed
     gives byte-identical files whatever the number of worker processes.
     """
-    from tqdm import tqdm
-
     if jobs < 1:
         raise SynthError("--jobs must be at least 1")
-    unknown = [e for e in config.engines if e not in ENGINES]
-    if unknown or not config.engines:
-        raise SynthError(f"unknown or no engine(s) {', '.join(unknown)}; choose from "
-                         f"{','.join(ENGINES)}")
-    for name, count in (("--clips-per-word", config.clips_per_word),
-                        ("--unknown-clips-per-word", config.unknown_clips_per_word),
-                        ("--silence-clips", config.silence_clips)):
-        if count < 0:
-            raise SynthError(f"{name} must be 0 or more")
-    if config.noise_dir is not None:
-        noise_bank(config.noise_dir)  # fail early, in this process, on a bad folder
+    _check_config(config)
     available, missing = available_speakers(config.engines, config.timbres_per_voice)
     speakers = select_speakers(config, available)
     ids = Counter(s.speaker_id for s in speakers)
@@ -969,32 +957,10 @@ def synthesize_corpus(config: SynthConfig, jobs: int = 1, overwrite: bool = Fals
         raise SynthError(f"speaker id clash on {clash}; rename a speaker")
     specs = plan_clips(config, speakers)
     prepare_out_dir(config.out_dir, overwrite)
-    units = make_units(specs)
-    rows: list[dict[str, str]] = []
-    bar = tqdm(total=len(specs), unit="clip", disable=not progress, desc="synth")
-    if jobs == 1:
-        for unit in units:
-            rows += render_unit(config, unit)
-            bar.update(len(unit))
-    else:
-        context = multiprocessing.get_context("spawn")
-        with context.Pool(jobs) as pool:
-            for unit_rows in pool.imap_unordered(_render_unit_job,
-                                                 [(config, unit) for unit in units]):
-                rows += unit_rows
-                bar.update(len(unit_rows))
-    bar.close()
+    rows = _render_all(config, make_units(specs), len(specs), jobs, progress)
     rows.sort(key=lambda row: row["path"])
     write_manifest(config.out_dir / MANIFEST_NAME, rows)
-    clips_per_speaker = Counter(row["speaker"] for row in rows)
-    all_speakers = {spec.speaker for spec in specs}
-    with (config.out_dir / SPEAKERS_NAME).open("w", newline="", encoding="utf-8") as handle:
-        writer = csv.writer(handle, lineterminator="\n")
-        writer.writerow(["speaker_id", "speaker", "engine", "voice", "variant", "voice_family",
-                         "clips"])
-        for speaker in sorted(all_speakers, key=lambda s: s.speaker_id):
-            writer.writerow([speaker.speaker_id, speaker.name, speaker.engine, speaker.voice,
-                             speaker.variant, speaker.family, clips_per_speaker[speaker.name]])
+    _write_speakers(config.out_dir / SPEAKERS_NAME, {spec.speaker for spec in specs}, rows)
     summary = CorpusSummary(
         out_dir=config.out_dir, clips=len(rows),
         speakers=len({row["speaker"] for row in rows if row["category"] != "silence"}),
@@ -1013,6 +979,55 @@ def synthesize_corpus(config: SynthConfig, jobs: int = 1, overwrite: bool = Fals
     (config.out_dir / INFO_NAME).write_text(json.dumps(info, indent=2, sort_keys=True) + "\n",
                                             encoding="utf-8")
     return summary
+
+
+def _check_config(config: SynthConfig) -> None:
+    """Refuse unknown engines, negative counts and a bad noise folder before any work."""
+    unknown = [e for e in config.engines if e not in ENGINES]
+    if unknown or not config.engines:
+        raise SynthError(f"unknown or no engine(s) {', '.join(unknown)}; choose from "
+                         f"{','.join(ENGINES)}")
+    for name, count in (("--clips-per-word", config.clips_per_word),
+                        ("--unknown-clips-per-word", config.unknown_clips_per_word),
+                        ("--silence-clips", config.silence_clips)):
+        if count < 0:
+            raise SynthError(f"{name} must be 0 or more")
+    if config.noise_dir is not None:
+        noise_bank(config.noise_dir)  # fail early, in this process, on a bad folder
+
+
+def _render_all(config: SynthConfig, units: list, total: int, jobs: int,
+                progress: bool) -> list[dict[str, str]]:
+    """Every unit's manifest rows, rendered here or by ``jobs`` worker processes."""
+    from tqdm import tqdm
+
+    rows: list[dict[str, str]] = []
+    bar = tqdm(total=total, unit="clip", disable=not progress, desc="synth")
+    if jobs == 1:
+        for unit in units:
+            rows += render_unit(config, unit)
+            bar.update(len(unit))
+    else:
+        context = multiprocessing.get_context("spawn")
+        with context.Pool(jobs) as pool:
+            for unit_rows in pool.imap_unordered(_render_unit_job,
+                                                 [(config, unit) for unit in units]):
+                rows += unit_rows
+                bar.update(len(unit_rows))
+    bar.close()
+    return rows
+
+
+def _write_speakers(path: Path, speakers: set, rows: list[dict[str, str]]) -> None:
+    """``synth_speakers.csv``: each speaker's id, name, engine, voice and clip count."""
+    clips_per_speaker = Counter(row["speaker"] for row in rows)
+    with path.open("w", newline="", encoding="utf-8") as handle:
+        writer = csv.writer(handle, lineterminator="\n")
+        writer.writerow(["speaker_id", "speaker", "engine", "voice", "variant", "voice_family",
+                         "clips"])
+        for speaker in sorted(speakers, key=lambda s: s.speaker_id):
+            writer.writerow([speaker.speaker_id, speaker.name, speaker.engine, speaker.voice,
+                             speaker.variant, speaker.family, clips_per_speaker[speaker.name]])
 
 
 def write_manifest(path: Path, rows: Sequence[dict[str, str]]) -> None:
