@@ -272,27 +272,15 @@ def embed_takes(front_end: Any, waves: Mapping[str, Sequence[np.ndarray]],
     if vtlp is not None and not 0.5 <= vtlp[0] <= vtlp[1] <= 2.0:
         raise TrajCnnError("vocal tract length factors must satisfy 0.5 <= low <= high <= 2")
     started = time.monotonic()
-    detector = DetectorConfig()
+    recipe = _Placements(front_end, frames, DetectorConfig(), seed, augment, bank, vtlp,
+                         channel, voices, voice_share, voice_neighbours)
     problems: list[TakeProblem] = []
     out_maps: dict[str, np.ndarray] = {}
     out_paths: dict[str, list[pathlib.Path]] = {}
     out_spans: dict[str, list[np.ndarray]] = {}
     for word, word_waves in waves.items():
-        kept_waves, kept_paths, spans0 = [], [], []
-        for wave, path in zip(word_waves, paths[word], strict=True):
-            reason = level_problem(wave)
-            span = None
-            if reason is None:
-                span, fired = place_clip(np.asarray(wave, np.float64), frames, detector)
-                if not fired:
-                    reason = ("no word found: the utterance detector heard nothing above "
-                              "the noise; record it again")
-            if reason is not None:
-                problems.append(TakeProblem(pathlib.Path(path), word, reason))
-                continue
-            kept_waves.append(np.asarray(wave, np.float64))
-            kept_paths.append(pathlib.Path(path))
-            spans0.append(span)
+        kept_waves, kept_paths, spans0 = _audible_takes(word, word_waves, paths[word], frames,
+                                                        recipe.detector, problems)
         if not kept_waves:
             out_maps[word] = np.zeros((variants + 1, 0, 96, frames), np.float16)
             out_paths[word] = []
@@ -313,31 +301,78 @@ def embed_takes(front_end: Any, waves: Mapping[str, Sequence[np.ndarray]],
         if keep_spans:
             out_spans[word] = [np.asarray(spans0[i], np.float32) for i in keep]
         for v in range(1, variants + 1):
-            spans, warps, targets = [], [], []
-            for i in keep:
-                rng = take_rng(seed, v, kept_paths[i], word)
-                span = place_clip(kept_waves[i], frames, detector, rng, augment, bank)[0]
-                if vtlp is not None:
-                    warps.append(rng.uniform(*vtlp))
-                if channel is not None and channel.active:
-                    span = random_channel(span, channel, rng)
-                spans.append(span)
-                if keep_spans:
-                    out_spans[word].append(np.asarray(span, np.float32))
-                targets.append(voices[int(rng.integers(len(voices)))]
-                               if voice_share and rng.random() < voice_share else None)
-            if any(target is not None for target in targets):
-                maps[v] = _embed_in_voices(front_end, np.stack(spans),
-                                           np.array(warps) if warps else None, targets,
-                                           voice_neighbours)
-            else:
-                maps[v] = front_end.embed_numpy(np.stack(spans),
-                                                warp=np.array(warps) if warps else None)
+            maps[v], spans = recipe.embed_variant(v, word, [kept_waves[i] for i in keep],
+                                                  [kept_paths[i] for i in keep])
+            if keep_spans:
+                out_spans[word] += [np.asarray(span, np.float32) for span in spans]
             if progress:
                 progress(len(keep))
         out_maps[word] = maps
         out_paths[word] = [kept_paths[i] for i in keep]
     return Takes(out_maps, out_paths, problems, time.monotonic() - started, out_spans)
+
+
+def _audible_takes(word: str, word_waves: Sequence[np.ndarray],
+                   word_paths: Sequence[pathlib.Path], frames: int, detector: DetectorConfig,
+                   problems: list[TakeProblem]) -> tuple[list, list, list]:
+    """The takes with a usable level and a word in them (waves, paths, evaluation
+    placements); the others go to ``problems`` with their reason."""
+    kept_waves, kept_paths, spans0 = [], [], []
+    for wave, path in zip(word_waves, word_paths, strict=True):
+        reason = level_problem(wave)
+        span = None
+        if reason is None:
+            span, fired = place_clip(np.asarray(wave, np.float64), frames, detector)
+            if not fired:
+                reason = ("no word found: the utterance detector heard nothing above "
+                          "the noise; record it again")
+        if reason is not None:
+            problems.append(TakeProblem(pathlib.Path(path), word, reason))
+            continue
+        kept_waves.append(np.asarray(wave, np.float64))
+        kept_paths.append(pathlib.Path(path))
+        spans0.append(span)
+    return kept_waves, kept_paths, spans0
+
+
+@dataclasses.dataclass(frozen=True)
+class _Placements:
+    """How :func:`embed_takes` places, augments and embeds one augmented variant."""
+
+    front_end: Any
+    frames: int
+    detector: DetectorConfig
+    seed: int
+    augment: WaveAugment
+    bank: Sequence[np.ndarray]
+    vtlp: tuple[float, float] | None
+    channel: ChannelAugment | None
+    voices: Sequence[Voice]
+    voice_share: float
+    voice_neighbours: int
+
+    def embed_variant(self, v: int, word: str, waves: Sequence[np.ndarray],
+                      paths: Sequence[pathlib.Path]) -> tuple[np.ndarray, list[np.ndarray]]:
+        """Variant ``v``'s maps of the takes, and the audio spans they were read from; each
+        take's draws come from its own generator, so the result is order-free."""
+        spans, warps, targets = [], [], []
+        for wave, path in zip(waves, paths, strict=True):
+            rng = take_rng(self.seed, v, path, word)
+            span = place_clip(wave, self.frames, self.detector, rng, self.augment, self.bank)[0]
+            if self.vtlp is not None:
+                warps.append(rng.uniform(*self.vtlp))
+            if self.channel is not None and self.channel.active:
+                span = random_channel(span, self.channel, rng)
+            spans.append(span)
+            targets.append(self.voices[int(rng.integers(len(self.voices)))]
+                           if self.voice_share and rng.random() < self.voice_share else None)
+        warp = np.array(warps) if warps else None
+        if any(target is not None for target in targets):
+            maps = _embed_in_voices(self.front_end, np.stack(spans), warp, targets,
+                                    self.voice_neighbours)
+        else:
+            maps = self.front_end.embed_numpy(np.stack(spans), warp=warp)
+        return maps, spans
 
 
 @contextlib.contextmanager
