@@ -446,6 +446,47 @@ def predict_set(model: torch.nn.Module, normaliser: FeatureNormaliser, clip_set:
                         word_vectors=vectors)
 
 
+def _new_head(train: ClipSet, vocabulary: Vocabulary, config: EmbeddingTrainConfig
+              ) -> tuple[torch.nn.Module, np.ndarray]:
+    """A freshly initialised head and each training clip's class index."""
+    if config.aux_classes == "words":
+        lookup = {w: i for i, w in enumerate(sorted(set(train.words)))}
+        classes = np.array([lookup[w] for w in train.words], dtype=np.int64)
+        model = build_head(config, len(lookup))
+    else:
+        classes = class_index(train.words, vocabulary)
+        model = build_head(config, len(vocabulary) + 1, vocabulary)
+    if isinstance(model, PosteriorHead) and model.uses_word_network:
+        if train.word_vectors is None:
+            raise TrajCnnError("--word-network: the training set has no word vectors")
+        rows = np.asarray(train.word_vectors[0], np.float32)
+        model.set_word_statistics(rows.mean(axis=0), rows.std(axis=0))
+    return model, classes
+
+
+def _losses(model: torch.nn.Module, config: EmbeddingTrainConfig, inputs: torch.Tensor,
+            word: torch.Tensor | None, target: torch.Tensor, classes: torch.Tensor
+            ) -> tuple[torch.Tensor, torch.Tensor]:
+    """One batch's trajectory MSE and the loss that is minimised (MSE plus the head's
+    cross-entropy term, or the cross-entropy alone for a classifier)."""
+    if isinstance(model, PosteriorHead):
+        output, logits = model.forward_with_logits(inputs, word)
+    elif isinstance(model, TemporalConvHead):
+        output, logits = model.forward_with_aux(inputs)
+    else:
+        output, logits = model(inputs), None
+    loss = functional.mse_loss(output, target)
+    total = loss
+    if isinstance(model, PosteriorHead):
+        if config.ce_weight:
+            total = loss + config.ce_weight * functional.cross_entropy(logits, classes)
+    elif config.objective == "classifier":
+        total = functional.cross_entropy(logits, classes)
+    elif logits is not None:
+        total = loss + config.aux_weight * functional.cross_entropy(logits, classes)
+    return loss, total
+
+
 def train_head(train: ClipSet, vocabulary: Vocabulary, config: EmbeddingTrainConfig,
                seed: int, log: Callable[[str], None]) -> tuple[torch.nn.Module,
                                                                 FeatureNormaliser,
@@ -463,19 +504,8 @@ def train_head(train: ClipSet, vocabulary: Vocabulary, config: EmbeddingTrainCon
     frames = config.embedding_frames
     normaliser = FeatureNormaliser.fit(crop(train.maps[0], frames))
     targets = np.stack([vocabulary.trajectory(w) for w in train.words]).astype(np.float32)
-    if config.aux_classes == "words":
-        lookup = {w: i for i, w in enumerate(sorted(set(train.words)))}
-        classes = np.array([lookup[w] for w in train.words], dtype=np.int64)
-        model = build_head(config, len(lookup))
-    else:
-        classes = class_index(train.words, vocabulary)
-        model = build_head(config, len(vocabulary) + 1, vocabulary)
+    model, classes = _new_head(train, vocabulary, config)
     uses_words = isinstance(model, PosteriorHead) and model.uses_word_network
-    if uses_words:
-        if train.word_vectors is None:
-            raise TrajCnnError("--word-network: the training set has no word vectors")
-        rows = np.asarray(train.word_vectors[0], np.float32)
-        model.set_word_statistics(rows.mean(axis=0), rows.std(axis=0))
     optimiser = torch.optim.AdamW(model.parameters(), lr=config.learning_rate,
                                   weight_decay=config.weight_decay)
     probability = sampling_weights(train, vocabulary, config)
@@ -502,26 +532,11 @@ def train_head(train: ClipSet, vocabulary: Vocabulary, config: EmbeddingTrainCon
             lr = config.learning_rate * 0.5 * (1 + math.cos(math.pi * step / total_steps))
             for group in optimiser.param_groups:
                 group["lr"] = lr
-            target = torch.from_numpy(targets[index])
-            if isinstance(model, PosteriorHead):
-                word = (torch.from_numpy(np.asarray(train.word_vectors[variant, index],
-                                                    np.float32)) if uses_words else None)
-                output, logits = model.forward_with_logits(torch.from_numpy(inputs), word)
-            elif isinstance(model, TemporalConvHead):
-                output, logits = model.forward_with_aux(torch.from_numpy(inputs))
-            else:
-                output, logits = model(torch.from_numpy(inputs)), None
-            loss = functional.mse_loss(output, target)
-            total = loss
-            if isinstance(model, PosteriorHead):
-                if config.ce_weight:
-                    total = loss + config.ce_weight * functional.cross_entropy(
-                        logits, torch.from_numpy(classes[index]))
-            elif config.objective == "classifier":
-                total = functional.cross_entropy(logits, torch.from_numpy(classes[index]))
-            elif logits is not None:
-                total = loss + config.aux_weight * functional.cross_entropy(
-                    logits, torch.from_numpy(classes[index]))
+            word = (torch.from_numpy(np.asarray(train.word_vectors[variant, index], np.float32))
+                    if uses_words else None)
+            loss, total = _losses(model, config, torch.from_numpy(inputs), word,
+                                  torch.from_numpy(targets[index]),
+                                  torch.from_numpy(classes[index]))
             optimiser.zero_grad(set_to_none=True)
             total.backward()
             optimiser.step()
