@@ -16,7 +16,7 @@ test-fast:
 demo:
 	@bash scripts/demo.sh $(ARGS)
 
-# Rebuild the page `speech-hand view` serves (web/ -> src/hand_bringup/web/, committed).
+# Rebuild the page `speech-hand view` serves (web/ -> src/speech_hand_cli/web/, committed).
 web:
 	@cd web && npm ci --no-audit --no-fund && npm run build
 

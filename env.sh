@@ -43,7 +43,7 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST
 if [ -f "$SPEECH_HAND_ROOT/install/local_setup.bash" ]; then
     # shellcheck disable=SC1091
     source "$SPEECH_HAND_ROOT/install/local_setup.bash"
-    _sh_prepend PATH "$SPEECH_HAND_ROOT/install/hand_bringup/lib/hand_bringup"
+    _sh_prepend PATH "$SPEECH_HAND_ROOT/install/speech_hand_cli/lib/speech_hand_cli"
 else
     echo "env.sh: the workspace is not built yet; run 'make setup'." >&2
 fi

@@ -9,6 +9,7 @@
 
   <exec_depend>hand_msgs</exec_depend>
   <exec_depend>hand_bringup</exec_depend>
+  <exec_depend>speech_hand_cli</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>audio_capture</test_depend>

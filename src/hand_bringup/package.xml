@@ -3,7 +3,7 @@
 <package format="3">
   <name>hand_bringup</name>
   <version>0.1.0</version>
-  <description>Shared parameter files, launch files and the speech-hand command line.</description>
+  <description>The hand's parameter files, launch, URDF and the demo.</description>
   <maintainer email="speech-hand@example.org">speech-hand developers</maintainer>
   <license>Apache-2.0</license>
 

@@ -1,4 +1,4 @@
-"""Install hand_bringup the ament way: executables land in lib/hand_bringup/ for `ros2 run`."""
+"""Install hand_bringup the ament way: config, launch and URDF land in share/hand_bringup/."""
 
 from glob import glob
 
@@ -16,19 +16,12 @@ setup(
         ("share/" + package_name + "/config", glob("config/*.yaml")),
         ("share/" + package_name + "/launch", glob("launch/*.launch.py")),
         ("share/" + package_name + "/urdf", glob("urdf/*.urdf")),
-        # the page `speech-hand view` serves, built from web/ (npm ci && npm run build)
-        ("share/" + package_name + "/web", glob("web/*")),
     ],
     install_requires=["setuptools"],
     zip_safe=True,
     maintainer="speech-hand developers",
     maintainer_email="speech-hand@example.org",
-    description="Shared parameter files, launch files and the speech-hand command line.",
+    description="The hand's parameter files, launch, URDF and the demo.",
     license="Apache-2.0",
     extras_require={"test": ["pytest"]},
-    entry_points={
-        "console_scripts": [
-            'speech-hand = hand_bringup.cli:main',
-        ],
-    },
 )

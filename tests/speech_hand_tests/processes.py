@@ -77,7 +77,7 @@ def python_process(code: str, log_dir: Path, name: str, **kwargs) -> ManagedProc
 def node_process(package: str, executable: str, log_dir: Path, name: str,
                  ros_args: Sequence[str] = (), **kwargs) -> ManagedProcess:
     """Run an installed node the way `ros2 run` does (via `speech-hand run`)."""
-    argv = [sys.executable, "-m", "hand_bringup.cli", "run", package, executable]
+    argv = [sys.executable, "-m", "speech_hand_cli.cli", "run", package, executable]
     if ros_args:
         argv += ["--ros-args", *ros_args]
     return ManagedProcess(argv, log_dir, name, **kwargs)

@@ -30,13 +30,13 @@ RELIABLE = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
 
 def cli(*argv: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
     """Run ``speech-hand ARGV`` to completion."""
-    return subprocess.run([sys.executable, "-m", "hand_bringup.cli", *argv],
+    return subprocess.run([sys.executable, "-m", "speech_hand_cli.cli", *argv],
                           capture_output=True, text=True, timeout=timeout)
 
 
 def cli_process(tmp_path: Path, name: str, *argv: str) -> ManagedProcess:
     """Start ``speech-hand ARGV`` in the background."""
-    return ManagedProcess([sys.executable, "-m", "hand_bringup.cli", *argv], tmp_path, name)
+    return ManagedProcess([sys.executable, "-m", "speech_hand_cli.cli", *argv], tmp_path, name)
 
 
 class SpinningNode:
@@ -56,7 +56,7 @@ class SpinningNode:
         A reader left unspun through a slow start-up at 50 Hz would overflow its queue and
         lose the very messages the command sees.
         """
-        proc = subprocess.Popen([sys.executable, "-m", "hand_bringup.cli", *argv],
+        proc = subprocess.Popen([sys.executable, "-m", "speech_hand_cli.cli", *argv],
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         output: dict[str, str] = {}
 
@@ -90,7 +90,7 @@ class Listener(SpinningNode):
 
 
 def bag_messages(bag: Path, topic: str) -> list[bytes]:
-    from hand_bringup.bag_io import read_messages
+    from speech_hand_cli.bag_io import read_messages
 
     return [m.data for m in read_messages(bag, [topic])]
 
@@ -249,8 +249,8 @@ def test_replaying_recorded_audio_through_traj_cnn_reproduces_its_decisions(tmp_
 
 def _string_bag(path: Path, count: int, period_s: float) -> Path:
     """A bag of ``count`` std_msgs/String messages ``period_s`` apart, made without nodes."""
-    from hand_bringup.bag_io import BagWriter
     from rclpy.serialization import serialize_message
+    from speech_hand_cli.bag_io import BagWriter
     from std_msgs.msg import String
 
     writer = BagWriter(path)
@@ -282,7 +282,7 @@ def test_a_signal_ends_bag_play_with_status_0_and_no_traceback(tmp_path, sig):
 
 def test_bag_record_without_o_writes_rosbag2_and_a_timestamp(tmp_path):
     """Issue 41, item 7: -o was required; ros2 bag names the folder rosbag2_<time>."""
-    result = subprocess.run([sys.executable, "-m", "hand_bringup.cli", "bag", "record",
+    result = subprocess.run([sys.executable, "-m", "speech_hand_cli.cli", "bag", "record",
                              "/bag_default/none", "--duration-s", "1", "--quiet"],
                             capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert result.returncode == 0, result.stderr
@@ -337,7 +337,7 @@ def _numbers(raw: list[bytes]) -> list[int]:
 
 def _recorded(bag: Path, topic: str) -> list[int]:
     """The numbers in the bag so far (the recorder may still be writing it)."""
-    from hand_bringup.bag_io import BagError
+    from speech_hand_cli.bag_io import BagError
 
     try:
         return _numbers(bag_messages(bag, topic))
@@ -401,13 +401,13 @@ def test_a_sigkilled_recorder_loses_under_a_second_and_reindex_completes_its_bag
 
 # `speech-hand bag record ARGS` with its file size limited, as `ulimit -f` would.
 _SIZE_LIMITED = ("import os, resource, sys; resource.setrlimit(resource.RLIMIT_FSIZE, ({0}, {0}));"
-                 " os.execv(sys.executable, [sys.executable, '-m', 'hand_bringup.cli', "
+                 " os.execv(sys.executable, [sys.executable, '-m', 'speech_hand_cli.cli', "
                  "*sys.argv[1:]])")
 
 
 def test_a_full_disk_stops_the_recorder_with_one_error_line_and_a_readable_bag(tmp_path):
     """Issue 40: EFBIG (RLIMIT_FSIZE, as ENOSPC would) ends `record` with status 1."""
-    from hand_bringup.bag_io import summarize
+    from speech_hand_cli.bag_io import summarize
 
     topic, bag, limit = "/bag_full/count", tmp_path / "full", 1 << 20
     stream = NumberedStream(topic, pad_bytes=16 << 10)  # 1 MiB in about 3 s

@@ -81,7 +81,7 @@ def test_echo_prints_a_published_trajectory(tmp_path):
     talker = python_process(TALKER, tmp_path, "talker")
     try:
         result = subprocess.run(
-            [sys.executable, "-m", "hand_bringup.cli", "echo", "/hand/trajectory",
+            [sys.executable, "-m", "speech_hand_cli.cli", "echo", "/hand/trajectory",
              "--once", "--timeout-s", "60"],
             capture_output=True, text=True, timeout=90,
         )
@@ -94,7 +94,7 @@ def test_echo_prints_a_published_trajectory(tmp_path):
 
 def test_echo_reports_a_missing_topic_clearly():
     result = subprocess.run(
-        [sys.executable, "-m", "hand_bringup.cli", "echo", "/no/such/topic", "--timeout-s", "1"],
+        [sys.executable, "-m", "speech_hand_cli.cli", "echo", "/no/such/topic", "--timeout-s", "1"],
         capture_output=True, text=True, timeout=60,
     )
     assert result.returncode == 1
@@ -105,7 +105,7 @@ def test_echo_reports_a_missing_topic_clearly():
 @pytest.mark.parametrize("type_name", ["std_msgs/msg/Nope", "bad"])
 def test_echo_rejects_an_unknown_type(type_name):
     result = subprocess.run(
-        [sys.executable, "-m", "hand_bringup.cli", "echo", "/x", "--type", type_name,
+        [sys.executable, "-m", "speech_hand_cli.cli", "echo", "/x", "--type", type_name,
          "--timeout-s", "1"],
         capture_output=True, text=True, timeout=60,
     )

@@ -256,7 +256,7 @@ def _start_launch(tmp_path, wav, *extra: str):
     import subprocess
     import sys
 
-    argv = [sys.executable, "-m", "hand_bringup.cli", "launch", "--source", "file",
+    argv = [sys.executable, "-m", "speech_hand_cli.cli", "launch", "--source", "file",
             "--file", str(wav), *extra, "-p", "traj_cnn.speaker_gate:=disabled"]
     if MODEL:
         argv += ["--model", MODEL]
@@ -374,7 +374,7 @@ def test_ctrl_c_in_the_demo_stops_quietly_and_counts_unplayed_words(tmp_path):
 
     if missing_engine_binaries(["flite"]):
         pytest.skip("flite is not installed; run 'make setup'")
-    argv = [sys.executable, "-m", "hand_bringup.cli", "demo", "--words", "zero,off,zero,off",
+    argv = [sys.executable, "-m", "speech_hand_cli.cli", "demo", "--words", "zero,off,zero,off",
             "--gap-s", "3", "--out", str(tmp_path / "demo"), "--quiet"]
     if MODEL:
         argv += ["--model", MODEL]

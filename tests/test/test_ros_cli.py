@@ -22,7 +22,7 @@ SIM_RATE_HZ = 50.0
 
 def cli(*argv: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
     """Run ``speech-hand ARGV`` and return its result."""
-    return subprocess.run([sys.executable, "-m", "hand_bringup.cli", *argv],
+    return subprocess.run([sys.executable, "-m", "speech_hand_cli.cli", *argv],
                           capture_output=True, text=True, timeout=timeout)
 
 
@@ -133,7 +133,7 @@ def test_topic_pub_moves_the_simulated_hand(hand, tmp_path):
 
     target = [0.2, 0.9, 0.9, 0.9, 0.9]
     pub = ManagedProcess([
-        sys.executable, "-m", "hand_bringup.cli", "topic", "pub", "/hand/trajectory",
+        sys.executable, "-m", "speech_hand_cli.cli", "topic", "pub", "/hand/trajectory",
         "std_msgs/msg/Float32MultiArray", f"{{data: {target}}}", "--rate", "5",
         "--times", "200", "--qos-depth", "10", "--qos-liveliness", "automatic",
         "--qos-liveliness-lease-duration-seconds", "1"], tmp_path, "pub")
@@ -215,7 +215,7 @@ def _log(proc: ManagedProcess) -> str:
 
 
 def _background(tmp_path, name: str, *argv: str) -> ManagedProcess:
-    return ManagedProcess([sys.executable, "-u", "-m", "hand_bringup.cli", *argv], tmp_path,
+    return ManagedProcess([sys.executable, "-u", "-m", "speech_hand_cli.cli", *argv], tmp_path,
                           name)
 
 

@@ -33,7 +33,7 @@ def test_view_streams_joint_states_urdf_and_tf_to_a_websocket_client(tmp_path):
     sim = node_process("hand_sim", "hand_sim_node", tmp_path, "hand_sim",
                        ros_args=["-p", "rate_hz:=50.0"])
     port = free_port()
-    view = ManagedProcess([sys.executable, "-m", "hand_bringup.cli", "view", "--port",
+    view = ManagedProcess([sys.executable, "-m", "speech_hand_cli.cli", "view", "--port",
                            str(port), "--http-port", "0"], tmp_path, "view")
     client = None
     try:
@@ -129,7 +129,7 @@ def _publish(client: FoxgloveClient, values) -> None:
 
 def _view(tmp_path, name: str, *args: str) -> tuple[ManagedProcess, int]:
     port = free_port()
-    view = ManagedProcess([sys.executable, "-m", "hand_bringup.cli", "view", "--port",
+    view = ManagedProcess([sys.executable, "-m", "speech_hand_cli.cli", "view", "--port",
                            str(port), "--http-port", "0", *args], tmp_path, name)
     assert wait_for(lambda: "page on http://" in view.output(), 60), view.output()
     return view, port

@@ -83,7 +83,7 @@ def set_from_page(browser: Browser, name: str, text: str) -> None:
 
 
 def param_get(tmp_path, node: str, name: str) -> str:
-    p = ManagedProcess([sys.executable, "-m", "hand_bringup.cli", "param", "get", node, name,
+    p = ManagedProcess([sys.executable, "-m", "speech_hand_cli.cli", "param", "get", node, name,
                         "--hide-type"], tmp_path, f"param_get_{time.monotonic_ns()}")
     p.proc.wait(timeout=60)
     out = p.output().strip()
@@ -99,7 +99,7 @@ def test_the_page_shows_the_hand_words_and_sets_parameters(tmp_path):
                             tmp_path, "trajectory_source", stdin=True)
     words = python_process(UTTERANCES, tmp_path, "utterances", stdin=True)
     ws_port, http_port = free_port(), free_port()
-    view = ManagedProcess([sys.executable, "-m", "hand_bringup.cli", "view", "--port",
+    view = ManagedProcess([sys.executable, "-m", "speech_hand_cli.cli", "view", "--port",
                            str(ws_port), "--http-port", str(http_port)], tmp_path, "view")
     browser = None
     try:
@@ -204,7 +204,7 @@ def test_from_another_host_the_page_needs_the_printed_token(tmp_path):
     driver = node_process("hand_driver", "hand_driver_node", tmp_path, "hand_driver")
     sim = node_process("hand_sim", "hand_sim_node", tmp_path, "hand_sim")
     ws_port, http_port = free_port(), free_port()
-    view = ManagedProcess([sys.executable, "-m", "hand_bringup.cli", "view", "--host",
+    view = ManagedProcess([sys.executable, "-m", "speech_hand_cli.cli", "view", "--host",
                            "0.0.0.0", "--port", str(ws_port), "--http-port", str(http_port)],
                           tmp_path, "view")
     browser = None

@@ -1,1 +1,1 @@
-"""Shared parameter files, launch files and the speech-hand command line."""
+"""The hand's parameter files, launch, URDF and the demo; the toolbox is speech_hand_cli."""

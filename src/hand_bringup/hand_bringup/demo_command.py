@@ -194,13 +194,25 @@ def draw_pictures(run_record, out_dir: Path, spoken, reports, rec, t0: float):
 
 
 def start_bag_recorder(bag_dir: Path):
-    """`speech-hand bag record -a` into ``bag_dir`` (replacing an older demo's bag)."""
+    """`speech-hand bag record -a` into ``bag_dir`` (replacing an older demo's bag).
+
+    The recorder is the toolbox's (speech_hand_cli), run as its installed program and
+    never imported: hand_bringup does not depend on it. Without it the demo keeps no bag.
+    """
     import shutil
     import subprocess
 
+    from hand_bringup.launcher import RunError, find_executable
+
     if bag_dir.exists():
         shutil.rmtree(bag_dir)
-    return subprocess.Popen([sys.executable, "-m", "hand_bringup.cli", "bag", "record", "-a",
+    try:
+        toolbox = find_executable("speech_hand_cli", "speech-hand")
+    except RunError:
+        print("[demo] speech_hand_cli (the speech-hand toolbox) is not installed: the run "
+              "is not recorded as a bag", file=sys.stderr)
+        return None
+    return subprocess.Popen([sys.executable, str(toolbox), "bag", "record", "-a",
                              "-x", "^/rosout$|^/parameter_events$", "-o", str(bag_dir),
                              "--quiet"])
 
@@ -209,12 +221,10 @@ def stop_bag_recorder(recorder, bag_dir: Path) -> Path | None:
     """Stop the recorder as Ctrl-C would (it closes the bag); the bag, if it was written.
 
     A recorder that did not finish its bag (killed after 30 s, or out of disk space) left
-    every chunk it wrote: the bag is reindexed into a complete one.
+    every chunk it wrote: the bag is reindexed into a complete one (`bag reindex`).
     """
     import signal
     import subprocess
-
-    from hand_bringup.bag_io import BagError, reindex
 
     if recorder is None:
         return None
@@ -226,14 +236,21 @@ def stop_bag_recorder(recorder, bag_dir: Path) -> Path | None:
             recorder.kill()
             recorder.wait()
     if not (bag_dir / "metadata.yaml").is_file() and any(bag_dir.glob("*.mcap")):
-        try:
-            problems, _ = reindex(bag_dir)
-            print(f"[demo] reindexed {bag_dir}, which its recorder did not finish: "
-                  f"{'; '.join(problems)}", file=sys.stderr)
-        except BagError as err:
+        print(f"[demo] reindexing {bag_dir}, which its recorder did not finish",
+              file=sys.stderr, flush=True)
+        done = subprocess.run([*recorder.args[:2], "bag", "reindex", str(bag_dir)])
+        if done.returncode != 0:
             print(f"[demo] the bag recorder did not finish and {bag_dir} cannot be "
-                  f"reindexed: {err}", file=sys.stderr)
+                  "reindexed (see above)", file=sys.stderr)
     return bag_dir if (bag_dir / "metadata.yaml").is_file() else None
+
+
+def bag_counts(bag: Path) -> tuple[int, int]:
+    """Messages and topics of a finished bag, from its rosbag2 ``metadata.yaml``."""
+    import yaml
+
+    info = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    return int(info["message_count"]), len(info["topics_with_message_count"])
 
 
 def _plan(args: argparse.Namespace, out_dir: Path) -> tuple[dict[str, dict], list, float]:
@@ -291,11 +308,9 @@ def _report(rec: Any, out_dir: Path, spoken: list, vocabulary: Any, stopped_at: 
         return 1
     print(f"\n[demo] run recorded in {csv_path}\n[demo] plot of setpoints vs positions: {png}")
     if bag is not None:
-        from hand_bringup.bag_io import summarize
-
-        summary = summarize(bag)
-        print(f"[demo] every topic recorded as a rosbag2 (MCAP) bag: {bag} ({summary.messages} "
-              f"messages, {len(summary.topics)} topics; `speech-hand bag info {bag}`)")
+        messages, topics = bag_counts(bag)
+        print(f"[demo] every topic recorded as a rosbag2 (MCAP) bag: {bag} ({messages} "
+              f"messages, {topics} topics; `speech-hand bag info {bag}`)")
     if sheet is not None:
         print(f"[demo] the hand after each word, side by side: {sheet}")
     return status

@@ -47,6 +47,32 @@ class LaunchError(Exception):
     """A node that cannot be started; the message names the fix."""
 
 
+class RunError(Exception):
+    """A package or executable that cannot be found; the message names the fix."""
+
+
+def find_executable(package: str, executable: str) -> Path:
+    """Return ``<prefix>/lib/<package>/<executable>`` or raise RunError saying why."""
+    from ament_index_python.packages import PackageNotFoundError, get_package_prefix
+
+    try:
+        prefix = Path(get_package_prefix(package))
+    except PackageNotFoundError:
+        raise RunError(
+            f"package {package!r} not found in AMENT_PREFIX_PATH; build the workspace "
+            "('make setup') and 'source env.sh'"
+        ) from None
+    lib_dir = prefix / "lib" / package
+    path = lib_dir / executable
+    if not (path.is_file() and os.access(path, os.X_OK)):
+        found = sorted(p.name for p in lib_dir.iterdir()) if lib_dir.is_dir() else []
+        raise RunError(
+            f"no executable {executable!r} in package {package!r}; "
+            f"available: {', '.join(found) or 'none'}"
+        )
+    return path
+
+
 def _die_with_parent(parent_pid: int) -> Callable[[], None]:
     """A ``preexec_fn``: the child gets SIGTERM when the launcher dies, even by SIGKILL."""
     try:
@@ -64,8 +90,6 @@ def _die_with_parent(parent_pid: int) -> Callable[[], None]:
 
 def node_command(spec: NodeSpec, params_file: Path | None) -> list[str]:
     """The argv that runs ``spec`` the way `ros2 run` would."""
-    from hand_bringup.run_command import RunError, find_executable
-
     try:
         exe = find_executable(spec.package, spec.executable)
     except RunError as err:

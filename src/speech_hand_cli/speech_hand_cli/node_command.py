@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import argparse
 
-from hand_bringup.graph_cli import (
+from speech_hand_cli.graph_cli import (
     GraphCliError,
     cli_node,
     fail,

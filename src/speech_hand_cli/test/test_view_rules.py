@@ -8,13 +8,13 @@ import json
 import pytest
 
 pytest.importorskip("foxglove")
-from hand_bringup.view_capabilities import (  # noqa: E402
+from speech_hand_cli.view_capabilities import (  # noqa: E402
     coerce,
     gesture_from_json,
     is_fitting,
     split_name,
 )
-from hand_bringup.view_web import is_loopback, page_host  # noqa: E402
+from speech_hand_cli.view_web import is_loopback, page_host  # noqa: E402
 
 
 def test_a_gesture_is_five_finite_values_in_0_1():

@@ -17,7 +17,7 @@ import math
 import sys
 import time
 
-from hand_bringup.graph_cli import (
+from speech_hand_cli.graph_cli import (
     GraphCliError,
     absolute_topic,
     cli_node,
@@ -28,7 +28,7 @@ from hand_bringup.graph_cli import (
     settle,
     yaml_error_line,
 )
-from hand_bringup.qos_options import add_qos_arguments, describe_qos, qos_from_args
+from speech_hand_cli.qos_options import add_qos_arguments, describe_qos, qos_from_args
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -55,7 +55,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="status 1 when no message arrived after this long (0 = wait)")
 
     p = verbs.add_parser("echo", help="print messages as YAML (same as `speech-hand echo`)")
-    from hand_bringup import echo_command
+    from speech_hand_cli import echo_command
 
     echo_command.add_arguments(p)
 
@@ -178,8 +178,8 @@ def run_hz(args: argparse.Namespace) -> int:
     import rclpy
     from rclpy.qos import qos_profile_sensor_data
 
-    from hand_bringup.echo_command import discover_type
-    from hand_bringup.message_yaml import message_class
+    from speech_hand_cli.echo_command import discover_type
+    from speech_hand_cli.message_yaml import message_class
 
     topic = absolute_topic(args.topic_name)
     deadline = time.monotonic() + args.timeout_s if args.timeout_s > 0 else None
@@ -217,7 +217,7 @@ def run_pub(args: argparse.Namespace) -> int:
     import yaml
     from rclpy.event_handler import PublisherEventCallbacks
 
-    from hand_bringup.message_yaml import from_plain, message_class, to_plain
+    from speech_hand_cli.message_yaml import from_plain, message_class, to_plain
 
     topic = absolute_topic(args.topic_name)
     if not 0 < args.rate < float("inf"):
@@ -278,7 +278,7 @@ def run_pub(args: argparse.Namespace) -> int:
 def run(args: argparse.Namespace) -> int:
     """Dispatch to the verb; a user mistake is one line on stderr and status 1."""
     if args.verb == "echo":
-        from hand_bringup import echo_command
+        from speech_hand_cli import echo_command
 
         return echo_command.run(args)
     handler = {"list": run_list, "info": run_info, "hz": run_hz, "pub": run_pub}[args.verb]

@@ -6,8 +6,8 @@ import subprocess
 import sys
 
 import pytest
-from hand_bringup.cli import SUBCOMMANDS, build_subcommand_parser, main
-from hand_bringup.run_command import RunError, find_executable
+from speech_hand_cli.cli import SUBCOMMANDS, build_subcommand_parser, main
+from speech_hand_cli.run_command import RunError, find_executable
 
 
 def test_top_level_help_lists_every_subcommand(capsys):
@@ -27,20 +27,20 @@ def test_every_subcommand_has_help(name):
 
 
 def test_unknown_subcommand_is_a_usage_error():
-    result = subprocess.run([sys.executable, "-m", "hand_bringup.cli", "frobnicate"],
+    result = subprocess.run([sys.executable, "-m", "speech_hand_cli.cli", "frobnicate"],
                             capture_output=True, text=True)
     assert result.returncode == 2
     assert "unknown subcommand 'frobnicate'" in result.stderr
 
 
 def test_run_finds_installed_executables_like_ros2_run():
-    path = find_executable("hand_bringup", "speech-hand")
-    assert path.parent.name == "hand_bringup" and path.parent.parent.name == "lib"
+    path = find_executable("speech_hand_cli", "speech-hand")
+    assert path.parent.name == "speech_hand_cli" and path.parent.parent.name == "lib"
 
 
 def test_run_names_what_is_available_when_the_executable_is_wrong():
     with pytest.raises(RunError, match="available: .*speech-hand"):
-        find_executable("hand_bringup", "no_such_node")
+        find_executable("speech_hand_cli", "no_such_node")
 
 
 def test_run_names_the_fix_when_the_package_is_missing():
@@ -49,7 +49,7 @@ def test_run_names_the_fix_when_the_package_is_missing():
 
 
 def test_bench_lists_the_repository_benchmarks(monkeypatch, capsys, tmp_path):
-    from hand_bringup import bench_command
+    from speech_hand_cli import bench_command
 
     (tmp_path / "bench").mkdir()
     (tmp_path / "bench" / "latency.py").write_text(
@@ -72,8 +72,8 @@ def test_version_prints_the_package_version(capsys):
 
 def test_echo_no_arr_prints_every_number_array_as_its_length():
     """Issue 15, finding 8: a 5-float trajectory was printed element by element."""
-    from hand_bringup.echo_command import _shorten_arrays
-    from hand_bringup.message_yaml import to_plain
+    from speech_hand_cli.echo_command import _shorten_arrays
+    from speech_hand_cli.message_yaml import to_plain
     from std_msgs.msg import Float32MultiArray, MultiArrayDimension
 
     msg = Float32MultiArray(data=[0.1, 0.2, 0.3, 0.4, 0.5])
@@ -87,7 +87,7 @@ def test_echo_no_arr_prints_every_number_array_as_its_length():
 @pytest.mark.parametrize("option", [["--rate", "0"], ["--min-subscribers", "-1"],
                                     ["--wait-for-subscribers-s", "nan"]])
 def test_bag_play_refuses_a_bad_pacing_option_before_reading_the_bag(option, tmp_path):
-    result = subprocess.run([sys.executable, "-m", "hand_bringup.cli", "bag", "play",
+    result = subprocess.run([sys.executable, "-m", "speech_hand_cli.cli", "bag", "play",
                              str(tmp_path / "no_such_bag"), *option],
                             capture_output=True, text=True, timeout=60)
     assert result.returncode == 1, result.stderr
@@ -97,7 +97,7 @@ def test_bag_play_refuses_a_bad_pacing_option_before_reading_the_bag(option, tmp
 def _cli(*argv: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
     import os
 
-    return subprocess.run([sys.executable, "-m", "hand_bringup.cli", *argv],
+    return subprocess.run([sys.executable, "-m", "speech_hand_cli.cli", *argv],
                           capture_output=True, text=True, timeout=120,
                           env={**os.environ, **(env or {})})
 
@@ -112,9 +112,9 @@ def _one_clear_line(result: subprocess.CompletedProcess) -> str:
 
 def test_param_values_are_typed_as_ros2cli_types_them():
     """Issue 41, item 2: a mapping or a date was a TypeError, a huge int a SystemError."""
-    from hand_bringup.graph_cli import GraphCliError
-    from hand_bringup.param_command import parameter_value_from_text
     from rcl_interfaces.msg import ParameterType as T
+    from speech_hand_cli.graph_cli import GraphCliError
+    from speech_hand_cli.param_command import parameter_value_from_text
 
     def typed(text: str) -> tuple[int, object]:
         v = parameter_value_from_text(text)
@@ -139,8 +139,8 @@ def test_param_values_are_typed_as_ros2cli_types_them():
 
 
 def test_param_load_reads_the_nodes_section_the_wildcard_and_nested_names(tmp_path):
-    from hand_bringup.graph_cli import GraphCliError
-    from hand_bringup.param_command import parameters_from_file
+    from speech_hand_cli.graph_cli import GraphCliError
+    from speech_hand_cli.param_command import parameters_from_file
 
     path = tmp_path / "p.yaml"
     path.write_text("/**:\n  ros__parameters: {shared: 1, gain: 0.5}\n"
@@ -187,7 +187,7 @@ def test_topic_pub_checks_every_field_before_publishing(message_type, values, sa
 
 def test_message_fields_are_checked_against_type_size_and_range():
     from diagnostic_msgs.msg import DiagnosticStatus
-    from hand_bringup.message_yaml import from_plain
+    from speech_hand_cli.message_yaml import from_plain
     from std_msgs.msg import Bool, ByteMultiArray, Float32, Int8
 
     assert from_plain(DiagnosticStatus, {"level": 2}).level == b"\x02"
@@ -205,9 +205,9 @@ def test_message_fields_are_checked_against_type_size_and_range():
 def test_echo_prints_the_block_yaml_ros2cli_prints():
     """Issue 41, item 7: nested mappings were flow style and a scalar byte printed [0]."""
     from diagnostic_msgs.msg import DiagnosticStatus
-    from hand_bringup.echo_command import field_path, format_message
-    from hand_bringup.graph_cli import GraphCliError
     from sensor_msgs.msg import JointState
+    from speech_hand_cli.echo_command import field_path, format_message
+    from speech_hand_cli.graph_cli import GraphCliError
 
     msg = JointState(name=["thumb", "index"], position=[0.5, 1.0])
     msg.header.stamp.sec = 3
@@ -269,7 +269,7 @@ def test_bag_record_names_the_bag_as_ros2_bag_does_without_o():
     import datetime as dt
     from pathlib import Path
 
-    from hand_bringup.bag_command import default_bag_name
+    from speech_hand_cli.bag_command import default_bag_name
 
     assert default_bag_name(dt.datetime(2026, 12, 22, 9, 5, 7)) == Path(
         "rosbag2_2026_12_22-09_05_07")

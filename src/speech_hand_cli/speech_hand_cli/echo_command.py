@@ -14,15 +14,15 @@ import sys
 import time
 from typing import Any
 
-from hand_bringup.graph_cli import (
+from speech_hand_cli.graph_cli import (
     GraphCliError,
     absolute_topic,
     cli_node,
     non_negative_float,
     non_negative_int,
 )
-from hand_bringup.message_yaml import dump_yaml, message_class, to_plain
-from hand_bringup.qos_options import add_qos_arguments, subscription_qos
+from speech_hand_cli.message_yaml import dump_yaml, message_class, to_plain
+from speech_hand_cli.qos_options import add_qos_arguments, subscription_qos
 
 # A fresh process needs a moment of DDS discovery before "not there" means anything.
 WARN_AFTER_S = 2.0

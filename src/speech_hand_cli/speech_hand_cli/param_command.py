@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from hand_bringup.graph_cli import (
+from speech_hand_cli.graph_cli import (
     GraphCliError,
     cli_node,
     fail,

@@ -15,8 +15,8 @@ from collections.abc import Sequence
 # name -> (module, one-line summary). Summaries are here, not read from the modules,
 # so the top-level help imports nothing heavy.
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "run": ("hand_bringup.run_command", "run an installed node, like `ros2 run`"),
-    "echo": ("hand_bringup.echo_command", "print messages as YAML, like `ros2 topic echo`"),
+    "run": ("speech_hand_cli.run_command", "run an installed node, like `ros2 run`"),
+    "echo": ("speech_hand_cli.echo_command", "print messages as YAML, like `ros2 topic echo`"),
     "demo": ("hand_bringup.demo_command", "speak commands to the simulated hand (make demo)"),
     "synth": ("traj_cnn.cli.synth_command", "synthesize a speech corpus offline (TTS engines)"),
     "train": ("traj_cnn.cli.train_command", "train the speech-to-trajectory CNN"),
@@ -26,16 +26,17 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
                     "add a word from takes, or new trajectories"),
     "adapt": ("traj_cnn.cli.adapt_command", "fit the model's words to your voice from takes"),
     "enroll": ("traj_cnn.cli.enroll_command", "enroll your voice for the speaker gate"),
-    "bench": ("hand_bringup.bench_command", "run a benchmark of bench/ (accuracy, latency, ...)"),
+    "bench": ("speech_hand_cli.bench_command",
+              "run a benchmark of bench/ (accuracy, latency, ...)"),
     "plot": ("hand_sim.plot_command", "plot a recorded run: setpoints vs positions, the hand"),
     "launch": ("hand_bringup.launch_command", "start the whole graph as separate processes"),
-    "topic": ("hand_bringup.topic_command", "topic list|info|hz|echo|pub, like `ros2 topic`"),
-    "node": ("hand_bringup.node_command", "node list|info, like `ros2 node`"),
-    "param": ("hand_bringup.param_command",
+    "topic": ("speech_hand_cli.topic_command", "topic list|info|hz|echo|pub, like `ros2 topic`"),
+    "node": ("speech_hand_cli.node_command", "node list|info, like `ros2 node`"),
+    "param": ("speech_hand_cli.param_command",
               "param list|get|set|describe|dump|load|delete, like `ros2 param`"),
-    "bag": ("hand_bringup.bag_command",
+    "bag": ("speech_hand_cli.bag_command",
             "bag record|play|info|reindex (rosbag2, MCAP), like `ros2 bag`"),
-    "view": ("hand_bringup.view_command", "live view in Foxglove: topics, URDF, TF (WebSocket)"),
+    "view": ("speech_hand_cli.view_command", "live view in Foxglove: topics, URDF, TF (WebSocket)"),
 }
 
 
@@ -89,13 +90,13 @@ def parse(parser: argparse.ArgumentParser, argv: Sequence[str]) -> argparse.Name
 
 
 def version() -> str:
-    """hand_bringup's version (package.xml, as installed) and the ROS distribution."""
+    """speech_hand_cli's version (package.xml, as installed) and the ROS distribution."""
     import os
 
     try:
         from importlib.metadata import version as dist_version
 
-        number = dist_version("hand_bringup")
+        number = dist_version("speech_hand_cli")
     except Exception:  # not installed as a distribution: read package.xml
         import re
         from pathlib import Path

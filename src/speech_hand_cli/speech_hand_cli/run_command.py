@@ -10,33 +10,9 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-from pathlib import Path
 
-
-class RunError(Exception):
-    """A package or executable that cannot be found; the message names the fix."""
-
-
-def find_executable(package: str, executable: str) -> Path:
-    """Return ``<prefix>/lib/<package>/<executable>`` or raise RunError saying why."""
-    from ament_index_python.packages import PackageNotFoundError, get_package_prefix
-
-    try:
-        prefix = Path(get_package_prefix(package))
-    except PackageNotFoundError:
-        raise RunError(
-            f"package {package!r} not found in AMENT_PREFIX_PATH; build the workspace "
-            "('make setup') and 'source env.sh'"
-        ) from None
-    lib_dir = prefix / "lib" / package
-    path = lib_dir / executable
-    if not (path.is_file() and os.access(path, os.X_OK)):
-        found = sorted(p.name for p in lib_dir.iterdir()) if lib_dir.is_dir() else []
-        raise RunError(
-            f"no executable {executable!r} in package {package!r}; "
-            f"available: {', '.join(found) or 'none'}"
-        )
-    return path
+# The lookup is the launcher's too (hand_bringup, which the demo and launch need).
+from hand_bringup.launcher import RunError, find_executable
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -20,7 +20,7 @@ import sys
 import time
 from typing import Any
 
-from hand_bringup.graph_cli import cli_node, fail
+from speech_hand_cli.graph_cli import cli_node, fail
 
 DESCRIPTION_EVERY_S = 2.0
 
@@ -77,7 +77,7 @@ class LiveView:
         from rclpy.serialization import serialize_message
         from std_msgs.msg import String
 
-        from hand_bringup.bag_io import InstalledTypes
+        from speech_hand_cli.bag_io import InstalledTypes
 
         self.node, self.foxglove = node, foxglove
         self.types = InstalledTypes()
@@ -99,8 +99,8 @@ class LiveView:
         """A channel and a raw subscription for each new topic with a publisher."""
         from rclpy.qos import qos_profile_sensor_data
 
-        from hand_bringup.bag_io import BagError
-        from hand_bringup.message_yaml import message_class
+        from speech_hand_cli.bag_io import BagError
+        from speech_hand_cli.message_yaml import message_class
 
         for topic, types in self.node.get_topic_names_and_types():
             if topic in self.channels or topic in self.skipped or not types:
@@ -153,11 +153,11 @@ def run(args: argparse.Namespace) -> int:
     import foxglove
     import rclpy
     from foxglove.websocket import Capability
+    from hand_bringup.hand_model import shipped_urdf_path
     from rclpy.executors import ExternalShutdownException
 
-    from hand_bringup.hand_model import shipped_urdf_path
-    from hand_bringup.view_capabilities import TOKEN_PARAMETER, ViewCapabilities
-    from hand_bringup.view_web import PageServer, is_loopback, page_host, web_root
+    from speech_hand_cli.view_capabilities import TOKEN_PARAMETER, ViewCapabilities
+    from speech_hand_cli.view_web import PageServer, is_loopback, page_host, web_root
 
     urdf_path = Path(args.urdf) if args.urdf else shipped_urdf_path()
     try:

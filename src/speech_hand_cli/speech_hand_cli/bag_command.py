@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from hand_bringup.bag_io import (
+from speech_hand_cli.bag_io import (
     INFINITE_TIME,
     BagError,
     BagWriter,
@@ -33,7 +33,7 @@ from hand_bringup.bag_io import (
     reindex,
     summarize,
 )
-from hand_bringup.graph_cli import GraphCliError, absolute_topic, cli_node, fail
+from speech_hand_cli.graph_cli import GraphCliError, absolute_topic, cli_node, fail
 
 PROGRESS_EVERY_S = 2.0
 
@@ -116,8 +116,8 @@ class Recorder:
 
     def discover(self) -> None:
         """Subscribe to every wanted topic that now has a type in the graph."""
-        from hand_bringup.bag_io import qos_to_bag
-        from hand_bringup.message_yaml import message_class
+        from speech_hand_cli.bag_io import qos_to_bag
+        from speech_hand_cli.message_yaml import message_class
 
         for topic, types in self.node.get_topic_names_and_types():
             if topic in self.subscriptions or not types:
@@ -232,7 +232,7 @@ def run_play(args: argparse.Namespace) -> int:
     """`bag play`: republish at the recorded pace (times ``1 / --rate``)."""
     import rclpy
 
-    from hand_bringup.message_yaml import message_class
+    from speech_hand_cli.message_yaml import message_class
 
     if not 0 < args.rate < float("inf"):
         raise GraphCliError("--rate must be > 0")

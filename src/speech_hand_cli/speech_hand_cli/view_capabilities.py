@@ -110,7 +110,7 @@ class ViewCapabilities(ServerListener):
 
     # --- parameters ----------------------------------------------------------------
     def _client(self, remote: str) -> Any:
-        from hand_bringup.param_command import ParameterClient
+        from speech_hand_cli.param_command import ParameterClient
 
         with self.lock:
             if remote not in self.clients:
@@ -124,7 +124,7 @@ class ViewCapabilities(ServerListener):
 
     def _values(self, remote: str, names: list[str]) -> list[Any]:
         """Foxglove Parameters with the node's current values."""
-        from hand_bringup.param_command import python_value
+        from speech_hand_cli.param_command import python_value
 
         out = []
         for name, value in zip(names, self._client(remote).values(names), strict=True):
@@ -135,11 +135,11 @@ class ViewCapabilities(ServerListener):
     def on_get_parameters(self, client: Any, param_names: list[str],
                           request_id: str | None = None) -> list[Any]:
         """The requested fitting parameters (all of them for an empty request)."""
-        from hand_bringup.graph_cli import GraphCliError
+        from speech_hand_cli.graph_cli import GraphCliError
 
         wanted: dict[str, list[str]] = {}
         if not param_names:
-            from hand_bringup.graph_cli import visible_nodes
+            from speech_hand_cli.graph_cli import visible_nodes
 
             running = visible_nodes(self.node)  # a node not running would cost a timeout
             for remote in (r for r in FITTING_PARAMETERS if r in running):
@@ -170,8 +170,8 @@ class ViewCapabilities(ServerListener):
         """Send each set to its node; a refusal is an error status with the node's reason."""
         from rcl_interfaces.msg import Parameter as ParameterMsg
 
-        from hand_bringup.graph_cli import GraphCliError
-        from hand_bringup.param_command import parameter_value
+        from speech_hand_cli.graph_cli import GraphCliError
+        from speech_hand_cli.param_command import parameter_value
 
         out = []
         for p in parameters:

@@ -1,7 +1,7 @@
 """The page `speech-hand view` serves: a static bundle over HTTP, beside the WebSocket.
 
 The bundle (``web/`` at the repository root, built with esbuild into
-``src/hand_bringup/web/`` and installed to ``share/hand_bringup/web/``) is the whole
+``src/speech_hand_cli/web/`` and installed to ``share/speech_hand_cli/web/``) is the whole
 page: nothing comes from a CDN. The page asks ``/config.json`` for the WebSocket port
 and whether writes need a token, then connects to the host that served it, so it works
 from a tablet when the hand's computer listens on another interface.
@@ -19,10 +19,10 @@ from typing import Any
 
 
 def web_root() -> Path:
-    """The installed bundle, ``share/hand_bringup/web``."""
+    """The installed bundle, ``share/speech_hand_cli/web``."""
     from ament_index_python.packages import get_package_share_directory
 
-    return Path(get_package_share_directory("hand_bringup")) / "web"
+    return Path(get_package_share_directory("speech_hand_cli")) / "web"
 
 
 def is_loopback(host: str) -> bool:
