@@ -233,7 +233,7 @@ def personalize_posterior(model: PosteriorHead, old_vocabulary: Vocabulary,
       from them, and the replay teaches it where not to. Takes of a known word train that
       word's row too, anchored to its old weights (fitting the user's voice).
     """
-    from traj_cnn.training.personalization import shift_takes, vocabulary_change, word_deviations
+    from traj_cnn.training.personalization import vocabulary_change
 
     config = config or PosteriorPersonalizeConfig()
     config.validate()
@@ -243,36 +243,12 @@ def personalize_posterior(model: PosteriorHead, old_vocabulary: Vocabulary,
     old_index = {c: i for i, c in enumerate(model.classes)}
     sources = [_source_row(c, old_index) for c in classes]
     take_words = [w for w, c in take_codes.items() if len(c) and w in vocabulary]
-    replay_counts = {w: sum(1 for r in replay.words if r == w) for w in vocabulary.words}
-    missing = [c for c, s in zip(classes, sources, strict=True) if s is None
-               and c not in take_words and replay_counts.get(c, 0) < MIN_REPLAY_CODES]
-    if missing:
-        raise TrajCnnError(
-            f"new word(s) {', '.join(missing)} have no takes; record some with `speech-hand "
-            f"record --words {','.join(missing)} --takes 10 --out DIR` and pass --takes DIR")
-    table = np.zeros((len(classes), 5), np.float32)
-    for i, name in enumerate(classes):
-        if name in vocabulary:
-            table[i] = vocabulary.trajectory(name)
-    new = copy.deepcopy(model).eval()
-    new.classes = list(classes)
-    new.table = torch.from_numpy(table)
-    old_weight = model.logits_layer.weight.detach()
-    old_bias = model.logits_layer.bias.detach()
-    layer = torch.nn.Linear(old_weight.shape[1], len(classes))
+    _check_every_new_word_has_codes(classes, sources, take_words, replay, vocabulary)
+    new = _head_for_classes(model, classes, sources, vocabulary, config.seed)
     trained_rows = np.array([s is None or c in take_words for c, s in
                              zip(classes, sources, strict=True)])
     if config.rows == "all" and take_words:
         trained_rows[:] = True
-    with torch.no_grad():
-        torch.manual_seed(config.seed)
-        layer.weight.normal_(0.0, 0.01)
-        layer.bias.fill_(float(old_bias.median()))
-        for i, source in enumerate(sources):
-            if source is not None:
-                layer.weight[i] = old_weight[source]
-                layer.bias[i] = old_bias[source]
-    new.logits_layer = layer
     summary: dict[str, Any] = {
         "added": change.added, "changed": change.changed, "removed": change.removed,
         "classes": {"before": list(model.classes), "after": list(classes)},
@@ -282,14 +258,37 @@ def personalize_posterior(model: PosteriorHead, old_vocabulary: Vocabulary,
         summary.update(trained="table (no class learns)", steps=0, fine_tune_seconds=0.0)
         return new, summary
     started = time.monotonic()
+    anchored = np.array([s is not None for s in sources]) & trained_rows
+    losses = _train_rows(new, model.dropout_rate, trained_rows, anchored, take_words,
+                         take_codes, replay, config, progress)
+    new.eval()
+    learnt = [c for c, t in zip(classes, trained_rows, strict=True) if t]
+    summary.update(
+        trained=f"class rows ({', '.join(learnt)})",
+        steps=config.steps, learning_rate=config.learning_rate,
+        final_train_rmse=math.sqrt(float(np.mean(losses[-20:]))),
+        fine_tune_seconds=time.monotonic() - started, config=dataclasses.asdict(config))
+    return new, summary
+
+
+def _train_rows(new: PosteriorHead, dropout_rate: float, trained_rows: np.ndarray,
+                anchored_rows: np.ndarray, take_words: Sequence[str],
+                take_codes: Mapping[str, np.ndarray], replay: CodeReplay,
+                config: PosteriorPersonalizeConfig,
+                progress: Callable[[int], None] | None) -> list[float]:
+    """Train ``new``'s ``trained_rows`` logit rows (the others are put back after every
+    step) on the replay and the takes; ``anchored_rows`` are pulled to their old weights.
+    Returns the trajectory MSE of every step."""
+    from traj_cnn.training.personalization import word_deviations
+
+    classes, layer, table_t = new.classes, new.logits_layer, new.table
     rng = np.random.default_rng([config.seed, 41])
     replay_codes = np.asarray(replay.codes, np.float32)
     replay_labels = class_targets(replay.words, classes)
-    table_t = new.table
     frozen = torch.from_numpy(~trained_rows)
     start_weight = layer.weight.detach().clone()
     start_bias = layer.bias.detach().clone()
-    anchored = torch.from_numpy(np.array([s is not None for s in sources]) & trained_rows)
+    anchored = torch.from_numpy(anchored_rows)
     optimiser = torch.optim.Adam(layer.parameters(), lr=config.learning_rate)
     n_takes = int(round(config.batch_size * config.take_share)) if take_words else 0
     take_labels = {w: class_targets([w], classes)[0] for w in take_words}
@@ -304,20 +303,10 @@ def personalize_posterior(model: PosteriorHead, old_vocabulary: Vocabulary,
         inputs, labels = [replay_codes[index]], [replay_labels[index]]
         weights = [row_weight[index]]
         if n_takes:
-            pick = rng.integers(0, len(take_words), size=n_takes)
-            for k, word in enumerate(take_words):
-                count = int(np.sum(pick == k))
-                if count:
-                    rows = rng.integers(0, len(take_codes[word]), size=count)
-                    drawn = np.asarray(take_codes[word][rows], np.float32)
-                    if config.take_shift > 0:  # codes are ReLU outputs: keep them >= 0
-                        drawn = np.maximum(shift_takes(drawn, deviations, config.take_shift,
-                                                       rng), 0.0)
-                    inputs.append(drawn)
-                    labels.append(np.full(count, take_labels[word], np.int64))
-                    weights.append(np.ones(count, np.float32))
+            _draw_takes(rng, n_takes, take_words, take_codes, take_labels, deviations, config,
+                        inputs, labels, weights)
         codes = functional.dropout(torch.from_numpy(np.concatenate(inputs)),
-                                   p=model.dropout_rate, training=True)
+                                   p=dropout_rate, training=True)
         label_t = torch.from_numpy(np.concatenate(labels))
         weight_t = torch.from_numpy(np.concatenate(weights))
         logits = layer(codes)
@@ -342,14 +331,69 @@ def personalize_posterior(model: PosteriorHead, old_vocabulary: Vocabulary,
         losses.append(float(loss.item()))
         if progress:
             progress(1)
-    new.eval()
-    learnt = [c for c, t in zip(classes, trained_rows, strict=True) if t]
-    summary.update(
-        trained=f"class rows ({', '.join(learnt)})",
-        steps=config.steps, learning_rate=config.learning_rate,
-        final_train_rmse=math.sqrt(float(np.mean(losses[-20:]))),
-        fine_tune_seconds=time.monotonic() - started, config=dataclasses.asdict(config))
-    return new, summary
+    return losses
+
+
+def _check_every_new_word_has_codes(classes: Sequence[str], sources: Sequence[int | None],
+                                    take_words: Sequence[str], replay: CodeReplay,
+                                    vocabulary: Vocabulary) -> None:
+    """A class with no old row must have takes, or enough replay codes to learn from."""
+    replay_counts = {w: sum(1 for r in replay.words if r == w) for w in vocabulary.words}
+    missing = [c for c, s in zip(classes, sources, strict=True) if s is None
+               and c not in take_words and replay_counts.get(c, 0) < MIN_REPLAY_CODES]
+    if missing:
+        raise TrajCnnError(
+            f"new word(s) {', '.join(missing)} have no takes; record some with `speech-hand "
+            f"record --words {','.join(missing)} --takes 10 --out DIR` and pass --takes DIR")
+
+
+def _head_for_classes(model: PosteriorHead, classes: Sequence[str],
+                      sources: Sequence[int | None], vocabulary: Vocabulary,
+                      seed: int) -> PosteriorHead:
+    """A copy of ``model`` with one logit row and one table row per class: an old class
+    keeps its row, a new one starts small (seeded) at the old rows' median bias."""
+    table = np.zeros((len(classes), 5), np.float32)
+    for i, name in enumerate(classes):
+        if name in vocabulary:
+            table[i] = vocabulary.trajectory(name)
+    new = copy.deepcopy(model).eval()
+    new.classes = list(classes)
+    new.table = torch.from_numpy(table)
+    old_weight = model.logits_layer.weight.detach()
+    old_bias = model.logits_layer.bias.detach()
+    layer = torch.nn.Linear(old_weight.shape[1], len(classes))
+    with torch.no_grad():
+        torch.manual_seed(seed)
+        layer.weight.normal_(0.0, 0.01)
+        layer.bias.fill_(float(old_bias.median()))
+        for i, source in enumerate(sources):
+            if source is not None:
+                layer.weight[i] = old_weight[source]
+                layer.bias[i] = old_bias[source]
+    new.logits_layer = layer
+    return new
+
+
+def _draw_takes(rng: np.random.Generator, n_takes: int, take_words: Sequence[str],
+                take_codes: Mapping[str, np.ndarray], take_labels: Mapping[str, int],
+                deviations: np.ndarray, config: PosteriorPersonalizeConfig,
+                inputs: list, labels: list, weights: list) -> None:
+    """Append a batch's ``n_takes`` take rows (words drawn evenly, each maybe shifted
+    towards another voice) to ``inputs``, ``labels`` and ``weights``."""
+    from traj_cnn.training.personalization import shift_takes
+
+    pick = rng.integers(0, len(take_words), size=n_takes)
+    for k, word in enumerate(take_words):
+        count = int(np.sum(pick == k))
+        if count:
+            rows = rng.integers(0, len(take_codes[word]), size=count)
+            drawn = np.asarray(take_codes[word][rows], np.float32)
+            if config.take_shift > 0:  # codes are ReLU outputs: keep them >= 0
+                drawn = np.maximum(shift_takes(drawn, deviations, config.take_shift, rng),
+                                   0.0)
+            inputs.append(drawn)
+            labels.append(np.full(count, take_labels[word], np.int64))
+            weights.append(np.ones(count, np.float32))
 
 
 def select_code_replay(codes: np.ndarray, words: Sequence[str], trunk: str,
