@@ -647,34 +647,12 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
     frames = checkpoint.model.in_shape[1]
     change = vocabulary_change(checkpoint.vocabulary, vocabulary)
     take_words = [w for w, m in takes.items() if m.shape[1] > 0]
-    missing = [w for w in change.added if w not in take_words
-               and sum(1 for r in replay.words if r == w) < 5]
-    if missing:
-        raise TrajCnnError(
-            f"new word(s) {', '.join(missing)} have no takes; record some with `speech-hand "
-            f"record --words {','.join(missing)} --takes 10 --out DIR` and pass --takes DIR")
-    if replay.maps.shape[1:] != (96, frames) and replay.maps.shape[1] == 96 \
-            and replay.maps.shape[2] >= frames:
-        replay = ReplaySet(replay.maps[..., -frames:], replay.words)
-    if replay.maps.shape[1:] != (96, frames):
-        raise TrajCnnError(f"replay maps are {replay.maps.shape[1:]}, the model reads "
-                           f"(96, {frames})")
+    replay = _replay_for(replay, change, take_words, frames)
     mode = config.train
     if mode == "auto":
         mode = "expand"
     peak_lr = config.learning_rate or (3e-3 if mode in ("expand", "output") else 1e-3)
-    fixed: dict[str, torch.Tensor] = {}
-    if mode == "expand":
-        model, fixed = expand_head(checkpoint.model, config.expand_channels, config.seed)
-        for name, parameter in model.named_parameters():
-            parameter.requires_grad = not bool(fixed[name].all())
-    else:
-        model = copy.deepcopy(checkpoint.model)
-        for name, parameter in model.named_parameters():
-            parameter.requires_grad = name.startswith(_TRAINED_PREFIXES[mode])
-    if model.aux is not None:
-        for parameter in model.aux.parameters():
-            parameter.requires_grad = False
+    model, fixed = _head_to_train(checkpoint.model, mode, config)
     named = dict(model.named_parameters())
     restore = [(named[n], m, named[n].detach().clone()) for n, m in fixed.items()
                if named[n].requires_grad and bool(m.any())]
@@ -682,28 +660,14 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
     rng = np.random.default_rng([config.seed, 19])
     normaliser = checkpoint.normaliser
     replay_maps = normaliser.apply(np.asarray(replay.maps, np.float32))
-    replay_targets = np.stack([vocabulary.trajectory(w) for w in replay.words]).astype(
-        np.float32)
-    if config.distill > 0:
-        # learning without forgetting: where the word's meaning is unchanged, the target
-        # leans on what the base model itself answered (what the user had), not only the
-        # label; words added or given a new trajectory keep their labels
-        kept = np.array([w not in change.added and w not in change.changed
-                         for w in replay.words])
-        base_out = _eval_outputs(checkpoint.model, replay_maps)
-        replay_targets[kept] = ((1.0 - config.distill) * replay_targets[kept]
-                                + config.distill * base_out[kept])
+    replay_targets = _replay_targets(checkpoint.model, vocabulary, replay.words, replay_maps,
+                                     change, config.distill)
     replay_p = _replay_weights(replay.words, vocabulary, config.other_share)
     replay_relaxed = np.array([w not in vocabulary for w in replay.words])
     row_weight = np.where(replay_relaxed, config.relaxed_weight, 1.0).astype(np.float32)
     sample_p = replay_p
-    take_maps = {w: normaliser.apply(np.asarray(takes[w][..., -frames:], np.float32))
-                 for w in take_words}
-    # the replay's deviations from each word's mean, shared by every take word
-    deviations = (config.take_shift_scale * word_deviations(replay_maps, replay.words)
-                  if config.take_shift > 0 else None)
-    synthetic_maps = {w: normaliser.apply(np.asarray(m[..., -frames:], np.float32))
-                      for w, m in (synthetic or {}).items() if w in take_maps and m.shape[1]}
+    take_maps, synthetic_maps, deviations = _take_pools(
+        normaliser, takes, take_words, synthetic, frames, replay_maps, replay.words, config)
     n_takes = int(round(config.batch_size * config.take_share)) if take_words else 0
     trained = [(p, p.detach().clone()) for p in model.parameters() if p.requires_grad]
     optimiser = torch.optim.AdamW([p for p, _ in trained],
@@ -721,64 +685,157 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
         targets = [replay_targets[index]]
         weights = [row_weight[index]]
         if n_takes:
-            word_pick = rng.integers(0, len(take_words), size=n_takes)
-            for k, word in enumerate(take_words):
-                count = int(np.sum(word_pick == k))
-                if not count:
-                    continue
-                pools = [(take_maps[word], count)]
-                if word in synthetic_maps:
-                    tts = int(rng.binomial(count, SYNTHETIC_SHARE))
-                    pools = [(take_maps[word], count - tts), (synthetic_maps[word], tts)]
-                for maps, drawn in pools:
-                    variant = rng.integers(0, maps.shape[0], size=drawn)
-                    take = rng.integers(0, maps.shape[1], size=drawn)
-                    drawn_maps = maps[variant, take]
-                    if deviations is not None:
-                        drawn_maps = shift_takes(drawn_maps, deviations, config.take_shift, rng)
-                    if config.take_masking > 0:
-                        drawn_maps = mask_maps(drawn_maps, config.take_masking, rng)
-                    inputs.append(drawn_maps)
-                targets.append(np.repeat(vocabulary.trajectory(word)[None], count, axis=0))
-                weights.append(np.ones(count, np.float32))
+            _draw_take_maps(rng, n_takes, take_words, take_maps, synthetic_maps, deviations,
+                            vocabulary, config, inputs, targets, weights)
         lr = peak_lr * 0.5 * (1 + math.cos(math.pi * step / config.steps))
         for group in optimiser.param_groups:
             group["lr"] = lr
-        hidden = model.pooled(torch.from_numpy(np.concatenate(inputs)))
-        logits = model.output(hidden)
-        output = torch.sigmoid(logits)
-        target_t = torch.from_numpy(np.concatenate(targets))
-        if config.relaxed_weight == 1.0:
-            loss = functional.mse_loss(output, target_t)  # (bit-for-bit as before weights)
-        else:
-            batch_weight = torch.from_numpy(np.concatenate(weights))
-            row_loss = torch.mean((output - target_t) ** 2, dim=1)
-            loss = torch.sum(batch_weight * row_loss) / torch.sum(batch_weight)
+        output = torch.sigmoid(model.output(model.pooled(torch.from_numpy(
+            np.concatenate(inputs)))))
+        loss = _weighted_mse(output, np.concatenate(targets), np.concatenate(weights),
+                             config.relaxed_weight)
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
         optimiser.step()
-        if restore:
-            with torch.no_grad():
-                for parameter, mask, start in restore:
-                    parameter[mask] = start[mask]
+        _put_back(restore)
         losses.append(float(loss.item()))
         if progress:
             progress(1)
     model.eval()
     for parameter in model.parameters():
         parameter.requires_grad = True
-    summary = {
+    return model, {
         "added": change.added, "changed": change.changed, "removed": change.removed,
         "trained": mode, "steps": config.steps, "learning_rate": peak_lr,
         "channels": {"before": checkpoint.model.channels, "after": model.channels},
-        "takes": {w: int(takes[w].shape[1]) for w in take_words},
-        "take_variants": {w: int(takes[w].shape[0]) for w in take_words},
-        "replay_clips": len(replay.words),
+        **_takes_summary(takes, take_words), "replay_clips": len(replay.words),
         "final_train_rmse": math.sqrt(float(np.mean(losses[-20:]))),
-        "fine_tune_seconds": time.monotonic() - started,
-        "config": dataclasses.asdict(config),
+        "fine_tune_seconds": time.monotonic() - started, "config": dataclasses.asdict(config),
     }
-    return model, summary
+
+
+def _take_pools(normaliser: Any, takes: Mapping[str, np.ndarray], take_words: Sequence[str],
+                synthetic: Mapping[str, np.ndarray] | None, frames: int,
+                replay_maps: np.ndarray, replay_words: Sequence[str],
+                config: PersonalizeConfig) -> tuple[dict, dict, np.ndarray | None]:
+    """The takes' and their TTS clips' normalised maps per word, and the replay's deviations
+    from each word's mean (shared by every take word) when takes are shifted."""
+    take_maps = {w: normaliser.apply(np.asarray(takes[w][..., -frames:], np.float32))
+                 for w in take_words}
+    deviations = (config.take_shift_scale * word_deviations(replay_maps, replay_words)
+                  if config.take_shift > 0 else None)
+    synthetic_maps = {w: normaliser.apply(np.asarray(m[..., -frames:], np.float32))
+                      for w, m in (synthetic or {}).items() if w in take_maps and m.shape[1]}
+    return take_maps, synthetic_maps, deviations
+
+
+def _put_back(restore: Sequence[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]) -> None:
+    """Reset the masked entries that must keep the base's values after an optimiser step."""
+    if restore:
+        with torch.no_grad():
+            for parameter, mask, start in restore:
+                parameter[mask] = start[mask]
+
+
+def _takes_summary(takes: Mapping[str, np.ndarray], take_words: Sequence[str]) -> dict:
+    """Takes and augmented variants per word, for the run's summary."""
+    return {"takes": {w: int(takes[w].shape[1]) for w in take_words},
+            "take_variants": {w: int(takes[w].shape[0]) for w in take_words}}
+
+
+def _weighted_mse(output: torch.Tensor, targets: np.ndarray, weights: np.ndarray,
+                  relaxed_weight: float) -> torch.Tensor:
+    """The batch's trajectory MSE, each row weighted (the replay's relaxed rows by
+    ``relaxed_weight``); the plain mean when every weight is 1."""
+    target_t = torch.from_numpy(targets)
+    if relaxed_weight == 1.0:
+        return functional.mse_loss(output, target_t)  # (bit-for-bit as before weights)
+    batch_weight = torch.from_numpy(weights)
+    row_loss = torch.mean((output - target_t) ** 2, dim=1)
+    return torch.sum(batch_weight * row_loss) / torch.sum(batch_weight)
+
+
+def _replay_for(replay: ReplaySet, change: VocabularyChange, take_words: Sequence[str],
+                frames: int) -> ReplaySet:
+    """The replay cropped to the model's frames; refuse a new word with no takes or replay."""
+    missing = [w for w in change.added if w not in take_words
+               and sum(1 for r in replay.words if r == w) < 5]
+    if missing:
+        raise TrajCnnError(
+            f"new word(s) {', '.join(missing)} have no takes; record some with `speech-hand "
+            f"record --words {','.join(missing)} --takes 10 --out DIR` and pass --takes DIR")
+    if replay.maps.shape[1:] != (96, frames) and replay.maps.shape[1] == 96 \
+            and replay.maps.shape[2] >= frames:
+        replay = ReplaySet(replay.maps[..., -frames:], replay.words)
+    if replay.maps.shape[1:] != (96, frames):
+        raise TrajCnnError(f"replay maps are {replay.maps.shape[1:]}, the model reads "
+                           f"(96, {frames})")
+    return replay
+
+
+def _head_to_train(base: TemporalConvHead, mode: str, config: PersonalizeConfig
+                   ) -> tuple[TemporalConvHead, dict[str, torch.Tensor]]:
+    """The head that learns, with only ``mode``'s parameters trainable, and (expand) the
+    masks of the entries that must keep the base's values."""
+    fixed: dict[str, torch.Tensor] = {}
+    if mode == "expand":
+        model, fixed = expand_head(base, config.expand_channels, config.seed)
+        for name, parameter in model.named_parameters():
+            parameter.requires_grad = not bool(fixed[name].all())
+    else:
+        model = copy.deepcopy(base)
+        for name, parameter in model.named_parameters():
+            parameter.requires_grad = name.startswith(_TRAINED_PREFIXES[mode])
+    if model.aux is not None:
+        for parameter in model.aux.parameters():
+            parameter.requires_grad = False
+    return model, fixed
+
+
+def _replay_targets(base: TemporalConvHead, vocabulary: Vocabulary, words: Sequence[str],
+                    replay_maps: np.ndarray, change: VocabularyChange,
+                    distill: float) -> np.ndarray:
+    """Each replay clip's target: its word's trajectory, blended with the base's own answer
+    by ``distill`` where the word's meaning is unchanged."""
+    replay_targets = np.stack([vocabulary.trajectory(w) for w in words]).astype(np.float32)
+    if distill > 0:
+        # learning without forgetting: where the word's meaning is unchanged, the target
+        # leans on what the base model itself answered (what the user had), not only the
+        # label; words added or given a new trajectory keep their labels
+        kept = np.array([w not in change.added and w not in change.changed for w in words])
+        base_out = _eval_outputs(base, replay_maps)
+        replay_targets[kept] = ((1.0 - distill) * replay_targets[kept]
+                                + distill * base_out[kept])
+    return replay_targets
+
+
+def _draw_take_maps(rng: np.random.Generator, n_takes: int, take_words: Sequence[str],
+                    take_maps: Mapping[str, np.ndarray],
+                    synthetic_maps: Mapping[str, np.ndarray], deviations: np.ndarray | None,
+                    vocabulary: Vocabulary, config: PersonalizeConfig,
+                    inputs: list, targets: list, weights: list) -> None:
+    """Append a batch's ``n_takes`` take maps (words drawn evenly; part TTS where given;
+    shifted and masked as configured) with their targets and weights."""
+    word_pick = rng.integers(0, len(take_words), size=n_takes)
+    for k, word in enumerate(take_words):
+        count = int(np.sum(word_pick == k))
+        if not count:
+            continue
+        pools = [(take_maps[word], count)]
+        if word in synthetic_maps:
+            tts = int(rng.binomial(count, SYNTHETIC_SHARE))
+            pools = [(take_maps[word], count - tts), (synthetic_maps[word], tts)]
+        for maps, drawn in pools:
+            variant = rng.integers(0, maps.shape[0], size=drawn)
+            take = rng.integers(0, maps.shape[1], size=drawn)
+            drawn_maps = maps[variant, take]
+            if deviations is not None:
+                drawn_maps = shift_takes(drawn_maps, deviations, config.take_shift, rng)
+            if config.take_masking > 0:
+                drawn_maps = mask_maps(drawn_maps, config.take_masking, rng)
+            inputs.append(drawn_maps)
+        targets.append(np.repeat(vocabulary.trajectory(word)[None], count, axis=0))
+        weights.append(np.ones(count, np.float32))
 
 
 def takes_replay(takes: Mapping[str, np.ndarray], per_word: int = 24) -> ReplaySet | None:
