@@ -481,13 +481,7 @@ def train(config: TrainConfig, log: Callable[[str], None] = _log,
     out_dir = pathlib.Path(config.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
 
-    init: Checkpoint | None = (load_checkpoint(config.init_checkpoint)
-                               if config.init_checkpoint else None)
-    if config.vocabulary_path is not None:
-        vocabulary = load_vocabulary(config.vocabulary_path)
-    else:
-        vocabulary = init.vocabulary if init else load_vocabulary()
-    feature = init.feature_config if init else config.feature
+    init, vocabulary, feature = _starting_point(config)
 
     folders, val_folders, repeats, train_data, val_data = load_training_splits(config)
     bank, bank_source = _noise_bank(folders, config.seed)
@@ -503,14 +497,7 @@ def train(config: TrainConfig, log: Callable[[str], None] = _log,
     val_targets = np.stack([vocabulary.trajectory(w) for w in val_data.words])
     train_targets = np.stack([vocabulary.trajectory(w) for w in train_data.words])
 
-    if init is not None:
-        model = init.model
-        model.final_leak_slope = config.final_leak_slope
-    else:
-        model = TrajCNN(feature.shape, conv2_channels=config.conv2_channels,
-                        dropout=config.dropout, final_leak_slope=config.final_leak_slope)
-    if config.freeze_all_but_last:
-        model.freeze_all_but_last()
+    model = _model_to_train(config, init, feature)
     optimiser = torch.optim.Adam([p for p in model.parameters() if p.requires_grad],
                                  lr=config.learning_rate, weight_decay=config.weight_decay)
 
@@ -519,7 +506,170 @@ def train(config: TrainConfig, log: Callable[[str], None] = _log,
     make_batch = _BatchMaker(config, feature, normaliser, train_data, train_clean, train_targets,
                              bank, silence_features)
 
-    data_summary = {
+    data_summary = _data_summary(config, folders, val_folders, repeats, train_data, val_data,
+                                 bank_source, first_composition)
+    log(f"training on {len(train_data.clips)} clips ({data_summary['training_speakers']} speakers)"
+        f", validating on {len(val_data.clips)} ({data_summary['validation_speakers']} speakers); "
+        f"noise: {bank_source}")
+    log(f"epoch composition: {first_composition['clips_per_epoch']} clips, "
+        f"unknown {first_composition['unknown_share']:.1%}, silence "
+        f"{first_composition['silence_share']:.1%}, words {first_composition['per_word']}")
+
+    run = _Run(config, model, optimiser, make_batch, train_data, val_data, val_inputs,
+               val_targets, vocabulary, repeats, feature, normaliser, data_summary,
+               run_options(config), extra_metadata or {}, started, out_dir, log)
+    history, best_epoch, best_val_rmse = _fit(run)
+    return _finish(run, history, best_epoch, best_val_rmse)
+
+
+def _starting_point(config: TrainConfig) -> tuple[Checkpoint | None, Vocabulary,
+                                                  FeatureConfig]:
+    """``--init``'s checkpoint (or None), the vocabulary and the feature trained on."""
+    init: Checkpoint | None = (load_checkpoint(config.init_checkpoint)
+                               if config.init_checkpoint else None)
+    if config.vocabulary_path is not None:
+        vocabulary = load_vocabulary(config.vocabulary_path)
+    else:
+        vocabulary = init.vocabulary if init else load_vocabulary()
+    return init, vocabulary, init.feature_config if init else config.feature
+
+
+@dataclasses.dataclass
+class _Run:
+    """What the epochs of one :func:`train` share."""
+
+    config: TrainConfig
+    model: TrajCNN
+    optimiser: torch.optim.Optimizer
+    make_batch: Callable
+    train_data: Any
+    val_data: Any
+    val_inputs: np.ndarray
+    val_targets: np.ndarray
+    vocabulary: Vocabulary
+    repeats: list
+    feature: FeatureConfig
+    normaliser: FeatureNormaliser
+    data_summary: dict[str, Any]
+    options: dict[str, Any]
+    extra_metadata: dict[str, Any]
+    started: float
+    out_dir: pathlib.Path
+    log: Callable[[str], None]
+
+    @property
+    def checkpoint_path(self) -> pathlib.Path:
+        return self.out_dir / "model.pt"
+
+    @property
+    def csv_path(self) -> pathlib.Path:
+        return self.out_dir / "history.csv"
+
+
+def _fit(run: _Run) -> tuple[list[dict[str, Any]], int, float]:
+    """The epochs: train, validate, keep the best by ``select_by``, stop early if told;
+    returns the history, the kept epoch and its validation RMSE."""
+    config, model, optimiser = run.config, run.model, run.optimiser
+    history: list[dict[str, Any]] = []
+    best_value = math.inf
+    best_epoch = 0
+    best_val_rmse = math.inf
+    epochs_without_gain = 0
+    for epoch in range(config.epochs):
+        epoch_started = time.monotonic()
+        learning_rate, epoch_rng, batches = start_epoch(epoch, config, optimiser,
+                                                        run.train_data, run.vocabulary,
+                                                        run.repeats)
+        train_rmse = _train_epoch(model, optimiser, batches, run.make_batch, epoch_rng,
+                                  f"epoch {epoch + 1}/{config.epochs}", config.progress)
+        val_predictions = predict_normalised(model, run.val_inputs)
+        val_metrics = trajectory_metrics(val_predictions, run.val_targets, run.val_data.words,
+                                         run.vocabulary)
+        row: dict[str, Any] = {
+            "epoch": epoch + 1,
+            "learning_rate": learning_rate,
+            "train_rmse": train_rmse,
+            **validation_columns(val_metrics),
+            "epoch_seconds": time.monotonic() - epoch_started,
+            "best": 0,
+        }
+        value = row[config.select_by]
+        if value is not None and value < best_value:
+            best_value, best_epoch, best_val_rmse = value, epoch + 1, row["val_rmse"]
+            row["best"] = 1
+            epochs_without_gain = 0
+        else:
+            epochs_without_gain += 1
+        history.append(row)
+        write_history(run.csv_path, history)
+        if row["best"]:
+            metrics = {
+                "best_epoch": best_epoch,
+                "selected_by": config.select_by,
+                "validation": val_metrics,
+                "history": history,
+                "data": run.data_summary,
+                "options": run.options,
+                "training_seconds_so_far": time.monotonic() - run.started,
+                "torch_threads": torch.get_num_threads(),
+                **run.extra_metadata,
+            }
+            save_checkpoint(run.checkpoint_path, model, run.feature, run.normaliser,
+                            run.vocabulary, metrics)
+        run.log(f"epoch {epoch + 1}/{config.epochs}: " + _epoch_line(row))
+        reason = stop_reason(config, epochs_without_gain, run.started)
+        if reason:
+            run.log(f"stopping: {reason}")
+            break
+    return history, best_epoch, best_val_rmse
+
+
+def _finish(run: _Run, history: list[dict[str, Any]], best_epoch: int,
+            best_val_rmse: float) -> TrainResult:
+    """The history plot and ``train_summary.json``; the run's result."""
+    png_path: pathlib.Path | None = plot_history(
+        history, run.out_dir / "history.png",
+        f"TrajCNN {run.feature.name}, conv2 {run.model.conv2_channels}: RMSE per epoch",
+        baseline_val_rmse=float(np.sqrt(np.mean(np.square(run.val_targets)))))
+    summary = {
+        "checkpoint": str(run.checkpoint_path),
+        "best_epoch": best_epoch,
+        "selected_by": run.config.select_by,
+        "best_val_rmse": best_val_rmse,
+        "epochs_run": len(history),
+        "training_seconds": time.monotonic() - run.started,
+        "torch_threads": torch.get_num_threads(),
+        "data": run.data_summary,
+        "options": run.options,
+        **run.extra_metadata,
+    }
+    summary_path = run.out_dir / "train_summary.json"
+    summary_path.write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    run.log(f"kept epoch {best_epoch} (val RMSE {best_val_rmse:.4f}) in "
+            f"{run.checkpoint_path}; {summary['training_seconds']:.0f} s in all")
+    return TrainResult(run.checkpoint_path, run.csv_path, png_path, summary_path, best_epoch,
+                       best_val_rmse, history)
+
+
+def _model_to_train(config: TrainConfig, init: Checkpoint | None,
+                    feature: FeatureConfig) -> TrajCNN:
+    """``--init``'s network, or a fresh Table I network for the feature."""
+    if init is not None:
+        model = init.model
+        model.final_leak_slope = config.final_leak_slope
+    else:
+        model = TrajCNN(feature.shape, conv2_channels=config.conv2_channels,
+                        dropout=config.dropout, final_leak_slope=config.final_leak_slope)
+    if config.freeze_all_but_last:
+        model.freeze_all_but_last()
+    return model
+
+
+def _data_summary(config: TrainConfig, folders: list, val_folders: list, repeats: list,
+                  train_data: Any, val_data: Any, bank_source: str,
+                  first_composition: dict) -> dict[str, Any]:
+    """What the run was trained and validated on, stored with the model."""
+    return {
         "folders": [str(folder.root) for folder in folders],
         "validation_folders": [str(folder.root) for folder in val_folders],
         "repeats": repeats,
@@ -537,107 +687,38 @@ def train(config: TrainConfig, log: Callable[[str], None] = _log,
         "noise": bank_source,
         "epoch_composition": first_composition,
     }
-    log(f"training on {len(train_data.clips)} clips ({data_summary['training_speakers']} speakers)"
-        f", validating on {len(val_data.clips)} ({data_summary['validation_speakers']} speakers); "
-        f"noise: {bank_source}")
-    log(f"epoch composition: {first_composition['clips_per_epoch']} clips, "
-        f"unknown {first_composition['unknown_share']:.1%}, silence "
-        f"{first_composition['silence_share']:.1%}, words {first_composition['per_word']}")
 
+
+def _train_epoch(model: TrajCNN, optimiser: torch.optim.Optimizer, batches: Any,
+                 make_batch: Callable, epoch_rng: np.random.Generator, label: str,
+                 progress: bool) -> float:
+    """One pass over the epoch's batches; the training RMSE."""
     from tqdm import tqdm
 
-    history: list[dict[str, float]] = []
-    best_value = math.inf
-    best_epoch = 0
-    best_val_rmse = math.inf
-    epochs_without_gain = 0
-    checkpoint_path = out_dir / "model.pt"
-    csv_path = out_dir / "history.csv"
-    options = run_options(config)
-    for epoch in range(config.epochs):
-        epoch_started = time.monotonic()
-        learning_rate, epoch_rng, batches = start_epoch(epoch, config, optimiser, train_data,
-                                                        vocabulary, repeats)
-        model.train()
-        squared_sum, seen = 0.0, 0
-        bar = tqdm(batches, desc=f"epoch {epoch + 1}/{config.epochs}", unit="batch",
-                   disable=not config.progress, leave=False, file=sys.stderr)
-        for batch in bar:
-            inputs, targets = make_batch(batch, epoch_rng)
-            loss = functional.mse_loss(model(inputs), targets)
-            optimiser.zero_grad(set_to_none=True)
-            loss.backward()
-            optimiser.step()
-            squared_sum += loss.item() * len(batch)
-            seen += len(batch)
-            bar.set_postfix(rmse=f"{math.sqrt(squared_sum / seen):.4f}")
-        bar.close()
-        train_rmse = math.sqrt(squared_sum / seen)
-        val_predictions = predict_normalised(model, val_inputs)
-        val_metrics = trajectory_metrics(val_predictions, val_targets, val_data.words, vocabulary)
-        row: dict[str, Any] = {
-            "epoch": epoch + 1,
-            "learning_rate": learning_rate,
-            "train_rmse": train_rmse,
-            **validation_columns(val_metrics),
-            "epoch_seconds": time.monotonic() - epoch_started,
-            "best": 0,
-        }
-        value = row[config.select_by]
-        if value is not None and value < best_value:
-            best_value, best_epoch, best_val_rmse = value, epoch + 1, row["val_rmse"]
-            row["best"] = 1
-            epochs_without_gain = 0
-        else:
-            epochs_without_gain += 1
-        history.append(row)
-        write_history(csv_path, history)
-        if row["best"]:
-            metrics = {
-                "best_epoch": best_epoch,
-                "selected_by": config.select_by,
-                "validation": val_metrics,
-                "history": history,
-                "data": data_summary,
-                "options": options,
-                "training_seconds_so_far": time.monotonic() - started,
-                "torch_threads": torch.get_num_threads(),
-                **(extra_metadata or {}),
-            }
-            save_checkpoint(checkpoint_path, model, feature, normaliser, vocabulary, metrics)
-        log(f"epoch {epoch + 1}/{config.epochs}: lr {learning_rate:.2e}  train RMSE "
-            f"{train_rmse:.4f}  val RMSE {row['val_rmse']:.4f}  paper-weighted "
-            f"{_fmt(row['val_paper_weighted_rmse'])}  command acc "
-            f"{_fmt(row['val_command_accuracy'])}  false act "
+    model.train()
+    squared_sum, seen = 0.0, 0
+    bar = tqdm(batches, desc=label, unit="batch", disable=not progress, leave=False,
+               file=sys.stderr)
+    for batch in bar:
+        inputs, targets = make_batch(batch, epoch_rng)
+        loss = functional.mse_loss(model(inputs), targets)
+        optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        optimiser.step()
+        squared_sum += loss.item() * len(batch)
+        seen += len(batch)
+        bar.set_postfix(rmse=f"{math.sqrt(squared_sum / seen):.4f}")
+    bar.close()
+    return math.sqrt(squared_sum / seen)
+
+
+def _epoch_line(row: dict[str, Any]) -> str:
+    """An epoch's figures in one log line."""
+    return (f"lr {row['learning_rate']:.2e}  train RMSE {row['train_rmse']:.4f}  val RMSE "
+            f"{row['val_rmse']:.4f}  paper-weighted {_fmt(row['val_paper_weighted_rmse'])}  "
+            f"command acc {_fmt(row['val_command_accuracy'])}  false act "
             f"{_fmt(row['val_false_activation_rate'])}  {row['epoch_seconds']:.1f} s"
             + ("  *kept*" if row["best"] else ""))
-        reason = stop_reason(config, epochs_without_gain, started)
-        if reason:
-            log(f"stopping: {reason}")
-            break
-
-    png_path: pathlib.Path | None = plot_history(
-        history, out_dir / "history.png",
-        f"TrajCNN {feature.name}, conv2 {model.conv2_channels}: RMSE per epoch",
-        baseline_val_rmse=float(np.sqrt(np.mean(np.square(val_targets)))))
-    summary = {
-        "checkpoint": str(checkpoint_path),
-        "best_epoch": best_epoch,
-        "selected_by": config.select_by,
-        "best_val_rmse": best_val_rmse,
-        "epochs_run": len(history),
-        "training_seconds": time.monotonic() - started,
-        "torch_threads": torch.get_num_threads(),
-        "data": data_summary,
-        "options": options,
-        **(extra_metadata or {}),
-    }
-    summary_path = out_dir / "train_summary.json"
-    summary_path.write_text(json.dumps(summary, indent=2, default=str) + "\n")
-    log(f"kept epoch {best_epoch} (val RMSE {best_val_rmse:.4f}) in {checkpoint_path}; "
-        f"{summary['training_seconds']:.0f} s in all")
-    return TrainResult(checkpoint_path, csv_path, png_path, summary_path, best_epoch,
-                       best_val_rmse, history)
 
 
 def _fmt(value: float | None) -> str:
