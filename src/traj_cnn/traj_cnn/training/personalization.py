@@ -648,14 +648,9 @@ def personalize_head(checkpoint: Checkpoint, vocabulary: Vocabulary,
     change = vocabulary_change(checkpoint.vocabulary, vocabulary)
     take_words = [w for w, m in takes.items() if m.shape[1] > 0]
     replay = _replay_for(replay, change, take_words, frames)
-    mode = config.train
-    if mode == "auto":
-        mode = "expand"
+    mode = "expand" if config.train == "auto" else config.train
     peak_lr = config.learning_rate or (3e-3 if mode in ("expand", "output") else 1e-3)
-    model, fixed = _head_to_train(checkpoint.model, mode, config)
-    named = dict(model.named_parameters())
-    restore = [(named[n], m, named[n].detach().clone()) for n, m in fixed.items()
-               if named[n].requires_grad and bool(m.any())]
+    model, restore = _head_to_train(checkpoint.model, mode, config)
     torch.manual_seed(config.seed)
     rng = np.random.default_rng([config.seed, 19])
     normaliser = checkpoint.normaliser
@@ -774,9 +769,9 @@ def _replay_for(replay: ReplaySet, change: VocabularyChange, take_words: Sequenc
 
 
 def _head_to_train(base: TemporalConvHead, mode: str, config: PersonalizeConfig
-                   ) -> tuple[TemporalConvHead, dict[str, torch.Tensor]]:
+                   ) -> tuple[TemporalConvHead, list]:
     """The head that learns, with only ``mode``'s parameters trainable, and (expand) the
-    masks of the entries that must keep the base's values."""
+    (parameter, mask, start value) of the entries that must keep the base's values."""
     fixed: dict[str, torch.Tensor] = {}
     if mode == "expand":
         model, fixed = expand_head(base, config.expand_channels, config.seed)
@@ -789,7 +784,9 @@ def _head_to_train(base: TemporalConvHead, mode: str, config: PersonalizeConfig
     if model.aux is not None:
         for parameter in model.aux.parameters():
             parameter.requires_grad = False
-    return model, fixed
+    named = dict(model.named_parameters())
+    return model, [(named[n], m, named[n].detach().clone()) for n, m in fixed.items()
+                   if named[n].requires_grad and bool(m.any())]
 
 
 def _replay_targets(base: TemporalConvHead, vocabulary: Vocabulary, words: Sequence[str],
