@@ -27,7 +27,7 @@ from audio_capture.record_command import (
 from audio_capture.utterance_trim import centred_clip, find_speech
 
 RATE = 16000
-# `speech-hand record` without the dispatcher (owned by hand_bringup).
+# `speech-hand record` without the dispatcher (owned by speech_hand_cli).
 RECORD = ("import argparse, sys\n"
           "from audio_capture import record_command as rc\n"
           "p = argparse.ArgumentParser(); rc.add_arguments(p)\n"
