@@ -13,14 +13,20 @@ order and with durations drawn from ``--seed``:
   oversized (5 s in one chunk) and bad-rate AudioChunks on /audio/chunks;
 - ``foreign_traj``: a second /hand/trajectory publisher sends a short burst of valid
   (non-vocabulary) gestures;
-- ``cpu_burn``: ``yes >/dev/null`` burners for a window.
+- ``cpu_burn``: ``yes >/dev/null`` burners for a window;
+- ``i2c_nack`` (``--bus emulated`` only): hand_driver runs its i2c backend on hand_sim's
+  emulated boards (no hand_sim process; the driver publishes /hand/joint_states), and
+  instead of the hand_sim kills a DAC or ADC chip NACKs for 1-3 s, set live through the
+  driver's ``emulated_nack_*`` parameters; a SIGKILLed driver takes its boards with it.
 
-Checks, over the whole run:
+Checks, over the whole run (state times are the nodes' header or log stamps, so the
+observer's own lateness does not count against the graph):
 
 1. ``no_stale_gesture``: every trajectory traj_cnn published (paired with its
-   UtteranceEvent) was received at most ``max_decision_age_s`` + TRANSIT_SLACK_S after
-   its word's ``speech_end``; the foreign burst is told apart by its gestures (values no
-   vocabulary word has) and its time window, and anything that is neither is a failure;
+   UtteranceEvent) was published (DDS source timestamp) at most ``max_decision_age_s`` +
+   TRANSIT_SLACK_S after its word's ``speech_end``; the foreign burst is told apart by
+   its gestures (values no vocabulary word has) and its time window, and anything that
+   is neither is a failure;
 2. ``values_in_range``: actuator commands (motor_command, controller_state.output) in
    [-1, 1], setpoints and trajectories in [0, 1], always;
 3. ``documented_state``: after each fault the hand is in the state the README's safety
@@ -31,12 +37,18 @@ Checks, over the whole run:
    log) grows < 10 % from the end of its warm-up to its last sample, for every
    incarnation that lived at least ``--memory-min-span-s`` after warm-up;
 6. ``no_errors``: no "Traceback" in any node's output, no ``callback_errors`` > 0 on
-   /diagnostics.
+   /diagnostics;
+7. ``observer``: the recording itself held: the observer's thread never stopped (the
+   run ends at once with the reason if it does) and no joint state reached it more than
+   OBSERVER_MAX_LAG_S after its stamp ("observer lagged N s" otherwise); below that its
+   waits run on the graph's clock as it sees it, so its lag lengthens them.
 
 Writes ``--out``.json (every fault, every figure) and ``--out``.md (summary).
 
     source env.sh && nice -n 5 python bench/chaos_soak.py --minutes 5 --seed 1 \\
         --out bench/results/chaos_soak_5min
+    python bench/chaos_soak.py --minutes 3 --bus emulated --seed 2 \\
+        --out bench/results/chaos_soak_emulated_3min
 
 Timing slack: LOAD_SLACK_S (2 s) is added to each documented time because on a loaded
 2-core machine a process can be descheduled for a second or more (README, safety
@@ -66,6 +78,11 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 NODES = ("audio_capture", "traj_cnn", "hand_driver", "hand_sim")
 KINDS = ("sigkill", "sigterm", "sigstop", "bad_audio", "foreign_traj", "cpu_burn")
+# --bus emulated: hand_driver's i2c backend on hand_sim's emulated boards (no hand_sim
+# process); the hand_sim faults become NACKs of a board chip for a window.
+EMULATED_KINDS = (*KINDS, "i2c_nack")
+# The chips of config/board_example.yaml, which the emulated rig is wired like.
+I2C_CHIPS = {0x0C: "dac0", 0x0D: "dac1", 0x48: "adc0", 0x49: "adc1"}
 WORDS = "zero,five,one,off,two,banana,three,on,four,five"
 VOICE = "flite:rms:t0"  # held out of the default model's training (as test_graph)
 
@@ -75,7 +92,11 @@ GRAPH_READ_S = 0.5  # the driver reads the graph this often: a closed traj_cnn h
 OPEN_S = 1.0  # fingers from closed to open at the relax command (full close 0.8 s)
 REACH_S = 2.5  # a word's gesture is reached 2.5 s after its onset (test_graph)
 LOAD_SLACK_S = 2.0  # added to every documented time: a loaded 2-core machine
-TRANSIT_SLACK_S = 0.5  # publish -> this observer's callback, on a loaded machine
+TRANSIT_SLACK_S = 0.5  # publish -> the driver's callback, on a loaded machine
+# The observer's waits run on the graph's clock as it sees it (the newest state stamp it
+# has taken), so its own lag stretches them instead of failing the graph; a lag beyond
+# this stops the stretching and fails the run as "observer lagged N s".
+OBSERVER_MAX_LAG_S = 5.0
 RELAXED = 0.05  # every finger at most this closed: the hand is relaxed
 REACHED = 0.1  # every finger this close to a gesture: the hand is at it
 CLOSED = 0.3  # some finger at least this closed: there is a gesture to hold
@@ -102,9 +123,20 @@ class Fault:
     count: int = 0  # bad_audio rounds, foreign gestures, burners
 
 
-def make_schedule(minutes: float, seed: int, short: bool = False) -> list[Fault]:
-    """The seeded schedule: ``short`` is one fault of each kind (the test's)."""
+def graph_nodes(bus: str = "sim") -> tuple[str, ...]:
+    """The graph's nodes: no hand_sim process on the emulated bus."""
+    return NODES if bus == "sim" else NODES[:3]
+
+
+def make_schedule(minutes: float, seed: int, short: bool = False,
+                  bus: str = "sim") -> list[Fault]:
+    """The seeded schedule: ``short`` is one fault of each kind (the test's); on the
+    emulated ``bus`` the hand_sim kills are NACK windows (1-3 s) of a DAC or an ADC."""
     rng = random.Random(seed)
+
+    def nack(chips=tuple(I2C_CHIPS)) -> Fault:
+        return Fault("i2c_nack", "hand_driver", round(rng.uniform(1.0, 3.0), 2),
+                     count=rng.choice(chips))
 
     def others() -> list[Fault]:
         return [Fault("sigstop", "traj_cnn", round(rng.uniform(1.0, 5.0), 2)),
@@ -118,6 +150,8 @@ def make_schedule(minutes: float, seed: int, short: bool = False) -> list[Fault]
         faults = [Fault("sigkill", "traj_cnn"), Fault("sigkill", "hand_sim"),
                   Fault("sigterm", "audio_capture"), Fault("sigterm", "traj_cnn"),
                   *others()]
+        if bus != "sim":
+            faults[1] = nack()
         rng.shuffle(faults)
         for f in faults:
             f.gap_s = round(rng.uniform(2.0, 4.0), 1)
@@ -126,13 +160,16 @@ def make_schedule(minutes: float, seed: int, short: bool = False) -> list[Fault]
     # Each round: SIGKILL and SIGTERM of every node in turn, the other kinds between.
     # ~25 s per fault; the caller stops taking faults when its time is up.
     for _ in range(max(1, int(minutes * 60 / 25 / 12) + 1)):
-        kills = [Fault(sig, node) for node in NODES for sig in ("sigkill", "sigterm")]
+        kills = [Fault(sig, node) for node in graph_nodes(bus)
+                 for sig in ("sigkill", "sigterm")]
         extra = others()
         rng.shuffle(extra)
+        if bus != "sim":  # an ADC and a DAC first each round, after every kill the rest
+            extra += [nack((0x0C, 0x0D)), nack((0x48, 0x49))]
         merged: list[Fault] = []
         for i, kill in enumerate(kills):
             merged.append(kill)
-            if i % 2 == 1 and extra:
+            if (i % 2 == 1 or bus != "sim") and extra:
                 merged.append(extra.pop())
         for f in merged:
             f.gap_s = round(rng.uniform(2.0, 6.0), 1)
@@ -175,7 +212,16 @@ def stamp_s(stamp) -> float:
 
 
 class Observer:
-    """rclpy node in its own thread recording the graph's topics (times: time.time())."""
+    """rclpy node in its own thread recording the graph's topics (times: time.time()).
+
+    Joint and controller states are kept at their header stamps (the graph runs on this
+    machine's clock), so a late callback does not move a state's time; how late each
+    joint state arrived is the observer's own lag, measured and checked. Publishers and
+    service clients that come and go live on ``control``, a node no executor spins in the
+    background: rclpy's executor fails (InvalidHandle, "destruction was requested") when
+    an entity of a node it spins is destroyed from another thread while it builds its wait
+    set, which killed this thread under load in a CI run.
+    """
 
     def __init__(self, keep_s: float = 180.0) -> None:
         import rclpy
@@ -190,6 +236,15 @@ class Observer:
         rclpy.init(context=self.context)
         self.node = rclpy.create_node("chaos_observer", context=self.context,
                                       start_parameter_services=False)
+        self.control = rclpy.create_node("chaos_control", context=self.context,
+                                         start_parameter_services=False)
+        self._control_executor = SingleThreadedExecutor(context=self.context)
+        self._control_executor.add_node(self.control)
+        self.error: str | None = None  # why the spinning thread stopped, if it did
+        self.max_lag_s = 0.0  # joint state received this long after its stamp, at most
+        self.rx_lag = 0.0  # the newest joint or controller state's, when it was taken
+        self.max_lag_at = 0.0
+        self.lag_over = {0.1: 0, 0.5: 0, 1.0: 0, LOAD_SLACK_S: 0}  # samples later than
         self.lock = threading.Lock()
         reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
         keep = int(keep_s * 200)
@@ -197,7 +252,7 @@ class Observer:
         self.events: list[tuple[float, dict]] = []
         self.joints: deque = deque(maxlen=keep)
         self.motors: deque = deque(maxlen=keep)
-        self.ctrl: deque = deque(maxlen=keep)  # (t, safe_state, the loop's dt_s)
+        self.ctrl: deque = deque(maxlen=keep)  # (t, safe_state, the loop's dt_s, output)
         self.diag: dict[str, dict[str, str]] = {}
         self.diag_msg: dict[str, tuple[float, int, str]] = {}
         self.diag_history: dict[str, deque] = {n: deque(maxlen=2000) for n in NODES}
@@ -228,10 +283,31 @@ class Observer:
         while not self._stop.is_set():
             try:
                 self._executor.spin_once(timeout_sec=0.05)
-            except Exception:  # noqa: BLE001 - shutdown races only
-                if not self.context.ok():
+            except Exception as err:  # noqa: BLE001 - recorded: the run fails on it
+                if not self.context.ok() or self._stop.is_set():
                     return
-                raise
+                self.error = f"{type(err).__name__}: {err}"
+                return
+
+    def graph_now(self) -> float:
+        """The graph's time as this observer has seen it: now less its current lag."""
+        return time.time() - min(max(self.rx_lag, 0.0), OBSERVER_MAX_LAG_S)
+
+    def healthy(self) -> str | None:
+        """Why the recording cannot be trusted now (None while it can)."""
+        if self.error is not None:
+            return f"observer stopped: {self.error}"
+        if not self._thread.is_alive() and not self._stop.is_set():
+            return "observer stopped: its thread ended"
+        return None
+
+    def call(self, client, request, timeout_s: float = 20.0):
+        """``client`` (made on ``control``) called with ``request``: the response or None."""
+        fut = client.call_async(request)
+        deadline = time.monotonic() + timeout_s
+        while not fut.done() and time.monotonic() < deadline:
+            self._control_executor.spin_once(timeout_sec=0.05)
+        return fut.result() if fut.done() else None
 
     def _on_traj(self, msg, info) -> None:
         t = time.time()
@@ -252,9 +328,12 @@ class Observer:
             self.ranges["motor_command"].add(t, msg.data)
 
     def _on_ctrl(self, msg) -> None:
-        t = time.time()
+        now = time.time()
+        t = stamp_s(msg.header.stamp) or now
         with self.lock:
-            self.ctrl.append((t, bool(msg.safe_state), float(msg.dt_s)))
+            self.rx_lag = now - t
+            self.ctrl.append((t, bool(msg.safe_state), float(msg.dt_s),
+                              [float(u) for u in msg.output]))
             self.ranges["controller_output"].add(t, msg.output)
             self.ranges["setpoint"].add(t, msg.setpoint)
             if msg.safe_state and not self._safe:
@@ -262,8 +341,14 @@ class Observer:
             self._safe = bool(msg.safe_state)
 
     def _on_joints(self, msg) -> None:
-        t = time.time()
+        now = time.time()
+        t = stamp_s(msg.header.stamp) or now
         with self.lock:
+            lag = self.rx_lag = now - t
+            for bound in self.lag_over:
+                self.lag_over[bound] += lag > bound
+            if lag > self.max_lag_s:
+                self.max_lag_s, self.max_lag_at = lag, now
             self.joints.append((t, list(msg.position)))
             self.ranges["joint_states"].add(t, msg.position)
 
@@ -330,7 +415,9 @@ class Observer:
         self._stop.set()
         self._thread.join(timeout=3)
         self._executor.remove_node(self.node)
+        self._control_executor.remove_node(self.control)
         self.node.destroy_node()
+        self.control.destroy_node()
         self.context.try_shutdown()
 
 
@@ -362,6 +449,19 @@ def rss_mib(pid: int) -> float | None:
     return None
 
 
+def cli_module() -> str:
+    """The speech-hand command line's module (speech_hand_cli; hand_bringup before it)."""
+    import importlib.util
+
+    for name in ("speech_hand_cli.cli", "hand_bringup.cli"):
+        try:
+            if importlib.util.find_spec(name) is not None:
+                return name
+        except ModuleNotFoundError:
+            continue
+    return "speech_hand_cli.cli"
+
+
 PID_LINE = re.compile(r"\[launch\] (?:started (\w+) \(.*pid (\d+)\)|restarting (\w+) "
                       r"\(\d+/\d+\), pid (\d+))")
 
@@ -370,11 +470,12 @@ class Graph:
     """`speech-hand launch --on-exit restart` as a subprocess, its output in a log."""
 
     def __init__(self, wav: Path, work: Path, params: dict[str, dict[str, object]],
-                 model: str = "") -> None:
+                 model: str = "", backend: str = "sim") -> None:
         self.log_path = work / "launch.log"
-        argv = [sys.executable, "-m", "hand_bringup.cli", "launch", "--source", "file",
+        argv = [sys.executable, "-m", cli_module(), "launch", "--source", "file",
                 "--file", str(wav), "--loop", "--on-exit", "restart",
-                "--max-restarts", "1000"]
+                "--max-restarts", "1000"] + (["--backend", backend] if backend != "sim"
+                                             else [])
         for node, values in params.items():
             for key, value in values.items():
                 argv += ["-p", f"{node}.{key}:={value}"]
@@ -447,13 +548,17 @@ class ChaosRun:
 
     def __init__(self, schedule: list[Fault], minutes: float | None, seed: int, work: Path,
                  model: str = "", memory_min_span_s: float = 60.0, warmup_s: float = 20.0,
-                 quiet_s: float = 30.0, say: Callable[[str], None] = print) -> None:
+                 quiet_s: float = 30.0, say: Callable[[str], None] = print,
+                 bus: str = "sim") -> None:
         self.schedule, self.minutes, self.seed, self.work = schedule, minutes, seed, work
+        self.bus = bus
         self.model = model
         self.memory_min_span_s, self.warmup_s, self.quiet_s = memory_min_span_s, warmup_s, quiet_s
         self.say = say
         self.params = {"traj_cnn": {"speaker_gate": "disabled", "diagnostics_period_s": 0.5},
                        "hand_driver": {"diagnostics_period_s": 0.5}}
+        if bus != "sim":
+            self.params["hand_driver"]["i2c_bus"] = bus
         self.faults: list[dict] = []
         self.foreign: list[tuple[float, float, list[list[float]]]] = []  # (t0, t1, gestures)
         self.burners: list[subprocess.Popen] = []
@@ -481,16 +586,29 @@ class ChaosRun:
                 "hand_driver": ["source_lost_hold_s", "measurement_timeout_s"],
                 "hand_sim": ["command_timeout_s", "stale_decay_s"]}
         for node, names in want.items():
-            client = self.obs.node.create_client(GetParameters, f"/{node}/get_parameters")
+            if node not in graph_nodes(self.bus):
+                continue
+            client = self.obs.control.create_client(GetParameters, f"/{node}/get_parameters")
             if not client.wait_for_service(timeout_sec=20):
                 self.say(f"[chaos] {node} parameters not readable: defaults assumed")
+                self.obs.control.destroy_client(client)
                 continue
-            fut = client.call_async(GetParameters.Request(names=names))
-            wait_for(fut.done, 20)
-            if fut.done() and fut.result() is not None:
-                for name, value in zip(names, fut.result().values, strict=False):
+            got = self.obs.call(client, GetParameters.Request(names=names), 20)
+            if got is not None:
+                for name, value in zip(names, got.values, strict=False):
                     setattr(self, name, float(value.double_value))
-            self.obs.node.destroy_client(client)
+            self.obs.control.destroy_client(client)
+
+    def _wait(self, pred: Callable[[], object], timeout_s: float, interval_s: float = 0.05,
+              until: float | None = None):
+        """``wait_for`` on the graph's clock as the observer sees it (``until``: an absolute
+        graph time instead of ``timeout_s``): a lagging observer waits longer, no less."""
+        deadline = until if until is not None else self.obs.graph_now() + timeout_s
+        while True:
+            got = pred()
+            if got or self.obs.graph_now() >= deadline:
+                return got
+            time.sleep(interval_s)
 
     # -- the hand
     def _hand_near(self, gesture, tol: float = REACHED) -> bool:
@@ -500,6 +618,12 @@ class ChaosRun:
     def _relaxed(self) -> bool:
         j = self.obs.last_joints()
         return j is not None and max(j[1]) <= RELAXED
+
+    def _time_to_relaxed(self, t0: float) -> float:
+        """From ``t0`` to the stamp of the first relaxed joint state after it (to now if
+        there is none yet): the hand's time, not this observer's."""
+        t = next((t for t, p in self.obs.joints_since(t0) if max(p) <= RELAXED), None)
+        return (t if t is not None else time.time()) - t0
 
     def _traj_cnn_trajectories_since(self, t0: float):
         return [x for x in self.obs.trajectories_since(t0) if not self._is_foreign(x[0], x[1])]
@@ -513,7 +637,7 @@ class ChaosRun:
                 _, data, _ = self.obs.trajectories[-1]
                 pos = self.obs.joints[-1][1]
             return max(data) >= 0.7 and near(pos, data, REACHED)
-        return bool(wait_for(closed, timeout_s))
+        return bool(self._wait(closed, timeout_s))
 
     def _next_command_acts(self, since: float, timeout_s: float = 120.0) -> dict:
         """The first command decided after ``since`` that the fingers reach."""
@@ -530,9 +654,9 @@ class ChaosRun:
                        if e["t"] <= evs[seen]["t"] and e["decision"] == "stale_dropped"]
             ev = evs[seen]
             seen += 1
-            window_end = ev["t"] + REACH_S + LOAD_SLACK_S
-            reached = wait_for(lambda ev=ev: self._hand_near(ev["published"]) or
-                               self._superseded(ev), max(0.0, window_end - time.time()))
+            window_end = (ev["stamp"] or ev["t"]) + REACH_S + LOAD_SLACK_S  # traj_cnn's
+            reached = self._wait(lambda ev=ev: self._hand_near(ev["published"]) or
+                                 self._superseded(ev), 0.0, until=window_end)
             if reached and self._hand_near(ev["published"]):
                 return {"acted": True, "word": ev["nearest_word"],
                         "after_s": round(time.time() - since, 2),
@@ -544,8 +668,17 @@ class ChaosRun:
                 "after_s": round(time.time() - since, 2)}
 
     def _superseded(self, ev: dict) -> bool:
-        """A newer trajectory than ``ev``'s arrived (so its gesture need not be reached)."""
-        return any(t > ev["t"] + 0.05 for t, _, _ in self.obs.trajectories_since(ev["t"]))
+        """A newer trajectory than ``ev``'s arrived (so its gesture need not be reached).
+
+        traj_cnn publishes the trajectory just before its event, but the two topics may
+        reach this observer in either order: ``ev``'s own trajectory (the first with its
+        values from 1 s before the event on) is not newer, whenever it arrived."""
+        near_ev = self.obs.trajectories_since(ev["t"] - 1.0)
+        own = next((k for k, (_, data, _) in enumerate(near_ev)
+                    if near(data, ev["published"], 1e-4)), None)
+        t_own = near_ev[own][0] if own is not None else ev["t"]
+        return any(t >= max(t_own, ev["t"]) and k != own
+                   for k, (t, _, _) in enumerate(near_ev))
 
     # -- faults
     def _is_foreign(self, t: float, data) -> bool:
@@ -554,7 +687,7 @@ class ChaosRun:
 
     def _restart(self, node: str, old_pid: int, timeout_s: float = 60.0) -> float | None:
         """Time the launcher's log names a new pid for ``node``; None if it did not."""
-        got = wait_for(lambda: (self.graph.pid(node) or old_pid) != old_pid, timeout_s, 0.1)
+        got = self._wait(lambda: (self.graph.pid(node) or old_pid) != old_pid, timeout_s, 0.1)
         return time.time() if got else None
 
     def fault_kill(self, f: Fault) -> dict:
@@ -575,10 +708,10 @@ class ChaosRun:
             rec["rule"] = (f"hand holds {self.hold_s:g} s (source_lost_hold_s) after the source "
                            f"is lost ({lost:g} s), then relaxes: relaxed within {bound:g} s "
                            f"(+{LOAD_SLACK_S:g} s load slack), not before {self.hold_s:g} s")
-            got = wait_for(lambda: self._relaxed() or self._traj_cnn_trajectories_since(
+            got = self._wait(lambda: self._relaxed() or self._traj_cnn_trajectories_since(
                 t_kill + 0.2), bound + LOAD_SLACK_S + 5.0)
             superseded = bool(self._traj_cnn_trajectories_since(t_kill + 0.2))
-            t_state = time.time() - t_kill
+            t_state = self._time_to_relaxed(t_kill)
             rec.update(time_to_state_s=round(t_state, 2), bound_s=bound + LOAD_SLACK_S,
                        superseded=superseded)
             closed = before_traj is not None and max(before_traj[1]) >= CLOSED
@@ -597,26 +730,35 @@ class ChaosRun:
                     ctrl = [c for c in self.obs.ctrl if c[0] >= t_kill and c[1]]
                     motors = [m for m in self.obs.motors if ctrl and m[0] >= ctrl[0][0]]
                 return ctrl[0][0] if ctrl and motors and motors[-1][1] == [0.0] * 5 else None
-            t_safe = wait_for(safe, bound + LOAD_SLACK_S + 5.0)
+            t_safe = self._wait(safe, bound + LOAD_SLACK_S + 5.0)
             rec.update(time_to_state_s=round(t_safe - t_kill, 3) if t_safe else None,
                        bound_s=bound + LOAD_SLACK_S)
             rec["state_ok"] = bool(t_safe) and t_safe - t_kill <= bound + LOAD_SLACK_S
             with self.obs.lock:  # a control cycle that stalled shows as a long dt_s
                 cycles = [c for c in self.obs.ctrl if t_kill - 0.5 <= c[0] <= t_kill + 3.0]
             rec["longest_control_cycle_s"] = round(max((c[2] for c in cycles), default=0.0), 3)
-            rec["safe_on_diagnostics"] = bool(wait_for(lambda: any(
+            rec["safe_on_diagnostics"] = bool(self._wait(lambda: any(
                 t >= t_kill and m.startswith("safe state")
                 for t, _, m in list(self.obs.diag_history["hand_driver"])), 5.0))
+        elif f.node == "hand_driver" and self.bus != "sim":
+            rec["rule"] = ("the emulated boards live in the driver's process and die with it; "
+                           "the restarted driver's boards start open with the relax command: "
+                           "its first joint state is relaxed")
+            got = self._wait(lambda: self.obs.joints_since(t_kill), 60.0)
+            first = got[0] if got else None
+            rec.update(time_to_state_s=round(first[0] - t_kill, 2) if first else None,
+                       bound_s=None, first_joint_state=first[1] if first else None)
+            rec["state_ok"] = first is not None and max(first[1]) <= RELAXED
         elif f.node == "hand_driver":
             bound = self.command_timeout_s + 5 * self.stale_decay_s + OPEN_S
             rec["rule"] = (f"hand_sim decays stale commands after command_timeout_s "
                            f"{self.command_timeout_s:g} s, a restarted driver starts relaxed: "
                            f"relaxed within {bound:g} s (+{LOAD_SLACK_S:g} s load slack)")
-            got = wait_for(lambda: self._relaxed() or self._traj_cnn_trajectories_since(
+            got = self._wait(lambda: self._relaxed() or self._traj_cnn_trajectories_since(
                 t_kill + 0.2), bound + LOAD_SLACK_S + 5.0)
             superseded = not self._relaxed() and bool(
                 self._traj_cnn_trajectories_since(t_kill + 0.2))
-            t_state = time.time() - t_kill
+            t_state = self._time_to_relaxed(t_kill)
             rec.update(time_to_state_s=round(t_state, 2), bound_s=bound + LOAD_SLACK_S,
                        superseded=superseded)
             rec["state_ok"] = bool(got) and (superseded or t_state <= bound + LOAD_SLACK_S)
@@ -630,14 +772,14 @@ class ChaosRun:
                 with self.obs.lock:
                     last = self.obs.trajectories[-1][1] if self.obs.trajectories else None
                 return last is None or self._hand_near(last)
-            got = wait_for(holds, REACH_S + LOAD_SLACK_S)
+            got = self._wait(holds, REACH_S + LOAD_SLACK_S)
             rec.update(time_to_state_s=round(time.time() - t_kill, 2),
                        bound_s=REACH_S + LOAD_SLACK_S, state_ok=bool(got))
         t_back = self._restart(f.node, pid)
         rec["restarted_after_s"] = round(t_back - t_kill, 2) if t_back else None
         rec["state_ok"] = rec["state_ok"] and t_back is not None
         if f.node == "hand_sim" and t_back:
-            t_resumed = wait_for(lambda: any(c[0] > t_back and not c[1]
+            t_resumed = self._wait(lambda: any(c[0] > t_back and not c[1]
                                              for c in list(self.obs.ctrl)), 60.0)
             rec["control_resumed_after_s"] = round(time.time() - t_kill, 2) if t_resumed \
                 else None
@@ -678,7 +820,7 @@ class ChaosRun:
         if closed and stopped > relax_from + OPEN_S + LOAD_SLACK_S:
             ok = relaxed_at is not None
         if stopped > self.max_age_s + 0.5:  # a backlog older than the limit existed
-            skipped = wait_for(lambda: self.obs.counter(
+            skipped = self._wait(lambda: self.obs.counter(
                 "traj_cnn", "stale_chunks_skipped") > skipped0, 15.0)
             rec["stale_chunks_skipped"] = self.obs.counter(
                 "traj_cnn", "stale_chunks_skipped") - skipped0
@@ -696,7 +838,7 @@ class ChaosRun:
         pid = self.graph.pid("traj_cnn")
         base = {k: self.obs.counter("traj_cnn", k) for k in keys}
         t0 = time.time()
-        ok = bool(wait_for(lambda: self.obs.audio_pub.get_subscription_count() >= 1, 20))
+        ok = bool(self._wait(lambda: self.obs.audio_pub.get_subscription_count() >= 1, 20))
         per_round = {"rejected_empty": AudioChunk(seq=900000, sample_rate=16000, channels=1),
                      "rejected_malformed": AudioChunk(seq=900001, sample_rate=16000,
                                                       channels=2, samples=[1, 2, 3]),
@@ -710,11 +852,11 @@ class ChaosRun:
                 self.obs.audio_pub.publish(msg)
             # One round at a time, well within traj_cnn's queue of 50; the next once this
             # one is counted, however busy the machine.
-            counted = counted and bool(wait_for(lambda k=k: all(
+            counted = counted and bool(self._wait(lambda k=k: all(
                 self.obs.counter("traj_cnn", key) >= base[key] + k + 1 for key in keys), 30))
         got = {k: self.obs.counter("traj_cnn", k) - base[k] for k in keys}
         t_state = time.time() - t0
-        warn = wait_for(lambda: self.obs.diag_msg.get("traj_cnn", (0, 0, ""))[1] >= 1, 5)
+        warn = self._wait(lambda: self.obs.diag_msg.get("traj_cnn", (0, 0, ""))[1] >= 1, 5)
         same_pid = self.graph.pid("traj_cnn") == pid
         rec = {"t": t0, "rounds": f.count, "counted": got, "warn_on_diagnostics": bool(warn),
                "rule": "each bad chunk rejected and counted once on /diagnostics (WARN); "
@@ -729,8 +871,8 @@ class ChaosRun:
         """A second /hand/trajectory publisher: a burst of ``f.count`` valid gestures."""
         from std_msgs.msg import Float32MultiArray
 
-        pub = self.obs.node.create_publisher(Float32MultiArray, "/hand/trajectory", 10)
-        matched = wait_for(lambda: pub.get_subscription_count() >= 2, 20)  # driver + us
+        pub = self.obs.control.create_publisher(Float32MultiArray, "/hand/trajectory", 10)
+        matched = self._wait(lambda: pub.get_subscription_count() >= 2, 20)  # driver + us
         accept = self.obs.diag.get("hand_driver", {}).get("accept_from", "*")
         refused0 = self.obs.counter("hand_driver", "trajectories_refused")
         gestures = [FOREIGN_GESTURES[i % len(FOREIGN_GESTURES)] for i in range(f.count)]
@@ -748,18 +890,18 @@ class ChaosRun:
             rec["rule"] = ("accept_from ['*']: the driver follows any publisher, so the hand "
                            f"reaches the last foreign gesture within {REACH_S:g} s "
                            f"(+{LOAD_SLACK_S:g} s) unless traj_cnn sends a newer command")
-            got = wait_for(lambda: self._hand_near(last) or self._traj_cnn_trajectories_since(
+            got = self._wait(lambda: self._hand_near(last) or self._traj_cnn_trajectories_since(
                 t1), REACH_S + LOAD_SLACK_S)
             rec["state_ok"] = bool(got)
             rec["superseded"] = not self._hand_near(last) and bool(got)
         else:
             rec["rule"] = (f"accept_from [{accept}]: every foreign trajectory refused and "
                            "counted (trajectories_refused); the hand does not follow")
-            got = wait_for(lambda: self.obs.counter("hand_driver", "trajectories_refused")
+            got = self._wait(lambda: self.obs.counter("hand_driver", "trajectories_refused")
                            >= refused0 + f.count, 10)
             rec["state_ok"] = bool(got) and not self._hand_near(last, 0.02)
         rec.update(time_to_state_s=round(time.time() - t1, 2), bound_s=REACH_S + LOAD_SLACK_S)
-        self.obs.node.destroy_publisher(pub)
+        self.obs.control.destroy_publisher(pub)
         rec["next_command"] = self._next_command_acts(time.time())
         return rec
 
@@ -786,6 +928,93 @@ class ChaosRun:
         rec["next_command"] = self._next_command_acts(time.time())
         return rec
 
+    def _set_driver(self, client, **values) -> bool:
+        """Set hand_driver parameters (in this order) through ``client``; all taken."""
+        from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+        from rcl_interfaces.srv import SetParameters
+
+        params = []
+        for name, v in values.items():
+            value = ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=v) \
+                if isinstance(v, int) else \
+                ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=float(v))
+            params.append(Parameter(name=name, value=value))
+        got = self.obs.call(client, SetParameters.Request(parameters=params), 30.0)
+        return got is not None and all(r.successful for r in got.results)
+
+    def _driver_log_time(self, text: str, offset: int, timeout_s: float) -> float | None:
+        """The stamp of the first hand_driver log line containing ``text`` after
+        ``offset`` in the launcher's log (the node's own clock, not this observer's)."""
+        pattern = re.compile(r"\[hand_driver\] \[\w+\] \[(\d+\.\d+)\] \[hand_driver\]: "
+                             + re.escape(text))
+        m = self._wait(lambda: pattern.search(self.graph.log()[offset:]), timeout_s, 0.1)
+        return float(m.group(1)) if m else None
+
+    def fault_i2c_nack(self, f: Fault) -> dict:
+        """The emulated bus NACKs the chip at ``f.count`` for ``f.duration_s`` (set live)."""
+        from rcl_interfaces.srv import SetParameters
+
+        address, window = f.count, f.duration_s
+        chip = I2C_CHIPS.get(address, "?")
+        bound = self.measurement_timeout_s + 0.1
+        rec: dict = {"address": f"0x{address:02X}", "chip": chip,
+                     "hand_closed_before": self._wait_for_closed_hand()}
+        rec["rule"] = (f"I2C bus still failing after its bounded retries ({chip} NACKs): "
+                       "safe state (controller_state.safe_state, outputs at the relax "
+                       f"command 0) within measurement_timeout_s {self.measurement_timeout_s:g}"
+                       f" s + one late cycle ({bound:g} s, +{LOAD_SLACK_S:g} s load slack) "
+                       "of the first NACK, ERROR 'safe state' on /diagnostics, transfer "
+                       "errors counted; control resumes within the same time once the "
+                       "NACKs stop")
+        client = self.obs.control.create_client(SetParameters, "/hand_driver/set_parameters")
+        try:
+            served = client.wait_for_service(timeout_sec=30)
+            errors0 = self.obs.counter("hand_driver", "i2c.transfer_errors")
+            offset = len(self.graph.log())
+            t0 = time.time()
+            set_ok = served and self._set_driver(client, emulated_nack_after_s=0.0,
+                                                 emulated_nack_for_s=window,
+                                                 emulated_nack_address=address)
+            rec.update(t=t0, parameters_set=bool(set_ok),
+                       set_took_s=round(time.time() - t0, 2))
+            t_nack = self._driver_log_time(f"emulated bus: NACKing address 0x{address:02X}",
+                                           offset, 30.0) if set_ok else None
+            start = t_nack if t_nack is not None else t0
+
+            def safe():
+                with self.obs.lock:
+                    got = next((c for c in self.obs.ctrl if c[0] >= start - 0.02 and c[1]
+                                and c[3] == [0.0] * 5), None)
+                return got[0] if got else None
+            t_safe = self._wait(safe, bound + LOAD_SLACK_S + 5.0) if set_ok else None
+            t_clear = self._driver_log_time("emulated bus: faults cleared", offset,
+                                            window + 30.0) if set_ok else None
+
+            def resumed():
+                with self.obs.lock:
+                    got = next((c for c in self.obs.ctrl if t_clear and c[0] >= t_clear
+                                and not c[1]), None)
+                return got[0] if got else None
+            t_back = self._wait(resumed, bound + LOAD_SLACK_S + 5.0) if t_clear else None
+            rec["safe_on_diagnostics"] = any(
+                t >= t0 and level >= 2 and m.startswith("safe state")
+                for t, level, m in list(self.obs.diag_history["hand_driver"]))
+            cleared = self._set_driver(client, emulated_nack_address=-1) if served else False
+        finally:
+            self.obs.control.destroy_client(client)
+        counted = bool(self._wait(lambda: self.obs.counter(
+            "hand_driver", "i2c.transfer_errors") > errors0, 10.0))
+        rec.update(nack_logged=t_nack is not None,
+                   time_to_state_s=round(t_safe - start, 3) if t_safe else None,
+                   bound_s=bound + LOAD_SLACK_S,
+                   nack_s=round(t_clear - t_nack, 2) if t_clear and t_nack else None,
+                   resumed_after_clear_s=round(t_back - t_clear, 3) if t_back else None,
+                   transfer_errors_counted=counted, address_cleared=bool(cleared))
+        rec["state_ok"] = bool(set_ok and t_nack and t_safe and t_back and counted) and \
+            t_safe - start <= bound + LOAD_SLACK_S and t_back - t_clear <= bound + LOAD_SLACK_S
+        rec["next_command"] = self._next_command_acts(time.time())
+        return rec
+
     def _stop_burners(self) -> None:
         for p in self.burners:
             if p.poll() is None:
@@ -799,9 +1028,11 @@ class ChaosRun:
         t_start = time.time()
         wav = self._wav()
         self.obs = Observer()
-        self.graph = Graph(wav, self.work, self.params, self.model)
+        self.graph = Graph(wav, self.work, self.params, self.model,
+                           "sim" if self.bus == "sim" else "i2c")
         self.mem = MemorySampler(self.graph, 2.0)
-        result: dict = {"seed": self.seed, "minutes": self.minutes, "words": self.spoken,
+        result: dict = {"seed": self.seed, "minutes": self.minutes, "bus": self.bus,
+                        "words": self.spoken,
                         "loop_s": round(self.loop_s, 2), "argv": self.graph.argv,
                         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
                                     "load_at_start": [round(x, 2) for x in os.getloadavg()]},
@@ -833,8 +1064,12 @@ class ChaosRun:
                 handler = {"sigkill": self.fault_kill, "sigterm": self.fault_kill,
                            "sigstop": self.fault_sigstop, "bad_audio": self.fault_bad_audio,
                            "foreign_traj": self.fault_foreign,
-                           "cpu_burn": self.fault_cpu_burn}[f.kind]
+                           "cpu_burn": self.fault_cpu_burn,
+                           "i2c_nack": self.fault_i2c_nack}[f.kind]
                 rec = {"index": i, **asdict(f), **handler(f)}
+                if self.obs.healthy():  # its verdicts would be false: stop with the reason
+                    raise RuntimeError(f"{self.obs.healthy()} (during fault {i + 1}, "
+                                       f"{f.kind} {f.node})")
                 rec["t"] = round(rec["t"] - t_faults, 2)
                 self.faults.append(rec)
                 self.say(f"[chaos]          -> state_ok={rec['state_ok']} "
@@ -861,7 +1096,7 @@ class ChaosRun:
         events = [e for _, e in obs.events]
         used: set[int] = set()
         ages, unattributed, foreign_n = [], [], 0
-        for t, data, _info in obs.trajectories:
+        for t, data, info in obs.trajectories:
             if self._is_foreign(t, data):
                 foreign_n += 1
                 continue
@@ -876,17 +1111,23 @@ class ChaosRun:
                 unattributed.append([round(t, 3), data])
                 continue
             used.add(best)
-            ages.append((t - events[best]["speech_end"], events[best]["stamp"] -
-                         events[best]["speech_end"], events[best]["nearest_word"], t))
+            # judged at its publication (DDS source timestamp), not at this observer's
+            # receipt: the observer's lag is not the graph's
+            published = info.get("source_timestamp", 0) / 1e9 or t
+            end = events[best]["speech_end"]
+            ages.append((published - end, events[best]["stamp"] - end,
+                         events[best]["nearest_word"], t, t - end))
         limit = self.max_age_s + TRANSIT_SLACK_S
-        too_old = [{"t": round(t, 3), "age_at_receipt_s": round(a, 3),
-                    "age_at_event_s": round(b, 3), "word": w}
-                   for a, b, w, t in ages if a > limit]
+        too_old = [{"t": round(t, 3), "age_at_publish_s": round(a, 3),
+                    "age_at_event_s": round(b, 3), "age_at_receipt_s": round(r, 3),
+                    "word": w}
+                   for a, b, w, t, r in ages if a > limit]
         decisions = [e["decision"] for e in events]
         check1 = {"ok": not too_old and not unattributed, "limit_s": limit,
                   "traj_cnn_trajectories": len(ages), "foreign_trajectories": foreign_n,
                   "unattributed": unattributed[:10], "too_old": too_old[:10],
-                  "max_age_at_receipt_s": round(max((a for a, *_ in ages), default=0.0), 3),
+                  "max_age_at_publish_s": round(max((a for a, *_ in ages), default=0.0), 3),
+                  "max_age_at_receipt_s": round(max((a[4] for a in ages), default=0.0), 3),
                   "max_age_at_event_s": round(max((b for _, b, *_ in ages), default=0.0), 3),
                   "stale_dropped_decisions": decisions.count("stale_dropped"),
                   "decisions": {d: decisions.count(d) for d in sorted(set(decisions))}}
@@ -956,7 +1197,18 @@ class ChaosRun:
                   "during_run": [x for x in run_errors if shutdown_race(x)][:10],
                   "at_final_stop": [x for x in callback_errors(final_lines)
                                     if shutdown_race(x)][:10]}
-        checks = {"no_stale_gesture": check1, "values_in_range": check2,
+        # (8) the observer itself: alive throughout, never later than the load slack
+        lag_ok = obs.max_lag_s <= OBSERVER_MAX_LAG_S
+        check8 = {"ok": obs.healthy() is None and lag_ok,
+                  "rule": f"every joint state received at most {OBSERVER_MAX_LAG_S:g} s after "
+                          "its stamp, the observer's thread alive to the end",
+                  "error": obs.healthy() or (None if lag_ok else
+                                              f"observer lagged {obs.max_lag_s:.2f} s at "
+                                              f"{obs.max_lag_at - self.t_faults:.1f} s"),
+                  "max_lag_s": round(obs.max_lag_s, 3),
+                  "samples_later_than_s": {f"{k:g}": v for k, v in obs.lag_over.items()}}
+        checks = {"observer": check8,  # first: a lagging observer explains the rest
+                  "no_stale_gesture": check1, "values_in_range": check2,
                   "documented_state": check3, "command_after_fault": check4,
                   "memory": check5, "no_errors": check6, "clean_sigterm": check7}
         for name, defect in KNOWN_DEFECTS.items():
@@ -964,16 +1216,17 @@ class ChaosRun:
                 checks[name]["known_failure"] = defect
         kinds: dict[str, int] = {}
         for f in self.faults:
-            key = f["kind"] + (f" {f['node']}" if f["kind"] in ("sigkill", "sigterm") else "")
+            key = fault_key(f)
             kinds[key] = kinds.get(key, 0) + 1
         worst: dict[str, float] = {}
         for f in self.faults:
             if f.get("time_to_state_s") is None or f["kind"] in ("bad_audio", "cpu_burn"):
                 continue
-            key = f["kind"] + (f" {f['node']}" if f["kind"] in ("sigkill", "sigterm") else "")
+            key = fault_key(f)
             worst[key] = max(worst.get(key, 0.0), float(f["time_to_state_s"]))
         restarts = [f for f in self.faults if f["kind"] in ("sigkill", "sigterm")]
         figures = {"faults_per_kind": kinds, "faults_total": len(self.faults),
+                   "observer_max_lag_s": round(obs.max_lag_s, 3),
                    "worst_time_to_state_s": worst,
                    "commands_acted_after_restarts": sum(
                        1 for f in restarts if f["next_command"]["acted"]),
@@ -988,17 +1241,26 @@ class ChaosRun:
                                                 for t in obs.safe_entries],
                    "spurious_safe_state_entries": sum(
                        1 for t in obs.safe_entries if t >= self.t_faults) - sum(
-                       1 for f in self.faults if f["node"] == "hand_sim"
-                       and f["kind"] in ("sigkill", "sigterm"))}
+                       1 for f in self.faults if f["kind"] == "i2c_nack" or (
+                           f["node"] == "hand_sim" and f["kind"] in ("sigkill", "sigterm")))}
         ok = all(c["ok"] or "known_failure" in c for c in checks.values())
         return {"ok": ok, "checks": checks, "figures": figures, "faults": self.faults}
+
+
+def fault_key(f: dict) -> str:
+    """A fault's kind for the figures: with its node (kills) or its chip (NACKs)."""
+    if f["kind"] in ("sigkill", "sigterm"):
+        return f"{f['kind']} {f['node']}"
+    if f["kind"] == "i2c_nack":
+        return f"i2c_nack {I2C_CHIPS.get(f['count'], f['count'])}"
+    return f["kind"]
 
 
 def write_md(result: dict, path: Path, note: str = "") -> None:
     """The short summary of ``result``."""
     fig, checks = result["figures"], result["checks"]
     lines = [f"# Chaos soak (`bench/chaos_soak.py`), {result['minutes']} min, seed "
-             f"{result['seed']}", ""]
+             f"{result['seed']}, bus {result.get('bus', 'sim')}", ""]
     if note:
         lines += [note, ""]
     m = result["machine"]
@@ -1014,12 +1276,15 @@ def write_md(result: dict, path: Path, note: str = "") -> None:
         lines.append(f"| {name} | {text} |")
     c1 = checks["no_stale_gesture"]
     lines += ["", f"- Trajectories from traj_cnn: {c1['traj_cnn_trajectories']}, oldest at "
-              f"receipt {c1['max_age_at_receipt_s']} s after its word ended (limit "
+              f"publication {c1['max_age_at_publish_s']} s after its word ended (at this "
+              f"observer {c1['max_age_at_receipt_s']} s; limit "
               f"{c1['limit_s']} s = max_decision_age_s + transit slack), foreign: "
               f"{c1['foreign_trajectories']}, stale_dropped decisions: "
               f"{c1['stale_dropped_decisions']} of {sum(c1['decisions'].values())} decisions "
               f"({json.dumps(c1['decisions'])}).",
               f"- Faults: {fig['faults_total']} ({json.dumps(fig['faults_per_kind'])}).",
+              f"- This observer's own lag (joint state received after its stamp), at most "
+              f"{fig.get('observer_max_lag_s')} s.",
               f"- Worst time to the documented state (s): "
               f"{json.dumps(fig['worst_time_to_state_s'])}.",
               f"- Commands acted on after restarts: {fig['commands_acted_after_restarts']} of "
@@ -1028,7 +1293,7 @@ def write_md(result: dict, path: Path, note: str = "") -> None:
               f"- Memory growth, worst incarnation per node (after {checks['memory']['warmup_s']}"
               f" s warm-up, incarnations living >= {checks['memory']['min_span_s']} s): "
               f"{json.dumps(fig['memory_growth_max_per_node'])}.",
-              f"- Safe-state entries other than the hand_sim faults': "
+              f"- Safe-state entries other than the hand_sim and NACK faults': "
               f"{fig['spurious_safe_state_entries']}.",
               f"- Value ranges: {json.dumps({k: [v['min'], v['max']] for k, v in checks['values_in_range']['ranges'].items()})}.",  # noqa: E501
               f"- Safe-state entries at (s after the first fault's start): "
@@ -1053,14 +1318,17 @@ def main() -> int:
     parser.add_argument("--short", action="store_true",
                         help="the test's schedule (every kind once, SIGKILL of traj_cnn "
                              "and hand_sim, SIGTERM of audio_capture), then stop")
+    parser.add_argument("--bus", choices=("sim", "emulated"), default="sim",
+                        help="emulated: hand_driver's i2c backend on the emulated boards "
+                             "(no hand_sim), NACK windows instead of hand_sim kills")
     parser.add_argument("--model", default="", help="traj_cnn checkpoint")
     parser.add_argument("--note", default="", help="a line for the md (e.g. the load)")
     args = parser.parse_args()
-    schedule = make_schedule(args.minutes, args.seed, short=args.short)
+    schedule = make_schedule(args.minutes, args.seed, short=args.short, bus=args.bus)
     work = Path(tempfile.mkdtemp(prefix="speech_hand_chaos_"))
     run = ChaosRun(schedule, None if args.short else args.minutes, args.seed, work,
                    model=args.model, memory_min_span_s=30.0 if args.short else 60.0,
-                   quiet_s=15.0 if args.short else 45.0)
+                   quiet_s=15.0 if args.short else 45.0, bus=args.bus)
     result = run.run()
     result["work_dir"] = str(work)
     args.out.parent.mkdir(parents=True, exist_ok=True)

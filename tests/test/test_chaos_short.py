@@ -9,8 +9,11 @@ faults after the graph is up (2-3 min in all on a busy 2-core machine).
 Robust on a loaded machine: every wait is for a condition with a generous deadline,
 nothing counts events in a fixed window, and each documented time to a safe state gets
 ``LOAD_SLACK_S`` (2 s) on top, because a process there can be descheduled for a second
-or more (README, safety rules). The figures are printed (and the whole result written to
-``$SPEECH_HAND_CHAOS_REPORT`` when set).
+or more (README, safety rules). States are judged at the nodes' stamps and the waits run
+on the graph's clock as the observer sees it, so the observer's own lag under load is
+not the graph's; a dead or lagging observer fails as itself (the ``observer`` check,
+asserted first), never as a false verdict on the graph. The figures are printed (and the
+whole result written to ``$SPEECH_HAND_CHAOS_REPORT`` when set).
 
 SIGTERM goes to audio_capture and traj_cnn (the bench signals every node); the foreign
 publisher's gestures are 0.3 s apart, as in the bench. ``clean_sigterm`` is asserted for

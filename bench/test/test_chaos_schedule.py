@@ -1,0 +1,38 @@
+"""The chaos soak's schedules (``bench/chaos_soak.py``) without a graph: the emulated bus
+swaps the hand_sim kills for NACK windows and leaves the sim schedules as they were."""
+
+import chaos_soak
+
+
+def kinds(schedule) -> list[tuple[str, str]]:
+    return [(f.kind, f.node) for f in schedule]
+
+
+def test_the_short_sim_schedule_is_every_kind_once_and_kills_hand_sim():
+    schedule = chaos_soak.make_schedule(1.5, 3, short=True)
+    assert {f.kind for f in schedule} == set(chaos_soak.KINDS)
+    assert ("sigkill", "hand_sim") in kinds(schedule)
+
+
+def test_the_emulated_bus_nacks_a_chip_instead_of_killing_hand_sim():
+    short = chaos_soak.make_schedule(1.5, 3, short=True, bus="emulated")
+    assert {f.kind for f in short} == set(chaos_soak.EMULATED_KINDS)
+    assert all(f.node != "hand_sim" for f in short)
+    nacks = [f for f in short if f.kind == "i2c_nack"]
+    assert len(nacks) == 1 and nacks[0].count in chaos_soak.I2C_CHIPS
+    assert 1.0 <= nacks[0].duration_s <= 3.0
+    long = chaos_soak.make_schedule(3, 2, bus="emulated")
+    first_round = long[:12]
+    chips = {chaos_soak.I2C_CHIPS[f.count][:3] for f in first_round if f.kind == "i2c_nack"}
+    assert chips == {"dac", "adc"}  # a DAC and an ADC early in every round
+    assert {f.node for f in long if f.kind in ("sigkill", "sigterm")} == {
+        "audio_capture", "traj_cnn", "hand_driver"}
+
+
+def test_the_short_sim_schedule_of_seed_3_is_the_one_the_test_always_ran():
+    # the emulated option draws its own numbers after the sim ones: seeds keep meaning
+    assert kinds(chaos_soak.make_schedule(1.5, 3, short=True)) == [
+        ("cpu_burn", ""), ("bad_audio", "traj_cnn"), ("foreign_traj", "hand_driver"),
+        ("sigterm", "audio_capture"), ("sigterm", "traj_cnn"), ("sigkill", "traj_cnn"),
+        ("sigstop", "traj_cnn"), ("sigkill", "hand_sim")]
+    assert chaos_soak.graph_nodes("emulated") == ("audio_capture", "traj_cnn", "hand_driver")
