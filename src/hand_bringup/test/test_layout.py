@@ -36,13 +36,11 @@ def modules(package: Path) -> set[str]:
 
 def imported_packages(path: Path) -> set[str]:
     """The first name of every absolute import in a file, anywhere in it."""
-    found = set()
-    for node in ast.walk(ast.parse(path.read_text(), str(path))):
-        if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-            found.add(node.module.split(".")[0])
-        elif isinstance(node, ast.Import):
-            found.update(a.name.split(".")[0] for a in node.names)
-    return found
+    nodes = list(ast.walk(ast.parse(path.read_text(), str(path))))
+    names = [n.module for n in nodes
+             if isinstance(n, ast.ImportFrom) and n.level == 0 and n.module]
+    names += [a.name for n in nodes if isinstance(n, ast.Import) for a in n.names]
+    return {name.split(".")[0] for name in names}
 
 
 def test_hand_bringup_is_launch_config_urdf_and_the_demo():
