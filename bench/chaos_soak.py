@@ -1307,6 +1307,10 @@ def write_md(result: dict, path: Path, note: str = "") -> None:
     path.write_text("\n".join(lines))
 
 
+def _interrupted(signum: int, _frame) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
 def main() -> int:
     """Run the soak, write OUT.json and OUT.md; 0 when every check passed."""
     parser = argparse.ArgumentParser(description=__doc__,
@@ -1329,7 +1333,12 @@ def main() -> int:
     run = ChaosRun(schedule, None if args.short else args.minutes, args.seed, work,
                    model=args.model, memory_min_span_s=30.0 if args.short else 60.0,
                    quiet_s=15.0 if args.short else 45.0, bus=args.bus)
-    result = run.run()
+    signal.signal(signal.SIGTERM, _interrupted)  # so run()'s finally stops the graph
+    try:
+        result = run.run()
+    except KeyboardInterrupt:
+        print(f"interrupted: the graph is stopped; its log is in {work}", file=sys.stderr)
+        return 130
     result["work_dir"] = str(work)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.with_suffix(".json").write_text(json.dumps(result, indent=1, default=str))
