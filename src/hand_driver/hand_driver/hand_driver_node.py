@@ -65,6 +65,7 @@ GAIN_RANGES = {"p": (0.0, 1000.0), "i": (0.0, 1000.0), "d": (0.0, 100.0),
 ANTIWINDUP = ("back_calculation", "clamping", "none")
 RELAX = [0.0] * 5
 NO_MEASUREMENT_WARN_S = 3.0
+WRITE_FAILED = "I2C write failed"  # a safe state left only once a relax write succeeds
 ANYONE = "*"
 # A ROS node name, optionally behind namespaces: /traj_cnn, traj_cnn, /left/traj_cnn.
 NODE_NAME = re.compile(r"/?([A-Za-z_][A-Za-z0-9_]*/)*[A-Za-z_][A-Za-z0-9_]*")
@@ -685,6 +686,13 @@ class HandDriverNode(Node):
             self.last_output = list(RELAX)
             self._publish_state(dt, list(RELAX))
             return
+        if self._entered_safe and self.safe_reason == WRITE_FAILED \
+                and not self._apply(list(RELAX)):
+            # the DAC still refuses writes: stay relaxed, not back to control every cycle
+            self.last_output = list(RELAX)
+            self._publish_state(dt, list(RELAX))
+            self._publish_joints()
+            return
         if self._entered_safe:  # leave the safe state bumplessly from where the hand is
             self._entered_safe = False
             self.safe_reason = ""
@@ -704,11 +712,15 @@ class HandDriverNode(Node):
                 self.get_logger().error(f"PID update failed: {err}")
             outputs = list(RELAX)
         if not self._apply(outputs):
-            self._enter_safe("I2C write failed")
+            self._enter_safe(WRITE_FAILED)
             self._apply(list(RELAX))
             outputs = list(RELAX)
         self.last_output = outputs
         self._publish_state(dt, setpoints)
+        self._publish_joints()
+
+    def _publish_joints(self) -> None:
+        """The measured positions on /hand/joint_states (i2c backend: the driver reads them)."""
         if self.joint_pub is not None:
             js = JointState()
             js.header.stamp = self.get_clock().now().to_msg()

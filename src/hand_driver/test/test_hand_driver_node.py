@@ -158,12 +158,15 @@ def test_i2c_backend_on_emulated_boards_controls_and_survives_nacks(probe):
             "NACKs did not put the driver in the safe state"
         assert probe.spin_until(lambda: probe.diags[-1][0] == "control active", 15), \
             "driver did not recover after the NACKs stopped"
+        # one entry for the window: it must not retry control (and flap) every cycle
+        assert entries() == before + 1, (before, entries())
         probe.send([0, 1, 0, 1, 0])
         assert probe.spin_until(lambda: near(probe.joints[-1], [0, 1, 0, 1, 0], 0.03), 20)
         assert int(probe.diags[-1][1]["i2c.transfer_errors"]) > 0
     finally:
         log = stop_node(driver)
     assert "NACKing address 0x0C" in log
+    assert log.count("safe state: I2C write failed") == 1, log
 
 
 def test_a_driver_without_any_measurement_says_so():
