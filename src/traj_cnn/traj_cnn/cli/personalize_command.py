@@ -485,34 +485,38 @@ def _write_sets(checkpoint: Any, args: argparse.Namespace, frames: int) -> int:
     return 0
 
 
-def _user_takes(args: argparse.Namespace, checkpoint: Any, vocabulary: Any, frames: int,
-                variants: int) -> tuple[Any, dict, list]:
-    """(the embedded takes or None, word -> maps, refused takes) of --takes."""
+def embed_user_takes(args: argparse.Namespace, checkpoint: Any, vocabulary: Any, frames: int,
+                     variants: int, keep_spans: bool) -> tuple[Any, list]:
+    """--takes read, checked and embedded (None without --takes), and the refused takes."""
     from tqdm import tqdm
 
     from traj_cnn.training.personalization import embed_takes
 
-    takes_maps: dict = {}
-    problems: list = []
-    takes = None
-    if args.takes is not None:
-        waves, paths, problems = _read_takes(args.takes)
-        unused = [w for w in waves if w not in vocabulary]
-        if unused:
-            print(f"note: takes of {', '.join(unused)} are not in the vocabulary; they teach "
-                  "the relaxed hand")
-        total = sum(len(w) for w in waves.values()) * (variants + 1)
-        bar = tqdm(total=total, desc="embedding takes", unit="map", disable=args.no_progress,
-                   file=sys.stderr, leave=False)
-        takes = embed_takes(checkpoint.front_end, waves, paths, frames, variants,
-                            checkpoint.normaliser, _noise_bank(args.data), args.seed,
-                            bar.update, keep_spans=args.word_gate != "off")
-        bar.close()
-        problems += takes.problems
-        takes_maps = takes.maps
+    if args.takes is None:
+        return None, []
+    waves, paths, problems = _read_takes(args.takes)
+    unused = [w for w in waves if w not in vocabulary]
+    if unused:
+        print(f"note: takes of {', '.join(unused)} are not in the vocabulary; they teach "
+              "the relaxed hand")
+    total = sum(len(w) for w in waves.values()) * (variants + 1)
+    bar = tqdm(total=total, desc="embedding takes", unit="map", disable=args.no_progress,
+               file=sys.stderr, leave=False)
+    takes = embed_takes(checkpoint.front_end, waves, paths, frames, variants,
+                        checkpoint.normaliser, _noise_bank(args.data), args.seed,
+                        bar.update, keep_spans=keep_spans)
+    bar.close()
+    return takes, problems + takes.problems
+
+
+def _user_takes(args: argparse.Namespace, checkpoint: Any, vocabulary: Any, frames: int,
+                variants: int) -> tuple[Any, dict, list]:
+    """(the embedded takes or None, word -> maps, refused takes) of --takes."""
+    takes, problems = embed_user_takes(args, checkpoint, vocabulary, frames, variants,
+                                       keep_spans=args.word_gate != "off")
     for problem in problems:
         print(f"refused take {problem.path}: {problem.reason}", file=sys.stderr)
-    return takes, takes_maps, problems
+    return takes, {} if takes is None else takes.maps, problems
 
 
 def _change_lines(checkpoint: Any, model: Any, vocabulary: Any, change: Any, replay: Any,

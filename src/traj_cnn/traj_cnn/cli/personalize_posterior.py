@@ -166,26 +166,11 @@ def _posterior_config(args: argparse.Namespace, model_path: pathlib.Path):
 def _takes_as_codes(args: argparse.Namespace, checkpoint: Any, vocabulary, variants: int,
                     network) -> tuple[dict, list]:
     """The takes' head inputs per word, and the takes refused with their reasons."""
-    from tqdm import tqdm
+    from traj_cnn.cli.personalize_command import embed_user_takes
 
-    from traj_cnn.cli.personalize_command import _noise_bank, _read_takes
-    from traj_cnn.training.personalization import embed_takes
-
-    if args.takes is None:
-        return {}, []
-    waves, paths, problems = _read_takes(args.takes)
-    unused = [w for w in waves if w not in vocabulary]
-    if unused:
-        print(f"note: takes of {', '.join(unused)} are not in the vocabulary; they teach "
-              "the relaxed hand")
-    total = sum(len(w) for w in waves.values()) * (variants + 1)
-    bar = tqdm(total=total, desc="embedding takes", unit="map", disable=args.no_progress,
-               file=sys.stderr, leave=False)
-    takes = embed_takes(checkpoint.front_end, waves, paths, checkpoint.model.in_shape[1],
-                        variants, checkpoint.normaliser, _noise_bank(args.data), args.seed,
-                        bar.update, keep_spans=network is not None)
-    bar.close()
-    return take_codes(checkpoint, takes, network), problems + takes.problems
+    takes, problems = embed_user_takes(args, checkpoint, vocabulary, checkpoint.model.in_shape[1],
+                                       variants, keep_spans=network is not None)
+    return ({} if takes is None else take_codes(checkpoint, takes, network)), problems
 
 
 def _words_short_of_takes(args: argparse.Namespace, model: Any, change, codes: dict,
