@@ -37,7 +37,8 @@ def stamp_s(stamp) -> float:
 
 @dataclass
 class Recording:
-    """Everything seen so far; times are wall-clock seconds (time.time())."""
+    """Everything seen so far; times are wall-clock seconds (time.time()); joint states
+    at their header stamps."""
 
     trajectories: list[tuple[float, list[float]]] = field(default_factory=list)
     motor_commands: list[tuple[float, list[float]]] = field(default_factory=list)
@@ -99,8 +100,11 @@ class GraphMonitor:
             self.rec.motor_commands.append((time.time(), list(msg.data)))
 
     def _on_joints(self, msg: JointState) -> None:
+        # at the hand's own stamp: 200 Hz can queue behind this executor, and receipt time
+        # would draw the fingers moving later than they did
+        stamped = stamp_s(msg.header.stamp)
         with self.lock:
-            self.rec.joint_states.append((time.time(), list(msg.position)))
+            self.rec.joint_states.append((stamped or time.time(), list(msg.position)))
 
     def _on_event(self, msg: UtteranceEvent) -> None:
         with self.lock:

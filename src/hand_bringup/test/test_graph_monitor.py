@@ -48,3 +48,21 @@ def test_the_same_error_while_the_context_is_alive_is_not_hidden():
     finally:
         monitor.close()
     assert len(errors) == 1 and "wait set" in str(errors[0])
+
+
+def test_joint_states_are_recorded_at_their_stamps_not_when_they_arrive():
+    """A 200 Hz topic queues behind the monitor's executor on a busy machine; the demo
+    plotted the fingers moving 0.8 s after the trajectory where their stamps say 0.1 s."""
+    from builtin_interfaces.msg import Time
+    from sensor_msgs.msg import JointState
+
+    monitor = GraphMonitor("test_monitor_stamps", audio=False)
+    try:
+        late = JointState(position=[0.5] * 5)
+        late.header.stamp = Time(sec=1000, nanosec=250_000_000)
+        monitor._on_joints(late)
+        monitor._on_joints(JointState(position=[0.6] * 5))  # unstamped: arrival time
+        (first, _), (second, _) = monitor.rec.joint_states
+        assert first == 1000.25 and second > 1.7e9
+    finally:
+        monitor.close()
