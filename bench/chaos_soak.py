@@ -449,19 +449,6 @@ def rss_mib(pid: int) -> float | None:
     return None
 
 
-def cli_module() -> str:
-    """The speech-hand command line's module (speech_hand_cli; hand_bringup before it)."""
-    import importlib.util
-
-    for name in ("speech_hand_cli.cli", "hand_bringup.cli"):
-        try:
-            if importlib.util.find_spec(name) is not None:
-                return name
-        except ModuleNotFoundError:
-            continue
-    return "speech_hand_cli.cli"
-
-
 PID_LINE = re.compile(r"\[launch\] (?:started (\w+) \(.*pid (\d+)\)|restarting (\w+) "
                       r"\(\d+/\d+\), pid (\d+))")
 
@@ -472,7 +459,7 @@ class Graph:
     def __init__(self, wav: Path, work: Path, params: dict[str, dict[str, object]],
                  model: str = "", backend: str = "sim") -> None:
         self.log_path = work / "launch.log"
-        argv = [sys.executable, "-m", cli_module(), "launch", "--source", "file",
+        argv = [sys.executable, "-m", "speech_hand_cli.cli", "launch", "--source", "file",
                 "--file", str(wav), "--loop", "--on-exit", "restart",
                 "--max-restarts", "1000"] + (["--backend", backend] if backend != "sim"
                                              else [])
