@@ -579,7 +579,7 @@ class HandDriverNode(Node):
     def _measure_i2c(self, now: float, dt: float) -> None:
         assert self.boards is not None
         if self.rig is not None:
-            self.rig.bus.clear_log()  # the tests' transfer log: unbounded in a node (issue 40)
+            self.rig.bus.clear_log()  # a log for the tests: in a running node it only grows
             self._emulated_faults(now)
             self.rig.advance(dt)
         try:
