@@ -7,10 +7,14 @@ trajectory, list the word, set a parameter through the node and show a refusal's
 
 from __future__ import annotations
 
+import base64
+import hashlib
 import json
 import re
 import socket
+import struct
 import sys
+import threading
 import time
 
 import pytest
@@ -24,6 +28,7 @@ from speech_hand_tests.processes import (  # noqa: E402
     python_process,
     wait_for,
 )
+from speech_hand_tests.websocket import BINARY, TEXT, WebSocket  # noqa: E402
 
 if chromium_path() is None:
     pytest.skip("chromium is not installed (apt-get install chromium): the browser test "
@@ -236,3 +241,105 @@ def test_from_another_host_the_page_needs_the_printed_token(tmp_path):
             browser.close()
         for p in (view, driver, sim):
             p.stop()
+
+
+class RefusingFoxgloveServer:
+    """A Foxglove WebSocket server that refuses the first subscribe as an unknown channel.
+
+    foxglove-sdk records a channel only after it has sent the advertisement, so a page that
+    subscribes at once can be told "Unknown channel ID" for a channel that exists.
+    """
+
+    GUID = "258EAFA5-E914-47DA-95CA-C5AB0DC85B11"
+
+    def __init__(self, schema: str, joint_state_cdr: bytes) -> None:
+        self.schema, self.cdr = schema, joint_state_cdr
+        self.listener = socket.create_server(("127.0.0.1", 0))
+        self.port = self.listener.getsockname()[1]
+        self.subscribes: list[dict] = []
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self.serve, daemon=True)
+        self.thread.start()
+
+    def send(self, sock: socket.socket, opcode: int, payload: bytes) -> None:
+        n = len(payload)  # a server's frames are not masked
+        head = bytes([0x80 | opcode]) + (bytes([n]) if n < 126 else
+                                         bytes([126]) + struct.pack("!H", n))
+        sock.sendall(head + payload)
+
+    def serve(self) -> None:
+        sock, _ = self.listener.accept()
+        request = b""
+        while b"\r\n\r\n" not in request:
+            request += sock.recv(4096)
+        key = re.search(rb"Sec-WebSocket-Key: (\S+)", request).group(1).decode()
+        accept = base64.b64encode(hashlib.sha1((key + self.GUID).encode()).digest()).decode()
+        sock.sendall(("HTTP/1.1 101 Switching Protocols\r\nUpgrade: websocket\r\n"
+                      f"Connection: Upgrade\r\nSec-WebSocket-Accept: {accept}\r\n"
+                      "Sec-WebSocket-Protocol: foxglove.sdk.v1\r\n\r\n").encode())
+        text = lambda d: self.send(sock, TEXT, json.dumps(d).encode())  # noqa: E731
+        text({"op": "serverInfo", "name": "refusing", "capabilities": [],
+              "supportedEncodings": [], "metadata": {}, "sessionId": "1"})
+        text({"op": "advertise", "channels": [{
+            "id": 7, "topic": "/hand/joint_states", "encoding": "cdr",
+            "schemaName": "sensor_msgs/msg/JointState", "schema": self.schema,
+            "schemaEncoding": "ros2msg"}]})
+        frames = WebSocket.__new__(WebSocket)  # its frame reader unmasks the page's frames
+        frames.sock, frames.buffer, frames.peer = sock, b"", "the page"
+        sock.settimeout(0.1)
+        subscription = None
+        while not self.stop.is_set():
+            try:
+                opcode, payload = frames.read_frame()
+            except TimeoutError:
+                if subscription is not None:
+                    self.send(sock, BINARY, struct.pack("<BIQ", 1, subscription,
+                                                        time.time_ns()) + self.cdr)
+                continue
+            except (ConnectionError, OSError):
+                return
+            message = json.loads(payload) if opcode == TEXT else {}
+            if message.get("op") != "subscribe":
+                continue
+            self.subscribes.append(message)
+            if len(self.subscribes) == 1:
+                text({"op": "status", "level": 2, "message": "Unknown channel ID: 7"})
+            else:
+                subscription = message["subscriptions"][0]["id"]
+        sock.close()
+
+    def close(self) -> None:
+        self.stop.set()
+        self.listener.close()
+        self.thread.join(timeout=10)
+
+
+def test_a_subscription_refused_as_an_unknown_channel_is_asked_again(tmp_path):
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import JointState
+    from speech_hand_cli.bag_io import InstalledTypes
+    from speech_hand_cli.view_web import PageServer, web_root
+
+    state = JointState(name=["thumb", "index", "middle", "ring", "pinky"],
+                       position=[0.8, 0.1, 0.8, 0.8, 0.8])
+    server = RefusingFoxgloveServer(InstalledTypes().msgdef("sensor_msgs/msg/JointState")[0],
+                                    serialize_message(state))
+    page = PageServer("127.0.0.1", 0, web_root(), {"wsPort": server.port,
+                                                   "tokenRequired": False, "readOnly": False})
+    page.start()
+    browser = None
+    try:
+        browser = Browser(tmp_path / "chromium")
+        browser.navigate(f"http://127.0.0.1:{page.port}/")
+        assert wait_for(lambda: fingers(browser).get("middle", 0) > 0.7, 60), (
+            fingers(browser), server.subscribes)
+        assert len(server.subscribes) == 2, server.subscribes
+        assert fingers(browser)["index"] < 0.2
+        # the refusal was the server's race, not the user's business: no error shown
+        assert "Unknown channel" not in browser.evaluate(
+            "document.getElementById('params-note').textContent")
+    finally:
+        if browser is not None:
+            browser.close()
+        page.stop()
+        server.close()

@@ -13,6 +13,7 @@ const FINGERS = ["thumb", "index", "middle", "ring", "pinky"];
 const COLORS = ["#c0504d", "#4f81bd", "#9bbb59", "#8064a2", "#f79646"];
 const PLOT_WINDOW_S = 30;
 const TOPICS = ["/hand/joint_states", "/hand/trajectory", "/traj_cnn/utterance", "/diagnostics"];
+const SUBSCRIBE_RETRIES = 10;
 const DECISIONS = {
   command: "moved the hand",
   uncertain_relaxed: "not sure: relaxed the hand",
@@ -383,13 +384,30 @@ function connect() {
     setTimeout(connect, 2000);
   });
   client.on("error", () => {});
+  const retries = new Map();
+  const subscribe = (channelId) => {
+    for (const [sub, ch] of subs) if (ch === channelId) { subs.delete(sub); client.unsubscribe(sub); }
+    subs.set(client.subscribe(channelId), channelId);
+  };
   client.on("advertise", (channels) => {
     for (const c of channels) {
       if (!TOPICS.includes(c.topic) || c.encoding !== "cdr") continue;
       readers.set(c.id, { topic: c.topic, reader: new MessageReader(parse(c.schema, { ros2: true })) });
-      subs.set(client.subscribe(c.id), c.id);
+      subscribe(c.id);
     }
   });
+  client.on("unadvertise", (ids) => { for (const id of ids) readers.delete(id); });
+  // foxglove-sdk sends an advertisement before it records the channel, so a quick
+  // subscribe can be refused as an unknown channel: ask again for a channel it advertised
+  const retrySubscription = (event) => {
+    const m = /^Unknown channel ID: (\d+)$/.exec(event.message || "");
+    const id = m && Number(m[1]);
+    if (!m || !readers.has(id)) return false;
+    const tries = (retries.get(id) || 0) + 1;
+    retries.set(id, tries);
+    if (tries <= SUBSCRIBE_RETRIES) setTimeout(() => { if (readers.has(id)) subscribe(id); }, 250 * tries);
+    return true;
+  };
   client.on("message", ({ subscriptionId, data }) => {
     const r = readers.get(subs.get(subscriptionId));
     if (!r) return;
@@ -410,7 +428,7 @@ function connect() {
     }
   });
   client.on("parameterValues", onParameterValues);
-  client.on("status", onStatus);
+  client.on("status", (event) => { if (!retrySubscription(event)) onStatus(event); });
   client.on("removeStatus", onRemoveStatus);
 }
 
