@@ -14,6 +14,10 @@ order and with durations drawn from ``--seed``:
 - ``foreign_traj``: a second /hand/trajectory publisher sends a short burst of valid
   (non-vocabulary) gestures;
 - ``cpu_burn``: ``yes >/dev/null`` burners for a window;
+- ``link_down`` (``--hosts two`` only): audio_capture and traj_cnn run on one network
+  namespace, hand_driver, hand_sim and this observer on another (a launcher each, with
+  ``--nodes``), joined by a veth pair; as a word starts in the audio the link goes down
+  for 1-10 s: the hand holds, then relaxes, nothing is acted on late, the next word acts;
 - ``i2c_nack`` (``--bus emulated`` only): hand_driver runs its i2c backend on hand_sim's
   emulated boards (no hand_sim process; the driver publishes /hand/joint_states), and
   instead of the hand_sim kills a DAC or ADC chip NACKs for 1-3 s, set live through the
@@ -49,6 +53,8 @@ Writes ``--out``.json (every fault, every figure) and ``--out``.md (summary).
         --out bench/results/chaos_soak_5min
     python bench/chaos_soak.py --minutes 3 --bus emulated --seed 2 \\
         --out bench/results/chaos_soak_emulated_3min
+    sudo -E python bench/chaos_soak.py --minutes 10 --hosts two --seed 3 \\
+        --out bench/results/chaos_soak_two_hosts_10min
 
 Timing slack: LOAD_SLACK_S (2 s) is added to each documented time because on a loaded
 2-core machine a process can be descheduled for a second or more (README, safety
@@ -75,12 +81,18 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 HERE = Path(__file__).resolve().parent
 NODES = ("audio_capture", "traj_cnn", "hand_driver", "hand_sim")
 KINDS = ("sigkill", "sigterm", "sigstop", "bad_audio", "foreign_traj", "cpu_burn")
 # --bus emulated: hand_driver's i2c backend on hand_sim's emulated boards (no hand_sim
 # process); the hand_sim faults become NACKs of a board chip for a window.
 EMULATED_KINDS = (*KINDS, "i2c_nack")
+# --hosts two: the speech side and the hand on two network namespaces joined by a veth
+# pair (tests' speech_hand_tests.netns); the link goes down for 1-10 s as a word starts.
+TWO_HOST_KINDS = (*KINDS, "link_down")
+SPEECH_HOST_NODES = ("audio_capture", "traj_cnn")
 # The chips of config/board_example.yaml, which the emulated rig is wired like.
 I2C_CHIPS = {0x0C: "dac0", 0x0D: "dac1", 0x48: "adc0", 0x49: "adc1"}
 WORDS = "zero,five,one,off,two,banana,three,on,four,five"
@@ -101,6 +113,10 @@ RELAXED = 0.05  # every finger at most this closed: the hand is relaxed
 REACHED = 0.1  # every finger this close to a gesture: the hand is at it
 CLOSED = 0.3  # some finger at least this closed: there is a gesture to hold
 MEMORY_LIMIT = 0.10
+# --hosts two: a word starts where a chunk's RMS passes ONSET_RMS (the loop's words peak at
+# -6 dBFS over -60 dBFS noise) after WORD_GAP_S of quieter chunks
+ONSET_RMS = 500.0
+WORD_GAP_S = 0.3
 # Foreign gestures: valid (five values in [0, 1]) and unlike any vocabulary gesture.
 FOREIGN_GESTURES = ([0.35, 0.65, 0.35, 0.65, 0.35], [0.6, 0.3, 0.6, 0.3, 0.6],
                     [0.45, 0.55, 0.45, 0.55, 0.45])
@@ -129,10 +145,15 @@ def graph_nodes(bus: str = "sim") -> tuple[str, ...]:
 
 
 def make_schedule(minutes: float, seed: int, short: bool = False,
-                  bus: str = "sim") -> list[Fault]:
+                  bus: str = "sim", hosts: str = "one") -> list[Fault]:
     """The seeded schedule: ``short`` is one fault of each kind (the test's); on the
-    emulated ``bus`` the hand_sim kills are NACK windows (1-3 s) of a DAC or an ADC."""
+    emulated ``bus`` the hand_sim kills are NACK windows (1-3 s) of a DAC or an ADC; on
+    two ``hosts`` a link outage (1-10 s) joins the other kinds, drawn after them."""
     rng = random.Random(seed)
+
+    def link() -> list[Fault]:
+        return [Fault("link_down", "", round(rng.uniform(1.0, 10.0), 2))] if hosts == "two" \
+            else []
 
     def nack(chips=tuple(I2C_CHIPS)) -> Fault:
         return Fault("i2c_nack", "hand_driver", round(rng.uniform(1.0, 3.0), 2),
@@ -150,6 +171,7 @@ def make_schedule(minutes: float, seed: int, short: bool = False,
         faults = [Fault("sigkill", "traj_cnn"), Fault("sigkill", "hand_sim"),
                   Fault("sigterm", "audio_capture"), Fault("sigterm", "traj_cnn"),
                   *others()]
+        faults += link()
         if bus != "sim":
             faults[1] = nack()
         rng.shuffle(faults)
@@ -162,7 +184,7 @@ def make_schedule(minutes: float, seed: int, short: bool = False,
     for _ in range(max(1, int(minutes * 60 / 25 / 12) + 1)):
         kills = [Fault(sig, node) for node in graph_nodes(bus)
                  for sig in ("sigkill", "sigterm")]
-        extra = others()
+        extra = others() + link()
         rng.shuffle(extra)
         if bus != "sim":  # an ADC and a DAC first each round, after every kill the rest
             extra += [nack((0x0C, 0x0D)), nack((0x48, 0x49))]
@@ -171,6 +193,7 @@ def make_schedule(minutes: float, seed: int, short: bool = False,
             merged.append(kill)
             if (i % 2 == 1 or bus != "sim") and extra:
                 merged.append(extra.pop())
+        merged += extra  # two hosts: one kind more than the kills leave places for
         for f in merged:
             f.gap_s = round(rng.uniform(2.0, 6.0), 1)
         faults += merged
@@ -223,7 +246,7 @@ class Observer:
     set, which killed this thread under load in a CI run.
     """
 
-    def __init__(self, keep_s: float = 180.0) -> None:
+    def __init__(self, keep_s: float = 180.0, onsets: bool = False) -> None:
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from hand_msgs.msg import AudioChunk, FingerControllerState, UtteranceEvent
@@ -273,6 +296,13 @@ class Observer:
         n.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, reliable)
         self.audio_pub = n.create_publisher(AudioChunk, "/audio/chunks", QoSProfile(
             depth=50, reliability=ReliabilityPolicy.RELIABLE))
+        self.onsets: deque = deque(maxlen=1000)  # stamps of words starting in the audio
+        self._quiet_s = 0.0
+        if onsets:  # best effort matches audio_capture's publisher; a lost chunk is no loss
+            from rclpy.qos import qos_profile_sensor_data
+
+            n.create_subscription(AudioChunk, "/audio/chunks", self._on_audio,
+                                  qos_profile_sensor_data)
         self._executor = SingleThreadedExecutor(context=self.context)
         self._executor.add_node(n)
         self._stop = threading.Event()
@@ -351,6 +381,17 @@ class Observer:
                 self.max_lag_s, self.max_lag_at = lag, now
             self.joints.append((t, list(msg.position)))
             self.ranges["joint_states"].add(t, msg.position)
+
+    def _on_audio(self, msg) -> None:
+        """A chunk loud after WORD_GAP_S of quiet chunks: a word starts at its stamp."""
+        samples = np.asarray(msg.samples, dtype=np.int16)
+        if samples.size == 0 or msg.sample_rate == 0:
+            return
+        loud = float(np.sqrt(np.mean(samples.astype(np.float64) ** 2))) > ONSET_RMS
+        if loud and self._quiet_s >= WORD_GAP_S:
+            with self.lock:
+                self.onsets.append(stamp_s(msg.header.stamp) or time.time())
+        self._quiet_s = 0.0 if loud else self._quiet_s + samples.size / msg.sample_rate
 
     def _on_event(self, msg) -> None:
         t = time.time()
@@ -457,8 +498,9 @@ class Graph:
     """`speech-hand launch --on-exit restart` as a subprocess, its output in a log."""
 
     def __init__(self, wav: Path, work: Path, params: dict[str, dict[str, object]],
-                 model: str = "", backend: str = "sim") -> None:
-        self.log_path = work / "launch.log"
+                 model: str = "", backend: str = "sim", nodes: tuple[str, ...] = (),
+                 host=None, name: str = "launch") -> None:
+        self.log_path = work / f"{name}.log"
         argv = [sys.executable, "-m", "speech_hand_cli.cli", "launch", "--source", "file",
                 "--file", str(wav), "--loop", "--on-exit", "restart",
                 "--max-restarts", "1000"] + (["--backend", backend] if backend != "sim"
@@ -468,9 +510,11 @@ class Graph:
                 argv += ["-p", f"{node}.{key}:={value}"]
         if model:
             argv += ["--model", model]
-        self.argv = argv
+        if nodes:
+            argv += ["--nodes", ",".join(nodes)]
+        self.argv = host.argv(argv) if host is not None else argv
         with open(self.log_path, "w") as out:
-            self.proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT,
+            self.proc = subprocess.Popen(self.argv, stdout=out, stderr=subprocess.STDOUT,
                                          start_new_session=True)
 
     def log(self) -> str:
@@ -508,6 +552,50 @@ class Graph:
         return self.proc.returncode
 
 
+class TwoHostGraph:
+    """The graph split over two hosts: a launcher on each, read as one ``Graph``.
+
+    The log is host A's then host B's; after ``stop`` each launcher's shutdown lines
+    follow both run logs, so ``stop_offset`` still splits the run from the shutdown.
+    """
+
+    def __init__(self, a: Graph, b: Graph) -> None:
+        self.a, self.b = a, b
+        self.argv = [a.argv, b.argv]
+        self._stopped_at: tuple[int, int] | None = None
+
+    def log(self) -> str:
+        """Both launchers' output (run, then shutdown once stopped)."""
+        la, lb = self.a.log(), self.b.log()
+        if self._stopped_at is None:
+            return la + lb
+        sa, sb = self._stopped_at
+        return la[:sa] + lb[:sb] + la[sa:] + lb[sb:]
+
+    def pids(self) -> dict[str, list[int]]:
+        """Every pid of every node, from both launchers."""
+        out = self.a.pids()
+        for node, pids in self.b.pids().items():
+            out[node] = out.get(node, []) + pids
+        return out
+
+    def pid(self, node: str) -> int | None:
+        """The newest pid of ``node``, on whichever host runs it."""
+        got = self.pids().get(node) or []
+        return got[-1] if got else None
+
+    @property
+    def alive(self) -> bool:
+        """Whether both launchers still run."""
+        return self.a.alive and self.b.alive
+
+    def stop(self) -> int:
+        """Stop the speech host, then the hand's; the worse exit status."""
+        self._stopped_at = (len(self.a.log()), len(self.b.log()))
+        self.stop_offset = sum(self._stopped_at)
+        return max(self.a.stop(), self.b.stop())
+
+
 class MemorySampler(threading.Thread):
     """RSS of every node pid every ``period_s``: {pid: (node, [(t, MiB)])}."""
 
@@ -536,9 +624,10 @@ class ChaosRun:
     def __init__(self, schedule: list[Fault], minutes: float | None, seed: int, work: Path,
                  model: str = "", memory_min_span_s: float = 60.0, warmup_s: float = 20.0,
                  quiet_s: float = 30.0, say: Callable[[str], None] = print,
-                 bus: str = "sim") -> None:
+                 bus: str = "sim", hosts=None) -> None:
         self.schedule, self.minutes, self.seed, self.work = schedule, minutes, seed, work
         self.bus = bus
+        self.hosts = hosts  # speech_hand_tests.netns.TwoHosts: this process runs in host b
         self.model = model
         self.memory_min_span_s, self.warmup_s, self.quiet_s = memory_min_span_s, warmup_s, quiet_s
         self.say = say
@@ -788,10 +877,7 @@ class ChaosRun:
         t_cont = time.time()
         stopped = t_cont - t0
         relax_from = LEASE_S + self.hold_s
-        joints = self.obs.joints_since(t0)
-        relaxed_at = next((t - t0 for t, p in joints if max(p) <= RELAXED and t <= t_cont),
-                          None)
-        closed = rec["hand_closed_before"]
+        ok, relaxed_at = self._held_then_relaxed(t0, t_cont, rec["hand_closed_before"])
         rec.update(pid=pid, t=t0, stopped_s=round(stopped, 2),
                    relaxed_during_stop_after_s=None if relaxed_at is None else
                    round(relaxed_at, 2))
@@ -801,11 +887,6 @@ class ChaosRun:
                        f"{relax_from + OPEN_S + LOAD_SLACK_S:g} s must); after SIGCONT the "
                        f"backlog older than max_decision_age_s {self.max_age_s:g} s is "
                        "skipped, never acted on")
-        ok = True
-        if closed and stopped < relax_from - 0.2:
-            ok = relaxed_at is None or relaxed_at >= relax_from - 0.2
-        if closed and stopped > relax_from + OPEN_S + LOAD_SLACK_S:
-            ok = relaxed_at is not None
         if stopped > self.max_age_s + 0.5:  # a backlog older than the limit existed
             skipped = self._wait(lambda: self.obs.counter(
                 "traj_cnn", "stale_chunks_skipped") > skipped0, 15.0)
@@ -817,6 +898,56 @@ class ChaosRun:
         rec["next_command"] = self._next_command_acts(t_cont)
         return rec
 
+    def _held_then_relaxed(self, t0: float, t1: float, closed: bool
+                           ) -> tuple[bool, float | None]:
+        """Whether the hand, closed at ``t0`` and its source gone until ``t1``, kept to
+        "hold source_lost_hold_s after the lease, then relax"; when it relaxed (s)."""
+        relax_from = LEASE_S + self.hold_s
+        relaxed_at = next((t - t0 for t, p in self.obs.joints_since(t0)
+                           if max(p) <= RELAXED and t <= t1), None)
+        ok = True
+        if closed and t1 - t0 < relax_from - 0.2:
+            ok = relaxed_at is None or relaxed_at >= relax_from - 0.2
+        if closed and t1 - t0 > relax_from + OPEN_S + LOAD_SLACK_S:
+            ok = relaxed_at is not None
+        return ok, relaxed_at
+
+    def fault_link_down(self, f: Fault) -> dict:
+        """The link between the hosts down for ``f.duration_s`` from a word's start: the
+        hand holds, then relaxes; nothing said meanwhile is acted on late; the next acts."""
+        rec: dict = {"hand_closed_before": self._wait_for_closed_hand()}
+        t_call = self.obs.graph_now()
+        onset = self._wait(lambda: next((t for t in list(self.obs.onsets) if t >= t_call),
+                                        None), 20.0)
+        t0 = self.hosts.link_down()
+        try:
+            time.sleep(f.duration_s)
+        finally:
+            t_up = self.hosts.link_up()
+        down = t_up - t0
+        ok, relaxed_at = self._held_then_relaxed(t0, t_up, rec["hand_closed_before"])
+        relax_from = LEASE_S + self.hold_s
+        rec.update(t=t0, down_s=round(down, 2),
+                   word_started_before_cut_s=None if onset is None else round(t0 - onset, 2),
+                   relaxed_during_outage_after_s=None if relaxed_at is None else
+                   round(relaxed_at, 2))
+        rec["rule"] = (f"the driver loses traj_cnn's liveliness after {LEASE_S:g} s, holds "
+                       f"{self.hold_s:g} s more, then relaxes (an outage shorter than "
+                       f"{relax_from:g} s never relaxes the hand, one longer than "
+                       f"{relax_from + OPEN_S + LOAD_SLACK_S:g} s must); a trajectory "
+                       "delivered after the link returns is at most max_decision_age_s "
+                       f"{self.max_age_s:g} s (+{TRANSIT_SLACK_S:g} s transit) old")
+        rec["next_command"] = self._next_command_acts(t_up)
+        limit = self.max_age_s + TRANSIT_SLACK_S
+        late = [round(t - meta["source_timestamp"] / 1e9, 2)
+                for t, _, meta in self._traj_cnn_trajectories_since(t_up)
+                if meta.get("source_timestamp") and t - meta["source_timestamp"] / 1e9 > limit]
+        rec.update(late_deliveries_s=late, word_heard=onset is not None,
+                   state_ok=ok and not late and onset is not None,
+                   time_to_state_s=round(relaxed_at, 2) if relaxed_at else 0.0,
+                   bound_s=relax_from + OPEN_S + LOAD_SLACK_S)
+        return rec
+
     def fault_bad_audio(self, f: Fault) -> dict:
         """``f.count`` rounds of four bad AudioChunks: each rejected and counted once."""
         from hand_msgs.msg import AudioChunk
@@ -825,7 +956,9 @@ class ChaosRun:
         pid = self.graph.pid("traj_cnn")
         base = {k: self.obs.counter("traj_cnn", k) for k in keys}
         t0 = time.time()
-        ok = bool(self._wait(lambda: self.obs.audio_pub.get_subscription_count() >= 1, 20))
+        readers = 1 + (self.hosts is not None)  # traj_cnn (+ the observer's onset reader)
+        ok = bool(self._wait(lambda: self.obs.audio_pub.get_subscription_count() >= readers,
+                             20))
         per_round = {"rejected_empty": AudioChunk(seq=900000, sample_rate=16000, channels=1),
                      "rejected_malformed": AudioChunk(seq=900001, sample_rate=16000,
                                                       channels=2, samples=[1, 2, 3]),
@@ -1014,11 +1147,20 @@ class ChaosRun:
         """The whole run; the result (checks, figures, every fault)."""
         t_start = time.time()
         wav = self._wav()
-        self.obs = Observer()
-        self.graph = Graph(wav, self.work, self.params, self.model,
-                           "sim" if self.bus == "sim" else "i2c")
+        self.obs = Observer(onsets=self.hosts is not None)
+        backend = "sim" if self.bus == "sim" else "i2c"
+        if self.hosts is None:
+            self.graph = Graph(wav, self.work, self.params, self.model, backend)
+        else:  # the speech side on host a; the hand, and this observer, on host b
+            hand = tuple(n for n in graph_nodes(self.bus) if n not in SPEECH_HOST_NODES)
+            self.graph = TwoHostGraph(
+                Graph(wav, self.work, self.params, self.model, backend, SPEECH_HOST_NODES,
+                      self.hosts.a, "launch_speech_host"),
+                Graph(wav, self.work, self.params, self.model, backend, hand,
+                      name="launch_hand_host"))
         self.mem = MemorySampler(self.graph, 2.0)
         result: dict = {"seed": self.seed, "minutes": self.minutes, "bus": self.bus,
+                        "hosts": "one" if self.hosts is None else "two",
                         "words": self.spoken,
                         "loop_s": round(self.loop_s, 2), "argv": self.graph.argv,
                         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
@@ -1052,7 +1194,8 @@ class ChaosRun:
                            "sigstop": self.fault_sigstop, "bad_audio": self.fault_bad_audio,
                            "foreign_traj": self.fault_foreign,
                            "cpu_burn": self.fault_cpu_burn,
-                           "i2c_nack": self.fault_i2c_nack}[f.kind]
+                           "i2c_nack": self.fault_i2c_nack,
+                           "link_down": self.fault_link_down}[f.kind]
                 rec = {"index": i, **asdict(f), **handler(f)}
                 if self.obs.healthy():  # its verdicts would be false: stop with the reason
                     raise RuntimeError(f"{self.obs.healthy()} (during fault {i + 1}, "
@@ -1224,6 +1367,13 @@ class ChaosRun:
                    "memory_growth_max_per_node": {
                        n: max((e["growth"] for e in v if "growth" in e), default=None)
                        for n, v in per_node.items()},
+                   "link_outages": [
+                       {"down_s": f["down_s"], "relaxed_after_s":
+                        f["relaxed_during_outage_after_s"], "word_started_before_cut_s":
+                        f["word_started_before_cut_s"], "next_command_after_link_up_s":
+                        f["next_command"]["after_s"] if f["next_command"]["acted"] else None,
+                        "late_deliveries": len(f["late_deliveries_s"])}
+                       for f in self.faults if f["kind"] == "link_down"],
                    "safe_state_entry_times_s": [round(t - self.t_faults, 1)
                                                 for t in obs.safe_entries],
                    "spurious_safe_state_entries": sum(
@@ -1247,7 +1397,8 @@ def write_md(result: dict, path: Path, note: str = "") -> None:
     """The short summary of ``result``."""
     fig, checks = result["figures"], result["checks"]
     lines = [f"# Chaos soak (`bench/chaos_soak.py`), {result['minutes']} min, seed "
-             f"{result['seed']}, bus {result.get('bus', 'sim')}", ""]
+             f"{result['seed']}, bus {result.get('bus', 'sim')}, "
+             f"{'two hosts' if result.get('hosts') == 'two' else 'one host'}", ""]
     if note:
         lines += [note, ""]
     m = result["machine"]
@@ -1274,6 +1425,8 @@ def write_md(result: dict, path: Path, note: str = "") -> None:
               f"{fig.get('observer_max_lag_s')} s.",
               f"- Worst time to the documented state (s): "
               f"{json.dumps(fig['worst_time_to_state_s'])}.",
+              *([f"- Link outages between the hosts, each cut as a word started (s): "
+                 f"{json.dumps(fig['link_outages'])}."] if fig.get("link_outages") else []),
               f"- Commands acted on after restarts: {fig['commands_acted_after_restarts']} of "
               f"{fig['restarts']} (worst {fig['worst_command_after_restart_s']} s from the "
               "restart to the fingers at the gesture).",
@@ -1298,6 +1451,40 @@ def _interrupted(signum: int, _frame) -> None:
     raise KeyboardInterrupt(f"signal {signum}")
 
 
+HOSTS_ENV = "SPEECH_HAND_CHAOS_HOSTS"  # set in the re-run inside host b: the two hosts
+
+
+def run_on_two_hosts(argv: list[str]) -> int:
+    """Make the two hosts, run this soak again inside host b, delete the hosts after."""
+    from speech_hand_tests.netns import TwoHosts, across_link_env, unavailable_reason
+
+    reason = unavailable_reason()
+    if reason:
+        print(f"chaos_soak: --hosts two needs network namespaces: {reason}", file=sys.stderr)
+        return 2
+    with TwoHosts() as hosts:
+        env = {**os.environ, **across_link_env(),
+               HOSTS_ENV: f"{hosts.a.spec()};{hosts.b.spec()}"}
+        child = subprocess.Popen(hosts.b.argv([sys.executable, str(Path(__file__).resolve()),
+                                               *argv]), env=env)
+        signal.signal(signal.SIGTERM, lambda *_: child.send_signal(signal.SIGTERM))
+        while True:
+            try:
+                return child.wait()
+            except KeyboardInterrupt:  # the child has its own Ctrl-C: wait for its report
+                continue
+
+
+def attached_hosts():
+    """Inside host b: the hosts the outer run made (None on one host)."""
+    if HOSTS_ENV not in os.environ:
+        return None
+    from speech_hand_tests.netns import Host, TwoHosts
+
+    a, b = os.environ[HOSTS_ENV].split(";")
+    return TwoHosts.attach(Host.parse(a), Host.parse(b))
+
+
 def main() -> int:
     """Run the soak, write OUT.json and OUT.md; 0 when every check passed."""
     parser = argparse.ArgumentParser(description=__doc__,
@@ -1312,14 +1499,24 @@ def main() -> int:
     parser.add_argument("--bus", choices=("sim", "emulated"), default="sim",
                         help="emulated: hand_driver's i2c backend on the emulated boards "
                              "(no hand_sim), NACK windows instead of hand_sim kills")
+    parser.add_argument("--hosts", choices=("one", "two"), default="one",
+                        help="two: audio_capture and traj_cnn on one network namespace, the "
+                             "hand and this observer on another, a veth link between them "
+                             "that goes down for 1-10 s as a word starts (needs root)")
     parser.add_argument("--model", default="", help="traj_cnn checkpoint")
     parser.add_argument("--note", default="", help="a line for the md (e.g. the load)")
     args = parser.parse_args()
-    schedule = make_schedule(args.minutes, args.seed, short=args.short, bus=args.bus)
+    if args.hosts == "two" and args.bus != "sim":
+        parser.error("--hosts two runs the simulated hand (--bus sim)")
+    if args.hosts == "two" and HOSTS_ENV not in os.environ:
+        return run_on_two_hosts(sys.argv[1:])
+    schedule = make_schedule(args.minutes, args.seed, short=args.short, bus=args.bus,
+                             hosts=args.hosts)
     work = Path(tempfile.mkdtemp(prefix="speech_hand_chaos_"))
     run = ChaosRun(schedule, None if args.short else args.minutes, args.seed, work,
                    model=args.model, memory_min_span_s=30.0 if args.short else 60.0,
-                   quiet_s=15.0 if args.short else 45.0, bus=args.bus)
+                   quiet_s=15.0 if args.short else 45.0, bus=args.bus,
+                   hosts=attached_hosts())
     signal.signal(signal.SIGTERM, _interrupted)  # so run()'s finally stops the graph
     try:
         result = run.run()

@@ -36,3 +36,14 @@ def test_the_short_sim_schedule_of_seed_3_is_the_one_the_test_always_ran():
         ("sigterm", "audio_capture"), ("sigterm", "traj_cnn"), ("sigkill", "traj_cnn"),
         ("sigstop", "traj_cnn"), ("sigkill", "hand_sim")]
     assert chaos_soak.graph_nodes("emulated") == ("audio_capture", "traj_cnn", "hand_driver")
+
+
+def test_two_hosts_add_a_link_outage_and_keep_the_one_host_schedules():
+    short = chaos_soak.make_schedule(1.5, 3, short=True, hosts="two")
+    assert {f.kind for f in short} == set(chaos_soak.TWO_HOST_KINDS)
+    links = [f for f in short if f.kind == "link_down"]
+    assert len(links) == 1 and 1.0 <= links[0].duration_s <= 10.0
+    long = chaos_soak.make_schedule(10, 4, hosts="two")
+    assert sum(f.kind == "link_down" for f in long) >= 2  # one in every round
+    assert {f.node for f in long if f.kind == "sigkill"} == set(chaos_soak.NODES)
+    assert not any(f.kind == "link_down" for f in chaos_soak.make_schedule(10, 4))

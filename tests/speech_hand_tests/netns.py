@@ -42,6 +42,15 @@ def unavailable_reason() -> str | None:
     return None
 
 
+def across_link_env() -> dict[str, str]:
+    """What a process on a host needs on top of the caller's environment: multicast DDS
+    discovery across the link, whatever discovery settings the caller has."""
+    env = {"ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET", "ROS_STATIC_PEERS": ""}
+    if "ROS_LOCALHOST_ONLY" in os.environ:
+        env["ROS_LOCALHOST_ONLY"] = "0"
+    return env
+
+
 def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
     done = subprocess.run(["ip", *args], capture_output=True, text=True)
     if check and done.returncode != 0:
@@ -81,6 +90,16 @@ class Host:
         self.dev = dev
         self.address = address
 
+    def spec(self) -> str:
+        """``ns,dev,address``: this host for another process (``Host.parse``)."""
+        return f"{self.ns},{self.dev},{self.address}"
+
+    @classmethod
+    def parse(cls, spec: str) -> Host:
+        """The host ``spec()`` wrote."""
+        ns, dev, address = spec.split(",")
+        return cls(ns, dev, address)
+
     def argv(self, argv: Sequence[str]) -> list[str]:
         """``argv`` run inside this host (environment passed through)."""
         return ["ip", "netns", "exec", self.ns, *argv]
@@ -94,6 +113,14 @@ class TwoHosts:
         self.a = Host(f"{PREFIX}{tag}a", f"{PREFIX}{tag}a"[-15:], "192.0.2.1")
         self.b = Host(f"{PREFIX}{tag}b", f"{PREFIX}{tag}b"[-15:], "192.0.2.2")
         self.link_is_up = False
+
+    @classmethod
+    def attach(cls, a: Host, b: Host) -> TwoHosts:
+        """Hosts another process made and will delete (a bench re-run inside host b):
+        this one only takes the link down and up."""
+        made = cls.__new__(cls)
+        made.a, made.b, made.link_is_up = a, b, True
+        return made
 
     def __enter__(self) -> TwoHosts:
         remove_leftovers()

@@ -32,7 +32,12 @@ import pytest
 pytest.importorskip("rclpy")
 from hand_bringup.graph_params import default_params_file, merged_params_file  # noqa: E402
 from hand_bringup.launcher import NodeSpec, node_command  # noqa: E402
-from speech_hand_tests.netns import Host, TwoHosts, unavailable_reason  # noqa: E402
+from speech_hand_tests.netns import (  # noqa: E402
+    Host,
+    TwoHosts,
+    across_link_env,
+    unavailable_reason,
+)
 from speech_hand_tests.processes import ManagedProcess  # noqa: E402
 from speech_hand_tests.topic_recorder import RecordingFile  # noqa: E402
 
@@ -65,11 +70,8 @@ def hosts():
 
 
 def host_env(**extra: str) -> dict[str, str]:
-    """What a process on one of the hosts gets on top of this environment: multicast
-    discovery across the link, whatever discovery settings the test run has."""
-    env = {"ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET", "ROS_STATIC_PEERS": ""}
-    if "ROS_LOCALHOST_ONLY" in os.environ:
-        env["ROS_LOCALHOST_ONLY"] = "0"
+    """What a process on one of the hosts gets on top of this environment."""
+    env = across_link_env()
     env.update(extra)
     return env
 

@@ -5,9 +5,10 @@ installed executables with one shared parameter file (default: the installed
 config/speech_hand.yaml), their output prefixed by node name. Ctrl-C, SIGTERM and SIGHUP
 stop all of them (SIGINT, then SIGTERM, then SIGKILL after bounded grace periods); a node
 that dies stops the others (``--on-exit stop_all``) or is restarted (``--on-exit
-restart``, at most ``--max-restarts`` times per node, default 3). The exit status is 0,
-1 when a node failed, 2 for a bad argument, or 128 + the signal when the launcher was
-terminated.
+restart``, at most ``--max-restarts`` times per node, default 3). ``--nodes`` runs part
+of the graph here and leaves the rest to another host on the same DDS network. The exit
+status is 0, 1 when a node failed, 2 for a bad argument, or 128 + the signal when the
+launcher was terminated.
 """
 
 from __future__ import annotations
@@ -59,6 +60,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "stops (default 3; a soak that kills nodes on purpose sets more)")
     parser.add_argument("-p", "--param", action="append", default=[], metavar="NODE.P:=V",
                         help="override one parameter, e.g. traj_cnn.mode:=continuous")
+    parser.add_argument("--nodes", metavar="NAME,NAME",
+                        help="run only these nodes here, e.g. audio_capture,traj_cnn on the "
+                             "speech host and hand_driver,hand_sim on the hand's (default: "
+                             "the whole graph)")
 
 
 def overrides_from_args(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
@@ -97,6 +102,20 @@ def overrides_from_args(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
     return out
 
 
+def chosen_nodes(nodes: list[NodeSpec], wanted: str | None) -> list[NodeSpec]:
+    """The graph's nodes ``--nodes`` names (all of them without it), in graph order."""
+    if wanted is None:
+        return nodes
+    names = [n.strip() for n in wanted.split(",") if n.strip()]
+    known = [n.name for n in nodes]
+    unknown = [n for n in names if n not in known]
+    if not names or unknown:
+        what = ("names no node" if not names else
+                "names no node " + ", ".join(repr(n) for n in unknown) + " of this graph")
+        raise LaunchError(f"--nodes {wanted!r} {what} (its nodes: {', '.join(known)})")
+    return [n for n in nodes if n.name in names]
+
+
 def backend_of(params_file: Path, overrides: dict[str, dict[str, Any]]) -> str:
     """The hand_driver backend the merged parameters select."""
     from hand_bringup.graph_params import load_params
@@ -115,7 +134,8 @@ def build_launcher(args: argparse.Namespace, out=None) -> Launcher:
     max_restarts = getattr(args, "max_restarts", 3)
     if max_restarts < 0:
         raise LaunchError(f"--max-restarts must be >= 0, not {max_restarts}")
-    return Launcher(graph_nodes(backend), params_file=params, on_exit=args.on_exit,
+    nodes = chosen_nodes(graph_nodes(backend), getattr(args, "nodes", None))
+    return Launcher(nodes, params_file=params, on_exit=args.on_exit,
                     max_restarts=max_restarts, out=out)
 
 

@@ -113,6 +113,24 @@ def test_the_real_graph_resolves_installed_executables_with_one_params_file():
     assert [n.name for n in graph_nodes("i2c")] == ["audio_capture", "traj_cnn", "hand_driver"]
 
 
+def test_nodes_option_runs_part_of_the_graph_and_refuses_a_node_it_does_not_have():
+    import argparse
+
+    from hand_bringup.launch_command import add_arguments, build_launcher
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    speech = build_launcher(parser.parse_args(["--nodes", "traj_cnn, audio_capture"]))
+    assert [n.name for n in speech.nodes] == ["audio_capture", "traj_cnn"]  # graph order
+    hand = build_launcher(parser.parse_args(["--nodes", "hand_driver,hand_sim"]))
+    assert [n.name for n in hand.nodes] == ["hand_driver", "hand_sim"]
+    assert len(build_launcher(parser.parse_args([])).nodes) == 4
+    with pytest.raises(LaunchError, match="'hand_sim' of this graph.*traj_cnn, hand_driver\\)"):
+        build_launcher(parser.parse_args(["--backend", "i2c", "--nodes", "hand_sim"]))
+    with pytest.raises(LaunchError, match="names no node"):
+        build_launcher(parser.parse_args(["--nodes", " , "]))
+
+
 def test_overrides_are_merged_into_one_standard_params_file():
     import argparse
 
