@@ -23,7 +23,7 @@ import math
 import pathlib
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
@@ -44,6 +44,7 @@ QUIET_PEAK_DBFS = -30.0  # a take whose loudest sample is below this is too quie
 EMPTY_PEAK = 64  # int16 units: nothing but the last bits
 CLIPPED_LEVEL = 32000
 CLIPPED_FRACTION = 0.002  # share of samples at full scale that means clipping
+_Replay = TypeVar("_Replay")  # a ReplaySet or a posterior head's CodeReplay
 
 
 # --------------------------------------------------------------------------------------
@@ -74,26 +75,54 @@ class ReplaySet:
     @classmethod
     def load(cls, path: str | pathlib.Path) -> ReplaySet:
         """Read a replay written by ``save``; TrajCnnError when missing or broken."""
-        source = pathlib.Path(path)
-        if not source.is_file():
-            raise TrajCnnError(
-                f"replay set {source} does not exist; pass --replay FILE, or --data DIR (a "
-                "Speech Commands-layout folder of the old words) to build one")
-        try:
-            with np.load(source, allow_pickle=False) as data:
-                return cls(np.asarray(data["maps"], np.float16), [str(w) for w in data["words"]])
-        except (OSError, KeyError, ValueError) as error:
-            raise TrajCnnError(f"{source} is not a replay set ({error}); rebuild it with "
-                               "--data DIR") from None
+        return load_replay_npz(path, "a replay set", lambda data: cls(
+            np.asarray(data["maps"], np.float16), [str(w) for w in data["words"]]))
 
     @staticmethod
     def join(sets: Sequence[ReplaySet]) -> ReplaySet:
         """Concatenate sets of the same map shape."""
-        sets = [s for s in sets if s.words]
-        if not sets:
-            raise TrajCnnError("nothing to replay")
+        sets = nonempty_replays(sets)
         return ReplaySet(np.concatenate([s.maps for s in sets]).astype(np.float16),
                          [w for s in sets for w in s.words])
+
+
+def load_replay_npz(path: str | pathlib.Path, what: str, read: Callable[[Any], _Replay]
+                    ) -> _Replay:
+    """``read`` of the opened ``.npz``; both replay kinds (maps here, a posterior head's
+    codes) share it so a missing or broken file is refused with the same fix either way."""
+    source = pathlib.Path(path)
+    if not source.is_file():
+        raise TrajCnnError(
+            f"replay set {source} does not exist; pass --replay FILE, or --data DIR (a "
+            "Speech Commands-layout folder of the old words) to build one")
+    try:
+        with np.load(source, allow_pickle=False) as data:
+            return read(data)
+    except (OSError, KeyError, ValueError) as error:
+        raise TrajCnnError(f"{source} is not {what} ({error}); rebuild it with "
+                           "--data DIR") from None
+
+
+def nonempty_replays(sets: Sequence[_Replay]) -> list[_Replay]:
+    """The sets that hold clips, which a join concatenates; TrajCnnError when none does."""
+    sets = [s for s in sets if s.words]
+    if not sets:
+        raise TrajCnnError("nothing to replay")
+    return sets
+
+
+def draw_replay_clips(rng: np.random.Generator, words: Sequence[str], vocabulary: Vocabulary,
+                      per_word: int, relaxed: int | None) -> np.ndarray:
+    """Sorted indices of up to ``per_word`` clips of each vocabulary word and ``relaxed``
+    of the rest (None: every one, with no draw), shared by both replay kinds so they pick
+    clips by one rule."""
+    chosen: list[int] = []
+    for word in vocabulary.words:
+        index = np.flatnonzero([w == word for w in words])
+        chosen += list(rng.permutation(index)[:per_word])
+    others = np.flatnonzero([w not in vocabulary for w in words])
+    chosen += list(rng.permutation(others)[:relaxed] if relaxed is not None else others)
+    return np.array(sorted(chosen), dtype=np.int64)
 
 
 def replay_path_for(model_path: str | pathlib.Path) -> pathlib.Path:
@@ -121,14 +150,7 @@ def replay_rows(n_variants: int, words: Sequence[str], vocabulary: Vocabulary,
     """The clip and variant index of each map :func:`select_replay` picks (so a bench can
     tell the clips the replay holds from those it does not)."""
     rng = np.random.default_rng([seed, 7])
-    words = list(words)
-    chosen: list[int] = []
-    for word in vocabulary.words:
-        index = np.flatnonzero([w == word for w in words])
-        chosen += list(rng.permutation(index)[:per_word])
-    others = np.flatnonzero([w not in vocabulary for w in words])
-    chosen += list(rng.permutation(others)[:relaxed])
-    chosen_index = np.array(sorted(chosen), dtype=np.int64)
+    chosen_index = draw_replay_clips(rng, list(words), vocabulary, per_word, relaxed)
     count = max(1, min(int(placements), n_variants))
     variants = np.stack([rng.permutation(n_variants)[:count] for _ in chosen_index])
     return np.repeat(chosen_index, count), variants.reshape(-1)

@@ -30,6 +30,14 @@ from traj_cnn.runtime.checkpoint import atomic_savez
 from traj_cnn.runtime.heads import RELAXED_CLASS, PosteriorHead
 from traj_cnn.runtime.normalisation import FeatureNormaliser
 from traj_cnn.runtime.vocabulary import Vocabulary
+from traj_cnn.training.personalization import (
+    draw_replay_clips,
+    load_replay_npz,
+    nonempty_replays,
+    shift_takes,
+    vocabulary_change,
+    word_deviations,
+)
 
 ALIAS_PREFIX = "<relaxed:"
 MIN_REPLAY_CODES = 5  # a new word may come from the replay alone with this many codes
@@ -115,18 +123,9 @@ class CodeReplay:
     @classmethod
     def load(cls, path: str | pathlib.Path) -> CodeReplay:
         """Read a replay written by ``save``; TrajCnnError when missing or not a code replay."""
-        source = pathlib.Path(path)
-        if not source.is_file():
-            raise TrajCnnError(
-                f"replay set {source} does not exist; pass --replay FILE, or --data DIR (a "
-                "Speech Commands-layout folder of the old words) to build one")
-        try:
-            with np.load(source, allow_pickle=False) as data:
-                return cls(np.asarray(data["codes"], np.float16),
-                           [str(w) for w in data["words"]], str(data["trunk"]))
-        except (OSError, KeyError, ValueError) as error:
-            raise TrajCnnError(f"{source} is not a posterior head's code replay ({error}); "
-                               "rebuild it with --data DIR") from None
+        return load_replay_npz(path, "a posterior head's code replay", lambda data: cls(
+            np.asarray(data["codes"], np.float16), [str(w) for w in data["words"]],
+            str(data["trunk"])))
 
     def check(self, model: PosteriorHead) -> None:
         """Refuse codes another trunk computed (they would mean something else)."""
@@ -140,9 +139,7 @@ class CodeReplay:
     @staticmethod
     def join(sets: Sequence[CodeReplay]) -> CodeReplay:
         """Concatenate replays of one trunk."""
-        sets = [s for s in sets if s.words]
-        if not sets:
-            raise TrajCnnError("nothing to replay")
+        sets = nonempty_replays(sets)
         if len({s.trunk for s in sets}) != 1:
             raise TrajCnnError("code replays of different trunks cannot be joined")
         return CodeReplay(np.concatenate([s.codes for s in sets]).astype(np.float16),
@@ -233,8 +230,6 @@ def personalize_posterior(model: PosteriorHead, old_vocabulary: Vocabulary,
       from them, and the replay teaches it where not to. Takes of a known word train that
       word's row too, anchored to its old weights (fitting the user's voice).
     """
-    from traj_cnn.training.personalization import vocabulary_change
-
     config = config or PosteriorPersonalizeConfig()
     config.validate()
     replay.check(model)
@@ -279,8 +274,6 @@ def _train_rows(new: PosteriorHead, dropout_rate: float, trained_rows: np.ndarra
     """Train ``new``'s ``trained_rows`` logit rows (the others are put back after every
     step) on the replay and the takes; ``anchored_rows`` are pulled to their old weights.
     Returns the trajectory MSE of every step."""
-    from traj_cnn.training.personalization import word_deviations
-
     classes, layer, table_t = new.classes, new.logits_layer, new.table
     rng = np.random.default_rng([config.seed, 41])
     replay_codes = np.asarray(replay.codes, np.float32)
@@ -380,8 +373,6 @@ def _draw_takes(rng: np.random.Generator, n_takes: int, take_words: Sequence[str
                 inputs: list, labels: list, weights: list) -> None:
     """Append a batch's ``n_takes`` take rows (words drawn evenly, each maybe shifted
     towards another voice) to ``inputs``, ``labels`` and ``weights``."""
-    from traj_cnn.training.personalization import shift_takes
-
     pick = rng.integers(0, len(take_words), size=n_takes)
     for k, word in enumerate(take_words):
         count = int(np.sum(pick == k))
@@ -403,11 +394,5 @@ def select_code_replay(codes: np.ndarray, words: Sequence[str], trunk: str,
     (None: every one), a seeded draw; codes are small, so the default keeps many."""
     rng = np.random.default_rng([seed, 43])
     words = list(words)
-    chosen: list[int] = []
-    for word in vocabulary.words:
-        index = np.flatnonzero([w == word for w in words])
-        chosen += list(rng.permutation(index)[:per_word])
-    others = np.flatnonzero([w not in vocabulary for w in words])
-    chosen += list(rng.permutation(others)[:relaxed] if relaxed is not None else others)
-    rows = np.array(sorted(chosen), dtype=np.int64)
+    rows = draw_replay_clips(rng, words, vocabulary, per_word, relaxed)
     return CodeReplay(np.asarray(codes[rows], np.float16), [words[i] for i in rows], trunk)
