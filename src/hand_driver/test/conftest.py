@@ -5,6 +5,8 @@ import yaml
 from hand_driver.board import HandBoards, load_board
 from hand_sim.emulated_i2c import EmulatedHandRig
 
+pytest.register_assert_rewrite("driver_testing")  # its checks fail as a test's do
+
 EXAMPLE_BOARD = Path(__file__).resolve().parents[1] / "config" / "board_example.yaml"
 
 
@@ -33,3 +35,11 @@ def boards(board, rig):
     hand_boards.sleeps = sleeps
     rig.bus.clear_log()
     return hand_boards
+
+
+@pytest.fixture
+def probe(request):
+    """The test module's ``Probe`` (its test-side ROS nodes), closed after the test."""
+    p = request.module.Probe()
+    yield p
+    p.close()

@@ -15,38 +15,28 @@ import random
 import signal
 import subprocess
 import sys
-import textwrap
 import time
 
 import pytest
 
 rclpy = pytest.importorskip("rclpy")
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from driver_testing import LEASE_QOS, lease_publisher_script, near, refused_start  # noqa: E402
 from hand_driver.errors import HandDriverError  # noqa: E402
 from hand_driver.hand_driver_node import HandDriverNode  # noqa: E402
 from hand_msgs.msg import FingerControllerState  # noqa: E402
 from node_common.parameters import ParameterError  # noqa: E402
 from node_common.testing import get_remote, set_remote, start_node, stop_node  # noqa: E402
-from rclpy.duration import Duration  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.parameter_client import AsyncParameterClient  # noqa: E402
-from rclpy.qos import LivelinessPolicy, QoSProfile  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import Float32MultiArray  # noqa: E402
 
 os.environ.setdefault("ROS_DOMAIN_ID", str(random.randint(1, 100)))
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
-# What traj_cnn offers (and the README's `topic pub` with the liveliness options).
-LEASE_QOS = QoSProfile(depth=10, liveliness=LivelinessPolicy.AUTOMATIC,
-                       liveliness_lease_duration=Duration(seconds=1.0))
 RELAX = [0.0] * 5
-
-
-def near(values, expected, tol) -> bool:
-    return len(values) == len(expected) and all(
-        abs(v - e) <= tol for v, e in zip(values, expected, strict=True))
 
 
 class Probe:
@@ -100,13 +90,6 @@ class Probe:
             node.destroy_node()
         self.executor.shutdown()
         rclpy.shutdown()
-
-
-@pytest.fixture
-def probe():
-    p = Probe()
-    yield p
-    p.close()
 
 
 def send(pub, values):
@@ -194,14 +177,7 @@ def test_every_bad_accept_from_is_refused_at_start_in_one_sentence(names):
 @pytest.mark.parametrize("setting", ["accept_from:=[]", "accept_from:=['*',traj_cnn]",
                                      "accept_from:=['traj cnn']", "accept_from:=traj_cnn"])
 def test_a_bad_accept_from_at_start_is_one_fatal_line_and_exit_2(setting):
-    proc = start_node("hand_driver.hand_driver_node", setting)
-    try:
-        rc = proc.wait(timeout=60)
-    finally:
-        out = stop_node(proc)
-    assert rc == 2, out
-    assert "Traceback" not in out, out
-    fatal = [line for line in out.splitlines() if "FATAL" in line]
+    fatal, out = refused_start(setting)
     assert len(fatal) == 1 and "accept_from" in fatal[0], out
 
 
@@ -239,19 +215,9 @@ def test_a_live_accept_from_is_validated_then_applied(probe):
     assert "trajectory publisher /intruder (REFUSED: not in accept_from)" in log, log
 
 
-TRAJ_CNN = textwrap.dedent("""
-    import rclpy
-    from rclpy.duration import Duration
-    from rclpy.qos import LivelinessPolicy, QoSProfile
-    from std_msgs.msg import Float32MultiArray
-    rclpy.init()
-    node = rclpy.create_node("traj_cnn")
-    qos = QoSProfile(depth=10, liveliness=LivelinessPolicy.AUTOMATIC,
-                     liveliness_lease_duration=Duration(seconds=1.0))
-    pub = node.create_publisher(Float32MultiArray, "/hand/trajectory", qos)
+TRAJ_CNN = lease_publisher_script("traj_cnn", """
     # until the driver knows this node's name its trajectories are refused: repeat
     node.create_timer(0.2, lambda: pub.publish(Float32MultiArray(data=[1.0] * 5)))
-    rclpy.spin(node)
 """)
 
 

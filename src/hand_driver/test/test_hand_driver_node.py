@@ -10,23 +10,15 @@ import pytest
 
 rclpy = pytest.importorskip("rclpy")
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from driver_testing import LEASE_QOS, near  # noqa: E402
 from node_common.testing import set_remote, start_node, stop_node  # noqa: E402
-from rclpy.duration import Duration  # noqa: E402
 from rclpy.parameter_client import AsyncParameterClient  # noqa: E402
-from rclpy.qos import LivelinessPolicy, QoSProfile  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import Float32MultiArray  # noqa: E402
 
 os.environ.setdefault("ROS_DOMAIN_ID", str(random.randint(1, 100)))
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
-TRAJ_QOS = QoSProfile(depth=10, liveliness=LivelinessPolicy.AUTOMATIC,
-                      liveliness_lease_duration=Duration(seconds=1.0))
-
-
-def near(values, expected, tol) -> bool:
-    return len(values) == len(expected) and all(
-        abs(v - e) <= tol for v, e in zip(values, expected, strict=True))
 
 
 class Probe:
@@ -41,7 +33,7 @@ class Probe:
         self.node.create_subscription(Float32MultiArray, "/hand/motor_command",
                                       lambda m: self.commands.append(list(m.data)), 10)
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._diag, 10)
-        self.traj = self.node.create_publisher(Float32MultiArray, "/hand/trajectory", TRAJ_QOS)
+        self.traj = self.node.create_publisher(Float32MultiArray, "/hand/trajectory", LEASE_QOS)
 
     def _diag(self, msg):
         for s in msg.status:
@@ -65,13 +57,6 @@ class Probe:
     def close(self):
         self.node.destroy_node()
         rclpy.shutdown()
-
-
-@pytest.fixture
-def probe():
-    p = Probe()
-    yield p
-    p.close()
 
 
 def test_sim_backend_tracks_a_step_and_rejects_malformed_trajectories(probe):

@@ -15,12 +15,12 @@ import random
 import signal
 import subprocess
 import sys
-import textwrap
 import time
 
 import pytest
 
 rclpy = pytest.importorskip("rclpy")
+from driver_testing import lease_publisher_script, refused_start  # noqa: E402
 from hand_driver.errors import HandDriverError  # noqa: E402
 from hand_driver.hand_driver_node import PARAMETERS, HandDriverNode  # noqa: E402
 from hand_msgs.msg import FingerControllerState  # noqa: E402
@@ -89,14 +89,7 @@ def test_every_bad_start_value_is_refused_in_one_sentence(ros):
     "gains.default.output_max:=-1.0",
 ])
 def test_a_bad_start_value_is_one_fatal_line_and_exit_2(setting):
-    proc = start_node("hand_driver.hand_driver_node", setting)
-    try:
-        rc = proc.wait(timeout=60)
-    finally:
-        out = stop_node(proc)
-    assert rc == 2, out
-    assert "Traceback" not in out, out
-    fatal = [line for line in out.splitlines() if "FATAL" in line]
+    fatal, out = refused_start(setting)
     assert len(fatal) == 1, out
     assert setting.split(":=")[0] in fatal[0] or "PID" in fatal[0], out
 
@@ -190,21 +183,11 @@ def test_a_default_qos_publisher_moves_the_hand(ros):
     assert "incompatible" not in log.lower(), log
 
 
-LEASE_PUBLISHER = textwrap.dedent("""
-    import rclpy
-    from rclpy.duration import Duration
-    from rclpy.qos import LivelinessPolicy, QoSProfile
-    from std_msgs.msg import Float32MultiArray
-    rclpy.init()
-    node = rclpy.create_node("lease_publisher")
-    qos = QoSProfile(depth=10, liveliness=LivelinessPolicy.AUTOMATIC,
-                     liveliness_lease_duration=Duration(seconds=1.0))
-    pub = node.create_publisher(Float32MultiArray, "/hand/trajectory", qos)
+LEASE_PUBLISHER = lease_publisher_script("lease_publisher", """
     while pub.get_subscription_count() < 2:  # the driver's data and liveliness readers
         rclpy.spin_once(node, timeout_sec=0.05)
     pub.publish(Float32MultiArray(data=[1.0] * 5))
     print("published", flush=True)
-    rclpy.spin(node)
 """)
 
 
