@@ -12,7 +12,14 @@ import numpy as np
 import pytest
 import scipy.io.wavfile
 import torch
-from tone_corpus import WORD_TONES_HZ, tiny_tone_model, tone_clip, write_clips
+from tone_corpus import (
+    WORD_TONES_HZ,
+    option_argv,
+    run_command,
+    tiny_tone_model,
+    tone_clip,
+    write_clips,
+)
 from traj_cnn.cli import adapt_command, personalize_command
 from traj_cnn.datasets.speech_commands import load_clip
 from traj_cnn.runtime.checkpoint import describe_adaptations, load_checkpoint
@@ -27,14 +34,7 @@ NEW_WORD_HZ = 1200.0  # a word personalize adds beside the adaptation
 
 
 def _cli(module, monkeypatch, tmp_path, variants=True, **options) -> int:
-    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
-    argv = ["--no-progress", "--threads", "1"] + (["--variants", "3"] if variants else [])
-    for key, value in options.items():
-        flag = f"--{key.replace('_', '-')}"
-        argv += [flag] if value is True else [flag, str(value)]
-    parser = argparse.ArgumentParser()
-    module.add_arguments(parser)
-    return module.run(parser.parse_args(argv))
+    return run_command(module, monkeypatch, tmp_path, option_argv(options, variants))
 
 
 @pytest.fixture(scope="module")

@@ -5,13 +5,23 @@ Tones are not speech, but the frozen front end separates them, so a head trained
 few tone "words" must learn one more tone from six takes and keep the old ones right.
 """
 
-import argparse
 import pathlib
 
 import numpy as np
 import pytest
 import torch
-from tone_corpus import tiny_tone_model, tone_clip, write_clips
+from tone_corpus import (
+    NEW_HZ,
+    NEW_WORD_YAML,
+    option_argv,
+    run_command,
+    share_right,
+    tiny_tone_base,
+    tone_clip,
+    write_clips,
+    write_fresh_clips,
+    write_takes_of_yes,
+)
 from traj_cnn.cli import personalize_command
 from traj_cnn.datasets.speech_commands import load_clip
 from traj_cnn.errors import TrajCnnError
@@ -42,55 +52,28 @@ from traj_cnn.training.personalization import (
 )
 
 torch.set_num_threads(1)
-NEW_HZ = 1200.0  # between "one" (900) and "on" (1600); the front end separates it
 
 
 @pytest.fixture(scope="module")
 def base(tmp_path_factory):
     """A tone corpus and a tiny model trained on it (default vocabulary)."""
-    root = tmp_path_factory.mktemp("personalize")
-    tones, model = tiny_tone_model(root)
-    return root, tones, model
+    return tiny_tone_base(tmp_path_factory, "personalize")
 
 
 def _run_cli(monkeypatch, tmp_path, argv):
-    """`speech-hand personalize ARGV` in-process, its embedding cache under tmp_path."""
-    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
-    parser = argparse.ArgumentParser()
-    personalize_command.add_arguments(parser)
-    return personalize_command.run(parser.parse_args(["--no-progress", "--threads", "1"]
-                                                     + [str(a) for a in argv]))
+    """`speech-hand personalize ARGV` in-process."""
+    return run_command(personalize_command, monkeypatch, tmp_path, argv)
 
 
 def _personalize(monkeypatch, tmp_path, **options):
-    argv = ["--variants", "3"] if "takes" in options else []  # fewer placements: faster
-    for key, value in options.items():
-        argv += [f"--{key.replace('_', '-')}", str(value)]
-    return _run_cli(monkeypatch, tmp_path, argv)
-
-
-def _four_takes_of_yes(tmp_path, rng):
-    """Four takes of the new tone word and the vocabulary YAML that adds it."""
-    write_clips(tmp_path / "takes", "yes", [tone_clip(NEW_HZ, rng) for _ in range(4)])
-    (tmp_path / "new.yaml").write_text('words:\n  "yes": [0, 1, 1, 1, 1]\n')
-
-
-def _accuracy(model, folder, word):
-    """Share of ``folder/word`` clips whose five fingers are all within 0.25 of the
-    word's trajectory in the model's own vocabulary."""
-    predictor = TrajectoryPredictor.from_checkpoint(model)
-    waves = np.stack([load_clip(p) for p in sorted((folder / word).glob("*.wav"))])
-    error = np.abs(predictor.predict_waveforms(waves) - predictor.vocabulary.trajectory(word))
-    return float(np.mean(np.all(error <= 0.25, axis=1)))
+    return _run_cli(monkeypatch, tmp_path, option_argv(options, "takes" in options))
 
 
 def test_a_new_word_from_six_takes_is_learnt_and_the_old_words_kept(base, tmp_path,
                                                                       monkeypatch):
     root, tones, model = base
     rng = np.random.default_rng(42)
-    write_clips(tmp_path / "takes", "yes", [tone_clip(NEW_HZ * rng.uniform(0.99, 1.01), rng)
-                                       for _ in range(6)])
-    (tmp_path / "new.yaml").write_text('words:\n  "yes": [0, 1, 1, 1, 1]\n')
+    write_takes_of_yes(tmp_path, rng)
     out = tmp_path / "personal.pt"
     code = _personalize(monkeypatch, tmp_path, model=model, vocabulary=tmp_path / "new.yaml",
                         takes=tmp_path / "takes", data=tones, out=out)
@@ -101,16 +84,13 @@ def test_a_new_word_from_six_takes_is_learnt_and_the_old_words_kept(base, tmp_pa
     # fresh clips (other draws, other "speakers") of the new word and two old ones the
     # base gets right: "one" (900 Hz) is the old command nearest the new tone, the one a
     # forgetful method loses first (fine-tuning the whole head at lr 3e-2 gets 0 of 6)
-    fresh = tmp_path / "fresh"
-    write_clips(fresh, "yes", [tone_clip(NEW_HZ, rng) for _ in range(6)], "spk99zz")
-    write_clips(fresh, "zero", [tone_clip(400.0, rng) for _ in range(6)], "spk99zz")
-    write_clips(fresh, "one", [tone_clip(900.0, rng) for _ in range(6)], "spk99zz")
-    assert _accuracy(model, fresh, "zero") >= 5 / 6  # the base got them right
-    assert _accuracy(model, fresh, "one") >= 5 / 6
-    assert _accuracy(model, fresh, "yes") == 0.0  # and did not know the new word
-    assert _accuracy(out, fresh, "yes") >= 5 / 6
-    assert _accuracy(out, fresh, "zero") >= 5 / 6
-    assert _accuracy(out, fresh, "one") >= 5 / 6
+    fresh = write_fresh_clips(tmp_path / "fresh", rng)
+    assert share_right(model, fresh, "zero") >= 5 / 6  # the base got them right
+    assert share_right(model, fresh, "one") >= 5 / 6
+    assert share_right(model, fresh, "yes") == 0.0  # and did not know the new word
+    assert share_right(out, fresh, "yes") >= 5 / 6
+    assert share_right(out, fresh, "zero") >= 5 / 6
+    assert share_right(out, fresh, "one") >= 5 / 6
     replay = ReplaySet.load(replay_path_for(out))
     assert "yes" in replay.words  # the next personalisation replays the new word too
     # the shipped method widens the head and leaves every old weight as it was
@@ -226,7 +206,7 @@ def test_bad_takes_are_refused_with_their_reasons(base, tmp_path, monkeypatch, c
     quiet = tone_clip(NEW_HZ, rng).astype(float) / 9000 * 200  # peak ~ -44 dBFS
     clipped = np.clip(tone_clip(NEW_HZ, rng).astype(float) * 20, -32768, 32767)
     write_clips(tmp_path / "takes", "yes", [*good, empty, quiet, clipped])
-    (tmp_path / "new.yaml").write_text('words:\n  "yes": [0, 1, 1, 1, 1]\n')
+    (tmp_path / "new.yaml").write_text(NEW_WORD_YAML)
     code = _personalize(monkeypatch, tmp_path, model=model, vocabulary=tmp_path / "new.yaml",
                         takes=tmp_path / "takes", data=tones, out=tmp_path / "no.pt")
     err = capsys.readouterr().err
@@ -269,11 +249,9 @@ def test_a_trajectory_only_change_needs_no_takes(base, tmp_path, monkeypatch):
     assert torch.equal(after.conv2.weight[:before.channels, :before.channels],
                        before.conv2.weight)
     rng = np.random.default_rng(7)
-    fresh = tmp_path / "fresh"
-    write_clips(fresh, "on", [tone_clip(1600.0, rng) for _ in range(6)], "spk98zz")
-    write_clips(fresh, "zero", [tone_clip(400.0, rng) for _ in range(6)], "spk98zz")
-    assert _accuracy(out, fresh, "on") >= 5 / 6
-    assert _accuracy(out, fresh, "zero") >= 5 / 6
+    fresh = write_fresh_clips(tmp_path / "fresh", rng, ("on", "zero"), "spk98zz")
+    assert share_right(out, fresh, "on") >= 5 / 6
+    assert share_right(out, fresh, "zero") >= 5 / 6
     # the new-word settings (hard negatives, masked and shifted takes, relaxed weight)
     # are not used: it was measured without them
     config = load_checkpoint(out).metrics["personalization"]["config"]
@@ -283,7 +261,7 @@ def test_a_trajectory_only_change_needs_no_takes(base, tmp_path, monkeypatch):
 
 def test_a_new_word_without_takes_is_refused(base, tmp_path, monkeypatch, capsys):
     root, tones, model = base
-    (tmp_path / "new.yaml").write_text('words:\n  "yes": [0, 1, 1, 1, 1]\n')
+    (tmp_path / "new.yaml").write_text(NEW_WORD_YAML)
     code = _personalize(monkeypatch, tmp_path, model=model, vocabulary=tmp_path / "new.yaml",
                         data=tones, out=tmp_path / "no.pt")
     assert code == 1
@@ -361,16 +339,13 @@ def test_negatives_keep_the_base_answers_on_their_words_while_the_new_word_is_le
     the new channels learn to add (almost) nothing there, without them they do not."""
     root, tones, model = base
     rng = np.random.default_rng(42)
-    write_clips(tmp_path / "takes", "yes", [tone_clip(NEW_HZ * rng.uniform(0.99, 1.01), rng)
-                                       for _ in range(6)])
+    write_takes_of_yes(tmp_path, rng)
     for hz in (1100.0, 1300.0):
         write_clips(tmp_path / "negatives", f"hum{int(hz)}",
                [tone_clip(hz * rng.uniform(0.98, 1.02), rng) for _ in range(12)], "negs0001")
         write_clips(tmp_path / "fresh", f"hum{int(hz)}", [tone_clip(hz, rng) for _ in range(8)],
                "spk99zz")
-    write_clips(tmp_path / "fresh", "yes", [tone_clip(NEW_HZ, rng) for _ in range(6)], "spk99zz")
-    write_clips(tmp_path / "fresh", "zero", [tone_clip(400.0, rng) for _ in range(6)], "spk99zz")
-    (tmp_path / "new.yaml").write_text('words:\n  "yes": [0, 1, 1, 1, 1]\n')
+    write_fresh_clips(tmp_path / "fresh", rng, ("yes", "zero"))
     plain, guarded = tmp_path / "plain.pt", tmp_path / "guarded.pt"
     common = dict(model=model, vocabulary=tmp_path / "new.yaml", takes=tmp_path / "takes",
                   data=tones)
@@ -386,8 +361,8 @@ def test_negatives_keep_the_base_answers_on_their_words_while_the_new_word_is_le
     assert record["negative_maps"] == 72 and record["negatives"] == [str(tmp_path / "negatives")]
     # the negatives trained this run only: the replay written beside it does not hold them
     assert not any(w.startswith("hum") for w in ReplaySet.load(replay_path_for(guarded)).words)
-    assert _accuracy(guarded, tmp_path / "fresh", "yes") >= 5 / 6
-    assert _accuracy(guarded, tmp_path / "fresh", "zero") >= 5 / 6
+    assert share_right(guarded, tmp_path / "fresh", "yes") >= 5 / 6
+    assert share_right(guarded, tmp_path / "fresh", "zero") >= 5 / 6
 
     def change(personal):
         before = TrajectoryPredictor.from_checkpoint(model)
@@ -417,7 +392,7 @@ def test_negatives_keep_the_base_answers_on_their_words_while_the_new_word_is_le
 def test_bad_negatives_are_refused(base, tmp_path, monkeypatch, capsys, extra, message):
     root, tones, model = base
     rng = np.random.default_rng(3)
-    _four_takes_of_yes(tmp_path, rng)
+    write_takes_of_yes(tmp_path, rng, count=4, jitter=False)
     write_clips(tmp_path / "known", "zero", [tone_clip(400.0, rng) for _ in range(3)])
     argv = ["--model", model, "--vocabulary", tmp_path / "new.yaml", "--takes",
             tmp_path / "takes", "--data", tones, "--out", tmp_path / "x.pt"]
@@ -438,7 +413,7 @@ def test_takes_get_the_measured_settings_by_default(base, tmp_path, monkeypatch,
     model card measured it)."""
     root, tones, model = base
     rng = np.random.default_rng(11)
-    _four_takes_of_yes(tmp_path, rng)
+    write_takes_of_yes(tmp_path, rng, count=4, jitter=False)
     write_clips(tmp_path / "negatives", "hum", [tone_clip(1300.0, rng) for _ in range(3)])
     argv = ["--steps", "20", "--model", model, "--vocabulary", tmp_path / "new.yaml",
             "--takes", tmp_path / "takes", "--data", tones, "--out", tmp_path / "x.pt"]
@@ -456,7 +431,7 @@ def test_takes_get_the_measured_settings_by_default(base, tmp_path, monkeypatch,
 
 def test_the_new_word_settings_can_be_turned_off(base, tmp_path, monkeypatch):
     root, tones, model = base
-    _four_takes_of_yes(tmp_path, np.random.default_rng(12))
+    write_takes_of_yes(tmp_path, np.random.default_rng(12), count=4, jitter=False)
     argv = ["--steps", "20", "--model", model, "--vocabulary", tmp_path / "new.yaml",
             "--takes", tmp_path / "takes", "--data", tones, "--out", tmp_path / "x.pt",
             "--hard-negatives", "0", "--take-masking", "0", "--take-shift", "0",

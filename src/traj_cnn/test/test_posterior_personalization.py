@@ -4,12 +4,18 @@ a new trajectory a table edit, a removed word a relaxed alias; the old rows neve
 Tones are not speech, but the frozen front end separates them (see test_personalization).
 """
 
-import argparse
 
 import numpy as np
 import pytest
 import torch
-from tone_corpus import WORD_TONES_HZ, tiny_tone_model, tone_clip, write_clips
+from tone_corpus import (
+    option_argv,
+    run_command,
+    share_right,
+    tiny_tone_base,
+    write_fresh_clips,
+    write_takes_of_yes,
+)
 from traj_cnn.cli import personalize_command
 from traj_cnn.datasets.speech_commands import load_clip
 from traj_cnn.errors import TrajCnnError
@@ -27,27 +33,17 @@ from traj_cnn.training.posterior_personalization import (
 )
 
 torch.set_num_threads(1)
-NEW_HZ = 1200.0  # between "one" (900) and "on" (1600); the front end separates it
 
 
 @pytest.fixture(scope="module")
 def base(tmp_path_factory):
     """A tone corpus, a tiny posterior model trained on it and its code replay."""
-    root = tmp_path_factory.mktemp("posterior")
-    tones, model = tiny_tone_model(root, head="posterior")
-    return root, tones, model
+    return tiny_tone_base(tmp_path_factory, "posterior", head="posterior")
 
 
 def _personalize(monkeypatch, tmp_path, **options):
-    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
-    argv = ["--no-progress", "--threads", "1"]
-    argv += ["--variants", "3"] if "takes" in options else []
-    for key, value in options.items():
-        flag = f"--{key.replace('_', '-')}"
-        argv += [flag] if value is True else [flag, str(value)]
-    parser = argparse.ArgumentParser()
-    personalize_command.add_arguments(parser)
-    return personalize_command.run(parser.parse_args(argv))
+    return run_command(personalize_command, monkeypatch, tmp_path,
+                       option_argv(options, "takes" in options))
 
 
 def _decisions(model, folder, word):
@@ -57,21 +53,11 @@ def _decisions(model, folder, word):
     return predictor.predict_waveforms(waves)
 
 
-def _right(model, folder, word):
-    """Share of clips within 0.25 of the word's trajectory (relaxed when unknown)."""
-    vocabulary = TrajectoryPredictor.from_checkpoint(model).vocabulary
-    target = vocabulary.trajectory(word) if word in vocabulary else np.zeros(5)
-    error = np.abs(_decisions(model, folder, word) - target)
-    return float(np.mean(np.all(error <= 0.25, axis=1)))
-
-
 def test_a_new_word_is_a_new_class_and_the_old_rows_stay_bit_for_bit(base, tmp_path,
                                                                         monkeypatch):
     root, tones, model = base
     rng = np.random.default_rng(42)
-    write_clips(tmp_path / "takes", "yes", [tone_clip(NEW_HZ * rng.uniform(0.99, 1.01), rng)
-                                       for _ in range(6)])
-    (tmp_path / "new.yaml").write_text('words:\n  "yes": [0, 1, 1, 1, 1]\n')
+    write_takes_of_yes(tmp_path, rng)
     out = tmp_path / "personal.pt"
     assert _personalize(monkeypatch, tmp_path, model=model, vocabulary=tmp_path / "new.yaml",
                         takes=tmp_path / "takes", data=tones, out=out) == 0
@@ -82,14 +68,11 @@ def test_a_new_word_is_a_new_class_and_the_old_rows_stay_bit_for_bit(base, tmp_p
     assert torch.equal(after.logits_layer.weight[-1], before.logits_layer.weight[-1])
     assert torch.equal(after.conv1.weight, before.conv1.weight)
     assert after.table[-2].tolist() == [0, 1, 1, 1, 1]
-    fresh = tmp_path / "fresh"
-    write_clips(fresh, "yes", [tone_clip(NEW_HZ, rng) for _ in range(6)], "spk99zz")
-    write_clips(fresh, "zero", [tone_clip(400.0, rng) for _ in range(6)], "spk99zz")
-    write_clips(fresh, "one", [tone_clip(900.0, rng) for _ in range(6)], "spk99zz")
-    assert _right(model, fresh, "zero") >= 5 / 6 and _right(model, fresh, "one") >= 5 / 6
-    assert _right(model, fresh, "yes") == 0.0  # the base relaxed or said another word
-    assert _right(out, fresh, "yes") >= 5 / 6
-    assert _right(out, fresh, "zero") >= 5 / 6 and _right(out, fresh, "one") >= 5 / 6
+    fresh = write_fresh_clips(tmp_path / "fresh", rng)
+    assert share_right(model, fresh, "zero") >= 5 / 6 and share_right(model, fresh, "one") >= 5 / 6
+    assert share_right(model, fresh, "yes") == 0.0  # the base relaxed or said another word
+    assert share_right(out, fresh, "yes") >= 5 / 6
+    assert share_right(out, fresh, "zero") >= 5 / 6 and share_right(out, fresh, "one") >= 5 / 6
     replay = CodeReplay.load(replay_path_for(out))
     assert "yes" in replay.words and replay.trunk == trunk_fingerprint(after)
 
@@ -112,13 +95,11 @@ def test_a_new_trajectory_is_a_table_edit_and_a_removed_word_an_alias(base, tmp_
                            before.logits_layer.weight[before.classes.index(name)])
     assert load_checkpoint(out).metrics["personalization"]["steps"] == 0
     rng = np.random.default_rng(7)
-    fresh = tmp_path / "fresh"
-    for word in ("off", "one", "zero"):
-        write_clips(fresh, word, [tone_clip(WORD_TONES_HZ[word], rng) for _ in range(6)],
-                    "spk98zz")
-    assert _right(model, fresh, "off") >= 5 / 6 and _right(model, fresh, "one") >= 5 / 6
-    assert _right(out, fresh, "off") >= 5 / 6  # [1, 0, 0, 0, 0] now, by the table alone
-    assert _right(out, fresh, "zero") >= 5 / 6
+    fresh = write_fresh_clips(tmp_path / "fresh", rng, ("off", "one", "zero"), "spk98zz")
+    assert share_right(model, fresh, "off") >= 5 / 6
+    assert share_right(model, fresh, "one") >= 5 / 6
+    assert share_right(out, fresh, "off") >= 5 / 6  # [1, 0, 0, 0, 0] now, by the table alone
+    assert share_right(out, fresh, "zero") >= 5 / 6
     # "one" was removed: the model still hears it and relaxes, not "zero" or "on"
     assert np.all(_decisions(out, fresh, "one").max(axis=1) < 0.5)
     # and a later run brings the alias back as a word, without takes
@@ -126,7 +107,7 @@ def test_a_new_trajectory_is_a_table_edit_and_a_removed_word_an_alias(base, tmp_
     back = tmp_path / "back.pt"
     assert _personalize(monkeypatch, tmp_path, model=out, vocabulary=tmp_path / "back.yaml",
                         out=back) == 0
-    assert _right(back, fresh, "one") >= 5 / 6
+    assert share_right(back, fresh, "one") >= 5 / 6
 
 
 def test_temporal_conv_settings_are_refused_for_a_posterior_model(base, tmp_path,

@@ -6,13 +6,18 @@ The personalisation test runs the real word network (EfficientWord-Net's ONNX fi
 tell a new tone from the model's others with a handful of takes.
 """
 
-import argparse
 import dataclasses
 
 import numpy as np
 import pytest
 import torch
-from tone_corpus import tiny_tone_model, tone_clip, write_clips
+from tone_corpus import (
+    NEW_HZ,
+    run_command,
+    tiny_tone_base,
+    tone_clip,
+    write_takes_of_yes,
+)
 from traj_cnn.cli import personalize_command
 from traj_cnn.datasets.speech_commands import load_clip
 from traj_cnn.errors import TrajCnnError
@@ -40,7 +45,6 @@ from traj_cnn.training.word_gate_fit import (
 )
 
 torch.set_num_threads(1)
-NEW_HZ = 1200.0  # between "one" (900) and "on" (1600)
 
 
 def _gate(word="stop", dim=4, intercept=0.0, threshold=0.0, coef=None):
@@ -188,17 +192,11 @@ def test_the_command_line_uses_the_fitting_codes_take_recall_bar():
 @pytest.fixture(scope="module")
 def base(tmp_path_factory):
     """A tone corpus and a tiny model trained on it."""
-    root = tmp_path_factory.mktemp("word_gate")
-    tones, model = tiny_tone_model(root)
-    return root, tones, model
+    return tiny_tone_base(tmp_path_factory, "word_gate")
 
 
 def _run(monkeypatch, tmp_path, *argv):
-    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
-    parser = argparse.ArgumentParser()
-    personalize_command.add_arguments(parser)
-    return personalize_command.run(parser.parse_args(
-        ["--no-progress", "--threads", "1", *[str(a) for a in argv]]))
+    return run_command(personalize_command, monkeypatch, tmp_path, argv)
 
 
 def _gated_copy(model, tmp_path, gate: WordGate, sha256=None):
@@ -263,9 +261,7 @@ def test_personalize_fits_a_word_gate_and_uses_it_on_the_head_as_it_was(base, tm
                 "--write-gate-negatives", gate_path_for(model)) == 0
     assert NOISE_WORD in GateNegatives.load(gate_path_for(model)).words
     rng = np.random.default_rng(5)
-    write_clips(tmp_path / "takes", "yes", [tone_clip(NEW_HZ * rng.uniform(0.99, 1.01), rng)
-                                       for _ in range(6)])
-    (tmp_path / "new.yaml").write_text('words:\n  "yes": [0, 1, 1, 1, 1]\n')
+    write_takes_of_yes(tmp_path, rng)
     out = tmp_path / "gated.pt"
     assert _run(monkeypatch, tmp_path, "--model", model, "--vocabulary", tmp_path / "new.yaml",
                 "--takes", tmp_path / "takes", "--variants", "3", "--data", tones,
@@ -304,8 +300,7 @@ def test_without_gate_negatives_or_with_word_gate_off_the_head_learns_the_word(
         base, tmp_path, monkeypatch, capsys):
     _, tones, model = base
     rng = np.random.default_rng(6)
-    write_clips(tmp_path / "takes", "yes", [tone_clip(NEW_HZ, rng) for _ in range(4)])
-    (tmp_path / "new.yaml").write_text('words:\n  "yes": [0, 1, 1, 1, 1]\n')
+    write_takes_of_yes(tmp_path, rng, count=4, jitter=False)
     for extra, said in (([ "--gate-negatives", tmp_path / "none.gate.npz"],
                          "word gate not tried: gate negatives"),
                         (["--word-gate", "off"], "")):
