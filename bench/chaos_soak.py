@@ -704,16 +704,31 @@ class ChaosRun:
     def _traj_cnn_trajectories_since(self, t0: float):
         return [x for x in self.obs.trajectories_since(t0) if not self._is_foreign(x[0], x[1])]
 
+    def _holds_gesture(self) -> bool:
+        """Whether the hand is at the newest gesture sent, and that one is closed."""
+        with self.obs.lock:
+            if not self.obs.trajectories or not self.obs.joints:
+                return False
+            _, data, _ = self.obs.trajectories[-1]
+            pos = self.obs.joints[-1][1]
+        return max(data) >= 0.7 and near(pos, data, REACHED)
+
     def _wait_for_closed_hand(self, timeout_s: float = 40.0) -> bool:
         """Until the hand holds a gesture traj_cnn sent (so a hold or relax shows)."""
-        def closed():
-            with self.obs.lock:
-                if not self.obs.trajectories or not self.obs.joints:
-                    return False
-                _, data, _ = self.obs.trajectories[-1]
-                pos = self.obs.joints[-1][1]
-            return max(data) >= 0.7 and near(pos, data, REACHED)
-        return bool(self._wait(closed, timeout_s))
+        return bool(self._wait(self._holds_gesture, timeout_s))
+
+    def _word_start_holding(self, timeout_s: float = 60.0) -> tuple[float | None, bool]:
+        """The next word's start (its chunk's stamp) at which the hand holds a closed
+        gesture (a word that opened it meanwhile does not count); and whether it holds."""
+        since, deadline = self.obs.graph_now(), time.time() + timeout_s
+        onset = None
+        while time.time() < deadline:
+            onset = self._wait(lambda s=since: next(
+                (t for t in list(self.obs.onsets) if t > s), None), 20.0)
+            if onset is None or self._holds_gesture():
+                break
+            since = onset
+        return onset, self._holds_gesture()
 
     def _next_command_acts(self, since: float, timeout_s: float = 120.0) -> dict:
         """The first command decided after ``since`` that the fingers reach."""
@@ -915,10 +930,9 @@ class ChaosRun:
     def fault_link_down(self, f: Fault) -> dict:
         """The link between the hosts down for ``f.duration_s`` from a word's start: the
         hand holds, then relaxes; nothing said meanwhile is acted on late; the next acts."""
-        rec: dict = {"hand_closed_before": self._wait_for_closed_hand()}
-        t_call = self.obs.graph_now()
-        onset = self._wait(lambda: next((t for t in list(self.obs.onsets) if t >= t_call),
-                                        None), 20.0)
+        self._wait_for_closed_hand()
+        onset, holding = self._word_start_holding()
+        rec: dict = {"hand_closed_before": holding}
         t0 = self.hosts.link_down()
         try:
             time.sleep(f.duration_s)
