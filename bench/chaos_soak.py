@@ -1240,24 +1240,29 @@ class ChaosRun:
         events = [e for _, e in obs.events]
         used: set[int] = set()
         ages, unattributed, foreign_n = [], [], 0
+
+        def sent(e: dict) -> float:  # the event's header stamp (its receipt if it has none)
+            return e["stamp"] or e["t"]
+
         for t, data, info in obs.trajectories:
             if self._is_foreign(t, data):
                 foreign_n += 1
                 continue
+            # judged at its publication (DDS source timestamp), not at this observer's
+            # receipt: the observer's lag is not the graph's; and paired by the event's own
+            # stamp, since across a link outage an event can arrive seconds late
+            published = info.get("source_timestamp", 0) / 1e9 or t
             best = None
             for k, e in enumerate(events):
                 if k in used or not e["published"] or not near(e["published"], data, 1e-4):
                     continue
-                if -1.0 <= e["t"] - t <= 5.0 and (best is None or abs(events[best]["t"] - t) >
-                                                  abs(e["t"] - t)):
+                if -1.0 <= sent(e) - published <= 5.0 and (best is None or abs(
+                        sent(events[best]) - published) > abs(sent(e) - published)):
                     best = k
             if best is None:
                 unattributed.append([round(t, 3), data])
                 continue
             used.add(best)
-            # judged at its publication (DDS source timestamp), not at this observer's
-            # receipt: the observer's lag is not the graph's
-            published = info.get("source_timestamp", 0) / 1e9 or t
             end = events[best]["speech_end"]
             ages.append((published - end, events[best]["stamp"] - end,
                          events[best]["nearest_word"], t, t - end))
