@@ -53,8 +53,8 @@ Writes ``--out``.json (every fault, every figure) and ``--out``.md (summary).
         --out bench/results/chaos_soak_5min
     python bench/chaos_soak.py --minutes 3 --bus emulated --seed 2 \\
         --out bench/results/chaos_soak_emulated_3min
-    sudo -E python bench/chaos_soak.py --minutes 10 --hosts two --seed 3 \\
-        --out bench/results/chaos_soak_two_hosts_10min
+    sudo -E python bench/chaos_soak.py --minutes 30 --hosts two --seed 4 \\
+        --out bench/results/chaos_soak_two_hosts_30min
 
 Timing slack: LOAD_SLACK_S (2 s) is added to each documented time because on a loaded
 2-core machine a process can be descheduled for a second or more (README, safety
@@ -494,7 +494,20 @@ PID_LINE = re.compile(r"\[launch\] (?:started (\w+) \(.*pid (\d+)\)|restarting (
                       r"\(\d+/\d+\), pid (\d+))")
 
 
-class Graph:
+class NodePids:
+    """The newest pid of a node, from ``pids()`` (a launcher's log names them)."""
+
+    def pids(self) -> dict[str, list[int]]:
+        """Every pid of every node, in start order."""
+        raise NotImplementedError
+
+    def pid(self, node: str) -> int | None:
+        """The newest pid of ``node`` (None before its first start)."""
+        got = self.pids().get(node) or []
+        return got[-1] if got else None
+
+
+class Graph(NodePids):
     """`speech-hand launch --on-exit restart` as a subprocess, its output in a log."""
 
     def __init__(self, wav: Path, work: Path, params: dict[str, dict[str, object]],
@@ -529,11 +542,6 @@ class Graph:
             out.setdefault(name, []).append(int(pid))
         return out
 
-    def pid(self, node: str) -> int | None:
-        """The newest pid of ``node``."""
-        got = self.pids().get(node) or []
-        return got[-1] if got else None
-
     @property
     def alive(self) -> bool:
         """Whether the launcher still runs."""
@@ -552,7 +560,7 @@ class Graph:
         return self.proc.returncode
 
 
-class TwoHostGraph:
+class TwoHostGraph(NodePids):
     """The graph split over two hosts: a launcher on each, read as one ``Graph``.
 
     The log is host A's then host B's; after ``stop`` each launcher's shutdown lines
@@ -578,11 +586,6 @@ class TwoHostGraph:
         for node, pids in self.b.pids().items():
             out[node] = out.get(node, []) + pids
         return out
-
-    def pid(self, node: str) -> int | None:
-        """The newest pid of ``node``, on whichever host runs it."""
-        got = self.pids().get(node) or []
-        return got[-1] if got else None
 
     @property
     def alive(self) -> bool:
