@@ -47,3 +47,19 @@ def test_two_hosts_add_a_link_outage_and_keep_the_one_host_schedules():
     assert sum(f.kind == "link_down" for f in long) >= 2  # one in every round
     assert {f.node for f in long if f.kind == "sigkill"} == set(chaos_soak.NODES)
     assert not any(f.kind == "link_down" for f in chaos_soak.make_schedule(10, 4))
+
+
+def test_two_hosts_refuse_the_emulated_bus_and_a_machine_without_namespaces(
+        tmp_path, monkeypatch, capsys):
+    from script_runner import run_main
+    from speech_hand_tests import netns
+
+    out = tmp_path / "soak"
+    argv = ["chaos_soak.py", "--hosts", "two", "--out", str(out)]
+    monkeypatch.delenv(chaos_soak.HOSTS_ENV, raising=False)
+    assert run_main(chaos_soak, [*argv, "--bus", "emulated"], monkeypatch) == 2
+    assert "--hosts two runs the simulated hand" in capsys.readouterr().err
+    monkeypatch.setattr(netns, "unavailable_reason", lambda: "this test run is not root")
+    assert run_main(chaos_soak, argv, monkeypatch) == 2
+    assert "needs network namespaces: this test run is not root" in capsys.readouterr().err
+    assert not out.with_suffix(".json").exists()
