@@ -150,21 +150,26 @@ def test_embedding_cache_serves_augmented_maps_only_to_the_same_noise_bank(tones
     assert len(list(tmp_path.glob("emb-*.npy"))) == 3
 
 
-@pytest.mark.parametrize("word_network", [False, True])
-def test_a_posterior_head_learns_the_tones_and_round_trips(tones, tmp_path, word_network):
+@pytest.mark.parametrize(("word_network", "word_crop"),
+                         [(False, "central"), (True, "central"), (True, "end")])
+def test_a_posterior_head_learns_the_tones_and_round_trips(tones, tmp_path, word_network,
+                                                           word_crop):
     """Issue 35: the trajectory through a word posterior (the relaxed hand a class),
-    trained on the trajectory error, alone or with the word network's embedding."""
+    trained on the trajectory error, alone or with the word network's embedding (of the
+    span's central or newest 1.5 s, kept in the checkpoint)."""
     pytest.importorskip("eff_word_net") if word_network else None
     from traj_cnn.runtime.checkpoint import load_checkpoint
     from traj_cnn.runtime.heads import RELAXED_CLASS, PosteriorHead
 
-    config = _config(tones, tmp_path / "run", head="posterior", word_network=word_network)
+    config = _config(tones, tmp_path / "run", head="posterior", word_network=word_network,
+                     word_crop=word_crop)
     data = load_data(config, log=lambda _: None)
     assert (data.real.word_vectors is not None) == word_network
     train_final(config, data, log=lambda _: None)
     checkpoint = load_checkpoint(tmp_path / "run" / "model.pt")
     head = checkpoint.model
     assert isinstance(head, PosteriorHead) and head.uses_word_network == word_network
+    assert head.word_crop == word_crop
     assert head.classes == [*checkpoint.vocabulary.words, RELAXED_CLASS]
     assert (checkpoint.word_network_sha256 is not None) == word_network
     predictor = TrajectoryPredictor(checkpoint)
@@ -224,6 +229,25 @@ def test_posterior_options_are_refused_where_they_mean_nothing(tmp_path):
     with pytest.raises(TrajCnnError, match="ce-weight"):
         EmbeddingTrainConfig(data_dirs=[tmp_path], out_dir=tmp_path, head="posterior",
                              ce_weight=-1).validate()
+    with pytest.raises(TrajCnnError, match="word-crop"):
+        EmbeddingTrainConfig(data_dirs=[tmp_path], out_dir=tmp_path, head="posterior",
+                             word_network=True, word_crop="middle").validate()
+
+
+def test_a_posterior_head_saved_before_the_word_crop_reads_the_central_span():
+    """Checkpoints from before ``word_crop`` existed keep reading what they were trained
+    on; an unknown crop is refused when the head is built."""
+    from traj_cnn.runtime.heads import RELAXED_CLASS, PosteriorHead
+
+    head = PosteriorHead((96, 16), ["a", RELAXED_CLASS], [[1.0] * 5, [0.0] * 5], 4,
+                         word_dim=8, word_hidden=4, word_crop="end")
+    config = head.config()
+    assert config["word_crop"] == "end"
+    assert PosteriorHead.from_config(config).word_crop == "end"
+    del config["word_crop"]
+    assert PosteriorHead.from_config(config).word_crop == "central"
+    with pytest.raises(TrajCnnError, match="word crop"):
+        PosteriorHead.from_config({**config, "word_crop": "start"})
 
 
 def test_one_voice_is_capped_per_word_by_file_hash(tmp_path):

@@ -95,6 +95,25 @@ def test_where_a_gate_fires_its_trajectory_wins_and_the_furthest_gate_of_two():
     assert fired == [None] * 3 and np.allclose(out, outputs)
 
 
+def test_the_word_network_reads_the_central_or_the_newest_window_of_a_span():
+    """A decision's span ends a hangover after the word: crop "end" reads its newest
+    1.5 s, "central" its middle; a short span is padded the same either way."""
+    pytest.importorskip("eff_word_net")
+    from traj_cnn.runtime.word_gate import WORD_NETWORK_WINDOW, WordNetwork
+
+    network = WordNetwork()
+    rng = np.random.default_rng(3)
+    span = rng.standard_normal(WORD_NETWORK_WINDOW + 8000) * 3000.0
+    central, end = network.embed([span]), network.embed([span], "end")
+    np.testing.assert_allclose(central, network.embed([span[4000:-4000]]), atol=1e-5)
+    np.testing.assert_allclose(end, network.embed([span[-WORD_NETWORK_WINDOW:]]), atol=1e-5)
+    assert not np.allclose(central, end, atol=1e-3)
+    short = span[:16000]
+    np.testing.assert_array_equal(network.embed([short]), network.embed([short], "end"))
+    with pytest.raises(TrajCnnError, match="word crop"):
+        network.embed([span], "start")
+
+
 def test_pooled_maps_are_the_max_then_the_mean_over_time():
     maps = np.arange(2 * 96 * 4, dtype=np.float32).reshape(2, 96, 4)
     pooled = pooled_maps(maps)

@@ -213,7 +213,7 @@ def load_replay_clips(checkpoint: Any, args: argparse.Namespace, network: Any = 
         raise TrajCnnError(f"no clips in the {args.data_splits} split(s) of "
                            f"{', '.join(str(d) for d in args.data)} to build a replay from")
     return load_set(cache, clips, max(0, args.replay_placements - 1), False, "replay",
-                    network)
+                    network, getattr(checkpoint.model, "word_crop", "central"))
 
 
 def _replay_from(checkpoint, args: argparse.Namespace, frames: int):

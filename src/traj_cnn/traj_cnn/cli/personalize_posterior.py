@@ -73,7 +73,8 @@ def take_codes(checkpoint: Any, takes: Any, network: Any) -> dict:
         if not maps.shape[1]:
             continue
         flat = maps.reshape(-1, *maps.shape[2:])  # variant-major, the spans' order
-        vectors = None if network is None else network.embed(takes.spans[word])
+        vectors = (None if network is None
+                   else network.embed(takes.spans[word], checkpoint.model.word_crop))
         out[word] = head_codes(checkpoint.model, checkpoint.normaliser, flat, vectors)
     return out
 

@@ -131,6 +131,9 @@ def _add_embedding_arguments(parser: argparse.ArgumentParser) -> None:
     embedding.add_argument("--word-network", action="store_true",
                            help="posterior head: also read EfficientWord-Net's word "
                                 "embedding of the same audio (about 40 ms per decision)")
+    embedding.add_argument("--word-crop", choices=("central", "end"), default="central",
+                           help="--word-network: which 1.5 s of the ~2 s span it reads "
+                                "(end: the newest, which holds the word's end)")
     embedding.add_argument("--ce-weight", type=float, default=1.0,
                            help="posterior head: weight of the word cross-entropy beside "
                                 "the trajectory error (default 1)")
@@ -214,7 +217,7 @@ def embedding_config_from_args(args: argparse.Namespace):
         vocabulary_path=args.vocabulary, embedding_frames=args.embedding_frames,
         head=args.head, channels=args.channels,
         dropout=0.2 if args.dropout is None else args.dropout, aux_weight=args.aux_weight,
-        ce_weight=args.ce_weight, word_network=args.word_network,
+        ce_weight=args.ce_weight, word_network=args.word_network, word_crop=args.word_crop,
         max_clips_per_speaker_word=args.max_clips_per_speaker_word,
         real_variants=0 if args.no_augment else args.real_variants,
         synth_variants=0 if args.no_augment else args.synth_variants,

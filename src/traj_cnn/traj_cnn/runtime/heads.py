@@ -115,21 +115,23 @@ class PosteriorHead(_TemporalTrunk):
 
     def __init__(self, in_shape: tuple[int, int], classes: Sequence[str],
                  table: Sequence[Sequence[float]], channels: int = 128, dropout: float = 0.2,
-                 word_dim: int = 0, word_hidden: int = 128) -> None:
+                 word_dim: int = 0, word_hidden: int = 128, word_crop: str = "central"
+                 ) -> None:
         super().__init__()
         table_array = np.asarray(table, dtype=np.float32)
         if (channels < 1 or not 0.0 <= dropout < 1.0 or word_dim < 0 or word_hidden < 1
                 or len(classes) < 2 or table_array.shape != (len(classes), N_OUTPUTS)
                 or classes[-1] != RELAXED_CLASS or len(set(classes)) != len(classes)
                 or not np.all(np.isfinite(table_array)) or table_array.min() < 0
-                or table_array.max() > 1):
+                or table_array.max() > 1 or word_crop not in ("central", "end")):
             raise TrajCnnError("posterior head: channels >= 1, dropout in [0, 1), distinct "
                                f"classes ending in {RELAXED_CLASS!r}, one trajectory in "
-                               "[0, 1] per class")
+                               "[0, 1] per class, word crop 'central' or 'end'")
         self._build_trunk(in_shape, channels, dropout)
         self.classes = [str(c) for c in classes]
         self.word_dim = word_dim
         self.word_hidden = word_hidden
+        self.word_crop = word_crop  # which 1.5 s of the span the word network reads
         width = channels
         if word_dim:
             self.word = nn.Linear(word_dim, word_hidden)
@@ -175,7 +177,8 @@ class PosteriorHead(_TemporalTrunk):
         return {"architecture": "posterior", "in_shape": list(self.in_shape),
                 "classes": list(self.classes), "table": self.table.tolist(),
                 "channels": self.channels, "dropout": self.dropout_rate,
-                "word_dim": self.word_dim, "word_hidden": self.word_hidden}
+                "word_dim": self.word_dim, "word_hidden": self.word_hidden,
+                "word_crop": self.word_crop}
 
     @classmethod
     def from_config(cls, config: Mapping[str, Any]) -> PosteriorHead:

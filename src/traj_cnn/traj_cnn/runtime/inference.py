@@ -137,7 +137,7 @@ class TrajectoryPredictor:
         normalised = self.checkpoint.normaliser.apply(features)
         arguments = [torch.from_numpy(normalised)]
         if self.head_reads_words:
-            vectors = self.word_network.embed(list(spans))
+            vectors = self.word_network.embed(list(spans), self.model.word_crop)
             if not np.all(np.isfinite(vectors)):
                 raise TrajCnnError("the word network's embedding is not finite "
                                    "(non-finite audio?)")

@@ -34,6 +34,7 @@ WORD_NETWORK_FILE = "models/resnet_50_arc/slim_93%_accuracy_72.7390%.onnx"
 WORD_NETWORK_INSTALL = "pip install --no-deps EfficientWord-Net==1.0.5 (make setup installs it)"
 WORD_NETWORK_DIM = 2048
 WORD_NETWORK_WINDOW = 24_000  # the word network reads 1.5 s at 16 kHz
+WORD_CROPS = ("central", "end")  # which 1.5 s of a longer span it reads
 POOLED_DIM = 2 * 96  # the speech_embedding map's max and mean over time
 GATE_FEATURE_DIM = POOLED_DIM + WORD_NETWORK_DIM
 
@@ -83,14 +84,18 @@ class WordNetwork:
         """The network file's SHA-256 (caches of its embeddings are keyed by it)."""
         return file_sha256(self.path)
 
-    def embed(self, spans: Sequence[np.ndarray]) -> np.ndarray:
-        """(spans, 2048) unit vectors, each of its span's central 1.5 s (int16 scale;
-        a shorter span is padded with silence on both sides)."""
+    def embed(self, spans: Sequence[np.ndarray], crop: str = "central") -> np.ndarray:
+        """(spans, 2048) unit vectors, each of its span's central (or, ``crop="end"``,
+        newest) 1.5 s (int16 scale; a shorter span is padded with silence on both sides).
+        A decision's span ends a hangover after the word, so "end" holds the word whole."""
+        if crop not in WORD_CROPS:
+            raise TrajCnnError(f"word crop must be one of {WORD_CROPS}, not {crop!r}")
         out = []
         for span in spans:
             audio = np.asarray(span, dtype=np.float64) / 32768.0
             if audio.size >= WORD_NETWORK_WINDOW:
-                start = (audio.size - WORD_NETWORK_WINDOW) // 2
+                start = ((audio.size - WORD_NETWORK_WINDOW) // 2 if crop == "central"
+                         else audio.size - WORD_NETWORK_WINDOW)
                 audio = audio[start:start + WORD_NETWORK_WINDOW]
             else:
                 pad = WORD_NETWORK_WINDOW - audio.size

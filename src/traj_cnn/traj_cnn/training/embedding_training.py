@@ -71,6 +71,7 @@ class EmbeddingTrainConfig:
     objective: str = "trajectory"  # or "classifier": softmax + table (bench peer only)
     ce_weight: float = 1.0  # posterior head: cross-entropy beside the trajectory MSE
     word_network: bool = False  # posterior head: also read EfficientWord-Net's embedding
+    word_crop: str = "central"  # of which 1.5 s of the span: "central" or "end"
     real_variants: int = 2
     synth_variants: int = 0
     augment: WaveAugment = DEFAULT_AUGMENT
@@ -124,6 +125,8 @@ class EmbeddingTrainConfig:
             raise TrajCnnError("--ce-weight cannot be negative")
         if self.word_network and self.head != "posterior":
             raise TrajCnnError("--word-network needs --head posterior")
+        if self.word_crop not in ("central", "end"):
+            raise TrajCnnError("--word-crop is 'central' or 'end'")
 
 
 # --------------------------------------------------------------------------------------
@@ -231,14 +234,15 @@ class EmbeddingCache:
         return out
 
     def word_vectors(self, clips: Sequence[Clip], variant: int, what: str,
-                     network: Any) -> np.ndarray:
+                     network: Any, crop: str = "central") -> np.ndarray:
         """The word network's embeddings (clips, 2048) of the same spans, float16, cached."""
         from traj_cnn.runtime.word_gate import WORD_NETWORK_DIM
 
         path = None
         if self.cache_dir is not None and clips:
+            tag = "" if crop == "central" else f"{crop}-"
             path = pathlib.Path(self.cache_dir) / (
-                f"word-{self._key(clips, variant)}-{network.sha256[:16]}.npy")
+                f"word-{tag}{self._key(clips, variant)}-{network.sha256[:16]}.npy")
             if path.is_file():
                 try:
                     cached = np.load(path)
@@ -246,7 +250,8 @@ class EmbeddingCache:
                         return cached
                 except (OSError, ValueError):
                     pass
-        vectors = self._compute(clips, variant, what, network.embed, WORD_NETWORK_DIM)
+        vectors = self._compute(clips, variant, what,
+                                lambda spans: network.embed(spans, crop), WORD_NETWORK_DIM)
         if path is not None:
             atomic_save_npy(path, vectors)
         return vectors
@@ -299,12 +304,13 @@ class ClipSet:
 
 
 def load_set(cache: EmbeddingCache, clips: list[Clip], variants: int, synthetic: bool,
-             what: str, word_network: Any = None) -> ClipSet:
+             what: str, word_network: Any = None, word_crop: str = "central") -> ClipSet:
     """Clips with ``variants`` augmented placements besides the evaluation one (and the
     word network's embeddings of the same spans when ``word_network`` is given)."""
     maps = np.stack([cache.maps(clips, v, what) for v in range(variants + 1)])
     vectors = None if word_network is None else np.stack(
-        [cache.word_vectors(clips, v, what, word_network) for v in range(variants + 1)])
+        [cache.word_vectors(clips, v, what, word_network, word_crop)
+         for v in range(variants + 1)])
     return ClipSet(clips, maps, np.full(len(clips), synthetic), vectors)
 
 
@@ -380,7 +386,8 @@ def build_head(config: EmbeddingTrainConfig, classes: int,
 
         names, table = posterior_table(vocabulary)
         return PosteriorHead(shape, names, table, config.channels, config.dropout,
-                             WORD_NETWORK_DIM if config.word_network else 0)
+                             WORD_NETWORK_DIM if config.word_network else 0,
+                             word_crop=config.word_crop)
     if config.objective == "classifier":
         return TemporalConvHead(shape, config.channels, config.dropout, classes)
     if config.head == "temporal_conv":
@@ -681,9 +688,11 @@ def load_data(config: EmbeddingTrainConfig, log: Callable[[str], None]) -> Loade
         from traj_cnn.runtime.word_gate import WordNetwork
 
         network = WordNetwork()
-    real = load_set(cache, real_clips, config.real_variants, False, "real", network)
-    synth = load_set(cache, synth_clips, config.synth_variants, True, "synthetic", network)
-    heldout = load_set(cache, heldout_clips, 0, True, "held-out synthetic", network)
+    crop = config.word_crop
+    real = load_set(cache, real_clips, config.real_variants, False, "real", network, crop)
+    synth = load_set(cache, synth_clips, config.synth_variants, True, "synthetic", network,
+                     crop)
+    heldout = load_set(cache, heldout_clips, 0, True, "held-out synthetic", network, crop)
     return LoadedData(real, real_folders, synth, heldout, vocabulary, front_end,
                       f"{len(bank)} _background_noise_ recordings")
 
