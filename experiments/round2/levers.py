@@ -73,6 +73,7 @@ class Lever:
     use_word: bool = False
     ce_weight: float = 1.0
     epochs: int = 20
+    word_crop: str = "central"  # which 1.5 s of the span the word network reads
 
 
 LEVERS = {
@@ -82,6 +83,8 @@ LEVERS = {
                                ce_weight=0.0),
     "posterior_both": Lever("word posterior x table on the map and the word embedding",
                             "posterior", use_word=True),
+    "posterior_both_end": Lever("posterior_both, the word network on the span's newest 1.5 s",
+                                "posterior", use_word=True, word_crop="end"),
 }
 
 
@@ -90,9 +93,10 @@ LEVERS = {
 
 
 def word_embeddings(clips: Sequence[Clip], variant: int, cache: EmbeddingCache,
-                    network: WordNetwork, tag: str) -> np.ndarray:
+                    network: WordNetwork, tag: str, crop: str = "central") -> np.ndarray:
     """(clips, 2048) float16 word embeddings of the cached spans, cached on disk."""
-    digest = hashlib.sha256(f"{variant}|{tag}".encode())
+    digest = hashlib.sha256(f"{variant}|{tag}".encode() + (
+        b"" if crop == "central" else f"|{crop}".encode()))
     for clip in clips:
         stat = clip.path.stat()
         digest.update(f"\n{clip.path.resolve()}|{stat.st_size}|{stat.st_mtime_ns}".encode())
@@ -103,7 +107,7 @@ def word_embeddings(clips: Sequence[Clip], variant: int, cache: EmbeddingCache,
     out = np.zeros((len(clips), 2048), np.float16)
     for start in range(0, len(clips), 64):
         block = clips[start:start + 64]
-        out[start:start + len(block)] = network.embed(cache.spans(block, variant))
+        out[start:start + len(block)] = network.embed(cache.spans(block, variant), crop)
     path.parent.mkdir(parents=True, exist_ok=True)
     np.save(path, out)
     print(f"word embeddings {tag} v{variant}: {len(clips)} clips in "
@@ -114,12 +118,13 @@ def word_embeddings(clips: Sequence[Clip], variant: int, cache: EmbeddingCache,
 PHASES = (0, 320, 640, 960)  # grid offsets in samples: 0, 20, 40 (evaluation), 60 ms
 
 
-def phase_sets(real: ClipSet, cache: EmbeddingCache, network: WordNetwork | None
-               ) -> dict[int, ClipSet]:
+def phase_sets(real: ClipSet, cache: EmbeddingCache, network: WordNetwork | None,
+               crop: str = "central") -> dict[int, ClipSet]:
     """The real clips' evaluation placements with the 80 ms grid at each of PHASES."""
     out = {}
     for offset in PHASES:
-        digest = hashlib.sha256(f"phase|{offset}|{cache._digest}".encode())
+        digest = hashlib.sha256(f"phase|{offset}|{cache._digest}".encode() + (
+            b"" if crop == "central" else f"|{crop}".encode()))
         for clip in real.clips:
             digest.update(f"\n{clip.path.resolve()}".encode())
         path = default_cache_dir() / f"phase-{digest.hexdigest()[:24]}.npz"
@@ -131,7 +136,7 @@ def phase_sets(real: ClipSet, cache: EmbeddingCache, network: WordNetwork | None
                      for w in load_waveforms(real.clips).astype(np.float64)]
             maps = np.concatenate([cache.front_end.embed_numpy(np.stack(spans[i:i + 64]))
                                    for i in range(0, len(spans), 64)]).astype(np.float16)
-            vectors = (network.embed(spans).astype(np.float16) if network is not None
+            vectors = (network.embed(spans, crop).astype(np.float16) if network is not None
                        else np.zeros((len(spans), 1), np.float16))
             np.savez(path, maps=maps, vectors=vectors)
         out[offset] = ClipSet(real.clips, maps[None], real.synthetic,
@@ -139,8 +144,8 @@ def phase_sets(real: ClipSet, cache: EmbeddingCache, network: WordNetwork | None
     return out
 
 
-def load_features(with_words: bool) -> tuple[ClipSet, ClipSet, ClipSet, EmbeddingCache,
-                                              WordNetwork | None]:
+def load_features(with_words: bool, crop: str = "central"
+                  ) -> tuple[ClipSet, ClipSet, ClipSet, EmbeddingCache, WordNetwork | None]:
     """Real (capped, 1 + REAL_VARIANTS placements), TTS and held-out TTS features."""
     real_clips = cap_per_speaker_word(
         [c for d in REAL_DIRS for c in SpeechCommandsFolder(d).split("all")], SINGLE_VOICE_CAP)
@@ -157,7 +162,7 @@ def load_features(with_words: bool) -> tuple[ClipSet, ClipSet, ClipSet, Embeddin
         for clip_set, variants, tag in ((real, REAL_VARIANTS + 1, "real"),
                                         (synth, 1, "synth"), (heldout, 1, "heldout")):
             clip_set.word_vectors = np.stack([
-                word_embeddings(clip_set.clips, v, cache, network, tag)
+                word_embeddings(clip_set.clips, v, cache, network, tag, crop)
                 for v in range(variants)])
     return real, synth, heldout, cache, network
 
@@ -172,7 +177,7 @@ def train_lever(train: ClipSet, vocabulary, lever: Lever, seed: int):
         data_dirs=[], out_dir=RESULTS, epochs=lever.epochs, clips_per_epoch=4000,
         real_variants=REAL_VARIANTS, progress=False,
         head="temporal_conv" if lever.kind == "regressor" else "posterior",
-        word_network=lever.use_word, ce_weight=lever.ce_weight)
+        word_network=lever.use_word, ce_weight=lever.ce_weight, word_crop=lever.word_crop)
     config.validate()
     model, normaliser, _ = train_head(train, vocabulary, config, seed, lambda _m: None)
     return lambda clip_set: predict_set(model, normaliser, clip_set, 16)
@@ -182,20 +187,22 @@ def train_lever(train: ClipSet, vocabulary, lever: Lever, seed: int):
 # Scoring: the node's decision
 
 
-def decisions(outputs: np.ndarray, vocabulary) -> tuple[list[str | None], np.ndarray]:
+def decisions(outputs: np.ndarray, vocabulary, max_distance: float = 0.4
+              ) -> tuple[list[str | None], np.ndarray]:
     """Per clip: the decided word (None = relaxed) and the published trajectory."""
     words, published = [], []
     for output in outputs:
-        d = decide(output, vocabulary, max_distance=0.4, on_uncertain="relax")
+        d = decide(output, vocabulary, max_distance=max_distance, on_uncertain="relax")
         words.append(d.nearest_word if d.decision == "command" else None)
         published.append(d.published)
     return words, np.stack(published)
 
 
-def score(outputs: np.ndarray, clip_set: ClipSet, vocabulary) -> dict:
+def score(outputs: np.ndarray, clip_set: ClipSet, vocabulary, max_distance: float = 0.4
+          ) -> dict:
     """Per-word accuracy, moving-command accuracy, false activations by kind, RMSE."""
     truth = clip_set.words
-    decided, published = decisions(outputs, vocabulary)
+    decided, published = decisions(outputs, vocabulary, max_distance)
     moves = np.any(published > 0.5, axis=1)
     per_word = {}
     for word in (*MOVING, *RELAXED_WORDS):
@@ -281,8 +288,12 @@ def main() -> int:
         parser.error(f"unknown levers {unknown}; known: {', '.join(LEVERS)}")
     torch.set_num_threads(args.threads)
     with_words = any(LEVERS[n].use_word for n in names)
-    real, synth, heldout, cache, network = load_features(with_words)
-    phases = phase_sets(real, cache, network) if args.phases else {}
+    crops = {LEVERS[n].word_crop for n in names if LEVERS[n].use_word}
+    if len(crops) > 1:
+        parser.error("run levers of different word crops one at a time")
+    crop = crops.pop() if crops else "central"
+    real, synth, heldout, cache, network = load_features(with_words, crop)
+    phases = phase_sets(real, cache, network, crop) if args.phases else {}
     vocabulary = load_vocabulary()
     folds = speaker_folds(real.clips, args.folds, 0)
     results = json.loads(args.out.read_text()) if args.out.is_file() else {"levers": {}}
