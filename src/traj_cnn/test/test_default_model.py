@@ -24,12 +24,13 @@ CARD_REPORT = REPO / "src" / "traj_cnn" / "results" / "default_model_real_testin
 needs_real = pytest.mark.skipif(not REAL_DATA.is_dir(),
                                 reason=f"real Speech Commands subset not found at {REAL_DATA}")
 # Testing-split clips of speakers the model never heard, one or more per command word it
-# gets right there (the card's per-clip figures: 17 of the 21 command clips within 0.25,
-# 18 by the node's decision; "two" is the word it misses).
+# gets right there (the card's per-clip figures: 18 of the 21 command clips within 0.25,
+# 18 by the node's decision; it misses one clip each of "two", "three" and "on").
 NAMED_COMMANDS = ("zero/ce49cb60_nohash_0.wav", "one/1f3bece8_nohash_1.wav",
+                  "two/e49428d9_nohash_0.wav", "two/e49428d9_nohash_1.wav",
                   "three/0a196374_nohash_0.wav", "three/e4a2cf79_nohash_0.wav",
-                  "three/e9901cf0_nohash_1.wav", "on/67961766_nohash_0.wav",
-                  "on/e49428d9_nohash_2.wav", "on/1f3bece8_nohash_0.wav")
+                  "on/67961766_nohash_0.wav", "on/e49428d9_nohash_2.wav",
+                  "on/1f3bece8_nohash_0.wav")
 
 
 def test_default_model_is_the_word_posterior_on_both_networks_with_a_card():
@@ -45,6 +46,7 @@ def test_default_model_is_the_word_posterior_on_both_networks_with_a_card():
     assert checkpoint.feature_config.name == "speech_embedding"
     assert checkpoint.front_end is not None
     assert isinstance(checkpoint.model, PosteriorHead) and checkpoint.model.uses_word_network
+    assert checkpoint.model.word_crop == "end"  # round 2b: the span's newest 1.5 s
     assert checkpoint.model.classes == [*checkpoint.vocabulary.words, RELAXED_CLASS]
     assert checkpoint.word_network_sha256 == file_sha256(find_word_network())
     CodeReplay.load(replay_path_for(path)).check(checkpoint.model)  # personalize reads it
