@@ -333,6 +333,33 @@ def test_feature_cache_reuses_and_invalidates(corpus, tmp_path):
     assert len(list(tmp_path.glob("*.npy"))) == 2
 
 
+
+def test_feature_cache_follows_the_bytes_not_the_folder_or_its_times(corpus, tmp_path):
+    """A copy of the data (new paths, new modification times) finds its cached features;
+    a clip whose bytes change does not get the stale ones."""
+    import os
+    import shutil
+
+    clips = SpeechCommandsFolder(corpus).split("validation")
+    cache = tmp_path / "cache"
+    first = cached_features(clips, load_waveforms(clips), FeatureConfig(), cache)
+    copy = tmp_path / "copy"
+    shutil.copytree(corpus, copy)
+    for wav in copy.rglob("*.wav"):
+        os.utime(wav, ns=(1, 1))
+    copied = SpeechCommandsFolder(copy).split("validation")
+    assert [c.relative_name for c in copied] == [c.relative_name for c in clips]
+    again = cached_features(copied, np.zeros_like(load_waveforms(copied)), FeatureConfig(),
+                            cache)
+    np.testing.assert_array_equal(first, again)
+    assert len(list(cache.glob("*.npy"))) == 1
+    changed = copied[0].path
+    data = bytearray(changed.read_bytes())
+    data[-2:] = bytes([data[-2] ^ 0x55, data[-1] ^ 0x55])
+    changed.write_bytes(bytes(data))
+    cached_features(copied, load_waveforms(copied), FeatureConfig(), cache)
+    assert len(list(cache.glob("*.npy"))) == 2
+
 def test_noise_is_mixed_at_the_asked_snr_and_augmentation_is_seeded():
     rng = np.random.default_rng(0)
     clip = (np.sin(np.arange(16000) / 5) * 3000)[None]

@@ -1,9 +1,9 @@
 """On-disk cache of clean (unaugmented) features, so reruns do not recompute them.
 
 One ``.npy`` file per (feature configuration, exact list of clips). The key hashes the
-configuration, a code version and each clip's absolute path, size and modification
-time, so editing, adding or removing a WAV file, or changing a feature parameter,
-makes a new entry rather than reusing a stale one. Files are written atomically and
+configuration, a code version and each clip's name and file bytes, so editing, adding or
+removing a WAV file, or changing a feature parameter, makes a new entry rather than
+reusing a stale one, while a copied data folder still hits. Files are written atomically and
 read memory-mapped.
 """
 
@@ -18,7 +18,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from traj_cnn.datasets.speech_commands import Clip
+from traj_cnn.datasets.speech_commands import Clip, clip_fingerprint
 from traj_cnn.runtime.features import FeatureConfig, compute_features_batch
 
 FEATURE_CODE_VERSION = 1  # bump when features.py changes what it computes
@@ -36,8 +36,7 @@ def cache_key(clips: Sequence[Clip], config: FeatureConfig) -> str:
     digest = hashlib.sha256()
     digest.update(json.dumps([FEATURE_CODE_VERSION, config.to_dict()], sort_keys=True).encode())
     for clip in clips:
-        stat = clip.path.stat()
-        digest.update(f"\n{clip.path.resolve()}|{stat.st_size}|{stat.st_mtime_ns}".encode())
+        digest.update(f"\n{clip_fingerprint(clip)}".encode())
     return digest.hexdigest()
 
 

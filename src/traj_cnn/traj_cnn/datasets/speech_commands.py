@@ -56,6 +56,22 @@ class Clip:
         return f"{self.word}/{self.path.name}"
 
 
+_FINGERPRINTS: dict[tuple[str, int, int], str] = {}
+
+
+def clip_fingerprint(clip: Clip) -> str:
+    """``<word>/<file>`` and a digest of the file's bytes, for cache keys.
+
+    The bytes, not the path and modification time, so a copied or re-mounted data folder
+    still finds its cached embeddings; memoised per (path, size, mtime) in the process.
+    """
+    stat = clip.path.stat()
+    memo = (str(clip.path.resolve()), stat.st_size, stat.st_mtime_ns)
+    if memo not in _FINGERPRINTS:
+        _FINGERPRINTS[memo] = hashlib.sha256(clip.path.read_bytes()).hexdigest()[:32]
+    return f"{clip.relative_name}|{_FINGERPRINTS[memo]}"
+
+
 def speaker_of(file_name: str) -> str:
     """The speaker part of ``<speaker>_nohash_<n>.wav`` (the whole stem without _nohash_)."""
     base = pathlib.PurePosixPath(file_name).name

@@ -27,7 +27,12 @@ import torch
 from torch.nn import functional
 
 from traj_cnn.datasets.feature_cache import atomic_save_npy
-from traj_cnn.datasets.speech_commands import Clip, SpeechCommandsFolder, load_waveforms
+from traj_cnn.datasets.speech_commands import (
+    Clip,
+    SpeechCommandsFolder,
+    clip_fingerprint,
+    load_waveforms,
+)
 from traj_cnn.datasets.synth import SILENCE_FOLDER, SPEECH_COMMANDS_OTHER_WORDS
 from traj_cnn.datasets.word_lists import resembles_command
 from traj_cnn.errors import TrajCnnError
@@ -174,8 +179,7 @@ class EmbeddingCache:
              dataclasses.asdict(DEFAULT_AUGMENT) if variant else None]
             + ([self._bank_digest] if variant else [])).encode())
         for clip in clips:
-            stat = clip.path.stat()
-            digest.update(f"\n{clip.path.resolve()}|{stat.st_size}|{stat.st_mtime_ns}".encode())
+            digest.update(f"\n{clip_fingerprint(clip)}".encode())
         return digest.hexdigest()[:24]
 
     def maps(self, clips: Sequence[Clip], variant: int, what: str) -> np.ndarray:
