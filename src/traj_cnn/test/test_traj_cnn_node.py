@@ -739,3 +739,33 @@ def test_a_word_right_after_the_start_or_a_gap_is_judged_as_mid_stream(words):
         assert feeder.spin_until(lambda: feeder.diag.get("seq_gaps") == "2", 15), feeder.diag
     finally:
         finish(proc, feeder)
+
+
+def test_one_word_gives_one_decision_even_with_a_dip_between_its_syllables(words):
+    """Issue 38: a word never moves the hand to one gesture and then another. "zero" with
+    a 120 ms dip between its syllables (shorter than the end-of-speech hangover) is judged
+    once; the word said after it shows that the first one's judging is over."""
+    proc, feeder = started()
+    try:
+        rng = np.random.default_rng(12)
+        zero = words["zero"]
+        voiced = np.flatnonzero(np.abs(zero) > 0.05 * np.abs(zero).max())
+        middle = (voiced[0] + voiced[-1]) // 2
+        dipped = np.concatenate([zero[:middle], np.zeros(int(0.12 * RATE)), zero[middle:]])
+        feeder.stream(np.concatenate([quiet(1.0, rng), with_noise(dipped, rng),
+                                      quiet(1.5, rng)]))
+        marker_s = time.time()
+        feeder.stream(np.concatenate([with_noise(words["three"], rng), quiet(1.5, rng)]))
+
+        def start_s(event) -> float:
+            return event.speech_start.sec + 1e-9 * event.speech_start.nanosec
+
+        assert feeder.spin_until(
+            lambda: any(start_s(e) > marker_s - 0.75 for e in feeder.events), 30), \
+            [(e.decision, e.nearest_word) for e in feeder.events]
+        first = [e for e in feeder.events if start_s(e) < marker_s - 0.75]
+        assert len(first) == 1, [(e.decision, e.nearest_word, e.duration_s) for e in first]
+        assert np.all((np.array(first[0].published) >= 0)
+                      & (np.array(first[0].published) <= 1))
+    finally:
+        finish(proc, feeder)
