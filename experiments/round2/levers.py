@@ -19,7 +19,6 @@ import pathlib
 import platform
 import sys
 import time
-from collections.abc import Sequence
 
 import numpy as np
 
@@ -28,8 +27,8 @@ sys.path.insert(0, str(REPO / "src" / "traj_cnn"))
 
 import torch  # noqa: E402
 from traj_cnn.datasets.speech_commands import (  # noqa: E402
-    Clip,
     SpeechCommandsFolder,
+    clip_fingerprint,
     load_waveforms,
 )
 from traj_cnn.datasets.synth import SILENCE_FOLDER, SPEECH_COMMANDS_OTHER_WORDS  # noqa: E402
@@ -74,6 +73,9 @@ class Lever:
     ce_weight: float = 1.0
     epochs: int = 20
     word_crop: str = "central"  # which 1.5 s of the span the word network reads
+    real_weight: float = 3.0
+    dropout: float = 0.2
+    members: int = 1  # heads trained from different seeds, their trajectories averaged
 
 
 LEVERS = {
@@ -85,34 +87,22 @@ LEVERS = {
                             "posterior", use_word=True),
     "posterior_both_end": Lever("posterior_both, the word network on the span's newest 1.5 s",
                                 "posterior", use_word=True, word_crop="end"),
+    # round 2c (README.md): recipe variants of the end crop, screened by plain CV
+    "end_epochs40": Lever("posterior_both_end, 40 epochs", "posterior", use_word=True,
+                          word_crop="end", epochs=40),
+    "end_real_weight6": Lever("posterior_both_end, real clips weighted 6 (not 3)",
+                              "posterior", use_word=True, word_crop="end", real_weight=6.0),
+    "end_ce3": Lever("posterior_both_end, cross-entropy weight 3", "posterior",
+                     use_word=True, word_crop="end", ce_weight=3.0),
+    "end_dropout4": Lever("posterior_both_end, dropout 0.4 (not 0.2)", "posterior",
+                          use_word=True, word_crop="end", dropout=0.4),
+    "end_ens3": Lever("posterior_both_end, mean trajectory of 3 heads (seeds)", "posterior",
+                      use_word=True, word_crop="end", members=3),
 }
 
 
 # --------------------------------------------------------------------------------------
 # Data
-
-
-def word_embeddings(clips: Sequence[Clip], variant: int, cache: EmbeddingCache,
-                    network: WordNetwork, tag: str, crop: str = "central") -> np.ndarray:
-    """(clips, 2048) float16 word embeddings of the cached spans, cached on disk."""
-    digest = hashlib.sha256(f"{variant}|{tag}".encode() + (
-        b"" if crop == "central" else f"|{crop}".encode()))
-    for clip in clips:
-        stat = clip.path.stat()
-        digest.update(f"\n{clip.path.resolve()}|{stat.st_size}|{stat.st_mtime_ns}".encode())
-    path = default_cache_dir().parent / "word_embeddings" / f"{digest.hexdigest()[:24]}.npy"
-    if path.is_file():
-        return np.load(path)
-    started = time.monotonic()
-    out = np.zeros((len(clips), 2048), np.float16)
-    for start in range(0, len(clips), 64):
-        block = clips[start:start + 64]
-        out[start:start + len(block)] = network.embed(cache.spans(block, variant), crop)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    np.save(path, out)
-    print(f"word embeddings {tag} v{variant}: {len(clips)} clips in "
-          f"{time.monotonic() - started:.0f} s", file=sys.stderr, flush=True)
-    return out
 
 
 PHASES = (0, 320, 640, 960)  # grid offsets in samples: 0, 20, 40 (evaluation), 60 ms
@@ -126,7 +116,7 @@ def phase_sets(real: ClipSet, cache: EmbeddingCache, network: WordNetwork | None
         digest = hashlib.sha256(f"phase|{offset}|{cache._digest}".encode() + (
             b"" if crop == "central" else f"|{crop}".encode()))
         for clip in real.clips:
-            digest.update(f"\n{clip.path.resolve()}".encode())
+            digest.update(f"\n{clip_fingerprint(clip)}".encode())
         path = default_cache_dir() / f"phase-{digest.hexdigest()[:24]}.npz"
         if path.is_file():
             stored = np.load(path)
@@ -154,16 +144,10 @@ def load_features(with_words: bool, crop: str = "central"
     bank = SpeechCommandsFolder(REAL_DIRS[0]).background_noise()
     front_end = load_wheel_front_end()
     cache = EmbeddingCache(front_end, default_cache_dir(), bank, 0, True)
-    real = load_set(cache, real_clips, REAL_VARIANTS, False, "real")
-    synth = load_set(cache, synth_clips, 0, True, "synthetic")
-    heldout = load_set(cache, heldout_clips, 0, True, "held-out synthetic")
     network = WordNetwork() if with_words else None
-    if network is not None:
-        for clip_set, variants, tag in ((real, REAL_VARIANTS + 1, "real"),
-                                        (synth, 1, "synth"), (heldout, 1, "heldout")):
-            clip_set.word_vectors = np.stack([
-                word_embeddings(clip_set.clips, v, cache, network, tag, crop)
-                for v in range(variants)])
+    real = load_set(cache, real_clips, REAL_VARIANTS, False, "real", network, crop)
+    synth = load_set(cache, synth_clips, 0, True, "synthetic", network, crop)
+    heldout = load_set(cache, heldout_clips, 0, True, "held-out synthetic", network, crop)
     return real, synth, heldout, cache, network
 
 
@@ -177,10 +161,13 @@ def train_lever(train: ClipSet, vocabulary, lever: Lever, seed: int):
         data_dirs=[], out_dir=RESULTS, epochs=lever.epochs, clips_per_epoch=4000,
         real_variants=REAL_VARIANTS, progress=False,
         head="temporal_conv" if lever.kind == "regressor" else "posterior",
-        word_network=lever.use_word, ce_weight=lever.ce_weight, word_crop=lever.word_crop)
+        word_network=lever.use_word, ce_weight=lever.ce_weight, word_crop=lever.word_crop,
+        real_weight=lever.real_weight, dropout=lever.dropout)
     config.validate()
-    model, normaliser, _ = train_head(train, vocabulary, config, seed, lambda _m: None)
-    return lambda clip_set: predict_set(model, normaliser, clip_set, 16)
+    members = [train_head(train, vocabulary, config, seed + 1000 * m, lambda _m: None)[:2]
+               for m in range(lever.members)]
+    return lambda clip_set: np.mean(
+        [predict_set(model, normaliser, clip_set, 16) for model, normaliser in members], axis=0)
 
 
 # --------------------------------------------------------------------------------------
@@ -214,6 +201,9 @@ def score(outputs: np.ndarray, clip_set: ClipSet, vocabulary, max_distance: floa
         else:
             right = [not moves[i] for i in index]
         per_word[word] = {"clips": len(index), "right": int(sum(right))}
+        if word in MOVING:  # what the wrong ones became (None: the hand relaxed)
+            wrong = [str(decided[i]) for i in index if decided[i] != word]
+            per_word[word]["became"] = {w: wrong.count(w) for w in sorted(set(wrong))}
     moving = [i for i, w in enumerate(truth) if w in MOVING]
     others = np.array([w not in vocabulary for w in truth])
     sc = others & np.array([w in SPEECH_COMMANDS_OTHER_WORDS for w in truth])
@@ -255,6 +245,9 @@ def summary(reports: list[dict]) -> dict:
             entry = pooled.setdefault(word, {"clips": 0, "right": 0})
             entry["clips"] += counts["clips"]
             entry["right"] += counts["right"]
+            for became, n in counts.get("became", {}).items():
+                entry.setdefault("became", {})
+                entry["became"][became] = entry["became"].get(became, 0) + n
     out["per_word"] = {w: {**c, "accuracy": c["right"] / c["clips"]} for w, c in pooled.items()}
     if all("phases" in r for r in reports) and reports:
         means = {o: float(np.mean([r["phases"][o] for r in reports]))
