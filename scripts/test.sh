@@ -11,20 +11,42 @@ bash scripts/colcon_build.sh
 # shellcheck disable=SC1091
 source env.sh
 
-# Own DDS domain for this run, discovery on this machine only: parallel runs and a
+# Own DDS domains for this run, discovery on this machine only: parallel runs and a
 # developer's live nodes never cross into the tests.
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
-export ROS_DOMAIN_ID="${SPEECH_HAND_TEST_DOMAIN_ID:-$(( (RANDOM % 100) + 1 ))}"
-echo "[test] ROS_DOMAIN_ID=$ROS_DOMAIN_ID"
+BASE_DOMAIN="${SPEECH_HAND_TEST_DOMAIN_ID:-$(( (RANDOM % 50) + 1 ))}"
+echo "[test] ROS_DOMAIN_ID=$BASE_DOMAIN and $(( BASE_DOMAIN + 50 ))"
 
-rm -rf build/*/pytest.xml build/*/test_results
-# Sequential: the graph tests start several nodes and time real-time behaviour on 2 cores.
+rm -rf build/*/pytest.xml build/*/test_results log/test_groups
+# Two groups side by side, each in its own domain, packages in a group one after the other:
+# the model's CPU-bound tests beside the graph tests, which mostly wait on real time (both
+# are written to pass on a loaded 2-core machine). Output is printed per package as it ends.
 # --durations: each package's slowest tests in the log, where the suite's time goes.
-colcon test --base-paths msg_defs src tests --executor sequential \
-    --event-handlers console_direct+ --pytest-args -p no:cacheprovider -ra --durations=15 "$@"
+MODEL_GROUP=(traj_cnn hand_driver hand_bringup speech_hand_cli)
+run_group() {  # run_group NAME DOMAIN colcon-selection...
+    local name=$1 domain=$2
+    shift 2
+    ROS_DOMAIN_ID=$domain colcon --log-base "log/test_groups/$name" test \
+        --base-paths msg_defs src tests --executor sequential "$@" \
+        --event-handlers console_cohesion+ \
+        --pytest-args -p no:cacheprovider -ra --durations=15 "${PYTEST_EXTRA[@]}"
+}
+PYTEST_EXTRA=("$@")
+echo "[test] side by side: ${MODEL_GROUP[*]} | every other package"
+run_group model "$BASE_DOMAIN" --packages-select "${MODEL_GROUP[@]}" &
+model_pid=$!
+graph_rc=0
+run_group graph "$(( BASE_DOMAIN + 50 ))" --packages-skip "${MODEL_GROUP[@]}" || graph_rc=$?
+model_rc=0
+wait "$model_pid" || model_rc=$?
 # bench/ and experiments/ are not colcon packages: their tests (the peers, the scripts'
 # refusals and tables, 2-3 min) run here; the JUnit file joins colcon's in the gate below.
 python -m pytest bench experiments -p no:cacheprovider -ra --durations=10 \
     --junitxml=build/bench_experiments/pytest.xml || true
 echo "[test] colcon test-result --verbose"
 colcon test-result --verbose --test-result-base build
+# colcon test exits 0 on failing tests but not when a package's tests could not run
+if (( graph_rc || model_rc )); then
+    echo "[test] colcon test itself failed (graph group $graph_rc, model group $model_rc)" >&2
+    exit 1
+fi

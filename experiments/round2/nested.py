@@ -36,13 +36,17 @@ from traj_cnn.training.embedding_training import (  # noqa: E402
     train_head,
 )
 
-# Listed simplest first: a tie (within TIE points) goes to the earlier one.
-CANDIDATES: dict[str, dict] = {
+# Every recipe a nested run may compare; --candidates picks them, the shipped one first.
+RECIPES: dict[str, dict] = {
     "central": {},
     "end": {"word_crop": "end"},
+    "end_epochs40": {"word_crop": "end", "epochs": 40},
+    "end_real_weight6": {"word_crop": "end", "real_weight": 6.0},
+    "end_ce3": {"word_crop": "end", "ce_weight": 3.0},
+    "end_dropout4": {"word_crop": "end", "dropout": 0.4},
 }
-# Dropped for time (README.md): "end_epochs40" {"epochs": 40}, "end_real_weight6"
-# {"real_weight": 6.0}, "end_ce3" {"ce_weight": 3.0}, each with the end crop.
+# Round 2b's run. Listed simplest first: a tie (within TIE points) goes to the earlier one.
+CANDIDATES: dict[str, dict] = {n: RECIPES[n] for n in ("central", "end")}
 FALLBACK = "central"  # the shipped recipe, when no candidate passes
 FA_SC_BAR, FA_TTS_BAR, TIE = 0.010, 0.015, 0.005
 TTS_RISE = 0.005  # the corrected rule: inner TTS rate at most the shipped recipe's + this
@@ -99,6 +103,11 @@ def choose(pooled: dict[str, dict], corrected: bool = True) -> str:
     return next(n for n in passing if rates[n][0] >= best - TIE)
 
 
+def any_crop(sets: dict[str, ClipSet]) -> ClipSet:
+    """One crop's set: the clips, their words and maps are the same in every crop's."""
+    return next(iter(sets.values()))
+
+
 def subset(sets: dict[str, ClipSet], index: np.ndarray) -> dict[str, ClipSet]:
     """The same clips of every crop's set."""
     return {crop: clip_set.subset(index) for crop, clip_set in sets.items()}
@@ -123,8 +132,8 @@ def run_outer(fold: int, real: dict, synth: dict, heldout: dict, vocabulary,
         tts_val = subset(synth, np.flatnonzero(tts_groups == j))
         for name, overrides in CANDIDATES.items():
             predict = train(train_sets, vocabulary, overrides, 100 * fold + j)
-            counts = inner_counts(predict(val), val["central"], predict(tts_val),
-                                  tts_val["central"], vocabulary)
+            counts = inner_counts(predict(val), any_crop(val), predict(tts_val),
+                                  any_crop(tts_val), vocabulary)
             for key, value in counts.items():
                 pooled[name][key] = pooled[name].get(key, 0) + value
             print(f"outer {fold} inner {j} {name}: {counts}", file=sys.stderr, flush=True)
@@ -135,13 +144,13 @@ def run_outer(fold: int, real: dict, synth: dict, heldout: dict, vocabulary,
     for name, overrides in CANDIDATES.items():
         predict = train(outer_train, vocabulary, overrides, fold)
         outputs = predict(test)
-        outer[name] = {"real": score(outputs, test["central"], vocabulary),
-                       "heldout_tts": score(predict(heldout), heldout["central"], vocabulary),
+        outer[name] = {"real": score(outputs, any_crop(test), vocabulary),
+                       "heldout_tts": score(predict(heldout), any_crop(heldout), vocabulary),
                        "decided": decisions(outputs, vocabulary)[0]}
         print(f"outer {fold} {name}: moving {outer[name]['real']['moving_command_accuracy']:.3f}",
               file=sys.stderr, flush=True)
     return {"fold": fold, "inner_pooled": pooled, "chosen": chosen, "outer": outer,
-            "truth": test["central"].words, "seconds": time.monotonic() - started}
+            "truth": any_crop(test).words, "seconds": time.monotonic() - started}
 
 
 def combine() -> int:
@@ -164,13 +173,13 @@ def combine() -> int:
         out["rows"][name] = {
             "real": {"summary": levers.summary([e["real"] for e in entries])},
             "heldout_tts": {"summary": levers.summary([e["heldout_tts"] for e in entries])}}
-    (RESULTS / "nested.json").write_text(json.dumps(out, indent=2) + "\n")
+    (OUT.parent / f"{OUT.name}.json").write_text(json.dumps(out, indent=2) + "\n")
     what = {"nested": "nested, corrected rule, per fold: " + ", ".join(corrected),
             "nested_written_rule": "nested, rule as written, per fold: " + ", ".join(written)}
     table = {"levers": {n: {"what": what.get(n) or json.dumps(CANDIDATES[n]),
                             "folds_run": len(runs), **v} for n, v in out["rows"].items()}}
-    levers.write_table(table, RESULTS / "nested.md")
-    print((RESULTS / "nested.md").read_text())
+    levers.write_table(table, OUT.parent / f"{OUT.name}.md")
+    print((OUT.parent / f"{OUT.name}.md").read_text())
     return 0
 
 
@@ -180,17 +189,27 @@ def main() -> int:
     parser.add_argument("--outer", default="0,1,2,3,4")
     parser.add_argument("--combine", action="store_true")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--candidates", default="central,end",
+                        help="recipes to compare, the shipped one first (it is the fallback)")
+    parser.add_argument("--out", type=pathlib.Path, default=OUT,
+                        help="folder of the per-fold files (combine writes beside it)")
     args = parser.parse_args()
+    global CANDIDATES, FALLBACK, OUT
+    names = [n.strip() for n in args.candidates.split(",") if n.strip()]
+    if not names or any(n not in RECIPES for n in names):
+        parser.error(f"--candidates from {', '.join(RECIPES)}")
+    CANDIDATES, FALLBACK, OUT = {n: RECIPES[n] for n in names}, names[0], args.out
     if args.combine:
         return combine()
     torch.set_num_threads(args.threads)
     real, synth, heldout = {}, {}, {}
-    for crop in ("central", "end"):
+    crops = {r.get("word_crop", "central") for r in CANDIDATES.values()}
+    for crop in sorted(crops):
         real[crop], synth[crop], heldout[crop], _cache, _network = levers.load_features(
             True, crop)
     vocabulary = load_vocabulary()
-    folds = speaker_folds(real["central"].clips, 5, 0)
-    tts_groups = speaker_folds(synth["central"].clips, 4, 1)
+    folds = speaker_folds(any_crop(real).clips, 5, 0)
+    tts_groups = speaker_folds(any_crop(synth).clips, 4, 1)
     OUT.mkdir(parents=True, exist_ok=True)
     for fold in (int(f) for f in args.outer.split(",")):
         result = run_outer(fold, real, synth, heldout, vocabulary, folds, tts_groups)
