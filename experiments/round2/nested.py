@@ -185,6 +185,7 @@ def combine() -> int:
 
 def main() -> int:
     """Run the named outer folds (one JSON each) or combine them."""
+    global CANDIDATES, FALLBACK, OUT
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--outer", default="0,1,2,3,4")
     parser.add_argument("--combine", action="store_true")
@@ -194,7 +195,6 @@ def main() -> int:
     parser.add_argument("--out", type=pathlib.Path, default=OUT,
                         help="folder of the per-fold files (combine writes beside it)")
     args = parser.parse_args()
-    global CANDIDATES, FALLBACK, OUT
     names = [n.strip() for n in args.candidates.split(",") if n.strip()]
     if not names or any(n not in RECIPES for n in names):
         parser.error(f"--candidates from {', '.join(RECIPES)}")
