@@ -36,14 +36,22 @@ from traj_cnn.training.embedding_training import (  # noqa: E402
     train_head,
 )
 
-# Every recipe a nested run may compare; --candidates picks them, the shipped one first.
+
+def overrides_of(lever: levers.Lever) -> dict:
+    """The training options in which a posterior_both lever differs from round two's."""
+    base = levers.LEVERS["posterior_both"]
+    return {field: getattr(lever, field)
+            for field in ("word_crop", "epochs", "real_weight", "ce_weight", "dropout")
+            if getattr(lever, field) != getattr(base, field)}
+
+
+# Every recipe a nested run may compare (the levers on both networks, defined once in
+# levers.py); --candidates picks them, the shipped one first.
 RECIPES: dict[str, dict] = {
-    "central": {},
-    "end": {"word_crop": "end"},
-    "end_epochs40": {"word_crop": "end", "epochs": 40},
-    "end_real_weight6": {"word_crop": "end", "real_weight": 6.0},
-    "end_ce3": {"word_crop": "end", "ce_weight": 3.0},
-    "end_dropout4": {"word_crop": "end", "dropout": 0.4},
+    "central": overrides_of(levers.LEVERS["posterior_both"]),
+    "end": overrides_of(levers.LEVERS["posterior_both_end"]),
+    **{name: overrides_of(lever) for name, lever in levers.LEVERS.items()
+       if name.startswith("end_") and lever.members == 1},
 }
 # Round 2b's run. Listed simplest first: a tie (within TIE points) goes to the earlier one.
 CANDIDATES: dict[str, dict] = {n: RECIPES[n] for n in ("central", "end")}
