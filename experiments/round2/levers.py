@@ -36,6 +36,7 @@ from traj_cnn.datasets.word_lists import resembles_command  # noqa: E402
 from traj_cnn.runtime.embedding_feature import place_clip  # noqa: E402
 from traj_cnn.runtime.speech_embedding import load_wheel_front_end  # noqa: E402
 from traj_cnn.runtime.trajectory_decision import decide  # noqa: E402
+from traj_cnn.runtime.utterance_detector import DetectorConfig  # noqa: E402
 from traj_cnn.runtime.vocabulary import load_vocabulary  # noqa: E402
 from traj_cnn.runtime.word_gate import WordNetwork  # noqa: E402
 from traj_cnn.training.embedding_training import (  # noqa: E402
@@ -114,7 +115,8 @@ def phase_sets(real: ClipSet, cache: EmbeddingCache, network: WordNetwork | None
     out = {}
     for offset in PHASES:
         digest = hashlib.sha256(f"phase|{offset}|{cache._digest}".encode() + (
-            b"" if crop == "central" else f"|{crop}".encode()))
+            b"" if crop == "central" else f"|{crop}".encode())
+            + (b"" if cache.detector == DetectorConfig() else repr(cache.detector).encode()))
         for clip in real.clips:
             digest.update(f"\n{clip_fingerprint(clip)}".encode())
         path = default_cache_dir() / f"phase-{digest.hexdigest()[:24]}.npz"
@@ -134,16 +136,18 @@ def phase_sets(real: ClipSet, cache: EmbeddingCache, network: WordNetwork | None
     return out
 
 
-def load_features(with_words: bool, crop: str = "central"
+def load_features(with_words: bool, crop: str = "central", hangover_ms: float | None = None
                   ) -> tuple[ClipSet, ClipSet, ClipSet, EmbeddingCache, WordNetwork | None]:
-    """Real (capped, 1 + REAL_VARIANTS placements), TTS and held-out TTS features."""
+    """Real (capped, 1 + REAL_VARIANTS placements), TTS and held-out TTS features, placed
+    by the default detector or by one with another end-of-speech hangover."""
     real_clips = cap_per_speaker_word(
         [c for d in REAL_DIRS for c in SpeechCommandsFolder(d).split("all")], SINGLE_VOICE_CAP)
     synth_clips = [c for d in SYNTH_DIRS for c in SpeechCommandsFolder(d).split("all")]
     heldout_clips = SpeechCommandsFolder(HELDOUT_DIR).split("all")
     bank = SpeechCommandsFolder(REAL_DIRS[0]).background_noise()
     front_end = load_wheel_front_end()
-    cache = EmbeddingCache(front_end, default_cache_dir(), bank, 0, True)
+    detector = None if hangover_ms is None else DetectorConfig(hangover_ms=hangover_ms)
+    cache = EmbeddingCache(front_end, default_cache_dir(), bank, 0, True, detector=detector)
     network = WordNetwork() if with_words else None
     real = load_set(cache, real_clips, REAL_VARIANTS, False, "real", network, crop)
     synth = load_set(cache, synth_clips, 0, True, "synthetic", network, crop)
@@ -272,6 +276,9 @@ def main() -> int:
     parser.add_argument("--only-folds", type=int, default=None)
     parser.add_argument("--out", type=pathlib.Path, default=RESULTS / "levers.json")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--hangover-ms", type=float, default=None,
+                        help="place every span with this end-of-speech hangover (default: "
+                             "the detector's 250 ms)")
     parser.add_argument("--phases", action="store_true",
                         help="also score the real clips with the grid at 0/20/40/60 ms")
     args = parser.parse_args()
@@ -285,7 +292,7 @@ def main() -> int:
     if len(crops) > 1:
         parser.error("run levers of different word crops one at a time")
     crop = crops.pop() if crops else "central"
-    real, synth, heldout, cache, network = load_features(with_words, crop)
+    real, synth, heldout, cache, network = load_features(with_words, crop, args.hangover_ms)
     phases = phase_sets(real, cache, network, crop) if args.phases else {}
     vocabulary = load_vocabulary()
     folds = speaker_folds(real.clips, args.folds, 0)
@@ -296,6 +303,7 @@ def main() -> int:
         "tts_training_clips": len(synth.clips),
         "heldout_tts_clips": len(heldout.clips),
         "folds": args.folds, "machine": platform.processor() or platform.machine(),
+        "hangover_ms": cache.detector.hangover_ms,
     }
     for name in names:
         lever = LEVERS[name]

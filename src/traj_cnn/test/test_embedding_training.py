@@ -150,6 +150,29 @@ def test_embedding_cache_serves_augmented_maps_only_to_the_same_noise_bank(tones
     assert len(list(tmp_path.glob("emb-*.npy"))) == 3
 
 
+def test_embedding_cache_keeps_another_detectors_placements_apart(tones, tmp_path):
+    """The detector decides where each span ends (a hangover after the word), so maps
+    placed by another detector are not this one's; the default keeps its old files."""
+    from traj_cnn.datasets.speech_commands import SpeechCommandsFolder
+    from traj_cnn.runtime.speech_embedding import load_wheel_front_end
+    from traj_cnn.runtime.utterance_detector import DetectorConfig
+    from traj_cnn.training.embedding_training import EmbeddingCache
+
+    clips = [c for c in SpeechCommandsFolder(tones).split("all") if c.word == "zero"][:3]
+    front_end = load_wheel_front_end()
+    default = EmbeddingCache(front_end, tmp_path, [], progress=False, log=lambda _: None)
+    named = EmbeddingCache(front_end, tmp_path, [], progress=False, log=lambda _: None,
+                           detector=DetectorConfig())
+    short = EmbeddingCache(front_end, tmp_path, [], progress=False, log=lambda _: None,
+                           detector=DetectorConfig(hangover_ms=80.0))
+    assert default._key(clips, 0) == named._key(clips, 0)
+    assert short._key(clips, 0) != default._key(clips, 0)
+    placed = default.maps(clips, 0, "t")
+    shorter = short.maps(clips, 0, "t")
+    assert len(list(tmp_path.glob("emb-*.npy"))) == 2
+    assert not np.array_equal(placed, shorter)
+
+
 @pytest.mark.parametrize(("word_network", "word_crop"),
                          [(False, "central"), (True, "central"), (True, "end")])
 def test_a_posterior_head_learns_the_tones_and_round_trips(tones, tmp_path, word_network,

@@ -157,14 +157,16 @@ class EmbeddingCache:
 
     def __init__(self, front_end: SpeechEmbedding, cache_dir: pathlib.Path | None,
                  noise_bank: Sequence[np.ndarray], seed: int = 0, progress: bool = True,
-                 log: Callable[[str], None] | None = None) -> None:
+                 log: Callable[[str], None] | None = None,
+                 detector: DetectorConfig | None = None) -> None:
         self.front_end = front_end.eval()
         self.cache_dir = cache_dir
         self.bank = list(noise_bank)
         self.seed = seed
         self.progress = progress
         self.log = log or _log
-        self.detector = DetectorConfig()
+        # the detector places every span, so another one's maps are other maps
+        self.detector = detector or DetectorConfig()
         self._digest = _front_end_digest(front_end)
         # augmented placements mix in background noise from the bank, so their maps
         # depend on it: another bank must not be served this one's cached maps
@@ -177,7 +179,9 @@ class EmbeddingCache:
         digest = hashlib.sha256(json.dumps(
             [PLACEMENT_VERSION, CACHE_FRAMES, variant, self.seed, self._digest,
              dataclasses.asdict(DEFAULT_AUGMENT) if variant else None]
-            + ([self._bank_digest] if variant else [])).encode())
+            + ([self._bank_digest] if variant else [])
+            + ([] if self.detector == DetectorConfig() else [dataclasses.asdict(self.detector)])
+        ).encode())
         for clip in clips:
             digest.update(f"\n{clip_fingerprint(clip)}".encode())
         return digest.hexdigest()[:24]
