@@ -23,8 +23,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import levers  # noqa: E402
 import nested  # noqa: E402
 import torch  # noqa: E402
-from levers import MOVING, RESULTS, ClipSet, decisions, score  # noqa: E402
-from traj_cnn.datasets.synth import SPEECH_COMMANDS_OTHER_WORDS  # noqa: E402
+from levers import RESULTS, ClipSet, score  # noqa: E402
 from traj_cnn.runtime.heads import RELAXED_CLASS  # noqa: E402
 from traj_cnn.runtime.vocabulary import load_vocabulary  # noqa: E402
 from traj_cnn.training.embedding_training import (  # noqa: E402
@@ -72,21 +71,6 @@ def trajectories(logits: np.ndarray, table: np.ndarray, offset: float) -> np.nda
     return np.clip(posterior @ table, 0.0, 1.0).astype(np.float32)
 
 
-def counts(outputs: np.ndarray, clip_set: ClipSet, tts_out: np.ndarray, tts_set: ClipSet,
-           vocabulary) -> dict:
-    """As nested.inner_counts: moving right/total, SC unknown fired, TTS everyday fired."""
-    truth = clip_set.words
-    decided, published = decisions(outputs, vocabulary)
-    moves = np.any(published > 0.5, axis=1)
-    moving = [i for i, w in enumerate(truth) if w in MOVING]
-    sc = np.array([w not in vocabulary and w in SPEECH_COMMANDS_OTHER_WORDS for w in truth])
-    tts_moves = np.any(decisions(tts_out, vocabulary)[1] > 0.5, axis=1)
-    everyday = nested.everyday_mask(tts_set.words, vocabulary)
-    return {"moving_right": int(sum(decided[i] == truth[i] for i in moving)),
-            "moving": len(moving), "sc_fired": int(moves[sc].sum()), "sc": int(sc.sum()),
-            "tts_fired": int(tts_moves[everyday].sum()), "tts": int(everyday.sum())}
-
-
 def choose(pooled: dict[str, dict]) -> str:
     """The written rule: FA within 0.3 points of b = 0's, then the best accuracy; a tie
     within 0.5 points goes to the smaller offset."""
@@ -113,7 +97,7 @@ def run_outer(fold: int, real: ClipSet, synth: ClipSet, heldout: ClipSet, vocabu
         logits, table = train_logits(train_set, vocabulary, 100 * fold + j)
         val_logits, tts_logits = logits(val), logits(tts_val)
         for b in OFFSETS:
-            c = counts(trajectories(val_logits, table, b), val,
+            c = nested.inner_counts(trajectories(val_logits, table, b), val,
                        trajectories(tts_logits, table, b), tts_val, vocabulary)
             for key, value in c.items():
                 pooled[str(b)][key] = pooled[str(b)].get(key, 0) + value
