@@ -98,7 +98,7 @@ def run_outer(fold: int, real: ClipSet, synth: ClipSet, heldout: ClipSet, vocabu
         val_logits, tts_logits = logits(val), logits(tts_val)
         for b in OFFSETS:
             c = nested.inner_counts(trajectories(val_logits, table, b), val,
-                       trajectories(tts_logits, table, b), tts_val, vocabulary)
+                                    trajectories(tts_logits, table, b), tts_val, vocabulary)
             for key, value in c.items():
                 pooled[str(b)][key] = pooled[str(b)].get(key, 0) + value
         print(f"outer {fold} inner {j}: " + ", ".join(
