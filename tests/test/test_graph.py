@@ -322,6 +322,24 @@ def _process_alive(pid: int) -> bool:
     return state != "Z"
 
 
+def _process_report(pid: int) -> str:
+    """What a process still alive is doing: its state, signal masks and each thread's
+    kernel wait channel (a node that outlived its launcher once, under load 4+)."""
+    try:
+        status = [line.strip() for line in open(f"/proc/{pid}/status")
+                  if line.startswith(("Name", "State", "PPid", "SigPnd", "ShdPnd", "SigBlk",
+                                      "SigIgn", "SigCgt"))]
+        tasks = []
+        for task in sorted(os.listdir(f"/proc/{pid}/task")):
+            base = f"/proc/{pid}/task/{task}"
+            state = open(f"{base}/stat").read().rsplit(")", 1)[1].split()[0]
+            tasks.append(f"{task} {open(f'{base}/comm').read().strip()} {state} "
+                         f"{open(f'{base}/wchan').read()}")
+    except OSError as error:
+        return f"pid {pid}: {error}"
+    return f"pid {pid}: " + "; ".join(status) + "\n  threads: " + ", ".join(tasks)
+
+
 @pytest.mark.parametrize("sig_name", ["SIGTERM", "SIGKILL"])
 def test_a_terminated_launcher_leaves_no_node_running(spoken_file, tmp_path, sig_name):
     """Issue 41, item 1: SIGTERM to `speech-hand launch` left all four nodes running,
@@ -348,7 +366,8 @@ def test_a_terminated_launcher_leaves_no_node_running(spoken_file, tmp_path, sig
         deadline = time.monotonic() + 30
         while any(_process_alive(p) for p in pids) and time.monotonic() < deadline:
             time.sleep(0.1)
-        assert not [p for p in pids if _process_alive(p)], log.read_text()
+        alive = [p for p in pids if _process_alive(p)]
+        assert not alive, log.read_text() + "\n".join(_process_report(p) for p in alive)
         if sig_name == "SIGTERM":
             assert status == 128 + signal.SIGTERM, log.read_text()
             assert not os.path.exists(params), log.read_text()

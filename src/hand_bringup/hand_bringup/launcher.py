@@ -77,7 +77,7 @@ def _die_with_parent(parent_pid: int) -> Callable[[], None]:
     """A ``preexec_fn``: the child gets SIGTERM when the launcher dies, even by SIGKILL."""
     try:
         libc = ctypes.CDLL(None, use_errno=True)
-    except OSError:  # not Linux: no death signal, the nodes' own parent checks remain
+    except OSError:  # not Linux: no death signal, so a SIGKILLed launcher orphans its nodes
         return lambda: None
 
     def arm() -> None:
