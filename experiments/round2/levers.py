@@ -282,6 +282,8 @@ def main() -> int:
     parser.add_argument("--phases", action="store_true",
                         help="also score the real clips with the grid at 0/20/40/60 ms")
     args = parser.parse_args()
+    if args.hangover_ms is not None and not 10.0 <= args.hangover_ms <= 5000.0:
+        parser.error("--hangover-ms must be in [10, 5000] ms, as the node's vad_hangover_ms")
     names = [n.strip() for n in args.levers.split(",") if n.strip()]
     unknown = [n for n in names if n not in LEVERS]
     if unknown:
