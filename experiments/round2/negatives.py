@@ -1,0 +1,256 @@
+"""Round 2e (README.md here): more and harder negatives, with the relaxed offset, nested.
+
+Two TTS corpora of training-split words by the training voices join the TTS training data;
+the shipped recipe is trained once per (outer, inner) fold and scored at every offset of
+round 2d. The shipped model's inner counts and outer rows are round 2d's fold files.
+
+    .venv/bin/python experiments/round2/negatives.py --make-corpora
+    .venv/bin/python experiments/round2/negatives.py --outer 0,1,2   # one per core
+    .venv/bin/python experiments/round2/negatives.py --outer 3,4
+    .venv/bin/python experiments/round2/negatives.py --combine
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import re
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+
+import numpy as np
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+
+import levers  # noqa: E402
+import nested  # noqa: E402
+import relaxed_offset  # noqa: E402
+import torch  # noqa: E402
+from levers import REPO, RESULTS, ClipSet, score  # noqa: E402
+from relaxed_offset import OFFSETS, train_logits, trajectories  # noqa: E402
+from traj_cnn.datasets import word_lists  # noqa: E402
+from traj_cnn.datasets.speech_commands import SpeechCommandsFolder  # noqa: E402
+from traj_cnn.datasets.synth import UNKNOWN_WORDS, VOCABULARY_WORDS  # noqa: E402
+from traj_cnn.runtime.vocabulary import load_vocabulary  # noqa: E402
+from traj_cnn.training.embedding_training import load_set, speaker_folds  # noqa: E402
+
+BROAD_DIR, NEAR_DIR = REPO.parent / "synth_neg_broad", REPO.parent / "synth_neg_near"
+BROAD_WORDS, BROAD_MORE = 4000, 8000  # synth_broad's draw, and the next words of its order
+NEAR_CLIPS = 3
+SHIPPED = "shipped"  # the candidate name of round 2d's b = 0 model
+FA_RISE, TIE = 0.003, 0.005
+OUT = RESULTS / "negatives"
+REFERENCE = RESULTS / "relaxed_offset"  # round 2d's fold files: the shipped model's counts
+
+
+def phonemes(words: Sequence[str]) -> list[tuple[str, ...]]:
+    """espeak-ng's en-us phonemes of each word, stress marks dropped."""
+    out = subprocess.run(["espeak-ng", "-q", "-x", "--sep=_", "-v", "en-us"],
+                         input="\n".join(words), capture_output=True, text=True, check=True)
+    lines = [line.strip() for line in out.stdout.splitlines() if line.strip()]
+    if len(lines) != len(words):
+        raise RuntimeError(f"espeak-ng gave {len(lines)} lines for {len(words)} words")
+    return [tuple(p for p in (t.replace("'", "").replace(",", "") for t in line.split("_"))
+                  if p) for line in lines]
+
+
+def edit_distance(a: Sequence, b: Sequence) -> int:
+    """Levenshtein distance over any sequence (letters or phonemes)."""
+    previous = list(range(len(b) + 1))
+    for i, item_a in enumerate(a, 1):
+        current = [i]
+        for j, item_b in enumerate(b, 1):
+            current.append(min(previous[j] + 1, current[j - 1] + 1,
+                               previous[j - 1] + (item_a != item_b)))
+        previous = current
+    return previous[-1]
+
+
+def broad_more_words(training: Sequence[str]) -> list[str]:
+    """The next BROAD_MORE words of synth_broad's own draw order (sample seed 0)."""
+    more = set(word_lists.sample_words(training, BROAD_WORDS + BROAD_MORE, 0))
+    return sorted(more - broad_words(training))
+
+
+def broad_words(training: Sequence[str]) -> set[str]:
+    """synth_broad's words (make_training_corpora.sh: broad:training:4000, seed 0)."""
+    return set(word_lists.sample_words(training, BROAD_WORDS, 0))
+
+
+def near_words(training: Sequence[str], broad: set[str],
+               commands: Sequence[str] = VOCABULARY_WORDS) -> list[str]:
+    """Training-split words one phoneme edit from a command or flagged by
+    resembles_command; not a command + s/es/ed, not in ``broad`` or UNKNOWN_WORDS."""
+    inflected = re.compile(rf"^({'|'.join(commands)})(s|es|ed)$")
+    taken = broad | set(UNKNOWN_WORDS)
+    pool = [w for w in training if w not in taken and not inflected.match(w)]
+    command_sounds = phonemes(list(commands))
+    near = [w for w, sound in zip(pool, phonemes(pool), strict=True)
+            if any(edit_distance(sound, c) <= 1 for c in command_sounds)]
+    return sorted(set(near) | {w for w in pool if word_lists.resembles_command(w)})
+
+
+def training_voices() -> str:
+    """The training voices, read from the one place they are defined."""
+    script = (REPO / "scripts" / "make_training_corpora.sh").read_text()
+    match = re.search(r"^TRAIN_VOICES='([^']+)'", script, re.MULTILINE)
+    if match is None:
+        raise RuntimeError("no TRAIN_VOICES line in scripts/make_training_corpora.sh")
+    return match.group(1)
+
+
+def make_corpora() -> int:
+    """Write both word lists and synthesise the two corpora beside the repo."""
+    training, _heldout = word_lists.split_dictionary()
+    noise = REPO.parent / "shared" / "data" / "speech_commands_real" / "_background_noise_"
+    for out, words, clips, seed in ((BROAD_DIR, broad_more_words(training), 1, 4),
+                                    (NEAR_DIR, near_words(training, broad_words(training)),
+                                     NEAR_CLIPS, 5)):
+        word_file = RESULTS / f"negatives_{out.name}.txt"
+        word_file.write_text("\n".join(words) + "\n")
+        print(f"{out.name}: {len(words)} words x {clips} clips", file=sys.stderr, flush=True)
+        subprocess.run(["speech-hand", "synth", "--out", str(out), "--seed", str(seed),
+                        "--words", "none", "--unknown-words", f"@{word_file}",
+                        "--unknown-clips-per-word", str(clips), "--silence-clips", "0",
+                        "--noise-dir", str(noise), "--jobs", "2",
+                        "--voices", training_voices(), "--quiet"], check=True)
+    return 0
+
+
+def extra_groups(synth: ClipSet, extra: ClipSet, groups: np.ndarray) -> np.ndarray:
+    """Each extra clip's inner TTS group: its voice's group in the original corpora, or
+    -1 for a voice they lack (never validated on, so always trained on)."""
+    of_voice = {c.speaker: int(g) for c, g in zip(synth.clips, groups, strict=True)}
+    return np.array([of_voice.get(c.speaker, -1) for c in extra.clips], np.int64)
+
+
+def choose(pooled: dict[str, dict]) -> str:
+    """The written rule: each FA within 0.3 points of the shipped model's, then the best
+    accuracy; a tie within 0.5 points goes to the shipped model, then the smaller b."""
+    rates = {n: (c["moving_right"] / c["moving"], c["sc_fired"] / max(1, c["sc"]),
+                 c["tts_fired"] / max(1, c["tts"])) for n, c in pooled.items()}
+    base = rates[SHIPPED]
+    order = [SHIPPED, *(str(b) for b in OFFSETS)]
+    passing = [n for n in order if rates[n][1] <= base[1] + FA_RISE
+               and rates[n][2] <= base[2] + FA_RISE]
+    best = max(rates[n][0] for n in passing)
+    return next(n for n in passing if rates[n][0] >= best - TIE)
+
+
+def reference(fold: int) -> dict:
+    """Round 2d's fold file of the shipped model (its b = 0 counts and rows)."""
+    path = REFERENCE / f"fold{fold}.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} (round 2d's run) is the reference; it is missing")
+    return json.loads(path.read_text())
+
+
+def run_outer(fold: int, real: ClipSet, synth: ClipSet, extra: ClipSet, heldout: ClipSet,
+              vocabulary, folds: np.ndarray, groups: np.ndarray, extra_group: np.ndarray
+              ) -> dict:
+    """One outer fold: the negatives model's inner CV at every offset, the choice against
+    the shipped model's counts, every offset's outer row."""
+    started = time.monotonic()
+    pooled = {str(b): {} for b in OFFSETS}
+    inner_ids = [f for f in range(int(folds.max()) + 1) if f != fold]
+    for j, inner in enumerate(inner_ids):
+        train_set = ClipSet.join([
+            real.subset(np.flatnonzero((folds != fold) & (folds != inner))),
+            synth.subset(np.flatnonzero(groups != j)),
+            extra.subset(np.flatnonzero(extra_group != j))])
+        val = real.subset(np.flatnonzero(folds == inner))
+        tts_val = synth.subset(np.flatnonzero(groups == j))
+        logits, table = train_logits(train_set, vocabulary, 100 * fold + j)
+        val_logits, tts_logits = logits(val), logits(tts_val)
+        for b in OFFSETS:
+            counts = nested.inner_counts(trajectories(val_logits, table, b), val,
+                                         trajectories(tts_logits, table, b), tts_val,
+                                         vocabulary)
+            for key, value in counts.items():
+                pooled[str(b)][key] = pooled[str(b)].get(key, 0) + value
+        print(f"outer {fold} inner {j}: " + ", ".join(
+            f"b={b} {pooled[str(b)]['moving_right']}/{pooled[str(b)]['moving']}"
+            for b in OFFSETS), file=sys.stderr, flush=True)
+    pooled[SHIPPED] = reference(fold)["inner_pooled"]["0.0"]
+    chosen = choose(pooled)
+    logits, table = train_logits(ClipSet.join([real.subset(np.flatnonzero(folds != fold)),
+                                               synth, extra]), vocabulary, fold)
+    test = real.subset(np.flatnonzero(folds == fold))
+    test_logits, heldout_logits = logits(test), logits(heldout)
+    outer = {str(b): {"real": score(trajectories(test_logits, table, b), test, vocabulary),
+                      "heldout_tts": score(trajectories(heldout_logits, table, b), heldout,
+                                           vocabulary)} for b in OFFSETS}
+    print(f"outer {fold}: chose {chosen}; " + ", ".join(
+        f"b={b} {outer[str(b)]['real']['moving_command_accuracy']:.3f}" for b in OFFSETS),
+        file=sys.stderr, flush=True)
+    return {"fold": fold, "inner_pooled": pooled, "chosen": chosen, "outer": outer,
+            "seconds": time.monotonic() - started}
+
+
+def combine() -> int:
+    """The nested row, the shipped row and every offset's outer row, from the fold files."""
+    runs = [json.loads(p.read_text()) for p in sorted(OUT.glob("fold*.json"))]
+    if not runs:
+        print(f"no fold files in {OUT}", file=sys.stderr)
+        return 1
+    shipped = [reference(r["fold"])["outer"]["0.0"] for r in runs]
+    rows = {SHIPPED: shipped, **{f"b={b}": [r["outer"][str(b)] for r in runs]
+                                  for b in OFFSETS}}
+    rows["nested"] = [s if r["chosen"] == SHIPPED else r["outer"][r["chosen"]]
+                      for r, s in zip(runs, shipped, strict=True)]
+    pooled_all = {n: {k: sum(r["inner_pooled"][n][k] for r in runs)
+                      for k in runs[0]["inner_pooled"][n]} for n in runs[0]["inner_pooled"]}
+    out = {"folds": [r["fold"] for r in runs], "chosen": [r["chosen"] for r in runs],
+           "shipped_by_the_rule": choose(pooled_all), "inner_pooled_all_folds": pooled_all,
+           "offsets": list(OFFSETS), "rows": {}}
+    for name, entries in rows.items():
+        out["rows"][name] = {
+            "real": {"summary": levers.summary([e["real"] for e in entries])},
+            "heldout_tts": {"summary": levers.summary([e["heldout_tts"] for e in entries])}}
+    (OUT.parent / f"{OUT.name}.json").write_text(json.dumps(out, indent=2) + "\n")
+    what = {SHIPPED: f"{relaxed_offset.RECIPE}, b = 0 (round 2d's fold files)",
+            "nested": "nested, per fold: " + ", ".join(out["chosen"])}
+    table = {"levers": {n: {"what": what.get(n, f"{relaxed_offset.RECIPE} + negatives, "
+                                                f"relaxed logit - {n[2:]}"),
+                            "folds_run": len(runs), **v} for n, v in out["rows"].items()}}
+    levers.write_table(table, OUT.parent / f"{OUT.name}.md")
+    print((OUT.parent / f"{OUT.name}.md").read_text())
+    return 0
+
+
+def main() -> int:
+    """Make the corpora, run the named outer folds (one JSON each), or combine them."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--make-corpora", action="store_true")
+    parser.add_argument("--outer", default="0,1,2,3,4")
+    parser.add_argument("--combine", action="store_true")
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    if args.make_corpora:
+        return make_corpora()
+    if args.combine:
+        return combine()
+    missing = [str(d) for d in (BROAD_DIR, NEAR_DIR) if not d.is_dir()]
+    if missing:
+        parser.error(f"no corpus at {', '.join(missing)}: run --make-corpora first")
+    torch.set_num_threads(args.threads)
+    real, synth, heldout, cache, network = levers.load_features(True, "end")
+    extra_clips = [c for d in (BROAD_DIR, NEAR_DIR) for c in SpeechCommandsFolder(d).split("all")]
+    extra = load_set(cache, extra_clips, 0, True, "negatives", network, "end")
+    vocabulary = load_vocabulary()
+    folds = speaker_folds(real.clips, 5, 0)
+    groups = speaker_folds(synth.clips, 4, 1)
+    extra_group = extra_groups(synth, extra, groups)
+    OUT.mkdir(parents=True, exist_ok=True)
+    for fold in (int(f) for f in args.outer.split(",")):
+        result = run_outer(fold, real, synth, extra, heldout, vocabulary, folds, groups,
+                           extra_group)
+        (OUT / f"fold{fold}.json").write_text(json.dumps(result, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
