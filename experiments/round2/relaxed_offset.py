@@ -145,11 +145,15 @@ def combine() -> int:
 
 def main() -> int:
     """Run the named outer folds (one JSON each) or combine them."""
+    global OUT
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--outer", default="0,1,2,3,4")
     parser.add_argument("--combine", action="store_true")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--out", type=pathlib.Path, default=OUT,
+                        help="folder of the per-fold files (combine writes beside it)")
     args = parser.parse_args()
+    OUT = args.out
     if args.combine:
         return combine()
     torch.set_num_threads(args.threads)
