@@ -21,7 +21,16 @@ speech-hand synth --out "$OUT/synth_commands" --seed 0 --clips-per-word 150 \
 speech-hand synth --out "$OUT/synth_broad" --seed 2 --words none \
     --unknown-words broad:training:4000 --unknown-clips-per-word 1 --silence-clips 0 \
     --noise-dir "$NOISE" --jobs "$JOBS" --voices "$TRAIN_VOICES" --quiet
-# 3. Held out (never trained on): held-out voices saying the commands and 600 words of
+# 3. Round 2e's negatives (model card): 8,000 more everyday training-split words (the next
+#    of synth_broad's draw order), and 222 that sound or are spelled near a command, 3 each.
+#    The lists are written by experiments/round2/negatives.py --make-corpora.
+speech-hand synth --out "$OUT/synth_neg_broad" --seed 4 --words none \
+    --unknown-words "@$ROOT/scripts/corpora/synth_neg_broad.txt" --unknown-clips-per-word 1 \
+    --silence-clips 0 --noise-dir "$NOISE" --jobs "$JOBS" --voices "$TRAIN_VOICES" --quiet
+speech-hand synth --out "$OUT/synth_neg_near" --seed 5 --words none \
+    --unknown-words "@$ROOT/scripts/corpora/synth_neg_near.txt" --unknown-clips-per-word 3 \
+    --silence-clips 0 --noise-dir "$NOISE" --jobs "$JOBS" --voices "$TRAIN_VOICES" --quiet
+# 4. Held out (never trained on): held-out voices saying the commands and 600 words of
 #    the dictionary's held-out split.
 speech-hand synth --out "$OUT/synth_heldout_words" --seed 3 --clips-per-word 30 \
     --unknown-words broad:heldout:600 --unknown-clips-per-word 2 --silence-clips 0 \

@@ -4,7 +4,8 @@ Two TTS corpora of training-split words by the training voices join the TTS trai
 the shipped recipe is trained once per (outer, inner) fold and scored at every offset of
 round 2d. The shipped model's inner counts and outer rows are round 2d's fold files.
 
-    .venv/bin/python experiments/round2/negatives.py --make-corpora
+    .venv/bin/python experiments/round2/negatives.py --write-lists  # scripts/corpora/
+    bash scripts/make_training_corpora.sh                           # the corpora
     .venv/bin/python experiments/round2/negatives.py --outer 0,1,2   # one per core
     .venv/bin/python experiments/round2/negatives.py --outer 3,4
     .venv/bin/python experiments/round2/negatives.py --combine
@@ -39,10 +40,10 @@ from traj_cnn.training.embedding_training import load_set, speaker_folds  # noqa
 
 BROAD_DIR, NEAR_DIR = REPO.parent / "synth_neg_broad", REPO.parent / "synth_neg_near"
 BROAD_WORDS, BROAD_MORE = 4000, 8000  # synth_broad's draw, and the next words of its order
-NEAR_CLIPS = 3
 SHIPPED = "shipped"  # the candidate name of round 2d's b = 0 model
 FA_RISE, TIE = 0.003, 0.005
 OUT = RESULTS / "negatives"
+WORD_LISTS = REPO / "scripts" / "corpora"  # what make_training_corpora.sh reads
 REFERENCE = RESULTS / "relaxed_offset"  # round 2d's fold files: the shipped model's counts
 
 
@@ -93,30 +94,13 @@ def near_words(training: Sequence[str], broad: set[str],
     return sorted(set(near) | {w for w in pool if word_lists.resembles_command(w)})
 
 
-def training_voices() -> str:
-    """The training voices, read from the one place they are defined."""
-    script = (REPO / "scripts" / "make_training_corpora.sh").read_text()
-    match = re.search(r"^TRAIN_VOICES='([^']+)'", script, re.MULTILINE)
-    if match is None:
-        raise RuntimeError("no TRAIN_VOICES line in scripts/make_training_corpora.sh")
-    return match.group(1)
-
-
-def make_corpora() -> int:
-    """Write both word lists and synthesise the two corpora beside the repo."""
+def write_lists() -> int:
+    """Write both word lists; scripts/make_training_corpora.sh synthesises the corpora."""
     training, _heldout = word_lists.split_dictionary()
-    noise = REPO.parent / "shared" / "data" / "speech_commands_real" / "_background_noise_"
-    for out, words, clips, seed in ((BROAD_DIR, broad_more_words(training), 1, 4),
-                                    (NEAR_DIR, near_words(training, broad_words(training)),
-                                     NEAR_CLIPS, 5)):
-        word_file = RESULTS / f"negatives_{out.name}.txt"
-        word_file.write_text("\n".join(words) + "\n")
-        print(f"{out.name}: {len(words)} words x {clips} clips", file=sys.stderr, flush=True)
-        subprocess.run(["speech-hand", "synth", "--out", str(out), "--seed", str(seed),
-                        "--words", "none", "--unknown-words", f"@{word_file}",
-                        "--unknown-clips-per-word", str(clips), "--silence-clips", "0",
-                        "--noise-dir", str(noise), "--jobs", "2",
-                        "--voices", training_voices(), "--quiet"], check=True)
+    for name, words in (("synth_neg_broad", broad_more_words(training)),
+                        ("synth_neg_near", near_words(training, broad_words(training)))):
+        (WORD_LISTS / f"{name}.txt").write_text("\n".join(words) + "\n")
+        print(f"{name}: {len(words)} words", file=sys.stderr)
     return 0
 
 
@@ -191,12 +175,17 @@ def run_outer(fold: int, real: ClipSet, synth: ClipSet, extra: ClipSet, heldout:
 
 
 def combine() -> int:
-    """The nested row, the shipped row and every offset's outer row, from the fold files."""
+    """The nested row, the shipped row and every offset's outer row, from the fold files;
+    each fold's choice is made again against REFERENCE's counts (round 2d's by default)."""
     runs = [json.loads(p.read_text()) for p in sorted(OUT.glob("fold*.json"))]
     if not runs:
         print(f"no fold files in {OUT}", file=sys.stderr)
         return 1
-    shipped = [reference(r["fold"])["outer"]["0.0"] for r in runs]
+    references = [reference(r["fold"]) for r in runs]
+    for run, ref in zip(runs, references, strict=True):
+        run["inner_pooled"][SHIPPED] = ref["inner_pooled"]["0.0"]
+        run["chosen"] = choose(run["inner_pooled"])
+    shipped = [ref["outer"]["0.0"] for ref in references]
     rows = {SHIPPED: shipped, **{f"b={b}": [r["outer"][str(b)] for r in runs]
                                   for b in OFFSETS}}
     rows["nested"] = [s if r["chosen"] == SHIPPED else r["outer"][r["chosen"]]
@@ -204,38 +193,46 @@ def combine() -> int:
     pooled_all = {n: {k: sum(r["inner_pooled"][n][k] for r in runs)
                       for k in runs[0]["inner_pooled"][n]} for n in runs[0]["inner_pooled"]}
     out = {"folds": [r["fold"] for r in runs], "chosen": [r["chosen"] for r in runs],
+           "reference": str(REFERENCE.relative_to(RESULTS)),
            "shipped_by_the_rule": choose(pooled_all), "inner_pooled_all_folds": pooled_all,
            "offsets": list(OFFSETS), "rows": {}}
     for name, entries in rows.items():
         out["rows"][name] = {
             "real": {"summary": levers.summary([e["real"] for e in entries])},
             "heldout_tts": {"summary": levers.summary([e["heldout_tts"] for e in entries])}}
-    (OUT.parent / f"{OUT.name}.json").write_text(json.dumps(out, indent=2) + "\n")
-    what = {SHIPPED: f"{relaxed_offset.RECIPE}, b = 0 (round 2d's fold files)",
+    name = OUT.name if REFERENCE.name == "relaxed_offset" else f"{OUT.name}_vs_{REFERENCE.name}"
+    (OUT.parent / f"{name}.json").write_text(json.dumps(out, indent=2) + "\n")
+    what = {SHIPPED: f"{relaxed_offset.RECIPE}, b = 0 ({out['reference']}'s fold files)",
             "nested": "nested, per fold: " + ", ".join(out["chosen"])}
     table = {"levers": {n: {"what": what.get(n, f"{relaxed_offset.RECIPE} + negatives, "
                                                 f"relaxed logit - {n[2:]}"),
                             "folds_run": len(runs), **v} for n, v in out["rows"].items()}}
-    levers.write_table(table, OUT.parent / f"{OUT.name}.md")
-    print((OUT.parent / f"{OUT.name}.md").read_text())
+    levers.write_table(table, OUT.parent / f"{name}.md")
+    print((OUT.parent / f"{name}.md").read_text())
     return 0
 
 
 def main() -> int:
-    """Make the corpora, run the named outer folds (one JSON each), or combine them."""
+    """Write the word lists, run the named outer folds (one JSON each), or combine them."""
+    global REFERENCE
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--make-corpora", action="store_true")
+    parser.add_argument("--write-lists", action="store_true")
     parser.add_argument("--outer", default="0,1,2,3,4")
     parser.add_argument("--combine", action="store_true")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--reference", type=pathlib.Path, default=REFERENCE,
+                        help="--combine: the fold files of the shipped model to choose "
+                             "against (default: round 2d's)")
     args = parser.parse_args()
-    if args.make_corpora:
-        return make_corpora()
+    REFERENCE = args.reference.resolve()
+    if args.write_lists:
+        return write_lists()
     if args.combine:
         return combine()
     missing = [str(d) for d in (BROAD_DIR, NEAR_DIR) if not d.is_dir()]
     if missing:
-        parser.error(f"no corpus at {', '.join(missing)}: run --make-corpora first")
+        parser.error(f"no corpus at {', '.join(missing)}: run "
+                     "scripts/make_training_corpora.sh first")
     torch.set_num_threads(args.threads)
     real, synth, heldout, cache, network = levers.load_features(True, "end")
     extra_clips = [c for d in (BROAD_DIR, NEAR_DIR) for c in SpeechCommandsFolder(d).split("all")]

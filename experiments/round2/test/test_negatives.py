@@ -28,6 +28,9 @@ def test_the_extra_words_are_new_training_words():
     assert not set(more) & set(heldout)
     near = set(negatives.near_words(training, broad))
     assert near and not near & (set(heldout) | set(UNKNOWN_WORDS) | broad)
+    # the lists make_training_corpora.sh reads are these
+    for name, words in (("synth_neg_broad", more), ("synth_neg_near", sorted(near))):
+        assert (negatives.WORD_LISTS / f"{name}.txt").read_text().split() == words
 
 
 def clip_set(speakers: list[str]) -> ClipSet:
