@@ -185,14 +185,14 @@ def test_a_posterior_head_learns_the_tones_and_round_trips(tones, tmp_path, word
     from traj_cnn.runtime.heads import RELAXED_CLASS, PosteriorHead
 
     config = _config(tones, tmp_path / "run", head="posterior", word_network=word_network,
-                     word_crop=word_crop)
+                     word_crop=word_crop, relaxed_offset=0.5)
     data = load_data(config, log=lambda _: None)
     assert (data.real.word_vectors is not None) == word_network
     train_final(config, data, log=lambda _: None)
     checkpoint = load_checkpoint(tmp_path / "run" / "model.pt")
     head = checkpoint.model
     assert isinstance(head, PosteriorHead) and head.uses_word_network == word_network
-    assert head.word_crop == word_crop
+    assert head.word_crop == word_crop and head.relaxed_offset == 0.5
     assert head.classes == [*checkpoint.vocabulary.words, RELAXED_CLASS]
     assert (checkpoint.word_network_sha256 is not None) == word_network
     predictor = TrajectoryPredictor(checkpoint)
@@ -271,6 +271,38 @@ def test_a_posterior_head_saved_before_the_word_crop_reads_the_central_span():
     assert PosteriorHead.from_config(config).word_crop == "central"
     with pytest.raises(TrajCnnError, match="word crop"):
         PosteriorHead.from_config({**config, "word_crop": "start"})
+
+
+def test_the_relaxed_offset_acts_when_deciding_not_when_training_and_round_trips(tmp_path):
+    """The offset comes off the relaxed logit in eval mode only (training learns the plain
+    posterior); it is kept in the config, a head saved without one has none, and a value
+    outside [0, 10] is refused where the head is built and where training is set up."""
+    from traj_cnn.runtime.heads import RELAXED_CLASS, PosteriorHead
+
+    head = PosteriorHead((96, 16), ["a", RELAXED_CLASS], [[1.0] * 5, [0.0] * 5], 4,
+                         relaxed_offset=2.0)
+    logits = torch.tensor([[0.0, 1.0]])
+    head.train()
+    plain = torch.softmax(logits, dim=1) @ head.table
+    torch.testing.assert_close(head.trajectory_from_logits(logits), plain)
+    head.eval()
+    shifted = torch.softmax(torch.tensor([[0.0, -1.0]]), dim=1) @ head.table
+    torch.testing.assert_close(head.trajectory_from_logits(logits), shifted)
+    assert float(shifted[0, 0]) > float(plain[0, 0])
+    assert logits.tolist() == [[0.0, 1.0]]  # the caller's logits are left alone
+    config = head.config()
+    assert PosteriorHead.from_config(config).relaxed_offset == 2.0
+    del config["relaxed_offset"]
+    assert PosteriorHead.from_config(config).relaxed_offset == 0.0
+    for bad in (-0.5, 10.5, float("nan")):
+        with pytest.raises(TrajCnnError, match="relaxed offset"):
+            PosteriorHead.from_config({**config, "relaxed_offset": bad})
+        with pytest.raises(TrajCnnError, match="relaxed-offset"):
+            EmbeddingTrainConfig(data_dirs=[tmp_path], out_dir=tmp_path, head="posterior",
+                                 relaxed_offset=bad).validate()
+    with pytest.raises(TrajCnnError, match="needs --head posterior"):
+        EmbeddingTrainConfig(data_dirs=[tmp_path], out_dir=tmp_path,
+                             relaxed_offset=1.0).validate()
 
 
 def test_one_voice_is_capped_per_word_by_file_hash(tmp_path):

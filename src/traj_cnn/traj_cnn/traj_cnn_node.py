@@ -298,6 +298,8 @@ class TrajCnnNode(Node):
             + (f"; word gates for {', '.join(g.word for g in self.predictor.word_gates)}"
                if self.predictor.word_gates else "")
             + ("; the head reads the word network" if self.predictor.head_reads_words else "")
+            + (f"; relaxed offset {offset:g} when deciding" if (offset := getattr(
+                self.predictor.checkpoint.model, "relaxed_offset", 0.0)) else "")
             + (" (the word network runs on each decision)" if self.predictor.needs_audio
                else ""))
 

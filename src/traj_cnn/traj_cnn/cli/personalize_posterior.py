@@ -89,7 +89,7 @@ def share_right(head: Any, rows: Any, words: list, vocabulary: Any) -> float:
         return float("nan")
     with torch.inference_mode():
         logits = head.logits_layer(torch.from_numpy(np.asarray(rows, np.float32)))
-        out = (torch.softmax(logits, dim=1) @ head.table).numpy()
+        out = head.trajectory_from_logits(logits).numpy()  # as the node decides
     target = np.stack([vocabulary.trajectory(w) if w in vocabulary else np.zeros(5)
                        for w in words])
     return float(np.mean(np.all(np.abs(out - target) <= 0.25, axis=1)))

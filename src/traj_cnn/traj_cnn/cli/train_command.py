@@ -134,6 +134,11 @@ def _add_embedding_arguments(parser: argparse.ArgumentParser) -> None:
     embedding.add_argument("--word-crop", choices=("central", "end"), default="central",
                            help="--word-network: which 1.5 s of the ~2 s span it reads "
                                 "(end: the newest, which holds the word's end)")
+    embedding.add_argument("--relaxed-offset", type=float, default=0.0,
+                           help="posterior head: taken off the relaxed class's logit when "
+                                "deciding (not when training), so a doubtful word moves "
+                                "the hand more often; 0 to 10, default 0 (the model card "
+                                "says how it was chosen)")
     embedding.add_argument("--ce-weight", type=float, default=1.0,
                            help="posterior head: weight of the word cross-entropy beside "
                                 "the trajectory error (default 1)")
@@ -218,6 +223,7 @@ def embedding_config_from_args(args: argparse.Namespace):
         head=args.head, channels=args.channels,
         dropout=0.2 if args.dropout is None else args.dropout, aux_weight=args.aux_weight,
         ce_weight=args.ce_weight, word_network=args.word_network, word_crop=args.word_crop,
+        relaxed_offset=args.relaxed_offset,
         max_clips_per_speaker_word=args.max_clips_per_speaker_word,
         real_variants=0 if args.no_augment else args.real_variants,
         synth_variants=0 if args.no_augment else args.synth_variants,

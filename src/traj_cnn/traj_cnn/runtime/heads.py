@@ -22,6 +22,7 @@ from traj_cnn.errors import TrajCnnError
 from traj_cnn.runtime.model import N_OUTPUTS, TrajCNN
 
 ARCHITECTURES = ("table1", "temporal_conv", "posterior")
+MAX_RELAXED_OFFSET = 10.0  # logits; beyond this the relaxed class could never win
 RELAXED_CLASS = "<relaxed>"  # the posterior head's class for every word outside the vocabulary
 
 
@@ -115,23 +116,27 @@ class PosteriorHead(_TemporalTrunk):
 
     def __init__(self, in_shape: tuple[int, int], classes: Sequence[str],
                  table: Sequence[Sequence[float]], channels: int = 128, dropout: float = 0.2,
-                 word_dim: int = 0, word_hidden: int = 128, word_crop: str = "central"
-                 ) -> None:
+                 word_dim: int = 0, word_hidden: int = 128, word_crop: str = "central",
+                 relaxed_offset: float = 0.0) -> None:
         super().__init__()
         table_array = np.asarray(table, dtype=np.float32)
         if (channels < 1 or not 0.0 <= dropout < 1.0 or word_dim < 0 or word_hidden < 1
                 or len(classes) < 2 or table_array.shape != (len(classes), N_OUTPUTS)
                 or classes[-1] != RELAXED_CLASS or len(set(classes)) != len(classes)
                 or not np.all(np.isfinite(table_array)) or table_array.min() < 0
-                or table_array.max() > 1 or word_crop not in ("central", "end")):
+                or table_array.max() > 1 or word_crop not in ("central", "end")
+                or not 0.0 <= float(relaxed_offset) <= MAX_RELAXED_OFFSET):
             raise TrajCnnError("posterior head: channels >= 1, dropout in [0, 1), distinct "
                                f"classes ending in {RELAXED_CLASS!r}, one trajectory in "
-                               "[0, 1] per class, word crop 'central' or 'end'")
+                               "[0, 1] per class, word crop 'central' or 'end', relaxed "
+                               f"offset in [0, {MAX_RELAXED_OFFSET:g}]")
         self._build_trunk(in_shape, channels, dropout)
         self.classes = [str(c) for c in classes]
         self.word_dim = word_dim
         self.word_hidden = word_hidden
         self.word_crop = word_crop  # which 1.5 s of the span the word network reads
+        # lowered from the relaxed logit when deciding, never when training (MODEL_CARD.md)
+        self.relaxed_offset = float(relaxed_offset)
         width = channels
         if word_dim:
             self.word = nn.Linear(word_dim, word_hidden)
@@ -161,11 +166,19 @@ class PosteriorHead(_TemporalTrunk):
             parts.append(functional.relu(self.word((word - self.word_mean) / self.word_std)))
         return self.logits_layer(self.dropout(torch.cat(parts, dim=1)))
 
+    def trajectory_from_logits(self, logits: torch.Tensor) -> torch.Tensor:
+        """posterior @ table; in eval mode the relaxed logit is first lowered by
+        ``relaxed_offset``, so training learns the plain posterior."""
+        if self.relaxed_offset and not self.training:
+            logits = logits.clone()
+            logits[:, -1] -= self.relaxed_offset
+        return torch.softmax(logits, dim=1) @ self.table
+
     def forward_with_logits(self, features: torch.Tensor, word: torch.Tensor | None = None
                             ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Trajectories and logits."""
+        """Trajectories and the (unshifted) logits."""
         logits = self.logits(features, word)
-        return torch.softmax(logits, dim=1) @ self.table, logits
+        return self.trajectory_from_logits(logits), logits
 
     def forward(self, features: torch.Tensor, word: torch.Tensor | None = None
                 ) -> torch.Tensor:
@@ -178,7 +191,7 @@ class PosteriorHead(_TemporalTrunk):
                 "classes": list(self.classes), "table": self.table.tolist(),
                 "channels": self.channels, "dropout": self.dropout_rate,
                 "word_dim": self.word_dim, "word_hidden": self.word_hidden,
-                "word_crop": self.word_crop}
+                "word_crop": self.word_crop, "relaxed_offset": self.relaxed_offset}
 
     @classmethod
     def from_config(cls, config: Mapping[str, Any]) -> PosteriorHead:

@@ -39,7 +39,12 @@ from traj_cnn.errors import TrajCnnError
 from traj_cnn.runtime.checkpoint import save_checkpoint
 from traj_cnn.runtime.embedding_feature import DEFAULT_AUGMENT, WaveAugment, place_clip
 from traj_cnn.runtime.features import FeatureConfig
-from traj_cnn.runtime.heads import RELAXED_CLASS, PosteriorHead, TemporalConvHead
+from traj_cnn.runtime.heads import (
+    MAX_RELAXED_OFFSET,
+    RELAXED_CLASS,
+    PosteriorHead,
+    TemporalConvHead,
+)
 from traj_cnn.runtime.model import TrajCNN
 from traj_cnn.runtime.normalisation import FeatureNormaliser
 from traj_cnn.runtime.speech_embedding import SpeechEmbedding, load_wheel_front_end
@@ -77,6 +82,7 @@ class EmbeddingTrainConfig:
     ce_weight: float = 1.0  # posterior head: cross-entropy beside the trajectory MSE
     word_network: bool = False  # posterior head: also read EfficientWord-Net's embedding
     word_crop: str = "central"  # of which 1.5 s of the span: "central" or "end"
+    relaxed_offset: float = 0.0  # posterior head: taken off the relaxed logit when deciding
     real_variants: int = 2
     synth_variants: int = 0
     augment: WaveAugment = DEFAULT_AUGMENT
@@ -132,6 +138,10 @@ class EmbeddingTrainConfig:
             raise TrajCnnError("--word-network needs --head posterior")
         if self.word_crop not in ("central", "end"):
             raise TrajCnnError("--word-crop is 'central' or 'end'")
+        if not 0.0 <= self.relaxed_offset <= MAX_RELAXED_OFFSET:
+            raise TrajCnnError(f"--relaxed-offset must be in [0, {MAX_RELAXED_OFFSET:g}]")
+        if self.relaxed_offset and self.head != "posterior":
+            raise TrajCnnError("--relaxed-offset needs --head posterior")
 
 
 # --------------------------------------------------------------------------------------
@@ -395,7 +405,8 @@ def build_head(config: EmbeddingTrainConfig, classes: int,
         names, table = posterior_table(vocabulary)
         return PosteriorHead(shape, names, table, config.channels, config.dropout,
                              WORD_NETWORK_DIM if config.word_network else 0,
-                             word_crop=config.word_crop)
+                             word_crop=config.word_crop,
+                             relaxed_offset=config.relaxed_offset)
     if config.objective == "classifier":
         return TemporalConvHead(shape, config.channels, config.dropout, classes)
     if config.head == "temporal_conv":
