@@ -24,9 +24,8 @@ CARD_REPORT = REPO / "src" / "traj_cnn" / "results" / "default_model_real_testin
 needs_real = pytest.mark.skipif(not REAL_DATA.is_dir(),
                                 reason=f"real Speech Commands subset not found at {REAL_DATA}")
 # Testing-split clips of speakers the model never heard, one or more per command word it
-# gets right there (the card's per-clip figures: 18 of the 21 command clips within 0.25,
-# 19 by the node's decision; it misses one clip each of "two" and "on", and a "three" at
-# 0.27 that the decision still gets).
+# gets right there (the card's per-clip figures: 19 of the 21 command clips within 0.25,
+# 19 by the node's decision; it misses one clip each of "two" and "on").
 NAMED_COMMANDS = ("zero/ce49cb60_nohash_0.wav", "one/1f3bece8_nohash_1.wav",
                   "two/e49428d9_nohash_0.wav", "two/e49428d9_nohash_1.wav",
                   "three/0a196374_nohash_0.wav", "three/e4a2cf79_nohash_0.wav",
@@ -49,6 +48,7 @@ def test_default_model_is_the_word_posterior_on_both_networks_with_a_card():
     assert isinstance(checkpoint.model, PosteriorHead) and checkpoint.model.uses_word_network
     assert checkpoint.model.word_crop == "end"  # round 2b: the span's newest 1.5 s
     assert checkpoint.model.dropout.p == pytest.approx(0.4)  # round 2c
+    assert checkpoint.model.relaxed_offset == pytest.approx(1.0)  # round 2e
     assert checkpoint.model.classes == [*checkpoint.vocabulary.words, RELAXED_CLASS]
     assert checkpoint.word_network_sha256 == file_sha256(find_word_network())
     CodeReplay.load(replay_path_for(path)).check(checkpoint.model)  # personalize reads it
