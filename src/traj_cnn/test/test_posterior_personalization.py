@@ -77,6 +77,21 @@ def test_a_new_word_is_a_new_class_and_the_old_rows_stay_bit_for_bit(base, tmp_p
     assert "yes" in replay.words and replay.trunk == trunk_fingerprint(after)
 
 
+def test_a_personalised_model_keeps_its_relaxed_offset(base, tmp_path, monkeypatch):
+    """Round 2e's decision-time offset is the base's; a new word must not drop it."""
+    root, tones, model = base
+    payload = torch.load(model, map_location="cpu", weights_only=False)
+    payload["model_config"]["relaxed_offset"] = 0.5
+    shifted = tmp_path / "shifted.pt"
+    torch.save(payload, shifted)
+    assert load_checkpoint(shifted).model.relaxed_offset == 0.5
+    write_takes_of_yes(tmp_path, np.random.default_rng(7))
+    out = tmp_path / "personal.pt"
+    assert _personalize(monkeypatch, tmp_path, model=shifted, vocabulary=tmp_path / "new.yaml",
+                        takes=tmp_path / "takes", data=tones, out=out) == 0
+    assert load_checkpoint(out).model.relaxed_offset == 0.5
+
+
 def test_a_new_trajectory_is_a_table_edit_and_a_removed_word_an_alias(base, tmp_path,
                                                                         monkeypatch):
     root, tones, model = base
