@@ -56,6 +56,7 @@ SHARED = REPO.parent / "shared" / "data"
 REAL_DIRS = [SHARED / n for n in ("speech_commands_real", "speech_commands_more",
                                   "audiomnist_digits", "felixchen_digits")]
 SYNTH_DIRS = [REPO.parent / "synth_commands", REPO.parent / "synth_broad"]
+NEGATIVE_DIRS = [REPO.parent / "synth_neg_broad", REPO.parent / "synth_neg_near"]  # round 2e
 HELDOUT_DIR = REPO.parent / "synth_heldout_words"
 SINGLE_VOICE_CAP = 8  # clips per speaker and word (the one-speaker folder; README: protocol)
 REAL_VARIANTS = 2  # augmented placements per real clip, as the shipped recipe
@@ -77,6 +78,8 @@ class Lever:
     real_weight: float = 3.0
     dropout: float = 0.2
     members: int = 1  # heads trained from different seeds, their trajectories averaged
+    extra_synth: bool = False  # round 2e's two negative corpora join the TTS training data
+    relaxed_offset: float = 0.0  # taken off the relaxed logit when deciding (round 2d/2e)
 
 
 LEVERS = {
@@ -99,6 +102,10 @@ LEVERS = {
                           use_word=True, word_crop="end", dropout=0.4),
     "end_ens3": Lever("posterior_both_end, mean trajectory of 3 heads (seeds)", "posterior",
                       use_word=True, word_crop="end", members=3),
+    # round 2e's shipped recipe (README.md), here for its grid-phase figures
+    "negatives_b1": Lever("end_dropout4 + the two negative corpora, relaxed offset 1",
+                          "posterior", use_word=True, word_crop="end", dropout=0.4,
+                          extra_synth=True, relaxed_offset=1.0),
 }
 
 
@@ -136,13 +143,16 @@ def phase_sets(real: ClipSet, cache: EmbeddingCache, network: WordNetwork | None
     return out
 
 
-def load_features(with_words: bool, crop: str = "central", hangover_ms: float | None = None
+def load_features(with_words: bool, crop: str = "central", hangover_ms: float | None = None,
+                  extra_synth: bool = False
                   ) -> tuple[ClipSet, ClipSet, ClipSet, EmbeddingCache, WordNetwork | None]:
-    """Real (capped, 1 + REAL_VARIANTS placements), TTS and held-out TTS features, placed
-    by the default detector or by one with another end-of-speech hangover."""
+    """Real (capped, 1 + REAL_VARIANTS placements), TTS (with round 2e's negatives when
+    ``extra_synth``) and held-out TTS features, placed by the default detector or by one
+    with another end-of-speech hangover."""
     real_clips = cap_per_speaker_word(
         [c for d in REAL_DIRS for c in SpeechCommandsFolder(d).split("all")], SINGLE_VOICE_CAP)
-    synth_clips = [c for d in SYNTH_DIRS for c in SpeechCommandsFolder(d).split("all")]
+    synth_clips = [c for d in SYNTH_DIRS + (NEGATIVE_DIRS if extra_synth else [])
+                   for c in SpeechCommandsFolder(d).split("all")]
     heldout_clips = SpeechCommandsFolder(HELDOUT_DIR).split("all")
     bank = SpeechCommandsFolder(REAL_DIRS[0]).background_noise()
     front_end = load_wheel_front_end()
@@ -166,7 +176,8 @@ def train_lever(train: ClipSet, vocabulary, lever: Lever, seed: int):
         real_variants=REAL_VARIANTS, progress=False,
         head="temporal_conv" if lever.kind == "regressor" else "posterior",
         word_network=lever.use_word, ce_weight=lever.ce_weight, word_crop=lever.word_crop,
-        real_weight=lever.real_weight, dropout=lever.dropout)
+        real_weight=lever.real_weight, dropout=lever.dropout,
+        relaxed_offset=lever.relaxed_offset)
     config.validate()
     members = [train_head(train, vocabulary, config, seed + 1000 * m, lambda _m: None)[:2]
                for m in range(lever.members)]
@@ -294,7 +305,11 @@ def main() -> int:
     if len(crops) > 1:
         parser.error("run levers of different word crops one at a time")
     crop = crops.pop() if crops else "central"
-    real, synth, heldout, cache, network = load_features(with_words, crop, args.hangover_ms)
+    extra = {LEVERS[n].extra_synth for n in names}
+    if len(extra) > 1:
+        parser.error("run levers with and without round 2e's negatives one at a time")
+    real, synth, heldout, cache, network = load_features(with_words, crop, args.hangover_ms,
+                                                         extra.pop())
     phases = phase_sets(real, cache, network, crop) if args.phases else {}
     vocabulary = load_vocabulary()
     folds = speaker_folds(real.clips, args.folds, 0)

@@ -30,7 +30,7 @@ import levers  # noqa: E402
 import nested  # noqa: E402
 import relaxed_offset  # noqa: E402
 import torch  # noqa: E402
-from levers import REPO, RESULTS, ClipSet, score  # noqa: E402
+from levers import REPO, RESULTS, ClipSet  # noqa: E402
 from relaxed_offset import OFFSETS, train_logits, trajectories  # noqa: E402
 from traj_cnn.datasets import word_lists  # noqa: E402
 from traj_cnn.datasets.speech_commands import SpeechCommandsFolder  # noqa: E402
@@ -58,18 +58,6 @@ def phonemes(words: Sequence[str]) -> list[tuple[str, ...]]:
                   if p) for line in lines]
 
 
-def edit_distance(a: Sequence, b: Sequence) -> int:
-    """Levenshtein distance over any sequence (letters or phonemes)."""
-    previous = list(range(len(b) + 1))
-    for i, item_a in enumerate(a, 1):
-        current = [i]
-        for j, item_b in enumerate(b, 1):
-            current.append(min(previous[j] + 1, current[j - 1] + 1,
-                               previous[j - 1] + (item_a != item_b)))
-        previous = current
-    return previous[-1]
-
-
 def broad_more_words(training: Sequence[str]) -> list[str]:
     """The next BROAD_MORE words of synth_broad's own draw order (sample seed 0)."""
     more = set(word_lists.sample_words(training, BROAD_WORDS + BROAD_MORE, 0))
@@ -90,7 +78,7 @@ def near_words(training: Sequence[str], broad: set[str],
     pool = [w for w in training if w not in taken and not inflected.match(w)]
     command_sounds = phonemes(list(commands))
     near = [w for w, sound in zip(pool, phonemes(pool), strict=True)
-            if any(edit_distance(sound, c) <= 1 for c in command_sounds)]
+            if any(word_lists.edit_distance(sound, c) <= 1 for c in command_sounds)]
     return sorted(set(near) | {w for w in pool if word_lists.resembles_command(w)})
 
 
@@ -160,16 +148,9 @@ def run_outer(fold: int, real: ClipSet, synth: ClipSet, extra: ClipSet, heldout:
             for b in OFFSETS), file=sys.stderr, flush=True)
     pooled[SHIPPED] = reference(fold)["inner_pooled"]["0.0"]
     chosen = choose(pooled)
-    logits, table = train_logits(ClipSet.join([real.subset(np.flatnonzero(folds != fold)),
-                                               synth, extra]), vocabulary, fold)
-    test = real.subset(np.flatnonzero(folds == fold))
-    test_logits, heldout_logits = logits(test), logits(heldout)
-    outer = {str(b): {"real": score(trajectories(test_logits, table, b), test, vocabulary),
-                      "heldout_tts": score(trajectories(heldout_logits, table, b), heldout,
-                                           vocabulary)} for b in OFFSETS}
-    print(f"outer {fold}: chose {chosen}; " + ", ".join(
-        f"b={b} {outer[str(b)]['real']['moving_command_accuracy']:.3f}" for b in OFFSETS),
-        file=sys.stderr, flush=True)
+    outer = relaxed_offset.outer_rows([real.subset(np.flatnonzero(folds != fold)), synth, extra],
+                                      real.subset(np.flatnonzero(folds == fold)), heldout,
+                                      vocabulary, fold, chosen)
     return {"fold": fold, "inner_pooled": pooled, "chosen": chosen, "outer": outer,
             "seconds": time.monotonic() - started}
 

@@ -105,18 +105,25 @@ def run_outer(fold: int, real: ClipSet, synth: ClipSet, heldout: ClipSet, vocabu
             f"b={b} {pooled[str(b)]['moving_right']}/{pooled[str(b)]['moving']}"
             for b in OFFSETS), file=sys.stderr, flush=True)
     chosen = choose(pooled)
-    logits, table = train_logits(ClipSet.join([real.subset(np.flatnonzero(folds != fold)),
-                                               synth]), vocabulary, fold)
-    test = real.subset(np.flatnonzero(folds == fold))
+    outer = outer_rows([real.subset(np.flatnonzero(folds != fold)), synth],
+                       real.subset(np.flatnonzero(folds == fold)), heldout, vocabulary, fold,
+                       f"b={chosen}")
+    return {"fold": fold, "inner_pooled": pooled, "chosen": chosen, "outer": outer,
+            "seconds": time.monotonic() - started}
+
+
+def outer_rows(train_parts: list[ClipSet], test: ClipSet, heldout: ClipSet, vocabulary,
+               fold: int, chosen: str) -> dict[str, dict]:
+    """The recipe trained on the outer training parts, scored at every offset."""
+    logits, table = train_logits(ClipSet.join(train_parts), vocabulary, fold)
     test_logits, heldout_logits = logits(test), logits(heldout)
     outer = {str(b): {"real": score(trajectories(test_logits, table, b), test, vocabulary),
                       "heldout_tts": score(trajectories(heldout_logits, table, b), heldout,
                                            vocabulary)} for b in OFFSETS}
-    print(f"outer {fold}: chose b={chosen}; " + ", ".join(
+    print(f"outer {fold}: chose {chosen}; " + ", ".join(
         f"b={b} {outer[str(b)]['real']['moving_command_accuracy']:.3f}" for b in OFFSETS),
         file=sys.stderr, flush=True)
-    return {"fold": fold, "inner_pooled": pooled, "chosen": chosen, "outer": outer,
-            "seconds": time.monotonic() - started}
+    return outer
 
 
 def combine() -> int:

@@ -34,7 +34,8 @@ HELDOUT_EVERY = 10  # one word in ten (by hash) is held out
 _WORD = re.compile(r"^[a-z]{3,8}$")  # short words: the everyday ones
 
 
-def _edit_distance(a: str, b: str) -> int:
+def edit_distance(a: Sequence, b: Sequence) -> int:
+    """Levenshtein distance over letters (or any sequence, e.g. phonemes)."""
     previous = list(range(len(b) + 1))
     for i, char_a in enumerate(a, 1):
         current = [i]
@@ -51,7 +52,7 @@ def resembles_command(word: str, commands: Iterable[str] = VOCABULARY_WORDS) -> 
     ("fourteen"), or is one letter edit from one ("hero", "tree", "fine"). A spelling
     rule, so it over-flags a little ("bone"); the card reports these words apart."""
     for command in commands:
-        if word.startswith(command) or _edit_distance(word, command) <= 1:
+        if word.startswith(command) or edit_distance(word, command) <= 1:
             return True
         if (len(command) >= 3 and word.endswith(command)) or (
                 len(command) >= 4 and command in word):
