@@ -37,12 +37,13 @@ run_group model "$BASE_DOMAIN" --packages-select "${MODEL_GROUP[@]}" &
 model_pid=$!
 graph_rc=0
 run_group graph "$(( BASE_DOMAIN + 50 ))" --packages-skip "${MODEL_GROUP[@]}" || graph_rc=$?
+# bench/ and experiments/ are not colcon packages: their tests (the peers, the scripts'
+# refusals and tables, 2-3 min) run in the graph group's domain once it is done, while
+# the model group (the longer one) still runs; the JUnit file joins colcon's in the gate.
+ROS_DOMAIN_ID=$(( BASE_DOMAIN + 50 )) python -m pytest bench experiments -p no:cacheprovider \
+    -ra --durations=10 --junitxml=build/bench_experiments/pytest.xml || true
 model_rc=0
 wait "$model_pid" || model_rc=$?
-# bench/ and experiments/ are not colcon packages: their tests (the peers, the scripts'
-# refusals and tables, 2-3 min) run here; the JUnit file joins colcon's in the gate below.
-python -m pytest bench experiments -p no:cacheprovider -ra --durations=10 \
-    --junitxml=build/bench_experiments/pytest.xml || true
 echo "[test] colcon test-result --verbose"
 colcon test-result --verbose --test-result-base build
 # colcon test exits 0 on failing tests but not when a package's tests could not run
