@@ -9,6 +9,7 @@ server's JSON ``serverInfo``/``advertise`` text frames and binary ``messageData`
 from __future__ import annotations
 
 import json
+import re
 import struct
 import time
 from dataclasses import dataclass
@@ -16,6 +17,10 @@ from dataclasses import dataclass
 from speech_hand_tests.websocket import TEXT, WebSocket
 
 SUBPROTOCOL = "foxglove.sdk.v1"  # foxglove-sdk 0.30 speaks this one
+# foxglove-sdk 0.30 can advertise a channel a moment before it accepts subscriptions to it,
+# and answers such a subscription with this status: the client asks again
+UNKNOWN_CHANNEL = re.compile(r"Unknown channel ID: (\d+)")
+MAX_RESUBSCRIBES = 20  # per channel: a channel that stays unknown is not asked for forever
 
 
 @dataclass
@@ -34,6 +39,8 @@ class FoxgloveClient:
         self.ws = WebSocket(host, port, "/", SUBPROTOCOL, timeout_s)
         self.channels: dict[int, dict] = {}
         self.server_info: dict | None = None
+        self.asked: dict[int, int] = {}  # subscription id -> channel id
+        self.resubscribed: dict[int, int] = {}  # channel id -> times asked again
 
     def send_frame(self, opcode: int, payload: bytes) -> None:
         """One frame (opcode 1 text, 2 binary)."""
@@ -56,6 +63,8 @@ class FoxgloveClient:
             elif op.get("op") == "unadvertise":
                 for cid in op["channelIds"]:
                     self.channels.pop(cid, None)
+            elif op.get("op") == "status":
+                self._resubscribe_if_unknown(op)
             return op
         if payload[:1] == b"\x01":
             sub, log_time = struct.unpack("<IQ", payload[1:13])
@@ -80,8 +89,20 @@ class FoxgloveClient:
 
     def subscribe(self, subscriptions: dict[int, int]) -> None:
         """``{subscription_id: channel_id}``."""
+        self.asked.update(subscriptions)
         self.send_json({"op": "subscribe", "subscriptions": [
             {"id": sid, "channelId": cid} for sid, cid in subscriptions.items()]})
+
+    def _resubscribe_if_unknown(self, status: dict) -> None:
+        """Ask again for an advertised channel the server did not know yet."""
+        match = UNKNOWN_CHANNEL.fullmatch(str(status.get("message", "")))
+        if match is None:
+            return
+        cid = int(match.group(1))
+        again = {sid: c for sid, c in self.asked.items() if c == cid}
+        if again and cid in self.channels and self.resubscribed.get(cid, 0) < MAX_RESUBSCRIBES:
+            self.resubscribed[cid] = self.resubscribed.get(cid, 0) + 1
+            self.subscribe(again)
 
     def close(self) -> None:
         """Close the connection (no closing handshake: tests only)."""
