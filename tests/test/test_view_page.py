@@ -124,9 +124,13 @@ def test_the_page_shows_the_hand_words_and_sets_parameters(tmp_path):
         assert wait_for(lambda: driver.output() and browser.evaluate(
             "!!document.querySelector('[data-health=safe]')"), 60), driver.output()
 
-        # a published trajectory moves the drawn fingers within 2 s
+        # a published trajectory moves the drawn fingers within 2 s; one message is sent
+        # per try, so both ends must have matched: the source sees the driver's
+        # subscription and the driver the source's publisher
         assert wait_for(lambda: re.search(r"subscribers \S+ [1-9]", source.output()), 60), (
             source.output())
+        assert wait_for(lambda: "trajectory publisher appeared: /trajectory_source"
+                        in driver.output(), 60), driver.output()
         assert max(fingers(browser).values()) < 0.2, fingers(browser)
         # up to three tries (close, open, close): a loaded machine can starve the nodes once
         timings = []
