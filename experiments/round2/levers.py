@@ -144,11 +144,12 @@ def phase_sets(real: ClipSet, cache: EmbeddingCache, network: WordNetwork | None
 
 
 def load_features(with_words: bool, crop: str = "central", hangover_ms: float | None = None,
-                  extra_synth: bool = False
+                  extra_synth: bool = False, real_variants: int = REAL_VARIANTS,
+                  synth_variants: int = 0
                   ) -> tuple[ClipSet, ClipSet, ClipSet, EmbeddingCache, WordNetwork | None]:
-    """Real (capped, 1 + REAL_VARIANTS placements), TTS (with round 2e's negatives when
-    ``extra_synth``) and held-out TTS features, placed by the default detector or by one
-    with another end-of-speech hangover."""
+    """Real (capped, 1 + ``real_variants`` placements), TTS (1 + ``synth_variants``; with
+    round 2e's negatives when ``extra_synth``) and held-out TTS features, placed by the
+    default detector or by one with another end-of-speech hangover."""
     real_clips = cap_per_speaker_word(
         [c for d in REAL_DIRS for c in SpeechCommandsFolder(d).split("all")], SINGLE_VOICE_CAP)
     synth_clips = [c for d in SYNTH_DIRS + (NEGATIVE_DIRS if extra_synth else [])
@@ -159,8 +160,8 @@ def load_features(with_words: bool, crop: str = "central", hangover_ms: float | 
     detector = None if hangover_ms is None else DetectorConfig(hangover_ms=hangover_ms)
     cache = EmbeddingCache(front_end, default_cache_dir(), bank, 0, True, detector=detector)
     network = WordNetwork() if with_words else None
-    real = load_set(cache, real_clips, REAL_VARIANTS, False, "real", network, crop)
-    synth = load_set(cache, synth_clips, 0, True, "synthetic", network, crop)
+    real = load_set(cache, real_clips, real_variants, False, "real", network, crop)
+    synth = load_set(cache, synth_clips, synth_variants, True, "synthetic", network, crop)
     heldout = load_set(cache, heldout_clips, 0, True, "held-out synthetic", network, crop)
     return real, synth, heldout, cache, network
 

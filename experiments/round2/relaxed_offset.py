@@ -39,10 +39,11 @@ RECIPE = "end_dropout4"  # the shipped recipe (MODEL_CARD.md)
 OUT = RESULTS / "relaxed_offset"
 
 
-def train_logits(train_set: ClipSet, vocabulary, seed: int):
-    """The shipped recipe trained on ``train_set``; returns logits(set) and the table."""
+def train_logits(train_set: ClipSet, vocabulary, seed: int, overrides: dict | None = None):
+    """The shipped recipe (with ``overrides`` of its training options) trained on
+    ``train_set``; returns logits(set) and the table."""
     fields = {"epochs": 20, "real_variants": levers.REAL_VARIANTS,
-              **nested.RECIPES[RECIPE]}
+              **nested.RECIPES[RECIPE], **(overrides or {})}
     config = EmbeddingTrainConfig(data_dirs=[], out_dir=RESULTS, clips_per_epoch=4000,
                                   progress=False, head="posterior", word_network=True,
                                   **fields)
@@ -113,9 +114,9 @@ def run_outer(fold: int, real: ClipSet, synth: ClipSet, heldout: ClipSet, vocabu
 
 
 def outer_rows(train_parts: list[ClipSet], test: ClipSet, heldout: ClipSet, vocabulary,
-               fold: int, chosen: str) -> dict[str, dict]:
+               fold: int, chosen: str, overrides: dict | None = None) -> dict[str, dict]:
     """The recipe trained on the outer training parts, scored at every offset."""
-    logits, table = train_logits(ClipSet.join(train_parts), vocabulary, fold)
+    logits, table = train_logits(ClipSet.join(train_parts), vocabulary, fold, overrides)
     test_logits, heldout_logits = logits(test), logits(heldout)
     outer = {str(b): {"real": score(trajectories(test_logits, table, b), test, vocabulary),
                       "heldout_tts": score(trajectories(heldout_logits, table, b), heldout,

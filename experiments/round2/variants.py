@@ -1,0 +1,178 @@
+"""Round 2f (README.md here): more augmented placements per clip, nested.
+
+Four recipes (the shipped one with 2 or 6 augmented placements per real clip, 0 or 1 per
+TTS clip) are trained per (outer, inner) fold as in round 2e and scored at every relaxed
+offset of round 2d; the reference is the shipped recipe at b = 1, trained in this run.
+
+    .venv/bin/python experiments/round2/variants.py --outer 0,1,2   # one per core
+    .venv/bin/python experiments/round2/variants.py --outer 3,4
+    .venv/bin/python experiments/round2/variants.py --combine
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+
+import levers  # noqa: E402
+import negatives  # noqa: E402
+import nested  # noqa: E402
+import relaxed_offset  # noqa: E402
+import torch  # noqa: E402
+from levers import RESULTS, ClipSet  # noqa: E402
+from relaxed_offset import OFFSETS, train_logits, trajectories  # noqa: E402
+from traj_cnn.datasets.speech_commands import SpeechCommandsFolder  # noqa: E402
+from traj_cnn.runtime.vocabulary import load_vocabulary  # noqa: E402
+from traj_cnn.training.embedding_training import load_set, speaker_folds  # noqa: E402
+
+# augmented placements per real clip and per TTS clip; listed in the rule's tie order
+RECIPES: dict[str, dict] = {
+    "shipped": {"real_variants": 2, "synth_variants": 0},
+    "real6": {"real_variants": 6, "synth_variants": 0},
+    "synth1": {"real_variants": 2, "synth_variants": 1},
+    "real6_synth1": {"real_variants": 6, "synth_variants": 1},
+}
+REFERENCE = "shipped|1.0"
+FA_RISE, TIE = 0.003, 0.005
+OUT = RESULTS / "variants"
+
+
+def candidates() -> list[str]:
+    """Every (recipe, offset) as "recipe|b", in the rule's tie order after the reference."""
+    return [REFERENCE] + [f"{r}|{b}" for r in RECIPES for b in OFFSETS
+                          if f"{r}|{b}" != REFERENCE]
+
+
+def rates(counts: dict) -> tuple[float, float, float]:
+    """Moving-command accuracy and the two false-activation rates of pooled counts."""
+    return (counts["moving_right"] / counts["moving"], counts["sc_fired"] / max(1, counts["sc"]),
+            counts["tts_fired"] / max(1, counts["tts"]))
+
+
+def choose(pooled: dict[str, dict]) -> str:
+    """The written rule: both FA within 0.3 points of the reference's, then the best
+    accuracy; a tie within 0.5 points goes to the earliest candidate in candidates()."""
+    of = {n: rates(c) for n, c in pooled.items()}
+    base = of[REFERENCE]
+    passing = [n for n in candidates() if of[n][1] <= base[1] + FA_RISE
+               and of[n][2] <= base[2] + FA_RISE]
+    best = max(of[n][0] for n in passing)
+    return next(n for n in passing if of[n][0] >= best - TIE)
+
+
+def run_outer(fold: int, real: ClipSet, synth: ClipSet, extra: ClipSet, heldout: ClipSet,
+              vocabulary, folds: np.ndarray, groups: np.ndarray, extra_group: np.ndarray
+              ) -> dict:
+    """One outer fold: every recipe's inner CV at every offset, the choice, the outer rows."""
+    started = time.monotonic()
+    pooled: dict[str, dict] = {n: {} for n in candidates()}
+    inner_ids = [f for f in range(int(folds.max()) + 1) if f != fold]
+    for j, inner in enumerate(inner_ids):
+        train_set = ClipSet.join([
+            real.subset(np.flatnonzero((folds != fold) & (folds != inner))),
+            synth.subset(np.flatnonzero(groups != j)),
+            extra.subset(np.flatnonzero(extra_group != j))])
+        val = real.subset(np.flatnonzero(folds == inner))
+        tts_val = synth.subset(np.flatnonzero(groups == j))
+        for recipe, overrides in RECIPES.items():
+            logits, table = train_logits(train_set, vocabulary, 100 * fold + j, overrides)
+            val_logits, tts_logits = logits(val), logits(tts_val)
+            for b in OFFSETS:
+                counts = nested.inner_counts(trajectories(val_logits, table, b), val,
+                                             trajectories(tts_logits, table, b), tts_val,
+                                             vocabulary)
+                for key, value in counts.items():
+                    entry = pooled[f"{recipe}|{b}"]
+                    entry[key] = entry.get(key, 0) + value
+            print(f"outer {fold} inner {j} {recipe}: b=1 "
+                  f"{pooled[f'{recipe}|1.0']['moving_right']}/{pooled[f'{recipe}|1.0']['moving']}",
+                  file=sys.stderr, flush=True)
+        del train_set
+    chosen = choose(pooled)
+    outer_train = [real.subset(np.flatnonzero(folds != fold)), synth, extra]
+    test = real.subset(np.flatnonzero(folds == fold))
+    outer = {recipe: relaxed_offset.outer_rows(outer_train, test, heldout, vocabulary, fold,
+                                               chosen, overrides)
+             for recipe, overrides in RECIPES.items()}
+    return {"fold": fold, "inner_pooled": pooled, "chosen": chosen, "outer": outer,
+            "seconds": time.monotonic() - started}
+
+
+def combine() -> int:
+    """The nested row, the reference's and every (recipe, offset)'s outer row."""
+    runs = [json.loads(p.read_text()) for p in sorted(OUT.glob("fold*.json"))]
+    if not runs:
+        print(f"no fold files in {OUT}", file=sys.stderr)
+        return 1
+
+    def row(run: dict, name: str) -> dict:
+        recipe, b = name.split("|")
+        return run["outer"][recipe][b]
+
+    rows = {n: [row(r, n) for r in runs] for n in candidates()}
+    rows["nested"] = [row(r, r["chosen"]) for r in runs]
+    pooled_all = {n: {k: sum(r["inner_pooled"][n][k] for r in runs)
+                      for k in runs[0]["inner_pooled"][n]} for n in candidates()}
+    out = {"folds": [r["fold"] for r in runs], "chosen": [r["chosen"] for r in runs],
+           "recipes": RECIPES, "offsets": list(OFFSETS), "reference": REFERENCE,
+           "shipped_by_the_rule": choose(pooled_all), "inner_pooled_all_folds": pooled_all,
+           "rows": {}}
+    for name, entries in rows.items():
+        out["rows"][name] = {
+            "real": {"summary": levers.summary([e["real"] for e in entries])},
+            "heldout_tts": {"summary": levers.summary([e["heldout_tts"] for e in entries])}}
+    (OUT.parent / f"{OUT.name}.json").write_text(json.dumps(out, indent=2) + "\n")
+
+    def what(name: str) -> str:
+        if name == "nested":
+            return "nested, per fold: " + ", ".join(out["chosen"])
+        recipe, b = name.split("|")
+        placements = RECIPES[recipe]
+        return (f"negatives_b1 with {placements['real_variants']} real and "
+                f"{placements['synth_variants']} TTS augmented placements, relaxed logit - {b}")
+
+    table = {"levers": {n: {"what": what(n), "folds_run": len(runs), **v}
+                        for n, v in out["rows"].items()}}
+    levers.write_table(table, OUT.parent / f"{OUT.name}.md")
+    print((OUT.parent / f"{OUT.name}.md").read_text())
+    return 0
+
+
+def main() -> int:
+    """Run the named outer folds (one JSON each) or combine them."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--outer", default="0,1,2,3,4")
+    parser.add_argument("--combine", action="store_true")
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    if args.combine:
+        return combine()
+    torch.set_num_threads(args.threads)
+    real_variants = max(r["real_variants"] for r in RECIPES.values())
+    synth_variants = max(r["synth_variants"] for r in RECIPES.values())
+    real, synth, heldout, cache, network = levers.load_features(
+        True, "end", real_variants=real_variants, synth_variants=synth_variants)
+    extra_clips = [c for d in (negatives.BROAD_DIR, negatives.NEAR_DIR)
+                   for c in SpeechCommandsFolder(d).split("all")]
+    extra = load_set(cache, extra_clips, synth_variants, True, "negatives", network, "end")
+    vocabulary = load_vocabulary()
+    folds = speaker_folds(real.clips, 5, 0)
+    groups = speaker_folds(synth.clips, 4, 1)
+    extra_group = negatives.extra_groups(synth, extra, groups)
+    OUT.mkdir(parents=True, exist_ok=True)
+    for fold in (int(f) for f in args.outer.split(",")):
+        result = run_outer(fold, real, synth, extra, heldout, vocabulary, folds, groups,
+                           extra_group)
+        (OUT / f"fold{fold}.json").write_text(json.dumps(result, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
