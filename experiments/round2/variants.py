@@ -138,7 +138,8 @@ def combine() -> int:
         return (f"negatives_b1 with {placements['real_variants']} real and "
                 f"{placements['synth_variants']} TTS augmented placements, relaxed logit - {b}")
 
-    table = {"levers": {n: {"what": what(n), "folds_run": len(runs), **v}
+    # "|" would split a Markdown cell
+    table = {"levers": {n.replace("|", " b="): {"what": what(n), "folds_run": len(runs), **v}
                         for n, v in out["rows"].items()}}
     levers.write_table(table, OUT.parent / f"{OUT.name}.md")
     print((OUT.parent / f"{OUT.name}.md").read_text())
