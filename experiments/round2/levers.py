@@ -117,10 +117,10 @@ PHASES = (0, 320, 640, 960)  # grid offsets in samples: 0, 20, 40 (evaluation), 
 
 
 def phase_sets(real: ClipSet, cache: EmbeddingCache, network: WordNetwork | None,
-               crop: str = "central") -> dict[int, ClipSet]:
-    """The real clips' evaluation placements with the 80 ms grid at each of PHASES."""
+               crop: str = "central", offsets: tuple[int, ...] = PHASES) -> dict[int, ClipSet]:
+    """A set's evaluation placements with the 80 ms grid at each of ``offsets``."""
     out = {}
-    for offset in PHASES:
+    for offset in offsets:
         digest = hashlib.sha256(f"phase|{offset}|{cache._digest}".encode() + (
             b"" if crop == "central" else f"|{crop}".encode())
             + (b"" if cache.detector == DetectorConfig() else repr(cache.detector).encode()))
