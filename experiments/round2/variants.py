@@ -56,12 +56,13 @@ def rates(counts: dict) -> tuple[float, float, float]:
             counts["tts_fired"] / max(1, counts["tts"]))
 
 
-def choose(pooled: dict[str, dict]) -> str:
+def choose(pooled: dict[str, dict], names: list[str] | None = None,
+           reference: str = REFERENCE) -> str:
     """The written rule: both FA within 0.3 points of the reference's, then the best
-    accuracy; a tie within 0.5 points goes to the earliest candidate in candidates()."""
+    accuracy; a tie within 0.5 points goes to the earliest of ``names`` (candidates())."""
     of = {n: rates(c) for n, c in pooled.items()}
-    base = of[REFERENCE]
-    passing = [n for n in candidates() if of[n][1] <= base[1] + FA_RISE
+    base = of[reference]
+    passing = [n for n in (names or candidates()) if of[n][1] <= base[1] + FA_RISE
                and of[n][2] <= base[2] + FA_RISE]
     best = max(of[n][0] for n in passing)
     return next(n for n in passing if of[n][0] >= best - TIE)

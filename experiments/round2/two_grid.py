@@ -1,0 +1,188 @@
+"""Round 2g (README.md here): deciding on the mean of two grids 40 ms apart, nested.
+
+The shipped recipe is trained once per (outer, inner) fold as in round 2e; each model is
+scored on one grid (40 ms) and on the mean posterior of two (0 and 40 ms), at every
+relaxed offset of round 2d. The reference is one grid at b = 1, the shipped model.
+
+    .venv/bin/python experiments/round2/two_grid.py --outer 0,1   # about one per core
+    .venv/bin/python experiments/round2/two_grid.py --outer 2,3
+    .venv/bin/python experiments/round2/two_grid.py --outer 4
+    .venv/bin/python experiments/round2/two_grid.py --combine
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+
+import levers  # noqa: E402
+import negatives  # noqa: E402
+import nested  # noqa: E402
+import torch  # noqa: E402
+import variants  # noqa: E402
+from levers import RESULTS, ClipSet, decisions, score  # noqa: E402
+from relaxed_offset import OFFSETS, train_logits, trajectories  # noqa: E402
+from traj_cnn.datasets.speech_commands import SpeechCommandsFolder  # noqa: E402
+from traj_cnn.runtime.vocabulary import load_vocabulary  # noqa: E402
+from traj_cnn.training.embedding_training import load_set, speaker_folds  # noqa: E402
+
+MODES = ("one", "two")
+REFERENCE = "one|1.0"
+EVAL, PAIR, SHIFT = 640, 0, 320  # grid offsets in samples: 40 ms, 0 ms, the 20 ms shift
+OUT = RESULTS / "two_grid"
+
+
+def candidates() -> list[str]:
+    """Every (mode, offset) as "mode|b", in the rule's tie order after the reference."""
+    return [REFERENCE] + [f"{m}|{b}" for m in MODES for b in OFFSETS if f"{m}|{b}" != REFERENCE]
+
+
+def choose(pooled: dict[str, dict]) -> str:
+    """Round 2f's rule (variants.choose) over this round's candidates."""
+    return variants.choose(pooled, candidates(), REFERENCE)
+
+
+def outputs(logits_at: dict[int, np.ndarray], table: np.ndarray, mode: str, b: float,
+            grids: tuple[int, int] = (PAIR, EVAL)) -> np.ndarray:
+    """Trajectories of one grid (the second of ``grids``) or the mean of both."""
+    if mode == "one":
+        return trajectories(logits_at[grids[1]], table, b)
+    return 0.5 * (trajectories(logits_at[grids[0]], table, b)
+                  + trajectories(logits_at[grids[1]], table, b))
+
+
+def run_outer(fold: int, real: dict[int, ClipSet], synth: dict[int, ClipSet], extra: ClipSet,
+              heldout: dict[int, ClipSet], vocabulary, folds: np.ndarray, groups: np.ndarray,
+              extra_group: np.ndarray) -> dict:
+    """One outer fold: the inner CV of both modes at every offset, the choice, the rows."""
+    started = time.monotonic()
+    pooled: dict[str, dict] = {n: {} for n in candidates()}
+    inner_ids = [f for f in range(int(folds.max()) + 1) if f != fold]
+    for j, inner in enumerate(inner_ids):
+        train_set = ClipSet.join([
+            real[EVAL].subset(np.flatnonzero((folds != fold) & (folds != inner))),
+            synth[EVAL].subset(np.flatnonzero(groups != j)),
+            extra.subset(np.flatnonzero(extra_group != j))])
+        logits, table = train_logits(train_set, vocabulary, 100 * fold + j)
+        del train_set
+        val_index, tts_index = np.flatnonzero(folds == inner), np.flatnonzero(groups == j)
+        val = {o: logits(s.subset(val_index)) for o, s in real.items() if o in (PAIR, EVAL)}
+        tts = {o: logits(s.subset(tts_index)) for o, s in synth.items()}
+        for mode in MODES:
+            for b in OFFSETS:
+                counts = nested.inner_counts(
+                    outputs(val, table, mode, b), real[EVAL].subset(val_index),
+                    outputs(tts, table, mode, b), synth[EVAL].subset(tts_index), vocabulary)
+                entry = pooled[f"{mode}|{b}"]
+                for key, value in counts.items():
+                    entry[key] = entry.get(key, 0) + value
+        print(f"outer {fold} inner {j}: " + ", ".join(
+            f"{m} b=1 {pooled[f'{m}|1.0']['moving_right']}/{pooled[f'{m}|1.0']['moving']}"
+            for m in MODES), file=sys.stderr, flush=True)
+    chosen = choose(pooled)
+    test_index = np.flatnonzero(folds == fold)
+    logits, table = train_logits(ClipSet.join([real[EVAL].subset(np.flatnonzero(folds != fold)),
+                                               synth[EVAL], extra]), vocabulary, fold)
+    test_set = real[EVAL].subset(test_index)
+    test = {o: logits(s.subset(test_index)) for o, s in real.items()}
+    held = {o: logits(s) for o, s in heldout.items()}
+    outer = {m: {str(b): {"real": score(outputs(test, table, m, b), test_set, vocabulary),
+                          "heldout_tts": score(outputs(held, table, m, b), heldout[EVAL],
+                                               vocabulary)}
+                 for b in OFFSETS} for m in MODES}
+    moving = [i for i, c in enumerate(test_set.clips) if c.word in levers.MOVING]
+    shifted = (PAIR + SHIFT, EVAL + SHIFT)  # the whole stream 20 ms later
+    flips = {}
+    for mode in MODES:
+        before = decisions(outputs(test, table, mode, 1.0), vocabulary)[0]
+        after = decisions(outputs(test, table, mode, 1.0, shifted), vocabulary)[0]
+        flips[mode] = sum(before[i] != after[i] for i in moving) / max(1, len(moving))
+    print(f"outer {fold}: chose {chosen}; " + ", ".join(
+        f"{m} b=1 {outer[m]['1.0']['real']['moving_command_accuracy']:.3f}" for m in MODES),
+        file=sys.stderr, flush=True)
+    return {"fold": fold, "inner_pooled": pooled, "chosen": chosen, "outer": outer,
+            "shift_20ms_flip_rate_b1": flips, "seconds": time.monotonic() - started}
+
+
+def combine() -> int:
+    """The nested row and every (mode, offset)'s outer row, from the fold files."""
+    runs = [json.loads(p.read_text()) for p in sorted(OUT.glob("fold*.json"))]
+    if not runs:
+        print(f"no fold files in {OUT}", file=sys.stderr)
+        return 1
+
+    def row(run: dict, name: str) -> dict:
+        mode, b = name.split("|")
+        return run["outer"][mode][b]
+
+    rows = {n: [row(r, n) for r in runs] for n in candidates()}
+    rows["nested"] = [row(r, r["chosen"]) for r in runs]
+    pooled_all = {n: {k: sum(r["inner_pooled"][n][k] for r in runs)
+                      for k in runs[0]["inner_pooled"][n]} for n in candidates()}
+    out = {"folds": [r["fold"] for r in runs], "chosen": [r["chosen"] for r in runs],
+           "offsets": list(OFFSETS), "reference": REFERENCE,
+           "shipped_by_the_rule": choose(pooled_all), "inner_pooled_all_folds": pooled_all,
+           "shift_20ms_flip_rate_b1": {m: float(np.mean(
+               [r["shift_20ms_flip_rate_b1"][m] for r in runs])) for m in MODES},
+           "rows": {}}
+    for name, entries in rows.items():
+        out["rows"][name] = {
+            "real": {"summary": levers.summary([e["real"] for e in entries])},
+            "heldout_tts": {"summary": levers.summary([e["heldout_tts"] for e in entries])}}
+    (OUT.parent / f"{OUT.name}.json").write_text(json.dumps(out, indent=2) + "\n")
+
+    def what(name: str) -> str:
+        if name == "nested":
+            return "nested, per fold: " + ", ".join(out["chosen"])
+        mode, b = name.split("|")
+        grids = "one grid (40 ms)" if mode == "one" else "mean of two grids (0, 40 ms)"
+        return f"negatives_b1, {grids}, relaxed logit - {b}"
+
+    # "|" would split a Markdown cell
+    table = {"levers": {n.replace("|", " b="): {"what": what(n), "folds_run": len(runs), **v}
+                        for n, v in out["rows"].items()}}
+    levers.write_table(table, OUT.parent / f"{OUT.name}.md")
+    print((OUT.parent / f"{OUT.name}.md").read_text())
+    print(f"20 ms shift, decisions changed at b = 1: {out['shift_20ms_flip_rate_b1']}")
+    return 0
+
+
+def main() -> int:
+    """Run the named outer folds (one JSON each) or combine them."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--outer", default="0,1,2,3,4")
+    parser.add_argument("--combine", action="store_true")
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    if args.combine:
+        return combine()
+    torch.set_num_threads(args.threads)
+    real_set, synth_set, heldout_set, cache, network = levers.load_features(True, "end")
+    real = {**levers.phase_sets(real_set, cache, network, "end"), EVAL: real_set}
+    synth = {**levers.phase_sets(synth_set, cache, network, "end", (PAIR,)), EVAL: synth_set}
+    heldout = {**levers.phase_sets(heldout_set, cache, network, "end", (PAIR,)),
+               EVAL: heldout_set}
+    extra_clips = [c for d in (negatives.BROAD_DIR, negatives.NEAR_DIR)
+                   for c in SpeechCommandsFolder(d).split("all")]
+    extra = load_set(cache, extra_clips, 0, True, "negatives", network, "end")
+    vocabulary = load_vocabulary()
+    folds = speaker_folds(real_set.clips, 5, 0)
+    groups = speaker_folds(synth_set.clips, 4, 1)
+    extra_group = negatives.extra_groups(synth_set, extra, groups)
+    OUT.mkdir(parents=True, exist_ok=True)
+    for fold in (int(f) for f in args.outer.split(",")):
+        result = run_outer(fold, real, synth, extra, heldout, vocabulary, folds, groups,
+                           extra_group)
+        (OUT / f"fold{fold}.json").write_text(json.dumps(result, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
