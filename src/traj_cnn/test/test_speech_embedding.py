@@ -17,6 +17,7 @@ from traj_cnn.runtime.embedding_feature import (
     decision_instant,
     detection_instant,
     place_clip,
+    span_audio,
 )
 from traj_cnn.runtime.features import FeatureConfig
 from traj_cnn.runtime.heads import TemporalConvHead
@@ -146,6 +147,34 @@ def test_window_ending_picks_the_newest_embeddings_that_end_by_the_instant(
     np.testing.assert_array_equal(got, np.stack(streaming.values[first_index:first_index + 5],
                                                 axis=1))
     assert streaming.window_ending(1000 + 100, 5) is None  # before any window ended
+
+
+def test_the_nodes_span_is_the_audio_its_streamed_map_reads(runtime_front_end):
+    """The word network must read the span training gave it: the audio the map's
+    embeddings read, which ends at the grid's newest window, not at the instant."""
+    audio = _speechlike(3.0)
+    streaming = StreamingEmbedder(runtime_front_end, keep=100)
+    streaming.reset(origin=1000)
+    streaming.push(audio)
+    get = lambda a, b: audio[a - 1000:b - 1000]  # noqa: E731 - absolute sample indices
+    for instant in (1000 + 40000, 1000 + 40000 + 700, 1000 + 40000 + STEP_SAMPLES - 1):
+        end = streaming.newest_window_end(instant)
+        assert instant - STEP_SAMPLES < end <= instant
+        span = span_audio(get, 1000, end, 16)
+        assert span.size == samples_for_embeddings(16)
+        np.testing.assert_array_equal(span[-50:], audio[end - 1000 - 50:end - 1000])
+        offline = runtime_front_end.embed_numpy(span[None].astype(np.float32))[0]
+        np.testing.assert_allclose(streaming.window_ending(instant, 16), offline, atol=1e-4,
+                                   rtol=0)
+    assert streaming.newest_window_end(1000 + WINDOW_SPAN - 1) is None
+
+
+def test_a_span_older_than_the_stream_starts_with_noise_at_its_own_floor():
+    audio = np.full(8000, 300.0)
+    span = span_audio(lambda a, b: audio[a:b], 0, 8000, 16)
+    assert span.size == samples_for_embeddings(16)
+    np.testing.assert_array_equal(span[-8000:], audio)
+    assert 0.0 < np.abs(span[:-8000]).mean() < 300.0
 
 
 def test_runtime_floor_makes_digital_silence_a_quiet_noise_floor(runtime_front_end):

@@ -521,15 +521,12 @@ class TrajCnnNode(Node):
         embedding_map = self.embedder.window_ending(instant, frames)
         audio = None
         if embedding_map is None or self.predictor.needs_audio:
-            # the audio those embeddings read (a word gate reads it too)
-            from traj_cnn.runtime.embedding_feature import clip_floor_rms, eval_bed
-            from traj_cnn.runtime.speech_embedding import samples_for_embeddings
+            # the audio those embeddings read, as training placed it: it ends at the
+            # grid's newest window, not at the instant (the word network reads it too)
+            from traj_cnn.runtime.embedding_feature import span_audio
 
-            span = samples_for_embeddings(frames)
-            held = self.ring.get(max(self.ring.start, instant - span), instant)
-            held = held.astype(np.float64)
-            audio = held if held.size >= span else np.concatenate(
-                [eval_bed(span - held.size, clip_floor_rms(held)), held])
+            end = instant if embedding_map is None else self.embedder.newest_window_end(instant)
+            audio = span_audio(self.ring.get, self.ring.start, end, frames)
         if embedding_map is None:
             embedding_map = self.predictor.front_end.embed_numpy(audio[None])[0]
         output = self.predictor.predict_features(

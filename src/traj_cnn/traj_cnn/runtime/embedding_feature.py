@@ -81,6 +81,18 @@ def span_ending_at(instant: int, embedding_frames: int, grid_offset: int) -> tup
     return end - samples_for_embeddings(embedding_frames), end
 
 
+def span_audio(get, held_from: int, end: int, embedding_frames: int) -> np.ndarray:
+    """The audio (float64, int16 scale) that the ``embedding_frames`` embeddings whose
+    last window ends at ``end`` read, as ``place_clip`` gives it to training: ``get(a,
+    b)`` returns the stream's samples [a, b), held from ``held_from``; where the stream
+    is younger, the start is noise at the held audio's own floor, as in evaluation."""
+    span = samples_for_embeddings(embedding_frames)
+    held = np.asarray(get(max(held_from, end - span), end), dtype=np.float64)
+    if held.size >= span:
+        return held
+    return np.concatenate([eval_bed(span - held.size, clip_floor_rms(held)), held])
+
+
 def detection_instant(stream: np.ndarray, detector: DetectorConfig) -> int | None:
     """Sample index at which the node's detector ends the last utterance of ``stream``."""
     found = UtteranceDetector(detector).push(np.clip(np.rint(stream), -32768, 32767)

@@ -424,6 +424,13 @@ class StreamingEmbedder:
             del self.values[:-self.keep]
         return count
 
+    def newest_window_end(self, instant: int) -> int | None:
+        """Absolute index one past the last sample of the newest window on this grid that
+        ends at or before ``instant``; None before the first one can end."""
+        window_span = STFT_WINDOW + (WINDOW_FRAMES - 1) * MEL_HOP
+        last = (instant - window_span - self.origin) // STEP_SAMPLES
+        return None if last < 0 else self.origin + last * STEP_SAMPLES + window_span
+
     def window_ending(self, instant: int, count: int) -> np.ndarray | None:
         """The map (96, count) of the ``count`` newest embeddings whose windows end at or
         before absolute sample ``instant``; None when they are not all held."""
