@@ -92,6 +92,12 @@ def write_lists() -> int:
     return 0
 
 
+def load_extra(cache, network, variants: int = 0) -> ClipSet:
+    """The two negative corpora's features (end crop), ``variants`` augmented placements."""
+    clips = [c for d in (BROAD_DIR, NEAR_DIR) for c in SpeechCommandsFolder(d).split("all")]
+    return load_set(cache, clips, variants, True, "negatives", network, "end")
+
+
 def extra_groups(synth: ClipSet, extra: ClipSet, groups: np.ndarray) -> np.ndarray:
     """Each extra clip's inner TTS group: its voice's group in the original corpora, or
     -1 for a voice they lack (never validated on, so always trained on)."""
@@ -216,8 +222,7 @@ def main() -> int:
                      "scripts/make_training_corpora.sh first")
     torch.set_num_threads(args.threads)
     real, synth, heldout, cache, network = levers.load_features(True, "end")
-    extra_clips = [c for d in (BROAD_DIR, NEAR_DIR) for c in SpeechCommandsFolder(d).split("all")]
-    extra = load_set(cache, extra_clips, 0, True, "negatives", network, "end")
+    extra = load_extra(cache, network)
     vocabulary = load_vocabulary()
     folds = speaker_folds(real.clips, 5, 0)
     groups = speaker_folds(synth.clips, 4, 1)

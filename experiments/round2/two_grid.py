@@ -29,9 +29,8 @@ import torch  # noqa: E402
 import variants  # noqa: E402
 from levers import RESULTS, ClipSet, decisions, score  # noqa: E402
 from relaxed_offset import OFFSETS, train_logits, trajectories  # noqa: E402
-from traj_cnn.datasets.speech_commands import SpeechCommandsFolder  # noqa: E402
 from traj_cnn.runtime.vocabulary import load_vocabulary  # noqa: E402
-from traj_cnn.training.embedding_training import load_set, speaker_folds  # noqa: E402
+from traj_cnn.training.embedding_training import speaker_folds  # noqa: E402
 
 MODES = ("one", "two")
 REFERENCE = "one|1.0"
@@ -113,45 +112,22 @@ def run_outer(fold: int, real: dict[int, ClipSet], synth: dict[int, ClipSet], ex
 
 def combine() -> int:
     """The nested row and every (mode, offset)'s outer row, from the fold files."""
-    runs = [json.loads(p.read_text()) for p in sorted(OUT.glob("fold*.json"))]
-    if not runs:
-        print(f"no fold files in {OUT}", file=sys.stderr)
-        return 1
 
-    def row(run: dict, name: str) -> dict:
-        mode, b = name.split("|")
-        return run["outer"][mode][b]
-
-    rows = {n: [row(r, n) for r in runs] for n in candidates()}
-    rows["nested"] = [row(r, r["chosen"]) for r in runs]
-    pooled_all = {n: {k: sum(r["inner_pooled"][n][k] for r in runs)
-                      for k in runs[0]["inner_pooled"][n]} for n in candidates()}
-    out = {"folds": [r["fold"] for r in runs], "chosen": [r["chosen"] for r in runs],
-           "offsets": list(OFFSETS), "reference": REFERENCE,
-           "shipped_by_the_rule": choose(pooled_all), "inner_pooled_all_folds": pooled_all,
-           "shift_20ms_flip_rate_b1": {m: float(np.mean(
-               [r["shift_20ms_flip_rate_b1"][m] for r in runs])) for m in MODES},
-           "rows": {}}
-    for name, entries in rows.items():
-        out["rows"][name] = {
-            "real": {"summary": levers.summary([e["real"] for e in entries])},
-            "heldout_tts": {"summary": levers.summary([e["heldout_tts"] for e in entries])}}
-    (OUT.parent / f"{OUT.name}.json").write_text(json.dumps(out, indent=2) + "\n")
-
-    def what(name: str) -> str:
+    def what(name: str, out: dict) -> str:
         if name == "nested":
             return "nested, per fold: " + ", ".join(out["chosen"])
         mode, b = name.split("|")
         grids = "one grid (40 ms)" if mode == "one" else "mean of two grids (0, 40 ms)"
         return f"negatives_b1, {grids}, relaxed logit - {b}"
 
-    # "|" would split a Markdown cell
-    table = {"levers": {n.replace("|", " b="): {"what": what(n), "folds_run": len(runs), **v}
-                        for n, v in out["rows"].items()}}
-    levers.write_table(table, OUT.parent / f"{OUT.name}.md")
-    print((OUT.parent / f"{OUT.name}.md").read_text())
-    print(f"20 ms shift, decisions changed at b = 1: {out['shift_20ms_flip_rate_b1']}")
-    return 0
+    def flips(runs: list[dict]) -> dict:
+        return {"shift_20ms_flip_rate_b1": {m: float(np.mean(
+            [r["shift_20ms_flip_rate_b1"][m] for r in runs])) for m in MODES}}
+
+    out = variants.combine_folds(OUT, candidates(), REFERENCE, choose, what, flips)
+    if out:
+        print(f"20 ms shift, decisions changed at b = 1: {out['shift_20ms_flip_rate_b1']}")
+    return 0 if out else 1
 
 
 def main() -> int:
@@ -169,9 +145,7 @@ def main() -> int:
     synth = {**levers.phase_sets(synth_set, cache, network, "end", (PAIR,)), EVAL: synth_set}
     heldout = {**levers.phase_sets(heldout_set, cache, network, "end", (PAIR,)),
                EVAL: heldout_set}
-    extra_clips = [c for d in (negatives.BROAD_DIR, negatives.NEAR_DIR)
-                   for c in SpeechCommandsFolder(d).split("all")]
-    extra = load_set(cache, extra_clips, 0, True, "negatives", network, "end")
+    extra = negatives.load_extra(cache, network)
     vocabulary = load_vocabulary()
     folds = speaker_folds(real_set.clips, 5, 0)
     groups = speaker_folds(synth_set.clips, 4, 1)

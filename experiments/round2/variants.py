@@ -28,9 +28,8 @@ import relaxed_offset  # noqa: E402
 import torch  # noqa: E402
 from levers import RESULTS, ClipSet  # noqa: E402
 from relaxed_offset import OFFSETS, train_logits, trajectories  # noqa: E402
-from traj_cnn.datasets.speech_commands import SpeechCommandsFolder  # noqa: E402
 from traj_cnn.runtime.vocabulary import load_vocabulary  # noqa: E402
-from traj_cnn.training.embedding_training import load_set, speaker_folds  # noqa: E402
+from traj_cnn.training.embedding_training import speaker_folds  # noqa: E402
 
 # augmented placements per real clip and per TTS clip; listed in the rule's tie order
 RECIPES: dict[str, dict] = {
@@ -106,32 +105,45 @@ def run_outer(fold: int, real: ClipSet, synth: ClipSet, extra: ClipSet, heldout:
             "seconds": time.monotonic() - started}
 
 
-def combine() -> int:
-    """The nested row, the reference's and every (recipe, offset)'s outer row."""
-    runs = [json.loads(p.read_text()) for p in sorted(OUT.glob("fold*.json"))]
+def combine_folds(out_dir: pathlib.Path, names: list[str], reference: str, rule,
+                  what, extra=None) -> dict:
+    """The nested row and every "first|b" candidate's outer row from ``out_dir``'s fold
+    files, written beside it as JSON and a table; ``rule`` chooses on pooled counts,
+    ``what(name, result)`` describes a row, ``extra(runs)`` adds fields. {} if no files."""
+    runs = [json.loads(p.read_text()) for p in sorted(out_dir.glob("fold*.json"))]
     if not runs:
-        print(f"no fold files in {OUT}", file=sys.stderr)
-        return 1
+        print(f"no fold files in {out_dir}", file=sys.stderr)
+        return {}
 
     def row(run: dict, name: str) -> dict:
-        recipe, b = name.split("|")
-        return run["outer"][recipe][b]
+        first, b = name.split("|")
+        return run["outer"][first][b]
 
-    rows = {n: [row(r, n) for r in runs] for n in candidates()}
+    rows = {n: [row(r, n) for r in runs] for n in names}
     rows["nested"] = [row(r, r["chosen"]) for r in runs]
     pooled_all = {n: {k: sum(r["inner_pooled"][n][k] for r in runs)
-                      for k in runs[0]["inner_pooled"][n]} for n in candidates()}
+                      for k in runs[0]["inner_pooled"][n]} for n in names}
     out = {"folds": [r["fold"] for r in runs], "chosen": [r["chosen"] for r in runs],
-           "recipes": RECIPES, "offsets": list(OFFSETS), "reference": REFERENCE,
-           "shipped_by_the_rule": choose(pooled_all), "inner_pooled_all_folds": pooled_all,
-           "rows": {}}
+           **(extra(runs) if extra else {}), "offsets": list(OFFSETS),
+           "reference": reference, "shipped_by_the_rule": rule(pooled_all),
+           "inner_pooled_all_folds": pooled_all, "rows": {}}
     for name, entries in rows.items():
         out["rows"][name] = {
             "real": {"summary": levers.summary([e["real"] for e in entries])},
             "heldout_tts": {"summary": levers.summary([e["heldout_tts"] for e in entries])}}
-    (OUT.parent / f"{OUT.name}.json").write_text(json.dumps(out, indent=2) + "\n")
+    (out_dir.parent / f"{out_dir.name}.json").write_text(json.dumps(out, indent=2) + "\n")
+    # "|" would split a Markdown cell
+    table = {"levers": {n.replace("|", " b="): {"what": what(n, out), "folds_run": len(runs),
+                                                **v} for n, v in out["rows"].items()}}
+    levers.write_table(table, out_dir.parent / f"{out_dir.name}.md")
+    print((out_dir.parent / f"{out_dir.name}.md").read_text())
+    return out
 
-    def what(name: str) -> str:
+
+def combine() -> int:
+    """The nested row, the reference's and every (recipe, offset)'s outer row."""
+
+    def what(name: str, out: dict) -> str:
         if name == "nested":
             return "nested, per fold: " + ", ".join(out["chosen"])
         recipe, b = name.split("|")
@@ -139,12 +151,8 @@ def combine() -> int:
         return (f"negatives_b1 with {placements['real_variants']} real and "
                 f"{placements['synth_variants']} TTS augmented placements, relaxed logit - {b}")
 
-    # "|" would split a Markdown cell
-    table = {"levers": {n.replace("|", " b="): {"what": what(n), "folds_run": len(runs), **v}
-                        for n, v in out["rows"].items()}}
-    levers.write_table(table, OUT.parent / f"{OUT.name}.md")
-    print((OUT.parent / f"{OUT.name}.md").read_text())
-    return 0
+    return 0 if combine_folds(OUT, candidates(), REFERENCE, choose, what,
+                              lambda _runs: {"recipes": RECIPES}) else 1
 
 
 def main() -> int:
@@ -161,9 +169,7 @@ def main() -> int:
     synth_variants = max(r["synth_variants"] for r in RECIPES.values())
     real, synth, heldout, cache, network = levers.load_features(
         True, "end", real_variants=real_variants, synth_variants=synth_variants)
-    extra_clips = [c for d in (negatives.BROAD_DIR, negatives.NEAR_DIR)
-                   for c in SpeechCommandsFolder(d).split("all")]
-    extra = load_set(cache, extra_clips, synth_variants, True, "negatives", network, "end")
+    extra = negatives.load_extra(cache, network, synth_variants)
     vocabulary = load_vocabulary()
     folds = speaker_folds(real.clips, 5, 0)
     groups = speaker_folds(synth.clips, 4, 1)

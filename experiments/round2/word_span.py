@@ -27,9 +27,8 @@ import negatives  # noqa: E402
 import torch  # noqa: E402
 from levers import RESULTS, ClipSet, score  # noqa: E402
 from relaxed_offset import train_logits, trajectories  # noqa: E402
-from traj_cnn.datasets.speech_commands import SpeechCommandsFolder  # noqa: E402
 from traj_cnn.runtime.vocabulary import load_vocabulary  # noqa: E402
-from traj_cnn.training.embedding_training import load_set, speaker_folds  # noqa: E402
+from traj_cnn.training.embedding_training import speaker_folds  # noqa: E402
 
 OUT = RESULTS / "word_span"
 SPANS = ("training", "node")
@@ -75,9 +74,7 @@ def main() -> int:
     real, synth, heldout, cache, network = levers.load_features(True, "end")
     real_at_instant = levers.phase_sets(real, cache, network, "end", (0,))[0]
     heldout_at_instant = levers.phase_sets(heldout, cache, network, "end", (0,))[0]
-    extra_clips = [c for d in (negatives.BROAD_DIR, negatives.NEAR_DIR)
-                   for c in SpeechCommandsFolder(d).split("all")]
-    extra = load_set(cache, extra_clips, 0, True, "negatives", network, "end")
+    extra = negatives.load_extra(cache, network)
     vocabulary = load_vocabulary()
     folds = speaker_folds(real.clips, 5, 0)
     OUT.mkdir(parents=True, exist_ok=True)
