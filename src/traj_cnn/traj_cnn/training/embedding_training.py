@@ -213,19 +213,22 @@ class EmbeddingCache:
             atomic_save_npy(path, maps)
         return maps
 
-    def spans(self, clips: Sequence[Clip], variant: int) -> list[np.ndarray]:
-        """The audio spans of ``clips`` under placement ``variant`` (seeded per clip)."""
+    def spans(self, clips: Sequence[Clip], variant: int,
+              grid_offset: int | None = None) -> list[np.ndarray]:
+        """The audio spans of ``clips`` under placement ``variant`` (seeded per clip);
+        ``grid_offset`` fixes where the grid falls (the stream is the same either way)."""
         waves = load_waveforms(list(clips)).astype(np.float64)
         spans = []
         for clip, wave in zip(clips, waves, strict=True):
             if variant == 0:
-                span, _ = place_clip(wave, CACHE_FRAMES, self.detector)
+                span, _ = place_clip(wave, CACHE_FRAMES, self.detector,
+                                     grid_offset=grid_offset)
             else:
                 key = hashlib.sha256(f"{clip.path.name}|{clip.word}".encode()).digest()
                 rng = np.random.default_rng([self.seed, variant,
                                              int.from_bytes(key[:8], "big")])
                 span, _ = place_clip(wave, CACHE_FRAMES, self.detector, rng,
-                                     DEFAULT_AUGMENT, self.bank)
+                                     DEFAULT_AUGMENT, self.bank, grid_offset=grid_offset)
             spans.append(span)
         return spans
 
