@@ -1,0 +1,186 @@
+"""Round 2h (README.md here): the word network on the audio ending at the instant, nested.
+
+The shipped recipe is trained once per (outer, inner) fold as in round 2e, but every
+placement's word vector (training, validation, test) is of the span that ends at the
+detector's instant, not at the grid's newest window. The word vector then does not depend
+on the grid phase, so two grids need the word network once. Scored on one grid and on the
+mean posterior of two (0 and 40 ms), at every relaxed offset of round 2d; the reference is
+the shipped model at b = 1, whose counts are round 2e's fold files (the same recipe, seeds
+and folds, reproduced exactly in rounds 2f and 2g).
+
+    .venv/bin/python experiments/round2/instant_span.py --outer 0,1   # about one per core
+    .venv/bin/python experiments/round2/instant_span.py --outer 2,3
+    .venv/bin/python experiments/round2/instant_span.py --outer 4
+    .venv/bin/python experiments/round2/instant_span.py --combine
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+
+import levers  # noqa: E402
+import negatives  # noqa: E402
+import nested  # noqa: E402
+import torch  # noqa: E402
+import variants  # noqa: E402
+from levers import RESULTS, ClipSet, score  # noqa: E402
+from relaxed_offset import OFFSETS, train_logits, trajectories  # noqa: E402
+from traj_cnn.runtime.vocabulary import load_vocabulary  # noqa: E402
+from traj_cnn.training.embedding_training import EmbeddingCache, speaker_folds  # noqa: E402
+
+MODES = ("one", "two")
+REFERENCE = "shipped|1.0"
+EVAL, PAIR = 640, 0  # grid offsets in samples: 40 ms (evaluation) and 0 ms
+OUT = RESULTS / "instant_span"
+SHIPPED_FOLDS = RESULTS / "negatives"  # round 2e: the shipped model's counts and rows
+
+
+class InstantSpans(EmbeddingCache):
+    """The cache's placements, each span cut at the detector's instant (grid offset 0);
+    the same streams, since the offset is drawn after the stream is built."""
+
+    def _key(self, clips, variant: int) -> str:
+        return "instant-" + super()._key(clips, variant)
+
+    def spans(self, clips, variant: int, grid_offset: int | None = 0) -> list[np.ndarray]:
+        """The parent's spans, cut at the instant."""
+        return super().spans(clips, variant, grid_offset=0)
+
+
+def with_instant_words(clip_set: ClipSet, spans: InstantSpans, network, what: str) -> ClipSet:
+    """``clip_set``'s maps with every placement's word vector at the instant."""
+    vectors = np.stack([spans.word_vectors(clip_set.clips, v, what, network, "end")
+                        for v in range(clip_set.maps.shape[0])])
+    return ClipSet(clip_set.clips, clip_set.maps, clip_set.synthetic, vectors)
+
+
+def candidates() -> list[str]:
+    """The reference, then every (mode, offset) as "mode|b" in the rule's tie order."""
+    return [REFERENCE] + [f"{m}|{b}" for m in MODES for b in OFFSETS]
+
+
+def choose(pooled: dict[str, dict]) -> str:
+    """Round 2f's rule (variants.choose) over this round's candidates."""
+    return variants.choose(pooled, candidates(), REFERENCE)
+
+
+def outputs(at: dict[int, np.ndarray], table: np.ndarray, mode: str, b: float) -> np.ndarray:
+    """One grid (40 ms) or the mean of both grids' trajectories."""
+    if mode == "one":
+        return trajectories(at[EVAL], table, b)
+    return 0.5 * (trajectories(at[PAIR], table, b) + trajectories(at[EVAL], table, b))
+
+
+def pair_map(clip_set: ClipSet, pair: ClipSet) -> ClipSet:
+    """The 0 ms grid's maps with ``clip_set``'s (instant) word vectors: one word vector
+    serves both grids."""
+    return ClipSet(clip_set.clips, pair.maps[:1], clip_set.synthetic, clip_set.word_vectors[:1])
+
+
+def run_outer(fold: int, real: ClipSet, real_pair: ClipSet, synth: ClipSet,
+              synth_pair: ClipSet, extra: ClipSet, heldout: ClipSet, heldout_pair: ClipSet,
+              vocabulary, folds: np.ndarray, groups: np.ndarray, extra_group: np.ndarray
+              ) -> dict:
+    """One outer fold: the inner CV at every (mode, offset), the choice, the outer rows."""
+    started = time.monotonic()
+    reference = json.loads((SHIPPED_FOLDS / f"fold{fold}.json").read_text())
+    pooled: dict[str, dict] = {n: {} for n in candidates()}
+    pooled[REFERENCE] = reference["inner_pooled"]["1.0"]
+    inner_ids = [f for f in range(int(folds.max()) + 1) if f != fold]
+    for j, inner in enumerate(inner_ids):
+        train_set = ClipSet.join([
+            real.subset(np.flatnonzero((folds != fold) & (folds != inner))),
+            synth.subset(np.flatnonzero(groups != j)),
+            extra.subset(np.flatnonzero(extra_group != j))])
+        logits, table = train_logits(train_set, vocabulary, 100 * fold + j)
+        del train_set
+        val_index, tts_index = np.flatnonzero(folds == inner), np.flatnonzero(groups == j)
+        val_set, tts_set = real.subset(val_index), synth.subset(tts_index)
+        val = {EVAL: logits(val_set), PAIR: logits(pair_map(val_set, real_pair.subset(val_index)))}
+        tts = {EVAL: logits(tts_set), PAIR: logits(pair_map(tts_set, synth_pair.subset(tts_index)))}
+        for mode in MODES:
+            for b in OFFSETS:
+                counts = nested.inner_counts(outputs(val, table, mode, b), val_set,
+                                             outputs(tts, table, mode, b), tts_set, vocabulary)
+                entry = pooled[f"{mode}|{b}"]
+                for key, value in counts.items():
+                    entry[key] = entry.get(key, 0) + value
+        print(f"outer {fold} inner {j}: " + ", ".join(
+            f"{m} b=1 {pooled[f'{m}|1.0']['moving_right']}/{pooled[f'{m}|1.0']['moving']}"
+            for m in MODES), file=sys.stderr, flush=True)
+    chosen = choose(pooled)
+    test_index = np.flatnonzero(folds == fold)
+    logits, table = train_logits(ClipSet.join([real.subset(np.flatnonzero(folds != fold)),
+                                               synth, extra]), vocabulary, fold)
+    test_set = real.subset(test_index)
+    test = {EVAL: logits(test_set),
+            PAIR: logits(pair_map(test_set, real_pair.subset(test_index)))}
+    held = {EVAL: logits(heldout), PAIR: logits(pair_map(heldout, heldout_pair))}
+    outer = {m: {str(b): {"real": score(outputs(test, table, m, b), test_set, vocabulary),
+                          "heldout_tts": score(outputs(held, table, m, b), heldout,
+                                               vocabulary)}
+                 for b in OFFSETS} for m in MODES}
+    outer["shipped"] = {"1.0": reference["outer"]["1.0"]}
+    print(f"outer {fold}: chose {chosen}; " + ", ".join(
+        f"{m} b=1 {outer[m]['1.0']['real']['moving_command_accuracy']:.3f}" for m in MODES),
+        file=sys.stderr, flush=True)
+    return {"fold": fold, "inner_pooled": pooled, "chosen": chosen, "outer": outer,
+            "seconds": time.monotonic() - started}
+
+
+def combine() -> int:
+    """The nested row, the reference's and every (mode, offset)'s outer row."""
+
+    def what(name: str, out: dict) -> str:
+        if name == "nested":
+            return "nested, per fold: " + ", ".join(out["chosen"])
+        mode, b = name.split("|")
+        if mode == "shipped":
+            return "the shipped model (round 2e's fold files), one grid, word span at the grid"
+        grids = "one grid (40 ms)" if mode == "one" else "mean of two grids (0, 40 ms)"
+        return f"negatives_b1, word span at the instant, {grids}, relaxed logit - {b}"
+
+    return 0 if variants.combine_folds(OUT, candidates(), REFERENCE, choose, what) else 1
+
+
+def main() -> int:
+    """Run the named outer folds (one JSON each) or combine them."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--outer", default="0,1,2,3,4")
+    parser.add_argument("--combine", action="store_true")
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    if args.combine:
+        return combine()
+    torch.set_num_threads(args.threads)
+    real, synth, heldout, cache, network = levers.load_features(True, "end")
+    extra = negatives.load_extra(cache, network)
+    spans = InstantSpans(cache.front_end, cache.cache_dir, cache.bank, cache.seed,
+                         cache.progress)
+    real, synth, extra, heldout = (with_instant_words(s, spans, network, w) for s, w in (
+        (real, "real"), (synth, "synthetic"), (extra, "negatives"),
+        (heldout, "held-out synthetic")))
+    pairs = {name: levers.phase_sets(s, cache, network, "end", (PAIR,))[PAIR]
+             for name, s in (("real", real), ("synth", synth), ("heldout", heldout))}
+    vocabulary = load_vocabulary()
+    folds = speaker_folds(real.clips, 5, 0)
+    groups = speaker_folds(synth.clips, 4, 1)
+    extra_group = negatives.extra_groups(synth, extra, groups)
+    OUT.mkdir(parents=True, exist_ok=True)
+    for fold in (int(f) for f in args.outer.split(",")):
+        result = run_outer(fold, real, pairs["real"], synth, pairs["synth"], extra, heldout,
+                           pairs["heldout"], vocabulary, folds, groups, extra_group)
+        (OUT / f"fold{fold}.json").write_text(json.dumps(result, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
