@@ -434,11 +434,11 @@ class StreamingEmbedder:
     def window_ending(self, instant: int, count: int) -> np.ndarray | None:
         """The map (96, count) of the ``count`` newest embeddings whose windows end at or
         before absolute sample ``instant``; None when they are not all held."""
-        window_span = STFT_WINDOW + (WINDOW_FRAMES - 1) * MEL_HOP
-        last = (instant - window_span - self.origin) // STEP_SAMPLES
-        if last < 0:
+        end = self.newest_window_end(instant)
+        if end is None:
             return None
-        return self.window(self.origin + (last - count + 1) * STEP_SAMPLES, count)
+        newest_start = end - (STFT_WINDOW + (WINDOW_FRAMES - 1) * MEL_HOP)
+        return self.window(newest_start - (count - 1) * STEP_SAMPLES, count)
 
     def window(self, first_sample: int, count: int) -> np.ndarray | None:
         """The map (96, count) of ``count`` consecutive embeddings, the first being the
