@@ -32,13 +32,12 @@ import nested  # noqa: E402
 import torch  # noqa: E402
 import variants  # noqa: E402
 from levers import RESULTS, ClipSet, score  # noqa: E402
-from relaxed_offset import OFFSETS, train_logits, trajectories  # noqa: E402
+from relaxed_offset import OFFSETS, train_logits  # noqa: E402
 from traj_cnn.runtime.vocabulary import load_vocabulary  # noqa: E402
 from traj_cnn.training.embedding_training import EmbeddingCache, speaker_folds  # noqa: E402
+from two_grid import EVAL, MODES, PAIR, outputs  # noqa: E402
 
-MODES = ("one", "two")
 REFERENCE = "shipped|1.0"
-EVAL, PAIR = 640, 0  # grid offsets in samples: 40 ms (evaluation) and 0 ms
 OUT = RESULTS / "instant_span"
 SHIPPED_FOLDS = RESULTS / "negatives"  # round 2e: the shipped model's counts and rows
 
@@ -50,8 +49,10 @@ class InstantSpans(EmbeddingCache):
     def _key(self, clips, variant: int) -> str:
         return "instant-" + super()._key(clips, variant)
 
-    def spans(self, clips, variant: int, grid_offset: int | None = 0) -> list[np.ndarray]:
-        """The parent's spans, cut at the instant."""
+    def spans(self, clips, variant: int, grid_offset: int | None = None) -> list[np.ndarray]:
+        """The parent's spans, always cut at the instant (another offset is refused)."""
+        if grid_offset not in (None, 0):
+            raise ValueError(f"InstantSpans cut at the instant, not at offset {grid_offset}")
         return super().spans(clips, variant, grid_offset=0)
 
 
@@ -70,13 +71,6 @@ def candidates() -> list[str]:
 def choose(pooled: dict[str, dict]) -> str:
     """Round 2f's rule (variants.choose) over this round's candidates."""
     return variants.choose(pooled, candidates(), REFERENCE)
-
-
-def outputs(at: dict[int, np.ndarray], table: np.ndarray, mode: str, b: float) -> np.ndarray:
-    """One grid (40 ms) or the mean of both grids' trajectories."""
-    if mode == "one":
-        return trajectories(at[EVAL], table, b)
-    return 0.5 * (trajectories(at[PAIR], table, b) + trajectories(at[EVAL], table, b))
 
 
 def pair_map(clip_set: ClipSet, pair: ClipSet) -> ClipSet:

@@ -46,6 +46,8 @@ def test_instant_spans_are_the_same_streams_cut_at_the_instant(front_end, tmp_pa
                   if np.array_equal(at_grid[g:], at_instant[:at_instant.size - g])]
         assert shifts, "the grid's span is not the instant's stream shifted by < 80 ms"
     assert instant._key([clip], 1) != grid._key([clip], 1)
+    with pytest.raises(ValueError, match="at the instant"):
+        instant.spans([clip], 1, grid_offset=640)
 
 
 def test_the_reference_first_then_both_modes_at_every_offset():
