@@ -157,6 +157,18 @@ def test_feature_config_round_trips_and_rejects_unknown_names():
         FeatureConfig.from_dict({"name": "log_mel", "n_mel": 40})
 
 
+def test_decision_grids_is_one_or_two_for_the_embedding_and_defaults_to_one():
+    two = FeatureConfig("speech_embedding", decision_grids=2)
+    assert FeatureConfig.from_dict(two.to_dict()) == two
+    older = {k: v for k, v in two.to_dict().items() if k != "decision_grids"}
+    assert FeatureConfig.from_dict(older).decision_grids == 1  # checkpoints before grids
+    for bad in (0, 3):
+        with pytest.raises(TrajCnnError, match="decision_grids must be 1 or 2"):
+            FeatureConfig("speech_embedding", decision_grids=bad)
+    with pytest.raises(TrajCnnError, match="speech_embedding feature only"):
+        FeatureConfig("log_mel", decision_grids=2)
+
+
 def test_vtlp_warp_of_one_is_identity_and_other_factors_move_energy():
     power = power_spectrogram(prepare_waveform(_speechlike(), 16000))
     np.testing.assert_allclose(warp_frequency(power, 1.0), power)

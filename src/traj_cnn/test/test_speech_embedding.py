@@ -14,6 +14,8 @@ from traj_cnn.errors import TrajCnnError
 from traj_cnn.runtime.checkpoint import load_checkpoint, save_checkpoint
 from traj_cnn.runtime.embedding_feature import (
     WINDOW_SPAN,
+    decision_grid_offsets,
+    decision_grid_shifts,
     decision_instant,
     detection_instant,
     place_clip,
@@ -135,6 +137,30 @@ def test_streaming_gives_the_offline_embeddings_for_any_chunk_size(runtime_front
         np.testing.assert_allclose(got, offline, atol=1e-4, rtol=0)
 
 
+def test_a_shifted_grid_streams_the_offline_embeddings_of_the_later_audio(
+        runtime_front_end):
+    """A decision's second grid starts 640 samples after the stream, whatever the chunks."""
+    audio = _speechlike(3.0)
+    shift = decision_grid_shifts(2)[1]
+    offline = runtime_front_end.embed_numpy(audio[None, shift:].astype(np.float32))[0]
+    for chunk in (1600, 333, 100):
+        streaming = StreamingEmbedder(runtime_front_end, grid_shift=shift)
+        streaming.reset(origin=500)
+        for start in range(0, audio.size, chunk):
+            streaming.push(audio[start:start + chunk])
+        assert streaming.starts[:2] == [500 + shift, 500 + shift + STEP_SAMPLES]
+        np.testing.assert_allclose(streaming.window(500 + shift, offline.shape[1]), offline,
+                                   atol=1e-4, rtol=0)
+    with pytest.raises(ValueError, match="grid_shift"):
+        StreamingEmbedder(runtime_front_end, grid_shift=STEP_SAMPLES)
+
+
+def test_two_grids_are_placed_where_the_node_puts_them():
+    """Evaluation's pair of offsets is the node's: half a step, then the shifted grid."""
+    assert decision_grid_shifts(1) == (0,) and decision_grid_offsets(1) == (640,)
+    assert decision_grid_shifts(2) == (0, 640) and decision_grid_offsets(2) == (640, 0)
+
+
 def test_window_ending_picks_the_newest_embeddings_that_end_by_the_instant(
         runtime_front_end):
     streaming = StreamingEmbedder(runtime_front_end, keep=100)
@@ -241,6 +267,32 @@ def test_checkpoint_with_the_front_end_round_trips_and_predicts_the_same(
     np.testing.assert_allclose(single, before[0], atol=1e-5)
     with pytest.raises(TrajCnnError, match="front end"):
         save_checkpoint(tmp_path / "bad.pt", head, feature, normaliser, load_vocabulary())
+
+
+def test_a_two_grid_checkpoint_decides_on_the_mean_of_both_placements(
+        tmp_path, runtime_front_end):
+    torch.manual_seed(0)
+    head = TemporalConvHead((96, 16), channels=16).eval()
+    normaliser = FeatureNormaliser(np.zeros(96), np.ones(96))
+    vocabulary = load_vocabulary()
+    one = save_checkpoint(tmp_path / "one.pt", head, FeatureConfig(
+        name="speech_embedding"), normaliser, vocabulary, front_end=runtime_front_end)
+    two = save_checkpoint(tmp_path / "two.pt", head, FeatureConfig(
+        name="speech_embedding", decision_grids=2), normaliser, vocabulary,
+        front_end=runtime_front_end)
+    single, pair = TrajectoryPredictor(load_checkpoint(one)), TrajectoryPredictor(
+        load_checkpoint(two))
+    assert single.decision_grids == 1 and pair.decision_grids == 2
+    clips = np.stack([_speechlike(1.0, s).astype(np.float64) for s in range(3)])
+    spans = single.placed_spans(clips, 2)
+    assert spans.shape == (6, samples_for_embeddings(16))
+    np.testing.assert_array_equal(spans[::2], single.placed_spans(clips))
+    rows = single.predict_features(runtime_front_end.embed_numpy(spans))
+    np.testing.assert_allclose(pair.predict_waveforms(clips),
+                               0.5 * (rows[::2] + rows[1::2]), atol=1e-6)
+    np.testing.assert_array_equal(single.predict_waveforms(clips), rows[::2])
+    with pytest.raises(TrajCnnError, match="decisions of 2 grids"):
+        pair.predict_features(runtime_front_end.embed_numpy(spans[:3]), grids=2)
 
 
 def test_checkpoint_with_nan_weights_is_refused_at_load(tmp_path, runtime_front_end):

@@ -126,6 +126,7 @@ class FixedOutputPredictor:
         self.checkpoint = types.SimpleNamespace(path=pathlib.Path("fixed.pt"), metrics={},
                                                 vocabulary=load_vocabulary())
         self.vocabulary = self.checkpoint.vocabulary
+        self.decision_grids = 1
         self.calls = 0
 
     def predict_waveforms(self, waveforms: np.ndarray) -> np.ndarray:

@@ -635,6 +635,30 @@ def test_a_head_that_reads_the_word_network_gets_the_audio_span_each_decision(wo
     assert "Traceback" not in output
 
 
+def test_a_two_grid_model_decides_on_both_grids_and_says_so(words, tmp_path):
+    """Issue 35: a model that averages two grids 40 ms apart gets its second grid's
+    embeddings streamed, and still gives each word its gesture. The other tests run the
+    default model, so this one runs it with the other number of grids."""
+    import dataclasses
+
+    from traj_cnn.runtime.checkpoint import load_checkpoint, save_checkpoint
+
+    ck = load_checkpoint(MODEL or default_model_path())
+    feature = dataclasses.replace(ck.feature_config, decision_grids=3 - ck.feature_config
+                                  .decision_grids)
+    model = save_checkpoint(tmp_path / "grids.pt", ck.model, feature, ck.normaliser,
+                            ck.vocabulary, ck.metrics, front_end=ck.front_end,
+                            word_network_sha256=ck.word_network_sha256)
+
+    def check(feeder: Feeder, data: np.ndarray) -> None:
+        assert feeder.events[-1].nearest_word == "zero", feeder.events[-1]
+        assert np.allclose(data, ck.vocabulary.trajectory("zero"), atol=0.35), data
+
+    output = _say_zero_to(model, words, 13, check)
+    assert ("averages 2 grids" in output) == (feature.decision_grids == 2), output
+    assert "Traceback" not in output
+
+
 # --- issue 40: a stalled node must not act on old words ----------------------------------
 
 def test_audio_older_than_max_decision_age_is_skipped_not_replayed(words):

@@ -95,6 +95,15 @@ def test_where_a_gate_fires_its_trajectory_wins_and_the_furthest_gate_of_two():
     assert fired == [None] * 3 and np.allclose(out, outputs)
 
 
+def test_on_two_grids_a_gate_fires_on_the_mean_of_its_margins():
+    outputs = np.full((2, 5), 0.3, np.float32)
+    # decision 0: margins +1.5 and -1.0 (mean above); decision 1: +0.5 and -1.5 (below)
+    rows = np.array([[2.0, 0, 0, 0], [-0.5, 0, 0, 0], [1.0, 0, 0, 0], [-1.0, 0, 0, 0]])
+    out, fired = apply_word_gates(outputs, rows, [_gate("stop", threshold=0.5)], grids=2)
+    assert fired == ["stop", None]
+    assert np.allclose(out[0], [0, 1, 1, 1, 1]) and np.allclose(out[1], 0.3)
+
+
 def test_the_word_network_reads_the_central_or_the_newest_window_of_a_span():
     """A decision's span ends a hangover after the word: crop "end" reads its newest
     1.5 s, "central" its middle; a short span is padded the same either way."""

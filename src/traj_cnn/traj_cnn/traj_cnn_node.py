@@ -254,11 +254,13 @@ class TrajCnnNode(Node):
         self.gate = self._load_gate()
         self.detector = UtteranceDetector(det)
         self.ring = AudioRingBuffer(3 * MODEL_RATE_HZ)
-        self.embedder = None
+        self.embedders = []  # one per grid a decision averages
         if self.predictor.front_end is not None:
+            from traj_cnn.runtime.embedding_feature import decision_grid_shifts
             from traj_cnn.runtime.speech_embedding import StreamingEmbedder
 
-            self.embedder = StreamingEmbedder(self.predictor.front_end)
+            self.embedders = [StreamingEmbedder(self.predictor.front_end, grid_shift=shift)
+                              for shift in decision_grid_shifts(self.predictor.decision_grids)]
         self.expected_seq: int | None = None
         self.last_end_index = 0
         self.last_end_ns = 0
@@ -298,6 +300,8 @@ class TrajCnnNode(Node):
             + (f"; word gates for {', '.join(g.word for g in self.predictor.word_gates)}"
                if self.predictor.word_gates else "")
             + ("; the head reads the word network" if self.predictor.head_reads_words else "")
+            + (f"; each decision averages {len(self.embedders)} grids 40 ms apart"
+               if len(self.embedders) > 1 else "")
             + (f"; relaxed offset {offset:g} when deciding" if (offset := getattr(
                 self.predictor.checkpoint.model, "relaxed_offset", 0.0)) else "")
             + (" (the word network runs on each decision)" if self.predictor.needs_audio
@@ -362,8 +366,8 @@ class TrajCnnNode(Node):
 
     def _reset_stream(self) -> None:
         self.ring.clear()
-        if self.embedder is not None:
-            self.embedder.reset(self.ring.end)
+        for embedder in self.embedders:
+            embedder.reset(self.ring.end)
         self.detector.reset()
         self.smoother.reset()
         self.samples_since_hop = 0
@@ -454,9 +458,9 @@ class TrajCnnNode(Node):
     def _take_audio(self, x: np.ndarray, end_ns: int) -> None:
         """Buffer and embed the samples, then detect words (or slide the window)."""
         self.ring.append(x)
-        if self.embedder is not None:
+        if self.embedders:
             t0 = time.perf_counter()
-            if self.embedder.push(x):
+            if sum([embedder.push(x) for embedder in self.embedders]):
                 self.frontend_time.add((time.perf_counter() - t0) * 1000.0)
         self.last_end_index = self.ring.end
         self.last_end_ns = end_ns
@@ -489,7 +493,7 @@ class TrajCnnNode(Node):
     # --- decisions -----------------------------------------------------------------
     def on_utterance(self, utt) -> None:
         """Run the model once for the utterance that just ended, publish."""
-        if self.embedder is not None:
+        if self.embedders:
             from traj_cnn.runtime.embedding_feature import decision_instant
 
             instant = min(self.ring.end, decision_instant(utt, self.detector.config))
@@ -514,23 +518,29 @@ class TrajCnnNode(Node):
         return (window, last) if with_last else window
 
     def _embedding_output(self, instant: int) -> np.ndarray:
-        """Head output for the embeddings ending at ``instant``; when the stream is
-        younger than their context, the missing start is noise at the stream's own
-        floor, as in evaluation."""
-        frames = self.predictor.feature_config.embedding_frames
-        embedding_map = self.embedder.window_ending(instant, frames)
-        audio = None
-        if embedding_map is None or self.predictor.needs_audio:
-            # the audio those embeddings read, as training placed it: it ends at the
-            # grid's newest window, not at the instant (the word network reads it too)
-            from traj_cnn.runtime.embedding_feature import span_audio
+        """Head output for the embeddings ending at ``instant``, the mean over the
+        model's grids; when the stream is younger than their context, the missing start
+        is noise at the stream's own floor, as in evaluation."""
+        from traj_cnn.runtime.embedding_feature import span_audio
 
-            end = instant if embedding_map is None else self.embedder.newest_window_end(instant)
-            audio = span_audio(self.ring.get, self.ring.start, end, frames)
-        if embedding_map is None:
-            embedding_map = self.predictor.front_end.embed_numpy(audio[None])[0]
+        frames = self.predictor.feature_config.embedding_frames
+        maps, spans = [], []
+        for embedder in self.embedders:
+            embedding_map = embedder.window_ending(instant, frames)
+            audio = None
+            if embedding_map is None or self.predictor.needs_audio:
+                # the audio those embeddings read, as training placed it: it ends at the
+                # grid's newest window, not at the instant (the word network reads it too)
+                end = (max(self.ring.start, instant - embedder.grid_shift)
+                       if embedding_map is None else embedder.newest_window_end(instant))
+                audio = span_audio(self.ring.get, self.ring.start, end, frames)
+            if embedding_map is None:
+                embedding_map = self.predictor.front_end.embed_numpy(audio[None])[0]
+            maps.append(embedding_map)
+            spans.append(audio)
         output = self.predictor.predict_features(
-            embedding_map[None], audio[None] if self.predictor.needs_audio else None)[0]
+            np.stack(maps), np.stack(spans) if self.predictor.needs_audio else None,
+            grids=len(maps))[0]
         fired = self.predictor.last_gate_words[0]
         if fired is not None:
             self.counters["word_gate_fired"] += 1
@@ -543,7 +553,7 @@ class TrajCnnNode(Node):
         level = 20 * math.log10(max(1e-7, float(np.sqrt(np.mean(
             (window.astype(np.float64) / 32768) ** 2)))))
         end = self.ring.end
-        if self.embedder is not None:
+        if self.embedders:
             predict = lambda: self._embedding_output(end)  # noqa: E731
         else:
             predict = lambda: self.predictor.predict(window, MODEL_RATE_HZ)  # noqa: E731

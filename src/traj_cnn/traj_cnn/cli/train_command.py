@@ -139,6 +139,10 @@ def _add_embedding_arguments(parser: argparse.ArgumentParser) -> None:
                                 "deciding (not when training), so a doubtful word moves "
                                 "the hand more often; 0 to 10, default 0 (the model card "
                                 "says how it was chosen)")
+    embedding.add_argument("--decision-grids", type=int, choices=(1, 2), default=1,
+                           help="how many 80 ms embedding grids, 40 ms apart, each decision "
+                                "averages (default 1; 2 costs a second front end and word "
+                                "network pass, and depends less on where the grid falls)")
     embedding.add_argument("--ce-weight", type=float, default=1.0,
                            help="posterior head: weight of the word cross-entropy beside "
                                 "the trajectory error (default 1)")
@@ -223,7 +227,7 @@ def embedding_config_from_args(args: argparse.Namespace):
         head=args.head, channels=args.channels,
         dropout=0.2 if args.dropout is None else args.dropout, aux_weight=args.aux_weight,
         ce_weight=args.ce_weight, word_network=args.word_network, word_crop=args.word_crop,
-        relaxed_offset=args.relaxed_offset,
+        relaxed_offset=args.relaxed_offset, decision_grids=args.decision_grids,
         max_clips_per_speaker_word=args.max_clips_per_speaker_word,
         real_variants=0 if args.no_augment else args.real_variants,
         synth_variants=0 if args.no_augment else args.synth_variants,
@@ -293,6 +297,9 @@ def config_from_args(args: argparse.Namespace):
     from traj_cnn.runtime.features import FeatureConfig
     from traj_cnn.training.table1_training import TrainConfig
 
+    if args.decision_grids != 1 or args.relaxed_offset:
+        raise TrajCnnError("--decision-grids and --relaxed-offset need --feature "
+                           "speech_embedding")
     given = {name: getattr(args, name) for name in FEATURE_OPTIONS
              if getattr(args, name) is not None}
     if args.init is not None and given:

@@ -34,7 +34,9 @@ def default_cache_dir() -> pathlib.Path:
 def cache_key(clips: Sequence[Clip], config: FeatureConfig) -> str:
     """Hex digest identifying the features of these clips under this configuration."""
     digest = hashlib.sha256()
-    digest.update(json.dumps([FEATURE_CODE_VERSION, config.to_dict()], sort_keys=True).encode())
+    # how many grids a decision averages does not change the features themselves
+    computed = {k: v for k, v in config.to_dict().items() if k != "decision_grids"}
+    digest.update(json.dumps([FEATURE_CODE_VERSION, computed], sort_keys=True).encode())
     for clip in clips:
         digest.update(f"\n{clip_fingerprint(clip)}".encode())
     return digest.hexdigest()

@@ -81,6 +81,20 @@ def span_ending_at(instant: int, embedding_frames: int, grid_offset: int) -> tup
     return end - samples_for_embeddings(embedding_frames), end
 
 
+def decision_grid_shifts(grids: int) -> tuple[int, ...]:
+    """How many samples after the first grid each of a decision's ``grids`` grids
+    starts: evenly spread over one 80 ms step."""
+    return tuple(k * STEP_SAMPLES // grids for k in range(grids))
+
+
+def decision_grid_offsets(grids: int) -> tuple[int, ...]:
+    """The ``grid_offset`` of each grid of a decision when a clip is placed for
+    evaluation: the first at half a step, as :func:`place_clip`, the others shifted as
+    :func:`decision_grid_shifts` (a later grid's last window ends nearer the instant)."""
+    return tuple((STEP_SAMPLES // 2 - shift) % STEP_SAMPLES
+                 for shift in decision_grid_shifts(grids))
+
+
 def span_audio(get, held_from: int, end: int, embedding_frames: int) -> np.ndarray:
     """The audio (float64, int16 scale) that the ``embedding_frames`` embeddings whose
     last window ends at ``end`` read, as ``place_clip`` gives it to training: ``get(a,

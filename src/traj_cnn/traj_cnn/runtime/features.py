@@ -44,7 +44,9 @@ class FeatureConfig:
     is the pretrained front end's map (:mod:`traj_cnn.runtime.speech_embedding`): 96 values x
     ``embedding_frames`` embeddings (80 ms apart) ending where the detector ends the
     utterance (:mod:`traj_cnn.runtime.embedding_feature`); it is computed by the checkpoint's
-    front-end weights, not by the functions of this module.
+    front-end weights, not by the functions of this module. ``decision_grids`` (1 or 2,
+    speech_embedding only) is how many 80 ms grids, 40 ms apart, a decision averages: two
+    make it depend less on where the grid falls (MODEL_CARD.md, "Two grids").
     """
 
     name: str = "log_spectrogram"
@@ -53,6 +55,7 @@ class FeatureConfig:
     fmax_hz: float = 8000.0
     n_mfcc: int = 13
     embedding_frames: int = 16
+    decision_grids: int = 1
 
     def __post_init__(self) -> None:
         if self.name not in FEATURE_NAMES:
@@ -71,6 +74,10 @@ class FeatureConfig:
         if not 3 <= self.embedding_frames <= 64:
             raise TrajCnnError(
                 f"embedding_frames must be in 3..64, got {self.embedding_frames}")
+        if self.decision_grids not in (1, 2):
+            raise TrajCnnError(f"decision_grids must be 1 or 2, got {self.decision_grids}")
+        if self.decision_grids != 1 and self.name != "speech_embedding":
+            raise TrajCnnError("decision_grids applies to the speech_embedding feature only")
 
     @property
     def shape(self) -> tuple[int, int]:

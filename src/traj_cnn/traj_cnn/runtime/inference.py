@@ -104,36 +104,51 @@ class TrajectoryPredictor:
         features = features_from_power(power_spectrogram(waveform), self.feature_config)
         return self.predict_features(features[None])[0]
 
-    def placed_spans(self, waveforms: np.ndarray) -> np.ndarray:
-        """The audio spans (clips x samples) the front end reads for 1 s clips, each
-        placed in a quiet stream as for evaluation."""
-        from traj_cnn.runtime.embedding_feature import place_clip
+    @property
+    def decision_grids(self) -> int:
+        """How many 80 ms grids, 40 ms apart, one decision averages (1 or 2)."""
+        return self.feature_config.decision_grids
+
+    def placed_spans(self, waveforms: np.ndarray, grids: int = 1) -> np.ndarray:
+        """The audio spans the front end reads for 1 s clips, each placed in a quiet
+        stream as for evaluation: (clips x grids) x samples, a clip's grids adjacent."""
+        from traj_cnn.runtime.embedding_feature import decision_grid_offsets, place_clip
         from traj_cnn.runtime.utterance_detector import DetectorConfig
 
         detector = DetectorConfig()
-        return np.stack([place_clip(w, self.feature_config.embedding_frames, detector)[0]
-                         for w in np.asarray(waveforms, dtype=np.float64)])
+        frames = self.feature_config.embedding_frames
+        offsets = decision_grid_offsets(grids)
+        return np.stack([place_clip(w, frames, detector, grid_offset=offset)[0]
+                         for w in np.asarray(waveforms, dtype=np.float64)
+                         for offset in offsets])
 
     def embedding_maps(self, waveforms: np.ndarray) -> np.ndarray:
-        """Embedding maps (clips x 96 x frames) of 1 s clips, placed as for evaluation."""
+        """Embedding maps (clips x 96 x frames) of 1 s clips, placed as for evaluation
+        (on the first grid)."""
         return self.front_end.embed_numpy(self.placed_spans(waveforms))
 
     def predict_waveforms(self, waveforms: np.ndarray) -> np.ndarray:
-        """Prepared waveforms (clips x 16000, int16 scale) -> trajectories (clips x 5)."""
+        """Prepared waveforms (clips x 16000, int16 scale) -> trajectories (clips x 5),
+        decided on the model's grids as the node decides."""
         if self.front_end is not None:
-            spans = self.placed_spans(waveforms)
+            spans = self.placed_spans(waveforms, self.decision_grids)
             return self.predict_features(self.front_end.embed_numpy(spans),
-                                         spans if self.needs_audio else None)
+                                         spans if self.needs_audio else None,
+                                         grids=self.decision_grids)
         return self.predict_features(compute_features_batch(waveforms, self.feature_config))
 
-    def predict_features(self, features: np.ndarray,
-                         spans: np.ndarray | None = None) -> np.ndarray:
-        """Un-normalised features (clips x rows x frames) -> trajectories (clips x 5);
+    def predict_features(self, features: np.ndarray, spans: np.ndarray | None = None,
+                         grids: int = 1) -> np.ndarray:
+        """Un-normalised features (rows x 96 x frames) -> trajectories (rows / grids x 5);
         a model with word gates also needs each map's audio ``spans`` (int16 scale), and
-        ``last_gate_words`` then says which gate fired on each row."""
+        ``last_gate_words`` then says which gate fired on each decision. With ``grids``
+        > 1, each run of ``grids`` adjacent rows is one decision on that many grids: its
+        trajectory is their mean, and a gate fires on the mean of its margins."""
         if self.needs_audio and (spans is None or len(spans) != len(features)):
             raise TrajCnnError("this model reads the word network: each embedding map "
                                "needs its audio span too")
+        if grids < 1 or len(features) % grids:
+            raise TrajCnnError(f"{len(features)} maps do not make decisions of {grids} grids")
         normalised = self.checkpoint.normaliser.apply(features)
         arguments = [torch.from_numpy(normalised)]
         if self.head_reads_words:
@@ -150,6 +165,8 @@ class TrajectoryPredictor:
                 "retrain it or reinstall the default model"
             )
         output = output.astype(np.float32, copy=False)
+        if grids > 1:  # the mean of trajectories in [0, 1] stays in [0, 1]
+            output = output.reshape(-1, grids, output.shape[1]).mean(axis=1)
         self.last_gate_words = [None] * len(output)
         if self.word_gates:
             from traj_cnn.runtime.word_gate import apply_word_gates, gate_features
@@ -158,5 +175,6 @@ class TrajectoryPredictor:
             if not np.all(np.isfinite(rows)):
                 raise TrajCnnError("the word gate's features are not finite (non-finite "
                                    "audio?)")
-            output, self.last_gate_words = apply_word_gates(output, rows, self.word_gates)
+            output, self.last_gate_words = apply_word_gates(output, rows, self.word_gates,
+                                                            grids)
         return output

@@ -373,16 +373,23 @@ class StreamingEmbedder:
     starts at ``origin``; so for the same grid the values are identical. Each embedding
     is kept with the absolute index of its window's first sample (``starts``), so the
     node can pick the ones around an utterance; only the newest ``keep`` are kept.
+    ``grid_shift`` (samples) starts the grid that much after the stream does, for a
+    decision's second grid.
     """
 
-    def __init__(self, front_end: SpeechEmbedding, keep: int = 64) -> None:
+    def __init__(self, front_end: SpeechEmbedding, keep: int = 64, grid_shift: int = 0
+                 ) -> None:
+        if not 0 <= grid_shift < STEP_SAMPLES:
+            raise ValueError(f"grid_shift must be in 0..{STEP_SAMPLES - 1}, got {grid_shift}")
         self.front_end = front_end.eval()
         self.keep = keep
+        self.grid_shift = int(grid_shift)
         self.reset()
 
     def reset(self, origin: int = 0) -> None:
         """Forget everything; the next sample pushed has absolute index ``origin``."""
-        self.origin = origin
+        self.origin = origin + self.grid_shift
+        self._skip = self.grid_shift  # samples before this grid's first window
         self._pending = np.zeros(0, dtype=np.float32)
         self._mel = np.zeros((0, N_MELS), dtype=np.float32)
         self._mel_frame = 0  # index of the mel frame in _mel[0]
@@ -392,7 +399,12 @@ class StreamingEmbedder:
 
     def push(self, samples: np.ndarray) -> int:
         """Append int16-scale samples; return how many new embeddings were computed."""
-        self._pending = np.concatenate([self._pending, np.asarray(samples, np.float32)])
+        samples = np.asarray(samples, np.float32)
+        if self._skip:
+            skipped = min(self._skip, samples.size)
+            samples = samples[skipped:]
+            self._skip -= skipped
+        self._pending = np.concatenate([self._pending, samples])
         frames = n_mel_frames(self._pending.size)
         if frames == 0:
             return 0

@@ -185,16 +185,18 @@ class WordGate:
                                ) from None
 
 
-def apply_word_gates(outputs: np.ndarray, features: np.ndarray, gates: Sequence[WordGate]
-                     ) -> tuple[np.ndarray, list[str | None]]:
+def apply_word_gates(outputs: np.ndarray, features: np.ndarray, gates: Sequence[WordGate],
+                     grids: int = 1) -> tuple[np.ndarray, list[str | None]]:
     """The head's outputs (clips, 5) with each row whose gate fires replaced by that
     gate's trajectory (the furthest above its threshold, if several fire), and per row
-    the word whose gate fired (None where none did)."""
+    the word whose gate fired (None where none did). ``features`` has ``grids`` adjacent
+    rows per clip (one per grid of the decision); a gate's margin is their mean."""
     out = np.array(outputs, np.float32, copy=True)
     fired: list[str | None] = [None] * len(out)
     if not gates or not len(out):
         return out, fired
-    margins = np.stack([gate.scores(features) - gate.threshold for gate in gates])
+    margins = np.stack([(gate.scores(features) - gate.threshold).reshape(-1, grids)
+                        .mean(axis=1) for gate in gates])
     best = np.argmax(margins, axis=0)
     for row in np.flatnonzero(margins.max(axis=0) > 0):
         gate = gates[int(best[row])]

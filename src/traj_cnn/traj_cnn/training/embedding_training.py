@@ -83,6 +83,7 @@ class EmbeddingTrainConfig:
     word_network: bool = False  # posterior head: also read EfficientWord-Net's embedding
     word_crop: str = "central"  # of which 1.5 s of the span: "central" or "end"
     relaxed_offset: float = 0.0  # posterior head: taken off the relaxed logit when deciding
+    decision_grids: int = 1  # grids, 40 ms apart, one decision averages (in the checkpoint)
     real_variants: int = 2
     synth_variants: int = 0
     augment: WaveAugment = DEFAULT_AUGMENT
@@ -142,6 +143,8 @@ class EmbeddingTrainConfig:
             raise TrajCnnError(f"--relaxed-offset must be in [0, {MAX_RELAXED_OFFSET:g}]")
         if self.relaxed_offset and self.head != "posterior":
             raise TrajCnnError("--relaxed-offset needs --head posterior")
+        if self.decision_grids not in (1, 2):
+            raise TrajCnnError("--decision-grids is 1 or 2")
 
 
 # --------------------------------------------------------------------------------------
@@ -754,6 +757,7 @@ def cross_validate(config: EmbeddingTrainConfig, data: LoadedData,
         "heldout_synthetic": ({"summary": summarise_folds(heldout_reports),
                                "per_fold": heldout_reports} if heldout_reports else None),
         "seconds": time.monotonic() - started,
+        "grids_scored": 1,  # `speech-hand eval` scores a model on its decision_grids
     }
 
 
@@ -804,9 +808,11 @@ def train_final(config: EmbeddingTrainConfig, data: LoadedData,
             "noise": data.noise,
         },
         "evaluation": reports,
+        "evaluation_grids": 1,  # `speech-hand eval` scores the model on its decision_grids
         **(extra_metadata or {}),
     }
-    feature = FeatureConfig(name="speech_embedding", embedding_frames=config.embedding_frames)
+    feature = FeatureConfig(name="speech_embedding", embedding_frames=config.embedding_frames,
+                            decision_grids=config.decision_grids)
     out_dir = pathlib.Path(config.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     network_sha256 = None

@@ -83,6 +83,7 @@ def evaluate(predictor: TrajectoryPredictor, data_dirs: Sequence[pathlib.Path], 
                else np.zeros((0, 5), dtype=np.float32))
     report = evaluation_report(predictions, targets, words, vocabulary, max_distance,
                                on_uncertain, predictor.vocabulary)
+    report["decision_grids"] = predictor.decision_grids
     decisions = node_decisions(predictions, predictor.vocabulary, max_distance, on_uncertain)
     return Evaluation(report, clips, predictions, targets, vocabulary,
                       missing_paper_groups(words, vocabulary), decisions)
