@@ -48,7 +48,8 @@ def test_default_model_is_the_word_posterior_on_both_networks_with_a_card():
     assert isinstance(checkpoint.model, PosteriorHead) and checkpoint.model.uses_word_network
     assert checkpoint.model.word_crop == "end"  # round 2b: the span's newest 1.5 s
     assert checkpoint.model.dropout.p == pytest.approx(0.4)  # round 2c
-    assert checkpoint.model.relaxed_offset == pytest.approx(1.0)  # round 2e
+    assert checkpoint.model.relaxed_offset == pytest.approx(1.5)  # round 2g (2e: 1.0)
+    assert checkpoint.feature_config.decision_grids == 2  # round 2g
     assert checkpoint.model.classes == [*checkpoint.vocabulary.words, RELAXED_CLASS]
     assert checkpoint.word_network_sha256 == file_sha256(find_word_network())
     CodeReplay.load(replay_path_for(path)).check(checkpoint.model)  # personalize reads it
