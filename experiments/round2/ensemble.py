@@ -1,0 +1,187 @@
+"""Round 2i (README.md here): the shipped recipe and round 2h's decide together, nested.
+
+Per (outer, inner) fold of round 2e, with round 2g's and 2h's seeds, two models are
+trained: ``g`` (the word vector of the span ending at the grid, the shipped recipe) and
+``i`` (the span ending at the instant, round 2h's). Candidates are means of their
+posteriors on the grids at 0 and 40 ms (see ``MODES``), at every relaxed offset of round
+2d; the reference is the shipped model, ``g2`` at b = 1.5.
+
+    .venv/bin/python experiments/round2/ensemble.py --outer 0,1   # about one per core
+    .venv/bin/python experiments/round2/ensemble.py --outer 2,3
+    .venv/bin/python experiments/round2/ensemble.py --outer 4
+    .venv/bin/python experiments/round2/ensemble.py --combine
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+
+import levers  # noqa: E402
+import negatives  # noqa: E402
+import nested  # noqa: E402
+import torch  # noqa: E402
+import variants  # noqa: E402
+from instant_span import InstantSpans, pair_map, with_instant_words  # noqa: E402
+from levers import RESULTS, ClipSet, score  # noqa: E402
+from relaxed_offset import OFFSETS, train_logits, trajectories  # noqa: E402
+from traj_cnn.runtime.vocabulary import load_vocabulary  # noqa: E402
+from traj_cnn.training.embedding_training import speaker_folds  # noqa: E402
+from two_grid import EVAL, PAIR  # noqa: E402
+
+# each mode: the (model, grid) posteriors it averages
+MODES = {"g2": (("g", EVAL), ("g", PAIR)),
+         "ens1": (("g", EVAL), ("i", PAIR)),
+         "ens2": (("g", EVAL), ("g", PAIR), ("i", EVAL), ("i", PAIR))}
+REFERENCE = "g2|1.5"
+OUT = RESULTS / "ensemble"
+
+
+def candidates() -> list[str]:
+    """Every (mode, offset) as "mode|b", in the rule's tie order after the reference."""
+    return [REFERENCE] + [f"{m}|{b}" for m in MODES for b in OFFSETS
+                          if f"{m}|{b}" != REFERENCE]
+
+
+def choose(pooled: dict[str, dict]) -> str:
+    """Round 2f's rule (variants.choose) over this round's candidates."""
+    return variants.choose(pooled, candidates(), REFERENCE)
+
+
+def outputs(logits: dict[tuple[str, int], np.ndarray], table: np.ndarray, mode: str,
+            b: float) -> np.ndarray:
+    """The mean of the mode's (model, grid) trajectories."""
+    parts = [trajectories(logits[key], table, b) for key in MODES[mode]]
+    return (sum(parts) / len(parts)).astype(np.float32)
+
+
+def both_logits(model_g, model_i, grid_set: ClipSet, grid_pair: ClipSet,
+                instant_set: ClipSet, instant_pair: ClipSet) -> dict:
+    """Each (model, grid)'s logits of the same clips."""
+    return {("g", EVAL): model_g(grid_set), ("g", PAIR): model_g(grid_pair),
+            ("i", EVAL): model_i(instant_set),
+            ("i", PAIR): model_i(pair_map(instant_set, instant_pair))}
+
+
+def run_outer(fold: int, sets: dict, vocabulary, folds: np.ndarray, groups: np.ndarray,
+              extra_group: np.ndarray) -> dict:
+    """One outer fold: the inner CV of every mode at every offset, the choice, the rows."""
+    started = time.monotonic()
+    pooled: dict[str, dict] = {n: {} for n in candidates()}
+    inner_ids = [f for f in range(int(folds.max()) + 1) if f != fold]
+
+    def train(real_index, synth_index, extra_index, seed):
+        models = {}
+        for kind in ("g", "i"):
+            train_set = ClipSet.join([sets["real", kind].subset(real_index),
+                                      sets["synth", kind].subset(synth_index),
+                                      sets["extra", kind].subset(extra_index)])
+            models[kind], table = train_logits(train_set, vocabulary, seed)
+        return models["g"], models["i"], table
+
+    def logits_of(model_g, model_i, name, index=None):
+        def pick(s):
+            return s if index is None else s.subset(index)
+        return both_logits(model_g, model_i, pick(sets[name, "g"]), pick(sets[name, "pair"]),
+                           pick(sets[name, "i"]), pick(sets[name, "pair"]))
+
+    for j, inner in enumerate(inner_ids):
+        model_g, model_i, table = train(np.flatnonzero((folds != fold) & (folds != inner)),
+                                        np.flatnonzero(groups != j),
+                                        np.flatnonzero(extra_group != j), 100 * fold + j)
+        val_index, tts_index = np.flatnonzero(folds == inner), np.flatnonzero(groups == j)
+        val = logits_of(model_g, model_i, "real", val_index)
+        tts = logits_of(model_g, model_i, "synth", tts_index)
+        val_set, tts_set = sets["real", "g"].subset(val_index), sets["synth", "g"].subset(
+            tts_index)
+        for mode in MODES:
+            for b in OFFSETS:
+                counts = nested.inner_counts(outputs(val, table, mode, b), val_set,
+                                             outputs(tts, table, mode, b), tts_set, vocabulary)
+                entry = pooled[f"{mode}|{b}"]
+                for key, value in counts.items():
+                    entry[key] = entry.get(key, 0) + value
+        print(f"outer {fold} inner {j}: " + ", ".join(
+            f"{m} b=1.5 {pooled[f'{m}|1.5']['moving_right']}/{pooled[f'{m}|1.5']['moving']}"
+            for m in MODES), file=sys.stderr, flush=True)
+    chosen = choose(pooled)
+    test_index = np.flatnonzero(folds == fold)
+    everything = np.arange(len(sets["synth", "g"].clips))
+    model_g, model_i, table = train(np.flatnonzero(folds != fold), everything,
+                                    np.arange(len(sets["extra", "g"].clips)), fold)
+    test = logits_of(model_g, model_i, "real", test_index)
+    held = logits_of(model_g, model_i, "heldout")
+    test_set = sets["real", "g"].subset(test_index)
+    outer = {m: {str(b): {"real": score(outputs(test, table, m, b), test_set, vocabulary),
+                          "heldout_tts": score(outputs(held, table, m, b),
+                                               sets["heldout", "g"], vocabulary)}
+                 for b in OFFSETS} for m in MODES}
+    print(f"outer {fold}: chose {chosen}; " + ", ".join(
+        f"{m} b=1.5 {outer[m]['1.5']['real']['moving_command_accuracy']:.3f}" for m in MODES),
+        file=sys.stderr, flush=True)
+    return {"fold": fold, "inner_pooled": pooled, "chosen": chosen, "outer": outer,
+            "seconds": time.monotonic() - started}
+
+
+def combine() -> int:
+    """The nested row and every (mode, offset)'s outer row, from the fold files."""
+
+    def what(name: str, out: dict) -> str:
+        if name == "nested":
+            return "nested, per fold: " + ", ".join(out["chosen"])
+        mode, b = name.split("|")
+        parts = " + ".join(f"{k} at {grid // 16} ms" for k, grid in MODES[mode])
+        return f"mean posterior of {parts}, relaxed logit - {b}"
+
+    return 0 if variants.combine_folds(OUT, candidates(), REFERENCE, choose, what) else 1
+
+
+def load_sets() -> dict:
+    """Every set the candidates read: grid and instant word vectors, both grids."""
+    real, synth, heldout, cache, network = levers.load_features(True, "end")
+    extra = negatives.load_extra(cache, network)
+    spans = InstantSpans(cache.front_end, cache.cache_dir, cache.bank, cache.seed,
+                         cache.progress)
+    sets = {}
+    for name, clip_set, what in (("real", real, "real"), ("synth", synth, "synthetic"),
+                                 ("extra", extra, "negatives"),
+                                 ("heldout", heldout, "held-out synthetic")):
+        sets[name, "g"] = clip_set
+        sets[name, "i"] = with_instant_words(clip_set, spans, network, what)
+        if name != "extra":  # the extra negatives are only trained on
+            sets[name, "pair"] = levers.phase_sets(clip_set, cache, network, "end",
+                                                   (PAIR,))[PAIR]
+    return sets
+
+
+def main() -> int:
+    """Run the named outer folds (one JSON each) or combine them."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--outer", default="0,1,2,3,4")
+    parser.add_argument("--combine", action="store_true")
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    if args.combine:
+        return combine()
+    torch.set_num_threads(args.threads)
+    sets = load_sets()
+    vocabulary = load_vocabulary()
+    folds = speaker_folds(sets["real", "g"].clips, 5, 0)
+    groups = speaker_folds(sets["synth", "g"].clips, 4, 1)
+    extra_group = negatives.extra_groups(sets["synth", "g"], sets["extra", "g"], groups)
+    OUT.mkdir(parents=True, exist_ok=True)
+    for fold in (int(f) for f in args.outer.split(",")):
+        result = run_outer(fold, sets, vocabulary, folds, groups, extra_group)
+        (OUT / f"fold{fold}.json").write_text(json.dumps(result, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
