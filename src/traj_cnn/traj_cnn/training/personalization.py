@@ -322,13 +322,19 @@ def embed_takes(front_end: Any, waves: Mapping[str, Sequence[np.ndarray]],
         maps[0] = clean[keep]
         if keep_spans:
             out_spans[word] = [np.asarray(spans0[i], np.float32) for i in keep]
-        for v in range(1, variants + 1):
-            maps[v], spans = recipe.embed_variant(v, word, [kept_waves[i] for i in keep],
-                                                  [kept_paths[i] for i in keep])
+        placed = [recipe.place_variant(v, word, [kept_waves[i] for i in keep],
+                                       [kept_paths[i] for i in keep])
+                  for v in range(1, variants + 1)]
+        if placed:  # one batched pass: small batches leave most of the CPU idle
+            spans = [span for p in placed for span in p.spans]
+            warps = (np.concatenate([p.warps for p in placed]) if placed[0].warps is not None
+                     else None)
+            maps[1:] = recipe.embed(spans, warps, [t for p in placed for t in p.targets]
+                                    ).reshape(variants, len(keep), 96, frames)
             if keep_spans:
                 out_spans[word] += [np.asarray(span, np.float32) for span in spans]
             if progress:
-                progress(len(keep))
+                progress(len(keep) * variants)
         out_maps[word] = maps
         out_paths[word] = [kept_paths[i] for i in keep]
     return Takes(out_maps, out_paths, problems, time.monotonic() - started, out_spans)
@@ -358,6 +364,15 @@ def _audible_takes(word: str, word_waves: Sequence[np.ndarray],
 
 
 @dataclasses.dataclass(frozen=True)
+class PlacedVariant:
+    """One augmented variant's spans of some takes, and what each one drew."""
+
+    spans: list[np.ndarray]
+    warps: np.ndarray | None  # vocal tract length factors, when the recipe warps
+    targets: list[Voice | None]  # the voice each span is said in, if any
+
+
+@dataclasses.dataclass(frozen=True)
 class _Placements:
     """How :func:`embed_takes` places, augments and embeds one augmented variant."""
 
@@ -373,10 +388,10 @@ class _Placements:
     voice_share: float
     voice_neighbours: int
 
-    def embed_variant(self, v: int, word: str, waves: Sequence[np.ndarray],
-                      paths: Sequence[pathlib.Path]) -> tuple[np.ndarray, list[np.ndarray]]:
-        """Variant ``v``'s maps of the takes, and the audio spans they were read from; each
-        take's draws come from its own generator, so the result is order-free."""
+    def place_variant(self, v: int, word: str, waves: Sequence[np.ndarray],
+                      paths: Sequence[pathlib.Path]) -> PlacedVariant:
+        """Variant ``v``'s audio spans of the takes, with their draws for :meth:`embed`;
+        each take's draws come from its own generator, so the result is order-free."""
         spans, warps, targets = [], [], []
         for wave, path in zip(waves, paths, strict=True):
             rng = take_rng(self.seed, v, path, word)
@@ -388,13 +403,15 @@ class _Placements:
             spans.append(span)
             targets.append(self.voices[int(rng.integers(len(self.voices)))]
                            if self.voice_share and rng.random() < self.voice_share else None)
-        warp = np.array(warps) if warps else None
+        return PlacedVariant(spans, np.array(warps) if warps else None, targets)
+
+    def embed(self, spans: Sequence[np.ndarray], warps: np.ndarray | None,
+              targets: Sequence[Voice | None]) -> np.ndarray:
+        """The maps of placed spans, each warped and said in its target voice if drawn."""
         if any(target is not None for target in targets):
-            maps = _embed_in_voices(self.front_end, np.stack(spans), warp, targets,
+            return _embed_in_voices(self.front_end, np.stack(spans), warps, targets,
                                     self.voice_neighbours)
-        else:
-            maps = self.front_end.embed_numpy(np.stack(spans), warp=warp)
-        return maps, spans
+        return self.front_end.embed_numpy(np.stack(spans), warp=warps)
 
 
 @contextlib.contextmanager
