@@ -254,13 +254,7 @@ class TrajCnnNode(Node):
         self.gate = self._load_gate()
         self.detector = UtteranceDetector(det)
         self.ring = AudioRingBuffer(3 * MODEL_RATE_HZ)
-        self.embedders = []  # one per grid a decision averages
-        if self.predictor.front_end is not None:
-            from traj_cnn.runtime.embedding_feature import decision_grid_shifts
-            from traj_cnn.runtime.speech_embedding import StreamingEmbedder
-
-            self.embedders = [StreamingEmbedder(self.predictor.front_end, grid_shift=shift)
-                              for shift in decision_grid_shifts(self.predictor.decision_grids)]
+        self.embedders = self._streaming_embedders()
         self.expected_seq: int | None = None
         self.last_end_index = 0
         self.last_end_ns = 0
@@ -294,6 +288,10 @@ class TrajCnnNode(Node):
                           guarded(self, self.publish_diagnostics, self.counters))
         self.live = LiveParameters(self, PARAMETERS, cfg, validate_config, self._apply_params,
                                    (TrajCnnError,))
+        self._log_model()
+
+    def _log_model(self) -> None:
+        """Say at start which model decides, and how."""
         self.get_logger().info(
             f"model {self.model_path} ({self.mode} mode, words: "
             f"{', '.join(self.vocabulary.words)})"
@@ -311,6 +309,16 @@ class TrajCnnNode(Node):
 
         for line in describe_adaptations(self.predictor.checkpoint.metrics):
             self.get_logger().info(f"model {line}")
+
+    def _streaming_embedders(self) -> list:
+        """One streaming front end per grid a decision averages (none for the old models)."""
+        if self.predictor.front_end is None:
+            return []
+        from traj_cnn.runtime.embedding_feature import decision_grid_shifts
+        from traj_cnn.runtime.speech_embedding import StreamingEmbedder
+
+        return [StreamingEmbedder(self.predictor.front_end, grid_shift=shift)
+                for shift in decision_grid_shifts(self.predictor.decision_grids)]
 
     def _apply_params(self, cfg: dict, changed: set[str]) -> None:
         """Use an accepted run-time set (validated by ``detector_config`` and the ranges)."""
