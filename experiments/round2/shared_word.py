@@ -1,0 +1,182 @@
+"""Round 2j (README.md here): one word vector for both grids of a decision, nested.
+
+The shipped recipe is trained once per (outer, inner) fold as in round 2g; its two-grid
+decision is scored with a word vector per grid (``g2``, the reference at b = 1.5) and
+with one vector for both (``g2first``: the 40 ms grid's, ``g2newest``: the 0 ms grid's),
+at every relaxed offset of round 2d. The rule (a cost round) is in README.md.
+
+    .venv/bin/python experiments/round2/shared_word.py --outer 0,1   # about one per core
+    .venv/bin/python experiments/round2/shared_word.py --outer 2,3
+    .venv/bin/python experiments/round2/shared_word.py --outer 4
+    .venv/bin/python experiments/round2/shared_word.py --combine
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+
+import levers  # noqa: E402
+import negatives  # noqa: E402
+import nested  # noqa: E402
+import torch  # noqa: E402
+import variants  # noqa: E402
+from levers import RESULTS, ClipSet, score  # noqa: E402
+from relaxed_offset import OFFSETS, train_logits, trajectories  # noqa: E402
+from traj_cnn.runtime.vocabulary import load_vocabulary  # noqa: E402
+from traj_cnn.training.embedding_training import speaker_folds  # noqa: E402
+from two_grid import EVAL, PAIR  # noqa: E402
+
+# each mode: its two (map's grid, word vector's grid) pairs
+MODES = {"g2": ((EVAL, EVAL), (PAIR, PAIR)),
+         "g2first": ((EVAL, EVAL), (PAIR, EVAL)),
+         "g2newest": ((EVAL, PAIR), (PAIR, PAIR))}
+CHEAP = ("g2first", "g2newest")
+REFERENCE = "g2|1.5"
+OUT = RESULTS / "shared_word"
+
+
+def candidates() -> list[str]:
+    """The reference, then every cheap (mode, offset) as "mode|b", in tie order."""
+    return [REFERENCE] + [f"{m}|{b}" for m in CHEAP for b in OFFSETS]
+
+
+def reported() -> list[str]:
+    """Every (mode, offset) with an outer row."""
+    return [f"{m}|{b}" for m in MODES for b in OFFSETS]
+
+
+def choose(pooled: dict[str, dict]) -> str:
+    """The cost round's rule: the cheap candidates within the reference's false-activation
+    bars, then the best accuracy (a tie within 0.5 points to the earlier); the reference
+    when none passes."""
+    of = {n: variants.rates(pooled[n]) for n in candidates()}
+    base = of[REFERENCE]
+    passing = [n for n in candidates()[1:] if of[n][1] <= base[1] + variants.FA_RISE
+               and of[n][2] <= base[2] + variants.FA_RISE]
+    if not passing:
+        return REFERENCE
+    best = max(of[n][0] for n in passing)
+    return next(n for n in passing if of[n][0] >= best - variants.TIE)
+
+
+def mixed(maps_from: ClipSet, words_from: ClipSet) -> ClipSet:
+    """One grid's maps with another grid's word vectors (the same clips)."""
+    return ClipSet(maps_from.clips, maps_from.maps[:1], maps_from.synthetic,
+                   words_from.word_vectors[:1])
+
+
+def outputs(logits: dict[tuple[int, int], np.ndarray], table: np.ndarray, mode: str,
+            b: float) -> np.ndarray:
+    """The mean of the mode's two trajectories."""
+    first, second = (trajectories(logits[key], table, b) for key in MODES[mode])
+    return (0.5 * (first + second)).astype(np.float32)
+
+
+def all_logits(model, grids: dict[int, ClipSet]) -> dict[tuple[int, int], np.ndarray]:
+    """Logits of every (map grid, word-vector grid) pair any mode reads."""
+    keys = {key for pairs in MODES.values() for key in pairs}
+    return {(m, w): model(grids[m] if m == w else mixed(grids[m], grids[w]))
+            for m, w in keys}
+
+
+def run_outer(fold: int, real: dict, synth: dict, extra: ClipSet, heldout: dict,
+              vocabulary, folds: np.ndarray, groups: np.ndarray, extra_group: np.ndarray
+              ) -> dict:
+    """One outer fold: the inner CV of every mode at every offset, the choice, the rows."""
+    started = time.monotonic()
+    pooled: dict[str, dict] = {n: {} for n in reported()}
+    inner_ids = [f for f in range(int(folds.max()) + 1) if f != fold]
+
+    def pick(sets: dict, index: np.ndarray) -> dict:
+        return {grid: clip_set.subset(index) for grid, clip_set in sets.items()}
+
+    for j, inner in enumerate(inner_ids):
+        train_set = ClipSet.join([
+            real[EVAL].subset(np.flatnonzero((folds != fold) & (folds != inner))),
+            synth[EVAL].subset(np.flatnonzero(groups != j)),
+            extra.subset(np.flatnonzero(extra_group != j))])
+        model, table = train_logits(train_set, vocabulary, 100 * fold + j)
+        del train_set
+        val_index, tts_index = np.flatnonzero(folds == inner), np.flatnonzero(groups == j)
+        val = all_logits(model, pick(real, val_index))
+        tts = all_logits(model, pick(synth, tts_index))
+        for mode in MODES:
+            for b in OFFSETS:
+                counts = nested.inner_counts(
+                    outputs(val, table, mode, b), real[EVAL].subset(val_index),
+                    outputs(tts, table, mode, b), synth[EVAL].subset(tts_index), vocabulary)
+                entry = pooled[f"{mode}|{b}"]
+                for key, value in counts.items():
+                    entry[key] = entry.get(key, 0) + value
+        print(f"outer {fold} inner {j}: " + ", ".join(
+            f"{m} b=1.5 {pooled[f'{m}|1.5']['moving_right']}/{pooled[f'{m}|1.5']['moving']}"
+            for m in MODES), file=sys.stderr, flush=True)
+    chosen = choose(pooled)
+    test_index = np.flatnonzero(folds == fold)
+    model, table = train_logits(ClipSet.join([real[EVAL].subset(np.flatnonzero(folds != fold)),
+                                              synth[EVAL], extra]), vocabulary, fold)
+    test, held = all_logits(model, pick(real, test_index)), all_logits(model, heldout)
+    test_set = real[EVAL].subset(test_index)
+    outer = {m: {str(b): {"real": score(outputs(test, table, m, b), test_set, vocabulary),
+                          "heldout_tts": score(outputs(held, table, m, b), heldout[EVAL],
+                                               vocabulary)}
+                 for b in OFFSETS} for m in MODES}
+    print(f"outer {fold}: chose {chosen}; " + ", ".join(
+        f"{m} b=1.5 {outer[m]['1.5']['real']['moving_command_accuracy']:.3f}" for m in MODES),
+        file=sys.stderr, flush=True)
+    return {"fold": fold, "inner_pooled": pooled, "chosen": chosen, "outer": outer,
+            "seconds": time.monotonic() - started}
+
+
+def combine() -> int:
+    """The nested row and every (mode, offset)'s outer row, from the fold files."""
+
+    def what(name: str, out: dict) -> str:
+        if name == "nested":
+            return "nested, per fold: " + ", ".join(out["chosen"])
+        mode, b = name.split("|")
+        vectors = {"g2": "a word vector per grid", "g2first": "the 40 ms grid's word vector",
+                   "g2newest": "the 0 ms grid's word vector"}[mode]
+        return f"shipped recipe, grids at 0 and 40 ms, {vectors}, relaxed logit - {b}"
+
+    return 0 if variants.combine_folds(OUT, reported(), REFERENCE, choose, what) else 1
+
+
+def main() -> int:
+    """Run the named outer folds (one JSON each) or combine them."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--outer", default="0,1,2,3,4")
+    parser.add_argument("--combine", action="store_true")
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    if args.combine:
+        return combine()
+    torch.set_num_threads(args.threads)
+    real_set, synth_set, heldout_set, cache, network = levers.load_features(True, "end")
+    sets = {}
+    for name, clip_set in (("real", real_set), ("synth", synth_set), ("heldout", heldout_set)):
+        sets[name] = {EVAL: clip_set,
+                      PAIR: levers.phase_sets(clip_set, cache, network, "end", (PAIR,))[PAIR]}
+    extra = negatives.load_extra(cache, network)
+    vocabulary = load_vocabulary()
+    folds = speaker_folds(real_set.clips, 5, 0)
+    groups = speaker_folds(synth_set.clips, 4, 1)
+    extra_group = negatives.extra_groups(synth_set, extra, groups)
+    OUT.mkdir(parents=True, exist_ok=True)
+    for fold in (int(f) for f in args.outer.split(",")):
+        result = run_outer(fold, sets["real"], sets["synth"], extra, sets["heldout"],
+                           vocabulary, folds, groups, extra_group)
+        (OUT / f"fold{fold}.json").write_text(json.dumps(result, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
