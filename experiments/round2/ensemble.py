@@ -26,7 +26,6 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
 import levers  # noqa: E402
 import negatives  # noqa: E402
-import nested  # noqa: E402
 import torch  # noqa: E402
 import variants  # noqa: E402
 from instant_span import InstantSpans, pair_map, with_instant_words  # noqa: E402
@@ -101,13 +100,9 @@ def run_outer(fold: int, sets: dict, vocabulary, folds: np.ndarray, groups: np.n
         tts = logits_of(model_g, model_i, "synth", tts_index)
         val_set, tts_set = sets["real", "g"].subset(val_index), sets["synth", "g"].subset(
             tts_index)
-        for mode in MODES:
-            for b in OFFSETS:
-                counts = nested.inner_counts(outputs(val, table, mode, b), val_set,
-                                             outputs(tts, table, mode, b), tts_set, vocabulary)
-                entry = pooled[f"{mode}|{b}"]
-                for key, value in counts.items():
-                    entry[key] = entry.get(key, 0) + value
+        variants.pool_modes(pooled, MODES, lambda m, b: (outputs(val, table, m, b),  # noqa: B023
+                                                         outputs(tts, table, m, b)),  # noqa: B023
+                            val_set, tts_set, vocabulary)
         print(f"outer {fold} inner {j}: " + ", ".join(
             f"{m} b=1.5 {pooled[f'{m}|1.5']['moving_right']}/{pooled[f'{m}|1.5']['moving']}"
             for m in MODES), file=sys.stderr, flush=True)

@@ -28,7 +28,6 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
 import levers  # noqa: E402
 import negatives  # noqa: E402
-import nested  # noqa: E402
 import torch  # noqa: E402
 import variants  # noqa: E402
 from levers import RESULTS, ClipSet, score  # noqa: E402
@@ -100,13 +99,9 @@ def run_outer(fold: int, real: ClipSet, real_pair: ClipSet, synth: ClipSet,
         val_set, tts_set = real.subset(val_index), synth.subset(tts_index)
         val = {EVAL: logits(val_set), PAIR: logits(pair_map(val_set, real_pair.subset(val_index)))}
         tts = {EVAL: logits(tts_set), PAIR: logits(pair_map(tts_set, synth_pair.subset(tts_index)))}
-        for mode in MODES:
-            for b in OFFSETS:
-                counts = nested.inner_counts(outputs(val, table, mode, b), val_set,
-                                             outputs(tts, table, mode, b), tts_set, vocabulary)
-                entry = pooled[f"{mode}|{b}"]
-                for key, value in counts.items():
-                    entry[key] = entry.get(key, 0) + value
+        variants.pool_modes(pooled, MODES, lambda m, b: (outputs(val, table, m, b),  # noqa: B023
+                                                         outputs(tts, table, m, b)),  # noqa: B023
+                            val_set, tts_set, vocabulary)
         print(f"outer {fold} inner {j}: " + ", ".join(
             f"{m} b=1 {pooled[f'{m}|1.0']['moving_right']}/{pooled[f'{m}|1.0']['moving']}"
             for m in MODES), file=sys.stderr, flush=True)

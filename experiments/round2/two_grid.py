@@ -24,7 +24,6 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
 import levers  # noqa: E402
 import negatives  # noqa: E402
-import nested  # noqa: E402
 import torch  # noqa: E402
 import variants  # noqa: E402
 from levers import RESULTS, ClipSet, decisions, score  # noqa: E402
@@ -74,14 +73,10 @@ def run_outer(fold: int, real: dict[int, ClipSet], synth: dict[int, ClipSet], ex
         val_index, tts_index = np.flatnonzero(folds == inner), np.flatnonzero(groups == j)
         val = {o: logits(s.subset(val_index)) for o, s in real.items() if o in (PAIR, EVAL)}
         tts = {o: logits(s.subset(tts_index)) for o, s in synth.items()}
-        for mode in MODES:
-            for b in OFFSETS:
-                counts = nested.inner_counts(
-                    outputs(val, table, mode, b), real[EVAL].subset(val_index),
-                    outputs(tts, table, mode, b), synth[EVAL].subset(tts_index), vocabulary)
-                entry = pooled[f"{mode}|{b}"]
-                for key, value in counts.items():
-                    entry[key] = entry.get(key, 0) + value
+        variants.pool_modes(pooled, MODES, lambda m, b: (outputs(val, table, m, b),  # noqa: B023
+                                                         outputs(tts, table, m, b)),  # noqa: B023
+                            real[EVAL].subset(val_index), synth[EVAL].subset(tts_index),
+                            vocabulary)
         print(f"outer {fold} inner {j}: " + ", ".join(
             f"{m} b=1 {pooled[f'{m}|1.0']['moving_right']}/{pooled[f'{m}|1.0']['moving']}"
             for m in MODES), file=sys.stderr, flush=True)

@@ -105,6 +105,19 @@ def run_outer(fold: int, real: ClipSet, synth: ClipSet, extra: ClipSet, heldout:
             "seconds": time.monotonic() - started}
 
 
+def pool_modes(pooled: dict[str, dict], modes, outputs_at, val_set: ClipSet,
+               tts_set: ClipSet, vocabulary) -> None:
+    """Add one inner fold's counts of every "mode|b" to ``pooled``; ``outputs_at(mode, b)``
+    gives the (validation, inner TTS) trajectories."""
+    for mode in modes:
+        for b in OFFSETS:
+            val_out, tts_out = outputs_at(mode, b)
+            counts = nested.inner_counts(val_out, val_set, tts_out, tts_set, vocabulary)
+            entry = pooled[f"{mode}|{b}"]
+            for key, value in counts.items():
+                entry[key] = entry.get(key, 0) + value
+
+
 def combine_folds(out_dir: pathlib.Path, names: list[str], reference: str, rule,
                   what, extra=None) -> dict:
     """The nested row and every "first|b" candidate's outer row from ``out_dir``'s fold
