@@ -6,10 +6,10 @@ trained: ``g`` (the word vector of the span ending at the grid, the shipped reci
 posteriors on the grids at 0 and 40 ms (see ``MODES``), at every relaxed offset of round
 2d; the reference is the shipped model, ``g2`` at b = 1.5.
 
-    .venv/bin/python experiments/round2/ensemble.py --outer 0,1   # about one per core
-    .venv/bin/python experiments/round2/ensemble.py --outer 2,3
-    .venv/bin/python experiments/round2/ensemble.py --outer 4
-    .venv/bin/python experiments/round2/ensemble.py --combine
+    .venv/bin/python experiments/round2/span_ensemble.py --outer 0,1   # about one per core
+    .venv/bin/python experiments/round2/span_ensemble.py --outer 2,3
+    .venv/bin/python experiments/round2/span_ensemble.py --outer 4
+    .venv/bin/python experiments/round2/span_ensemble.py --combine
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ MODES = {"g2": (("g", EVAL), ("g", PAIR)),
          "ens1": (("g", EVAL), ("i", PAIR)),
          "ens2": (("g", EVAL), ("g", PAIR), ("i", EVAL), ("i", PAIR))}
 REFERENCE = "g2|1.5"
-OUT = RESULTS / "ensemble"
+OUT = RESULTS / "span_ensemble"
 
 
 def candidates() -> list[str]:

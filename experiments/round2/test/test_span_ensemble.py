@@ -1,7 +1,7 @@
 """Round 2i's candidates and its means over (model, grid) posteriors, without corpora."""
 
-import ensemble
 import numpy as np
+import span_ensemble as ensemble
 from relaxed_offset import trajectories
 
 
