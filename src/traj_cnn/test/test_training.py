@@ -427,3 +427,20 @@ def test_eval_of_a_folder_with_a_truncated_wav_header_is_one_line_and_exit_2(
     assert eval_command.run(_parse(eval_command, ["--data", str(data)])) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "truncated fmt chunk" in err and str(broken) in err
+
+
+@pytest.mark.parametrize("extra", [("--decision-grids", "2"), ("--relaxed-offset", "1")])
+def test_embedding_only_decision_options_are_refused_for_other_features(
+        corpus, tmp_path, capsys, extra):
+    assert _train(corpus, tmp_path / "out", *extra) == 2
+    error = capsys.readouterr().err.strip().splitlines()
+    assert error == ["speech-hand train: --decision-grids and --relaxed-offset need "
+                     "--feature speech_embedding"]
+    assert not (tmp_path / "out").exists()
+
+
+def test_decision_grids_other_than_one_or_two_are_a_usage_error(capsys):
+    with pytest.raises(SystemExit) as stop:
+        _parse(train_command, ["--data", "x", "--out", "y", "--decision-grids", "3"])
+    assert stop.value.code == 2
+    assert "--decision-grids" in capsys.readouterr().err
