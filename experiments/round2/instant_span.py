@@ -16,7 +16,6 @@ and folds, reproduced exactly in rounds 2f and 2g).
 
 from __future__ import annotations
 
-import argparse
 import json
 import pathlib
 import sys
@@ -28,12 +27,11 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
 import levers  # noqa: E402
 import negatives  # noqa: E402
-import torch  # noqa: E402
 import variants  # noqa: E402
-from levers import RESULTS, ClipSet, score  # noqa: E402
+from levers import RESULTS, ClipSet  # noqa: E402
 from relaxed_offset import OFFSETS, train_logits  # noqa: E402
 from traj_cnn.runtime.vocabulary import load_vocabulary  # noqa: E402
-from traj_cnn.training.embedding_training import EmbeddingCache, speaker_folds  # noqa: E402
+from traj_cnn.training.embedding_training import EmbeddingCache  # noqa: E402
 from two_grid import EVAL, MODES, PAIR, outputs  # noqa: E402
 
 REFERENCE = "shipped|1.0"
@@ -113,10 +111,9 @@ def run_outer(fold: int, real: ClipSet, real_pair: ClipSet, synth: ClipSet,
     test = {EVAL: logits(test_set),
             PAIR: logits(pair_map(test_set, real_pair.subset(test_index)))}
     held = {EVAL: logits(heldout), PAIR: logits(pair_map(heldout, heldout_pair))}
-    outer = {m: {str(b): {"real": score(outputs(test, table, m, b), test_set, vocabulary),
-                          "heldout_tts": score(outputs(held, table, m, b), heldout,
-                                               vocabulary)}
-                 for b in OFFSETS} for m in MODES}
+    outer = variants.outer_scores(MODES, lambda part, m, b: outputs(
+        test if part == "real" else held, table, m, b), test_set, heldout,
+        vocabulary)
     outer["shipped"] = {"1.0": reference["outer"]["1.0"]}
     print(f"outer {fold}: chose {chosen}; " + ", ".join(
         f"{m} b=1 {outer[m]['1.0']['real']['moving_command_accuracy']:.3f}" for m in MODES),
@@ -142,14 +139,11 @@ def combine() -> int:
 
 def main() -> int:
     """Run the named outer folds (one JSON each) or combine them."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--outer", default="0,1,2,3,4")
-    parser.add_argument("--combine", action="store_true")
-    parser.add_argument("--threads", type=int, default=1)
-    args = parser.parse_args()
-    if args.combine:
-        return combine()
-    torch.set_num_threads(args.threads)
+    return variants.fold_main(__doc__.splitlines()[0], combine, run_folds)
+
+
+def run_folds(outer: list[int]) -> None:
+    """Load every set once, then run and write each named outer fold."""
     real, synth, heldout, cache, network = levers.load_features(True, "end")
     extra = negatives.load_extra(cache, network)
     spans = InstantSpans(cache.front_end, cache.cache_dir, cache.bank, cache.seed,
@@ -160,15 +154,10 @@ def main() -> int:
     pairs = {name: levers.phase_sets(s, cache, network, "end", (PAIR,))[PAIR]
              for name, s in (("real", real), ("synth", synth), ("heldout", heldout))}
     vocabulary = load_vocabulary()
-    folds = speaker_folds(real.clips, 5, 0)
-    groups = speaker_folds(synth.clips, 4, 1)
-    extra_group = negatives.extra_groups(synth, extra, groups)
-    OUT.mkdir(parents=True, exist_ok=True)
-    for fold in (int(f) for f in args.outer.split(",")):
-        result = run_outer(fold, real, pairs["real"], synth, pairs["synth"], extra, heldout,
-                           pairs["heldout"], vocabulary, folds, groups, extra_group)
-        (OUT / f"fold{fold}.json").write_text(json.dumps(result, indent=1) + "\n")
-    return 0
+    folds, groups, extra_group = variants.fold_groups(real, synth, extra)
+    variants.write_folds(OUT, outer, lambda fold: run_outer(
+        fold, real, pairs["real"], synth, pairs["synth"], extra, heldout, pairs["heldout"],
+        vocabulary, folds, groups, extra_group))
 
 
 if __name__ == "__main__":

@@ -13,8 +13,6 @@ at every relaxed offset of round 2d. The rule (a cost round) is in README.md.
 
 from __future__ import annotations
 
-import argparse
-import json
 import pathlib
 import sys
 import time
@@ -25,12 +23,10 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
 import levers  # noqa: E402
 import negatives  # noqa: E402
-import torch  # noqa: E402
 import variants  # noqa: E402
-from levers import RESULTS, ClipSet, score  # noqa: E402
+from levers import RESULTS, ClipSet  # noqa: E402
 from relaxed_offset import OFFSETS, train_logits, trajectories  # noqa: E402
 from traj_cnn.runtime.vocabulary import load_vocabulary  # noqa: E402
-from traj_cnn.training.embedding_training import speaker_folds  # noqa: E402
 from two_grid import EVAL, PAIR  # noqa: E402
 
 # each mode: its two (map's grid, word vector's grid) pairs
@@ -120,10 +116,8 @@ def run_outer(fold: int, real: dict, synth: dict, extra: ClipSet, heldout: dict,
                                               synth[EVAL], extra]), vocabulary, fold)
     test, held = all_logits(model, pick(real, test_index)), all_logits(model, heldout)
     test_set = real[EVAL].subset(test_index)
-    outer = {m: {str(b): {"real": score(outputs(test, table, m, b), test_set, vocabulary),
-                          "heldout_tts": score(outputs(held, table, m, b), heldout[EVAL],
-                                               vocabulary)}
-                 for b in OFFSETS} for m in MODES}
+    outer = variants.outer_scores(MODES, lambda part, m, b: outputs(
+        test if part == "real" else held, table, m, b), test_set, heldout[EVAL], vocabulary)
     print(f"outer {fold}: chose {chosen}; " + ", ".join(
         f"{m} b=1.5 {outer[m]['1.5']['real']['moving_command_accuracy']:.3f}" for m in MODES),
         file=sys.stderr, flush=True)
@@ -147,14 +141,11 @@ def combine() -> int:
 
 def main() -> int:
     """Run the named outer folds (one JSON each) or combine them."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--outer", default="0,1,2,3,4")
-    parser.add_argument("--combine", action="store_true")
-    parser.add_argument("--threads", type=int, default=1)
-    args = parser.parse_args()
-    if args.combine:
-        return combine()
-    torch.set_num_threads(args.threads)
+    return variants.fold_main(__doc__.splitlines()[0], combine, run_folds)
+
+
+def run_folds(outer: list[int]) -> None:
+    """Load every set once, then run and write each named outer fold."""
     real_set, synth_set, heldout_set, cache, network = levers.load_features(True, "end")
     sets = {}
     for name, clip_set in (("real", real_set), ("synth", synth_set), ("heldout", heldout_set)):
@@ -162,15 +153,10 @@ def main() -> int:
                       PAIR: levers.phase_sets(clip_set, cache, network, "end", (PAIR,))[PAIR]}
     extra = negatives.load_extra(cache, network)
     vocabulary = load_vocabulary()
-    folds = speaker_folds(real_set.clips, 5, 0)
-    groups = speaker_folds(synth_set.clips, 4, 1)
-    extra_group = negatives.extra_groups(synth_set, extra, groups)
-    OUT.mkdir(parents=True, exist_ok=True)
-    for fold in (int(f) for f in args.outer.split(",")):
-        result = run_outer(fold, sets["real"], sets["synth"], extra, sets["heldout"],
-                           vocabulary, folds, groups, extra_group)
-        (OUT / f"fold{fold}.json").write_text(json.dumps(result, indent=1) + "\n")
-    return 0
+    folds, groups, extra_group = variants.fold_groups(real_set, synth_set, extra)
+    variants.write_folds(OUT, outer, lambda fold: run_outer(
+        fold, sets["real"], sets["synth"], extra, sets["heldout"], vocabulary, folds, groups,
+        extra_group))
 
 
 if __name__ == "__main__":

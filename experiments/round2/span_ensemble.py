@@ -14,8 +14,6 @@ posteriors on the grids at 0 and 40 ms (see ``MODES``), at every relaxed offset 
 
 from __future__ import annotations
 
-import argparse
-import json
 import pathlib
 import sys
 import time
@@ -26,13 +24,11 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
 import levers  # noqa: E402
 import negatives  # noqa: E402
-import torch  # noqa: E402
 import variants  # noqa: E402
 from instant_span import InstantSpans, pair_map, with_instant_words  # noqa: E402
-from levers import RESULTS, ClipSet, score  # noqa: E402
+from levers import RESULTS, ClipSet  # noqa: E402
 from relaxed_offset import OFFSETS, train_logits, trajectories  # noqa: E402
 from traj_cnn.runtime.vocabulary import load_vocabulary  # noqa: E402
-from traj_cnn.training.embedding_training import speaker_folds  # noqa: E402
 from two_grid import EVAL, PAIR  # noqa: E402
 
 # each mode: the (model, grid) posteriors it averages
@@ -114,10 +110,8 @@ def run_outer(fold: int, sets: dict, vocabulary, folds: np.ndarray, groups: np.n
     test = logits_of(model_g, model_i, "real", test_index)
     held = logits_of(model_g, model_i, "heldout")
     test_set = sets["real", "g"].subset(test_index)
-    outer = {m: {str(b): {"real": score(outputs(test, table, m, b), test_set, vocabulary),
-                          "heldout_tts": score(outputs(held, table, m, b),
-                                               sets["heldout", "g"], vocabulary)}
-                 for b in OFFSETS} for m in MODES}
+    outer = variants.outer_scores(MODES, lambda part, m, b: outputs(
+        test if part == "real" else held, table, m, b), test_set, sets["heldout", "g"], vocabulary)
     print(f"outer {fold}: chose {chosen}; " + ", ".join(
         f"{m} b=1.5 {outer[m]['1.5']['real']['moving_command_accuracy']:.3f}" for m in MODES),
         file=sys.stderr, flush=True)
@@ -158,24 +152,17 @@ def load_sets() -> dict:
 
 def main() -> int:
     """Run the named outer folds (one JSON each) or combine them."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--outer", default="0,1,2,3,4")
-    parser.add_argument("--combine", action="store_true")
-    parser.add_argument("--threads", type=int, default=1)
-    args = parser.parse_args()
-    if args.combine:
-        return combine()
-    torch.set_num_threads(args.threads)
+    return variants.fold_main(__doc__.splitlines()[0], combine, run_folds)
+
+
+def run_folds(outer: list[int]) -> None:
+    """Load every set once, then run and write each named outer fold."""
     sets = load_sets()
     vocabulary = load_vocabulary()
-    folds = speaker_folds(sets["real", "g"].clips, 5, 0)
-    groups = speaker_folds(sets["synth", "g"].clips, 4, 1)
-    extra_group = negatives.extra_groups(sets["synth", "g"], sets["extra", "g"], groups)
-    OUT.mkdir(parents=True, exist_ok=True)
-    for fold in (int(f) for f in args.outer.split(",")):
-        result = run_outer(fold, sets, vocabulary, folds, groups, extra_group)
-        (OUT / f"fold{fold}.json").write_text(json.dumps(result, indent=1) + "\n")
-    return 0
+    folds, groups, extra_group = variants.fold_groups(sets["real", "g"], sets["synth", "g"],
+                                                      sets["extra", "g"])
+    variants.write_folds(OUT, outer, lambda fold: run_outer(
+        fold, sets, vocabulary, folds, groups, extra_group))
 
 
 if __name__ == "__main__":

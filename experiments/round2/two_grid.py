@@ -12,8 +12,6 @@ relaxed offset of round 2d. The reference is one grid at b = 1, the shipped mode
 
 from __future__ import annotations
 
-import argparse
-import json
 import pathlib
 import sys
 import time
@@ -24,12 +22,10 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
 import levers  # noqa: E402
 import negatives  # noqa: E402
-import torch  # noqa: E402
 import variants  # noqa: E402
-from levers import RESULTS, ClipSet, decisions, score  # noqa: E402
+from levers import RESULTS, ClipSet, decisions  # noqa: E402
 from relaxed_offset import OFFSETS, train_logits, trajectories  # noqa: E402
 from traj_cnn.runtime.vocabulary import load_vocabulary  # noqa: E402
-from traj_cnn.training.embedding_training import speaker_folds  # noqa: E402
 
 MODES = ("one", "two")
 REFERENCE = "one|1.0"
@@ -87,10 +83,9 @@ def run_outer(fold: int, real: dict[int, ClipSet], synth: dict[int, ClipSet], ex
     test_set = real[EVAL].subset(test_index)
     test = {o: logits(s.subset(test_index)) for o, s in real.items()}
     held = {o: logits(s) for o, s in heldout.items()}
-    outer = {m: {str(b): {"real": score(outputs(test, table, m, b), test_set, vocabulary),
-                          "heldout_tts": score(outputs(held, table, m, b), heldout[EVAL],
-                                               vocabulary)}
-                 for b in OFFSETS} for m in MODES}
+    outer = variants.outer_scores(MODES, lambda part, m, b: outputs(
+        test if part == "real" else held, table, m, b), test_set, heldout[EVAL],
+        vocabulary)
     moving = [i for i, c in enumerate(test_set.clips) if c.word in levers.MOVING]
     shifted = (PAIR + SHIFT, EVAL + SHIFT)  # the whole stream 20 ms later
     flips = {}
@@ -127,14 +122,11 @@ def combine() -> int:
 
 def main() -> int:
     """Run the named outer folds (one JSON each) or combine them."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--outer", default="0,1,2,3,4")
-    parser.add_argument("--combine", action="store_true")
-    parser.add_argument("--threads", type=int, default=1)
-    args = parser.parse_args()
-    if args.combine:
-        return combine()
-    torch.set_num_threads(args.threads)
+    return variants.fold_main(__doc__.splitlines()[0], combine, run_folds)
+
+
+def run_folds(outer: list[int]) -> None:
+    """Load every set once, then run and write each named outer fold."""
     real_set, synth_set, heldout_set, cache, network = levers.load_features(True, "end")
     real = {**levers.phase_sets(real_set, cache, network, "end"), EVAL: real_set}
     synth = {**levers.phase_sets(synth_set, cache, network, "end", (PAIR,)), EVAL: synth_set}
@@ -142,15 +134,9 @@ def main() -> int:
                EVAL: heldout_set}
     extra = negatives.load_extra(cache, network)
     vocabulary = load_vocabulary()
-    folds = speaker_folds(real_set.clips, 5, 0)
-    groups = speaker_folds(synth_set.clips, 4, 1)
-    extra_group = negatives.extra_groups(synth_set, extra, groups)
-    OUT.mkdir(parents=True, exist_ok=True)
-    for fold in (int(f) for f in args.outer.split(",")):
-        result = run_outer(fold, real, synth, extra, heldout, vocabulary, folds, groups,
-                           extra_group)
-        (OUT / f"fold{fold}.json").write_text(json.dumps(result, indent=1) + "\n")
-    return 0
+    folds, groups, extra_group = variants.fold_groups(real_set, synth_set, extra)
+    variants.write_folds(OUT, outer, lambda fold: run_outer(
+        fold, real, synth, extra, heldout, vocabulary, folds, groups, extra_group))
 
 
 if __name__ == "__main__":

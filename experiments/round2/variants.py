@@ -26,7 +26,7 @@ import negatives  # noqa: E402
 import nested  # noqa: E402
 import relaxed_offset  # noqa: E402
 import torch  # noqa: E402
-from levers import RESULTS, ClipSet  # noqa: E402
+from levers import RESULTS, ClipSet, score  # noqa: E402
 from relaxed_offset import OFFSETS, train_logits, trajectories  # noqa: E402
 from traj_cnn.runtime.vocabulary import load_vocabulary  # noqa: E402
 from traj_cnn.training.embedding_training import speaker_folds  # noqa: E402
@@ -118,6 +118,48 @@ def pool_modes(pooled: dict[str, dict], modes, outputs_at, val_set: ClipSet,
                 entry[key] = entry.get(key, 0) + value
 
 
+def fold_groups(real: ClipSet, synth: ClipSet, extra: ClipSet
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Round 2e's split: the real clips' 5 speaker folds, the TTS clips' 4 voice groups
+    (inner TTS validation) and the extra negatives' groups by those voices."""
+    groups = speaker_folds(synth.clips, 4, 1)
+    return (speaker_folds(real.clips, 5, 0), groups,
+            negatives.extra_groups(synth, extra, groups))
+
+
+def outer_scores(modes, outputs_at, test_set: ClipSet, heldout_set: ClipSet,
+                 vocabulary) -> dict:
+    """Every mode's outer rows at every offset; ``outputs_at(part, mode, b)`` gives the
+    test ("real") or the held-out TTS ("heldout_tts") trajectories."""
+    sets = {"real": test_set, "heldout_tts": heldout_set}
+    return {m: {str(b): {part: score(outputs_at(part, m, b), clips, vocabulary)
+                         for part, clips in sets.items()}
+                for b in OFFSETS} for m in modes}
+
+
+def fold_main(description: str, combine, run_folds) -> int:
+    """The round scripts' command line: ``--outer`` folds to run (``run_folds(folds)``),
+    or ``--combine`` their files; ``--threads`` for torch."""
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("--outer", default="0,1,2,3,4")
+    parser.add_argument("--combine", action="store_true")
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    if args.combine:
+        return combine()
+    torch.set_num_threads(args.threads)
+    run_folds([int(f) for f in args.outer.split(",")])
+    return 0
+
+
+def write_folds(out_dir: pathlib.Path, folds: list[int], run_outer) -> None:
+    """Run each outer fold and write its result as ``out_dir/foldN.json``."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for fold in folds:
+        (out_dir / f"fold{fold}.json").write_text(json.dumps(run_outer(fold), indent=1)
+                                                   + "\n")
+
+
 def combine_folds(out_dir: pathlib.Path, names: list[str], reference: str, rule,
                   what, extra=None) -> dict:
     """The nested row and every "first|b" candidate's outer row from ``out_dir``'s fold
@@ -170,29 +212,20 @@ def combine() -> int:
 
 def main() -> int:
     """Run the named outer folds (one JSON each) or combine them."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--outer", default="0,1,2,3,4")
-    parser.add_argument("--combine", action="store_true")
-    parser.add_argument("--threads", type=int, default=1)
-    args = parser.parse_args()
-    if args.combine:
-        return combine()
-    torch.set_num_threads(args.threads)
+    return fold_main(__doc__.splitlines()[0], combine, run_folds)
+
+
+def run_folds(outer: list[int]) -> None:
+    """Load every set once, then run and write each named outer fold."""
     real_variants = max(r["real_variants"] for r in RECIPES.values())
     synth_variants = max(r["synth_variants"] for r in RECIPES.values())
     real, synth, heldout, cache, network = levers.load_features(
         True, "end", real_variants=real_variants, synth_variants=synth_variants)
     extra = negatives.load_extra(cache, network, synth_variants)
     vocabulary = load_vocabulary()
-    folds = speaker_folds(real.clips, 5, 0)
-    groups = speaker_folds(synth.clips, 4, 1)
-    extra_group = negatives.extra_groups(synth, extra, groups)
-    OUT.mkdir(parents=True, exist_ok=True)
-    for fold in (int(f) for f in args.outer.split(",")):
-        result = run_outer(fold, real, synth, extra, heldout, vocabulary, folds, groups,
-                           extra_group)
-        (OUT / f"fold{fold}.json").write_text(json.dumps(result, indent=1) + "\n")
-    return 0
+    folds, groups, extra_group = fold_groups(real, synth, extra)
+    write_folds(OUT, outer, lambda fold: run_outer(
+        fold, real, synth, extra, heldout, vocabulary, folds, groups, extra_group))
 
 
 if __name__ == "__main__":
