@@ -108,15 +108,15 @@ class Feeder:
         msg.samples = np.asarray(samples, dtype=np.int16)
         return msg
 
-    def stream(self, samples: np.ndarray, rate=RATE, realtime=True, age_s=0.0):
-        """Publish ``samples`` as 100 ms chunks, paced like a microphone."""
-        n = rate // 10
+    def stream(self, samples: np.ndarray, rate=RATE, realtime=True, age_s=0.0, chunk_s=0.1):
+        """Publish ``samples`` as ``chunk_s`` chunks, paced like a microphone."""
+        n = int(round(rate * chunk_s))
         start = time.monotonic()
         for k, i in enumerate(range(0, samples.size, n)):
             self.pub.publish(self.chunk(samples[i:i + n], rate, age_s=age_s))
             self.seq += 1
             if realtime:
-                while time.monotonic() < start + (k + 1) * 0.1:
+                while time.monotonic() < start + (k + 1) * chunk_s:
                     rclpy.spin_once(self.node, timeout_sec=0.01)
         self.spin(0.05)
 
@@ -761,6 +761,30 @@ def test_a_word_right_after_the_start_or_a_gap_is_judged_as_mid_stream(words):
             cases = {c: v for (w, c), v in heard.items() if w == word}
             assert set(cases.values()) == {("command", word)}, (word, cases)
         assert feeder.spin_until(lambda: feeder.diag.get("seq_gaps") == "2", 15), feeder.diag
+    finally:
+        finish(proc, feeder)
+
+
+def test_a_word_in_20_ms_chunks_is_judged_as_in_100_ms_chunks(words):
+    """Issue 38: small chunks tell the node sooner that a word is over; the front end
+    still runs per 80 ms step, and the decision is the one 100 ms chunks give."""
+    proc, feeder = started()
+    try:
+        rng = np.random.default_rng(13)
+        segment = np.concatenate([quiet(2.5, rng), with_noise(words["three"], rng),
+                                  quiet(1.5, rng)])
+        # whole 0.4 s: both copies start on the same 80 ms embedding grid
+        segment = np.concatenate([segment, quiet(0.4 - (segment.size / RATE) % 0.4, rng)])
+        segment = segment[:segment.size - segment.size % 6400]
+        outputs = []
+        for chunk_s in (0.1, 0.02):
+            before = len(feeder.events)
+            feeder.stream(segment, chunk_s=chunk_s)
+            assert feeder.spin_until(lambda: len(feeder.events) > before, 30), chunk_s  # noqa: B023
+            event = feeder.events[before]
+            outputs.append((event.nearest_word, np.array(event.output)))
+        assert outputs[0][0] == outputs[1][0] == "three", outputs
+        np.testing.assert_allclose(outputs[0][1], outputs[1][1], atol=1e-4)
     finally:
         finish(proc, feeder)
 

@@ -57,6 +57,9 @@ FINGER_LABEL = "finger:" + ",".join(FINGER_NAMES)
 MIN_RATE_HZ, MAX_RATE_HZ = 8000, 192000
 MAX_RESAMPLE_FACTOR = 1000  # 44.1 kHz is 160/441; 96,001 Hz would be 16000/96001: slow
 LOG_THROTTLE_S = 2.0  # per kind of rejection
+# The front end runs once per 80 ms embedding step, not per chunk: small chunks (an early
+# word's end) then cost no more front-end calls; a decision embeds what is left first.
+EMBED_BATCH_SAMPLES = 1280
 # Speech end -> publish is the 250 ms hangover plus the word network: up to 1.06 s on the
 # slowest machine measured at load 9; a stalled node's backlog was 2.2 s late.
 DEFAULT_MAX_DECISION_AGE_S = 1.5
@@ -262,7 +265,8 @@ class TrajCnnNode(Node):
         self.latency = LatencyStats()
         self.inference = LatencyStats()
         self.gate_time = LatencyStats()
-        self.frontend_time = LatencyStats()  # streaming embeddings, per chunk that made one
+        self.frontend_time = LatencyStats()  # streaming embeddings, per batch that made one
+        self._unembedded: list[np.ndarray] = []  # audio the embedders have not seen yet
         self.counters = {k: 0 for k in (
             "chunks", "rejected_empty", "rejected_malformed", "rejected_oversized",
             "rejected_rate", "resampled", "seq_gaps", "decisions", "commands",
@@ -374,6 +378,7 @@ class TrajCnnNode(Node):
 
     def _reset_stream(self) -> None:
         self.ring.clear()
+        self._unembedded.clear()
         for embedder in self.embedders:
             embedder.reset(self.ring.end)
         self.detector.reset()
@@ -467,9 +472,9 @@ class TrajCnnNode(Node):
         """Buffer and embed the samples, then detect words (or slide the window)."""
         self.ring.append(x)
         if self.embedders:
-            t0 = time.perf_counter()
-            if sum([embedder.push(x) for embedder in self.embedders]):
-                self.frontend_time.add((time.perf_counter() - t0) * 1000.0)
+            self._unembedded.append(x)
+            if sum(len(a) for a in self._unembedded) >= EMBED_BATCH_SAMPLES:
+                self._embed_pending()
         self.last_end_index = self.ring.end
         self.last_end_ns = end_ns
 
@@ -481,6 +486,16 @@ class TrajCnnNode(Node):
             if self.samples_since_hop >= self.hop and self.ring.end - self.ring.start >= WINDOW:
                 self.samples_since_hop = 0
                 self.on_window()
+
+    def _embed_pending(self) -> None:
+        """Give the embedders the audio they have not seen (a decision needs it all)."""
+        if not self._unembedded:
+            return
+        x = np.concatenate(self._unembedded)
+        self._unembedded.clear()
+        t0 = time.perf_counter()
+        if sum([embedder.push(x) for embedder in self.embedders]):
+            self.frontend_time.add((time.perf_counter() - t0) * 1000.0)
 
     def _skip_stale(self, behind_s: float, duration_s: float) -> None:
         """Drop a chunk too old to act on: working off a backlog would move the hand on
@@ -531,6 +546,7 @@ class TrajCnnNode(Node):
         is noise at the stream's own floor, as in evaluation."""
         from traj_cnn.runtime.embedding_feature import span_audio
 
+        self._embed_pending()
         frames = self.predictor.feature_config.embedding_frames
         maps, spans = [], []
         for embedder in self.embedders:
