@@ -48,6 +48,7 @@ EARLY_HANGOVERS_MS = (80.0, 160.0)
 COMPUTE_MS = 41.0  # the decision's p95 (experiments/round2/results/decision_latency_candidate.json)
 PS = (0.80, 0.90, 0.95, 0.98)
 RULES = [f"{name}(p={p:.2f})" for name, p in itertools.product(("early80", "early80_160"), PS)]
+FIXED = ["at80", "at160"]  # reported, not candidates: every clip decided at that instant
 ACC_FALL, TIE_MS = 0.01, 10.0
 OUT = HERE / "results" / "early_commit"
 
@@ -145,8 +146,10 @@ def apply_rule(rule: str, logits: np.ndarray, after: np.ndarray, table: np.ndarr
                vocabulary) -> tuple[list[str | None], np.ndarray, np.ndarray]:
     """Per clip: the decided word (None = relaxed), whether the hand moves and the commit
     instant after the speech end (ms; NaN when no speech was found)."""
-    checks = [] if rule == "base" else ([0] if rule.startswith("early80(") else [0, 1])
-    p = 1.0 if rule == "base" else float(rule.split("p=")[1].rstrip(")"))
+    fixed = EARLY_HANGOVERS_MS.index(float(rule[2:])) if rule in FIXED else 2
+    checks = [] if rule == "base" or rule in FIXED else (
+        [0] if rule.startswith("early80(") else [0, 1])
+    p = 1.0 if checks == [] else float(rule.split("p=")[1].rstrip(")"))
     per_instant = []
     for i in range(3):
         out = relaxed_offset.trajectories(logits[i], table, 0.0)
@@ -156,7 +159,7 @@ def apply_rule(rule: str, logits: np.ndarray, after: np.ndarray, table: np.ndarr
         per_instant.append((decided, np.any(published > 0.5, axis=1), confidence))
     words, moves, when = [], [], []
     for c in range(logits.shape[1]):
-        chosen = 2
+        chosen = fixed
         for i in checks:
             decided, _, confidence = per_instant[i]
             if decided[c] is not None and confidence[c] >= p:
@@ -220,10 +223,11 @@ def combine() -> int:
     if not runs:
         print(f"no fold files in {OUT}", file=sys.stderr)
         return 1
-    per = {f: {r: counts(run, r, vocabulary) for r in ["base", *RULES]} for f, run in runs.items()}
-    chosen = {f: choose({r: pooled([per[g][r] for g in per if g != f]) for r in per[f]})
+    per = {f: {r: counts(run, r, vocabulary) for r in ["base", *RULES, *FIXED]}
+           for f, run in runs.items()}
+    chosen = {f: choose({r: pooled([per[g][r] for g in per if g != f]) for r in ["base", *RULES]})
               for f in per}
-    rows = {r: pooled([per[f][r] for f in per]) for r in ["base", *RULES]}
+    rows = {r: pooled([per[f][r] for f in per]) for r in ["base", *RULES, *FIXED]}
     rows["nested"] = pooled([per[f][chosen[f]] for f in per])
     result = {"folds": sorted(per), "chosen": chosen, "rows": rows}
     (OUT.parent / "early_commit.json").write_text(json.dumps(result, indent=2) + "\n")
