@@ -98,6 +98,16 @@ def load_extra(cache, network, variants: int = 0) -> ClipSet:
     return load_set(cache, clips, variants, True, "negatives", network, "end")
 
 
+def inner_train_set(real: ClipSet, synth: ClipSet, extra: ClipSet, folds: np.ndarray,
+                    groups: np.ndarray, extra_group: np.ndarray, fold: int, inner: int,
+                    j: int) -> ClipSet:
+    """An inner fold's training set: the real clips of neither ``fold`` nor ``inner``, and
+    the TTS clips and extra negatives outside voice group ``j`` (validated on there)."""
+    return ClipSet.join([real.subset(np.flatnonzero((folds != fold) & (folds != inner))),
+                         synth.subset(np.flatnonzero(groups != j)),
+                         extra.subset(np.flatnonzero(extra_group != j))])
+
+
 def extra_groups(synth: ClipSet, extra: ClipSet, groups: np.ndarray) -> np.ndarray:
     """Each extra clip's inner TTS group: its voice's group in the original corpora, or
     -1 for a voice they lack (never validated on, so always trained on)."""
@@ -135,10 +145,8 @@ def run_outer(fold: int, real: ClipSet, synth: ClipSet, extra: ClipSet, heldout:
     pooled = {str(b): {} for b in OFFSETS}
     inner_ids = [f for f in range(int(folds.max()) + 1) if f != fold]
     for j, inner in enumerate(inner_ids):
-        train_set = ClipSet.join([
-            real.subset(np.flatnonzero((folds != fold) & (folds != inner))),
-            synth.subset(np.flatnonzero(groups != j)),
-            extra.subset(np.flatnonzero(extra_group != j))])
+        train_set = inner_train_set(real, synth, extra, folds, groups, extra_group, fold,
+                                    inner, j)
         val = real.subset(np.flatnonzero(folds == inner))
         tts_val = synth.subset(np.flatnonzero(groups == j))
         logits, table = train_logits(train_set, vocabulary, 100 * fold + j)

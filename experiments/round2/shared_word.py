@@ -94,10 +94,8 @@ def run_outer(fold: int, real: dict, synth: dict, extra: ClipSet, heldout: dict,
         return {grid: clip_set.subset(index) for grid, clip_set in sets.items()}
 
     for j, inner in enumerate(inner_ids):
-        train_set = ClipSet.join([
-            real[EVAL].subset(np.flatnonzero((folds != fold) & (folds != inner))),
-            synth[EVAL].subset(np.flatnonzero(groups != j)),
-            extra.subset(np.flatnonzero(extra_group != j))])
+        train_set = negatives.inner_train_set(real[EVAL], synth[EVAL], extra, folds, groups,
+                                              extra_group, fold, inner, j)
         model, table = train_logits(train_set, vocabulary, 100 * fold + j)
         del train_set
         val_index, tts_index = np.flatnonzero(folds == inner), np.flatnonzero(groups == j)

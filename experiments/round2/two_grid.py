@@ -60,10 +60,8 @@ def run_outer(fold: int, real: dict[int, ClipSet], synth: dict[int, ClipSet], ex
     pooled: dict[str, dict] = {n: {} for n in candidates()}
     inner_ids = [f for f in range(int(folds.max()) + 1) if f != fold]
     for j, inner in enumerate(inner_ids):
-        train_set = ClipSet.join([
-            real[EVAL].subset(np.flatnonzero((folds != fold) & (folds != inner))),
-            synth[EVAL].subset(np.flatnonzero(groups != j)),
-            extra.subset(np.flatnonzero(extra_group != j))])
+        train_set = negatives.inner_train_set(real[EVAL], synth[EVAL], extra, folds, groups,
+                                              extra_group, fold, inner, j)
         logits, table = train_logits(train_set, vocabulary, 100 * fold + j)
         del train_set
         val_index, tts_index = np.flatnonzero(folds == inner), np.flatnonzero(groups == j)

@@ -75,10 +75,8 @@ def run_outer(fold: int, real: ClipSet, synth: ClipSet, extra: ClipSet, heldout:
     pooled: dict[str, dict] = {n: {} for n in candidates()}
     inner_ids = [f for f in range(int(folds.max()) + 1) if f != fold]
     for j, inner in enumerate(inner_ids):
-        train_set = ClipSet.join([
-            real.subset(np.flatnonzero((folds != fold) & (folds != inner))),
-            synth.subset(np.flatnonzero(groups != j)),
-            extra.subset(np.flatnonzero(extra_group != j))])
+        train_set = negatives.inner_train_set(real, synth, extra, folds, groups, extra_group,
+                                              fold, inner, j)
         val = real.subset(np.flatnonzero(folds == inner))
         tts_val = synth.subset(np.flatnonzero(groups == j))
         for recipe, overrides in RECIPES.items():
