@@ -113,11 +113,7 @@ def run_outer(fold: int, real: ClipSet, real_pair: ClipSet, synth: ClipSet,
         test if part == "real" else held, table, m, b), test_set, heldout,
         vocabulary)
     outer["shipped"] = {"1.0": reference["outer"]["1.0"]}
-    print(f"outer {fold}: chose {chosen}; " + ", ".join(
-        f"{m} b=1 {outer[m]['1.0']['real']['moving_command_accuracy']:.3f}" for m in MODES),
-        file=sys.stderr, flush=True)
-    return {"fold": fold, "inner_pooled": pooled, "chosen": chosen, "outer": outer,
-            "seconds": time.monotonic() - started}
+    return variants.outer_result(fold, pooled, chosen, outer, started, "1.0")
 
 
 def combine() -> int:

@@ -84,11 +84,7 @@ def run_outer(fold: int, real: dict[int, ClipSet], synth: dict[int, ClipSet], ex
         outer.update(variants.outer_scores([recipe], lambda part, _m, b: outputs(  # noqa: B023
             test if part == "real" else held, table, "two", b),  # noqa: B023
             real[EVAL].subset(test_index), heldout[EVAL], vocabulary))
-    print(f"outer {fold}: chose {chosen}; " + ", ".join(
-        f"{r} b=1.5 {outer[r]['1.5']['real']['moving_command_accuracy']:.3f}" for r in RECIPES),
-        file=sys.stderr, flush=True)
-    return {"fold": fold, "inner_pooled": pooled, "chosen": chosen, "outer": outer,
-            "seconds": time.monotonic() - started}
+    return variants.outer_result(fold, pooled, chosen, outer, started)
 
 
 def combine() -> int:

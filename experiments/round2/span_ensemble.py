@@ -112,11 +112,7 @@ def run_outer(fold: int, sets: dict, vocabulary, folds: np.ndarray, groups: np.n
     test_set = sets["real", "g"].subset(test_index)
     outer = variants.outer_scores(MODES, lambda part, m, b: outputs(
         test if part == "real" else held, table, m, b), test_set, sets["heldout", "g"], vocabulary)
-    print(f"outer {fold}: chose {chosen}; " + ", ".join(
-        f"{m} b=1.5 {outer[m]['1.5']['real']['moving_command_accuracy']:.3f}" for m in MODES),
-        file=sys.stderr, flush=True)
-    return {"fold": fold, "inner_pooled": pooled, "chosen": chosen, "outer": outer,
-            "seconds": time.monotonic() - started}
+    return variants.outer_result(fold, pooled, chosen, outer, started)
 
 
 def combine() -> int:

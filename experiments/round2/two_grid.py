@@ -91,11 +91,8 @@ def run_outer(fold: int, real: dict[int, ClipSet], synth: dict[int, ClipSet], ex
         before = decisions(outputs(test, table, mode, 1.0), vocabulary)[0]
         after = decisions(outputs(test, table, mode, 1.0, shifted), vocabulary)[0]
         flips[mode] = sum(before[i] != after[i] for i in moving) / max(1, len(moving))
-    print(f"outer {fold}: chose {chosen}; " + ", ".join(
-        f"{m} b=1 {outer[m]['1.0']['real']['moving_command_accuracy']:.3f}" for m in MODES),
-        file=sys.stderr, flush=True)
-    return {"fold": fold, "inner_pooled": pooled, "chosen": chosen, "outer": outer,
-            "shift_20ms_flip_rate_b1": flips, "seconds": time.monotonic() - started}
+    return variants.outer_result(fold, pooled, chosen, outer, started, "1.0",
+                                 shift_20ms_flip_rate_b1=flips)
 
 
 def combine() -> int:

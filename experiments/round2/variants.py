@@ -135,6 +135,17 @@ def outer_scores(modes, outputs_at, test_set: ClipSet, heldout_set: ClipSet,
                 for b in OFFSETS} for m in modes}
 
 
+def outer_result(fold: int, pooled: dict, chosen: str, outer: dict, started: float,
+                 b: str = "1.5", **extra) -> dict:
+    """Say one outer fold's choice and each row's accuracy at ``b``; return the fold's
+    record (``extra`` fields before its seconds)."""
+    print(f"outer {fold}: chose {chosen}; " + ", ".join(
+        f"{m} b={float(b):g} {rows[b]['real']['moving_command_accuracy']:.3f}"
+        for m, rows in outer.items()), file=sys.stderr, flush=True)
+    return {"fold": fold, "inner_pooled": pooled, "chosen": chosen, "outer": outer, **extra,
+            "seconds": time.monotonic() - started}
+
+
 def fold_main(description: str, combine, run_folds) -> int:
     """The round scripts' command line: ``--outer`` folds to run (``run_folds(folds)``),
     or ``--combine`` their files; ``--threads`` for torch."""
