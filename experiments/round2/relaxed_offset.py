@@ -39,15 +39,21 @@ RECIPE = "end_dropout4"  # the shipped recipe (MODEL_CARD.md)
 OUT = RESULTS / "relaxed_offset"
 
 
-def train_logits(train_set: ClipSet, vocabulary, seed: int, overrides: dict | None = None):
-    """The shipped recipe (with ``overrides`` of its training options) trained on
-    ``train_set``; returns logits(set) and the table."""
+def shipped_config(overrides: dict | None = None) -> EmbeddingTrainConfig:
+    """The shipped recipe's training options, with ``overrides``."""
     fields = {"epochs": 20, "real_variants": levers.REAL_VARIANTS,
               **nested.RECIPES[RECIPE], **(overrides or {})}
     config = EmbeddingTrainConfig(data_dirs=[], out_dir=RESULTS, clips_per_epoch=4000,
                                   progress=False, head="posterior", word_network=True,
                                   **fields)
     config.validate()
+    return config
+
+
+def train_logits(train_set: ClipSet, vocabulary, seed: int, overrides: dict | None = None):
+    """The shipped recipe (with ``overrides`` of its training options) trained on
+    ``train_set``; returns logits(set) and the table."""
+    config = shipped_config(overrides)
     model, normaliser, _ = train_head(train_set, vocabulary, config, seed, lambda _m: None)
     model.eval()
     if model.classes[-1] != RELAXED_CLASS:
