@@ -15,4 +15,4 @@ def test_the_learning_rate_decays_from_the_recipe_s_rate_to_zero():
     rates = [round2l.cosine_rate(step, total) for step in range(total + 1)]
     assert rates[0] == round2l.LEARNING_RATE
     assert abs(rates[-1]) < 1e-12
-    assert all(a >= b for a, b in zip(rates, rates[1:]))
+    assert all(a >= b for a, b in zip(rates[:-1], rates[1:], strict=True))
