@@ -35,15 +35,30 @@ PYTEST_EXTRA=("$@")
 echo "[test] side by side: ${MODEL_GROUP[*]} | every other package"
 run_group model "$BASE_DOMAIN" --packages-select "${MODEL_GROUP[@]}" &
 model_pid=$!
-graph_rc=0
-run_group graph "$(( BASE_DOMAIN + 50 ))" --packages-skip "${MODEL_GROUP[@]}" || graph_rc=$?
+run_group graph "$(( BASE_DOMAIN + 50 ))" --packages-skip "${MODEL_GROUP[@]}" &
+graph_pid=$!
 # bench/ and experiments/ are not colcon packages: their tests (the peers, the scripts'
-# refusals and tables, 2-3 min) run in the graph group's domain once it is done, while
-# the model group (the longer one) still runs; the JUnit file joins colcon's in the gate.
-ROS_DOMAIN_ID=$(( BASE_DOMAIN + 50 )) python -m pytest bench experiments -p no:cacheprovider \
+# refusals and tables, 1-3 min) run as soon as either group is done, in its domain, while
+# the other still runs (the graph group ends last on a quiet machine, the model group on a
+# busy one); the JUnit file joins colcon's in the gate.
+declare -A group_rc=()
+first_pid=""
+first_rc=0
+wait -n -p first_pid "$model_pid" "$graph_pid" || first_rc=$?
+group_rc[$first_pid]=$first_rc
+domain=$BASE_DOMAIN
+[[ $first_pid == "$graph_pid" ]] && domain=$(( BASE_DOMAIN + 50 ))
+ROS_DOMAIN_ID=$domain python -m pytest bench experiments -p no:cacheprovider \
     -ra --durations=10 --junitxml=build/bench_experiments/pytest.xml || true
-model_rc=0
-wait "$model_pid" || model_rc=$?
+for pid in "$model_pid" "$graph_pid"; do
+    if [[ $pid != "$first_pid" ]]; then
+        rc=0
+        wait "$pid" || rc=$?
+        group_rc[$pid]=$rc
+    fi
+done
+model_rc=${group_rc[$model_pid]}
+graph_rc=${group_rc[$graph_pid]}
 echo "[test] colcon test-result --verbose"
 colcon test-result --verbose --test-result-base build
 # colcon test exits 0 on failing tests but not when a package's tests could not run
