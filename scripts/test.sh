@@ -12,20 +12,17 @@ bash scripts/colcon_build.sh
 source env.sh
 
 # Own DDS domains for this run, discovery on this machine only: parallel runs and a
-# developer's live nodes never cross into the tests. Three lanes, 33 domains apart, all
-# within the 0-101 that Linux's port ranges allow.
+# developer's live nodes never cross into the tests.
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
-BASE_DOMAIN="${SPEECH_HAND_TEST_DOMAIN_ID:-$(( (RANDOM % 33) + 1 ))}"
-echo "[test] ROS_DOMAIN_ID=$BASE_DOMAIN, $(( BASE_DOMAIN + 33 )) and $(( BASE_DOMAIN + 66 ))"
+BASE_DOMAIN="${SPEECH_HAND_TEST_DOMAIN_ID:-$(( (RANDOM % 50) + 1 ))}"
+echo "[test] ROS_DOMAIN_ID=$BASE_DOMAIN and $(( BASE_DOMAIN + 50 ))"
 
 rm -rf build/*/pytest.xml build/*/test_results log/test_groups
-# Three lanes side by side, each in its own domain, packages in a lane one after the other:
-# the model's CPU-bound tests, the whole-graph tests (which mostly wait on real time) and
-# the small nodes' packages (all are written to pass on a loaded 2-core machine). Output is
-# printed per package as it ends.
+# Two groups side by side, each in its own domain, packages in a group one after the other:
+# the model's CPU-bound tests beside the graph tests, which mostly wait on real time (both
+# are written to pass on a loaded 2-core machine). Output is printed per package as it ends.
 # --durations: each package's slowest tests in the log, where the suite's time goes.
 MODEL_GROUP=(traj_cnn hand_driver hand_bringup speech_hand_cli)
-NODES_GROUP=(hand_msgs node_common audio_capture hand_sim)
 run_group() {  # run_group NAME DOMAIN colcon-selection...
     local name=$1 domain=$2
     shift 2
@@ -35,43 +32,37 @@ run_group() {  # run_group NAME DOMAIN colcon-selection...
         --pytest-args -p no:cacheprovider -ra --durations=15 "${PYTEST_EXTRA[@]}"
 }
 PYTEST_EXTRA=("$@")
-echo "[test] side by side: ${MODEL_GROUP[*]} | ${NODES_GROUP[*]} | the whole-graph tests"
-declare -A lane_domain=() lane_rc=()
+echo "[test] side by side: ${MODEL_GROUP[*]} | every other package"
 run_group model "$BASE_DOMAIN" --packages-select "${MODEL_GROUP[@]}" &
 model_pid=$!
-lane_domain[$model_pid]=$BASE_DOMAIN
-run_group graph "$(( BASE_DOMAIN + 33 ))" \
-    --packages-skip "${MODEL_GROUP[@]}" "${NODES_GROUP[@]}" &
+run_group graph "$(( BASE_DOMAIN + 50 ))" --packages-skip "${MODEL_GROUP[@]}" &
 graph_pid=$!
-lane_domain[$graph_pid]=$(( BASE_DOMAIN + 33 ))
-run_group nodes "$(( BASE_DOMAIN + 66 ))" --packages-select "${NODES_GROUP[@]}" &
-nodes_pid=$!
-lane_domain[$nodes_pid]=$(( BASE_DOMAIN + 66 ))
 # bench/ and experiments/ are not colcon packages: their tests (the peers, the scripts'
-# refusals and tables, 1-3 min) run as soon as any lane is done, in its domain, while the
-# others still run; the JUnit file joins colcon's in the gate.
+# refusals and tables, 1-3 min) run as soon as either group is done, in its domain, while
+# the other still runs (the graph group ends last on a quiet machine, the model group on a
+# busy one); the JUnit file joins colcon's in the gate.
+declare -A group_rc=()
 first_pid=""
 first_rc=0
-wait -n -p first_pid "$model_pid" "$graph_pid" "$nodes_pid" || first_rc=$?
-lane_rc[$first_pid]=$first_rc
-ROS_DOMAIN_ID=${lane_domain[$first_pid]} python -m pytest bench experiments \
-    -p no:cacheprovider -ra --durations=10 --junitxml=build/bench_experiments/pytest.xml \
-    || true
-for pid in "$model_pid" "$graph_pid" "$nodes_pid"; do
+wait -n -p first_pid "$model_pid" "$graph_pid" || first_rc=$?
+group_rc[$first_pid]=$first_rc
+domain=$BASE_DOMAIN
+[[ $first_pid == "$graph_pid" ]] && domain=$(( BASE_DOMAIN + 50 ))
+ROS_DOMAIN_ID=$domain python -m pytest bench experiments -p no:cacheprovider \
+    -ra --durations=10 --junitxml=build/bench_experiments/pytest.xml || true
+for pid in "$model_pid" "$graph_pid"; do
     if [[ $pid != "$first_pid" ]]; then
         rc=0
         wait "$pid" || rc=$?
-        lane_rc[$pid]=$rc
+        group_rc[$pid]=$rc
     fi
 done
-model_rc=${lane_rc[$model_pid]}
-graph_rc=${lane_rc[$graph_pid]}
-nodes_rc=${lane_rc[$nodes_pid]}
+model_rc=${group_rc[$model_pid]}
+graph_rc=${group_rc[$graph_pid]}
 echo "[test] colcon test-result --verbose"
 colcon test-result --verbose --test-result-base build
 # colcon test exits 0 on failing tests but not when a package's tests could not run
-if (( graph_rc || model_rc || nodes_rc )); then
-    echo "[test] colcon test itself failed (graph lane $graph_rc, model lane $model_rc," \
-        "nodes lane $nodes_rc)" >&2
+if (( graph_rc || model_rc )); then
+    echo "[test] colcon test itself failed (graph group $graph_rc, model group $model_rc)" >&2
     exit 1
 fi
