@@ -100,9 +100,15 @@ def plot(out: dict, path: pathlib.Path) -> None:
     bottom.plot(clips, [100 * a["mean"] for a in tts], marker="s",
                 label="false activations, held-out everyday TTS words")
     bottom.set_ylabel("%")
-    bottom.set_xlabel("real training clips per fold (mean; the TTS corpora are always all in)")
-    bottom.legend(loc="upper right", fontsize=8)
-    bottom.set_ylim(bottom=0)
+    bottom.set_xlabel("real training clips (speakers) per fold, mean, log scale;\n"
+                      "the TTS corpora are always all in", fontsize=9)
+    bottom.legend(loc="lower right", fontsize=8)
+    bottom.set_ylim(0, 1.5 * 100 * max(a["mean"] for a in sc + tts))
+    speakers = [out["real_training"][str(s)]["speakers"] for s in SHARES]
+    bottom.set_xscale("log")
+    bottom.set_xticks(clips, [f"{c:.0f}\n({n:.0f})" for c, n in zip(clips, speakers,
+                                                                     strict=True)])
+    bottom.minorticks_off()
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
