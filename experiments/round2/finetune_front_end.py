@@ -24,8 +24,6 @@ import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
-import levers  # noqa: E402
-import negatives  # noqa: E402
 import relaxed_offset  # noqa: E402
 import torch  # noqa: E402
 import variants  # noqa: E402
@@ -35,14 +33,13 @@ from torch.nn import functional  # noqa: E402
 from traj_cnn.datasets.speech_commands import load_waveforms  # noqa: E402
 from traj_cnn.runtime.embedding_feature import DEFAULT_AUGMENT, place_clip  # noqa: E402
 from traj_cnn.runtime.utterance_detector import DetectorConfig  # noqa: E402
-from traj_cnn.runtime.vocabulary import load_vocabulary  # noqa: E402
 from traj_cnn.training.embedding_training import (  # noqa: E402
     class_index,
     crop,
     sampling_weights,
     train_head,
 )
-from two_grid import EVAL, PAIR, outputs  # noqa: E402
+from two_grid import EVAL, outer_data, outputs  # noqa: E402
 
 # the fine-tuning recipe, fixed before the run (README.md: round 2l)
 EPOCHS, CLIPS_PER_EPOCH, BATCH, LEARNING_RATE = 2, 4000, 64, 3e-5
@@ -194,13 +191,7 @@ def main() -> int:
 
 def run_folds(outer: list[int]) -> None:
     """Load every set once, then run and write each named outer fold."""
-    real_set, synth, heldout_set, cache, network = levers.load_features(True, "end")
-    real = {**levers.phase_sets(real_set, cache, network, "end", (PAIR,)), EVAL: real_set}
-    heldout = {**levers.phase_sets(heldout_set, cache, network, "end", (PAIR,)),
-               EVAL: heldout_set}
-    extra = negatives.load_extra(cache, network)
-    vocabulary = load_vocabulary()
-    folds, _groups, _extra_group = variants.fold_groups(real_set, synth, extra)
+    real, synth, extra, heldout, vocabulary, folds, cache, network = outer_data()
     variants.write_folds(OUT, outer, lambda fold: run_outer(
         fold, real, synth, extra, heldout, vocabulary, folds, cache, network))
 

@@ -23,13 +23,10 @@ import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
-import levers  # noqa: E402
-import negatives  # noqa: E402
 import variants  # noqa: E402
 from levers import RESULTS, ClipSet  # noqa: E402
 from relaxed_offset import OFFSETS, train_logits  # noqa: E402
-from traj_cnn.runtime.vocabulary import load_vocabulary  # noqa: E402
-from two_grid import EVAL, PAIR, outputs  # noqa: E402
+from two_grid import EVAL, outer_data, outputs  # noqa: E402
 
 SHARES = (0.25, 0.5, 0.75, 1.0)
 REFERENCE = "share1.0|1.5"
@@ -145,13 +142,7 @@ def main() -> int:
 
 def run_folds(outer: list[int]) -> None:
     """Load every set once, then run and write each named outer fold."""
-    real_set, synth, heldout_set, cache, network = levers.load_features(True, "end")
-    real = {**levers.phase_sets(real_set, cache, network, "end", (PAIR,)), EVAL: real_set}
-    heldout = {**levers.phase_sets(heldout_set, cache, network, "end", (PAIR,)),
-               EVAL: heldout_set}
-    extra = negatives.load_extra(cache, network)
-    vocabulary = load_vocabulary()
-    folds, _groups, _extra_group = variants.fold_groups(real_set, synth, extra)
+    real, synth, extra, heldout, vocabulary, folds, cache, network = outer_data()
     variants.write_folds(OUT, outer, lambda fold: run_outer(
         fold, real, synth, extra, heldout, vocabulary, folds))
 

@@ -134,5 +134,19 @@ def run_folds(outer: list[int]) -> None:
         fold, real, synth, extra, heldout, vocabulary, folds, groups, extra_group))
 
 
+def outer_data() -> tuple[dict[int, ClipSet], ClipSet, ClipSet, dict[int, ClipSet], object,
+                          np.ndarray, object, object]:
+    """What a round that scores outer folds only on two grids needs: the real and held-out
+    sets on both grids, the TTS set, the negatives, the vocabulary, the real folds, the
+    cache and the word network."""
+    real_set, synth, heldout_set, cache, network = levers.load_features(True, "end")
+    real = {**levers.phase_sets(real_set, cache, network, "end", (PAIR,)), EVAL: real_set}
+    heldout = {**levers.phase_sets(heldout_set, cache, network, "end", (PAIR,)),
+               EVAL: heldout_set}
+    extra = negatives.load_extra(cache, network)
+    folds, _groups, _extra_group = variants.fold_groups(real_set, synth, extra)
+    return real, synth, extra, heldout, load_vocabulary(), folds, cache, network
+
+
 if __name__ == "__main__":
     sys.exit(main())
