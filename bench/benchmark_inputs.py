@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import pathlib
+import subprocess
 import sys
 from typing import Any
 
@@ -229,6 +230,19 @@ def real_validation_set(recipe: Recipe, real_dir: pathlib.Path = REAL_DIR) -> He
     return _load("real-validation", f"{real_dir.name}, split validation",
                  SpeechCommandsFolder(real_dir, validation, testing).split("validation"),
                  load_vocabulary())
+
+
+def start_traj_cnn(params: dict[str, Any], model: pathlib.Path | None,
+                   node_log: pathlib.Path) -> subprocess.Popen:
+    """traj_cnn_node as its own process with ``params`` (and ``model_path`` when given),
+    its output in ``node_log``; stop it with ``node_common.testing.stop_node``."""
+    argv = [sys.executable, "-m", "traj_cnn.traj_cnn_node", "--ros-args"]
+    for name, value in {**params, **({"model_path": model.resolve()} if model else {})}.items():
+        argv += ["-p", f"{name}:={value}"]
+    node_log.parent.mkdir(parents=True, exist_ok=True)
+    with node_log.open("w") as log_stream:
+        return subprocess.Popen(argv, stdout=log_stream, stderr=subprocess.STDOUT,
+                                start_new_session=True, cwd=REPO)
 
 
 def machine_notes() -> dict[str, Any]:

@@ -20,20 +20,18 @@ import argparse
 import os
 import pathlib
 import random
-import subprocess
-import sys
 import time
 from typing import Any
 
 import numpy as np
 from benchmark_inputs import (
-    REPO,
     RESULTS_DIR,
     RUNS_DIR,
     default_recipe,
     fmt,
     heldout_sets,
     machine_notes,
+    start_traj_cnn,
     write_json,
 )
 from node_common.testing import stop_node
@@ -70,16 +68,10 @@ def main() -> int:
                           .astype(np.int16))
     audio = np.concatenate(pieces)
 
-    argv = [sys.executable, "-m", "traj_cnn.traj_cnn_node", "--ros-args",
-            "-p", f"mode:={args.mode}", "-p", f"hop_ms:={args.hop_ms}",
-            "-p", "diagnostics_period_s:=0.5", "-p", "num_threads:=1"]
-    if args.model:
-        argv += ["-p", f"model_path:={args.model.resolve()}"]
     node_log = RUNS_DIR / "node_latency_node.log"
-    node_log.parent.mkdir(parents=True, exist_ok=True)
-    with node_log.open("w") as log_stream:
-        process = subprocess.Popen(argv, stdout=log_stream, stderr=subprocess.STDOUT,
-                                   start_new_session=True, cwd=REPO)
+    process = start_traj_cnn({"mode": args.mode, "hop_ms": args.hop_ms,
+                              "diagnostics_period_s": 0.5, "num_threads": 1},
+                             args.model, node_log)
     rclpy.init()
     node = rclpy.create_node("node_latency_bench")
     events: list[Any] = []

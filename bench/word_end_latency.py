@@ -24,19 +24,17 @@ import json
 import os
 import pathlib
 import random
-import subprocess
-import sys
 import time
 from typing import Any
 
 import numpy as np
 from benchmark_inputs import (
-    REPO,
     RESULTS_DIR,
     RUNS_DIR,
     default_recipe,
     heldout_sets,
     machine_notes,
+    start_traj_cnn,
     write_json,
 )
 from node_common.testing import stop_node
@@ -149,16 +147,10 @@ def run_config(config: Config, audio: np.ndarray, model: pathlib.Path | None) ->
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from std_msgs.msg import Float32MultiArray
 
-    argv = [sys.executable, "-m", "traj_cnn.traj_cnn_node", "--ros-args",
-            "-p", "mode:=utterance", "-p", "num_threads:=1",
-            "-p", f"vad_hangover_ms:={config.hangover_ms}"]
-    if model:
-        argv += ["-p", f"model_path:={model.resolve()}"]
     node_log = RUNS_DIR / "word_end_latency_node.log"
-    node_log.parent.mkdir(parents=True, exist_ok=True)
-    with node_log.open("w") as log_stream:
-        process = subprocess.Popen(argv, stdout=log_stream, stderr=subprocess.STDOUT,
-                                   start_new_session=True, cwd=REPO)
+    process = start_traj_cnn({"mode": "utterance", "num_threads": 1,
+                              "vad_hangover_ms": config.hangover_ms},
+                             model, node_log)
     rclpy.init()
     node = rclpy.create_node("word_end_latency_bench")
     events: list[dict] = []
