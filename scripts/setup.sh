@@ -58,10 +58,15 @@ touch "$VENV/COLCON_IGNORE"  # the wheels ship package.xml files colcon must not
 req_hash="$(cat requirements.txt requirements-nodeps.txt | sha256sum | cut -d' ' -f1)"
 if [ "$(cat "$VENV/.requirements.sha256" 2>/dev/null)" != "$req_hash" ]; then
     say "installing pinned Python packages (requirements.txt)"
-    "$VENV/bin/python" -m pip install -q --disable-pip-version-check 'pip>=23' 'setuptools<80'
-    "$VENV/bin/python" -m pip install -q --disable-pip-version-check -r requirements.txt
-    "$VENV/bin/python" -m pip install -q --disable-pip-version-check --no-deps \
-        -r requirements-nodeps.txt
+    # pip byte-compiles on one core, compileall on all of them; compiled they must be:
+    # under PYTHONDONTWRITEBYTECODE=1 (common in CI) every import would recompile.
+    pip_install=("$VENV/bin/python" -m pip install -q --disable-pip-version-check --no-compile)
+    "${pip_install[@]}" 'pip>=23' 'setuptools<80'
+    "${pip_install[@]}" -r requirements.txt
+    "${pip_install[@]}" --no-deps -r requirements-nodeps.txt
+    # a few vendored files are not Python 3 (pip skips them too): failures are not fatal
+    "$VENV/bin/python" -m compileall -q -j 0 "$("$VENV/bin/python" -c \
+        'import sysconfig; print(sysconfig.get_paths()["purelib"])')" >/dev/null || true
     echo "$req_hash" > "$VENV/.requirements.sha256"
 fi
 

@@ -6,8 +6,7 @@ set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
 
-bash scripts/setup.sh
-bash scripts/colcon_build.sh
+bash scripts/setup.sh  # builds the workspace when its sources changed
 # shellcheck disable=SC1091
 source env.sh
 
