@@ -19,7 +19,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.signal import firwin
 
 from audio_capture.capture_error import AudioCaptureError
 
@@ -103,6 +102,8 @@ class StreamingResampler:
         self.half_len = 0 if self.passthrough else 10 * max_rate
         taps = np.ones(1)
         if not self.passthrough:
+            from scipy.signal import firwin  # lazy: the slowest import of a start-up
+
             taps = firwin(2 * self.half_len + 1, 1.0 / max_rate, window=("kaiser", 5.0)) * self.up
         self.taps_per_phase = -(-taps.size // self.up)
         padded = np.zeros(self.taps_per_phase * self.up)

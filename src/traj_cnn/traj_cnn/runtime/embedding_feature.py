@@ -15,7 +15,6 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-import scipy.signal
 
 from traj_cnn.errors import TrajCnnError
 from traj_cnn.runtime.speech_embedding import (
@@ -199,6 +198,8 @@ def place_clip(clip: np.ndarray, embedding_frames: int, detector: DetectorConfig
     post = int(POST_S * SAMPLE_RATE_HZ)
     training = rng is not None and augment is not None
     if training and augment.speed_prob and rng.random() < augment.speed_prob:
+        import scipy.signal  # training only: the node need not load it
+
         factor = rng.uniform(*augment.speed_range)
         clip = scipy.signal.resample_poly(clip, 100, max(1, int(round(100 * factor))))
     length = pre + clip.size + post

@@ -21,8 +21,6 @@ from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
-import scipy.fft
-import scipy.signal
 
 from traj_cnn.errors import TrajCnnError
 
@@ -159,6 +157,8 @@ def to_mono_16k(samples: np.ndarray, sample_rate: int, channels: int = 1) -> np.
     if rate <= 0 or rate != sample_rate:
         raise TrajCnnError(f"sample rate must be a positive integer in Hz, got {sample_rate}")
     if rate != SAMPLE_RATE_HZ and mono.size:
+        import scipy.signal  # lazy, as below: most of a node's start-up otherwise
+
         divisor = math.gcd(rate, SAMPLE_RATE_HZ)
         mono = scipy.signal.resample_poly(mono, SAMPLE_RATE_HZ // divisor, rate // divisor)
     return mono
@@ -185,6 +185,8 @@ def power_spectrogram(waveforms: np.ndarray) -> np.ndarray:
 
     Shape (..., 129, frames); 71 frames for a one-second clip.
     """
+    import scipy.signal  # lazy: the node imports this module for FeatureConfig alone
+
     _, _, power = scipy.signal.spectrogram(np.asarray(waveforms, dtype=np.float64),
                                            fs=SAMPLE_RATE_HZ, axis=-1)
     return power
@@ -251,6 +253,8 @@ def features_from_power(power: np.ndarray, config: FeatureConfig) -> np.ndarray:
     log_mel = np.log(mel_power + LOG_OFFSET)
     if config.name == "log_mel":
         return log_mel.astype(np.float32)
+    import scipy.fft  # lazy, as above
+
     cepstra = scipy.fft.dct(log_mel, type=2, norm="ortho", axis=-2)
     return cepstra[..., : config.n_mfcc, :].astype(np.float32)
 
