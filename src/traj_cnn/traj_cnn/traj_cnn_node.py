@@ -16,10 +16,8 @@ safety rules: docs/safety.md; parameters and QoS: docs/parameters.md#traj_cnn.
 
 from __future__ import annotations
 
-import importlib
 import math
 import sys
-import threading
 import time
 
 import numpy as np
@@ -293,17 +291,7 @@ class TrajCnnNode(Node):
                           guarded(self, self.publish_diagnostics, self.counters))
         self.live = LiveParameters(self, PARAMETERS, cfg, validate_config, self._apply_params,
                                    (TrajCnnError,))
-        # the resampler's module takes about 1 s to import: beside the spin, not in a callback
-        self._resampler_import = threading.Thread(
-            target=importlib.import_module, args=("scipy.signal",), name="import_resampler",
-            daemon=True)
-        self._resampler_import.start()
         self._log_model()
-
-    def destroy_node(self) -> None:
-        """Let the resampler's import finish: one cut by the interpreter's exit can abort."""
-        self._resampler_import.join(timeout=10.0)
-        super().destroy_node()
 
     def _log_model(self) -> None:
         """Say at start which model decides, and how."""
@@ -476,7 +464,7 @@ class TrajCnnNode(Node):
             x = x.reshape(frames, msg.channels).mean(axis=1)
         if msg.sample_rate != MODEL_RATE_HZ:
             self.counters["resampled"] += 1
-            from scipy.signal import resample_poly  # imported at start, off this path
+            from scipy.signal import resample_poly  # lazy: the slowest import of the start-up
 
             x = resample_poly(x.astype(np.float64), *resample_factors(msg.sample_rate))
         return np.clip(np.round(x), -32768, 32767).astype(np.int16)
