@@ -36,6 +36,7 @@ from node_common.hand_graph import (
 from node_common.parameters import LiveParameters, Param, declare_all
 from node_common.spinning import run_node
 from rclpy.node import Node
+from scipy.signal import resample_poly
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension
 
 from traj_cnn.errors import TrajCnnError
@@ -464,8 +465,6 @@ class TrajCnnNode(Node):
             x = x.reshape(frames, msg.channels).mean(axis=1)
         if msg.sample_rate != MODEL_RATE_HZ:
             self.counters["resampled"] += 1
-            from scipy.signal import resample_poly  # lazy: the slowest import of the start-up
-
             x = resample_poly(x.astype(np.float64), *resample_factors(msg.sample_rate))
         return np.clip(np.round(x), -32768, 32767).astype(np.int16)
 
