@@ -157,28 +157,36 @@ def apply_rule(rule: str, logits: np.ndarray, after: np.ndarray, table: np.ndarr
         confidence = (np.exp(shifted) / np.exp(shifted).sum(axis=1, keepdims=True)).max(axis=1)
         decided, published = levers.decisions(out, vocabulary)
         per_instant.append((decided, np.any(published > 0.5, axis=1), confidence))
-    words, moves, when = [], [], []
+    chosen = []
     for c in range(logits.shape[1]):
-        chosen = fixed
-        for i in checks:
-            decided, _, confidence = per_instant[i]
-            if decided[c] is not None and confidence[c] >= p:
-                chosen = i
-                break
-        words.append(per_instant[chosen][0][c])
-        moves.append(per_instant[chosen][1][c])
-        when.append(after[c, chosen])
-    return words, np.array(moves), np.array(when)
+        chosen.append(next((i for i in checks if per_instant[i][0][c] is not None
+                            and per_instant[i][2][c] >= p), fixed))
+    return gathered(per_instant, chosen, after)
+
+
+def gathered(per_instant: list[tuple], chosen: list[int], after: np.ndarray
+             ) -> tuple[list[str | None], np.ndarray, np.ndarray]:
+    """Each clip's (word, moves, instant) from the instant chosen for it."""
+    words = [per_instant[k][0][c] for c, k in enumerate(chosen)]
+    moves = np.array([per_instant[k][1][c] for c, k in enumerate(chosen)])
+    return words, moves, np.array([after[c, k] for c, k in enumerate(chosen)])
 
 
 def counts(run: dict, rule: str, vocabulary) -> dict:
     """One fold's counts under ``rule``: moving right, SC and TTS fired, latencies."""
     words, moves, when = apply_rule(rule, run["real"], run["real_after"], run["table"],
                                     vocabulary)
+    _, tts_moves, _ = apply_rule(rule, run["tts"], run["tts_after"], run["table"], vocabulary)
+    return tally(run, words, moves, when, tts_moves, vocabulary)
+
+
+def tally(run: dict, words: list[str | None], moves: np.ndarray, when: np.ndarray,
+          tts_moves: np.ndarray, vocabulary) -> dict:
+    """A fold's counts from its decided words, moves and commit instants (real clips) and
+    the held-out TTS clips' moves."""
     truth = list(run["real_words"])
     moving = [i for i, w in enumerate(truth) if w in MOVING]
     sc = np.array([w not in vocabulary and w in SPEECH_COMMANDS_OTHER_WORDS for w in truth])
-    _, tts_moves, _ = apply_rule(rule, run["tts"], run["tts_after"], run["table"], vocabulary)
     everyday = nested.everyday_mask(list(run["tts_words"]), vocabulary)
     published = [float(when[i]) + COMPUTE_MS for i in range(len(truth))
                  if words[i] is not None and moves[i] and np.isfinite(when[i])]
@@ -188,6 +196,12 @@ def counts(run: dict, rule: str, vocabulary) -> dict:
             "latency_ms": published,
             "early": int(sum(1 for i in range(len(truth)) if np.isfinite(when[i])
                              and words[i] is not None and moves[i] and when[i] < 200.0))}
+
+
+def row_cells(r: dict) -> str:
+    """A pooled row's table cells after the accuracy: rates, counts and latencies."""
+    return (f"{100 * r['fa_sc']:.2f} % | {100 * r['fa_tts']:.2f} % | {r['published']} | "
+            f"{r['early']} | {r['p50_ms']:.0f} / {r['p95_ms']:.0f} / {r['p99_ms']:.0f} |")
 
 
 def pooled(entries: list[dict]) -> dict:
@@ -237,9 +251,7 @@ def combine() -> int:
              "published commands | committed early | speech end -> trajectory p50 / p95 / "
              "p99 ms |", "|---|---:|---:|---:|---:|---:|---:|"]
     for name, r in rows.items():
-        lines.append(f"| {name} | {100 * r['accuracy']:.1f} % | {100 * r['fa_sc']:.2f} % | "
-                     f"{100 * r['fa_tts']:.2f} % | {r['published']} | {r['early']} | "
-                     f"{r['p50_ms']:.0f} / {r['p95_ms']:.0f} / {r['p99_ms']:.0f} |")
+        lines.append(f"| {name} | {100 * r['accuracy']:.1f} % | {row_cells(r)}")
     (OUT.parent / "early_commit.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0

@@ -26,12 +26,10 @@ sys.path.insert(0, str(HERE.parent / "round2"))
 sys.path.insert(0, str(HERE))
 
 import early_commit  # noqa: E402
-import nested  # noqa: E402
 import torch  # noqa: E402
-from levers import MOVING, ClipSet, decisions  # noqa: E402
+from levers import ClipSet, decisions  # noqa: E402
 from relaxed_offset import train_logits  # noqa: E402
 from traj_cnn.datasets.speech_commands import clip_fingerprint, load_waveforms  # noqa: E402
-from traj_cnn.datasets.synth import SPEECH_COMMANDS_OTHER_WORDS  # noqa: E402
 from traj_cnn.runtime.embedding_feature import (  # noqa: E402
     POST_S,
     PRE_S,
@@ -205,36 +203,19 @@ def apply_rule(rule: str, logits: np.ndarray, valid: np.ndarray, after: np.ndarr
     if rule != "base":
         k = HANGOVERS_MS.index(float(rule[3:].split("(")[0]))
         p = float(rule.split("p=")[1].rstrip(")"))
-    words, moves, when = [], [], []
-    for c in range(logits.shape[2]):
-        chosen = base
-        decided, _, confidence = per_instant[k]
-        if k < base and valid[c, k] and decided[c] is not None and confidence[c] >= p:
-            chosen = k
-        words.append(per_instant[chosen][0][c])
-        moves.append(per_instant[chosen][1][c])
-        when.append(after[c, chosen])
-    return words, np.array(moves), np.array(when)
+    decided, _, confidence = per_instant[k]
+    chosen = [k if k < base and valid[c, k] and decided[c] is not None and confidence[c] >= p
+              else base for c in range(logits.shape[2])]
+    return early_commit.gathered(per_instant, chosen, after)
 
 
 def counts(run: dict, rule: str, vocabulary) -> dict:
     """One fold's counts under ``rule`` (early_commit.counts' fields)."""
     words, moves, when = apply_rule(rule, run["real"], run["real_valid"], run["real_after"],
                                     run["table"], vocabulary)
-    truth = list(run["real_words"])
-    moving = [i for i, w in enumerate(truth) if w in MOVING]
-    sc = np.array([w not in vocabulary and w in SPEECH_COMMANDS_OTHER_WORDS for w in truth])
     _, tts_moves, _ = apply_rule(rule, run["tts"], run["tts_valid"], run["tts_after"],
                                  run["table"], vocabulary)
-    everyday = nested.everyday_mask(list(run["tts_words"]), vocabulary)
-    published = [float(when[i]) + early_commit.COMPUTE_MS for i in range(len(truth))
-                 if words[i] is not None and moves[i] and np.isfinite(when[i])]
-    return {"moving_right": int(sum(words[i] == truth[i] for i in moving)),
-            "moving": len(moving), "sc_fired": int(moves[sc].sum()), "sc": int(sc.sum()),
-            "tts_fired": int(tts_moves[everyday].sum()), "tts": int(everyday.sum()),
-            "latency_ms": published,
-            "early": int(sum(1 for i in range(len(truth)) if np.isfinite(when[i])
-                             and words[i] is not None and moves[i] and when[i] < 200.0))}
+    return early_commit.tally(run, words, moves, when, tts_moves, vocabulary)
 
 
 def choose(by_rule: dict[str, dict]) -> str:
@@ -280,9 +261,7 @@ def combine() -> int:
         spread = (f"{100 * np.mean(fold_accuracy[name]):.1f} ± "
                   f"{100 * np.std(fold_accuracy[name]):.1f}" if name in fold_accuracy else "")
         lines.append(f"| {name} | {100 * r['accuracy']:.1f} % | {spread} | "
-                     f"{100 * r['fa_sc']:.2f} % | {100 * r['fa_tts']:.2f} % | "
-                     f"{r['published']} | {r['early']} | {r['p50_ms']:.0f} / "
-                     f"{r['p95_ms']:.0f} / {r['p99_ms']:.0f} |")
+                     f"{early_commit.row_cells(r)}")
     (OUT.parent / "padded_commit.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0
