@@ -157,7 +157,7 @@ def to_mono_16k(samples: np.ndarray, sample_rate: int, channels: int = 1) -> np.
     if rate <= 0 or rate != sample_rate:
         raise TrajCnnError(f"sample rate must be a positive integer in Hz, got {sample_rate}")
     if rate != SAMPLE_RATE_HZ and mono.size:
-        import scipy.signal  # lazy, as below: most of a node's start-up otherwise
+        import scipy.signal  # lazy, as below
 
         divisor = math.gcd(rate, SAMPLE_RATE_HZ)
         mono = scipy.signal.resample_poly(mono, SAMPLE_RATE_HZ // divisor, rate // divisor)
@@ -185,7 +185,7 @@ def power_spectrogram(waveforms: np.ndarray) -> np.ndarray:
 
     Shape (..., 129, frames); 71 frames for a one-second clip.
     """
-    import scipy.signal  # lazy: the node imports this module for FeatureConfig alone
+    import scipy.signal  # lazy: a checkpoint reader needs FeatureConfig, not scipy
 
     _, _, power = scipy.signal.spectrogram(np.asarray(waveforms, dtype=np.float64),
                                            fs=SAMPLE_RATE_HZ, axis=-1)
