@@ -18,6 +18,7 @@ from traj_cnn.runtime.embedding_feature import (
     decision_grid_shifts,
     decision_instant,
     detection_instant,
+    filled_decision,
     place_clip,
     span_audio,
 )
@@ -155,6 +156,24 @@ def test_a_shifted_grid_streams_the_offline_embeddings_of_the_later_audio(
         StreamingEmbedder(runtime_front_end, grid_shift=STEP_SAMPLES)
 
 
+def test_a_forked_embedder_streams_on_and_leaves_the_original_as_it_was(runtime_front_end):
+    """An early commit embeds the room's floor after the held audio on a fork."""
+    audio = _speechlike(3.0)
+    streaming = StreamingEmbedder(runtime_front_end, keep=100, grid_shift=640)
+    streaming.push(audio[:30000])
+    held = list(streaming.starts)
+    twin = streaming.fork()
+    twin.push(audio[30000:])
+    assert streaming.starts == held and len(twin.starts) > len(held)
+    whole = StreamingEmbedder(runtime_front_end, keep=100, grid_shift=640)
+    whole.push(audio)
+    assert twin.starts == whole.starts
+    np.testing.assert_allclose(np.stack(twin.values), np.stack(whole.values), atol=1e-4,
+                               rtol=0)
+    streaming.push(audio[30000:])  # the original continues as if no fork was made
+    assert streaming.starts == whole.starts
+
+
 def test_two_grids_are_placed_where_the_node_puts_them():
     """Evaluation's pair of offsets is the node's: half a step, then the shifted grid."""
     assert decision_grid_shifts(1) == (0,) and decision_grid_offsets(1) == (640,)
@@ -229,6 +248,65 @@ def test_placement_is_deterministic_and_ends_where_the_detector_fires():
     augmented = [place_clip(clip.astype(np.float64), 16, detector,
                             np.random.default_rng(s), None) for s in range(3)]
     assert all(a[0].shape == first.shape for a in augmented)
+
+
+def test_a_filled_decision_ends_where_the_room_going_on_would_end_it():
+    """Issue 38's early commit: the instant the node's detector would end the word if the
+    rest of the hangover were the room's floor, without changing the detector."""
+    rng = np.random.default_rng(3)
+    floor = 30.0
+    clip = _speechlike(1.0)
+    stream = np.concatenate([rng.standard_normal(32000) * floor, clip,
+                             rng.standard_normal(16000) * floor])
+    stream = np.clip(np.rint(stream), -32768, 32767).astype(np.int16)
+    detector = DetectorConfig()
+    final = detection_instant(stream, detector)
+    speech_end = final - int(detector.hangover_ms / 1000 * 16000)
+    held = speech_end + int(0.16 * 16000)  # a 160 ms hangover's instant
+    live = UtteranceDetector(detector)
+    assert live.push(stream[:held]) == [] and live.active
+    instant, fill = filled_decision(live, stream[held - 32000:held])
+    assert instant == final and fill.size == instant - held and fill.dtype == np.int16
+    assert 0.5 * floor < np.sqrt(np.mean(fill.astype(np.float64) ** 2)) < 2.0 * floor
+    assert live.active and live.position == held  # the node's detector goes on untouched
+    assert [decision_instant(u, detector) for u in live.push(stream[held:])] == [final]
+    assert filled_decision(live, stream[-32000:]) is None  # nothing in progress
+
+
+def test_a_posterior_model_says_how_sure_each_decision_is(tmp_path, runtime_front_end):
+    """The confidence an early commit needs: the top class posterior, averaged over a
+    decision's grids after the relaxed offset, and none from a regressor."""
+    from traj_cnn.runtime.heads import RELAXED_CLASS, PosteriorHead
+
+    torch.manual_seed(0)
+    vocabulary = load_vocabulary()
+    classes = [*vocabulary.words, RELAXED_CLASS]
+    table = [list(vocabulary.trajectory(w)) for w in vocabulary.words] + [[0.0] * 5]
+    head = PosteriorHead((96, 16), classes, table, channels=8, relaxed_offset=1.5).eval()
+    normaliser = FeatureNormaliser(np.zeros(96), np.ones(96))
+    feature = FeatureConfig(name="speech_embedding", decision_grids=2)
+    path = save_checkpoint(tmp_path / "posterior.pt", head, feature, normaliser,
+                           vocabulary, front_end=runtime_front_end)
+    predictor = TrajectoryPredictor(load_checkpoint(path))
+    maps = runtime_front_end.embed_numpy(np.stack([
+        _speechlike(samples_for_embeddings(16) / 16000, s).astype(np.float32)
+        for s in range(4)]))
+    output = predictor.predict_features(maps, grids=2)
+    with torch.inference_mode():
+        logits = head.logits(torch.from_numpy(maps))
+        logits[:, -1] -= 1.5
+        posterior = torch.softmax(logits, dim=1).numpy().reshape(2, 2, -1).mean(axis=1)
+    assert predictor.has_posterior and output.shape == (2, 5)
+    for row in range(2):
+        word, value = predictor.confident_word(row)
+        assert word == classes[int(np.argmax(posterior[row]))]
+        assert value == pytest.approx(float(posterior[row].max()), abs=1e-5)
+    np.testing.assert_allclose(output, posterior @ np.array(table), atol=1e-5)
+    regressor = save_checkpoint(tmp_path / "regressor.pt", TemporalConvHead(
+        (96, 16), channels=8), feature, normaliser, vocabulary, front_end=runtime_front_end)
+    plain = TrajectoryPredictor(load_checkpoint(regressor))
+    plain.predict_features(maps, grids=2)
+    assert not plain.has_posterior and plain.confident_word()[0] is None
 
 
 def test_a_grid_offset_moves_the_span_by_that_many_samples():

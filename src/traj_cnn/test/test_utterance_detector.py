@@ -126,3 +126,19 @@ def test_steady_full_scale_noise_triggers_no_utterance():
     for block in np.array_split(mix, 40):
         found += det.push(block)
     assert len(found) == 1
+
+
+def test_a_fork_answers_what_audio_to_come_would_do_and_leaves_the_detector_alone():
+    """The node's early commit asks a fork where the utterance would end."""
+    x = noisy_stream([(1.0, 0.4)])
+    det = UtteranceDetector()
+    cut = int(1.55 * RATE)  # 150 ms into the 250 ms hangover: still active
+    assert det.push(x[:cut]) == [] and det.active and det.position == cut
+    start = det.active_start
+    twin = det.fork()
+    ended = twin.push(x[cut:])
+    assert [(u.start, u.end) for u in ended] == [
+        (u.start, u.end) for u in run_detector(x, chunk=x.size)]
+    assert ended[0].start == start
+    assert det.active and det.active_start == start and det.position == cut
+    assert [(u.start, u.end) for u in det.push(x[cut:])] == [(u.start, u.end) for u in ended]

@@ -36,6 +36,7 @@ CLIP_SAMPLES = 16000
 PRE_S = 2.25
 POST_S = 0.75
 EVAL_BED_DBFS = -72.0
+FILL_S = 1.5  # room floor appended to judge an utterance early (longer than any hangover)
 WINDOW_SPAN = STFT_WINDOW + (WINDOW_FRAMES - 1) * MEL_HOP  # samples one embedding reads
 
 
@@ -120,6 +121,26 @@ def decision_instant(utterance: Utterance, detector: DetectorConfig) -> int:
         return utterance.end
     hang = max(1, int(round(detector.hangover_ms / FRAME_MS))) * detector.frame_len
     return utterance.end + hang
+
+
+def filled_decision(detector: UtteranceDetector, held_tail: np.ndarray
+                    ) -> tuple[int, np.ndarray] | None:
+    """Where ``detector`` would end its utterance in progress if the stream went on at the
+    room's floor, and that fill: (decision instant, int16 samples from the detector's
+    position to it). The floor is that of ``held_tail`` (the newest audio held, about
+    2 s), filled as ``eval_bed``; ``detector`` itself is not changed. None when no
+    utterance is in progress or it would not end within ``FILL_S``."""
+    if not detector.active:
+        return None
+    twin = detector.fork()
+    fill = np.clip(np.rint(eval_bed(int(FILL_S * SAMPLE_RATE_HZ),
+                                    clip_floor_rms(np.asarray(held_tail, np.float64)))),
+                   -32768, 32767).astype(np.int16)
+    ended = [u for u in twin.push(fill) if u.start == detector.active_start]
+    if not ended:
+        return None
+    instant = decision_instant(ended[0], detector.config)
+    return instant, fill[:max(0, instant - detector.position)]
 
 
 def _level(samples: np.ndarray) -> float:

@@ -166,13 +166,17 @@ class PosteriorHead(_TemporalTrunk):
             parts.append(functional.relu(self.word((word - self.word_mean) / self.word_std)))
         return self.logits_layer(self.dropout(torch.cat(parts, dim=1)))
 
-    def trajectory_from_logits(self, logits: torch.Tensor) -> torch.Tensor:
-        """posterior @ table; in eval mode the relaxed logit is first lowered by
-        ``relaxed_offset``, so training learns the plain posterior."""
+    def posterior(self, logits: torch.Tensor) -> torch.Tensor:
+        """The class posterior the trajectory is made of; in eval mode the relaxed logit is
+        first lowered by ``relaxed_offset``, so training learns the plain posterior."""
         if self.relaxed_offset and not self.training:
             logits = logits.clone()
             logits[:, -1] -= self.relaxed_offset
-        return torch.softmax(logits, dim=1) @ self.table
+        return torch.softmax(logits, dim=1)
+
+    def trajectory_from_logits(self, logits: torch.Tensor) -> torch.Tensor:
+        """posterior @ table."""
+        return self.posterior(logits) @ self.table
 
     def forward_with_logits(self, features: torch.Tensor, word: torch.Tensor | None = None
                             ) -> tuple[torch.Tensor, torch.Tensor]:

@@ -56,6 +56,7 @@ class TrajectoryPredictor:
         self.word_gates = list(checkpoint.word_gates)
         self.word_network = None
         self.last_gate_words: list[str | None] = []  # per row of the last prediction
+        self.last_posteriors: np.ndarray | None = None  # rows x classes, posterior heads
         self.head_reads_words = bool(getattr(self.model, "uses_word_network", False))
         if self.word_gates or self.head_reads_words:
             from traj_cnn.runtime.word_gate import WordNetwork, file_sha256, find_word_network
@@ -74,6 +75,21 @@ class TrajectoryPredictor:
         """Load ``path`` (None = the packaged default model)."""
         source = default_model_path() if path is None else pathlib.Path(path)
         return cls(load_checkpoint(source), num_threads=num_threads)
+
+    @property
+    def has_posterior(self) -> bool:
+        """Whether the trajectory comes through a word posterior (the posterior head), so
+        a decision has a confidence: ``last_posteriors``, ``confident_word``."""
+        return hasattr(self.model, "posterior")
+
+    def confident_word(self, row: int = 0) -> tuple[str | None, float]:
+        """The last prediction's most probable class on decision ``row`` and its
+        posterior (mean over the grids); (None, nan) without a posterior, or where a word
+        gate replaced the head's trajectory."""
+        if self.last_posteriors is None or self.last_gate_words[row] is not None:
+            return None, float("nan")
+        best = int(np.argmax(self.last_posteriors[row]))
+        return self.model.classes[best], float(self.last_posteriors[row, best])
 
     @property
     def needs_audio(self) -> bool:
@@ -157,8 +173,14 @@ class TrajectoryPredictor:
                 raise TrajCnnError("the word network's embedding is not finite "
                                    "(non-finite audio?)")
             arguments.append(torch.from_numpy(vectors.astype(np.float32)))
+        posterior = None
         with torch.inference_mode():
-            output = self.model(*arguments).clamp_(0.0, 1.0).numpy()
+            if self.has_posterior:
+                trajectory, logits = self.model.forward_with_logits(*arguments)
+                posterior = self.model.posterior(logits).numpy().astype(np.float64)
+            else:
+                trajectory = self.model(*arguments)
+            output = trajectory.clamp_(0.0, 1.0).numpy()
         if not np.all(np.isfinite(output)):
             raise TrajCnnError(
                 "the model produced a non-finite trajectory; the checkpoint is corrupt, "
@@ -168,6 +190,8 @@ class TrajectoryPredictor:
         if grids > 1:  # the mean of trajectories in [0, 1] stays in [0, 1]
             output = output.reshape(-1, grids, output.shape[1]).mean(axis=1)
         self.last_gate_words = [None] * len(output)
+        self.last_posteriors = (None if posterior is None else
+                                posterior.reshape(len(output), grids, -1).mean(axis=1))
         if self.word_gates:
             from traj_cnn.runtime.word_gate import apply_word_gates, gate_features
 

@@ -15,6 +15,7 @@ computes one embedding per 80 ms as audio arrives, bit-for-bit the offline value
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import importlib.util
 import pathlib
@@ -396,6 +397,13 @@ class StreamingEmbedder:
         self._next = 0  # index of the next embedding to compute
         self.starts: list[int] = []
         self.values: list[np.ndarray] = []
+
+    def fork(self) -> StreamingEmbedder:
+        """An independent copy in the same state, sharing the (read-only) front end: the
+        embeddings of audio that may follow can be computed without disturbing this one."""
+        twin = copy.copy(self)
+        twin.starts, twin.values = list(self.starts), list(self.values)
+        return twin
 
     def push(self, samples: np.ndarray) -> int:
         """Append int16-scale samples; return how many new embeddings were computed."""

@@ -92,6 +92,25 @@ class UtteranceDetector:
         """Whether speech is in progress."""
         return self._active_start is not None
 
+    @property
+    def active_start(self) -> int | None:
+        """Absolute index where the utterance in progress started (None: no speech)."""
+        return self._active_start
+
+    @property
+    def position(self) -> int:
+        """Absolute index of the next sample :meth:`push` will be given."""
+        return self._index + self._pending.size
+
+    def fork(self) -> UtteranceDetector:
+        """An independent copy in the same state: what it would do on audio to come can be
+        asked without disturbing this one."""
+        twin = UtteranceDetector(self.config)
+        twin.__dict__.update(self.__dict__)
+        twin._pending = self._pending.copy()
+        twin._levels = list(self._levels)
+        return twin
+
     def push(self, samples: np.ndarray) -> list[Utterance]:
         """Process new mono int16 samples; return utterances that ended in them."""
         cfg = self.config
