@@ -24,6 +24,7 @@ traj_cnn:
     max_distance: 0.4      # safety rule, see traj_cnn/runtime/trajectory_decision.py
     on_uncertain: relax    # relax | ignore
     on_wrong_rate: resample
+    early_commit_ms: 160.0 # a confident word is answered this long after it; 0 = off
     num_threads: 1
 
 hand_driver:

@@ -427,7 +427,7 @@ def test_each_kind_of_rejection_is_logged_and_the_warning_clears(words):
 @pytest.mark.parametrize("setting", ["on_uncertain:=explode", "on_wrong_rate:=rejct",
                                      "max_distance:=-1.0", "diagnostics_period_s:=0.0",
                                      "mode:=bogus", "vad_end_db:=30.0",
-                                     "max_decision_age_s:=0.2"])
+                                     "max_decision_age_s:=0.2", "early_commit_ms:=300.0"])
 def test_a_bad_start_value_is_one_fatal_line_and_exit_2(setting):
     proc = start_node(setting)
     try:
@@ -704,13 +704,14 @@ def test_a_recording_replayed_with_its_old_stamps_is_heard_like_live_audio(words
 
 
 def test_a_decision_later_than_max_decision_age_is_dropped_and_the_limit_is_live(words):
-    """Every decision waits the hangover after speech ends, so a limit 1 ms above it
-    drops each one (published nothing, said on the event and counted); raised at run
-    time, the same word moves the hand again."""
+    """Without the early commit every decision waits the hangover after speech ends, so
+    a limit 1 ms above it drops each one (published nothing, said on the event and
+    counted); raised at run time, the same word moves the hand again."""
     from node_common.testing import set_remote
     from rclpy.parameter_client import AsyncParameterClient
 
-    proc, feeder = started("vad_hangover_ms:=250.0", "max_decision_age_s:=0.251")
+    proc, feeder = started("vad_hangover_ms:=250.0", "max_decision_age_s:=0.251",
+                           "early_commit_ms:=0.0")
     try:
         rng = np.random.default_rng(10)
         said = np.concatenate([quiet(0.5, rng), with_noise(words["zero"], rng),
@@ -791,29 +792,137 @@ def test_a_word_in_20_ms_chunks_is_judged_as_in_100_ms_chunks(words):
 
 def test_one_word_gives_one_decision_even_with_a_dip_between_its_syllables(words):
     """Issue 38: a word never moves the hand to one gesture and then another. "zero" with
-    a 120 ms dip between its syllables (shorter than the end-of-speech hangover) is judged
-    once; the word said after it shows that the first one's judging is over."""
+    a dip between its syllables shorter than the end-of-speech hangover is judged once:
+    120 ms (shorter than the early commit's 160 ms too) and 200 ms (the early detector
+    ends the word at the dip, and may commit its first part). The word said after it
+    shows that the first one's judging is over."""
     proc, feeder = started()
     try:
         rng = np.random.default_rng(12)
         zero = words["zero"]
         voiced = np.flatnonzero(np.abs(zero) > 0.05 * np.abs(zero).max())
         middle = (voiced[0] + voiced[-1]) // 2
-        dipped = np.concatenate([zero[:middle], np.zeros(int(0.12 * RATE)), zero[middle:]])
-        feeder.stream(np.concatenate([quiet(1.0, rng), with_noise(dipped, rng),
-                                      quiet(1.5, rng)]))
-        marker_s = time.time()
-        feeder.stream(np.concatenate([with_noise(words["three"], rng), quiet(1.5, rng)]))
 
         def start_s(event) -> float:
             return event.speech_start.sec + 1e-9 * event.speech_start.nanosec
 
-        assert feeder.spin_until(
-            lambda: any(start_s(e) > marker_s - 0.75 for e in feeder.events), 30), \
-            [(e.decision, e.nearest_word) for e in feeder.events]
-        first = [e for e in feeder.events if start_s(e) < marker_s - 0.75]
-        assert len(first) == 1, [(e.decision, e.nearest_word, e.duration_s) for e in first]
-        assert np.all((np.array(first[0].published) >= 0)
-                      & (np.array(first[0].published) <= 1))
+        for dip_s in (0.12, 0.2):
+            before = len(feeder.events)
+            dipped = np.concatenate([zero[:middle], np.zeros(int(dip_s * RATE)), zero[middle:]])
+            feeder.stream(np.concatenate([quiet(1.0, rng), with_noise(dipped, rng),
+                                          quiet(1.5, rng)]))
+            marker_s = time.time()
+            feeder.stream(np.concatenate([with_noise(words["three"], rng), quiet(1.5, rng)]))
+            assert feeder.spin_until(lambda: any(  # noqa: B023
+                start_s(e) > marker_s - 0.75 for e in feeder.events[before:]), 30), dip_s  # noqa: B023
+            first = [e for e in feeder.events[before:] if start_s(e) < marker_s - 0.75]
+            assert len(first) == 1, (dip_s, [(e.decision, e.nearest_word) for e in first])
+            assert np.all((np.array(first[0].published) >= 0)
+                          & (np.array(first[0].published) <= 1))
     finally:
         finish(proc, feeder)
+
+
+def test_a_word_is_answered_before_the_hangover_is_over_and_only_once(words):
+    """Issue 38's early commit through DDS: after 200 ms of quiet, less than the 250 ms
+    hangover, "three" is already published with no audio after it; the rest of the
+    hangover then gives no second decision (the next word's is the next one)."""
+    proc, feeder = started()
+    try:
+        rng = np.random.default_rng(15)
+        feeder.stream(np.concatenate([quiet(1.0, rng), with_noise(words["three"], rng),
+                                      quiet(0.2, rng)]), chunk_s=0.02)
+        assert feeder.spin_until(lambda: len(feeder.events) >= 1, 30), "not answered early"
+        assert (feeder.events[0].decision, feeder.events[0].nearest_word) == ("command",
+                                                                               "three")
+        feeder.stream(np.concatenate([quiet(1.0, rng), with_noise(words["zero"], rng),
+                                      quiet(1.0, rng)]), chunk_s=0.02)
+        assert feeder.spin_until(lambda: len(feeder.events) >= 2, 30)
+        assert [e.nearest_word for e in feeder.events] == ["three", "zero"]
+        assert feeder.spin_until(lambda: feeder.diag.get("early_commits") == "2", 15), \
+            feeder.diag
+    finally:
+        finish(proc, feeder)
+
+
+# --- issue 38: the early commit -----------------------------------------------------------
+
+def _decided_in_process(stream: np.ndarray, chunk: int, **params) -> tuple[list, dict]:
+    """The events, counters and the head's inputs (maps, audio spans) of each decision of
+    a TrajCnnNode fed ``stream`` in ``chunk``-sample pieces in this process: what it
+    decides, not when DDS delivers it."""
+    from rclpy.parameter import Parameter
+    from traj_cnn.traj_cnn_node import TrajCnnNode
+
+    node = TrajCnnNode(parameter_overrides=[Parameter("speaker_gate", value="disabled"),
+                                            *(Parameter(k, value=v) for k, v in params.items())])
+    try:
+        events, inputs = [], []
+        node.event_pub.publish = events.append
+        predict = node.predictor.predict_features
+
+        def recorded(features, spans=None, grids=1):
+            inputs.append((np.array(features), None if spans is None else np.array(spans)))
+            return predict(features, spans, grids)
+
+        node.predictor.predict_features = recorded
+        for first in range(0, stream.size, chunk):
+            node._take_audio(stream[first:first + chunk], time.time_ns())
+        return events, {**node.counters, "inputs": inputs}
+    finally:
+        node.destroy_node()
+
+
+def test_an_early_commit_judges_the_span_trained_on_the_hangover_filled(ros_context, words):
+    """160 ms after the word the node judges the span that ends where the 250 ms hangover
+    would end it, the rest filled at the room's floor: the decision computed offline
+    from that filled stream, the same in 20 ms and 100 ms chunks, and judged once. A
+    sound 180 ms after the word (inside the hangover, so one utterance to the 250 ms
+    detector) is not in that span, and the word is not judged again with it."""
+    from traj_cnn.runtime.embedding_feature import (
+        STEP_SAMPLES,
+        WINDOW_SPAN,
+        clip_floor_rms,
+        decision_instant,
+        eval_bed,
+        filled_decision,
+    )
+    from traj_cnn.runtime.inference import TrajectoryPredictor
+    from traj_cnn.runtime.speech_embedding import samples_for_embeddings
+    from traj_cnn.runtime.utterance_detector import DetectorConfig, UtteranceDetector
+
+    rng = np.random.default_rng(14)
+    stream = np.concatenate([quiet(2.0, rng), with_noise(words["three"], rng),
+                             quiet(0.18, rng), with_noise(words["zero"][:4800], rng),
+                             quiet(1.0, rng)])
+    runs = [_decided_in_process(stream, chunk) for chunk in (320, 1600)]
+    for events, counters in runs:
+        assert [(e.decision, e.nearest_word) for e in events] == [("command", "three")]
+        assert counters["early_commits"] == 1 and counters["decisions"] == 1, counters
+    np.testing.assert_allclose(runs[0][0][0].output, runs[1][0][0].output, atol=1e-4)
+
+    early = UtteranceDetector(DetectorConfig(hangover_ms=160.0))
+    instant = decision_instant(early.push(stream)[0], early.config)
+    shipped = UtteranceDetector(DetectorConfig())
+    shipped.push(stream[:instant])
+    mark, fill = filled_decision(shipped, stream[instant - 2 * RATE:instant])
+    np.testing.assert_array_equal(fill, np.clip(np.rint(eval_bed(
+        fill.size, clip_floor_rms(stream[instant - 2 * RATE:instant].astype(float)))),
+        -32768, 32767).astype(np.int16))
+    predictor = TrajectoryPredictor.from_checkpoint(MODEL or None)
+    span = samples_for_embeddings(predictor.feature_config.embedding_frames)
+    # the spans ending at the mark on the node's two grids (0 and 40 ms into the stream)
+    ends = [shift + (mark - WINDOW_SPAN - shift) // STEP_SAMPLES * STEP_SAMPLES + WINDOW_SPAN
+            for shift in (0, 640)]
+    filled = np.concatenate([stream[:instant], fill]).astype(np.float64)
+    expected = np.stack([filled[e - span:e] for e in ends])
+    for _, counters in runs:
+        (maps, spans), = counters["inputs"]
+        np.testing.assert_array_equal(spans, expected)  # the audio the word network read
+        np.testing.assert_allclose(maps, predictor.front_end.embed_numpy(
+            expected.astype(np.float32)), atol=1e-3)
+    as_streamed = np.stack([stream[e - span:e] for e in ends]).astype(np.float64)
+    assert not np.array_equal(expected, as_streamed)  # the sound after the word is not in it
+
+    events, counters = _decided_in_process(stream, 320, early_commit_ms=0.0)
+    assert counters["early_commits"] == 0 and len(events) == 1, counters

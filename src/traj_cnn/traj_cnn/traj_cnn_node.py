@@ -16,6 +16,7 @@ safety rules: docs/safety.md; parameters and QoS: docs/parameters.md#traj_cnn.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import sys
 import time
@@ -60,6 +61,7 @@ LOG_THROTTLE_S = 2.0  # per kind of rejection
 # The front end runs once per 80 ms embedding step, not per chunk: small chunks (an early
 # word's end) then cost no more front-end calls; a decision embeds what is left first.
 EMBED_BATCH_SAMPLES = 1280
+FLOOR_SAMPLES = 2 * MODEL_RATE_HZ  # an early commit fills at the floor of the newest 2 s
 # Speech end -> publish is the 250 ms hangover plus the word network: up to 1.06 s on the
 # slowest machine measured at load 9; a stalled node's backlog was 2.2 s late.
 DEFAULT_MAX_DECISION_AGE_S = 1.5
@@ -91,6 +93,13 @@ PARAMETERS: dict[str, Param] = {
     "vad_min_level_dbfs": Param(-50.0, "quietest speech start", (-120.0, 0.0), live=True),
     "vad_hangover_ms": Param(250.0, "silence that ends an utterance", (10.0, 5000.0),
                              live=True),
+    "early_commit_ms": Param(160.0, "a word is judged this long after its speech ended, "
+                             "the rest of vad_hangover_ms filled at the room's floor, and a "
+                             "confident command is published at once (0 = off; models with a "
+                             "word posterior)", (0.0, 5000.0), live=True),
+    "early_commit_confidence": Param(0.80, "top class posterior an early commit needs; below "
+                                     "it the word waits for vad_hangover_ms", (0.0, 1.0),
+                                     live=True),
     "vad_min_utterance_ms": Param(120.0, "shorter is a click", (0.0, 5000.0), live=True),
     "vad_max_utterance_ms": Param(1000.0, "longest utterance", (100.0, 10000.0), live=True),
     "speaker_gate": Param("auto", "only the enrolled voice moves the hand: 'auto' (enabled "
@@ -130,6 +139,12 @@ def detector_config(cfg: dict) -> DetectorConfig:
         max_utterance_ms=cfg["vad_max_utterance_ms"])
 
 
+def early_detector_config(cfg: dict) -> DetectorConfig:
+    """The early-commit detector: the node's, with the shorter hangover."""
+    return dataclasses.replace(detector_config(cfg),
+                               hangover_ms=cfg["early_commit_ms"] or cfg["vad_hangover_ms"])
+
+
 def resample_factors(sample_rate: int) -> tuple[int, int] | None:
     """(up, down) for ``resample_poly`` to 16 kHz; None when unsupported or too slow."""
     if not MIN_RATE_HZ <= sample_rate <= MAX_RATE_HZ:
@@ -146,6 +161,10 @@ def validate_config(cfg: dict) -> None:
         raise TrajCnnError(
             f"max_decision_age_s {cfg['max_decision_age_s']:g} s would drop every decision: "
             f"each waits the {cfg['vad_hangover_ms']:g} ms vad_hangover_ms after speech ends")
+    if cfg["early_commit_ms"] and cfg["early_commit_ms"] >= cfg["vad_hangover_ms"]:
+        raise TrajCnnError(
+            f"early_commit_ms {cfg['early_commit_ms']:g} must be below vad_hangover_ms "
+            f"{cfg['vad_hangover_ms']:g} (0 turns the early commit off)")
     threshold = cfg["speaker_threshold"]
     if 0.0 < threshold < 1.0:
         raise TrajCnnError(
@@ -200,6 +219,14 @@ class TrajCnnNode(Node):
     the head runs; it reads the newest embeddings that end where the detector ended the
     utterance, exactly as training placed them (:mod:`traj_cnn.runtime.embedding_feature`).
     Log-spectrogram / log-mel models read the second of audio centred on the utterance.
+
+    The early commit (``early_commit_ms``, utterance mode, posterior-head models): a
+    second detector with that shorter hangover ends the word first; the node then judges
+    the span its model was trained on (ending ``vad_hangover_ms`` after the word), the
+    audio it lacks filled with noise at the room's floor, and publishes the decision at
+    once when the top class posterior reaches ``early_commit_confidence``; the node's own
+    decision on that utterance is then skipped, so a word gives one gesture. Otherwise
+    nothing is published and the word waits for the hangover (experiments/word_end).
 
     Every output passes the safety rule of :mod:`traj_cnn.runtime.trajectory_decision`
     (nearest vocabulary gesture within ``max_distance``, else relaxed or nothing per
@@ -258,6 +285,14 @@ class TrajCnnNode(Node):
         self.detector = UtteranceDetector(det)
         self.ring = AudioRingBuffer(3 * MODEL_RATE_HZ)
         self.embedders = self._streaming_embedders()
+        # an early commit needs the streamed embeddings and a posterior to be confident in
+        self.early_capable = (self.mode == "utterance" and bool(self.embedders)
+                              and self.predictor.has_posterior)
+        self.early_detector = UtteranceDetector(early_detector_config(cfg))
+        self.early_ms = cfg["early_commit_ms"]
+        self.early_confidence = cfg["early_commit_confidence"]
+        self._early_tried: int | None = None  # start of the utterance judged early
+        self._early_committed: int | None = None  # ... and committed: not judged again
         self.expected_seq: int | None = None
         self.last_end_index = 0
         self.last_end_ns = 0
@@ -272,7 +307,7 @@ class TrajCnnNode(Node):
             "rejected_rate", "resampled", "seq_gaps", "decisions", "commands",
             "uncertain", "trajectories_published", "speaker_accepted", "speaker_rejected",
             "word_gate_fired", "stale_decisions", "stale_chunks_skipped",
-            "callback_errors")}
+            "early_commits", "early_declined", "callback_errors")}
         self._throttle = Throttle(LOG_THROTTLE_S)
         self._last_fault = -math.inf
         self._reported_errors = 0
@@ -309,6 +344,13 @@ class TrajCnnNode(Node):
             + (" (the word network runs on each decision)" if self.predictor.needs_audio
                else ""))
 
+        if self.mode == "utterance" and self.early_ms:
+            self.get_logger().info(
+                f"early commit: a command of posterior >= {self.early_confidence:g} is "
+                f"published {self.early_ms:g} ms after the word" if self.early_capable else
+                "early commit off: this model gives no word posterior (streamed embeddings "
+                "and a posterior head); every word waits vad_hangover_ms")
+
         from traj_cnn.runtime.checkpoint import describe_adaptations
 
         for line in describe_adaptations(self.predictor.checkpoint.metrics):
@@ -334,6 +376,9 @@ class TrajCnnNode(Node):
         self.on_speaker_reject = cfg["on_speaker_reject"]
         self.max_decision_age_s = cfg["max_decision_age_s"]
         self.detector.config = detector_config(cfg)
+        self.early_detector.config = early_detector_config(cfg)
+        self.early_ms = cfg["early_commit_ms"]
+        self.early_confidence = cfg["early_commit_confidence"]
         self.speaker_threshold = cfg["speaker_threshold"]
         if self.gate is not None and "speaker_threshold" in changed:
             self.gate.set_threshold(self.speaker_threshold or self.gate.profile.threshold)
@@ -382,6 +427,8 @@ class TrajCnnNode(Node):
         for embedder in self.embedders:
             embedder.reset(self.ring.end)
         self.detector.reset()
+        self.early_detector.reset()
+        self._early_tried = self._early_committed = None
         self.smoother.reset()
         self.samples_since_hop = 0
 
@@ -469,30 +516,57 @@ class TrajCnnNode(Node):
         return np.clip(np.round(x), -32768, 32767).astype(np.int16)
 
     def _take_audio(self, x: np.ndarray, end_ns: int) -> None:
-        """Buffer and embed the samples, then detect words (or slide the window)."""
+        """Buffer the samples, detect words (or slide the window), then embed."""
+        begin = self.ring.end
         self.ring.append(x)
         if self.embedders:
             self._unembedded.append(x)
-            if sum(len(a) for a in self._unembedded) >= EMBED_BATCH_SAMPLES:
-                self._embed_pending()
         self.last_end_index = self.ring.end
         self.last_end_ns = end_ns
 
         if self.mode == "utterance":
-            for utt in self.detector.push(x):
-                self.on_utterance(utt)
+            self._detect(x, begin)
         else:
             self.samples_since_hop += x.size
             if self.samples_since_hop >= self.hop and self.ring.end - self.ring.start >= WINDOW:
                 self.samples_since_hop = 0
                 self.on_window()
+        if self.embedders and sum(len(a) for a in self._unembedded) >= EMBED_BATCH_SAMPLES:
+            self._embed_pending()
 
-    def _embed_pending(self) -> None:
-        """Give the embedders the audio they have not seen (a decision needs it all)."""
+    def _detect(self, x: np.ndarray, begin: int) -> None:
+        """Both detectors over the chunk that starts at ``begin``; the node's stops at each
+        early instant, so an early judgement reads the stream up to that instant whatever
+        the chunk size."""
+        from traj_cnn.runtime.embedding_feature import decision_instant
+
+        done = begin
+        for early in self.early_detector.push(x) if self.early_capable else []:
+            instant = min(max(done, decision_instant(early, self.early_detector.config)),
+                          self.ring.end)
+            self._decide_ended(self.detector.push(x[done - begin:instant - begin]))
+            done = instant
+            self._try_early_commit(early, instant)
+        self._decide_ended(self.detector.push(x[done - begin:]))
+
+    def _decide_ended(self, ended: list) -> None:
+        for utt in ended:
+            if utt.start != self._early_committed:  # a committed word is judged once
+                self.on_utterance(utt)
+
+    def _embed_pending(self, until: int | None = None) -> None:
+        """Give the embedders the audio they have not seen (a decision needs it all), or
+        only up to absolute index ``until``."""
         if not self._unembedded:
             return
         x = np.concatenate(self._unembedded)
         self._unembedded.clear()
+        later = 0 if until is None else max(0, self.ring.end - until)
+        if later:
+            self._unembedded.append(x[-later:])
+            x = x[:-later]
+        if not x.size:
+            return
         t0 = time.perf_counter()
         if sum([embedder.push(x) for embedder in self.embedders]):
             self.frontend_time.add((time.perf_counter() - t0) * 1000.0)
@@ -530,6 +604,36 @@ class TrajCnnNode(Node):
                                  window, last, utt.start, utt.end,
                                  utt.mean_dbfs, utt.peak_dbfs, utt.floor_dbfs, smooth=False)
 
+    def _try_early_commit(self, early, instant: int) -> None:
+        """The short-hangover detector ended ``early`` at ``instant`` while the node's
+        detector still waits: judge the span the model was trained on, the rest of the
+        hangover filled at the room's floor (experiments/word_end, round 3), and publish
+        a confident command now; once per utterance of the node's detector."""
+        from traj_cnn.runtime.embedding_feature import filled_decision
+
+        start = self.detector.active_start
+        if not self.early_ms or start is None or early.end <= start or start == self._early_tried:
+            return
+        if self.ring.end - sum(len(a) for a in self._unembedded) > instant:
+            return  # embedded past the instant by a decision earlier in a chunk over 0.5 s
+        self._early_tried = start
+        tail = self.ring.get(max(self.ring.start, instant - FLOOR_SAMPLES), instant)
+        filled = filled_decision(self.detector, tail)
+        if filled is None:
+            return
+        mark, fill = filled
+        if self._decide_and_publish(lambda: self._embedding_output(mark, fill, instant),
+                                    self._gate_window(early), instant, early.start,
+                                    early.end, early.mean_dbfs, early.peak_dbfs,
+                                    early.floor_dbfs, smooth=False, early=True):
+            self._early_committed = start
+
+    def _confident(self, decision) -> bool:
+        """An early commit's test, as measured: a gesture within ``max_distance`` (the
+        relaxed hand too) and a top class posterior of at least the confidence."""
+        return (decision.decision == "command"
+                and self.predictor.confident_word()[1] >= self.early_confidence)
+
     def _gate_window(self, utt, with_last: bool = False):
         """The second of audio centred on the utterance (the old models' input and the
         speaker gate's), background-filled where the stream is shorter."""
@@ -540,16 +644,25 @@ class TrajCnnNode(Node):
             self.ring.get, utt, self.ring.end, self.ring.start, WINDOW, background)
         return (window, last) if with_last else window
 
-    def _embedding_output(self, instant: int) -> np.ndarray:
+    def _embedding_output(self, instant: int, fill: np.ndarray | None = None,
+                          held_end: int | None = None) -> np.ndarray:
         """Head output for the embeddings ending at ``instant``, the mean over the
         model's grids; when the stream is younger than their context, the missing start
-        is noise at the stream's own floor, as in evaluation."""
+        is noise at the stream's own floor, as in evaluation. With ``fill`` (an early
+        commit) the stream up to ``held_end`` is followed by those samples, on forked
+        embedders."""
         from traj_cnn.runtime.embedding_feature import span_audio
 
-        self._embed_pending()
+        self._embed_pending(held_end)
         frames = self.predictor.feature_config.embedding_frames
+        embedders, get = self.embedders, self.ring.get
+        if fill is not None:
+            embedders = [embedder.fork() for embedder in self.embedders]
+            for embedder in embedders:  # each is at held_end: the floor follows there
+                embedder.push(fill)
+            get = self._filled_getter(fill, held_end)
         maps, spans = [], []
-        for embedder in self.embedders:
+        for embedder in embedders:
             embedding_map = embedder.window_ending(instant, frames)
             audio = None
             if embedding_map is None or self.predictor.needs_audio:
@@ -557,7 +670,7 @@ class TrajCnnNode(Node):
                 # grid's newest window, not at the instant (the word network reads it too)
                 end = (max(self.ring.start, instant - embedder.grid_shift)
                        if embedding_map is None else embedder.newest_window_end(instant))
-                audio = span_audio(self.ring.get, self.ring.start, end, frames)
+                audio = span_audio(get, self.ring.start, end, frames)
             if embedding_map is None:
                 embedding_map = self.predictor.front_end.embed_numpy(audio[None])[0]
             maps.append(embedding_map)
@@ -570,6 +683,15 @@ class TrajCnnNode(Node):
             self.counters["word_gate_fired"] += 1
             self.get_logger().info(f"word gate {fired!r} fired: the hand takes its trajectory")
         return output
+
+    def _filled_getter(self, fill: np.ndarray, held_end: int):
+        """``ring.get`` over the stream up to ``held_end`` followed by ``fill``."""
+
+        def get(begin: int, stop: int) -> np.ndarray:
+            held = self.ring.get(begin, min(stop, held_end)) if begin < held_end else \
+                np.zeros(0, np.int16)
+            return np.concatenate([held, fill[max(0, begin - held_end):max(0, stop - held_end)]])
+        return get
 
     def on_window(self) -> None:
         """Continuous mode: the newest audio."""
@@ -584,8 +706,25 @@ class TrajCnnNode(Node):
         self._decide_and_publish(predict, window, end, end - WINDOW, end,
                                  level, level, float("nan"), smooth=True)
 
+    def _speaker_verdict(self, decision, window: np.ndarray) -> tuple[float, float]:
+        """Apply the speaker gate to ``decision`` (another voice: relaxed or nothing);
+        its (raw, normalised) scores, NaN when the gate is off."""
+        if self.gate is None:
+            return float("nan"), float("nan")
+        t1 = time.perf_counter()
+        verdict = self.gate.decide(window)
+        self.gate_time.add((time.perf_counter() - t1) * 1000.0)
+        self.counters["speaker_accepted" if verdict.accepted else "speaker_rejected"] += 1
+        if not verdict.accepted:
+            relax = self.on_speaker_reject == "relax"
+            decision.decision = "speaker_rejected_" + ("relaxed" if relax else "ignored")
+            decision.published = np.zeros(5, np.float32) if relax else None
+        return verdict.raw_score, verdict.score
+
     def _decide_and_publish(self, predict, window, last, start, end, mean_db, peak_db,
-                            floor_db, smooth: bool) -> None:
+                            floor_db, smooth: bool, early: bool = False) -> bool:
+        """Decide, gate and publish; an ``early`` judgement that is not confident is
+        dropped unseen (False: the word waits for the hangover)."""
         t0 = time.perf_counter()
         output = predict()
         inference_ms = (time.perf_counter() - t0) * 1000.0
@@ -594,17 +733,12 @@ class TrajCnnNode(Node):
             output = self.smoother(output)
         decision = decide(output, self.vocabulary, self.max_distance, self.on_uncertain,
                           self.snap)
-        speaker_score = speaker_normalised = float("nan")
-        if self.gate is not None and not smooth:
-            t1 = time.perf_counter()
-            verdict = self.gate.decide(window)
-            self.gate_time.add((time.perf_counter() - t1) * 1000.0)
-            speaker_score, speaker_normalised = verdict.raw_score, verdict.score
-            self.counters["speaker_accepted" if verdict.accepted else "speaker_rejected"] += 1
-            if not verdict.accepted:
-                relax = self.on_speaker_reject == "relax"
-                decision.decision = "speaker_rejected_" + ("relaxed" if relax else "ignored")
-                decision.published = np.zeros(5, np.float32) if relax else None
+        if early and not self._confident(decision):
+            self.counters["early_declined"] += 1
+            return False
+        self.counters["early_commits"] += early
+        speaker_score, speaker_normalised = (float("nan"), float("nan")) if smooth else \
+            self._speaker_verdict(decision, window)
         self.counters["decisions"] += 1
         self.counters["commands" if decision.decision == "command" else "uncertain"] += 1
         # judged against the stream's usual delay: a replayed bag keeps its old stamps
@@ -653,7 +787,9 @@ class TrajCnnNode(Node):
                 f"(nearest '{decision.nearest_word}' at {decision.distance:.2f}), "
                 f"output {np.round(decision.output, 2).tolist()}, "
                 f"{inference_ms:.1f} ms model, {latency_ms:.1f} ms latency, "
-                f"{age_s * 1000:.0f} ms after the speech ended")
+                f"{age_s * 1000:.0f} ms after the speech ended"
+                + (" (committed early)" if early else ""))
+        return True
 
     def publish_diagnostics(self) -> None:
         """Counters and latency percentiles on /diagnostics."""
