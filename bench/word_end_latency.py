@@ -1,19 +1,21 @@
 """Speech end -> trajectory on real utterances through traj_cnn_node, with the accuracy.
 
-    source env.sh && python bench/word_end_latency.py [--config 100:250 --config 20:250]
+    source env.sh && python bench/word_end_latency.py [--config 100:250 --config 20:250:160]
 
-Each ``--config CHUNK_MS:HANGOVER_MS`` starts ``python -m traj_cnn.traj_cnn_node`` (utterance
-mode, one thread, the shipped model unless ``--model``) and publishes the same real
-utterances to it as hand_msgs/AudioChunk of CHUNK_MS in real time, stamped as
-audio_capture stamps (the capture time of a chunk's first sample), each clip followed by
-``--gap-s`` of near-silence. The utterances are the real testing split of
+Each ``--config CHUNK_MS:HANGOVER_MS[:EARLY_COMMIT_MS]`` starts ``python -m
+traj_cnn.traj_cnn_node`` (utterance mode, one thread, the shipped model unless
+``--model``; early commit 0 = off) and publishes the same real utterances to it as
+hand_msgs/AudioChunk of CHUNK_MS in real time, stamped as audio_capture stamps (the
+capture time of a chunk's first sample), each clip followed by ``--gap-s`` of
+near-silence. The utterances are the real testing split of
 speech_commands_real (speakers the default model never trained on): every clip of a
 vocabulary word, then other words up to ``--clips``, in a seeded order. Per utterance it
 keeps the node's UtteranceEvent (its detector's speech end, its decision) and the
 arrival of the /hand/trajectory that followed. Latency is that arrival minus the speech
 end, the figure `speech-hand demo` prints. Accuracy is judged as `speech-hand eval`
 judges the node's decision. Writes bench/results/word_end_latency.json and .md, and
-word_end_timeline.png, one word's timeline per config. Not part of the test suite.
+word_end_latency_timeline.png (after ``--out``), one word's timeline per config. Not part
+of the test suite.
 """
 
 from __future__ import annotations
@@ -47,24 +49,33 @@ MOVING = ("zero", "one", "two", "three", "four", "on")
 
 @dataclasses.dataclass
 class Config:
-    """One run: the chunk length the node receives and its end-of-speech hangover."""
+    """One run: the chunk length the node receives, its end-of-speech hangover and its
+    early commit (0 = off)."""
 
     chunk_ms: float
     hangover_ms: float
+    early_commit_ms: float = 0.0
 
     @classmethod
     def parse(cls, text: str) -> Config:
-        """``CHUNK_MS:HANGOVER_MS``, each within the nodes' own ranges."""
-        chunk, _, hangover = text.partition(":")
-        config = cls(float(chunk), float(hangover))
-        if not (10.0 <= config.chunk_ms <= 2000.0 and 10.0 <= config.hangover_ms <= 5000.0):
-            raise argparse.ArgumentTypeError(f"{text}: chunk 10..2000 ms, hangover 10..5000 ms")
+        """``CHUNK_MS:HANGOVER_MS[:EARLY_COMMIT_MS]``, each within the node's own ranges."""
+        try:
+            config = cls(*(float(v) for v in text.split(":")))
+        except (TypeError, ValueError):
+            raise argparse.ArgumentTypeError(
+                f"{text}: CHUNK_MS:HANGOVER_MS[:EARLY_COMMIT_MS]") from None
+        if not (10.0 <= config.chunk_ms <= 2000.0 and 10.0 <= config.hangover_ms <= 5000.0
+                and 0.0 <= config.early_commit_ms < config.hangover_ms):
+            raise argparse.ArgumentTypeError(f"{text}: chunk 10..2000 ms, hangover 10..5000 "
+                                             "ms, early commit 0 (off) or below the hangover")
         return config
 
     @property
     def name(self) -> str:
         """How the report names the run."""
-        return f"chunk {self.chunk_ms:g} ms, hangover {self.hangover_ms:g} ms"
+        return (f"chunk {self.chunk_ms:g} ms, hangover {self.hangover_ms:g} ms, "
+                + (f"early commit {self.early_commit_ms:g} ms" if self.early_commit_ms
+                   else "no early commit"))
 
 
 def pick_clips(words: list[str], vocabulary: set[str], limit: int, seed: int) -> list[int]:
@@ -149,7 +160,8 @@ def run_config(config: Config, audio: np.ndarray, model: pathlib.Path | None) ->
 
     node_log = RUNS_DIR / "word_end_latency_node.log"
     process = start_traj_cnn({"mode": "utterance", "num_threads": 1,
-                              "vad_hangover_ms": config.hangover_ms},
+                              "vad_hangover_ms": config.hangover_ms,
+                              "early_commit_ms": config.early_commit_ms},
                              model, node_log)
     rclpy.init()
     node = rclpy.create_node("word_end_latency_bench")
@@ -272,6 +284,9 @@ def plot_timeline(results: list[dict], audio: np.ndarray, spans: list[tuple[int,
         axis.axvspan(event["speech_start"] - zero, 0.0, color="tab:blue", alpha=0.15,
                      label="detector: speech")
         axis.axvspan(0.0, hang, color="tab:orange", alpha=0.2, label="detector: hangover")
+        if result["config"].get("early_commit_ms"):
+            axis.axvline(result["config"]["early_commit_ms"] / 1000.0, color="tab:purple",
+                         ls=":", label="early commit instant")
         axis.axvline(event["decided"] - zero, color="tab:red", ls="--", label="decision")
         arrive = event["trajectory_at"] - zero
         for finger, value in enumerate(event["published"]):
@@ -282,7 +297,7 @@ def plot_timeline(results: list[dict], audio: np.ndarray, spans: list[tuple[int,
         axis.set_ylim(-1.05, 1.05)
         axis.set_ylabel("audio / finger")
     axes[-1, 0].set_xlabel("time from the detector's speech end (s)")
-    axes[0, 0].legend(loc="lower left", fontsize=7, ncol=3)
+    axes[-1, 0].legend(loc="lower left", fontsize=7, ncol=3)  # the last has every line
     figure.tight_layout()
     figure.savefig(path, dpi=110)
     plt.close(figure)
@@ -290,14 +305,18 @@ def plot_timeline(results: list[dict], audio: np.ndarray, spans: list[tuple[int,
 
 
 def by_ending(per_clip: list[dict], max_utterance_s: float = 1.0) -> dict[str, Any]:
-    """Latency percentiles of the utterances the hangover ended and of those the detector
-    cut at its length limit (answered at once, so they pull the median down)."""
+    """Latency percentiles of the utterances the hangover ended, of those the detector
+    cut at its length limit (answered at once, so they pull the median down), and of the
+    moving commands the hangover ended (the ones an early commit can answer sooner)."""
     out: dict[str, Any] = {}
-    for name, cut in (("hangover_ended", False), ("cut_at_limit", True)):
+    for name, cut, moving in (("hangover_ended", False, False), ("cut_at_limit", True, False),
+                              ("moving_commands_hangover_ended", False, True)):
         out[name] = percentiles([
-            e["trajectory_at"] - e["speech_end"] for e in (c["event"] for c in per_clip)
-            if e is not None and e["trajectory_at"] is not None
-            and (e["speech_end"] - e["speech_start"] >= max_utterance_s - 0.02) == cut])
+            c["event"]["trajectory_at"] - c["event"]["speech_end"] for c in per_clip
+            if c["event"] is not None and c["event"]["trajectory_at"] is not None
+            and (not moving or c["word"] in MOVING)
+            and (c["event"]["speech_end"] - c["event"]["speech_start"]
+                 >= max_utterance_s - 0.02) == cut])
     return out
 
 
@@ -319,7 +338,8 @@ def markdown(report: dict[str, Any]) -> str:
             f"{r['moving_right']} / {r['moving']} | {r['relaxed_words_right']} / "
             f"{r['relaxed_words']} | {r['other_fired']} / {r['others']} | "
             f"{100 * r['node_cpu_share']:.1f} |")
-    lines += ["", "Ended by the hangover / cut at the detector's 1 s limit (n, p50 / p95 ms):"]
+    lines += ["", "Ended by the hangover / cut at the detector's 1 s limit / the moving "
+                  "commands ended by the hangover (n, p50 / p95 ms):"]
     for r in report["runs"]:
         split = by_ending(r["per_clip"])
         lines.append(f"- {r['name']}: " + "; ".join(
@@ -330,7 +350,8 @@ def markdown(report: dict[str, Any]) -> str:
                   + ", ".join(str(r["decisions_differ_from_first"]) for r in report["runs"])
                   + "."]
     if report.get("timeline_word"):
-        lines += ["", f"`word_end_timeline.png`: the timeline of one \"{report['timeline_word']}\" "
+        lines += ["", f"`{report['timeline_file']}`: the timeline of one "
+                      f"\"{report['timeline_word']}\" "
                       "in every config."]
     return "\n".join(lines) + "\n"
 
@@ -339,7 +360,8 @@ def main() -> int:
     """Run every config on the same utterances; write the report and the timeline."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", action="append", type=Config.parse,
-                        help="CHUNK_MS:HANGOVER_MS (default: 100:250 and 20:250)")
+                        help="CHUNK_MS:HANGOVER_MS[:EARLY_COMMIT_MS] (default: 100:250, "
+                             "100:250:160, 20:250, 20:250:160)")
     parser.add_argument("--clips", type=int, default=60)
     parser.add_argument("--gap-s", type=float, default=1.7)
     parser.add_argument("--seed", type=int, default=0)
@@ -350,7 +372,8 @@ def main() -> int:
     args = parser.parse_args()
     if args.clips < 1 or not 0.5 <= args.gap_s <= 10.0:
         parser.error("--clips must be positive and --gap-s within 0.5..10")
-    configs = args.config or [Config(100.0, 250.0), Config(20.0, 250.0)]
+    configs = args.config or [Config(100.0, 250.0), Config(100.0, 250.0, 160.0),
+                              Config(20.0, 250.0), Config(20.0, 250.0, 160.0)]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     os.environ.setdefault("ROS_DOMAIN_ID", str(random.randint(101, 200)))
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -359,10 +382,11 @@ def main() -> int:
     rows = pick_clips(real.words, vocabulary, args.clips, args.seed)
     words = [real.words[i] for i in rows]
     audio, spans = build_stream([real.waveforms[i] for i in rows], args.gap_s, args.seed)
+    timeline_path = args.out.with_name(args.out.name + "_timeline.png")
     if args.plot_from:  # the timeline again from a report, its stream rebuilt
         report = json.loads(args.plot_from.read_text())
-        report["timeline_word"] = plot_timeline(report["runs"], audio, spans,
-                                                args.out.parent / "word_end_timeline.png")
+        report["timeline_word"] = plot_timeline(report["runs"], audio, spans, timeline_path)
+        report["timeline_file"] = timeline_path.name
         args.out.with_suffix(".md").write_text(markdown(report))
         print(markdown(report))
         return 0
@@ -377,11 +401,12 @@ def main() -> int:
             (a["event"] or {}).get("nearest") != (b["event"] or {}).get("nearest")
             or a["verdict"] != b["verdict"]
             for a, b in zip(runs[0]["per_clip"], run["per_clip"], strict=True))
-    timeline = plot_timeline(runs, audio, spans, args.out.parent / "word_end_timeline.png")
+    timeline = plot_timeline(runs, audio, spans, timeline_path)
     report = {"clips": len(rows), "moving": sum(w in MOVING for w in words),
               "gap_s": args.gap_s, "seed": args.seed,
               "model": str(args.model) if args.model else "shipped default",
-              "timeline_word": timeline, "runs": runs, "machine": machine_notes()}
+              "timeline_word": timeline, "timeline_file": timeline_path.name, "runs": runs,
+              "machine": machine_notes()}
     write_json(args.out.with_suffix(".json"), report)
     args.out.with_suffix(".md").write_text(markdown(report))
     print(markdown(report))

@@ -54,10 +54,17 @@ def test_a_late_trajectory_belongs_to_another_utterance():
     assert matched[0]["trajectory_at"] is None
 
 
-@pytest.mark.parametrize("text", ["5:250", "100:6000", "abc"])
+@pytest.mark.parametrize("text", ["5:250", "100:6000", "abc", "20:250:250", "20:250:-1",
+                                  "20:250:160:1"])
 def test_a_config_outside_the_nodes_ranges_is_refused(text):
-    with pytest.raises((argparse.ArgumentTypeError, ValueError)):
+    with pytest.raises(argparse.ArgumentTypeError):
         bench.Config.parse(text)
+
+
+def test_a_config_names_its_early_commit():
+    assert bench.Config.parse("20:250") == bench.Config(20.0, 250.0, 0.0)
+    assert "early commit 160 ms" in bench.Config.parse("20:250:160").name
+    assert "no early commit" in bench.Config.parse("100:250").name
 
 
 def test_bad_arguments_are_refused_before_any_work(tmp_path, monkeypatch, capsys):
@@ -66,3 +73,16 @@ def test_bad_arguments_are_refused_before_any_work(tmp_path, monkeypatch, capsys
     assert run_main(bench, argv, monkeypatch) == 2
     assert "--clips must be positive" in capsys.readouterr().err
     assert not out.with_suffix(".json").exists()
+
+
+def test_latency_is_split_by_how_the_utterance_ended_and_for_moving_commands():
+    def clip(word, start, end, arrived):
+        return {"word": word, "event": {"speech_start": start, "speech_end": end,
+                                        "trajectory_at": arrived}}
+
+    per_clip = [clip("two", 0.0, 0.5, 0.8), clip("off", 1.0, 1.4, 1.7),
+                clip("on", 2.0, 3.0, 3.05), {"word": "zero", "event": None}]
+    split = bench.by_ending(per_clip)
+    assert split["hangover_ended"]["n"] == 2 and split["cut_at_limit"]["n"] == 1
+    moving = split["moving_commands_hangover_ended"]
+    assert moving["n"] == 1 and moving["p50_ms"] == pytest.approx(300.0)
