@@ -25,7 +25,14 @@ from hand_driver.errors import HandDriverError  # noqa: E402
 from hand_driver.hand_driver_node import PARAMETERS, HandDriverNode  # noqa: E402
 from hand_msgs.msg import FingerControllerState  # noqa: E402
 from node_common.parameters import ParameterError  # noqa: E402
-from node_common.testing import cases, get_remote, set_remote, start_node, stop_node  # noqa: E402
+from node_common.testing import (  # noqa: E402
+    cases,
+    fuzz_run_time,
+    get_remote,
+    set_remote,
+    start_node,
+    stop_node,
+)
 from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.parameter_client import AsyncParameterClient  # noqa: E402
 from rclpy.qos import QoSProfile  # noqa: E402
@@ -37,14 +44,6 @@ os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
 # What `ros2 topic pub` and a plain rclpy publisher offer: no liveliness lease.
 DEFAULT_QOS = QoSProfile(depth=10)
-
-
-def same(a, b) -> bool:
-    if isinstance(a, list) and isinstance(b, list):
-        return len(a) == len(b) and all(same(x, y) for x, y in zip(a, b, strict=True))
-    if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
-        return True
-    return a == b
 
 
 @pytest.fixture
@@ -99,18 +98,7 @@ def test_every_bad_run_time_set_is_refused_or_applied_and_the_node_lives(ros):
     client = AsyncParameterClient(ros, "hand_driver")
     try:
         assert client.wait_for_services(30), "hand_driver parameter services never came"
-        for name, label, value, must_refuse in cases(PARAMETERS):
-            before = get_remote(ros, client, name)
-            result = set_remote(ros, client, name, value)
-            after = get_remote(ros, client, name)
-            if must_refuse or not PARAMETERS[name].live:
-                assert not result.successful and result.reason, (name, label, value)
-            if not result.successful:
-                assert result.reason, (name, label)
-                assert same(after, before), f"refused {name} changed anyway"
-                continue
-            assert same(after, value), (name, label, after)  # applied, not ignored
-            assert set_remote(ros, client, name, before).successful  # restore
+        assert fuzz_run_time(ros, client, PARAMETERS) == []
         assert driver.poll() is None, "hand_driver died during the fuzz"
         assert get_remote(ros, client, "rate_hz") == 100.0
     finally:

@@ -104,13 +104,22 @@ def set_remote(node: Any, client: Any, name: str, value: Any,
 def get_remote(node: Any, client: Any, name: str,
                timeout_s: float = REMOTE_DEADLINE_S) -> Any:
     """The current value of ``name`` on a running node (plain Python)."""
+    return get_remote_values(node, client, [name], timeout_s)[name]
+
+
+def get_remote_values(node: Any, client: Any, names: Sequence[str],
+                      timeout_s: float = REMOTE_DEADLINE_S) -> dict[str, Any]:
+    """The current values of ``names`` on a running node (plain Python), in one request."""
     from rclpy.parameter import parameter_value_to_python
 
-    answer = _call_until_answered(node, lambda: client.get_parameters([name]),
-                                  f"get {name}", timeout_s)
-    value = parameter_value_to_python(answer.values[0])
-    return list(value) if isinstance(value, (list, tuple)) or hasattr(value, "tolist") \
-        else value
+    answer = _call_until_answered(node, lambda: client.get_parameters(list(names)),
+                                  f"get {', '.join(names)}", timeout_s)
+    values = {}
+    for name, message in zip(names, answer.values, strict=True):
+        value = parameter_value_to_python(message)
+        values[name] = list(value) if isinstance(value, (list, tuple)) or hasattr(
+            value, "tolist") else value
+    return values
 
 
 def _same(a: Any, b: Any) -> bool:
@@ -152,10 +161,13 @@ def fuzz_start(make_node: Any, specs: Mapping[str, Param],
 
 
 def fuzz_run_time(node: Any, client: Any, specs: Mapping[str, Param]) -> list[str]:
-    """Set each bad value on a running node; the problems found (empty: all well)."""
+    """Set each bad value on a running node; the problems found (empty: all well). Each
+    accepted value is set back, so the values read once at the start stay the ones to
+    compare with."""
     problems = []
+    values = get_remote_values(node, client, list(specs))
     for name, label, value, refuse in cases(specs):
-        before = get_remote(node, client, name)
+        before = values[name]
         result = set_remote(node, client, name, value)
         after = get_remote(node, client, name)
         if (refuse or not specs[name].live) and result.successful:
@@ -168,7 +180,8 @@ def fuzz_run_time(node: Any, client: Any, specs: Mapping[str, Param]) -> list[st
             continue
         if not _same(after, value):
             problems.append(f"{name} {label}: accepted but reads back {after!r}")
-        set_remote(node, client, name, before)
+        if not set_remote(node, client, name, before).successful:
+            problems.append(f"{name}: {before!r} could not be set back after {label}")
     return problems
 
 

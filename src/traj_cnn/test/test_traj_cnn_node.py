@@ -516,7 +516,7 @@ def test_parameter_fuzz_at_start_every_bad_value_is_one_sentence(ros_context):
 
 
 def test_parameter_fuzz_at_run_time_refused_or_applied_and_alive(words):
-    from node_common.testing import cases, get_remote, set_remote
+    from node_common.testing import fuzz_run_time
     from rclpy.parameter_client import AsyncParameterClient
     from traj_cnn.traj_cnn_node import PARAMETERS
 
@@ -524,16 +524,7 @@ def test_parameter_fuzz_at_run_time_refused_or_applied_and_alive(words):
     try:
         client = AsyncParameterClient(feeder.node, "traj_cnn")
         assert client.wait_for_services(30)
-        for name, label, value, must_refuse in cases(PARAMETERS):
-            before = get_remote(feeder.node, client, name)
-            result = set_remote(feeder.node, client, name, value)
-            if must_refuse or not PARAMETERS[name].live:
-                assert not result.successful and result.reason, (name, label, value)
-            if result.successful:
-                assert get_remote(feeder.node, client, name) == value, (name, label)
-                assert set_remote(feeder.node, client, name, before).successful
-            else:
-                assert get_remote(feeder.node, client, name) == before, (name, label)
+        assert fuzz_run_time(feeder.node, client, PARAMETERS) == []
         rng = np.random.default_rng(8)
         before = len(feeder.trajs)
         feeder.stream(np.concatenate([quiet(0.5, rng), with_noise(words["zero"], rng),
