@@ -469,7 +469,8 @@ def test_run_time_sets_are_validated_and_max_distance_acts_live(words):
         assert client.wait_for_services(30)
         for name, value in (("max_distance", -1.0), ("max_distance", float("nan")),
                             ("mode", "bogus"), ("on_uncertain", "explode"),
-                            ("vad_end_db", 30.0), ("model_path", "/tmp/x.pt")):
+                            ("vad_end_db", 30.0), ("model_path", "/tmp/x.pt"),
+                            ("early_commit_ms", 250.0)):  # not below vad_hangover_ms
             result = set_remote(feeder.node, client, name, value)
             assert not result.successful and result.reason, (name, value)
         assert set_remote(feeder.node, client, "max_distance", 0.0).successful

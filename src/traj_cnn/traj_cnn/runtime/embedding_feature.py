@@ -136,11 +136,16 @@ def filled_decision(detector: UtteranceDetector, held_tail: np.ndarray
     fill = np.clip(np.rint(eval_bed(int(FILL_S * SAMPLE_RATE_HZ),
                                     clip_floor_rms(np.asarray(held_tail, np.float64)))),
                    -32768, 32767).astype(np.int16)
-    ended = [u for u in twin.push(fill) if u.start == detector.active_start]
-    if not ended:
-        return None
-    instant = decision_instant(ended[0], detector.config)
-    return instant, fill[:max(0, instant - detector.position)]
+    step = STEP_SAMPLES  # in 80 ms steps: the word ends within the first few, not 1.5 s
+    for first in range(0, fill.size, step):
+        ended = [u for u in twin.push(fill[first:first + step])
+                 if u.start == detector.active_start]
+        if ended:
+            instant = decision_instant(ended[0], detector.config)
+            return instant, fill[:max(0, instant - detector.position)]
+        if not twin.active:
+            return None
+    return None
 
 
 def _level(samples: np.ndarray) -> float:
