@@ -19,6 +19,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from node_common.resample import lowpass_taps
 
 from audio_capture.capture_error import AudioCaptureError
 
@@ -100,11 +101,7 @@ class StreamingResampler:
         self.passthrough = self.up == self.down
         max_rate = max(self.up, self.down)
         self.half_len = 0 if self.passthrough else 10 * max_rate
-        taps = np.ones(1)
-        if not self.passthrough:
-            from scipy.signal import firwin  # lazy: the slowest import of a start-up
-
-            taps = firwin(2 * self.half_len + 1, 1.0 / max_rate, window=("kaiser", 5.0)) * self.up
+        taps = np.ones(1) if self.passthrough else lowpass_taps(self.up, self.down)
         self.taps_per_phase = -(-taps.size // self.up)
         padded = np.zeros(self.taps_per_phase * self.up)
         padded[: taps.size] = taps

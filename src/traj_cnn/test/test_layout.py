@@ -181,3 +181,5 @@ def test_the_constructed_node_has_loaded_only_the_runtime_path(tmp_path):
     loaded = [m for m in modules if any(m == bad or m.startswith(bad + ".")
                                         for bad in NOT_ON_THE_HAND)]
     assert not loaded, f"the node imported workstation code: {loaded}"
+    # the node resamples with node_common.resample: scipy.signal is 1.5 s of start-up
+    assert "scipy.signal" not in modules

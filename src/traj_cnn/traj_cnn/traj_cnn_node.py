@@ -35,9 +35,9 @@ from node_common.hand_graph import (
     UTTERANCE_TOPIC,
 )
 from node_common.parameters import LiveParameters, Param, declare_all
+from node_common.resample import resample_poly
 from node_common.spinning import run_node
 from rclpy.node import Node
-from scipy.signal import resample_poly
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension
 
 from traj_cnn.errors import TrajCnnError
