@@ -199,6 +199,10 @@ def test_burst_of_malformed_input_is_rejected_and_the_graph_keeps_working(
         def rejected(r, node_name, key):
             return int(r.diagnostics.get(node_name, {}).get(key, 0))
 
+        # A volatile reader drops what a writer sent before the reader matched it (our
+        # side matching first is not enough): wait until the driver lists this publisher.
+        assert mon.wait_until(lambda r: rejected(r, "hand_driver", "trajectory_publishers")
+                              >= 2, 30), mon.rec.diagnostics.get("hand_driver")
         for k in range(20):
             bad = AudioChunk(seq=k, sample_rate=16000, channels=1)
             bad.samples = [] if k % 2 else list(range(5)) * 0
