@@ -13,55 +13,58 @@ source env.sh
 # Own DDS domains for this run, discovery on this machine only: parallel runs and a
 # developer's live nodes never cross into the tests.
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
-BASE_DOMAIN="${SPEECH_HAND_TEST_DOMAIN_ID:-$(( (RANDOM % 50) + 1 ))}"
-echo "[test] ROS_DOMAIN_ID=$BASE_DOMAIN and $(( BASE_DOMAIN + 50 ))"
+BASE_DOMAIN="${SPEECH_HAND_TEST_DOMAIN_ID:-$(( (RANDOM % 33) + 1 ))}"
+MODEL_DOMAIN=$BASE_DOMAIN GRAPH_DOMAIN=$(( BASE_DOMAIN + 33 )) FAULT_DOMAIN=$(( BASE_DOMAIN + 66 ))
+echo "[test] ROS_DOMAIN_ID=$MODEL_DOMAIN, $GRAPH_DOMAIN and $FAULT_DOMAIN"
 
 rm -rf build/*/pytest.xml build/*/test_results log/test_groups
-# Two groups side by side, each in its own domain, packages in a group one after the other:
-# the model's CPU-bound tests beside the graph tests, which mostly wait on real time (both
-# are written to pass on a loaded 2-core machine). Output is printed per package as it ends.
-# --durations: each package's slowest tests in the log, where the suite's time goes.
-MODEL_GROUP=(traj_cnn hand_driver hand_bringup speech_hand_cli)
-run_group() {  # run_group NAME DOMAIN colcon-selection...
+# Three lanes side by side, each in its own domain, one package (or file set) after another:
+# the model's CPU-bound tests; the other packages' tests, most of them graphs that wait on
+# real time; and the two longest real-time files (the chaos schedule, the link faults;
+# deselected in the second lane, as "--ignore" would be colcon's --ignore-user-meta), then
+# bench/ and experiments/ (not colcon packages). The gate reads their JUnit files too.
+# Output is printed per package as it ends; --durations: where the time goes.
+MODEL_GROUP=(traj_cnn hand_bringup speech_hand_cli)
+FAULT_TESTS=(test/test_chaos_short.py test/test_two_hosts.py)
+PYTEST_EXTRA=("$@")
+run_group() {  # run_group NAME DOMAIN colcon-selection... -- extra pytest arguments...
     local name=$1 domain=$2
     shift 2
+    local selection=()
+    while (( $# )) && [[ $1 != -- ]]; do selection+=("$1"); shift; done
+    (( $# )) && shift
     ROS_DOMAIN_ID=$domain colcon --log-base "log/test_groups/$name" test \
-        --base-paths msg_defs src tests --executor sequential "$@" \
+        --base-paths msg_defs src tests --executor sequential "${selection[@]}" \
         --event-handlers console_cohesion+ \
-        --pytest-args -p no:cacheprovider -ra --durations=15 "${PYTEST_EXTRA[@]}"
+        --pytest-args -p no:cacheprovider -ra --durations=15 "$@" "${PYTEST_EXTRA[@]}"
 }
-PYTEST_EXTRA=("$@")
-echo "[test] side by side: ${MODEL_GROUP[*]} | every other package"
-run_group model "$BASE_DOMAIN" --packages-select "${MODEL_GROUP[@]}" &
+run_fault_lane() {  # pytest's exit status 1 is failed tests (the gate says which); others
+    local rc=0     # mean it could not run them, which fails the run below
+    (cd tests && ROS_DOMAIN_ID=$FAULT_DOMAIN python -m pytest "${FAULT_TESTS[@]}" \
+        -p no:cacheprovider -ra --durations=15 --junit-prefix=speech_hand_tests \
+        --junit-xml="$ROOT/build/speech_hand_tests_faults/pytest.xml" "${PYTEST_EXTRA[@]}") \
+        || rc=$?
+    ROS_DOMAIN_ID=$FAULT_DOMAIN python -m pytest bench experiments -p no:cacheprovider \
+        -ra --durations=10 --junitxml=build/bench_experiments/pytest.xml || rc=$(( rc > 1 ? rc : $? ))
+    return $(( rc > 1 ? rc : 0 ))
+}
+echo "[test] side by side: ${MODEL_GROUP[*]} | every other package | ${FAULT_TESTS[*]##*/}, bench, experiments"
+run_group model "$MODEL_DOMAIN" --packages-select "${MODEL_GROUP[@]}" &
 model_pid=$!
-run_group graph "$(( BASE_DOMAIN + 50 ))" --packages-skip "${MODEL_GROUP[@]}" &
+run_group graph "$GRAPH_DOMAIN" --packages-skip "${MODEL_GROUP[@]}" -- \
+    "${FAULT_TESTS[@]/#/--deselect=}" &
 graph_pid=$!
-# bench/ and experiments/ are not colcon packages: their tests (the peers, the scripts'
-# refusals and tables, 1-3 min) run as soon as either group is done, in its domain, while
-# the other still runs (the graph group ends last on a quiet machine, the model group on a
-# busy one); the JUnit file joins colcon's in the gate.
-declare -A group_rc=()
-first_pid=""
-first_rc=0
-wait -n -p first_pid "$model_pid" "$graph_pid" || first_rc=$?
-group_rc[$first_pid]=$first_rc
-domain=$BASE_DOMAIN
-[[ $first_pid == "$graph_pid" ]] && domain=$(( BASE_DOMAIN + 50 ))
-ROS_DOMAIN_ID=$domain python -m pytest bench experiments -p no:cacheprovider \
-    -ra --durations=10 --junitxml=build/bench_experiments/pytest.xml || true
-for pid in "$model_pid" "$graph_pid"; do
-    if [[ $pid != "$first_pid" ]]; then
-        rc=0
-        wait "$pid" || rc=$?
-        group_rc[$pid]=$rc
-    fi
-done
-model_rc=${group_rc[$model_pid]}
-graph_rc=${group_rc[$graph_pid]}
+run_fault_lane &
+fault_pid=$!
+model_rc=0 graph_rc=0 fault_rc=0
+wait "$model_pid" || model_rc=$?
+wait "$graph_pid" || graph_rc=$?
+wait "$fault_pid" || fault_rc=$?
 echo "[test] colcon test-result --verbose"
 colcon test-result --verbose --test-result-base build
 # colcon test exits 0 on failing tests but not when a package's tests could not run
-if (( graph_rc || model_rc )); then
-    echo "[test] colcon test itself failed (graph group $graph_rc, model group $model_rc)" >&2
+if (( graph_rc || model_rc || fault_rc )); then
+    echo "[test] tests could not run (graph group $graph_rc, model group $model_rc," \
+        "fault lane $fault_rc)" >&2
     exit 1
 fi
