@@ -65,10 +65,10 @@ if [ "$(cat "$VENV/.requirements.sha256" 2>/dev/null)" != "$req_hash" ]; then
     "${pip_install[@]}" -r requirements.txt
     "${pip_install[@]}" --no-deps -r requirements-nodeps.txt
     # A few vendored files are not Python 3 (pip skips them too): failures are not fatal.
-    # Packages' own tests/ are never imported here; the build below runs beside it.
+    # Packages' own tests/ are never imported here (a fifth of the files).
     "$VENV/bin/python" -m compileall -q -j 0 -x '/tests/' "$("$VENV/bin/python" -c \
-        'import sysconfig; print(sysconfig.get_paths()["purelib"])')" >/dev/null &
-    compile_pid=$!
+        'import sysconfig; print(sysconfig.get_paths()["purelib"])')" >/dev/null || true
+    echo "$req_hash" > "$VENV/.requirements.sha256"
 fi
 
 # --- 3. Repair the wheels' baked-in /opt/python include paths -------------------------
@@ -86,9 +86,5 @@ if [ "$(cat install/.sources.sha256 2>/dev/null)" != "$src_hash" ] || [ "${SPEEC
     echo "$src_hash" > install/.sources.sha256
 else
     say "workspace up to date"
-fi
-if [ -n "${compile_pid:-}" ]; then
-    wait "$compile_pid" || true
-    echo "$req_hash" > "$VENV/.requirements.sha256"  # installed and compiled
 fi
 say "done: 'source env.sh' to use the nodes and 'speech-hand'"
