@@ -13,6 +13,7 @@ source env.sh
 # Own DDS domains for this run, discovery on this machine only: parallel runs and a
 # developer's live nodes never cross into the tests.
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
+# An override is 1-33: the other lanes add 33 and 66, and ROS keeps domains to 0-101 on Linux.
 BASE_DOMAIN="${SPEECH_HAND_TEST_DOMAIN_ID:-$(( (RANDOM % 33) + 1 ))}"
 MODEL_DOMAIN=$BASE_DOMAIN GRAPH_DOMAIN=$(( BASE_DOMAIN + 33 )) FAULT_DOMAIN=$(( BASE_DOMAIN + 66 ))
 echo "[test] ROS_DOMAIN_ID=$MODEL_DOMAIN, $GRAPH_DOMAIN and $FAULT_DOMAIN"
